@@ -1,0 +1,350 @@
+"""The ``evoslam`` command line: info, run, eval, simulate, demo.
+
+Thin: it parses flags, calls the library, prints tables. Every
+:class:`~evoslam.errors.EvoslamError` becomes one ``error:`` line on stderr
+and exit status 2 — never a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from evoslam import __version__
+from evoslam.errors import ConfigError, EvoslamError, InputError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="2D laser SLAM by evolutionary optimisation.")
+out_console = Console()
+err_console = Console(stderr=True)
+
+LogOpt = Annotated[Path, typer.Argument(help="CARMEN log (.clf, .gz) or ROS bag (.bag, ROS 2 "
+                                             "folder)", show_default=False)]
+BeamsOpt = Annotated[str | None, typer.Option(help="FLASER beam angles: carmen (start at -90°) "
+                                                   "or centered")]
+LaserOpt = Annotated[str | None, typer.Option(help="CARMEN laser message to use, e.g. FLASER")]
+MaxRangeOpt = Annotated[float | None, typer.Option(help="Maximum range [m] (no-return "
+                                                        "readings); default from the log")]
+ScanTopicOpt = Annotated[str | None, typer.Option(help="ROS bag LaserScan topic")]
+OdomTopicOpt = Annotated[str | None, typer.Option(help="ROS bag Odometry topic")]
+
+
+@contextmanager
+def stage(text: str) -> Iterator[None]:
+    """A spinner with elapsed time on stderr while a step runs (none when not a terminal)."""
+    if not err_console.is_terminal:
+        yield
+        return
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
+                  console=err_console, transient=True) as prog:
+        prog.add_task(text, total=None)
+        yield
+
+
+def _log_options(beams: str | None, laser: str | None, max_range: float | None,
+                 scan_topic: str | None, odom_topic: str | None) -> dict[str, Any]:
+    if beams is not None and beams not in ("carmen", "centered"):
+        raise ConfigError(f"--beams must be 'carmen' or 'centered', not {beams!r}")
+    if max_range is not None and not max_range > 0:
+        raise ConfigError(f"--max-range must be positive, not {max_range}")
+    return {"beams": beams, "laser": laser, "max_range": max_range, "scan_topic": scan_topic,
+            "odom_topic": odom_topic}
+
+
+def _read(path: Path, opts: dict[str, Any]):
+    from evoslam.io import read_log
+
+    with stage(f"reading {path}"):
+        return read_log(path, **opts)
+
+
+@app.command()
+def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
+         max_range: MaxRangeOpt = None, scan_topic: ScanTopicOpt = None,
+         odom_topic: OdomTopicOpt = None,
+         as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object")] = False
+         ) -> None:
+    """Summarise a log: scans, beams, field of view, max range, duration, odometry path."""
+    lg = _read(log, _log_options(beams, laser, max_range, scan_topic, odom_topic))
+    valid = lg.valid_mask()
+    data = {
+        "file": str(log),
+        "scans": len(lg),
+        "beams": lg.n_beams,
+        "fov_deg": math.degrees(lg.field_of_view),
+        "angle_min_deg": math.degrees(float(lg.angles[0])) if lg.n_beams else None,
+        "angle_max_deg": math.degrees(float(lg.angles[-1])) if lg.n_beams else None,
+        "max_range_m": lg.max_range if math.isfinite(lg.max_range) else None,
+        "valid_readings": float(valid.mean()) if valid.size else 0.0,
+        "duration_s": lg.duration,
+        "start_time": float(lg.times[0]),
+        "odometry_samples": len(lg.odometry),
+        "odometry_length_m": lg.odometry_length,
+        "notes": lg.notes,
+    }
+    if as_json:
+        out_console.print_json(json.dumps(data))
+        return
+    t = Table(title=str(log), show_header=False)
+    t.add_row("scans", f"{data['scans']}")
+    t.add_row("beams", f"{data['beams']}")
+    fov = data["fov_deg"]
+    t.add_row("field of view", f"{fov:.1f}° ({data['angle_min_deg']:.1f}° … "
+                               f"{data['angle_max_deg']:.1f}°)")
+    mr = data["max_range_m"]
+    t.add_row("max range", "none (no pile of no-returns)" if mr is None else f"{mr:g} m")
+    t.add_row("valid readings", f"{100 * data['valid_readings']:.1f} %")
+    t.add_row("duration", f"{data['duration_s']:.1f} s")
+    t.add_row("odometry", f"{data['odometry_samples']} samples, "
+                          f"{data['odometry_length_m']:.1f} m path")
+    for n in lg.notes:
+        t.add_row("note", n)
+    out_console.print(t)
+
+
+@app.command()
+def run(
+    log: LogOpt,
+    method: Annotated[str | None, typer.Option(help="Path estimator: odometry")] = None,
+    pipeline: Annotated[str | None, typer.Option(help="Pipeline: path")] = None,
+    out: Annotated[Path | None, typer.Option(help="Results folder [default: "
+                                                  "results/<UTC time>/, results/latest]")] = None,
+    config: Annotated[Path | None, typer.Option(help="TOML settings file")] = None,
+    seed: Annotated[int | None, typer.Option(help="Random seed")] = None,
+    resolution: Annotated[float | None, typer.Option(help="Map resolution [m]")] = None,
+    truth: Annotated[Path | None, typer.Option(help="True trajectory (TUM) [default: "
+                                                    "truth.tum beside the log]")] = None,
+    truth_map: Annotated[Path | None, typer.Option(help="True map (YAML) [default: "
+                                                        "truth_map.yaml beside the log]")] = None,
+    beams: BeamsOpt = None, laser: LaserOpt = None, max_range: MaxRangeOpt = None,
+    scan_topic: ScanTopicOpt = None, odom_topic: OdomTopicOpt = None,
+) -> None:
+    """Estimate the robot path of a log, map it, and write the results folder."""
+    from evoslam.config import RunConfig, load_config
+    from evoslam.results import results_folder
+    from evoslam.run import find_truth, write_results
+    from evoslam.run import run as run_log
+
+    cfg = load_config(RunConfig, config, {
+        "method": method, "pipeline": pipeline, "seed": seed,
+        "grid": {"resolution": resolution},
+        "log": _log_options(beams, laser, max_range, scan_topic, odom_topic),
+    })
+    lg = _read(log, cfg.log.model_dump())
+    gt = find_truth(log, truth, truth_map)
+    with results_folder(out) as folder:
+        with stage(f"{cfg.method}: {len(lg)} scans"):
+            res = run_log(lg, cfg, gt)
+        with stage("writing results"):
+            write_results(folder, lg, res, cfg, gt)
+    final = out if out is not None else Path("results/latest").resolve()
+    _print_run_summary(res.metrics)
+    out_console.print(f"results: {final}")
+
+
+def _print_run_summary(m: dict[str, Any]) -> None:
+    t = Table(show_header=False)
+    t.add_row("method", m["method"])
+    t.add_row("scans", f"{m['scans']} ({m['beams']} beams)")
+    t.add_row("wall time", f"{m['wall_s']:.2f} s")
+    for k, v in m.get("truth", {}).items():
+        if isinstance(v, float):
+            t.add_row(k, f"{v:.4f}")
+    out_console.print(t)
+
+
+def _load_estimate(result: Path, beams: str | None):
+    """Times and poses of a results folder, a CARMEN log (its FLASER x y θ) or a TUM file."""
+    from evoslam.io import is_rosbag, read_log
+    from evoslam.io.mapfile import read_map
+    from evoslam.io.trajectory import read_tum
+
+    if not result.exists():
+        raise InputError("file not found", result)
+    image = None
+    if result.is_dir() and not is_rosbag(result):
+        tum = result / "trajectory.tum"
+        if not tum.exists():
+            raise InputError("not a results folder: trajectory.tum missing", result)
+        if (result / "map.yaml").exists():
+            image = read_map(result / "map.yaml")
+        tr = read_tum(tum)
+        return tr.times, tr.poses, image
+    if result.suffix == ".tum" or result.name.endswith(".txt"):
+        tr = read_tum(result)
+        return tr.times, tr.poses, image
+    lg = read_log(result, beams=beams, pose_field="estimate") if not is_rosbag(result) else \
+        read_log(result)
+    return lg.times, lg.odom, image
+
+
+@app.command("eval")
+def eval_(
+    result: Annotated[Path, typer.Argument(help="Results folder, CARMEN log or TUM file",
+                                           show_default=False)],
+    relations: Annotated[Path | None, typer.Option(help="Ground-truth relations file")] = None,
+    odom: Annotated[Path | None, typer.Option(help="Log whose odometry carries estimates to "
+                                                   "relation times")] = None,
+    truth: Annotated[Path | None, typer.Option(help="True trajectory (TUM)")] = None,
+    map_: Annotated[Path | None, typer.Option("--map", help="True map (map_server YAML)")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object")] = False,
+) -> None:
+    """Evaluate a result against relations (Kümmerle et al.) or a true trajectory and map."""
+    from evoslam import metrics
+    from evoslam.io import read_log
+    from evoslam.io.mapfile import read_map
+    from evoslam.io.trajectory import read_tum
+
+    if (relations is None) == (truth is None):
+        raise ConfigError("give exactly one of --relations FILE or --truth TRUTH.tum")
+    with stage(f"reading {result}"):
+        times, poses, image = _load_estimate(result, None)
+    if relations is not None:
+        rel = metrics.read_relations(relations)
+        odometry = read_log(odom).odometry if odom is not None else None
+        m: dict[str, Any] = metrics.relations_error(times, poses, rel, odometry)
+        keys = ["trans_mean", "trans_std", "trans_min", "trans_max", "rot_mean", "rot_std", "n"]
+        data = {k: m[k] for k in keys}
+        if as_json:
+            out_console.print_json(json.dumps(data))
+            return
+        t = Table(title=f"{result} vs {relations.name}")
+        for c in ("", "mean", "std", "min", "max"):
+            t.add_column(c)
+        t.add_row("translation \\[m]", *(f"{m['trans_' + s]:.3f}" for s in
+                                       ("mean", "std", "min", "max")))
+        t.add_row("rotation \\[deg]", *(f"{m['rot_' + s]:.3f}" for s in
+                                      ("mean", "std", "min", "max")))
+        out_console.print(t)
+        out_console.print(f"{m['n']} relations")
+        return
+    tr = read_tum(truth)
+    m, align = metrics.trajectory_error(times, poses, tr.times, tr.poses)
+    data = {"ate_rmse": m["ate_rmse"], "rpe_trans_mean": m["rpe_trans_mean"],
+            "rpe_rot_mean": m["rpe_rot_mean"], "map_iou": None}
+    if map_ is not None:
+        if image is None:
+            raise InputError("--map needs a results folder with map.yaml to compare", result)
+        q = metrics.map_quality(image, read_map(map_), align)
+        data.update(map_iou=q["map_iou"], map_precision=q["map_precision"],
+                    map_recall=q["map_recall"])
+    data["matched"] = m["matched"]
+    if as_json:
+        out_console.print_json(json.dumps(data))
+        return
+    t = Table(title=f"{result} vs {truth.name}", show_header=False)
+    t.add_row("ATE RMSE \\[m]", f"{data['ate_rmse']:.4f}")
+    t.add_row("RPE translation mean \\[m]", f"{data['rpe_trans_mean']:.4f}")
+    t.add_row("RPE rotation mean \\[deg]", f"{data['rpe_rot_mean']:.4f}")
+    if data["map_iou"] is not None:
+        t.add_row("map precision / recall / IoU", f"{data['map_precision']:.3f} / "
+                  f"{data['map_recall']:.3f} / {data['map_iou']:.3f}")
+    t.add_row("matched poses", str(data["matched"]))
+    out_console.print(t)
+
+
+@app.command()
+def simulate(
+    world: Annotated[str, typer.Option(help="Built-in world name or a floor plan / PGM / PNG "
+                                            "file")] = "thesis",
+    seed: Annotated[int, typer.Option(help="Random seed")] = 1,
+    out: Annotated[Path | None, typer.Option(help="Output folder")] = None,
+    config: Annotated[Path | None, typer.Option(help="TOML simulator settings")] = None,
+) -> None:
+    """Simulate a robot with odometry and laser in a world (thesis chapter 3)."""
+    from evoslam.results import results_folder
+    from evoslam.simulate import write_simulation
+
+    with results_folder(out) as folder, stage(f"simulating {world}"):
+        res = write_simulation(folder, world, seed, config)
+    final = out if out is not None else Path("results/latest").resolve()
+    out_console.print(f"simulated {res.log.source}: {len(res.log)} scans, "
+                      f"{res.log.odometry_length:.1f} m odometry path")
+    out_console.print(f"written: {final}/ (log.clf, truth.tum, truth_map.pgm, truth_map.yaml, "
+                      "world.png)")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path | None, typer.Option(help="Output folder [default: results/<UTC "
+                                                  "time>/]")] = None,
+    seed: Annotated[int, typer.Option(help="Random seed")] = 1,
+) -> None:
+    """Simulate the thesis world, run the best available method, evaluate it against the truth."""
+    from evoslam.config import RunConfig
+    from evoslam.results import results_folder
+    from evoslam.run import find_truth, write_results
+    from evoslam.run import run as run_log
+    from evoslam.simulate import write_simulation
+
+    t0 = time.perf_counter()
+    with results_folder(out) as folder:
+        with stage("simulating the thesis world"):
+            write_simulation(folder / "world", "thesis", seed, None, make_dir=True)
+        from evoslam.io import read_log
+
+        lg = read_log(folder / "world" / "log.clf")
+        gt = find_truth(folder / "world" / "log.clf")
+        rows = []
+        for method in ("odometry",):
+            cfg = RunConfig(method=method, seed=seed)
+            with stage(f"running {method}"):
+                res = run_log(lg, cfg, gt)
+                (folder / method).mkdir()
+                write_results(folder / method, lg, res, cfg, gt)
+            rows.append((method, res.metrics))
+    final = out if out is not None else Path("results/latest").resolve()
+    t = Table(title=f"evoslam demo: thesis world, seed {seed}")
+    for c in ("method", "ATE RMSE \\[m]", "RPE \\[m]", "map IoU", "wall \\[s]"):
+        t.add_column(c)
+    for method, m in rows:
+        tm = m["truth"]
+        t.add_row(method, f"{tm['ate_rmse']:.3f}", f"{tm['rpe_trans_mean']:.4f}",
+                  f"{tm['map_iou']:.3f}", f"{m['wall_s']:.2f}")
+    out_console.print(t)
+    out_console.print(f"results: {final}/ (world/ = simulated log and truth; "
+                      f"{', '.join(r[0] for r in rows)}/ = results folders) in "
+                      f"{time.perf_counter() - t0:.1f} s")
+
+
+def _version(value: bool) -> None:
+    if value:
+        out_console.print(f"evoslam {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(version: Annotated[bool, typer.Option("--version", callback=_version,
+                                                is_eager=True, help="Show the version")] = False
+          ) -> None:
+    """2D laser SLAM by evolutionary optimisation."""
+
+
+def main() -> None:
+    try:
+        app()
+    except EvoslamError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        sys.exit(2)
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        sys.exit(130)
+    except np.linalg.LinAlgError as exc:  # degenerate input to alignment
+        sys.stderr.write(f"error: {exc}\n")
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,88 @@
+"""Occupancy grid with hit and miss counts (Layer 2; hits alone are Layer 1).
+
+The grid is sized from the data (poses and beam endpoints, plus a margin),
+so a log whose odometry starts far from the origin gets a small grid there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from evoslam import geometry
+from evoslam.config import GridConfig
+from evoslam.grid.raycast import cast_scans, empty_counts
+from evoslam.io.mapfile import MapImage
+from evoslam.log import Log
+
+Array = NDArray[np.float64]
+
+
+def scan_endpoints(log: Log, poses: Array, cfg: GridConfig) -> tuple[Array, Array, NDArray]:
+    """Sensor positions (N, 2), beam endpoints (N, B', 2) in the world, and hit flags (N, B').
+
+    No-returns (and returns beyond ``hit_range``) end at ``free_range`` as misses;
+    invalid readings (zero) get NaN endpoints and are skipped.
+    """
+    sensor = geometry.compose(poses, log.laser_pose)
+    r = log.ranges[:, :: cfg.beam_stride]
+    ang = log.angles[:: cfg.beam_stride]
+    hit = (r > 0) & (r < log.max_range)
+    if cfg.hit_range is not None:
+        hit &= r <= cfg.hit_range
+    length = np.where(hit, r, np.minimum(r, cfg.free_range))
+    length = np.where(r > 0, length, np.nan)
+    heading = sensor[:, 2, None] + ang[None, :]
+    end = np.stack([sensor[:, 0, None] + length * np.cos(heading),
+                    sensor[:, 1, None] + length * np.sin(heading)], axis=-1)
+    return sensor[:, :2], end, hit
+
+
+@dataclass
+class OccupancyGrid:
+    hits: NDArray[np.int32]
+    misses: NDArray[np.int32]
+    resolution: float
+    origin: Array  # world (x, y) of the lower-left corner of cell (0, 0)
+
+    @classmethod
+    def around(cls, points: Array, cfg: GridConfig) -> OccupancyGrid:
+        """An empty grid covering ``points`` (K, 2) plus the margin."""
+        pts = points[np.all(np.isfinite(points), axis=1)]
+        lo = np.floor((pts.min(0) - cfg.margin) / cfg.resolution) * cfg.resolution
+        hi = pts.max(0) + cfg.margin
+        shape = np.ceil((hi - lo) / cfg.resolution).astype(int) + 1
+        hits, misses = empty_counts((int(shape[1]), int(shape[0])))
+        return cls(hits, misses, cfg.resolution, lo)
+
+    @classmethod
+    def from_log(cls, log: Log, poses: Array, cfg: GridConfig) -> OccupancyGrid:
+        sensors, ends, hit = scan_endpoints(log, poses, cfg)
+        grid = cls.around(np.concatenate([sensors, ends.reshape(-1, 2)]), cfg)
+        grid.add(sensors, ends, hit)
+        return grid
+
+    def to_cells(self, xy: Array) -> Array:
+        """World coordinates to continuous cell coordinates (column, row)."""
+        return (xy - self.origin) / self.resolution
+
+    def add(self, sensors: Array, ends: Array, hit: NDArray) -> int:
+        """Cast beams into the grid; returns the number of cell updates."""
+        return int(cast_scans(self.hits, self.misses, self.to_cells(sensors),
+                              self.to_cells(ends), hit))
+
+    @property
+    def known(self) -> NDArray[np.bool_]:
+        return (self.hits + self.misses) > 0
+
+    def log_odds(self, cfg: GridConfig) -> Array:
+        return self.hits * cfg.l_occ + self.misses * cfg.l_free
+
+    def probability(self, cfg: GridConfig) -> Array:
+        return 1.0 / (1.0 + np.exp(-np.clip(self.log_odds(cfg), -50, 50)))
+
+    def to_image(self, cfg: GridConfig) -> MapImage:
+        return MapImage.from_probability(self.probability(cfg), self.known, self.resolution,
+                                         self.origin)

@@ -1,0 +1,68 @@
+"""Numba kernels that cast whole scans into hit and miss count grids.
+
+Beams are traced cell by cell (Bresenham) from the sensor's cell to the
+endpoint's cell; every cell before the endpoint gets a miss, the endpoint a
+hit when the beam returned (no-returns end in a miss: free space only).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+
+@numba.njit(cache=True, nogil=True)
+def _trace(hits, misses, r0, c0, r1, c1, is_hit):
+    rows, cols = hits.shape
+    dr = abs(r1 - r0)
+    dc = abs(c1 - c0)
+    sr = 1 if r1 > r0 else -1
+    sc = 1 if c1 > c0 else -1
+    err = dc - dr
+    r, c = r0, c0
+    n = 0
+    while not (r == r1 and c == c1):
+        if 0 <= r < rows and 0 <= c < cols:
+            misses[r, c] += 1
+            n += 1
+        e2 = 2 * err
+        if e2 > -dr:
+            err -= dr
+            c += sc
+        if e2 < dc:
+            err += dc
+            r += sr
+    if 0 <= r1 < rows and 0 <= c1 < cols:
+        if is_hit:
+            hits[r1, c1] += 1
+        else:
+            misses[r1, c1] += 1
+        n += 1
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def cast_scans(hits, misses, sensors, endpoints, is_hit):
+    """Accumulate beams into ``hits``/``misses`` (int32 grids, modified in place).
+
+    ``sensors`` (N, 2) and ``endpoints`` (N, B, 2) are in continuous cell
+    coordinates (column, row); ``is_hit`` (N, B) marks returns; beams with a
+    NaN endpoint are skipped. Returns the number of cell updates.
+    """
+    total = 0
+    for i in range(endpoints.shape[0]):
+        c0 = int(np.floor(sensors[i, 0]))
+        r0 = int(np.floor(sensors[i, 1]))
+        for j in range(endpoints.shape[1]):
+            x = endpoints[i, j, 0]
+            y = endpoints[i, j, 1]
+            if np.isnan(x) or np.isnan(y):
+                continue
+            total += _trace(hits, misses, r0, c0, int(np.floor(y)), int(np.floor(x)),
+                            is_hit[i, j])
+    return total
+
+
+def empty_counts(shape: tuple[int, int]) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+    return np.zeros(shape, dtype=np.int32), np.zeros(shape, dtype=np.int32)

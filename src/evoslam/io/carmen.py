@@ -1,0 +1,376 @@
+"""CARMEN log files: a streaming reader and a FLASER writer.
+
+Read: ``FLASER``/``RLASER`` (old front/rear laser), ``ROBOTLASER1/2`` (angles,
+field of view, maximum range, laser and robot pose given), ``RAWLASER1..4``
+(no pose: odometry interpolated from the ``ODOM`` stream) and ``ODOM``. Known
+message types that carry nothing we use (``PARAM``, ``SYNC``, ``TRUEPOS``,
+``NMEAGGA``, ...) and ``#`` comments are skipped; anything else is an error
+naming the file and line. Plain text or ``.gz``.
+
+FLASER lines carry no beam angles. :class:`BeamConvention` fixes them:
+``carmen`` (CARMEN's default) starts at -90° with 1° spacing for 180/181
+beams, 0.5° for 360/361 (in general 180°/(2·⌊n/2⌋)); ``centered`` uses the
+same spacing centred on 0°. FLASER lines carry no maximum range either: it is
+inferred as the largest reading when readings pile up at it (those are
+no-returns), unless given.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import math
+import os
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+from numpy.typing import NDArray
+
+from evoslam import geometry
+from evoslam.errors import InputError
+from evoslam.log import Log, OdometryStream
+
+Array = NDArray[np.float64]
+
+FLASER_TYPES = ("FLASER", "RLASER", "LASER3", "LASER4")
+ROBOTLASER_TYPES = ("ROBOTLASER1", "ROBOTLASER2")
+RAWLASER_TYPES = ("RAWLASER1", "RAWLASER2", "RAWLASER3", "RAWLASER4")
+LASER_TYPES = ROBOTLASER_TYPES[:1] + FLASER_TYPES[:1] + RAWLASER_TYPES[:1] + (
+    FLASER_TYPES[1:] + ROBOTLASER_TYPES[1:] + RAWLASER_TYPES[1:])
+"""All laser message types, in the order of preference when several are present."""
+
+# Message types of CARMEN's logger (and common extensions) that hold nothing we use.
+SKIPPED_TYPES = frozenset({
+    "PARAM", "SYNC", "TRUEPOS", "NMEAGGA", "NMEARMC", "NMEAGSV", "GPSNMEA", "SONAR",
+    "BUMPER", "SCANMARK", "POSITIONLASER", "IMU", "VECTORMOVE", "ROBOTVELOCITY",
+    "BASEVELOCITY", "FOLLOWTRAJECTORY", "ARM", "PANTILT", "GLOBALPOS", "SIMPOS",
+    "VERSION", "LOGFILE", "ODOMETRY_VELOCITY", "VELOCITY", "KINECT", "UKINECT",
+    "XSENS", "FUSEDODOM", "MARKER", "COMMENT", "RFID", "IMAGE", "CAMERA",
+})
+# Readings that pile up at the largest value mark a no-return maximum range
+# when they are at least this share of all readings.
+_MAX_RANGE_PILE = 5e-4
+
+
+class BeamConvention(StrEnum):
+    """How beam angles are laid out for FLASER lines (which carry none)."""
+
+    CARMEN = "carmen"
+    CENTERED = "centered"
+
+
+def flaser_angles(n: int, convention: BeamConvention = BeamConvention.CARMEN) -> Array:
+    """Beam angles [rad] of an n-beam FLASER scan under ``convention``."""
+    step = math.pi / max(2 * (n // 2), 1)
+    idx = np.arange(n, dtype=np.float64)
+    if BeamConvention(convention) is BeamConvention.CARMEN:
+        return -math.pi / 2 + idx * step
+    return (idx - (n - 1) / 2.0) * step
+
+
+@dataclass
+class LaserRecord:
+    """One laser line as read: ``odom`` is the robot's raw pose when the line has one."""
+
+    kind: str
+    line: int
+    time: float
+    ranges: Array
+    odom: Array | None
+    start_angle: float | None = None
+    fov: float | None = None
+    resolution: float | None = None
+    max_range: float | None = None
+    laser_pose: Array | None = None
+    estimate: Array | None = None  # FLASER's first pose triple (a corrected pose, if any)
+
+
+@dataclass
+class OdomRecord:
+    line: int
+    time: float
+    pose: Array
+
+
+def open_text(path: str | Path) -> TextIO:
+    """Open a plain or gzip-compressed text file (by magic bytes, not by name)."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError("file not found", p)
+    if p.is_dir():
+        raise InputError("is a directory, expected a log file", p)
+    with open(p, "rb") as fh:
+        magic = fh.read(2)
+    if magic == b"\x1f\x8b":
+        return io.TextIOWrapper(gzip.open(p, "rb"), encoding="utf-8", errors="replace")
+    return open(p, encoding="utf-8", errors="replace")
+
+
+class _Line:
+    """Field access for one line, raising errors that name file, line and field."""
+
+    def __init__(self, path: str, lineno: int, fields: list[str]):
+        self.path, self.lineno, self.fields = path, lineno, fields
+
+    def fail(self, msg: str) -> InputError:
+        return InputError(msg, self.path, self.lineno)
+
+    def number(self, i: int, what: str) -> float:
+        try:
+            v = float(self.fields[i])
+        except (ValueError, IndexError):
+            raise self.fail(f"{self.fields[0]} field {i} ({what}) is "
+                            f"{self._show(i)}, expected a number") from None
+        if not math.isfinite(v):
+            raise self.fail(f"{self.fields[0]} field {i} ({what}) is {self.fields[i]}, "
+                            "expected a finite number")
+        return v
+
+    def count(self, i: int, what: str) -> int:
+        try:
+            v = int(self.fields[i])
+        except (ValueError, IndexError):
+            raise self.fail(f"{self.fields[0]} field {i} ({what}) is {self._show(i)}, "
+                            "expected a whole number") from None
+        if v < 0:
+            raise self.fail(f"{self.fields[0]} field {i} ({what}) is {v}, expected >= 0")
+        return v
+
+    def ranges(self, start: int, n: int) -> Array:
+        try:
+            r = np.array(self.fields[start:start + n], dtype=np.float64)
+        except ValueError:
+            bad = next(j for j in range(n) if not _is_float(self.fields[start + j]))
+            raise self.fail(f"range reading {bad + 1} is {self._show(start + bad)}, "
+                            "expected a number") from None
+        bad = np.flatnonzero(~np.isfinite(r) | (r < 0))
+        if bad.size:
+            j = int(bad[0])
+            raise self.fail(f"range reading {j + 1} is {self.fields[start + j]}, "
+                            "expected a finite non-negative number")
+        return r
+
+    def pose(self, i: int, what: str) -> Array:
+        return np.array([self.number(i + k, f"{what} {c}") for k, c in enumerate("xyθ")])
+
+    def need(self, n: int, layout: str) -> None:
+        if len(self.fields) != n:
+            raise self.fail(f"{self.fields[0]} has {len(self.fields)} fields, expected {n} "
+                            f"({layout})")
+
+    def _show(self, i: int) -> str:
+        return repr(self.fields[i]) if i < len(self.fields) else "missing"
+
+
+def _is_float(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+def _parse_flaser(ln: _Line) -> LaserRecord:
+    n = ln.count(1, "num_readings")
+    ln.need(n + 11, f"{ln.fields[0]} {n} then {n} ranges, x y θ, odom x y θ, timestamp, "
+                    "hostname, logger timestamp")
+    ranges = ln.ranges(2, n)
+    est = ln.pose(2 + n, "x y θ")
+    odom = ln.pose(5 + n, "odom")
+    return LaserRecord(ln.fields[0], ln.lineno, ln.number(8 + n, "timestamp"), ranges, odom,
+                       estimate=est)
+
+
+def _laser_header(ln: _Line) -> tuple[float, float, float, float]:
+    return (ln.number(2, "start_angle"), ln.number(3, "field_of_view"),
+            ln.number(4, "angular_resolution"), ln.number(5, "maximum_range"))
+
+
+def _parse_robotlaser(ln: _Line) -> LaserRecord:
+    start, fov, res, max_range = _laser_header(ln)
+    n = ln.count(8, "num_readings")
+    nr = ln.count(9 + n, "num_remissions") if len(ln.fields) > 9 + n else 0
+    ln.need(n + nr + 24, f"{ln.fields[0]} header, {n} ranges, {nr} remissions, laser pose, "
+                         "robot pose, 5 velocity fields, timestamp, hostname, logger timestamp")
+    ranges = ln.ranges(9, n)
+    at = 10 + n + nr
+    laser_world = ln.pose(at, "laser pose")
+    robot = ln.pose(at + 3, "robot pose")
+    return LaserRecord(ln.fields[0], ln.lineno, ln.number(at + 11, "timestamp"), ranges, robot,
+                       start, fov, res, max_range, geometry.relative(robot, laser_world))
+
+
+def _parse_rawlaser(ln: _Line) -> LaserRecord:
+    start, fov, res, max_range = _laser_header(ln)
+    n = ln.count(8, "num_readings")
+    nr = ln.count(9 + n, "num_remissions") if len(ln.fields) > 9 + n else 0
+    ln.need(n + nr + 13, f"{ln.fields[0]} header, {n} ranges, {nr} remissions, timestamp, "
+                         "hostname, logger timestamp")
+    ranges = ln.ranges(9, n)
+    return LaserRecord(ln.fields[0], ln.lineno, ln.number(10 + n + nr, "timestamp"), ranges,
+                       None, start, fov, res, max_range)
+
+
+def _parse_odom(ln: _Line) -> OdomRecord:
+    ln.need(10, "ODOM x y θ tv rv accel timestamp hostname logger_timestamp")
+    return OdomRecord(ln.lineno, ln.number(7, "timestamp"), ln.pose(1, "x y θ"))
+
+
+_PARSERS = {**{k: _parse_flaser for k in FLASER_TYPES},
+            **{k: _parse_robotlaser for k in ROBOTLASER_TYPES},
+            **{k: _parse_rawlaser for k in RAWLASER_TYPES}}
+
+
+def iter_records(path: str | Path) -> Iterator[LaserRecord | OdomRecord]:
+    """Stream the laser and odometry records of a CARMEN log, line by line."""
+    spath = str(path)
+    lineno = 0
+    with open_text(path) as fh:
+        try:
+            for lineno, text in enumerate(fh, start=1):
+                fields = text.split()
+                if not fields or fields[0].startswith("#"):
+                    continue
+                kind = fields[0]
+                ln = _Line(spath, lineno, fields)
+                if kind == "ODOM":
+                    yield _parse_odom(ln)
+                elif kind in _PARSERS:
+                    yield _PARSERS[kind](ln)
+                elif kind not in SKIPPED_TYPES:
+                    raise ln.fail(f"unknown message type {kind[:40]!r}; expected a CARMEN "
+                                  "message (FLASER, ROBOTLASER1, RAWLASER1..4, ODOM, PARAM, "
+                                  "SYNC, ...) or a # comment")
+        except (EOFError, gzip.BadGzipFile, zlib.error) as exc:
+            raise InputError(f"compressed data ends or breaks after this line ({exc}); "
+                             "the .gz file is truncated or corrupt", spath, lineno) from None
+
+
+def infer_max_range(ranges: Array) -> float:
+    """The no-return value of a log: its largest reading if readings pile up there, else inf."""
+    if ranges.size == 0:
+        return math.inf
+    top = float(ranges.max())
+    piled = int(np.count_nonzero(ranges >= top - 1e-9))
+    return top if top > 0 and piled >= max(3, _MAX_RANGE_PILE * ranges.size) else math.inf
+
+
+def read_carmen(path: str | Path, laser: str | None = None,
+                beams: BeamConvention | str = BeamConvention.CARMEN,
+                max_range: float | None = None, pose_field: str = "odom") -> Log:
+    """Read one laser stream of a CARMEN log into a :class:`Log`.
+
+    ``laser`` picks the message type (default: the first present of
+    :data:`LASER_TYPES`); ``beams`` the FLASER angle convention; ``max_range``
+    overrides the log's or the inferred maximum range. ``pose_field="estimate"``
+    takes FLASER's first pose triple (x y θ, where corrected logs keep their
+    estimate) as the scans' poses instead of the odometry triple.
+    """
+    spath = str(path)
+    lasers: dict[str, list[LaserRecord]] = {}
+    odoms: list[OdomRecord] = []
+    for rec in iter_records(path):
+        if isinstance(rec, OdomRecord):
+            odoms.append(rec)
+        else:
+            lasers.setdefault(rec.kind, []).append(rec)
+    if laser is not None and laser not in lasers:
+        found = ", ".join(sorted(lasers)) or "none"
+        raise InputError(f"no {laser} lines (laser messages found: {found})", spath)
+    if not lasers:
+        raise InputError("no laser scans found; expected FLASER, ROBOTLASER1 or RAWLASER1..4 "
+                         "lines", spath)
+    kind = laser or next(k for k in LASER_TYPES if k in lasers)
+    recs = lasers[kind]
+    n = len(recs[0].ranges)
+    for r in recs:
+        if len(r.ranges) != n:
+            raise InputError(f"{kind} has {len(r.ranges)} readings, expected {n} like the "
+                             f"first {kind} line (line {recs[0].line})", spath, r.line)
+    times = np.array([r.time for r in recs])
+    ranges = np.stack([r.ranges for r in recs]) if n else np.zeros((len(recs), 0))
+    notes: list[str] = []
+    odometry = None
+    if odoms:
+        odometry = OdometryStream(np.array([o.time for o in odoms]),
+                                  np.stack([o.pose for o in odoms]))
+    first = recs[0]
+    if pose_field == "estimate" and first.estimate is not None:
+        odom = np.stack([r.estimate for r in recs])
+    elif first.odom is not None:
+        odom = np.stack([r.odom for r in recs])
+    elif odometry is not None:
+        odom = odometry.interpolate(times)
+        notes.append(f"{kind} poses interpolated from {len(odoms)} ODOM lines")
+    else:
+        raise InputError(f"{kind} lines carry no pose and the log has no ODOM lines", spath)
+    if first.start_angle is None:
+        angles = flaser_angles(n, BeamConvention(beams))
+        fov = math.pi
+        stated_max = None
+    else:
+        angles = first.start_angle + np.arange(n) * first.resolution
+        fov = first.fov
+        stated_max = first.max_range
+    if max_range is None:
+        max_range = stated_max if stated_max else infer_max_range(ranges)
+        if stated_max is None:
+            notes.append(f"maximum range inferred: {max_range:g} m")
+    laser_pose = first.laser_pose if first.laser_pose is not None else np.zeros(3)
+    return Log(times=times, ranges=ranges, angles=angles, odom=odom, max_range=float(max_range),
+               laser_pose=laser_pose, odometry=odometry, source=spath, fov=fov, notes=notes)
+
+
+def _fmt(values: Array, spec: str) -> str:
+    return " ".join(format(float(v), spec) for v in values)
+
+
+def write_carmen(path: str | Path, log: Log, poses: Array | None = None,
+                 odometry: bool = False, hostname: str = "evoslam",
+                 header: str = "") -> None:
+    """Write ``log`` as FLASER lines, both pose triples set to ``poses`` (default the odometry).
+
+    With ``odometry`` the log's odometry stream is written as ODOM lines,
+    interleaved by time. Ranges keep millimetres; the file appears only when
+    complete (written to a temporary name, then renamed).
+    """
+    path = Path(path)
+    poses = log.odom if poses is None else np.asarray(poses, dtype=np.float64)
+    if poses.shape != (len(log), 3):
+        raise ValueError(f"need one pose per scan: {poses.shape} for {len(log)} scans")
+    ranges = np.minimum(log.ranges, log.max_range) if math.isfinite(log.max_range) else log.ranges
+    lines: list[tuple[float, int, str]] = []
+    for i in range(len(log)):
+        t = float(log.times[i])
+        p = _fmt(poses[i], ".6f")
+        lines.append((t, 1, f"FLASER {log.n_beams} {_fmt(ranges[i], '.3f')} {p} {p} "
+                            f"{t:.6f} {hostname} {t:.6f}"))
+    if odometry and log.odometry is not None:
+        for t, pose in zip(log.odometry.times, log.odometry.poses, strict=True):
+            lines.append((float(t), 0, f"ODOM {_fmt(pose, '.6f')} 0 0 0 {t:.6f} {hostname} "
+                                       f"{t:.6f}"))
+    lines.sort(key=lambda x: (x[0], x[1]))
+    head = ["# written by evoslam", "# FLASER num_readings [range_readings] x y theta odom_x "
+            "odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp"]
+    if odometry:
+        head.append("# ODOM x y theta tv rv accel ipc_timestamp ipc_hostname logger_timestamp")
+    head += [f"# {h}" for h in header.splitlines() if h]
+    text = "\n".join(head + [s for _, _, s in lines]) + "\n"
+    atomic_write_text(path, text)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()

@@ -1,0 +1,100 @@
+"""ROS map_server maps: PGM image + YAML metadata.
+
+:class:`MapImage` holds the trinary image with row 0 = lowest y (the grid
+convention); files are written top row = highest y, as map_server expects.
+Values: 254 free, 0 occupied, 205 unknown.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+from PIL import Image, UnidentifiedImageError
+
+from evoslam.errors import InputError
+from evoslam.io.carmen import atomic_write_text
+
+FREE, OCCUPIED, UNKNOWN = 254, 0, 205
+OCCUPIED_THRESH, FREE_THRESH = 0.65, 0.196
+
+
+@dataclass
+class MapImage:
+    """A trinary occupancy image: ``data`` uint8 (rows = y upward, cols = x)."""
+
+    data: NDArray[np.uint8]
+    resolution: float
+    origin: NDArray[np.float64]  # world (x, y) of the lower-left corner of cell (0, 0)
+
+    @classmethod
+    def from_probability(cls, prob: NDArray[np.float64], known: NDArray[np.bool_],
+                         resolution: float, origin: NDArray[np.float64]) -> MapImage:
+        data = np.full(prob.shape, UNKNOWN, dtype=np.uint8)
+        data[known & (prob > OCCUPIED_THRESH)] = OCCUPIED
+        data[known & (prob < FREE_THRESH)] = FREE
+        return cls(data, float(resolution), np.asarray(origin, dtype=np.float64)[:2])
+
+    @property
+    def occupied(self) -> NDArray[np.bool_]:
+        return self.data == OCCUPIED
+
+    def cell_centers(self, mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """World coordinates (K, 2) of the centres of the cells in ``mask``."""
+        rows, cols = np.nonzero(mask)
+        return self.origin + (np.stack([cols, rows], axis=-1) + 0.5) * self.resolution
+
+
+def write_map(path_yaml: str | Path, image: MapImage) -> None:
+    """Write ``NAME.pgm`` and ``NAME.yaml`` (map_server format) for ``path_yaml``."""
+    path_yaml = Path(path_yaml)
+    pgm = path_yaml.with_suffix(".pgm")
+    tmp = pgm.with_name(f".{pgm.name}.tmp{os.getpid()}")
+    Image.fromarray(np.flipud(image.data)).save(tmp, format="PPM")
+    os.replace(tmp, pgm)
+    meta = {
+        "image": pgm.name,
+        "resolution": float(image.resolution),
+        "origin": [float(image.origin[0]), float(image.origin[1]), 0.0],
+        "negate": 0,
+        "occupied_thresh": OCCUPIED_THRESH,
+        "free_thresh": FREE_THRESH,
+        "mode": "trinary",
+    }
+    atomic_write_text(path_yaml, yaml.safe_dump(meta, sort_keys=False))
+
+
+def read_map(path_yaml: str | Path) -> MapImage:
+    """Read a map_server YAML and its image into a :class:`MapImage` (trinary)."""
+    path_yaml = Path(path_yaml)
+    if not path_yaml.exists():
+        raise InputError("file not found", path_yaml)
+    try:
+        meta = yaml.safe_load(path_yaml.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise InputError(f"not valid YAML ({exc})", path_yaml,
+                         None if mark is None else mark.line + 1) from None
+    if not isinstance(meta, dict):
+        raise InputError("expected a map_server YAML mapping", path_yaml)
+    for key in ("image", "resolution", "origin"):
+        if key not in meta:
+            raise InputError(f"missing key {key!r} (map_server YAML needs image, resolution, "
+                             "origin)", path_yaml)
+    img_path = path_yaml.parent / str(meta["image"])
+    try:
+        raw = np.asarray(Image.open(img_path).convert("L"), dtype=np.float64) / 255.0
+    except (FileNotFoundError, UnidentifiedImageError, OSError) as exc:
+        raise InputError(f"cannot read map image {img_path} ({exc})", path_yaml) from None
+    occ = raw if int(meta.get("negate", 0)) else 1.0 - raw
+    occ_t = float(meta.get("occupied_thresh", OCCUPIED_THRESH))
+    free_t = float(meta.get("free_thresh", FREE_THRESH))
+    data = np.full(raw.shape, UNKNOWN, dtype=np.uint8)
+    data[occ > occ_t] = OCCUPIED
+    data[occ < free_t] = FREE
+    origin = np.asarray(meta["origin"], dtype=np.float64)[:2]
+    return MapImage(np.flipud(data).copy(), float(meta["resolution"]), origin)

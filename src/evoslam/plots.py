@@ -1,0 +1,86 @@
+"""Pictures: maps with trajectories, simulated worlds. Matplotlib, Agg backend, PNG.
+
+Only this module, the CLI and the experiment reports draw.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from numpy.typing import NDArray
+
+from evoslam.io.mapfile import MapImage
+
+Array = NDArray[np.float64]
+
+
+def _extent(img: MapImage) -> list[float]:
+    h, w = img.data.shape
+    x0, y0 = img.origin
+    return [x0, x0 + w * img.resolution, y0, y0 + h * img.resolution]
+
+
+def _save(fig: plt.Figure, path: str | Path) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.png")
+    fig.savefig(tmp, dpi=fig.dpi, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _size(img: MapImage, panels: int = 1) -> tuple[float, float]:
+    h, w = img.data.shape
+    aspect = h / max(w, 1)
+    width = min(7.0 * panels, 14.0)
+    return width, max(3.0, min(width / panels * aspect + 0.8, 12.0))
+
+
+def plot_map(path: str | Path, img: MapImage,
+             paths: Sequence[tuple[str, Array, str]] = (), title: str = "") -> None:
+    """The occupancy image with labelled trajectories: ``(label, poses (N, ≥2), colour)``."""
+    fig, ax = plt.subplots(figsize=_size(img), dpi=150)
+    ax.imshow(img.data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=_extent(img),
+              interpolation="antialiased")
+    for label, p, colour in paths:
+        ax.plot(p[:, 0], p[:, 1], "-", color=colour, lw=1.0, label=label, alpha=0.9)
+        ax.plot(p[0, 0], p[0, 1], "o", color=colour, ms=4)
+    if paths:
+        ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal")
+    if title:
+        ax.set_title(title, fontsize=10)
+    _save(fig, path)
+
+
+def plot_world(path: str | Path, occupied: NDArray[np.bool_], resolution: float, origin: Array,
+               truth: Array, odometry: Array | None = None,
+               waypoints: Array | None = None, title: str = "") -> None:
+    """A simulated world: walls and obstacles, the true path, the odometry, the waypoints."""
+    img = MapImage(np.where(occupied, 0, 254).astype(np.uint8), resolution, origin)
+    fig, ax = plt.subplots(figsize=_size(img), dpi=150)
+    ax.imshow(img.data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=_extent(img),
+              interpolation="nearest")
+    ax.plot(truth[:, 0], truth[:, 1], "-", color="tab:green", lw=1.2, label="true path")
+    if odometry is not None:
+        ax.plot(odometry[:, 0], odometry[:, 1], "-", color="tab:red", lw=0.9, alpha=0.8,
+                label="odometry")
+    if waypoints is not None and len(waypoints):
+        ax.plot(waypoints[:, 0], waypoints[:, 1], "x", color="tab:blue", ms=5,
+                label="waypoints")
+    ax.plot(truth[0, 0], truth[0, 1], "o", color="tab:green", ms=6)
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal")
+    if title:
+        ax.set_title(title, fontsize=10)
+    _save(fig, path)
