@@ -1,0 +1,352 @@
+"""ROS 1 and ROS 2 bags <-> :class:`~evoslam.log.Log`, through the ``rosbags`` package.
+
+Reading takes one ``sensor_msgs/LaserScan`` topic and odometry from a
+``nav_msgs/Odometry`` topic or from ``/tf`` (odom -> base_link/base_footprint).
+Decisions:
+
+- Time: the header stamp (sec + nanosec, kept as integer nanoseconds until the
+  end so epoch times lose nothing); a zero stamp falls back to the record time.
+  Scans and odometry are sorted by time.
+- Beams: angle_min + i * angle_increment; fov = |angle_max - angle_min|;
+  max_range = range_max of the first scan. NaN, inf and readings outside
+  [range_min, range_max] become max_range (no return). The writer stores
+  no-returns as +inf (REP 117).
+- Odometry at a scan: linear in x, y and the unwrapped heading between
+  samples; scans outside the odometry time span take the nearest sample
+  (counted in ``log.notes``).
+- Laser mounting: transforms from /tf_static (then /tf) chained from the scan's
+  frame up to the base frame, reduced to (x, y, yaw); zeros when absent.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evoslam import geometry
+from evoslam.errors import InputError
+from evoslam.log import Log, OdometryStream
+
+LASERSCAN = "sensor_msgs/msg/LaserScan"
+ODOMETRY = "nav_msgs/msg/Odometry"
+TFMESSAGE = "tf2_msgs/msg/TFMessage"
+TF_TYPES = (TFMESSAGE, "tf/msg/tfMessage")  # old ROS 1 bags use tf/tfMessage, same layout
+BASE_FRAMES = ("base_link", "base_footprint")
+_NS = 10**9
+_WRITE_TYPES = ("builtin_interfaces/msg/Time", "std_msgs/msg/Header", "geometry_msgs/msg/Point",
+                "geometry_msgs/msg/Quaternion", "geometry_msgs/msg/Pose",
+                "geometry_msgs/msg/PoseWithCovariance", "geometry_msgs/msg/Vector3",
+                "geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistWithCovariance",
+                "geometry_msgs/msg/Transform", "geometry_msgs/msg/TransformStamped",
+                LASERSCAN, ODOMETRY, TFMESSAGE)
+
+
+def _rosbags(path: str | Path, verb: str) -> Any:
+    try:
+        import rosbags.highlevel
+        import rosbags.rosbag1
+        import rosbags.rosbag2
+        import rosbags.typesys
+    except ImportError as err:
+        raise InputError(f"{verb} ROS bags needs the 'rosbags' package: pip install rosbags",
+                         path) from err
+    return rosbags
+
+
+def _bag_path(p: Path) -> Path:
+    """What AnyReader opens: a .bag file, a ROS 2 directory or a bare .db3/.mcap."""
+    if not p.exists():
+        raise InputError("no such file or directory", p)
+    if p.is_dir():
+        if (p / "metadata.yaml").exists():
+            return p
+        raise InputError("not a ROS bag: a ROS 2 bag directory needs a metadata.yaml", p)
+    if p.name == "metadata.yaml":
+        return p.parent
+    if p.suffix in (".db3", ".mcap"):
+        return p.parent if (p.parent / "metadata.yaml").exists() else p
+    if p.suffix == ".bag":
+        with p.open("rb") as f:
+            if f.read(13) != b"#ROSBAG V2.0\n":
+                raise InputError("not a ROS 1 bag: the file does not start with '#ROSBAG V2.0'", p)
+        return p
+    raise InputError("not a ROS bag: expected a .bag file, a ROS 2 bag directory "
+                     "(metadata.yaml with .db3 or .mcap) or a .db3/.mcap file", p)
+
+
+def _seconds(ns: list[int]) -> np.ndarray:
+    a = np.asarray(ns, dtype=np.int64)
+    return (a // _NS).astype(np.float64) + (a % _NS) * 1e-9
+
+
+def _pose2d(position: Any, q: Any) -> tuple[float, float, float]:
+    return (position.x, position.y, float(geometry.quaternion_to_yaw([q.x, q.y, q.z, q.w])))
+
+
+def _listing(types: dict[str, str]) -> str:
+    return ", ".join(f"{n} ({t})" for n, t in sorted(types.items())) or "none"
+
+
+def _pick(types: dict[str, str], msgtype: str, wanted: str | None, flag: str) -> str:
+    found = sorted(n for n, t in types.items() if t == msgtype)
+    listing = ", ".join(found) or "none"
+    if wanted is not None:
+        if wanted not in types and "/" + wanted.lstrip("/") in types:
+            wanted = "/" + wanted.lstrip("/")
+        if types.get(wanted) == msgtype:
+            return wanted
+        problem = "is not in the bag" if wanted not in types else f"is {types[wanted]}"
+        raise InputError(f"topic {wanted!r} {problem}; {msgtype} topics: {listing}")
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise InputError(f"no {msgtype} topic; topics in the bag: {_listing(types)}")
+    raise InputError(f"several {msgtype} topics: {listing}; choose one with {flag}")
+
+
+def _mount(mounts: dict[str, tuple[str, Any]], laser: str, base: str) -> np.ndarray | None:
+    """base -> laser pose, chaining parent links up from the laser frame."""
+    pose, frame = np.zeros(3), laser
+    for _ in range(64):  # bound: a tf tree with a cycle is corrupt
+        if frame == base:
+            return pose
+        if frame not in mounts:
+            return None
+        frame, link = mounts[frame]
+        pose = geometry.compose(link, pose)
+    return None
+
+
+def read_bag(path: str | Path, scan_topic: str | None = None, odom_topic: str | None = None,
+             odom_source: str = "auto", odom_frame: str | None = None,
+             base_frame: str | None = None) -> Log:
+    """Read a ROS 1 ``.bag`` or ROS 2 bag (directory, metadata.yaml, .db3, .mcap) as a Log.
+
+    ``odom_source``: "topic" (nav_msgs/Odometry), "tf" (/tf, ``odom_frame`` ->
+    ``base_frame``, default odom -> base_link or base_footprint) or "auto"
+    (the Odometry topic when there is one, else /tf).
+    """
+    if odom_source not in ("auto", "topic", "tf"):
+        raise InputError(f"odom_source must be 'auto', 'topic' or 'tf', not {odom_source!r}", path)
+    rb = _rosbags(path, "reading")
+    try:
+        bag = _bag_path(Path(path))
+        store = rb.typesys.get_typestore(rb.typesys.Stores.ROS2_HUMBLE)
+        with rb.highlevel.AnyReader([bag], default_typestore=store) as reader:
+            return _read(reader, str(path), scan_topic, odom_topic, odom_source, odom_frame,
+                         base_frame)
+    except InputError as err:
+        if err.path is None:
+            raise InputError(err.message, path) from None
+        raise
+    except Exception as err:  # rosbags, sqlite, yaml, I/O: all mean an unreadable bag
+        raise InputError(f"cannot read ROS bag: {' '.join(str(err).split())}", path) from err
+
+
+def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | None,
+          odom_source: str, odom_frame: str | None, base_frame: str | None) -> Log:
+    types = {name: info.msgtype for name, info in reader.topics.items()}
+    scan = _pick(types, LASERSCAN, scan_topic, "--scan-topic")
+    has_tf = types.get("/tf") in TF_TYPES
+    odoms = [n for n, t in types.items() if t == ODOMETRY]
+    use_tf = odom_source == "tf" or (odom_source == "auto" and odom_topic is None and not odoms)
+    if use_tf and not has_tf:
+        raise InputError(f"no odometry: no {ODOMETRY} topic and no /tf ({TFMESSAGE}); "
+                         f"topics in the bag: {_listing(types)}")
+    odom = None if use_tf else _pick(types, ODOMETRY, odom_topic, "--odom-topic")
+    wanted = {scan, odom} | {t for t in ("/tf", "/tf_static") if types.get(t) in TF_TYPES}
+
+    scan_ns: list[int] = []
+    ranges: list[np.ndarray] = []
+    first: Any = None
+    odo_ns: list[int] = []
+    odo: list[tuple[float, float, float]] = []
+    odo_child = ""
+    tf_series: dict[tuple[str, str], list[tuple[int, tuple[float, float, float]]]] = {}
+    static: dict[str, tuple[str, Any]] = {}
+    unstamped = 0
+    conns = [c for c in reader.connections if c.topic in wanted]
+    for conn, rec_ns, raw in reader.messages(connections=conns):
+        msg = reader.deserialize(raw, conn.msgtype)
+        if conn.topic in ("/tf", "/tf_static"):
+            for tr in msg.transforms:
+                ns = tr.header.stamp.sec * _NS + tr.header.stamp.nanosec or rec_ns
+                key = (tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/"))
+                pose = _pose2d(tr.transform.translation, tr.transform.rotation)
+                if conn.topic == "/tf_static":
+                    static[key[1]] = (key[0], pose)
+                else:
+                    tf_series.setdefault(key, []).append((ns, pose))
+            continue
+        ns = msg.header.stamp.sec * _NS + msg.header.stamp.nanosec
+        unstamped += ns == 0
+        ns = ns or rec_ns
+        if conn.topic == odom:
+            odo_ns.append(ns)
+            odo.append(_pose2d(msg.pose.pose.position, msg.pose.pose.orientation))
+            odo_child = odo_child or msg.child_frame_id.lstrip("/")
+            continue
+        if first is None:
+            first = msg
+        if len(msg.ranges) != len(first.ranges):
+            raise InputError(f"topic {scan}: scan at message index {len(ranges)} has "
+                             f"{len(msg.ranges)} beams, the first has {len(first.ranges)}")
+        scan_ns.append(ns)
+        ranges.append(np.asarray(msg.ranges, dtype=np.float64))
+    if first is None:
+        raise InputError(f"topic {scan} has no messages")
+
+    notes = [f"scans from {scan}: {len(ranges)} scans of {len(first.ranges)} beams"]
+    odom_frame = (odom_frame or "odom").lstrip("/")
+    base_frame = base_frame.lstrip("/") if base_frame else None
+    if use_tf:
+        base_choices = (base_frame,) if base_frame else BASE_FRAMES
+        key = next(((odom_frame, b) for b in base_choices if (odom_frame, b) in tf_series), None)
+        if key is None:
+            pairs = ", ".join(f"{p}->{c}" for p, c in sorted(tf_series)) or "none"
+            raise InputError(f"no odometry on /tf: no transform {odom_frame} -> "
+                             f"{' or '.join(base_choices)} (set odom_frame/base_frame); "
+                             f"transforms on /tf: {pairs}")
+        odo_ns = [ns for ns, _ in tf_series[key]]
+        odo = [p for _, p in tf_series[key]]
+        base = key[1]
+        notes.append(f"odometry from /tf {key[0]} -> {key[1]}: {len(odo)} samples")
+    else:
+        base = base_frame or odo_child or "base_link"
+        notes.append(f"odometry from {odom}: {len(odo)} samples")
+    if not odo:
+        raise InputError(f"odometry {odom or '/tf'} has no messages")
+    if unstamped:
+        notes.append(f"{unstamped} messages with a zero header stamp: record time used")
+
+    order = np.argsort(np.asarray(odo_ns, dtype=np.int64), kind="stable")
+    stream = OdometryStream(_seconds(odo_ns)[order], np.asarray(odo, dtype=np.float64)[order])
+    order = np.argsort(np.asarray(scan_ns, dtype=np.int64), kind="stable")
+    times = _seconds(scan_ns)[order]
+    r = np.stack(ranges)[order]
+    max_range = float(first.range_max)
+    bad = ~np.isfinite(r) | (r < first.range_min) | (r > first.range_max)
+    r[bad] = max_range
+    if bad.any():
+        notes.append(f"{int(bad.sum())} readings inf, NaN or outside [range_min, range_max]: "
+                     f"no return (max_range)")
+    outside = int(np.sum((times < stream.times[0]) | (times > stream.times[-1])))
+    if outside:
+        notes.append(f"{outside} scans outside the odometry time span: odometry clamped to "
+                     f"the nearest sample")
+
+    # /tf_static wins over /tf; old ROS 1 bags publish mountings on /tf only
+    mounts = {c: (p, series[0][1]) for (p, c), series in tf_series.items()} | static
+    laser = first.header.frame_id.lstrip("/")
+    laser_pose = _mount(mounts, laser, base)
+    if laser_pose is None:
+        notes.append(f"no transform {base} -> {laser} in /tf_static or /tf: laser pose zero")
+        laser_pose = np.zeros(3)
+    angles = first.angle_min + np.arange(len(first.ranges)) * float(first.angle_increment)
+    return Log(times=times, ranges=r, angles=angles, odom=stream.interpolate(times),
+               max_range=max_range, laser_pose=laser_pose, odometry=stream, source=source,
+               fov=abs(float(first.angle_max) - float(first.angle_min)), notes=notes)
+
+
+def _to_ns(t: float) -> int:
+    sec = math.floor(t)
+    return sec * _NS + round((t - sec) * 1e9)
+
+
+def write_bag(log: Log, path: str | Path, version: int = 1, scan_topic: str = "/scan",
+              odom_topic: str | None = "/odom", laser_frame: str = "laser", tf: bool = False,
+              odom_frame: str = "odom", base_frame: str = "base_link") -> Path:
+    """Write ``log`` as a ROS 1 .bag (``version=1``) or ROS 2 sqlite3 bag directory (2).
+
+    LaserScan on ``scan_topic`` at every scan; the odometry stream as
+    nav_msgs/Odometry on ``odom_topic`` (none when None), or as /tf
+    ``odom_frame`` -> ``base_frame`` when ``tf``; the laser mounting on
+    /tf_static. Written beside ``path`` and renamed, so a failure leaves no bag.
+    """
+    rb = _rosbags(path, "writing")
+    path = Path(path)
+    if version not in (1, 2):
+        raise InputError(f"bag version must be 1 or 2, not {version!r}", path)
+    if version == 1 and path.suffix != ".bag":
+        raise InputError("a ROS 1 bag must be named *.bag", path)
+    if path.is_dir() and not (path / "metadata.yaml").exists():
+        raise InputError("exists and is not a ROS 2 bag: not overwriting", path)
+    if len(log) == 0:
+        raise InputError("the log has no scans to write", path)
+    b, a = log.n_beams, log.angles
+    inc = float(a[-1] - a[0]) / (b - 1) if b > 1 else 0.0
+    if np.max(np.abs(a - (a[0] + inc * np.arange(b)))) > 1e-6:
+        raise InputError("beam angles are not evenly spaced: a LaserScan cannot hold them", path)
+
+    ts_mod = rb.typesys
+    ros1 = version == 1
+    ts = ts_mod.get_typestore(ts_mod.Stores.ROS1_NOETIC if ros1 else ts_mod.Stores.ROS2_HUMBLE)
+    if ros1:  # the Noetic store lacks tf2_msgs
+        ts.register(ts_mod.get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
+                                              TFMESSAGE))
+    T = {name.rsplit("/", 1)[-1]: ts.types[name] for name in _WRITE_TYPES}
+
+    def header(ns: int, frame: str) -> Any:
+        stamp = T["Time"](sec=ns // _NS, nanosec=ns % _NS)
+        return T["Header"](stamp=stamp, frame_id=frame, **({"seq": 0} if ros1 else {}))
+
+    def transform(ns: int, parent: str, child: str, p: np.ndarray) -> Any:
+        q = T["Quaternion"](*geometry.yaw_to_quaternion(p[2]))
+        tr = T["Transform"](translation=T["Vector3"](p[0], p[1], 0.0), rotation=q)
+        return T["TFMessage"](transforms=[T["TransformStamped"](
+            header=header(ns, parent), child_frame_id=child, transform=tr)])
+
+    msgs: list[tuple[int, str, str, Any]] = []
+    valid = log.valid_mask()
+    for t, r, ok in zip(log.times, log.ranges, valid, strict=True):
+        ns = _to_ns(float(t))
+        msgs.append((ns, scan_topic, LASERSCAN, T["LaserScan"](
+            header=header(ns, laser_frame), angle_min=float(a[0]),
+            angle_max=float(a[0]) + inc * (b - 1), angle_increment=inc, time_increment=0.0,
+            scan_time=0.0, range_min=0.0, range_max=float(log.max_range),
+            ranges=np.where(ok, r, np.inf).astype(np.float32),
+            intensities=np.zeros(0, np.float32))))
+    assert log.odometry is not None
+    for t, p in zip(log.odometry.times, log.odometry.poses, strict=True):
+        ns = _to_ns(float(t))
+        if tf:
+            msgs.append((ns, "/tf", TFMESSAGE, transform(ns, odom_frame, base_frame, p)))
+        elif odom_topic is not None:
+            q = T["Quaternion"](*geometry.yaw_to_quaternion(p[2]))
+            pose = T["Pose"](position=T["Point"](p[0], p[1], 0.0), orientation=q)
+            zero = T["Vector3"](0.0, 0.0, 0.0)
+            msgs.append((ns, odom_topic, ODOMETRY, T["Odometry"](
+                header=header(ns, odom_frame), child_frame_id=base_frame,
+                pose=T["PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+                twist=T["TwistWithCovariance"](twist=T["Twist"](linear=zero, angular=zero),
+                                               covariance=np.zeros(36)))))
+    t0 = min(m[0] for m in msgs)
+    msgs.append((t0, "/tf_static", TFMESSAGE,
+                 transform(t0, base_frame, laser_frame, np.asarray(log.laser_pose))))
+
+    tmpdir = path.parent / f".{path.name}.{os.getpid()}.tmp"
+    shutil.rmtree(tmpdir, ignore_errors=True)
+    try:
+        tmpdir.mkdir(parents=True)
+        tmp = tmpdir / path.name
+        serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+        writer = rb.rosbag1.Writer(tmp) if ros1 else rb.rosbag2.Writer(tmp, version=9)
+        with writer:
+            conns: dict[str, Any] = {}
+            for ns, topic, msgtype, msg in sorted(msgs, key=lambda m: m[0]):
+                if topic not in conns:
+                    conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+                writer.write(conns[topic], ns, serialize(msg, msgtype))
+        if path.is_dir():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    except Exception as err:  # rosbags or I/O: report as a bad output path, not a traceback
+        raise InputError(f"cannot write ROS bag: {err}", path) from err
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
+    return path
