@@ -26,6 +26,7 @@ from evoslam import __version__
 from evoslam.errors import ConfigError, EvoslamError, InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  rich_markup_mode=None,
                   help="2D laser SLAM by evolutionary optimisation.")
 out_console = Console()
 err_console = Console(stderr=True)
@@ -198,7 +199,8 @@ def eval_(
     odom: Annotated[Path | None, typer.Option(help="Log whose odometry carries estimates to "
                                                    "relation times")] = None,
     truth: Annotated[Path | None, typer.Option(help="True trajectory (TUM)")] = None,
-    map_: Annotated[Path | None, typer.Option("--map", help="True map (map_server YAML)")] = None,
+    map_: Annotated[Path | None, typer.Option("--map", help="True map (map_server YAML) "
+                                                "[default: truth_map.yaml beside --truth]")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object")] = False,
 ) -> None:
     """Evaluate a result against relations (Kümmerle et al.) or a true trajectory and map."""
@@ -234,6 +236,9 @@ def eval_(
     m, align = metrics.trajectory_error(times, poses, tr.times, tr.poses)
     data = {"ate_rmse": m["ate_rmse"], "rpe_trans_mean": m["rpe_trans_mean"],
             "rpe_rot_mean": m["rpe_rot_mean"], "map_iou": None}
+    beside = truth.parent / "truth_map.yaml"
+    if map_ is None and image is not None and beside.exists():
+        map_ = beside  # the simulator writes the true map beside the true trajectory
     if map_ is not None:
         if image is None:
             raise InputError("--map needs a results folder with map.yaml to compare", result)

@@ -16,7 +16,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam.io.mapfile import MapImage
+from evoslam.io.mapfile import UNKNOWN, MapImage
 
 Array = NDArray[np.float64]
 
@@ -42,6 +42,20 @@ def _size(img: MapImage, panels: int = 1) -> tuple[float, float]:
     return width, max(3.0, min(width / panels * aspect + 0.8, 12.0))
 
 
+def _crop(ax: plt.Axes, img: MapImage, paths: Sequence[Array], pad: float = 1.0) -> None:
+    """Limit the view to the observed cells and the trajectories."""
+    rows, cols = np.nonzero(img.data != UNKNOWN)
+    if rows.size == 0:
+        return
+    lo = img.origin + np.array([cols.min(), rows.min()]) * img.resolution
+    hi = img.origin + np.array([cols.max() + 1, rows.max() + 1]) * img.resolution
+    for p in paths:
+        lo = np.minimum(lo, p[:, :2].min(0))
+        hi = np.maximum(hi, p[:, :2].max(0))
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+
+
 def plot_map(path: str | Path, img: MapImage,
              paths: Sequence[tuple[str, Array, str]] = (), title: str = "") -> None:
     """The occupancy image with labelled trajectories: ``(label, poses (N, ≥2), colour)``."""
@@ -51,6 +65,7 @@ def plot_map(path: str | Path, img: MapImage,
     for label, p, colour in paths:
         ax.plot(p[:, 0], p[:, 1], "-", color=colour, lw=1.0, label=label, alpha=0.9)
         ax.plot(p[0, 0], p[0, 1], "o", color=colour, ms=4)
+    _crop(ax, img, [p for _, p, _ in paths])
     if paths:
         ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
     ax.set_xlabel("x [m]")
