@@ -83,3 +83,17 @@ def test_default_out_and_latest_link(cli, tmp_path):
     assert r.returncode == 0, r.stderr
     latest = tmp_path / "results" / "latest"
     assert latest.is_symlink() and (latest / "trajectory.tum").exists()
+
+
+@pytest.mark.parametrize("target", ["mit.bag", "mit_ros2"])
+def test_convert_to_bag_and_back_keeps_the_log(cli, datasets, tmp_path, target):
+    bag = tmp_path / target
+    assert cli("convert", datasets / "mit-csail.clf.gz", bag).returncode == 0
+    back = tmp_path / "back.clf"
+    r = cli("convert", bag, back)
+    assert r.returncode == 0, r.stderr
+    orig = read_carmen(datasets / "mit-csail.clf.gz")
+    log = read_carmen(back)
+    np.testing.assert_allclose(log.odom, orig.odom, atol=1e-5)
+    np.testing.assert_allclose(log.ranges, orig.ranges, atol=1e-5)
+    np.testing.assert_allclose(log.times, orig.times, atol=1e-6)

@@ -19,6 +19,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -111,7 +112,7 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
     t.add_row("odometry", f"{data['odometry_samples']} samples, "
                           f"{data['odometry_length_m']:.1f} m path")
     for n in lg.notes:
-        t.add_row("note", n)
+        t.add_row("note", escape(n))
     out_console.print(t)
 
 
@@ -322,6 +323,33 @@ def demo(
     out_console.print(f"results: {final}/ (world/ = simulated log and truth; "
                       f"{', '.join(r[0] for r in rows)}/ = results folders) in "
                       f"{time.perf_counter() - t0:.1f} s")
+
+
+@app.command()
+def convert(
+    log: LogOpt,
+    out: Annotated[Path, typer.Argument(help="Output: .clf (CARMEN), .bag (ROS 1) or a folder "
+                                             "name ending in _ros2 / with --ros2 (ROS 2)",
+                                        show_default=False)],
+    ros2: Annotated[bool, typer.Option("--ros2", help="Write a ROS 2 bag folder")] = False,
+    beams: BeamsOpt = None, laser: LaserOpt = None, max_range: MaxRangeOpt = None,
+    scan_topic: ScanTopicOpt = None, odom_topic: OdomTopicOpt = None,
+) -> None:
+    """Convert a log between CARMEN and ROS 1/2 bags (LaserScan + Odometry)."""
+    from evoslam.io.carmen import write_carmen
+    from evoslam.io.rosbag import write_bag
+
+    lg = _read(log, _log_options(beams, laser, max_range, scan_topic, odom_topic))
+    with stage(f"writing {out}"):
+        if ros2 or out.name.endswith("_ros2"):
+            write_bag(lg, out, version=2)
+        elif out.suffix == ".bag":
+            write_bag(lg, out, version=1)
+        elif out.suffix in (".clf", ".log", ".txt"):
+            write_carmen(out, lg, odometry=True, header=f"converted by evoslam from {log}")
+        else:
+            raise ConfigError(f"{out}: cannot tell the output format; use .clf, .bag or --ros2")
+    out_console.print(f"wrote {out}: {len(lg)} scans of {lg.n_beams} beams")
 
 
 def _version(value: bool) -> None:
