@@ -20,7 +20,15 @@ import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    SpinnerColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
 from evoslam import __version__
@@ -119,7 +127,7 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
 @app.command()
 def run(
     log: LogOpt,
-    method: Annotated[str | None, typer.Option(help="Path estimator: odometry")] = None,
+    method: Annotated[str | None, typer.Option(help="Path estimator: odometry, ga")] = None,
     pipeline: Annotated[str | None, typer.Option(help="Pipeline: path")] = None,
     out: Annotated[Path | None, typer.Option(help="Results folder [default: "
                                                   "results/<UTC time>/, results/latest]")] = None,
@@ -130,25 +138,45 @@ def run(
                                                     "truth.tum beside the log]")] = None,
     truth_map: Annotated[Path | None, typer.Option(help="True map (YAML) [default: "
                                                         "truth_map.yaml beside the log]")] = None,
+    layer: Annotated[int | None, typer.Option(help="Map fitness: Layer 1 or 2")] = None,
+    generations: Annotated[int | None, typer.Option(help="GA generations")] = None,
+    population: Annotated[int | None, typer.Option(help="GA population size")] = None,
+    p_crossover: Annotated[float | None, typer.Option(help="Crossover probability")] = None,
+    p_mutation: Annotated[float | None, typer.Option(help="Mutation probability per gene")
+                          ] = None,
+    q: Annotated[int | None, typer.Option("--q", help="Tournament size")] = None,
+    crossover: Annotated[str | None, typer.Option(help="uniform, one_point or two_point")
+                         ] = None,
+    segment_length: Annotated[float | None, typer.Option(help="Path segment length [m]")
+                              ] = None,
     beams: BeamsOpt = None, laser: LaserOpt = None, max_range: MaxRangeOpt = None,
     scan_topic: ScanTopicOpt = None, odom_topic: OdomTopicOpt = None,
 ) -> None:
-    """Estimate the robot path of a log, map it, and write the results folder."""
+    """Estimate the robot path of a log, map it, and write the results folder.
+
+    Settings come from the defaults, then --config FILE (TOML, any subset of the
+    sections log, grid, fitness, ga), then these flags.
+    """
     from evoslam.config import RunConfig, load_config
     from evoslam.results import results_folder
-    from evoslam.run import find_truth, write_results
+    from evoslam.run import check_ready, find_truth, write_results
     from evoslam.run import run as run_log
 
     cfg = load_config(RunConfig, config, {
         "method": method, "pipeline": pipeline, "seed": seed,
         "grid": {"resolution": resolution},
+        "fitness": {"layer": layer},
+        "ga": {"generations": generations, "population": population, "p_crossover": p_crossover,
+               "p_mutation": p_mutation, "q": q, "crossover": crossover,
+               "segment_length": segment_length},
         "log": _log_options(beams, laser, max_range, scan_topic, odom_topic),
     })
     lg = _read(log, cfg.log.model_dump())
+    check_ready(lg, cfg)
     gt = find_truth(log, truth, truth_map)
     with results_folder(out) as folder:
-        with stage(f"{cfg.method}: {len(lg)} scans"):
-            res = run_log(lg, cfg, gt)
+        with generation_progress(cfg) as progress:
+            res = run_log(lg, cfg, gt, progress)
         with stage("writing results"):
             write_results(folder, lg, res, cfg, gt)
     final = out if out is not None else Path("results/latest").resolve()
@@ -156,14 +184,42 @@ def run(
     out_console.print(f"results: {final}")
 
 
+@contextmanager
+def generation_progress(cfg: Any) -> Iterator[Any]:
+    """A progress bar over generations with the best fitness and an ETA (none for odometry)."""
+    if cfg.method == "odometry" or not err_console.is_terminal:
+        yield None
+        return
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("best {task.fields[best]}"), TimeElapsedColumn(),
+                  TimeRemainingColumn(), console=err_console, transient=True) as prog:
+        task = prog.add_task(f"{cfg.method} (Layer {cfg.fitness.layer})",
+                             total=cfg.ga.generations, best="-")
+
+        def update(gen: int, row: dict[str, Any]) -> None:
+            prog.update(task, completed=gen, best=f"{row['best']:.4f}")
+
+        yield update
+
+
 def _print_run_summary(m: dict[str, Any]) -> None:
-    t = Table(show_header=False)
-    t.add_row("method", m["method"])
-    t.add_row("scans", f"{m['scans']} ({m['beams']} beams)")
-    t.add_row("wall time", f"{m['wall_s']:.2f} s")
+    t = Table(show_header=True)
+    t.add_column("")
+    t.add_column(m["method"])
+    has_raw = "truth_odometry" in m
+    if has_raw:
+        t.add_column("raw odometry")
+    t.add_row("scans", f"{m['scans']} ({m['beams']} beams)", *([""] if has_raw else []))
+    if "fitness" in m:
+        t.add_row(f"fitness (Layer {m['layer']})", f"{m['fitness']['fitness']:.4f}",
+                  f"{m['fitness_odometry']['fitness']:.4f}")
+        t.add_row("evaluations", f"{m['evaluations']} ({m['ms_per_evaluation']:.2f} ms each)",
+                  "")
+    t.add_row("wall time", f"{m['wall_s']:.2f} s", *([""] if has_raw else []))
     for k, v in m.get("truth", {}).items():
         if isinstance(v, float):
-            t.add_row(k, f"{v:.4f}")
+            raw = [f"{m['truth_odometry'][k]:.4f}"] if has_raw else []
+            t.add_row(k, f"{v:.4f}", *raw)
     out_console.print(t)
 
 

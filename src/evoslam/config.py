@@ -10,7 +10,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from evoslam.errors import ConfigError
 
@@ -50,14 +50,71 @@ class GridConfig(_Model):
     """Border around the data [m]."""
 
 
+class FitnessConfig(_Model):
+    """Map fitness of a candidate path (DESIGN §4.2): Layer 1 or Layer 2."""
+
+    layer: Literal[1, 2] = 2
+    w1: float = Field(default=0.5, ge=0)
+    """Layer 2 weight of f1 = F1 / F1(raw odometry) (compactness)."""
+    w2: float = Field(default=0.5, ge=0)
+    """Layer 2 weight of f2 = 1 − Σmin(H, M) / ΣH (consistency)."""
+    resolution: float = Field(default=0.1, gt=0)
+    """Cell size of the fitness grid [m] (coarser than the output map, for speed)."""
+    beam_stride: int = Field(default=4, ge=1)
+    """Use every k-th beam."""
+    free_samples: int = Field(default=4, ge=0)
+    """Free-space points per beam; 0 traces every cell of every beam (exact, slower)."""
+    free_range: float = Field(default=8.0, gt=0)
+    """No-return readings give free space up to this range [m]."""
+    hit_range: float | None = Field(default=None, gt=0)
+    """Ignore returns farther than this [m]."""
+
+
+class GAConfig(_Model):
+    """The original path GA (DESIGN §4.3), under the thesis' parameter names."""
+
+    population: int = Field(default=40, ge=2)
+    generations: int = Field(default=80, ge=1)
+    p_crossover: float = Field(default=0.8, ge=0, le=1)
+    p_mutation: float = Field(default=0.05, ge=0, le=1)
+    q: int = Field(default=3, ge=1)
+    """Tournament size."""
+    crossover: Literal["uniform", "one_point", "two_point"] = "uniform"
+    elitism: int = Field(default=1, ge=0)
+    """Best individuals copied unchanged into the next generation."""
+    segment_length: float = Field(default=2.0, gt=0)
+    """Odometry trace is cut into segments of this travelled distance [m]."""
+    bound_distance: float = Field(default=0.04, gt=0, lt=1)
+    """Bound of the distance gene: a fraction of the segment's travelled distance."""
+    bound_heading: float = Field(default=0.0174533, gt=0)
+    """Bound of the heading gene per segment [rad] (default 1°)."""
+    bound_heading_turn: float = Field(default=0.03, ge=0)
+    """Extra heading bound per radian the segment turns (rotation noise grows with turning)."""
+    mutation_step: float = Field(default=0.25, gt=0)
+    """Fixed mutation value δ as a fraction of the gene's bound."""
+    init_spread: float = Field(default=0.5, ge=0, le=1)
+    """Initial genes uniform in ±init_spread × bound (individual 0 is raw odometry)."""
+
+    @model_validator(mode="after")
+    def _check(self) -> GAConfig:
+        if self.q > self.population:
+            raise ValueError(f"q = {self.q} is larger than the population ({self.population})")
+        if self.elitism >= self.population:
+            raise ValueError(f"elitism = {self.elitism} must be below the population "
+                             f"({self.population})")
+        return self
+
+
 class RunConfig(_Model):
     """Everything ``evoslam run`` uses."""
 
-    method: Literal["odometry"] = "odometry"
+    method: Literal["odometry", "ga"] = "odometry"
     pipeline: Literal["path"] = "path"
     seed: int = 1
     log: LogConfig = LogConfig()
     grid: GridConfig = GridConfig()
+    fitness: FitnessConfig = FitnessConfig()
+    ga: GAConfig = GAConfig()
 
 
 def deep_update(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -85,8 +142,8 @@ def load_config(model: type[_Model], path: str | Path | None = None,
         return model.model_validate(data)
     except ValidationError as exc:
         where = f"{path}: " if path else ""
-        msgs = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}"
-                         for e in exc.errors())
+        msgs = "; ".join(f"{'.'.join(str(x) for x in e['loc']) or 'settings'}: "
+                         f"{e['msg'].removeprefix('Value error, ')}" for e in exc.errors())
         raise ConfigError(f"{where}invalid setting: {msgs}") from None
 
 

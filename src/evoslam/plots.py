@@ -35,42 +35,74 @@ def _save(fig: plt.Figure, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
-def _size(img: MapImage, panels: int = 1) -> tuple[float, float]:
-    h, w = img.data.shape
-    aspect = h / max(w, 1)
-    width = min(7.0 * panels, 14.0)
-    return width, max(3.0, min(width / panels * aspect + 0.8, 12.0))
-
-
-def _crop(ax: plt.Axes, img: MapImage, paths: Sequence[Array], pad: float = 1.0) -> None:
-    """Limit the view to the observed cells and the trajectories."""
+def _view(img: MapImage, paths: Sequence[Array], pad: float = 1.0
+          ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Lower-left and upper-right corners of the observed cells and the trajectories."""
     rows, cols = np.nonzero(img.data != UNKNOWN)
     if rows.size == 0:
-        return
+        rows, cols = np.array([0, img.data.shape[0] - 1]), np.array([0, img.data.shape[1] - 1])
     lo = img.origin + np.array([cols.min(), rows.min()]) * img.resolution
     hi = img.origin + np.array([cols.max() + 1, rows.max() + 1]) * img.resolution
     for p in paths:
         lo = np.minimum(lo, p[:, :2].min(0))
         hi = np.maximum(hi, p[:, :2].max(0))
-    ax.set_xlim(lo[0] - pad, hi[0] + pad)
-    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    return lo - pad, hi + pad
+
+
+def _size(lo: NDArray[np.float64], hi: NDArray[np.float64], panels: int = 1
+          ) -> tuple[float, float]:
+    w, h = hi - lo
+    width = min(7.0 * panels, 14.0)
+    return width, max(3.0, min(0.92 * width / panels * h / max(w, 1e-9) + 0.6, 12.0))
+
+
+Panel = tuple[str, MapImage, Sequence[tuple[str, Array, str]]]
+
+
+def plot_maps(path: str | Path, panels: Sequence[Panel]) -> None:
+    """Maps side by side, each with its title and labelled trajectories
+    ``(label, poses (N, ≥2), colour)``."""
+    views = [_view(img, [p for _, p, _ in paths]) for _, img, paths in panels]
+    lo = np.min([v[0] for v in views], axis=0)
+    hi = np.max([v[1] for v in views], axis=0)
+    fig, axes = plt.subplots(1, len(panels), figsize=_size(lo, hi, len(panels)), dpi=150,
+                             squeeze=False)
+    for ax, (sub, img, paths) in zip(axes[0], panels, strict=True):
+        ax.imshow(img.data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=_extent(img),
+                  interpolation="antialiased")
+        for label, p, colour in paths:
+            ax.plot(p[:, 0], p[:, 1], "-", color=colour, lw=1.0, label=label, alpha=0.9)
+            ax.plot(p[0, 0], p[0, 1], "o", color=colour, ms=4)
+        lo, hi = _view(img, [p for _, p, _ in paths])
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        if paths:
+            ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_aspect("equal")
+        ax.set_title(sub, fontsize=9)
+    _save(fig, path)
 
 
 def plot_map(path: str | Path, img: MapImage,
              paths: Sequence[tuple[str, Array, str]] = (), title: str = "") -> None:
-    """The occupancy image with labelled trajectories: ``(label, poses (N, ≥2), colour)``."""
-    fig, ax = plt.subplots(figsize=_size(img), dpi=150)
-    ax.imshow(img.data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=_extent(img),
-              interpolation="antialiased")
-    for label, p, colour in paths:
-        ax.plot(p[:, 0], p[:, 1], "-", color=colour, lw=1.0, label=label, alpha=0.9)
-        ax.plot(p[0, 0], p[0, 1], "o", color=colour, ms=4)
-    _crop(ax, img, [p for _, p, _ in paths])
-    if paths:
-        ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_aspect("equal")
+    """One map with labelled trajectories."""
+    plot_maps(path, [(title, img, paths)])
+
+
+def plot_convergence(path: str | Path, history: Sequence[dict], title: str = "") -> None:
+    """Best and mean fitness per generation (the thesis' convergence figures)."""
+    gen = np.array([h["generation"] for h in history])
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=130)
+    ax.plot(gen, [h["best"] for h in history], "-", color="tab:red", label="best")
+    ax.plot(gen, [h["mean"] for h in history], "-", color="tab:blue", label="mean", alpha=0.8)
+    ax.fill_between(gen, [h["worst"] for h in history], [h["best"] for h in history],
+                    color="tab:blue", alpha=0.12, label="worst … best")
+    ax.set_xlabel("generation")
+    ax.set_ylabel("fitness")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     if title:
         ax.set_title(title, fontsize=10)
     _save(fig, path)
@@ -81,7 +113,8 @@ def plot_world(path: str | Path, occupied: NDArray[np.bool_], resolution: float,
                waypoints: Array | None = None, title: str = "") -> None:
     """A simulated world: walls and obstacles, the true path, the odometry, the waypoints."""
     img = MapImage(np.where(occupied, 0, 254).astype(np.uint8), resolution, origin)
-    fig, ax = plt.subplots(figsize=_size(img), dpi=150)
+    lo, hi = _view(img, [truth] + ([] if odometry is None else [odometry]))
+    fig, ax = plt.subplots(figsize=_size(lo, hi), dpi=150)
     ax.imshow(img.data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=_extent(img),
               interpolation="nearest")
     ax.plot(truth[:, 0], truth[:, 1], "-", color="tab:green", lw=1.2, label="true path")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import resource
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,9 @@ from numpy.typing import NDArray
 
 from evoslam import geometry, metrics
 from evoslam.config import RunConfig, to_toml_dict
+from evoslam.evolve.chromosome import PathChromosome
+from evoslam.evolve.ga import run_ga
+from evoslam.fitness import PathFitness
 from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.carmen import write_carmen
 from evoslam.io.mapfile import MapImage, read_map, write_map
@@ -65,13 +69,44 @@ class RunOutput:
     image: MapImage
     metrics: dict[str, Any]
     raw_image: MapImage | None = None
+    history: list[dict[str, Any]] = field(default_factory=list)
 
 
-def estimate(log: Log, cfg: RunConfig) -> tuple[Array, dict[str, Any]]:
-    """The path of the chosen method (raw odometry is the baseline every optimiser must beat)."""
+Progress = Callable[[int, dict[str, Any]], None]
+
+
+def check_ready(log: Log, cfg: RunConfig) -> None:
+    """Fail before any work when the log cannot be optimised with these settings."""
+    if cfg.method != "odometry":
+        PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
+
+
+def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None
+             ) -> tuple[Array, dict[str, Any], list[dict[str, Any]]]:
+    """The path of the chosen method (raw odometry is the baseline every optimiser must beat).
+
+    Returns the path, method-specific metrics and the per-generation history.
+    """
     if cfg.method == "odometry":
-        return log.odom.copy(), {}
-    raise NotImplementedError(cfg.method)  # config validation admits only known methods
+        return log.odom.copy(), {}, []
+    chrom = PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
+    fitness = PathFitness(log, cfg.fitness)
+    raw = fitness(log.odom).row(0)
+    fitness.evaluations = 0  # count only the optimiser's own evaluations
+    t0 = time.perf_counter()
+    res = run_ga(chrom, fitness, cfg.ga, np.random.default_rng(cfg.seed), progress)
+    dt = time.perf_counter() - t0
+    info = {
+        "fitness": res.best,
+        "fitness_odometry": raw,
+        "layer": cfg.fitness.layer,
+        "evaluations": fitness.evaluations,
+        "segments": chrom.n_segments,
+        "genes": chrom.n_genes,
+        "optimise_s": dt,
+        "ms_per_evaluation": 1e3 * dt / max(fitness.evaluations, 1),
+    }
+    return res.path, info, res.history
 
 
 def truth_metrics(times: Array, poses: Array, image: MapImage, truth: Truth) -> dict[str, Any]:
@@ -92,12 +127,15 @@ def peak_memory_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def run(log: Log, cfg: RunConfig, truth: Truth | None = None) -> RunOutput:
+def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
+        progress: Progress | None = None) -> RunOutput:
     t0 = time.perf_counter()
-    poses, info = estimate(log, cfg)
+    poses, info, history = estimate(log, cfg, progress)
     t_est = time.perf_counter() - t0
-    grid = OccupancyGrid.from_log(log, poses, cfg.grid)
-    image = grid.to_image(cfg.grid)
+    image = OccupancyGrid.from_log(log, poses, cfg.grid).to_image(cfg.grid)
+    raw_image = None
+    if cfg.method != "odometry":
+        raw_image = OccupancyGrid.from_log(log, log.odom, cfg.grid).to_image(cfg.grid)
     m: dict[str, Any] = {
         "method": cfg.method,
         "pipeline": cfg.pipeline,
@@ -114,29 +152,55 @@ def run(log: Log, cfg: RunConfig, truth: Truth | None = None) -> RunOutput:
     }
     if truth:
         m["truth"] = truth_metrics(log.times, poses, image, truth)
+        if raw_image is not None:
+            m["truth_odometry"] = truth_metrics(log.times, log.odom, raw_image, truth)
         m["truth"]["files"] = truth.files
     m["peak_memory_mb"] = peak_memory_mb()
-    return RunOutput(poses, image, m)
+    return RunOutput(poses, image, m, raw_image, history)
 
 
 def write_results(folder: Path, log: Log, out: RunOutput, cfg: RunConfig,
                   truth: Truth | None = None) -> None:
     """Write every file of the results folder into ``folder``."""
-    from evoslam.plots import plot_map  # drawing stays out of the import path of the maths
+    from evoslam.plots import plot_convergence, plot_maps  # drawing stays out of the maths
 
     write_map(folder / "map.yaml", out.image)
     write_tum(folder / "trajectory.tum", log.times, out.poses)
     write_carmen(folder / "corrected.clf", log, out.poses,
                  header=f"corrected by evoslam --method {cfg.method} from {log.source}")
-    paths = [(f"estimate ({cfg.method})", out.poses, "tab:red")]
-    if truth is not None and truth.trajectory is not None:
-        align = truth_alignment(log.times, out.poses, truth.trajectory)
-        true_in_est = geometry.compose(geometry.inverse(align), truth.trajectory.poses)
-        paths.insert(0, ("ground truth", true_in_est, "tab:green"))
-    plot_map(folder / "map.png", out.image, paths,
-             title=f"{Path(log.source).name} — {cfg.method}")
+    name = Path(log.source).name
+    panels = [(f"{name}: {cfg.method}", out.image,
+               _paths(log, out.poses, cfg.method, truth))]
+    if out.raw_image is not None:
+        panels.insert(0, (f"{name}: raw odometry", out.raw_image,
+                          _paths(log, log.odom, "odometry", truth)))
+    plot_maps(folder / "map.png", panels)
+    if out.history:
+        write_history(folder / "history.csv", out.history)
+        plot_convergence(folder / "convergence.png", out.history,
+                         title=f"{name} — {cfg.method}, Layer {cfg.fitness.layer}")
     write_json(folder / "metrics.json", out.metrics)
     write_toml(folder / "config.toml", to_toml_dict(cfg))
+
+
+def _paths(log: Log, poses: Array, label: str, truth: Truth | None
+           ) -> list[tuple[str, Array, str]]:
+    """The estimate and, when known, the truth carried into the estimate's frame."""
+    paths = [(f"estimate ({label})", poses, "tab:red")]
+    if truth is not None and truth.trajectory is not None:
+        align = truth_alignment(log.times, poses, truth.trajectory)
+        paths.insert(0, ("ground truth",
+                         geometry.compose(geometry.inverse(align), truth.trajectory.poses),
+                         "tab:green"))
+    return paths
+
+
+def write_history(path: Path, history: list[dict[str, Any]]) -> None:
+    """Per-generation history as CSV (columns from the first row)."""
+    cols = list(history[0])
+    lines = [",".join(cols)] + [",".join(f"{h[c]:.10g}" if isinstance(h[c], float)
+                                         else str(h[c]) for c in cols) for h in history]
+    path.write_text("\n".join(lines) + "\n")
 
 
 def truth_alignment(times: Array, poses: Array, truth: Trajectory) -> Array:

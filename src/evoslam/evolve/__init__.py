@@ -1,0 +1,1 @@
+"""Evolutionary optimisers over robot paths: chromosome, operators, the original GA."""

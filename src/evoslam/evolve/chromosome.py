@@ -1,0 +1,78 @@
+"""The path chromosome "based on path" (DESIGN §4.3).
+
+The odometry trace is cut into segments of ``segment_length`` metres of
+travel. Each segment has two genes: ``c_d`` scales its travelled distance by
+(1 + c_d) and ``c_φ`` adds to its heading change (spread over the segment's
+steps in proportion to their travel). Decoding composes the corrected
+increments into a path. Genes are laid out segment-major, ``[d0, φ0, d1, φ1, …]``,
+so crossover points at even positions keep a segment's genes together.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from evoslam import geometry
+from evoslam.config import GAConfig
+from evoslam.errors import InputError
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class PathChromosome:
+    start: Array  # (3,) first odometry pose: every decoded path starts here
+    steps: Array  # (N-1, 3) odometry increments, each in the frame of the previous pose
+    segment: NDArray[np.intp]  # (N-1,) segment of each step
+    share: Array  # (N-1,) share of its segment's heading correction
+    bounds: Array  # (G,) = (2S,) symmetric gene bounds
+
+    @property
+    def n_segments(self) -> int:
+        return len(self.bounds) // 2
+
+    @property
+    def n_genes(self) -> int:
+        return len(self.bounds)
+
+    @classmethod
+    def from_odometry(cls, odom: Array, cfg: GAConfig, source: str = "") -> PathChromosome:
+        """Segment an odometry path; a path too short for two segments is an error."""
+        odom = np.asarray(odom, dtype=np.float64)
+        if len(odom) < 3:
+            raise InputError(f"{len(odom)} scans are too few to optimise a path (need ≥ 3)",
+                             source or None)
+        steps = geometry.increments(odom)
+        travel = np.hypot(steps[:, 0], steps[:, 1])
+        total = float(travel.sum())
+        n_seg = int(total // cfg.segment_length)
+        if n_seg < 2:
+            raise InputError(f"the odometry path is {total:.2f} m long: too short for two "
+                             f"segments of {cfg.segment_length} m (set ga.segment_length lower)",
+                             source or None)
+        before = np.concatenate([[0.0], np.cumsum(travel)[:-1]])
+        # the remainder after the last whole segment joins the last segment
+        segment = np.minimum((before // cfg.segment_length).astype(np.intp), n_seg - 1)
+        seg_travel = np.bincount(segment, weights=travel, minlength=n_seg)
+        seg_count = np.bincount(segment, minlength=n_seg)
+        share = np.where(seg_travel[segment] > 0, travel / np.maximum(seg_travel[segment], 1e-12),
+                         1.0 / seg_count[segment])
+        turn = np.bincount(segment, weights=np.abs(steps[:, 2]), minlength=n_seg)
+        bounds = np.empty(2 * n_seg)
+        bounds[0::2] = cfg.bound_distance
+        bounds[1::2] = cfg.bound_heading + cfg.bound_heading_turn * turn
+        return cls(odom[0].copy(), steps, segment, share, bounds)
+
+    def decode(self, genes: Array) -> Array:
+        """Paths (P, N, 3) of genes (P, G)."""
+        genes = np.atleast_2d(np.asarray(genes, dtype=np.float64))
+        scale = 1.0 + genes[:, 0::2][:, self.segment]  # (P, N-1)
+        dphi = genes[:, 1::2][:, self.segment] * self.share
+        steps = np.empty((len(genes), *self.steps.shape))
+        steps[..., 0] = self.steps[:, 0] * scale
+        steps[..., 1] = self.steps[:, 1] * scale
+        steps[..., 2] = self.steps[:, 2] + dphi
+        return geometry.integrate(self.start, steps)

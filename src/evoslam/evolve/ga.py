@@ -1,0 +1,92 @@
+"""The original GA over robot paths (thesis chapter 4, DESIGN §4.3).
+
+Generation 0 holds raw odometry (individual 0) and random individuals; each
+generation keeps the ``elitism`` best, fills the rest by q-tournament
+selection, crossover and fixed-value mutation, and scores only the new
+individuals (every scored path counts as an evaluation).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from evoslam.config import GAConfig
+from evoslam.evolve.chromosome import PathChromosome
+from evoslam.evolve.operators import crossover, fixed_mutation, tournament
+from evoslam.fitness import FitnessResult
+
+Array = NDArray[np.float64]
+Fitness = Callable[[Array], FitnessResult]
+Progress = Callable[[int, dict[str, Any]], None]
+
+
+@dataclass
+class GAResult:
+    genes: Array  # best individual's genes (G,)
+    path: Array  # its path (N, 3)
+    best: dict[str, float]  # its fitness and raw terms
+    history: list[dict[str, Any]] = field(default_factory=list)
+    evaluations: int = 0
+
+
+def history_row(gen: int, evaluations: int, fit: FitnessResult) -> dict[str, Any]:
+    v = fit.values
+    b = int(np.argmax(v))
+    row = {"generation": gen, "evaluations": evaluations, "best": float(v[b]),
+           "mean": float(v.mean()), "worst": float(v.min())}
+    row.update({f"best_{k}": float(t[b]) for k, t in fit.terms.items()})
+    return row
+
+
+def initial_population(chrom: PathChromosome, size: int, spread: float,
+                       rng: np.random.Generator) -> Array:
+    """Individual 0 is raw odometry (all genes 0); the rest uniform in ±spread × bound."""
+    genes = rng.uniform(-1.0, 1.0, (size, chrom.n_genes)) * (spread * chrom.bounds)
+    genes[0] = 0.0
+    return genes
+
+
+def _take(fit: FitnessResult, idx: NDArray[np.intp]) -> FitnessResult:
+    return FitnessResult(fit.values[idx], {k: v[idx] for k, v in fit.terms.items()})
+
+
+def _concat(a: FitnessResult, b: FitnessResult) -> FitnessResult:
+    return FitnessResult(np.concatenate([a.values, b.values]),
+                         {k: np.concatenate([a.terms[k], b.terms[k]]) for k in a.terms})
+
+
+def run_ga(chrom: PathChromosome, fitness: Fitness, cfg: GAConfig, rng: np.random.Generator,
+           progress: Progress | None = None) -> GAResult:
+    """Run the GA; ``progress(generation, history_row)`` is called after every generation."""
+    P = cfg.population
+    genes = initial_population(chrom, P, cfg.init_spread, rng)
+    fit = fitness(chrom.decode(genes))
+    evaluations = P
+    history = [history_row(0, evaluations, fit)]
+    if progress:
+        progress(0, history[-1])
+    step = cfg.mutation_step * chrom.bounds
+    n_child = P - cfg.elitism
+    n_pairs = (n_child + 1) // 2
+    for gen in range(1, cfg.generations + 1):
+        elite = np.argsort(-fit.values, kind="stable")[: cfg.elitism]
+        pa = tournament(fit.values, n_pairs, cfg.q, rng)
+        pb = tournament(fit.values, n_pairs, cfg.q, rng)
+        c1, c2 = crossover(genes[pa], genes[pb], cfg.crossover, cfg.p_crossover, rng)
+        children = np.concatenate([c1, c2])[:n_child]
+        children, _ = fixed_mutation(children, cfg.p_mutation, step, chrom.bounds, rng)
+        child_fit = fitness(chrom.decode(children))
+        evaluations += len(children)
+        genes = np.concatenate([genes[elite], children])
+        fit = _concat(_take(fit, elite), child_fit)
+        history.append(history_row(gen, evaluations, fit))
+        if progress:
+            progress(gen, history[-1])
+    b = int(np.argmax(fit.values))
+    return GAResult(genes[b].copy(), chrom.decode(genes[b])[0], fit.row(b), history,
+                    evaluations)

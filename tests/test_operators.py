@@ -1,0 +1,111 @@
+"""GA operators: selection pressure, crossover, mutation bounds, elitism, determinism."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from evoslam.config import GAConfig
+from evoslam.evolve.chromosome import PathChromosome
+from evoslam.evolve.ga import run_ga
+from evoslam.evolve.operators import crossover, fixed_mutation, tournament
+from evoslam.fitness import FitnessResult
+
+
+def test_selection_pressure_grows_with_q():
+    rng = np.random.default_rng(0)
+    fitness = np.arange(50, dtype=float)
+    means = [fitness[tournament(fitness, 20000, q, rng)].mean() for q in (1, 2, 3, 5, 8)]
+    assert all(b > a + 1.0 for a, b in itertools.pairwise(means))
+    assert means[0] == pytest.approx(24.5, abs=0.6)  # q = 1 is uniform selection
+
+
+@pytest.mark.parametrize("kind", ["uniform", "one_point", "two_point"])
+def test_crossover_keeps_gene_multisets_per_position(kind):
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(30, 40)), rng.normal(size=(30, 40))
+    c1, c2 = crossover(a, b, kind, 1.0, rng)
+    np.testing.assert_array_equal(np.sort(np.stack([a, b]), 0), np.sort(np.stack([c1, c2]), 0))
+    assert not np.array_equal(c1, a)
+    if kind != "uniform":  # segment genes (pairs) stay together
+        swapped = c1 != a
+        np.testing.assert_array_equal(swapped[:, 0::2], swapped[:, 1::2])
+
+
+def test_crossover_probability_zero_copies_parents():
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(size=(10, 8)), rng.normal(size=(10, 8))
+    c1, c2 = crossover(a, b, "uniform", 0.0, rng)
+    np.testing.assert_array_equal(c1, a)
+    np.testing.assert_array_equal(c2, b)
+
+
+def test_mutation_respects_bounds_and_rate():
+    rng = np.random.default_rng(3)
+    bounds = np.linspace(0.01, 0.1, 50)
+    genes = rng.uniform(-1, 1, (400, 50)) * bounds
+    out, mask = fixed_mutation(genes, 0.1, 0.6 * bounds, bounds, rng)
+    assert np.all(np.abs(out) <= bounds + 1e-15)
+    assert mask.mean() == pytest.approx(0.1, abs=0.01)
+    np.testing.assert_array_equal(out[~mask], genes[~mask])
+    moved = np.abs(out - genes)[mask]
+    assert np.all(moved <= 0.6 * np.broadcast_to(bounds, genes.shape)[mask] + 1e-15)
+
+
+def _toy(seed_target=0):
+    """A chromosome over a straight path and a fitness peaked at known genes."""
+    odom = np.stack([np.linspace(0, 20, 101), np.zeros(101), np.zeros(101)], -1)
+    chrom = PathChromosome.from_odometry(odom, GAConfig(segment_length=2.0))
+    target = np.random.default_rng(seed_target).uniform(-1, 1, chrom.n_genes) * chrom.bounds
+
+    def fitness(paths):
+        # score how close the decoded end pose lies to the target's end pose
+        goal = chrom.decode(target)[0, -1]
+        d = np.linalg.norm(paths[:, -1, :2] - goal[:2], axis=1)
+        return FitnessResult(-d, {"distance": d})
+
+    return chrom, fitness
+
+
+def test_elitism_never_loses_the_best_and_history_counts():
+    chrom, fitness = _toy()
+    cfg = GAConfig(population=12, generations=15, elitism=1, segment_length=2.0)
+    res = run_ga(chrom, fitness, cfg, np.random.default_rng(5))
+    best = [h["best"] for h in res.history]
+    assert all(b >= a for a, b in itertools.pairwise(best))
+    assert best[-1] > best[0]
+    assert res.history[-1]["evaluations"] == res.evaluations == 12 + 15 * 11
+    assert all(h["worst"] <= h["mean"] <= h["best"] for h in res.history)
+
+
+def test_same_seed_same_history():
+    chrom, fitness = _toy()
+    cfg = GAConfig(population=10, generations=8)
+    a = run_ga(chrom, fitness, cfg, np.random.default_rng(7))
+    b = run_ga(chrom, fitness, cfg, np.random.default_rng(7))
+    c = run_ga(chrom, fitness, cfg, np.random.default_rng(8))
+    assert a.history == b.history
+    np.testing.assert_array_equal(a.genes, b.genes)
+    assert a.history != c.history
+
+
+def test_decode_zero_genes_is_odometry_and_genes_act():
+    rng = np.random.default_rng(4)
+    steps = np.c_[rng.uniform(0.05, 0.2, 200), np.zeros(200), rng.normal(0, 0.05, 200)]
+    from evoslam import geometry
+
+    odom = geometry.integrate(np.array([555.0, -3.0, 0.4]), steps)
+    chrom = PathChromosome.from_odometry(odom, GAConfig(segment_length=1.0))
+    np.testing.assert_allclose(chrom.decode(np.zeros(chrom.n_genes))[0], odom, atol=1e-9)
+    genes = np.zeros(chrom.n_genes)
+    genes[0::2] = 0.03  # every segment 3 % longer
+    path = chrom.decode(genes)[0]
+    length = np.hypot(*np.diff(path[:, :2], axis=0).T).sum()
+    assert length == pytest.approx(1.03 * steps[:, 0].sum())
+    genes = np.zeros(chrom.n_genes)
+    genes[1::2] = 0.01  # every segment turns 0.01 rad more
+    assert path.shape == odom.shape
+    turned = chrom.decode(genes)[0]
+    assert turned[-1, 2] - odom[-1, 2] == pytest.approx(0.01 * chrom.n_segments)
