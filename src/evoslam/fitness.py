@@ -55,8 +55,10 @@ def beam_points(log: Log, cfg: FitnessConfig) -> tuple[Array, Array, Array]:
     origin = lp[:2]
     hits = origin + r[..., None] * dirs
     hits[~hit] = np.nan
-    # free space ends 1.5 cells before a hit so the wall's own cell is not marked free
-    free_len = np.where(hit, r - 1.5 * cfg.resolution, np.minimum(r, cfg.free_range))
+    # sampled free space ends 1.5 cells before a hit so the wall's own cell is not
+    # marked free; traced beams stop just before the hit's cell by construction
+    before = 0.0 if cfg.free_samples == 0 else 1.5 * cfg.resolution
+    free_len = np.where(hit, r - before, np.minimum(r, cfg.free_range))
     free_len = np.where((r > 0) & (free_len > 0), free_len, np.nan)
     if cfg.free_samples == 0:
         free = origin + free_len[..., None] * dirs

@@ -21,6 +21,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from evoslam.grid.raycast import END_NONE, _trace
+
 N_STATS = 5
 
 
@@ -41,6 +43,7 @@ def _one(path, hit_local, free_local, anchor, res, offset, rows, cols, traverse,
     inv = 1.0 / res
     H = np.zeros(rows * cols, dtype=np.int32)
     M = np.zeros(rows * cols, dtype=np.int32)
+    M2 = M.reshape(rows, cols)  # a view, for the shared Bresenham tracer
     n_scans, n_beams = hit_local.shape[0], hit_local.shape[1]
     touched = np.empty(n_scans * n_beams, dtype=np.int64)
     n_touched = 0
@@ -74,23 +77,8 @@ def _one(path, hit_local, free_local, anchor, res, offset, rows, cols, traverse,
                 r0 = int(np.floor((sy - ay) * inv)) - r_off
                 c1 = int(np.floor((ex - ax) * inv)) - c_off
                 r1 = int(np.floor((ey - ay) * inv)) - r_off
-                dr, dc = abs(r1 - r0), abs(c1 - c0)
-                sr = 1 if r1 > r0 else -1
-                sc = 1 if c1 > c0 else -1
-                err = dc - dr
-                r, cc = r0, c0
-                # every cell up to (excluding) the beam's end cell is free
-                while not (r == r1 and cc == c1):
-                    if 0 <= r < rows and 0 <= cc < cols:
-                        M[r * cols + cc] += 1
-                        updates += 1
-                    e2 = 2 * err
-                    if e2 > -dr:
-                        err -= dr
-                        cc += sc
-                    if e2 < dc:
-                        err += dc
-                        r += sr
+                # every cell from the sensor up to the beam's end cell is a miss
+                updates += _trace(M2, M2, r0, c0, r1, c1, END_NONE)
         else:
             for j in range(free_local.shape[1]):
                 lx, ly = free_local[i, j, 0], free_local[i, j, 1]

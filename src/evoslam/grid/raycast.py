@@ -12,8 +12,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 
+END_NONE, END_HIT, END_MISS = 0, 1, 2
+
+
 @numba.njit(cache=True, nogil=True)
-def _trace(hits, misses, r0, c0, r1, c1, is_hit):
+def _trace(hits, misses, r0, c0, r1, c1, end):
+    """Misses on the cells from (r0, c0) up to, not including, (r1, c1); then per ``end``
+    nothing, a hit or a miss on (r1, c1). Returns the number of cell updates."""
     rows, cols = hits.shape
     dr = abs(r1 - r0)
     dc = abs(c1 - c0)
@@ -33,8 +38,8 @@ def _trace(hits, misses, r0, c0, r1, c1, is_hit):
         if e2 < dc:
             err += dc
             r += sr
-    if 0 <= r1 < rows and 0 <= c1 < cols:
-        if is_hit:
+    if end != END_NONE and 0 <= r1 < rows and 0 <= c1 < cols:
+        if end == END_HIT:
             hits[r1, c1] += 1
         else:
             misses[r1, c1] += 1
@@ -60,7 +65,7 @@ def cast_scans(hits, misses, sensors, endpoints, is_hit):
             if np.isnan(x) or np.isnan(y):
                 continue
             total += _trace(hits, misses, r0, c0, int(np.floor(y)), int(np.floor(x)),
-                            is_hit[i, j])
+                            END_HIT if is_hit[i, j] else END_MISS)
     return total
 
 
