@@ -11,7 +11,6 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-
 END_NONE, END_HIT, END_MISS = 0, 1, 2
 
 
