@@ -30,8 +30,9 @@ lint: $(VENV)/.test-installed
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 
-bench: $(VENV)/.run-installed
+bench: $(VENV)/.test-installed
 	$(BIN)/python benchmarks/read_logs.py
+	$(BIN)/python benchmarks/path_fitness.py
 
 clean:
 	rm -rf $(VENV) results
