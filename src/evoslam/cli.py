@@ -360,10 +360,10 @@ def demo(
         lg = read_log(folder / "world" / "log.clf")
         gt = find_truth(folder / "world" / "log.clf")
         rows = []
-        for method in ("odometry",):
+        for method in ("odometry", "ga"):
             cfg = RunConfig(method=method, seed=seed)
-            with stage(f"running {method}"):
-                res = run_log(lg, cfg, gt)
+            with generation_progress(cfg) as progress:
+                res = run_log(lg, cfg, gt, progress)
                 (folder / method).mkdir()
                 write_results(folder / method, lg, res, cfg, gt)
             rows.append((method, res.metrics))
@@ -376,9 +376,9 @@ def demo(
         t.add_row(method, f"{tm['ate_rmse']:.3f}", f"{tm['rpe_trans_mean']:.4f}",
                   f"{tm['map_iou']:.3f}", f"{m['wall_s']:.2f}")
     out_console.print(t)
-    out_console.print(f"results: {final}/ (world/ = simulated log and truth; "
-                      f"{', '.join(r[0] for r in rows)}/ = results folders) in "
-                      f"{time.perf_counter() - t0:.1f} s")
+    folders = ", ".join(f"{r[0]}/" for r in rows)
+    out_console.print(f"results: {final}/ (world/: simulated log and truth; {folders}: "
+                      f"results folders) in {time.perf_counter() - t0:.1f} s")
 
 
 @app.command()
