@@ -132,3 +132,29 @@ def plot_world(path: str | Path, occupied: NDArray[np.bool_], resolution: float,
     if title:
         ax.set_title(title, fontsize=10)
     _save(fig, path)
+
+
+def plot_best_per_generation(path: str | Path, tests: Sequence[tuple[str, Sequence[Array]]],
+                             title: str = "") -> None:
+    """Average best fitness per generation per test (the thesis' experiment figures).
+
+    ``tests``: (label, [best fitness per generation of each run]). With one
+    test, each run is drawn faintly behind the average.
+    """
+    fig, ax = plt.subplots(figsize=(6.8, 4.0), dpi=130)
+    colours = plt.cm.viridis(np.linspace(0, 0.9, max(len(tests), 1)))
+    for (label, runs), colour in zip(tests, colours, strict=True):
+        n = min(len(r) for r in runs)
+        stack = np.stack([r[:n] for r in runs])
+        if len(tests) == 1:
+            for r in stack:
+                ax.plot(np.arange(n), r, "-", color="0.6", lw=0.7, alpha=0.6)
+        ax.plot(np.arange(n), stack.mean(0), "-", color=colour, lw=1.6,
+                label=f"{label} (n={len(runs)})")
+    ax.set_xlabel("generation")
+    ax.set_ylabel("average best fitness")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    if title:
+        ax.set_title(title, fontsize=9)
+    _save(fig, path)

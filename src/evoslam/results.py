@@ -65,11 +65,11 @@ def results_folder(out: str | Path | None, root: str | Path = "results") -> Iter
         os.replace(tmp_link, link)
 
 
-def _jsonable(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.generic):
         return x.item()
     if isinstance(x, np.ndarray):
@@ -80,8 +80,8 @@ def _jsonable(x: Any) -> Any:
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
-    path.write_text(json.dumps(_jsonable(data), indent=2, sort_keys=False) + "\n")
+    path.write_text(json.dumps(jsonable(data), indent=2, sort_keys=False) + "\n")
 
 
 def write_toml(path: Path, data: dict[str, Any]) -> None:
-    path.write_text(tomli_w.dumps(_jsonable(data)))
+    path.write_text(tomli_w.dumps(jsonable(data)))

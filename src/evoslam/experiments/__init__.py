@@ -1,0 +1,1 @@
+"""Experiment sweeps: TOML specs, an SQLite store, local and Dask runners, reports."""

@@ -1,0 +1,173 @@
+"""Thesis-style reports of stored experiments: tables (Markdown, CSV) and figures (PNG).
+
+Per experiment, in ``OUT/<experiment>/``:
+
+- ``runs.csv``: one row per run (test, run, seed, one column per varied
+  parameter, best_fitness, evaluations, ate, map_iou, wall_s, status);
+- ``tests.csv`` and ``tests.md``: per test the best fitness of each run, their
+  average and std, ATE and map IoU (the thesis' tables), failed runs listed;
+- ``best_per_generation_<n>.png`` per test (average best fitness per
+  generation, each run faint) and ``comparison.png`` (all tests);
+
+and ``OUT/summary.md`` naming the best test of every experiment.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evoslam.experiments.store import Store
+
+
+def _num(x: Any, fmt: str = ".4f") -> str:
+    return "" if x is None else format(x, fmt)
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "experiment"
+
+
+def _write_csv(path: Path, header: list[str], rows: list[list[Any]]) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows(rows)
+    path.write_text(buf.getvalue())
+
+
+def _mean(xs: list[float | None]) -> float | None:
+    v = [x for x in xs if x is not None]
+    return float(np.mean(v)) if v else None
+
+
+def _std(xs: list[float | None]) -> float | None:
+    v = [x for x in xs if x is not None]
+    return float(np.std(v, ddof=1)) if len(v) > 1 else (0.0 if v else None)
+
+
+def test_table(runs: list[dict[str, Any]], varied: list[str]) -> list[dict[str, Any]]:
+    """Per test (in test order): parameters, per-run best fitness, mean/std, ATE, IoU, failures."""
+    tests: dict[str, dict[str, Any]] = {}
+    for r in runs:
+        t = tests.setdefault(r["test"], {"index": r["test_index"], "params": r["params"],
+                                         "fitness": {}, "ate": [], "iou": [], "failed": [],
+                                         "evaluations": [], "wall": []})
+        if r["status"] != "ok":
+            t["failed"].append((r["run"], (r["error"] or "").split("\n", 1)[0]))
+            continue
+        t["fitness"][r["run"]] = r["best_fitness"]
+        t["ate"].append(r["ate"])
+        t["iou"].append(r["map_iou"])
+        t["evaluations"].append(r["evaluations"])
+        t["wall"].append(r["wall_s"])
+    out = []
+    for key, t in sorted(tests.items(), key=lambda kv: kv[1]["index"]):
+        f = list(t["fitness"].values())
+        out.append({"test": key, "index": t["index"], "params": t["params"],
+                    "label": ", ".join(f"{k}={t['params'][k]}" for k in varied) or "base",
+                    "runs": t["fitness"], "mean": _mean(f), "std": _std(f),
+                    "ate_mean": _mean(t["ate"]), "ate_std": _std(t["ate"]),
+                    "iou_mean": _mean(t["iou"]), "evaluations": _mean(t["evaluations"]),
+                    "wall_mean": _mean(t["wall"]), "failed": t["failed"]})
+    return out
+
+
+def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str, Any]:
+    """Write one experiment's tables and figures; returns its summary."""
+    from evoslam.plots import plot_best_per_generation
+
+    name, varied = exp["name"], exp["varied"]
+    runs = store.runs(name)
+    folder = out / _slug(name)
+    folder.mkdir(parents=True, exist_ok=True)
+    truth_known = any(r["ate"] is not None for r in runs)
+    _write_csv(folder / "runs.csv",
+               ["test", "run", "seed", *varied, "best_fitness", "evaluations", "ate", "map_iou",
+                "wall_s", "status"],
+               [[r["test_index"], r["run"], r["seed"], *(r["params"].get(k) for k in varied),
+                 r["best_fitness"], r["evaluations"], r["ate"], r["map_iou"],
+                 None if r["wall_s"] is None else round(r["wall_s"], 3), r["status"]]
+                for r in runs])
+    table = test_table(runs, varied)
+    n_runs = max((len(t["runs"]) + len(t["failed"]) for t in table), default=0)
+    run_cols = [f"run {i + 1}" for i in range(n_runs)]
+    head = ["test", *varied, *run_cols, "average", "std", "evaluations"]
+    if truth_known:
+        head += ["ATE mean [m]", "ATE std [m]", "map IoU"]
+    rows = []
+    for t in table:
+        row = [t["index"], *(t["params"].get(k) for k in varied),
+               *(t["runs"].get(i) for i in range(n_runs)), t["mean"], t["std"],
+               t["evaluations"]]
+        if truth_known:
+            row += [t["ate_mean"], t["ate_std"], t["iou_mean"]]
+        rows.append(row)
+    _write_csv(folder / "tests.csv", head, rows)
+    md = [f"# {name}", ""]
+    if exp["spec"].get("description"):
+        md += [exp["spec"]["description"], ""]
+    md += ["Best fitness of each run, their average and standard deviation per test"
+           + (", and accuracy against the ground truth." if truth_known else "."), ""]
+    md.append("| " + " | ".join(head) + " |")
+    md.append("|" + "---|" * len(head))
+    n_params = 1 + len(varied)
+    for row in rows:
+        cells = ["" if v is None else f"{v:g}" if isinstance(v, float) else str(v)
+                 for v in row[:n_params]]
+        cells += [_num(v) for v in row[n_params:n_params + n_runs + 2]]
+        cells.append(_num(row[n_params + n_runs + 2], ".0f"))
+        cells += [_num(v, ".3f") for v in row[n_params + n_runs + 3:]]
+        md.append("| " + " | ".join(cells) + " |")
+    failed = [(t["label"], run, err) for t in table for run, err in t["failed"]]
+    if failed:
+        md += ["", f"Failed runs ({len(failed)}):", ""]
+        md += [f"- test {label}, run {run + 1}: `{err}`" for label, run, err in failed]
+    (folder / "tests.md").write_text("\n".join(md) + "\n")
+    hist = store.history(name)
+    curves = []
+    for t in table:
+        per_run = [np.array([b for _, _, b in hist[(t["test"], r)]]) for r in t["runs"]
+                   if (t["test"], r) in hist]
+        evals = [np.array([e for _, e, _ in hist[(t["test"], r)]]) for r in t["runs"]
+                 if (t["test"], r) in hist]
+        if not per_run:
+            continue
+        curves.append((t["label"], per_run, evals))
+        plot_best_per_generation(folder / f"best_per_generation_{t['index']}.png",
+                                 [(t["label"], per_run)], title=f"{name}: {t['label']}")
+    if curves:
+        plot_best_per_generation(folder / "comparison.png", [(c[0], c[1]) for c in curves],
+                                 title=f"{name}: average best fitness per generation")
+    ok = [t for t in table if t["mean"] is not None]
+    best = max(ok, key=lambda t: t["mean"]) if ok else None
+    best_ate = min((t for t in ok if t["ate_mean"] is not None), key=lambda t: t["ate_mean"],
+                   default=None)
+    return {"name": name, "folder": folder.name, "tests": len(table), "runs": len(runs),
+            "failed": len(failed), "best": best, "best_ate": best_ate}
+
+
+def write_report(db: str | Path, out: str | Path) -> list[dict[str, Any]]:
+    """Report every experiment in the store ``db`` into folder ``out``."""
+    store = Store(db)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        summaries = [report_experiment(store, e, out) for e in store.experiments()]
+    finally:
+        store.close()
+    md = ["# Experiment summary", "", "| experiment | tests | runs | failed | best test "
+          "(average best fitness) | lowest mean ATE |", "|---|---|---|---|---|---|"]
+    for s in summaries:
+        b, a = s["best"], s["best_ate"]
+        best = f"{b['label']} ({b['mean']:.4f})" if b else "—"
+        low = f"{a['label']} ({a['ate_mean']:.3f} m)" if a else "—"
+        md.append(f"| [{s['name']}]({s['folder']}/tests.md) | {s['tests']} | {s['runs']} | "
+                  f"{s['failed']} | {best} | {low} |")
+    (out / "summary.md").write_text("\n".join(md) + "\n")
+    return summaries

@@ -1,0 +1,99 @@
+"""Run an experiment's pending runs on a local process pool or a Dask cluster.
+
+The runner (this process) is the only writer of the store: each result is
+saved the moment it arrives. Runs already stored are skipped, so re-running
+an experiment resumes it. Every run is a pure function of its task
+(:func:`evoslam.experiments.task.execute`), so both backends give identical
+results for the same seeds.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from evoslam.errors import ConfigError
+from evoslam.experiments.spec import Experiment
+from evoslam.experiments.store import Store
+from evoslam.experiments.task import RunTask, execute
+
+Progress = Callable[[dict[str, Any]], None]
+
+
+def pending_tasks(exp: Experiment, store: Store) -> tuple[list[RunTask], dict[str, dict]]:
+    """Tasks of the runs not yet stored, and each test's parameters by test key."""
+    done = store.finished(exp.name)
+    source = {k: exp.base[k] for k in ("world", "sim_seed", "log", "truth", "truth_map")
+              if k in exp.base}
+    tasks, params = [], {}
+    for test in exp.tests():
+        params[test.key] = test.params
+        for run in range(exp.runs):
+            if (test.key, run) in done:
+                continue
+            seed = exp.run_seed(test, run)
+            cfg = exp.config(test, seed)
+            tasks.append(RunTask(exp.name, test.key, test.index, run, seed,
+                                 cfg.model_dump(mode="json"), source))
+    return tasks, params
+
+
+def _local(tasks: list[RunTask], workers: int) -> Iterator[dict[str, Any]]:
+    if workers <= 1:
+        for t in tasks:
+            yield execute(t)
+        return
+    # fork is cheap and the parent has started no threads; each worker gets an
+    # equal share of the cores for numba's parallel fitness
+    ctx = mp.get_context("fork")
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = [pool.submit(execute, t, threads) for t in tasks]
+        try:
+            for f in cf.as_completed(futures):
+                yield f.result()
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+
+
+def _dask(tasks: list[RunTask], scheduler: str) -> Iterator[dict[str, Any]]:
+    try:
+        from distributed import Client, as_completed
+    except ImportError:  # pragma: no cover - distributed is a pinned dependency
+        raise ConfigError("--scheduler needs the 'distributed' package") from None
+    try:
+        client = Client(scheduler, timeout="10s")
+    except (OSError, TimeoutError) as exc:
+        raise ConfigError(f"cannot reach the Dask scheduler at {scheduler} ({exc})") from None
+    try:
+        futures = [client.submit(execute, t, 1, pure=False) for t in tasks]
+        for f in as_completed(futures):
+            yield f.result()
+    finally:
+        client.close()
+
+
+def run_experiment(exp: Experiment, store: Store, workers: int | None = None,
+                   scheduler: str | None = None, progress: Progress | None = None
+                   ) -> dict[str, int]:
+    """Execute the pending runs of ``exp``, storing each as it finishes."""
+    store.register(exp.name, exp.source, exp.to_dict(), exp.varied)
+    tasks, params = pending_tasks(exp, store)
+    total = len(exp.tests()) * exp.runs
+    counts = {"total": total, "skipped": total - len(tasks), "ok": 0, "error": 0}
+    if not tasks:
+        return counts
+    stream = _dask(tasks, scheduler) if scheduler else _local(
+        tasks, workers or os.cpu_count() or 1)
+    for result in stream:
+        store.save(exp.name, params[result["task"].test_key], result)
+        counts[result["status"]] += 1
+        if progress:
+            progress(result)
+    return counts
+

@@ -1,0 +1,137 @@
+"""The SQLite store of experiment runs.
+
+Each finished run is written in one transaction (its row and its
+per-generation history), so a killed process leaves only whole runs behind,
+and a re-run skips the runs already stored. The database is in WAL mode; one
+process (the runner) writes, workers only compute.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from pathlib import Path
+from typing import Any
+
+from evoslam.errors import InputError
+from evoslam.results import jsonable
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS experiments (
+    name TEXT PRIMARY KEY,
+    source TEXT,
+    spec TEXT NOT NULL,
+    varied TEXT NOT NULL,
+    created REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS runs (
+    experiment TEXT NOT NULL REFERENCES experiments(name),
+    test TEXT NOT NULL,
+    test_index INTEGER NOT NULL,
+    run INTEGER NOT NULL,
+    seed INTEGER NOT NULL,
+    params TEXT NOT NULL,
+    config TEXT NOT NULL,
+    status TEXT NOT NULL,
+    error TEXT,
+    best_fitness REAL,
+    evaluations INTEGER,
+    ate REAL,
+    map_iou REAL,
+    metrics TEXT NOT NULL,
+    wall_s REAL,
+    host TEXT,
+    finished REAL NOT NULL,
+    PRIMARY KEY (experiment, test, run)
+);
+CREATE TABLE IF NOT EXISTS history (
+    experiment TEXT NOT NULL,
+    test TEXT NOT NULL,
+    run INTEGER NOT NULL,
+    generation INTEGER NOT NULL,
+    evaluations INTEGER NOT NULL,
+    best REAL NOT NULL,
+    mean REAL NOT NULL,
+    worst REAL NOT NULL,
+    PRIMARY KEY (experiment, test, run, generation)
+);
+"""
+
+
+class Store:
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.db = sqlite3.connect(self.path, timeout=30.0)
+            self.db.execute("PRAGMA journal_mode=WAL")
+            self.db.execute("PRAGMA synchronous=FULL")
+            self.db.executescript(SCHEMA)
+        except sqlite3.DatabaseError as exc:
+            raise InputError(f"not an evoslam experiment database ({exc})", self.path) from None
+
+    def close(self) -> None:
+        self.db.close()
+
+    def register(self, name: str, source: str, spec: dict[str, Any], varied: list[str]) -> None:
+        with self.db:
+            self.db.execute(
+                "INSERT INTO experiments(name, source, spec, varied, created) VALUES (?,?,?,?,?)"
+                " ON CONFLICT(name) DO UPDATE SET source=excluded.source, spec=excluded.spec,"
+                " varied=excluded.varied",
+                (name, source, json.dumps(spec, sort_keys=True), json.dumps(varied), time.time()))
+
+    def finished(self, experiment: str) -> set[tuple[str, int]]:
+        """(test, run) pairs stored with status ok (failed runs are retried on resume)."""
+        rows = self.db.execute("SELECT test, run FROM runs WHERE experiment=? AND status='ok'",
+                               (experiment,))
+        return {(t, r) for t, r in rows}
+
+    def save(self, experiment: str, params: dict[str, Any], result: dict[str, Any]) -> None:
+        """Store one finished run and its history in one transaction."""
+        task = result["task"]
+        m = result["metrics"]
+        truth = m.get("truth", {})
+        fit = m.get("fitness", {})
+        with self.db:
+            self.db.execute("DELETE FROM history WHERE experiment=? AND test=? AND run=?",
+                            (experiment, task.test_key, task.run))
+            self.db.execute(
+                "INSERT OR REPLACE INTO runs VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                (experiment, task.test_key, task.test_index, task.run, task.seed,
+                 json.dumps(params, sort_keys=True), json.dumps(task.config, sort_keys=True),
+                 result["status"], result["error"], fit.get("fitness"), m.get("evaluations"),
+                 truth.get("ate_rmse"), truth.get("map_iou"), json.dumps(jsonable(m)),
+                 result["wall_s"], result["host"], time.time()))
+            self.db.executemany(
+                "INSERT INTO history VALUES (?,?,?,?,?,?,?,?)",
+                [(experiment, task.test_key, task.run, h["generation"], h["evaluations"],
+                  h["best"], h["mean"], h["worst"]) for h in result["history"]])
+
+    def experiments(self) -> list[dict[str, Any]]:
+        rows = self.db.execute("SELECT name, source, spec, varied FROM experiments ORDER BY "
+                               "created, name").fetchall()
+        return [{"name": n, "source": s, "spec": json.loads(sp), "varied": json.loads(v)}
+                for n, s, sp, v in rows]
+
+    def runs(self, experiment: str) -> list[dict[str, Any]]:
+        cur = self.db.execute("SELECT * FROM runs WHERE experiment=? ORDER BY test_index, run",
+                              (experiment,))
+        cols = [c[0] for c in cur.description]
+        out = []
+        for row in cur.fetchall():
+            d = dict(zip(cols, row, strict=True))
+            d["params"] = json.loads(d["params"])
+            d["metrics"] = json.loads(d["metrics"])
+            out.append(d)
+        return out
+
+    def history(self, experiment: str) -> dict[tuple[str, int], list[tuple[int, int, float]]]:
+        """(test, run) → [(generation, evaluations, best)] in generation order."""
+        out: dict[tuple[str, int], list[tuple[int, int, float]]] = {}
+        for t, r, g, e, b in self.db.execute(
+                "SELECT test, run, generation, evaluations, best FROM history WHERE "
+                "experiment=? ORDER BY test, run, generation", (experiment,)):
+            out.setdefault((t, r), []).append((g, e, b))
+        return out

@@ -1,0 +1,212 @@
+"""Experiments: specs, the SQLite store, local and Dask runners, kill-and-resume, reports."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from evoslam.errors import ConfigError
+from evoslam.experiments.report import write_report
+from evoslam.experiments.runner import run_experiment
+from evoslam.experiments.spec import load_experiment
+from evoslam.experiments.store import Store
+
+SMALL = """
+name = "small"
+runs = 2
+seed = 3
+[base]
+world = "room"
+method = "ga"
+generations = 4
+population = 8
+[grid]
+p_mutation = [0.05, 0.2]
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "exp.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def stored(db: Path) -> dict[tuple[str, int], tuple]:
+    con = sqlite3.connect(db)
+    try:
+        rows = con.execute("SELECT test, run, seed, status, best_fitness, evaluations, ate, "
+                           "map_iou FROM runs").fetchall()
+        hist = con.execute("SELECT test, run, generation, evaluations, best, mean, worst "
+                           "FROM history ORDER BY test, run, generation").fetchall()
+    finally:
+        con.close()
+    gens: dict[tuple[str, int], list[tuple]] = {}
+    for h in hist:
+        gens.setdefault((h[0], h[1]), []).append(h[2:])
+    # (seed, status, best_fitness, evaluations, ate, map_iou, history rows)
+    return {(r[0], r[1]): (*r[2:], tuple(gens.get((r[0], r[1]), []))) for r in rows}
+
+
+def test_spec_keys_overrides_and_seeds(tmp_path):
+    p = write(tmp_path, SMALL + '[zip]\n"fitness.w1" = [1.0, 0.0]\n"fitness.w2" = [0.0, 1.0]\n')
+    exp = load_experiment(p, ["runs=3", "base.generations=2"])
+    assert exp.runs == 3 and exp.base["ga.generations"] == 2
+    tests = exp.tests()
+    assert len(tests) == 4  # 2 grid values × 2 zipped pairs
+    assert {(t.params["fitness.w1"], t.params["fitness.w2"]) for t in tests} == {(1.0, 0.0),
+                                                                                  (0.0, 1.0)}
+    seeds = {exp.run_seed(t, r) for t in tests for r in range(3)}
+    assert len(seeds) == 12
+    assert exp.run_seed(tests[0], 1) == load_experiment(p).run_seed(tests[0], 1)
+    cfg = exp.config(tests[0], 7)
+    assert cfg.ga.generations == 2 and cfg.ga.p_mutation == 0.05 and cfg.seed == 7
+
+
+@pytest.mark.parametrize("text, match", [
+    (SMALL.replace("population = 8", "populaton = 8"), "base: unknown setting 'populaton'"),
+    (SMALL.replace("[grid]", "[grid]\nresolution = [0.1]"), "'resolution' is ambiguous"),
+    (SMALL.replace('world = "room"', ""), "exactly one of world"),
+    (SMALL.replace("runs = 2", "runs = 0"), "runs must be"),
+    (SMALL.replace("[0.05, 0.2]", "[0.05, 2.0]"), "p_mutation"),
+    (SMALL + "[zip]\nw1 = [1.0]\nw2 = [0.0, 1.0]\n", "equal lengths"),
+    ("extra = 1\n" + SMALL, "unknown key"),
+])
+def test_spec_errors_name_the_key(tmp_path, text, match):
+    with pytest.raises(ConfigError, match=match):
+        load_experiment(write(tmp_path, text))
+
+
+def test_store_resumes_without_duplicates_and_records_failures(tmp_path):
+    p = write(tmp_path, SMALL.replace("p_mutation = [0.05, 0.2]",
+                                      "segment_length = [1.0, 1000.0]"))
+    exp = load_experiment(p)
+    store = Store(tmp_path / "x.db")
+    counts = run_experiment(exp, store, workers=1)
+    assert counts == {"total": 4, "skipped": 0, "ok": 2, "error": 2}
+    again = run_experiment(exp, store, workers=1)  # failed runs are retried, ok ones skipped
+    assert again["skipped"] == 2 and again["error"] == 2
+    store.close()
+    rows = stored(tmp_path / "x.db")
+    assert len(rows) == 4
+    assert sorted(r[1] for r in rows.values()) == ["error", "error", "ok", "ok"]
+    write_report(tmp_path / "x.db", tmp_path / "R")
+    md = (tmp_path / "R" / "small" / "tests.md").read_text()
+    assert "Failed runs (2)" in md and "too short for two segments" in md
+    csv = (tmp_path / "R" / "small" / "runs.csv").read_text().splitlines()
+    assert csv[0] == ("test,run,seed,ga.segment_length,best_fitness,evaluations,ate,map_iou,"
+                      "wall_s,status")
+    assert sum(line.endswith(",error") for line in csv) == 2
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def dask_cluster(tmp_path):
+    """A real Dask scheduler and two workers on loopback, as separate processes."""
+    dask = Path(sys.executable).with_name("dask")
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    procs = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port",
+                               str(port), "--no-dashboard"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, env=env, cwd=tmp_path)]
+    try:
+        from distributed import Client
+
+        deadline = time.monotonic() + 60
+        while True:  # the scheduler takes a moment to listen
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=1):
+                    break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        for i in range(2):
+            procs.append(subprocess.Popen(
+                [str(dask), "worker", addr, "--nthreads", "1", "--nworkers", "1",
+                 "--no-dashboard", "--name", f"w{i}"], stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL, env=env, cwd=tmp_path))
+        with Client(addr, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=60)
+        yield addr
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_dask_results_equal_local(tmp_path, dask_cluster, cli):
+    p = write(tmp_path, SMALL)
+    r = cli("experiment", p, "--db", tmp_path / "dask.db", "--scheduler", dask_cluster)
+    assert r.returncode == 0, r.stderr
+    r = cli("experiment", p, "--db", tmp_path / "local.db", "--workers", "2")
+    assert r.returncode == 0, r.stderr
+    a, b = stored(tmp_path / "dask.db"), stored(tmp_path / "local.db")
+    assert len(a) == 4 and a == b
+    assert all(v[1] == "ok" for v in a.values())
+
+
+KILL = """
+name = "kill"
+runs = 3
+seed = 5
+[base]
+world = "thesis"
+method = "ga"
+generations = 6
+population = 12
+[grid]
+q = [2, 3, 4]
+"""
+
+
+def test_sigkill_then_resume_gives_one_complete_row_per_run(tmp_path):
+    p = write(tmp_path, KILL)
+    db = tmp_path / "kill.db"
+    cmd = [sys.executable, "-m", "evoslam.cli", "experiment", str(p), "--db", str(db),
+           "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.monotonic() + 120
+    n = 0
+    while n < 2 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+        if db.exists():
+            try:
+                con = sqlite3.connect(db, timeout=1)
+                n = con.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+                con.close()
+            except sqlite3.OperationalError:
+                pass
+    assert proc.poll() is None, "the experiment ended before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)  # the runner and its workers, mid-sweep
+    proc.wait()
+    partial = stored(db)
+    assert 2 <= len(partial) < 9
+    r = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    assert r.returncode == 0, r.stderr
+    assert f"{len(partial)} already stored" in r.stdout
+    final = stored(db)
+    assert len(final) == 9  # exactly one row per (test, run): the primary key holds it
+    for key, v in final.items():
+        assert v[1] == "ok"
+        assert len(v) == 7 and len(v[6]) == 7  # generations 0..6 stored with the run
+        if key in partial:
+            assert partial[key] == v  # finished runs were not redone
