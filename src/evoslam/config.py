@@ -125,26 +125,33 @@ def deep_update(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML file as a dict; a missing or malformed file is a ConfigError naming it."""
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+
+
+def describe(exc: ValidationError) -> str:
+    """A pydantic error as ``key: message; ...`` with dotted keys."""
+    return "; ".join(f"{'.'.join(str(x) for x in e['loc']) or 'settings'}: "
+                     f"{e['msg'].removeprefix('Value error, ')}" for e in exc.errors())
+
+
 def load_config(model: type[_Model], path: str | Path | None = None,
                 overrides: dict[str, Any] | None = None) -> Any:
     """Build ``model`` from defaults, a TOML file and a dict of overrides (None values dropped)."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            data = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: file not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+    data = read_toml(path) if path is not None else {}
     data = deep_update(data, _drop_none(overrides or {}))
     try:
         return model.model_validate(data)
     except ValidationError as exc:
         where = f"{path}: " if path else ""
-        msgs = "; ".join(f"{'.'.join(str(x) for x in e['loc']) or 'settings'}: "
-                         f"{e['msg'].removeprefix('Value error, ')}" for e in exc.errors())
-        raise ConfigError(f"{where}invalid setting: {msgs}") from None
+        raise ConfigError(f"{where}invalid setting: {describe(exc)}") from None
 
 
 def _drop_none(d: dict[str, Any]) -> dict[str, Any]:

@@ -39,8 +39,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
-from evoslam.config import RunConfig, deep_update
+from evoslam.config import RunConfig, deep_update, describe, read_toml
 from evoslam.errors import ConfigError
 
 SECTIONS = ("ga", "fitness", "grid", "log")
@@ -157,20 +158,12 @@ class Experiment:
         flat["seed"] = seed
         try:
             return RunConfig.model_validate(_nest(flat))
-        except Exception as exc:  # pydantic ValidationError, mapped to the user's keys
-            raise ConfigError(f"{self.source}: test {test.label!r}: {_errors(exc)}") from None
+        except ValidationError as exc:
+            raise ConfigError(f"{self.source}: test {test.label!r}: {describe(exc)}") from None
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "description": self.description, "runs": self.runs,
                 "seed": self.seed, "base": self.base, "grid": self.grid, "zip": self.zipped}
-
-
-def _errors(exc: Exception) -> str:
-    errs = getattr(exc, "errors", None)
-    if errs is None:
-        return str(exc)
-    return "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: "
-                     f"{e['msg'].removeprefix('Value error, ')}" for e in errs())
 
 
 def parse_set(items: list[str]) -> dict[str, Any]:
@@ -195,13 +188,7 @@ def parse_set(items: list[str]) -> dict[str, Any]:
 def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Experiment:
     """Read and validate an experiment file; ``overrides`` are ``--set KEY=VALUE`` items."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
-    data = deep_update(data, parse_set(overrides or []))
+    data = deep_update(read_toml(p), parse_set(overrides or []))
     src = str(p)
     unknown = set(data) - TOP_KEYS
     if unknown:
