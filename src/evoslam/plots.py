@@ -135,7 +135,7 @@ def plot_world(path: str | Path, occupied: NDArray[np.bool_], resolution: float,
 
 
 def plot_best_per_generation(path: str | Path, tests: Sequence[tuple[str, Sequence[Array]]],
-                             title: str = "") -> None:
+                             title: str = "", ylabel: str = "average best fitness") -> None:
     """Average best fitness per generation per test (the thesis' experiment figures).
 
     ``tests``: (label, [best fitness per generation of each run]). With one
@@ -152,7 +152,7 @@ def plot_best_per_generation(path: str | Path, tests: Sequence[tuple[str, Sequen
         ax.plot(np.arange(n), stack.mean(0), "-", color=colour, lw=1.6,
                 label=f"{label} (n={len(runs)})")
     ax.set_xlabel("generation")
-    ax.set_ylabel("average best fitness")
+    ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     if title:

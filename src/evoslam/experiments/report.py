@@ -7,7 +7,9 @@ Per experiment, in ``OUT/<experiment>/``:
 - ``tests.csv`` and ``tests.md``: per test the best fitness of each run, their
   average and std, ATE and map IoU (the thesis' tables), failed runs listed;
 - ``best_per_generation_<n>.png`` per test (average best fitness per
-  generation, each run faint) and ``comparison.png`` (all tests);
+  generation, each run faint) and ``comparison.png`` (all tests), plus
+  ``comparison_fitness1.png``/``comparison_fitness2.png`` for Layer 2 (the
+  best individual's f1 and f2, as the thesis' figures 4.13–4.26);
 
 and ``OUT/summary.md`` naming the best test of every experiment.
 """
@@ -130,20 +132,26 @@ def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str,
         md += [f"- test {label}, run {run + 1}: `{err}`" for label, run, err in failed]
     (folder / "tests.md").write_text("\n".join(md) + "\n")
     hist = store.history(name)
-    curves = []
+    curves: dict[str, list[tuple[str, list[np.ndarray]]]] = {"best": [], "f1": [], "f2": []}
     for t in table:
-        per_run = [np.array([b for _, _, b in hist[(t["test"], r)]]) for r in t["runs"]
-                   if (t["test"], r) in hist]
-        evals = [np.array([e for _, e, _ in hist[(t["test"], r)]]) for r in t["runs"]
-                 if (t["test"], r) in hist]
-        if not per_run:
+        runs_h = [hist[(t["test"], r)] for r in t["runs"] if (t["test"], r) in hist]
+        if not runs_h:
             continue
-        curves.append((t["label"], per_run, evals))
+        for what in curves:
+            series = [np.array([h["best"] if what == "best" else h["terms"].get(what, np.nan)
+                                for h in rh]) for rh in runs_h]
+            if not np.isnan(series[0]).all():
+                curves[what].append((t["label"], series))
         plot_best_per_generation(folder / f"best_per_generation_{t['index']}.png",
-                                 [(t["label"], per_run)], title=f"{name}: {t['label']}")
-    if curves:
-        plot_best_per_generation(folder / "comparison.png", [(c[0], c[1]) for c in curves],
-                                 title=f"{name}: average best fitness per generation")
+                                 curves["best"][-1:], title=f"{name}: {t['label']}")
+    titles = {"best": ("comparison.png", "average best fitness"),
+              "f1": ("comparison_fitness1.png", "average fitness1 (f1) of the best"),
+              "f2": ("comparison_fitness2.png", "average fitness2 (f2) of the best")}
+    for what, series in curves.items():
+        if series:
+            fname, label = titles[what]
+            plot_best_per_generation(folder / fname, series, ylabel=label,
+                                     title=f"{name}: {label} per generation")
     ok = [t for t in table if t["mean"] is not None]
     best = max(ok, key=lambda t: t["mean"]) if ok else None
     best_ate = min((t for t in ok if t["ate_mean"] is not None), key=lambda t: t["ate_mean"],

@@ -54,6 +54,7 @@ CREATE TABLE IF NOT EXISTS history (
     best REAL NOT NULL,
     mean REAL NOT NULL,
     worst REAL NOT NULL,
+    terms TEXT NOT NULL,
     PRIMARY KEY (experiment, test, run, generation)
 );
 """
@@ -105,9 +106,11 @@ class Store:
                  truth.get("ate_rmse"), truth.get("map_iou"), json.dumps(jsonable(m)),
                  result["wall_s"], result["host"], time.time()))
             self.db.executemany(
-                "INSERT INTO history VALUES (?,?,?,?,?,?,?,?)",
+                "INSERT INTO history VALUES (?,?,?,?,?,?,?,?,?)",
                 [(experiment, task.test_key, task.run, h["generation"], h["evaluations"],
-                  h["best"], h["mean"], h["worst"]) for h in result["history"]])
+                  h["best"], h["mean"], h["worst"],
+                  json.dumps({k[5:]: v for k, v in h.items() if k.startswith("best_")}))
+                 for h in result["history"]])
 
     def experiments(self) -> list[dict[str, Any]]:
         rows = self.db.execute("SELECT name, source, spec, varied FROM experiments ORDER BY "
@@ -127,11 +130,13 @@ class Store:
             out.append(d)
         return out
 
-    def history(self, experiment: str) -> dict[tuple[str, int], list[tuple[int, int, float]]]:
-        """(test, run) → [(generation, evaluations, best)] in generation order."""
-        out: dict[tuple[str, int], list[tuple[int, int, float]]] = {}
-        for t, r, g, e, b in self.db.execute(
-                "SELECT test, run, generation, evaluations, best FROM history WHERE "
-                "experiment=? ORDER BY test, run, generation", (experiment,)):
-            out.setdefault((t, r), []).append((g, e, b))
+    def history(self, experiment: str) -> dict[tuple[str, int], list[dict[str, Any]]]:
+        """(test, run) → per generation {generation, evaluations, best, mean, worst, terms}."""
+        out: dict[tuple[str, int], list[dict[str, Any]]] = {}
+        for t, r, g, e, b, m, w, terms in self.db.execute(
+                "SELECT test, run, generation, evaluations, best, mean, worst, terms FROM "
+                "history WHERE experiment=? ORDER BY test, run, generation", (experiment,)):
+            out.setdefault((t, r), []).append({"generation": g, "evaluations": e, "best": b,
+                                               "mean": m, "worst": w,
+                                               "terms": json.loads(terms)})
         return out
