@@ -94,6 +94,8 @@ class GAConfig(_Model):
     """Fixed mutation value δ as a fraction of the gene's bound."""
     init_spread: float = Field(default=0.5, ge=0, le=1)
     """Initial genes uniform in ±init_spread × bound (individual 0 is raw odometry)."""
+    max_evaluations: int | None = Field(default=None, ge=1)
+    """Stop once this many paths were scored (equal-budget comparisons); None: no limit."""
 
     @model_validator(mode="after")
     def _check(self) -> GAConfig:
@@ -105,16 +107,34 @@ class GAConfig(_Model):
         return self
 
 
+class HOMConfig(_Model):
+    """HOM's particle-filter mutation (DESIGN §4.4, thesis chapter 5)."""
+
+    epsilon: float = Field(default=0.5, ge=0)
+    """Spread of the worst-ranked individual's particles, as a fraction of the gene bound."""
+    n_mutation: int = Field(default=6, ge=1)
+    """Nmutation: particles drawn per mutated individual (all scored in one batch)."""
+    sigma_min: float = Field(default=0.05, ge=0)
+    """Spread of the best-ranked individual's particles, as a fraction of the bound."""
+    tau: float = Field(default=0.5, gt=0)
+    """Resampling temperature, in units of the particles' fitness standard deviation."""
+    keep_parent: bool = True
+    """The unmutated individual is particle 0 (mutation then never makes it worse)."""
+    p_individual: float = Field(default=1.0, ge=0, le=1)
+    """Probability that a child is mutated at all (its genes then each with p_mutation)."""
+
+
 class RunConfig(_Model):
     """Everything ``evoslam run`` uses."""
 
-    method: Literal["odometry", "ga"] = "odometry"
+    method: Literal["odometry", "ga", "hom"] = "odometry"
     pipeline: Literal["path"] = "path"
     seed: int = 1
     log: LogConfig = LogConfig()
     grid: GridConfig = GridConfig()
     fitness: FitnessConfig = FitnessConfig()
     ga: GAConfig = GAConfig()
+    hom: HOMConfig = HOMConfig()
 
 
 def deep_update(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

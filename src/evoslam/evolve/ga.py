@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -60,28 +60,77 @@ def _concat(a: FitnessResult, b: FitnessResult) -> FitnessResult:
                          {k: np.concatenate([a.terms[k], b.terms[k]]) for k in a.terms})
 
 
+class Mutation(Protocol):
+    """Mutates children in place of the GA's fixed mutation; may score them itself.
+
+    Returns the new genes, their fitness (or None: the GA scores them) and the
+    number of paths it scored.
+    """
+
+    def __call__(self, children: Array, parent_rank: Array, score: Fitness,
+                 rng: np.random.Generator) -> tuple[Array, FitnessResult | None, int]: ...
+
+
+@dataclass
+class FixedMutation:
+    """The thesis' common mutation: each gene with probability p gets ±δ (DESIGN §4.3)."""
+
+    p: float
+    step: Array
+    bounds: Array
+
+    def __call__(self, children: Array, parent_rank: Array, score: Fitness,
+                 rng: np.random.Generator) -> tuple[Array, FitnessResult | None, int]:
+        out, _ = fixed_mutation(children, self.p, self.step, self.bounds, rng)
+        return out, None, 0
+
+
+def ranks(values: Array) -> Array:
+    """Rank in [0, 1] of each individual, 1 = best (ties broken by position)."""
+    order = np.argsort(values, kind="stable")
+    r = np.empty(len(values))
+    r[order] = np.arange(len(values)) / max(len(values) - 1, 1)
+    return r
+
+
 def run_ga(chrom: PathChromosome, fitness: Fitness, cfg: GAConfig, rng: np.random.Generator,
-           progress: Progress | None = None) -> GAResult:
-    """Run the GA; ``progress(generation, history_row)`` is called after every generation."""
+           progress: Progress | None = None, mutation: Mutation | None = None) -> GAResult:
+    """Run the GA; ``progress(generation, history_row)`` is called after every generation.
+
+    It stops after ``cfg.generations`` or once ``cfg.max_evaluations`` paths were scored.
+    ``mutation`` replaces the fixed mutation (HOM passes its particle-filter mutation).
+    """
     P = cfg.population
+    mutation = mutation or FixedMutation(cfg.p_mutation, cfg.mutation_step * chrom.bounds,
+                                         chrom.bounds)
     genes = initial_population(chrom, P, cfg.init_spread, rng)
     fit = fitness(chrom.decode(genes))
     evaluations = P
     history = [history_row(0, evaluations, fit)]
     if progress:
         progress(0, history[-1])
-    step = cfg.mutation_step * chrom.bounds
+
+    def score(g: Array) -> FitnessResult:
+        return fitness(chrom.decode(g))
+
     n_child = P - cfg.elitism
     n_pairs = (n_child + 1) // 2
-    for gen in range(1, cfg.generations + 1):
+    budget = cfg.max_evaluations or float("inf")
+    gen = 0
+    while gen < cfg.generations and evaluations < budget:
+        gen += 1
         elite = np.argsort(-fit.values, kind="stable")[: cfg.elitism]
         pa = tournament(fit.values, n_pairs, cfg.q, rng)
         pb = tournament(fit.values, n_pairs, cfg.q, rng)
         c1, c2 = crossover(genes[pa], genes[pb], cfg.crossover, cfg.p_crossover, rng)
         children = np.concatenate([c1, c2])[:n_child]
-        children, _ = fixed_mutation(children, cfg.p_mutation, step, chrom.bounds, rng)
-        child_fit = fitness(chrom.decode(children))
-        evaluations += len(children)
+        rank = ranks(fit.values)
+        parent_rank = np.concatenate([rank[pa], rank[pb]])[:n_child]
+        children, child_fit, used = mutation(children, parent_rank, score, rng)
+        if child_fit is None:
+            child_fit = score(children)
+            used += len(children)
+        evaluations += used
         genes = np.concatenate([genes[elite], children])
         fit = _concat(_take(fit, elite), child_fit)
         history.append(history_row(gen, evaluations, fit))

@@ -126,6 +126,11 @@ def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str,
         cells.append(_num(row[n_params + n_runs + 2], ".0f"))
         cells += [_num(v, ".3f") for v in row[n_params + n_runs + 3:]]
         md.append("| " + " | ".join(cells) + " |")
+    corr = fitness_accuracy(runs)
+    if corr is not None:
+        md += ["", f"Fitness against true accuracy over all {corr['n']} runs: Spearman "
+               f"ρ(best fitness, ATE) = {corr['rho']:.3f} (p = {corr['p']:.2g}); a negative ρ "
+               "means fitter paths are more accurate."]
     failed = [(t["label"], run, err) for t in table for run, err in t["failed"]]
     if failed:
         md += ["", f"Failed runs ({len(failed)}):", ""]
@@ -157,7 +162,22 @@ def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str,
     best_ate = min((t for t in ok if t["ate_mean"] is not None), key=lambda t: t["ate_mean"],
                    default=None)
     return {"name": name, "folder": folder.name, "tests": len(table), "runs": len(runs),
-            "failed": len(failed), "best": best, "best_ate": best_ate}
+            "failed": len(failed), "best": best, "best_ate": best_ate, "corr": corr}
+
+
+def fitness_accuracy(runs: list[dict[str, Any]]) -> dict[str, float] | None:
+    """Spearman correlation of best fitness and ATE over the successful runs (None: no truth)."""
+    from scipy.stats import spearmanr
+
+    pairs = [(r["best_fitness"], r["ate"]) for r in runs
+             if r["status"] == "ok" and r["ate"] is not None and r["best_fitness"] is not None]
+    if len(pairs) < 3:
+        return None
+    f, a = np.array(pairs).T
+    if np.ptp(f) == 0 or np.ptp(a) == 0:
+        return None
+    res = spearmanr(f, a)
+    return {"rho": float(res.statistic), "p": float(res.pvalue), "n": len(pairs)}
 
 
 def write_report(db: str | Path, out: str | Path) -> list[dict[str, Any]]:
@@ -170,12 +190,14 @@ def write_report(db: str | Path, out: str | Path) -> list[dict[str, Any]]:
     finally:
         store.close()
     md = ["# Experiment summary", "", "| experiment | tests | runs | failed | best test "
-          "(average best fitness) | lowest mean ATE |", "|---|---|---|---|---|---|"]
+          "(average best fitness) | lowest mean ATE | ρ(fitness, ATE) |",
+          "|---|---|---|---|---|---|---|"]
     for s in summaries:
-        b, a = s["best"], s["best_ate"]
+        b, a, c = s["best"], s["best_ate"], s["corr"]
         best = f"{b['label']} ({b['mean']:.4f})" if b else "—"
         low = f"{a['label']} ({a['ate_mean']:.3f} m)" if a else "—"
+        rho = f"{c['rho']:.2f} (p = {c['p']:.1g})" if c else "—"
         md.append(f"| [{s['name']}]({s['folder']}/tests.md) | {s['tests']} | {s['runs']} | "
-                  f"{s['failed']} | {best} | {low} |")
+                  f"{s['failed']} | {best} | {low} | {rho} |")
     (out / "summary.md").write_text("\n".join(md) + "\n")
     return summaries

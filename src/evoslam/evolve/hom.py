@@ -1,0 +1,74 @@
+"""HOM: the GA with a particle-filter mutation (thesis chapter 5, DESIGN §4.4).
+
+Instead of adding a fixed value to a random gene, the mutation runs one
+particle-filter step around the selected individual:
+
+1. its rank r ∈ [0, 1] (1 = best of the generation) sets the spread
+   σ = (ε·(1 − r) + σ_min) · bound per gene — poor individuals explore widely,
+   good ones refine;
+2. ``n_mutation`` particles are drawn around it on the genes chosen for
+   mutation (probability ``p_mutation`` per gene) and scored in one batch with
+   every other mutated individual's particles;
+3. one particle is drawn with weights w ∝ exp((F − F_max) / τ), τ = ``tau`` ×
+   the particles' fitness std, and replaces the individual.
+
+Every particle scored counts as an evaluation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from evoslam.config import HOMConfig
+from evoslam.evolve.ga import Fitness
+from evoslam.fitness import FitnessResult
+
+Array = NDArray[np.float64]
+
+
+def spread(rank: Array, bounds: Array, cfg: HOMConfig) -> Array:
+    """Per-gene σ (n, G) of particles around individuals of rank ``rank`` (n,)."""
+    return (cfg.epsilon * (1.0 - rank)[:, None] + cfg.sigma_min) * bounds[None, :]
+
+
+def resample_one(values: Array, tau: float, rng: np.random.Generator) -> int:
+    """Index drawn with weights ∝ exp((F − F_max)/τ), τ in units of the values' std."""
+    scale = tau * float(np.std(values))
+    if scale <= 0:
+        return int(rng.integers(len(values)))
+    w = np.exp((values - values.max()) / scale)
+    return int(rng.choice(len(values), p=w / w.sum()))
+
+
+@dataclass
+class HOMMutation:
+    cfg: HOMConfig
+    p: float  # p_mutation: probability that a gene takes part in the mutation
+    bounds: Array
+
+    def __call__(self, children: Array, parent_rank: Array, score: Fitness,
+                 rng: np.random.Generator) -> tuple[Array, FitnessResult, int]:
+        n, G = children.shape
+        K = self.cfg.n_mutation
+        mask = rng.random((n, G)) < self.p
+        mask &= (rng.random(n) < self.cfg.p_individual)[:, None]
+        idx = np.flatnonzero(mask.any(axis=1))
+        sigma = spread(parent_rank[idx], self.bounds, self.cfg)
+        noise = rng.normal(size=(len(idx), K, G)) * sigma[:, None, :] * mask[idx][:, None, :]
+        particles = np.clip(children[idx][:, None, :] + noise, -self.bounds, self.bounds)
+        if self.cfg.keep_parent:
+            particles[:, 0] = children[idx]
+        rest = np.setdiff1d(np.arange(n), idx)
+        # one batched call: every particle of every mutated child, then the unmutated children
+        batch = np.concatenate([particles.reshape(-1, G), children[rest]])
+        fit = score(batch)
+        vals = fit.values[: len(idx) * K].reshape(len(idx), K)
+        pick = np.arange(n)  # row of each child's chosen genome in ``batch``
+        pick[rest] = len(idx) * K + np.arange(len(rest))
+        for j, i in enumerate(idx):
+            pick[i] = j * K + resample_one(vals[j], self.cfg.tau, rng)
+        out = FitnessResult(fit.values[pick], {k: v[pick] for k, v in fit.terms.items()})
+        return batch[pick], out, len(batch)
