@@ -127,7 +127,8 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
 @app.command()
 def run(
     log: LogOpt,
-    method: Annotated[str | None, typer.Option(help="Path estimator: odometry, ga")] = None,
+    method: Annotated[str | None, typer.Option(
+        help="Path estimator: odometry, ga, hom, rmhc, pf, de")] = None,
     pipeline: Annotated[str | None, typer.Option(help="Pipeline: path")] = None,
     out: Annotated[Path | None, typer.Option(help="Results folder [default: "
                                                   "results/<UTC time>/, results/latest]")] = None,
@@ -149,6 +150,11 @@ def run(
                          ] = None,
     segment_length: Annotated[float | None, typer.Option(help="Path segment length [m]")
                               ] = None,
+    max_evaluations: Annotated[int | None, typer.Option(
+        help="Evaluation budget of the path optimiser (equal-budget comparisons)")] = None,
+    epsilon: Annotated[float | None, typer.Option(help="HOM: spread of the worst-ranked "
+                                                       "individual [fraction of bound]")] = None,
+    n_mutation: Annotated[int | None, typer.Option(help="HOM: particles per mutation")] = None,
     beams: BeamsOpt = None, laser: LaserOpt = None, max_range: MaxRangeOpt = None,
     scan_topic: ScanTopicOpt = None, odom_topic: OdomTopicOpt = None,
 ) -> None:
@@ -168,7 +174,8 @@ def run(
         "fitness": {"layer": layer},
         "ga": {"generations": generations, "population": population, "p_crossover": p_crossover,
                "p_mutation": p_mutation, "q": q, "crossover": crossover,
-               "segment_length": segment_length},
+               "segment_length": segment_length, "max_evaluations": max_evaluations},
+        "hom": {"epsilon": epsilon, "n_mutation": n_mutation},
         "log": _log_options(beams, laser, max_range, scan_topic, odom_topic),
     })
     lg = _read(log, cfg.log.model_dump())
@@ -190,14 +197,18 @@ def generation_progress(cfg: Any) -> Iterator[Any]:
     if cfg.method == "odometry" or not err_console.is_terminal:
         yield None
         return
+    from evoslam.evolve.baselines import budget_of
+
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("best {task.fields[best]}"), TimeElapsedColumn(),
                   TimeRemainingColumn(), console=err_console, transient=True) as prog:
-        task = prog.add_task(f"{cfg.method} (Layer {cfg.fitness.layer})",
-                             total=cfg.ga.generations, best="-")
+        budget = budget_of(cfg.ga)
+        task = prog.add_task(f"{cfg.method} (Layer {cfg.fitness.layer}), evaluations",
+                             total=budget, best="-")
 
         def update(gen: int, row: dict[str, Any]) -> None:
-            prog.update(task, completed=gen, best=f"{row['best']:.4f}")
+            prog.update(task, completed=min(row["evaluations"], budget),
+                        best=f"{row['best']:.4f}")
 
         yield update
 

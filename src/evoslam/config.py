@@ -95,7 +95,9 @@ class GAConfig(_Model):
     init_spread: float = Field(default=0.5, ge=0, le=1)
     """Initial genes uniform in ±init_spread × bound (individual 0 is raw odometry)."""
     max_evaluations: int | None = Field(default=None, ge=1)
-    """Stop once this many paths were scored (equal-budget comparisons); None: no limit."""
+    """Stop once this many paths were scored: the equal budget of every path optimiser (GA,
+    HOM, RMHC, PF, DE). None: the GA's nominal population + generations × (population −
+    elitism)."""
 
     @model_validator(mode="after")
     def _check(self) -> GAConfig:
@@ -124,10 +126,42 @@ class HOMConfig(_Model):
     """Probability that a child is mutated at all (its genes then each with p_mutation)."""
 
 
+class RMHCConfig(_Model):
+    """Random-mutation hill climbing (as BreezySLAM/CoreSLAM search poses)."""
+
+    batch: int = Field(default=8, ge=1)
+    """Mutants of the current path scored per step (one batched call); the best replaces it
+    when it is at least as fit."""
+    sigma: float = Field(default=0.25, gt=0)
+    """Gaussian step as a fraction of each gene's bound."""
+    p_gene: float = Field(default=0.05, gt=0, le=1)
+    """Probability that a gene is changed in a mutant (at least one is)."""
+
+
+class PFConfig(_Model):
+    """A plain particle filter over the path: segment by segment, predict, weight, resample."""
+
+    particles: int | None = Field(default=None, ge=2)
+    """Particles (None: the budget divided by the number of segments)."""
+    sigma: float = Field(default=0.5, gt=0)
+    """Prediction noise as a fraction of each gene's bound (the odometry noise model)."""
+    tau: float = Field(default=0.5, gt=0)
+    """Weighting temperature, in units of the particles' fitness standard deviation."""
+
+
+class DEConfig(_Model):
+    """Differential evolution DE/rand/1/bin (Moreno et al. 2009 used DE for SLAM)."""
+
+    F: float = Field(default=0.5, gt=0, le=2)
+    """Differential weight."""
+    CR: float = Field(default=0.9, ge=0, le=1)
+    """Crossover rate."""
+
+
 class RunConfig(_Model):
     """Everything ``evoslam run`` uses."""
 
-    method: Literal["odometry", "ga", "hom"] = "odometry"
+    method: Literal["odometry", "ga", "hom", "rmhc", "pf", "de"] = "odometry"
     pipeline: Literal["path"] = "path"
     seed: int = 1
     log: LogConfig = LogConfig()
@@ -135,6 +169,9 @@ class RunConfig(_Model):
     fitness: FitnessConfig = FitnessConfig()
     ga: GAConfig = GAConfig()
     hom: HOMConfig = HOMConfig()
+    rmhc: RMHCConfig = RMHCConfig()
+    pf: PFConfig = PFConfig()
+    de: DEConfig = DEConfig()
 
 
 def deep_update(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -87,32 +87,38 @@ class PathFitness:
         self.evaluations = 0
         self.cell_updates = 0
 
-    def _stats(self, paths: Array) -> dict[str, NDArray[np.int64]]:
+    def _stats(self, paths: Array, upto: int | None = None) -> dict[str, NDArray[np.int64]]:
         res = self.cfg.resolution
+        n = paths.shape[1] if upto is None else upto
+        paths = paths[:, :n]
         lo = np.min(paths[..., :2], axis=(0, 1)) - self.reach
         hi = np.max(paths[..., :2], axis=(0, 1)) + self.reach
         off = np.floor((lo - self.anchor) / res).astype(np.int64)
         size = np.floor((hi - self.anchor) / res).astype(np.int64) - off + 1
-        out = population_stats(np.ascontiguousarray(paths, dtype=np.float64), self.hits,
-                               self.free, self.anchor, res, np.array([off[1], off[0]]),
+        out = population_stats(np.ascontiguousarray(paths, dtype=np.float64), self.hits[:n],
+                               self.free[:n], self.anchor, res, np.array([off[1], off[0]]),
                                int(size[1]), int(size[0]), self.cfg.free_samples == 0,
                                self.sensor)
         self.evaluations += len(paths)
         self.cell_updates += int(out[:, 4].sum())
         return as_stats(out)
 
-    def __call__(self, paths: Array) -> FitnessResult:
+    def __call__(self, paths: Array, upto: int | None = None,
+                 reference: float | None = None) -> FitnessResult:
+        """Score paths (P, N, 3); ``upto`` scores only the first scans (a partial path, for
+        sequential filters), with Layer 2's f1 normalised by ``reference`` (default: raw
+        odometry's F1 over the whole log)."""
         paths = np.asarray(paths, dtype=np.float64)
         if paths.ndim == 2:
             paths = paths[None]
-        s = self._stats(paths)
+        s = self._stats(paths, upto)
         n_hits = s["n_hits"].astype(np.float64)
         F1 = n_hits / np.maximum(s["n_cells"], 1)
         terms = {"F1": F1, "n_hits": n_hits, "n_cells": s["n_cells"].astype(np.float64),
                  "contradictions": s["contra"].astype(np.float64)}
         if self.cfg.layer == 1:
             return FitnessResult(F1, terms)
-        f1 = F1 / self.f1_reference
+        f1 = F1 / (self.f1_reference if reference is None else reference)
         f2 = 1.0 - s["contra"] / np.maximum(n_hits, 1.0)
         terms.update(f1=f1, f2=f2)
         return FitnessResult(self.cfg.w1 * f1 + self.cfg.w2 * f2, terms)

@@ -21,8 +21,10 @@ from numpy.typing import NDArray
 
 from evoslam import geometry, metrics
 from evoslam.config import RunConfig, to_toml_dict
+from evoslam.evolve.baselines import run_de, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
-from evoslam.evolve.ga import run_ga
+from evoslam.evolve.ga import GAResult, run_ga
+from evoslam.evolve.hom import HOMMutation
 from evoslam.fitness import PathFitness
 from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.carmen import write_carmen
@@ -81,6 +83,23 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
         PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
 
 
+def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
+             rng: np.random.Generator, progress: Progress | None = None) -> GAResult:
+    """Run the configured path optimiser on one fitness."""
+    if cfg.method == "ga":
+        return run_ga(chrom, fitness, cfg.ga, rng, progress)
+    if cfg.method == "hom":
+        mutation = HOMMutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds)
+        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation)
+    if cfg.method == "rmhc":
+        return run_rmhc(chrom, fitness, cfg.ga, cfg.rmhc, rng, progress)
+    if cfg.method == "pf":
+        return run_pf(chrom, fitness, cfg.ga, cfg.pf, rng, progress)
+    if cfg.method == "de":
+        return run_de(chrom, fitness, cfg.ga, cfg.de, rng, progress)
+    raise ValueError(f"no path optimiser {cfg.method!r}")
+
+
 def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None
              ) -> tuple[Array, dict[str, Any], list[dict[str, Any]]]:
     """The path of the chosen method (raw odometry is the baseline every optimiser must beat).
@@ -94,7 +113,7 @@ def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None
     raw = fitness(log.odom).row(0)
     fitness.evaluations = 0  # count only the optimiser's own evaluations
     t0 = time.perf_counter()
-    res = run_ga(chrom, fitness, cfg.ga, np.random.default_rng(cfg.seed), progress)
+    res = optimise(cfg, chrom, fitness, np.random.default_rng(cfg.seed), progress)
     dt = time.perf_counter() - t0
     info = {
         "fitness": res.best,

@@ -1,0 +1,113 @@
+"""HOM's particle-filter mutation and the baselines (RMHC, PF, DE): behaviour and honest counts."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from evoslam.config import DEConfig, FitnessConfig, GAConfig, HOMConfig, PFConfig, RMHCConfig
+from evoslam.evolve.baselines import run_de, run_pf, run_rmhc, systematic_resample
+from evoslam.evolve.chromosome import PathChromosome
+from evoslam.evolve.ga import run_ga
+from evoslam.evolve.hom import HOMMutation, resample_one, spread
+from evoslam.fitness import FitnessResult, PathFitness
+from evoslam.sim import load_world, simulate
+
+
+class Counting:
+    """A fitness that records how many rows it computed (wraps a real PathFitness)."""
+
+    def __init__(self, inner):
+        self.inner, self.rows = inner, 0
+
+    def __call__(self, paths, **kw):
+        r = self.inner(paths, **kw)
+        self.rows += len(r.values)
+        return r
+
+
+@pytest.fixture(scope="module")
+def room():
+    sim = simulate(load_world("room"), None, 1)
+    cfg = GAConfig(segment_length=1.0, population=12, generations=6)
+    chrom = PathChromosome.from_odometry(sim.log.odom, cfg)
+    return cfg, chrom, PathFitness(sim.log, FitnessConfig(layer=2))
+
+
+def test_spread_narrows_for_better_ranked_individuals():
+    cfg = HOMConfig(epsilon=0.5, sigma_min=0.05)
+    bounds = np.array([0.04, 0.02, 0.04, 0.03])
+    rank = np.linspace(0, 1, 11)
+    s = spread(rank, bounds, cfg)
+    assert np.all(np.diff(s, axis=0) < 0)  # strictly narrower as rank rises
+    np.testing.assert_allclose(s[-1], 0.05 * bounds)
+    np.testing.assert_allclose(s[0], 0.55 * bounds)
+    # and the particles drawn follow it: worst-ranked spread wider than best-ranked
+    rng = np.random.default_rng(0)
+    mut = HOMMutation(HOMConfig(n_mutation=200, keep_parent=False), 1.0, bounds)
+    seen = {}
+
+    def score(g):
+        seen.setdefault("batch", []).append(g)
+        return FitnessResult(np.zeros(len(g)))
+
+    mut(np.zeros((2, 4)), np.array([0.0, 1.0]), score, rng)
+    batch = seen["batch"][0]
+    worst, best = batch[:200], batch[200:400]
+    assert np.all(worst.std(0) > 3 * best.std(0))
+
+
+def test_resampling_prefers_fitter_particles():
+    rng = np.random.default_rng(1)
+    values = np.array([0.0, 0.5, 1.0, 2.0])
+    picks = np.bincount([resample_one(values, 1.0, rng) for _ in range(4000)], minlength=4)
+    assert picks[3] > picks[2] > picks[1] > picks[0]
+    w = rng.random(1000) ** 3
+    counts = np.bincount(systematic_resample(w, rng), minlength=1000)
+    expected = 1000 * w / w.sum()
+    assert np.all(np.abs(counts - expected) < 1.0)  # systematic: floor or ceil of N·w
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_hom_counts_every_particle(room, keep):
+    cfg, chrom, f = room
+    fit = Counting(f)
+    hom = HOMMutation(HOMConfig(n_mutation=3, keep_parent=keep), 0.1, chrom.bounds)
+    res = run_ga(chrom, fit, cfg, np.random.default_rng(2), mutation=hom)
+    assert res.evaluations == fit.rows == res.history[-1]["evaluations"]
+    assert res.evaluations > cfg.population + cfg.generations * (cfg.population - 1)
+    best = [h["best"] for h in res.history]
+    assert all(b >= a for a, b in itertools.pairwise(best))
+
+
+def test_hom_mutation_with_parent_never_worsens_a_child(room):
+    _, chrom, f = room
+    rng = np.random.default_rng(3)
+    children = rng.uniform(-0.5, 0.5, (8, chrom.n_genes)) * chrom.bounds
+    base = f(chrom.decode(children)).values
+    hom = HOMMutation(HOMConfig(n_mutation=4, keep_parent=True, tau=1e-6), 0.2, chrom.bounds)
+    out, fit, used = hom(children, np.linspace(0, 1, 8), lambda g: f(chrom.decode(g)), rng)
+    assert used == 8 * 4  # every child had genes chosen (p = 0.2 over its genes)
+    assert np.all(fit.values >= base - 1e-12)
+    np.testing.assert_allclose(f(chrom.decode(out)).values, fit.values)
+
+
+@pytest.mark.parametrize("method", ["rmhc", "pf", "de"])
+def test_baselines_respect_budget_count_honestly_and_improve(room, method):
+    _, chrom, f = room
+    cfg = GAConfig(segment_length=1.0, population=10, max_evaluations=300)
+    fit = Counting(f)
+    rng = np.random.default_rng(4)
+    if method == "rmhc":
+        res = run_rmhc(chrom, fit, cfg, RMHCConfig(), rng)
+    elif method == "pf":
+        res = run_pf(chrom, fit, cfg, PFConfig(), rng)
+    else:
+        res = run_de(chrom, fit, cfg, DEConfig(), rng)
+    assert res.evaluations == fit.rows == res.history[-1]["evaluations"]
+    assert res.evaluations <= 300 + 10
+    raw = f(chrom.decode(np.zeros(chrom.n_genes))).values[0]
+    assert res.best["fitness"] > raw
+    np.testing.assert_allclose(f(res.path).values[0], res.best["fitness"])
