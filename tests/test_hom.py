@@ -46,7 +46,8 @@ def test_spread_narrows_for_better_ranked_individuals():
     np.testing.assert_allclose(s[0], 0.55 * bounds)
     # and the particles drawn follow it: worst-ranked spread wider than best-ranked
     rng = np.random.default_rng(0)
-    mut = HOMMutation(HOMConfig(n_mutation=200, keep_parent=False), 1.0, bounds)
+    mut = HOMMutation(HOMConfig(n_mutation=200, keep_parent=False, epsilon=0.5, sigma_min=0.05,
+                                window=0.0), 1.0, bounds)
     seen = {}
 
     def score(g):
@@ -57,6 +58,27 @@ def test_spread_narrows_for_better_ranked_individuals():
     batch = seen["batch"][0]
     worst, best = batch[:200], batch[200:400]
     assert np.all(worst.std(0) > 3 * best.std(0))
+
+
+def test_window_mode_moves_a_contiguous_block_by_one_offset():
+    bounds = np.tile([0.04, 0.02], 40)
+    mut = HOMMutation(HOMConfig(n_mutation=5, window=0.25), 0.05, bounds)
+    seen = []
+
+    def score(g):
+        seen.append(g)
+        return FitnessResult(np.zeros(len(g)))
+
+    mut(np.zeros((30, 80)), np.linspace(0, 1, 30), score, np.random.default_rng(5))
+    lengths = []
+    for particle in seen[0]:
+        moved = np.flatnonzero(particle.reshape(40, 2)[:, 1] != 0)
+        assert moved.size and np.all(np.diff(moved) == 1)  # one contiguous window
+        d = particle.reshape(40, 2)[moved]
+        clipped = np.isclose(np.abs(d), bounds[:2])
+        assert np.allclose(d[:, 1], d[0, 1]) or clipped.any()  # a common heading offset
+        lengths.append(moved.size)
+    assert 1 <= min(lengths) and max(lengths) <= 10  # up to 25 % of 40 segments
 
 
 def test_resampling_prefers_fitter_particles():

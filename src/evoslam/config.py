@@ -112,18 +112,23 @@ class GAConfig(_Model):
 class HOMConfig(_Model):
     """HOM's particle-filter mutation (DESIGN §4.4, thesis chapter 5)."""
 
-    epsilon: float = Field(default=0.5, ge=0)
+    epsilon: float = Field(default=0.25, ge=0)
     """Spread of the worst-ranked individual's particles, as a fraction of the gene bound."""
-    n_mutation: int = Field(default=6, ge=1)
+    n_mutation: int = Field(default=2, ge=1)
     """Nmutation: particles drawn per mutated individual (all scored in one batch)."""
-    sigma_min: float = Field(default=0.05, ge=0)
+    sigma_min: float = Field(default=0.25, ge=0)
     """Spread of the best-ranked individual's particles, as a fraction of the bound."""
     tau: float = Field(default=0.5, gt=0)
     """Resampling temperature, in units of the particles' fitness standard deviation."""
-    keep_parent: bool = True
+    keep_parent: bool = False
     """The unmutated individual is particle 0 (mutation then never makes it worse)."""
     p_individual: float = Field(default=1.0, ge=0, le=1)
     """Probability that a child is mutated at all (its genes then each with p_mutation)."""
+    window: float = Field(default=0.25, ge=0, le=1)
+    """0: the genes chosen with p_mutation get independent noise. > 0: the particles move a
+    window of consecutive segments from a random point of the path by one common offset per
+    gene kind (a drift correction); its length is log-uniform from 1 segment to this
+    fraction of the path's segments."""
 
 
 class RMHCConfig(_Model):

@@ -158,3 +158,38 @@ def plot_best_per_generation(path: str | Path, tests: Sequence[tuple[str, Sequen
     if title:
         ax.set_title(title, fontsize=9)
     _save(fig, path)
+
+
+def plot_fitness_vs_evaluations(path: str | Path, curves: dict[str, Sequence[Sequence[dict]]],
+                                title: str = "") -> None:
+    """Best fitness against evaluations per method: median over runs and IQR band.
+
+    ``curves``: method → per run its history rows (``evaluations``, ``best``). The
+    particle filter's intermediate rows score partial paths, so only its final
+    value is drawn (a marker with its IQR).
+    """
+    fig, ax = plt.subplots(figsize=(6.8, 4.0), dpi=130)
+    colours = dict(zip(curves, plt.cm.tab10(np.arange(len(curves))), strict=True))
+    for method, runs in curves.items():
+        if not runs:
+            continue
+        if method == "pf":
+            ev = np.median([r[-1]["evaluations"] for r in runs])
+            q = np.percentile([r[-1]["best"] for r in runs], [25, 50, 75])
+            ax.errorbar([ev], [q[1]], yerr=[[q[1] - q[0]], [q[2] - q[1]]], fmt="o",
+                        color=colours[method], label=f"{method} (final, n={len(runs)})")
+            continue
+        top = min(r[-1]["evaluations"] for r in runs)
+        grid = np.linspace(min(r[0]["evaluations"] for r in runs), top, 200)
+        ys = np.stack([np.interp(grid, [h["evaluations"] for h in r],
+                                 np.maximum.accumulate([h["best"] for h in r])) for r in runs])
+        q = np.percentile(ys, [25, 50, 75], axis=0)
+        ax.plot(grid, q[1], "-", color=colours[method], lw=1.5, label=f"{method} (n={len(runs)})")
+        ax.fill_between(grid, q[0], q[2], color=colours[method], alpha=0.18)
+    ax.set_xlabel("fitness evaluations")
+    ax.set_ylabel("best fitness")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    if title:
+        ax.set_title(title, fontsize=9)
+    _save(fig, path)

@@ -53,11 +53,28 @@ class HOMMutation:
                  rng: np.random.Generator) -> tuple[Array, FitnessResult, int]:
         n, G = children.shape
         K = self.cfg.n_mutation
-        mask = rng.random((n, G)) < self.p
-        mask &= (rng.random(n) < self.cfg.p_individual)[:, None]
+        if self.cfg.window:
+            S = G // 2
+            top = max(1.0, self.cfg.window * S)
+            w = np.minimum(np.exp(rng.uniform(0, np.log(top + 1), n)).astype(int), S)
+            w = np.maximum(w, 1)  # log-uniform lengths: drifts at every scale
+            start = rng.integers(0, S - w + 1)
+            seg = np.arange(S)[None, :]
+            in_win = (seg >= start[:, None]) & (seg < (start + w)[:, None])
+            mask = np.repeat(in_win, 2, axis=1)
+            mask &= (rng.random(n) < self.cfg.p_individual)[:, None]
+        else:
+            mask = rng.random((n, G)) < self.p
+            mask &= (rng.random(n) < self.cfg.p_individual)[:, None]
         idx = np.flatnonzero(mask.any(axis=1))
         sigma = spread(parent_rank[idx], self.bounds, self.cfg)
-        noise = rng.normal(size=(len(idx), K, G)) * sigma[:, None, :] * mask[idx][:, None, :]
+        if self.cfg.window:
+            # one offset per particle and gene kind (distance, heading) over the window
+            common = rng.normal(size=(len(idx), K, 1, 2))
+            raw = np.broadcast_to(common, (len(idx), K, G // 2, 2)).reshape(len(idx), K, G)
+        else:
+            raw = rng.normal(size=(len(idx), K, G))
+        noise = raw * sigma[:, None, :] * mask[idx][:, None, :]
         particles = np.clip(children[idx][:, None, :] + noise, -self.bounds, self.bounds)
         if self.cfg.keep_parent:
             particles[:, 0] = children[idx]

@@ -126,6 +126,8 @@ def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str,
         cells.append(_num(row[n_params + n_runs + 2], ".0f"))
         cells += [_num(v, ".3f") for v in row[n_params + n_runs + 3:]]
         md.append("| " + " | ".join(cells) + " |")
+    if "method" in varied:
+        md += method_comparison(runs, varied, store.history(name), folder)
     corr = fitness_accuracy(runs)
     if corr is not None:
         md += ["", f"Fitness against true accuracy over all {corr['n']} runs: Spearman "
@@ -163,6 +165,77 @@ def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str,
                    default=None)
     return {"name": name, "folder": folder.name, "tests": len(table), "runs": len(runs),
             "failed": len(failed), "best": best, "best_ate": best_ate, "corr": corr}
+
+
+def _q(x: list[float]) -> tuple[float, float, float]:
+    a = np.asarray(x, dtype=float)
+    return tuple(float(v) for v in np.percentile(a, [50, 25, 75]))  # type: ignore[return-value]
+
+
+def method_comparison(runs: list[dict[str, Any]], varied: list[str],
+                      hist: dict[tuple[str, int], list[dict[str, Any]]], folder: Path,
+                      reference: str = "hom") -> list[str]:
+    """Methods compared within each setting of the other varied parameters.
+
+    Median and interquartile range of best fitness and ATE per method, a two-sided
+    Mann–Whitney U test of ``reference`` against each other method, and a figure of
+    best fitness against evaluations (median and IQR band) per method.
+    """
+    from scipy.stats import mannwhitneyu
+
+    from evoslam.plots import plot_fitness_vs_evaluations
+
+    others = [k for k in varied if k != "method"]
+    groups: dict[tuple, dict[str, list[dict[str, Any]]]] = {}
+    for r in runs:
+        if r["status"] != "ok":
+            continue
+        g = tuple(r["params"].get(k) for k in others)
+        groups.setdefault(g, {}).setdefault(r["params"]["method"], []).append(r)
+    md = ["", "## Comparison of methods", "",
+          f"Median [interquartile range] over runs; p: two-sided Mann–Whitney U test of "
+          f"{reference} against each method.", ""]
+    rows_csv = []
+    for g, by_method in groups.items():
+        label = ", ".join(f"{k}={v}" for k, v in zip(others, g, strict=True)) or "all"
+        ref = by_method.get(reference)
+        md += [f"### {label}", "",
+               "| method | runs | evaluations | best fitness | p (fitness) | ATE [m] | "
+               "p (ATE) |", "|---|---|---|---|---|---|---|"]
+        curves = {}
+        for method, rs in by_method.items():
+            fit = [r["best_fitness"] for r in rs]
+            ate = [r["ate"] for r in rs if r["ate"] is not None]
+            fm, f25, f75 = _q(fit)
+            p_f = p_a = None
+            if ref is not None and method != reference:
+                p_f = float(mannwhitneyu([r["best_fitness"] for r in ref], fit,
+                                         alternative="two-sided").pvalue)
+                ref_ate = [r["ate"] for r in ref if r["ate"] is not None]
+                if ate and ref_ate:
+                    p_a = float(mannwhitneyu(ref_ate, ate, alternative="two-sided").pvalue)
+            ate_txt = "—"
+            am = a25 = a75 = None
+            if ate:
+                am, a25, a75 = _q(ate)
+                ate_txt = f"{am:.3f} [{a25:.3f}, {a75:.3f}]"
+            evals = float(np.median([r["evaluations"] for r in rs]))
+            md.append(f"| {method} | {len(rs)} | {evals:.0f} | {fm:.4f} [{f25:.4f}, {f75:.4f}] "
+                      f"| {'' if p_f is None else f'{p_f:.2g}'} | {ate_txt} | "
+                      f"{'' if p_a is None else f'{p_a:.2g}'} |")
+            rows_csv.append([label, method, len(rs), evals, fm, f25, f75, p_f, am, a25, a75,
+                             p_a])
+            curves[method] = [hist[(r["test"], r["run"])] for r in rs
+                              if (r["test"], r["run"]) in hist]
+        fig = f"fitness_vs_evaluations_{_slug(label)}.png"
+        plot_fitness_vs_evaluations(folder / fig, curves, title=f"{label}: best fitness "
+                                    "against evaluations (median, IQR band)")
+        md += ["", f"![best fitness against evaluations]({fig})", ""]
+    _write_csv(folder / "methods.csv",
+               ["group", "method", "runs", "evaluations", "fitness_median", "fitness_q25",
+                "fitness_q75", "p_fitness", "ate_median", "ate_q25", "ate_q75", "p_ate"],
+               rows_csv)
+    return md
 
 
 def fitness_accuracy(runs: list[dict[str, Any]]) -> dict[str, float] | None:

@@ -26,8 +26,6 @@ Progress = Callable[[dict[str, Any]], None]
 def pending_tasks(exp: Experiment, store: Store) -> tuple[list[RunTask], dict[str, dict]]:
     """Tasks of the runs not yet stored, and each test's parameters by test key."""
     done = store.finished(exp.name)
-    source = {k: exp.base[k] for k in ("world", "sim_seed", "log", "truth", "truth_map")
-              if k in exp.base}
     tasks, params = [], {}
     for test in exp.tests():
         params[test.key] = test.params
@@ -37,7 +35,7 @@ def pending_tasks(exp: Experiment, store: Store) -> tuple[list[RunTask], dict[st
             seed = exp.run_seed(test, run)
             cfg = exp.config(test, seed)
             tasks.append(RunTask(exp.name, test.key, test.index, run, seed,
-                                 cfg.model_dump(mode="json"), source))
+                                 cfg.model_dump(mode="json"), exp.data_source(test)))
     return tasks, params
 
 

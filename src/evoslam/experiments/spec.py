@@ -59,7 +59,11 @@ def _section_fields() -> dict[str, list[str]]:
 
 
 def canonical_key(key: str, where: str) -> str:
-    """``population`` → ``ga.population``; ``ga.population`` stays; unknown keys are errors."""
+    """``population`` → ``ga.population``; ``ga.population`` stays; unknown keys are errors.
+
+    The data keys ``world`` and ``sim_seed`` may be varied too."""
+    if key in ("world", "sim_seed"):
+        return key
     parts = key.split(".")
     top = RunConfig.model_fields
     if len(parts) == 1:
@@ -154,12 +158,17 @@ class Experiment:
     def config(self, test: Test, seed: int) -> RunConfig:
         """The RunConfig of one run (validated; errors name the experiment's keys)."""
         flat = {k: v for k, v in self.base.items() if k not in BASE_EXTRA}
-        flat.update(test.params)
+        flat.update({k: v for k, v in test.params.items() if k not in BASE_EXTRA})
         flat["seed"] = seed
         try:
             return RunConfig.model_validate(_nest(flat))
         except ValidationError as exc:
             raise ConfigError(f"{self.source}: test {test.label!r}: {describe(exc)}") from None
+
+    def data_source(self, test: Test) -> dict[str, Any]:
+        """The data of a test's runs: a world and its simulation seed, or a log."""
+        src = {**self.base, **test.params}
+        return {k: src[k] for k in BASE_EXTRA if k in src}
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "description": self.description, "runs": self.runs,
@@ -207,7 +216,9 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
             base[k] = v
         else:
             base[canonical_key(k, f"{src}: base")] = v
-    if ("world" in base) == ("log" in base):
+    varies_world = "world" in _flatten(data.get("grid", {})) or "world" in _flatten(
+        data.get("zip", {}))
+    if ("world" in base or varies_world) == ("log" in base):
         raise ConfigError(f"{src}: base needs exactly one of world = NAME or log = FILE")
     if "log" in base and not Path(base["log"]).is_absolute():
         base["log"] = str((p.parent / base["log"]).resolve())
