@@ -78,7 +78,7 @@ def test_window_mode_moves_a_contiguous_block_by_one_offset():
         clipped = np.isclose(np.abs(d), bounds[:2])
         assert np.allclose(d[:, 1], d[0, 1]) or clipped.any()  # a common heading offset
         lengths.append(moved.size)
-    assert 1 <= min(lengths) and max(lengths) <= 10  # up to 25 % of 40 segments
+    assert min(lengths) >= 1 and max(lengths) <= 10  # up to 25 % of 40 segments
 
 
 def test_resampling_prefers_fitter_particles():

@@ -86,3 +86,16 @@ def test_config_file_and_flags_precedence(tmp_path):
         load_config(RunConfig, f)
     with pytest.raises(ValueError, match="elitism"):
         GAConfig(population=3, elitism=3, q=2)
+
+
+@pytest.mark.parametrize("method", ["hom", "rmhc", "pf", "de"])
+def test_every_path_method_runs_through_the_cli(cli, thesis3, tmp_path, method):
+    out = tmp_path / method
+    r = cli("run", thesis3 / "log.clf", "--method", method, "--max-evaluations", "1000",
+            "--out", out)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    # the PF uses whole rounds of particles × segments that fit the budget
+    assert m["method"] == method and 800 <= m["evaluations"] <= 1000 + 80
+    assert m["fitness"]["fitness"] > m["fitness_odometry"]["fitness"]
+    assert (out / "history.csv").exists() and (out / "convergence.png").exists()

@@ -39,12 +39,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from evoslam.config import RunConfig, deep_update, describe, read_toml
 from evoslam.errors import ConfigError
 
-SECTIONS = ("ga", "fitness", "grid", "log")
+# the sections of RunConfig (ga, fitness, grid, log, hom, rmhc, pf, de)
+SECTIONS = tuple(k for k, f in RunConfig.model_fields.items()
+                 if isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel))
 BASE_EXTRA = {"world": str, "log": str, "sim_seed": int, "truth": str, "truth_map": str}
 TOP_KEYS = {"name", "description", "runs", "seed", "base", "grid", "zip"}
 
