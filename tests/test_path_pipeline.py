@@ -88,7 +88,7 @@ def test_config_file_and_flags_precedence(tmp_path):
         GAConfig(population=3, elitism=3, q=2)
 
 
-@pytest.mark.parametrize("method", ["hom", "rmhc", "pf", "de"])
+@pytest.mark.parametrize("method", ["hom", "rmhc", "pf", "de", "lbgaom"])
 def test_every_path_method_runs_through_the_cli(cli, thesis3, tmp_path, method):
     out = tmp_path / method
     r = cli("run", thesis3 / "log.clf", "--method", method, "--max-evaluations", "1000",
@@ -99,3 +99,14 @@ def test_every_path_method_runs_through_the_cli(cli, thesis3, tmp_path, method):
     assert m["method"] == method and 800 <= m["evaluations"] <= 1000 + 80
     assert m["fitness"]["fitness"] > m["fitness_odometry"]["fitness"]
     assert (out / "history.csv").exists() and (out / "convergence.png").exists()
+
+
+def test_lbgaom_reports_its_lines(cli, thesis3, tmp_path):
+    out = tmp_path / "L"
+    r = cli("run", thesis3 / "log.clf", "--pipeline", "path", "--method", "lbgaom",
+            "--mutation", "hom", "--max-evaluations", "600", "--out", out)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["line_segments"] > 4 * m["scans"] and m["scans_without_lines"] == 0
+    assert m["primitives_per_evaluation"] == m["line_segments"]
+    assert "fitness (lines)" in r.stdout

@@ -128,7 +128,7 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
 def run(
     log: LogOpt,
     method: Annotated[str | None, typer.Option(
-        help="Path estimator: odometry, ga, hom, rmhc, pf, de")] = None,
+        help="Path estimator: odometry, ga, hom, rmhc, pf, de, lbgaom")] = None,
     pipeline: Annotated[str | None, typer.Option(help="Pipeline: path")] = None,
     out: Annotated[Path | None, typer.Option(help="Results folder [default: "
                                                   "results/<UTC time>/, results/latest]")] = None,
@@ -155,6 +155,8 @@ def run(
     epsilon: Annotated[float | None, typer.Option(help="HOM: spread of the worst-ranked "
                                                        "individual [fraction of bound]")] = None,
     n_mutation: Annotated[int | None, typer.Option(help="HOM: particles per mutation")] = None,
+    mutation: Annotated[str | None, typer.Option(help="LBGAOM mutation: gaussian or hom")
+                        ] = None,
     beams: BeamsOpt = None, laser: LaserOpt = None, max_range: MaxRangeOpt = None,
     scan_topic: ScanTopicOpt = None, odom_topic: OdomTopicOpt = None,
 ) -> None:
@@ -176,6 +178,7 @@ def run(
                "p_mutation": p_mutation, "q": q, "crossover": crossover,
                "segment_length": segment_length, "max_evaluations": max_evaluations},
         "hom": {"epsilon": epsilon, "n_mutation": n_mutation},
+        "lbgaom": {"mutation": mutation},
         "log": _log_options(beams, laser, max_range, scan_topic, odom_topic),
     })
     lg = _read(log, cfg.log.model_dump())
@@ -222,7 +225,8 @@ def _print_run_summary(m: dict[str, Any]) -> None:
         t.add_column("raw odometry")
     t.add_row("scans", f"{m['scans']} ({m['beams']} beams)", *([""] if has_raw else []))
     if "fitness" in m:
-        t.add_row(f"fitness (Layer {m['layer']})", f"{m['fitness']['fitness']:.4f}",
+        kind = "lines" if m["method"] == "lbgaom" else f"Layer {m['layer']}"
+        t.add_row(f"fitness ({kind})", f"{m['fitness']['fitness']:.4f}",
                   f"{m['fitness_odometry']['fitness']:.4f}")
         t.add_row("evaluations", f"{m['evaluations']} ({m['ms_per_evaluation']:.2f} ms each)",
                   "")
@@ -417,6 +421,40 @@ def convert(
         else:
             raise ConfigError(f"{out}: cannot tell the output format; use .clf, .bag or --ros2")
     out_console.print(f"wrote {out}: {len(lg)} scans of {lg.n_beams} beams")
+
+
+@app.command()
+def lines(
+    log: LogOpt,
+    scan: Annotated[int, typer.Option(help="Scan index (0-based)")] = 0,
+    out: Annotated[Path, typer.Option(help="Output picture (PNG)")] = Path("lines.png"),
+    beams: BeamsOpt = None, laser: LaserOpt = None, max_range: MaxRangeOpt = None,
+    scan_topic: ScanTopicOpt = None, odom_topic: OdomTopicOpt = None,
+) -> None:
+    """Draw one scan with the lines split-and-merge extracts from it (thesis figure 6.4)."""
+    import numpy as np
+
+    from evoslam.lines import LineConfig, extract_lines
+    from evoslam.plots import plot_scan_lines
+
+    lg = _read(log, _log_options(beams, laser, max_range, scan_topic, odom_topic))
+    if not 0 <= scan < len(lg):
+        raise ConfigError(f"--scan {scan} is outside the log's {len(lg)} scans (0..{len(lg) - 1})")
+    sub = lg.subset(np.array([scan]))
+    segs = extract_lines(sub, LineConfig()).table
+    r, a = sub.ranges[0], sub.angles
+    ok = (r > 0) & (r < sub.max_range)
+    pts = np.c_[r[ok] * np.cos(a[ok]), r[ok] * np.sin(a[ok])]
+    plot_scan_lines(out, pts, segs, title=f"{log.name}, scan {scan}: split-and-merge")
+    t = Table(title=f"{log.name} scan {scan}: {len(segs)} lines from {len(pts)} points")
+    for c in ("line", "x1", "y1", "x2", "y2", "length", "r", "α [deg]", "points", "rms [m]"):
+        t.add_column(c)
+    for i, s in enumerate(segs):
+        length = float(np.hypot(s[3] - s[1], s[4] - s[2]))
+        t.add_row(str(i), *(f"{v:.3f}" for v in s[1:5]), f"{length:.3f}", f"{s[5]:.3f}",
+                  f"{np.degrees(s[6]):.1f}", f"{int(s[7])}", f"{s[8]:.4f}")
+    out_console.print(t)
+    out_console.print(f"picture: {out}")
 
 
 @app.command()

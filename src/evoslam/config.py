@@ -163,10 +163,30 @@ class DEConfig(_Model):
     """Crossover rate."""
 
 
+class LBGAOMConfig(_Model):
+    """The line-based GA (thesis chapter 6): line fitness and its mutation."""
+
+    mutation: Literal["gaussian", "hom"] = "gaussian"
+    sigma: float = Field(default=0.25, gt=0)
+    """Gaussian mutation step as a fraction of each gene's bound."""
+    angle_res: float = Field(default=0.0523599, gt=0)
+    """Orientation bin of the line clusters [rad] (default 3°)."""
+    offset_res: float = Field(default=0.15, gt=0)
+    """Offset bin of the line clusters [m]."""
+    along_res: float = Field(default=4.0, gt=0)
+    """Bin along a line [m]."""
+    penalty: float = Field(default=0.5, ge=0)
+    """Weight of the line-cluster count (clusters per segment)."""
+    split: float = Field(default=0.05, gt=0)
+    """Split-and-merge: split at a point farther than this from the chord [m]."""
+    min_points: int = Field(default=6, ge=2)
+    min_length: float = Field(default=0.3, ge=0)
+
+
 class RunConfig(_Model):
     """Everything ``evoslam run`` uses."""
 
-    method: Literal["odometry", "ga", "hom", "rmhc", "pf", "de"] = "odometry"
+    method: Literal["odometry", "ga", "hom", "rmhc", "pf", "de", "lbgaom"] = "odometry"
     pipeline: Literal["path"] = "path"
     seed: int = 1
     log: LogConfig = LogConfig()
@@ -177,6 +197,7 @@ class RunConfig(_Model):
     rmhc: RMHCConfig = RMHCConfig()
     pf: PFConfig = PFConfig()
     de: DEConfig = DEConfig()
+    lbgaom: LBGAOMConfig = LBGAOMConfig()
 
 
 def deep_update(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

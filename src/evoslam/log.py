@@ -145,6 +145,12 @@ class Log:
             source=source,
         )
 
+    def subset(self, index: NDArray[np.intp]) -> Log:
+        """The scans at ``index`` (same sensor, same odometry stream)."""
+        return Log(self.times[index], self.ranges[index], self.angles, self.odom[index],
+                   self.max_range, self.laser_pose, self.odometry, self.source, self.fov,
+                   list(self.notes))
+
     def valid_mask(self) -> NDArray[np.bool_]:
         """Beams with a real return: finite, positive, below the maximum range."""
         r = self.ranges

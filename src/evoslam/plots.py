@@ -193,3 +193,23 @@ def plot_fitness_vs_evaluations(path: str | Path, curves: dict[str, Sequence[Seq
     if title:
         ax.set_title(title, fontsize=9)
     _save(fig, path)
+
+
+def plot_scan_lines(path: str | Path, points: Array, segments: Array, title: str = "") -> None:
+    """One scan's points (K, 2) and its extracted segments (M, ≥5: scan, x1, y1, x2, y2), laser
+    frame (thesis figure 6.4)."""
+    fig, ax = plt.subplots(figsize=(6.4, 5.2), dpi=130)
+    ax.plot(points[:, 0], points[:, 1], ".", color="0.45", ms=3, label=f"{len(points)} points")
+    colours = plt.cm.tab10(np.arange(max(len(segments), 1)) % 10)
+    for s, c in zip(segments, colours, strict=False):
+        ax.plot([s[1], s[3]], [s[2], s[4]], "-", color=c, lw=2.2)
+    ax.plot([], [], "-", color="tab:blue", lw=2.2, label=f"{len(segments)} lines")
+    ax.plot(0, 0, "^", color="k", ms=8, label="laser")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m] (forward)")
+    ax.set_ylabel("y [m] (left)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper right")
+    if title:
+        ax.set_title(title, fontsize=9)
+    _save(fig, path)

@@ -25,11 +25,13 @@ from evoslam.evolve.baselines import run_de, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.ga import GAResult, run_ga
 from evoslam.evolve.hom import HOMMutation
+from evoslam.evolve.lbgaom import GaussianMutation, LineFitness
 from evoslam.fitness import PathFitness
 from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.carmen import write_carmen
 from evoslam.io.mapfile import MapImage, read_map, write_map
 from evoslam.io.trajectory import Trajectory, read_tum, write_tum
+from evoslam.lines import LineConfig, extract_lines
 from evoslam.log import Log
 from evoslam.results import write_json, write_toml
 
@@ -97,7 +99,24 @@ def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
         return run_pf(chrom, fitness, cfg.ga, cfg.pf, rng, progress)
     if cfg.method == "de":
         return run_de(chrom, fitness, cfg.ga, cfg.de, rng, progress)
+    if cfg.method == "lbgaom":
+        lb = cfg.lbgaom
+        mutation = (HOMMutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds) if lb.mutation == "hom"
+                    else GaussianMutation(cfg.ga.p_mutation, lb.sigma, chrom.bounds))
+        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation)
     raise ValueError(f"no path optimiser {cfg.method!r}")
+
+
+def line_fitness(log: Log, cfg: RunConfig) -> tuple[LineFitness, dict[str, Any]]:
+    """LBGAOM's fitness on the log's lines, and what the extraction found."""
+    lb = cfg.lbgaom
+    lines = extract_lines(log, LineConfig(split=lb.split, min_points=lb.min_points,
+                                          min_length=lb.min_length))
+    fit = LineFitness(lines, log.laser_pose, log.odom, lb.angle_res, lb.offset_res,
+                      lb.along_res, lb.penalty)
+    info = {"line_segments": len(lines), "scans_without_lines": lines.scans_without_lines,
+            "primitives_per_evaluation": fit.primitives}
+    return fit, info
 
 
 def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None
@@ -109,7 +128,11 @@ def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None
     if cfg.method == "odometry":
         return log.odom.copy(), {}, []
     chrom = PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
-    fitness = PathFitness(log, cfg.fitness)
+    extra: dict[str, Any] = {}
+    if cfg.method == "lbgaom":
+        fitness, extra = line_fitness(log, cfg)
+    else:
+        fitness = PathFitness(log, cfg.fitness)
     raw = fitness(log.odom).row(0)
     fitness.evaluations = 0  # count only the optimiser's own evaluations
     t0 = time.perf_counter()
@@ -124,6 +147,7 @@ def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None
         "genes": chrom.n_genes,
         "optimise_s": dt,
         "ms_per_evaluation": 1e3 * dt / max(fitness.evaluations, 1),
+        **extra,
     }
     return res.path, info, res.history
 
