@@ -171,10 +171,8 @@ class LBGAOMConfig(_Model):
     """Gaussian mutation step as a fraction of each gene's bound."""
     angle_res: float = Field(default=0.0523599, gt=0)
     """Orientation bin of the line clusters [rad] (default 3°)."""
-    offset_res: float = Field(default=0.15, gt=0)
+    offset_res: float = Field(default=0.08, gt=0)
     """Offset bin of the line clusters [m]."""
-    along_res: float = Field(default=4.0, gt=0)
-    """Bin along a line [m]."""
     penalty: float = Field(default=0.5, ge=0)
     """Weight of the line-cluster count (clusters per segment)."""
     split: float = Field(default=0.05, gt=0)

@@ -113,7 +113,7 @@ def line_fitness(log: Log, cfg: RunConfig) -> tuple[LineFitness, dict[str, Any]]
     lines = extract_lines(log, LineConfig(split=lb.split, min_points=lb.min_points,
                                           min_length=lb.min_length))
     fit = LineFitness(lines, log.laser_pose, log.odom, lb.angle_res, lb.offset_res,
-                      lb.along_res, lb.penalty)
+                      lb.penalty)
     info = {"line_segments": len(lines), "scans_without_lines": lines.scans_without_lines,
             "primitives_per_evaluation": fit.primitives}
     return fit, info

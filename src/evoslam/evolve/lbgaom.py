@@ -5,17 +5,20 @@ The search space is a set of lines instead of pixels: every scan's segments
 fitness looks only at them — tens of segments per scan instead of hundreds of
 beams and thousands of cells.
 
-Line fitness. A placed segment has an orientation φ ∈ [0, π), an offset d of
-its line from the world origin and a position t of its midpoint along the
-line. Segments are hashed into (φ, d, t) bins; collinear, overlapping segments
-from different scans fall in one bin. With L_b the total length in bin b and
-K the number of occupied bins (line clusters):
+Line fitness. A placed segment has an orientation φ ∈ [0, π) and an offset d
+of its (infinite) line from the world origin. Each segment's length is splatted
+bilinearly over the four nearest (φ, d) bins (3°, 8 cm), so collinear segments
+from different scans pile up in the same bins and the score is continuous in
+the poses. With L_b the length in bin b and K the number of occupied bins
+(line clusters):
 
     F_lines = (Σ_b L_b² / Σ_i l_i) / F_lines(raw odometry) − λ · K / M
 
 The first term rewards stacking (like Layer 1's hits per cell, for lengths);
-the second penalises a map that needs many distinct lines. Two bin lattices
-offset by half a bin are averaged, so a segment on a bin border is not lost.
+the second penalises a map that needs many distinct lines. Bins do not split a
+line along its length: binning the position along the line as well let the
+search gain fitness by sliding segments along walls into the same bin, which
+made the path worse (see docs/decisions.md).
 
 The GA is the path GA with a Gaussian mutation (``--mutation gaussian``) or
 HOM's particle-filter mutation (``--mutation hom``).
@@ -40,7 +43,7 @@ _GOLDEN = np.int64(-7046029254386353131)  # 0x9E3779B97F4A7C15 as a signed 64-bi
 
 
 @numba.njit(cache=True)
-def _one_path(path, seg, a_res, d_res, t_res, bits):
+def _one_path(path, seg, a_res, d_res, bits):
     """(Σ L_b², occupied bins) of one path, each segment's length splatted bilinearly over
     the four nearest (orientation, offset) bins.
 
@@ -54,7 +57,7 @@ def _one_path(path, seg, a_res, d_res, t_res, bits):
     used = np.empty(4 * m, np.int64)
     n_used = 0
     n_a = int(np.ceil(np.pi / a_res))
-    inv_a, inv_d, inv_t = 1.0 / a_res, 1.0 / d_res, 1.0 / t_res
+    inv_a, inv_d = 1.0 / a_res, 1.0 / d_res
     big = 1 << 20  # keeps bin coordinates positive so int() truncation is floor()
     last = -1
     c = s = px = py = pt = 0.0
@@ -77,15 +80,14 @@ def _one_path(path, seg, a_res, d_res, t_res, bits):
             ux, uy = -ux, -uy
         fa = phi * inv_a
         fd = (-uy * mx + ux * my) * inv_d + big
-        ft = (ux * mx + uy * my) * inv_t + big
         length = seg[i, 6]
         # bilinear splat over (orientation, offset): Σ L_b² becomes continuous in the pose
-        ia, idd, it = int(fa), int(fd), int(ft)
+        ia, idd = int(fa), int(fd)
         wa, wd = fa - ia, fd - idd
         for da in range(2):
             for dd in range(2):
                 w = (wa if da else 1.0 - wa) * (wd if dd else 1.0 - wd)
-                key = (((ia + da) % n_a) * 4_194_319 + idd + dd) * 4_194_329 + it
+                key = ((ia + da) % n_a) * 4_194_319 + idd + dd
                 h = ((key * _GOLDEN) >> (64 - bits)) & mask  # Fibonacci hashing
                 while keys[h] != -1 and keys[h] != key:
                     h = (h + 1) & mask
@@ -102,12 +104,12 @@ def _one_path(path, seg, a_res, d_res, t_res, bits):
 
 
 @numba.njit(cache=True, parallel=True)
-def line_stats(paths, seg, a_res, d_res, t_res, bits):
+def line_stats(paths, seg, a_res, d_res, bits):
     """Per path (P, N, 3): (Σ L_b², occupied bins), averaged over two staggered lattices."""
     P = paths.shape[0]
     out = np.zeros((P, 2))
     for p in numba.prange(P):
-        out[p, 0], out[p, 1] = _one_path(paths[p], seg, a_res, d_res, t_res, bits)
+        out[p, 0], out[p, 1] = _one_path(paths[p], seg, a_res, d_res, bits)
     return out
 
 
@@ -119,8 +121,7 @@ class LineFitness:
     laser_pose: Array
     reference_path: Array
     angle_res: float = np.radians(3.0)
-    offset_res: float = 0.15
-    along_res: float = 4.0
+    offset_res: float = 0.08
     penalty: float = 0.5
 
     def __post_init__(self) -> None:
@@ -135,6 +136,7 @@ class LineFitness:
         self.seg = np.ascontiguousarray(np.c_[t[:, SCAN], mid, np.cos(phi), np.sin(phi), phi,
                                               length])
         self.total_length = float(length.sum())
+        # at most 4 bins per segment: the table never fills beyond half
         self.bits = max(10, int(np.ceil(np.log2(max(len(self.seg), 1) * 8))))
         self.evaluations = 0
         self.f_reference = 1.0
@@ -155,7 +157,7 @@ class LineFitness:
             self.evaluations += len(paths)
             return FitnessResult(z, {"stacking": z, "clusters": z, "segments": z})
         st = line_stats(np.ascontiguousarray(paths), self.seg, self.angle_res, self.offset_res,
-                        self.along_res, self.bits)
+                        self.bits)
         self.evaluations += len(paths)
         stacking = st[:, 0] / max(self.total_length, 1e-12)
         clusters = st[:, 1]
