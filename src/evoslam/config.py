@@ -124,6 +124,9 @@ class HOMConfig(_Model):
     """The unmutated individual is particle 0 (mutation then never makes it worse)."""
     p_individual: float = Field(default=1.0, ge=0, le=1)
     """Probability that a child is mutated at all (its genes then each with p_mutation)."""
+    p_window: float = Field(default=1.0, ge=0, le=1)
+    """Share of mutated children whose particles move a drift window; the others move the
+    genes chosen with p_mutation independently."""
     window: float = Field(default=0.25, ge=0, le=1)
     """0: the genes chosen with p_mutation get independent noise. > 0: the particles move a
     window of consecutive segments from a random point of the path by one common offset per

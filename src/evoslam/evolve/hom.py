@@ -53,7 +53,9 @@ class HOMMutation:
                  rng: np.random.Generator) -> tuple[Array, FitnessResult, int]:
         n, G = children.shape
         K = self.cfg.n_mutation
-        if self.cfg.window:
+        chosen = rng.random((n, G)) < self.p  # scattered genes
+        drift = np.zeros(n, dtype=bool)
+        if self.cfg.window > 0:
             S = G // 2
             top = max(1.0, self.cfg.window * S)
             w = np.minimum(np.exp(rng.uniform(0, np.log(top + 1), n)).astype(int), S)
@@ -61,19 +63,17 @@ class HOMMutation:
             start = rng.integers(0, S - w + 1)
             seg = np.arange(S)[None, :]
             in_win = (seg >= start[:, None]) & (seg < (start + w)[:, None])
-            mask = np.repeat(in_win, 2, axis=1)
-            mask &= (rng.random(n) < self.cfg.p_individual)[:, None]
-        else:
-            mask = rng.random((n, G)) < self.p
-            mask &= (rng.random(n) < self.cfg.p_individual)[:, None]
+            drift = rng.random(n) < self.cfg.p_window
+            chosen = np.where(drift[:, None], np.repeat(in_win, 2, axis=1), chosen)
+        mask = chosen & (rng.random(n) < self.cfg.p_individual)[:, None]
         idx = np.flatnonzero(mask.any(axis=1))
         sigma = spread(parent_rank[idx], self.bounds, self.cfg)
-        if self.cfg.window:
-            # one offset per particle and gene kind (distance, heading) over the window
+        raw = rng.normal(size=(len(idx), K, G))
+        if drift.any():
+            # drift particles: one offset per particle and gene kind over the window
             common = rng.normal(size=(len(idx), K, 1, 2))
-            raw = np.broadcast_to(common, (len(idx), K, G // 2, 2)).reshape(len(idx), K, G)
-        else:
-            raw = rng.normal(size=(len(idx), K, G))
+            common = np.broadcast_to(common, (len(idx), K, G // 2, 2)).reshape(len(idx), K, G)
+            raw = np.where(drift[idx][:, None, None], common, raw)
         noise = raw * sigma[:, None, :] * mask[idx][:, None, :]
         particles = np.clip(children[idx][:, None, :] + noise, -self.bounds, self.bounds)
         if self.cfg.keep_parent:
