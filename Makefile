@@ -33,6 +33,7 @@ lint: $(VENV)/.test-installed
 bench: $(VENV)/.test-installed
 	$(BIN)/python benchmarks/read_logs.py
 	$(BIN)/python benchmarks/path_fitness.py
+	$(BIN)/python benchmarks/lines.py
 
 clean:
 	rm -rf $(VENV) results
