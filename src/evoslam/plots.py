@@ -35,6 +35,18 @@ def _save(fig: plt.Figure, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
+def _finish(fig: plt.Figure, ax: plt.Axes, path: str | Path, xlabel: str, ylabel: str,
+            title: str, loc: str = "best", legend_size: int = 8, title_size: int = 9) -> None:
+    """Labels, grid, legend and title of a chart, then save it."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=legend_size, loc=loc)
+    if title:
+        ax.set_title(title, fontsize=title_size)
+    _save(fig, path)
+
+
 def _view(img: MapImage, paths: Sequence[Array], pad: float = 1.0
           ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Lower-left and upper-right corners of the observed cells and the trajectories."""
@@ -99,13 +111,7 @@ def plot_convergence(path: str | Path, history: Sequence[dict], title: str = "")
     ax.plot(gen, [h["mean"] for h in history], "-", color="tab:blue", label="mean", alpha=0.8)
     ax.fill_between(gen, [h["worst"] for h in history], [h["best"] for h in history],
                     color="tab:blue", alpha=0.12, label="worst … best")
-    ax.set_xlabel("generation")
-    ax.set_ylabel("fitness")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    if title:
-        ax.set_title(title, fontsize=10)
-    _save(fig, path)
+    _finish(fig, ax, path, "generation", "fitness", title, title_size=10)
 
 
 def plot_world(path: str | Path, occupied: NDArray[np.bool_], resolution: float, origin: Array,
@@ -151,13 +157,7 @@ def plot_best_per_generation(path: str | Path, tests: Sequence[tuple[str, Sequen
                 ax.plot(np.arange(n), r, "-", color="0.6", lw=0.7, alpha=0.6)
         ax.plot(np.arange(n), stack.mean(0), "-", color=colour, lw=1.6,
                 label=f"{label} (n={len(runs)})")
-    ax.set_xlabel("generation")
-    ax.set_ylabel(ylabel)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
-    if title:
-        ax.set_title(title, fontsize=9)
-    _save(fig, path)
+    _finish(fig, ax, path, "generation", ylabel, title, loc="lower right", legend_size=7)
 
 
 def plot_fitness_vs_evaluations(path: str | Path, curves: dict[str, Sequence[Sequence[dict]]],
@@ -186,13 +186,7 @@ def plot_fitness_vs_evaluations(path: str | Path, curves: dict[str, Sequence[Seq
         q = np.percentile(ys, [25, 50, 75], axis=0)
         ax.plot(grid, q[1], "-", color=colours[method], lw=1.5, label=f"{method} (n={len(runs)})")
         ax.fill_between(grid, q[0], q[2], color=colours[method], alpha=0.18)
-    ax.set_xlabel("fitness evaluations")
-    ax.set_ylabel("best fitness")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
-    if title:
-        ax.set_title(title, fontsize=9)
-    _save(fig, path)
+    _finish(fig, ax, path, "fitness evaluations", "best fitness", title, loc="lower right")
 
 
 def plot_scan_lines(path: str | Path, points: Array, segments: Array, title: str = "") -> None:
@@ -206,10 +200,4 @@ def plot_scan_lines(path: str | Path, points: Array, segments: Array, title: str
     ax.plot([], [], "-", color="tab:blue", lw=2.2, label=f"{len(segments)} lines")
     ax.plot(0, 0, "^", color="k", ms=8, label="laser")
     ax.set_aspect("equal")
-    ax.set_xlabel("x [m] (forward)")
-    ax.set_ylabel("y [m] (left)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper right")
-    if title:
-        ax.set_title(title, fontsize=9)
-    _save(fig, path)
+    _finish(fig, ax, path, "x [m] (forward)", "y [m] (left)", title, loc="upper right")
