@@ -220,7 +220,7 @@ def _print_run_summary(m: dict[str, Any]) -> None:
     t = Table(show_header=True)
     t.add_column("")
     t.add_column(m["method"])
-    has_raw = "truth_odometry" in m
+    has_raw = "truth_odometry" in m or "fitness_odometry" in m
     if has_raw:
         t.add_column("raw odometry")
     t.add_row("scans", f"{m['scans']} ({m['beams']} beams)", *([""] if has_raw else []))
@@ -233,7 +233,7 @@ def _print_run_summary(m: dict[str, Any]) -> None:
     t.add_row("wall time", f"{m['wall_s']:.2f} s", *([""] if has_raw else []))
     for k, v in m.get("truth", {}).items():
         if isinstance(v, float):
-            raw = [f"{m['truth_odometry'][k]:.4f}"] if has_raw else []
+            raw = [f"{m['truth_odometry'][k]:.4f}"] if "truth_odometry" in m else []
             t.add_row(k, f"{v:.4f}", *raw)
     out_console.print(t)
 
