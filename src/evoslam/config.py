@@ -166,6 +166,20 @@ class DEConfig(_Model):
     """Crossover rate."""
 
 
+class LineConfig(_Model):
+    """Split-and-merge thresholds (metres, radians)."""
+
+    split: float = Field(default=0.05, gt=0)
+    gap: float = Field(default=0.2, gt=0)
+    gap_ratio: float = Field(default=0.05, ge=0)
+    merge_angle: float = Field(default=0.05, gt=0)
+    merge_offset: float = Field(default=0.06, gt=0)
+    min_points: int = Field(default=6, ge=2)
+    min_length: float = Field(default=0.3, ge=0)
+    max_range: float | None = Field(default=None, gt=0)
+    """Ignore returns beyond this [m] (they are sparse and noisy)."""
+
+
 class LBGAOMConfig(_Model):
     """The line-based GA (thesis chapter 6): line fitness and its mutation."""
 
@@ -178,10 +192,8 @@ class LBGAOMConfig(_Model):
     """Offset bin of the line clusters [m]."""
     penalty: float = Field(default=0.5, ge=0)
     """Weight of the line-cluster count (clusters per segment)."""
-    split: float = Field(default=0.05, gt=0)
-    """Split-and-merge: split at a point farther than this from the chord [m]."""
-    min_points: int = Field(default=6, ge=2)
-    min_length: float = Field(default=0.3, ge=0)
+    lines: LineConfig = LineConfig()
+    """Split-and-merge thresholds of the line extraction."""
 
 
 class RunConfig(_Model):

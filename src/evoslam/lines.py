@@ -27,30 +27,14 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
 
+from evoslam.config import LineConfig
 from evoslam.log import Log
 
 Array = NDArray[np.float64]
 # columns of the segment table
 SCAN, X1, Y1, X2, Y2, R, ALPHA, NPTS, RESID = range(9)
 N_COLS = 9
-
-
-class LineConfig(BaseModel):
-    """Split-and-merge thresholds (metres, radians)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    split: float = Field(default=0.05, gt=0)
-    gap: float = Field(default=0.2, gt=0)
-    gap_ratio: float = Field(default=0.05, ge=0)
-    merge_angle: float = Field(default=0.05, gt=0)
-    merge_offset: float = Field(default=0.06, gt=0)
-    min_points: int = Field(default=6, ge=2)
-    min_length: float = Field(default=0.3, ge=0)
-    max_range: float | None = Field(default=None, gt=0)
-    """Ignore returns beyond this [m] (they are sparse and noisy)."""
 
 
 @numba.njit(cache=True)

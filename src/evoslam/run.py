@@ -31,7 +31,7 @@ from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.carmen import write_carmen
 from evoslam.io.mapfile import MapImage, read_map, write_map
 from evoslam.io.trajectory import Trajectory, read_tum, write_tum
-from evoslam.lines import LineConfig, extract_lines
+from evoslam.lines import extract_lines
 from evoslam.log import Log
 from evoslam.results import write_json, write_toml
 
@@ -110,8 +110,7 @@ def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
 def line_fitness(log: Log, cfg: RunConfig) -> tuple[LineFitness, dict[str, Any]]:
     """LBGAOM's fitness on the log's lines, and what the extraction found."""
     lb = cfg.lbgaom
-    lines = extract_lines(log, LineConfig(split=lb.split, min_points=lb.min_points,
-                                          min_length=lb.min_length))
+    lines = extract_lines(log, lb.lines)
     fit = LineFitness(lines, log.laser_pose, log.odom, lb.angle_res, lb.offset_res,
                       lb.penalty)
     info = {"line_segments": len(lines), "scans_without_lines": lines.scans_without_lines,
