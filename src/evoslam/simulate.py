@@ -18,6 +18,12 @@ from evoslam.io.mapfile import FREE, OCCUPIED, MapImage, write_map
 from evoslam.io.trajectory import write_tum
 
 
+def truth_map(world) -> MapImage:
+    """The true map of a simulated world: every cell known, occupied or free."""
+    occ = np.where(world.occupied, OCCUPIED, FREE).astype(np.uint8)
+    return MapImage(occ, world.resolution, np.asarray(world.origin))
+
+
 def write_simulation(folder: Path, world: str, seed: int, config: Path | None = None,
                      make_dir: bool = False):
     """Simulate ``world`` (built-in name or file) with ``seed`` and write its files."""
@@ -32,8 +38,7 @@ def write_simulation(folder: Path, world: str, seed: int, config: Path | None = 
     write_carmen(folder / "log.clf", res.log, odometry=True,
                  header=f"simulated by evoslam: world {w.name}, seed {seed}")
     write_tum(folder / "truth.tum", res.log.times, res.truth)
-    occ = np.where(w.occupied, OCCUPIED, FREE).astype(np.uint8)
-    write_map(folder / "truth_map.yaml", MapImage(occ, w.resolution, np.asarray(w.origin)))
+    write_map(folder / "truth_map.yaml", truth_map(w))
     plot_world(folder / "world.png", w.occupied, w.resolution, np.asarray(w.origin), res.truth,
                res.log.odom, np.asarray(w.waypoints),
                title=f"world {w.name}: true path (green), odometry (red)")

@@ -37,15 +37,13 @@ def _simulated(world: str, sim_seed: int):
 
 def _load(source: dict[str, Any]):
     """The log of a task and its ground truth (simulated worlds are cached per process)."""
-    from evoslam.io.mapfile import FREE, OCCUPIED, MapImage
     from evoslam.io.trajectory import Trajectory
     from evoslam.run import Truth, find_truth
+    from evoslam.simulate import truth_map
 
     if "world" in source:
         log, truth, world = _simulated(source["world"], int(source.get("sim_seed", 1)))
-        occ = (OCCUPIED * world.occupied + FREE * ~world.occupied).astype("uint8")
-        return log, Truth(Trajectory(log.times, truth), MapImage(occ, world.resolution,
-                                                                 world.origin))
+        return log, Truth(Trajectory(log.times, truth), truth_map(world))
     from evoslam.io import read_log
 
     log = read_log(source["log"])
