@@ -170,11 +170,13 @@ seed = 5
 [base]
 world = "thesis"
 method = "ga"
-generations = 6
-population = 12
+generations = 30
+population = 24
 [grid]
 q = [2, 3, 4]
 """
+# Each run must last long enough (about 0.5 s here) that the poll below sees the
+# sweep part-way: with tiny runs all nine could finish between two polls.
 
 
 def test_sigkill_then_resume_gives_one_complete_row_per_run(tmp_path):
@@ -187,7 +189,7 @@ def test_sigkill_then_resume_gives_one_complete_row_per_run(tmp_path):
     deadline = time.monotonic() + 120
     n = 0
     while n < 2 and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.1)
+        time.sleep(0.02)
         if db.exists():
             try:
                 con = sqlite3.connect(db, timeout=1)
@@ -207,6 +209,6 @@ def test_sigkill_then_resume_gives_one_complete_row_per_run(tmp_path):
     assert len(final) == 9  # exactly one row per (test, run): the primary key holds it
     for key, v in final.items():
         assert v[1] == "ok"
-        assert len(v) == 7 and len(v[6]) == 7  # generations 0..6 stored with the run
+        assert len(v) == 7 and len(v[6]) == 31  # generations 0..30 stored with the run
         if key in partial:
             assert partial[key] == v  # finished runs were not redone
