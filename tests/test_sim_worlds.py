@@ -182,8 +182,9 @@ def motions():
     cfg = SimConfig()
     out = {}
     for name in builtin_worlds():
-        w = load_world(name)
-        out[name] = (w, robotmove(w, w.waypoints, cfg, np.random.default_rng(0)))
+        for spec in [name] + [f"{name}:{r}" for r in load_world(name).routes]:
+            w = load_world(spec)
+            out[spec] = (w, robotmove(w, w.waypoints, cfg, np.random.default_rng(0)))
     return out
 
 

@@ -45,19 +45,24 @@ def builtin_worlds() -> list[str]:
 def load_world(spec: str | Path, resolution: float | None = None) -> World:
     """A world from a built-in name, a floor plan, a map image or a map_server YAML.
 
-    ``resolution`` applies to images without a YAML only.
+    ``NAME:ROUTE`` (a built-in world or a plan file, then a colon) drives one of the
+    plan's named routes. ``resolution`` applies to images without a YAML only.
     """
     s = str(spec)
+    route = None
+    base, sep, tail = s.rpartition(":")
+    if sep and tail and (base in builtin_worlds() or base.lower().endswith(".txt")):
+        s, route = base, tail
     if s in builtin_worlds():
         ref = _worlds_dir() / f"{s}.txt"
-        return parse_plan(ref.read_text(encoding="utf-8"), str(ref))
+        return parse_plan(ref.read_text(encoding="utf-8"), str(ref), route)
     p = Path(s)
     suffix = p.suffix.lower()
     if suffix in _IMAGE_SUFFIXES | {".txt", ".yaml", ".yml"} and not p.is_file():
         raise InputError(f"no such world file (built-in worlds: {', '.join(builtin_worlds())})",
                          p)
     if suffix == ".txt":
-        return load_plan(p)
+        return load_plan(p, route)
     if suffix in _IMAGE_SUFFIXES | {".yaml", ".yml"}:
         return load_image(p, resolution)
     raise InputError(f"unknown world '{s}': expected a built-in world "

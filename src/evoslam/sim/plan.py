@@ -73,9 +73,10 @@ def _header(lines: list[str], src: str) -> tuple[dict[str, tuple[str, int]], int
             return head, i + 1
         key, sep, value = text.partition(":")
         key = key.strip()
-        if not sep or not (key in _KEYS or key.startswith("sim.")):
-            raise InputError(f"expected 'key: value' with key one of {sorted(_KEYS)} or "
-                             f"sim.<field>, or 'plan:', got '{text}'", src, i + 1)
+        if not sep or not (key in _KEYS or key.startswith(("sim.", "route."))):
+            raise InputError(f"expected 'key: value' with key one of {sorted(_KEYS)}, "
+                             f"route.<name> or sim.<field>, or 'plan:', got '{text}'", src,
+                             i + 1)
         if key in head:
             raise InputError(f"'{key}' given twice (first on line {head[key][1]})", src, i + 1)
         head[key] = (value.strip(), i + 1)
@@ -96,10 +97,25 @@ def _sim_defaults(head: dict[str, tuple[str, int]], src: str) -> dict[str, Any]:
     return {k: getattr(cfg, k) for k in values}
 
 
-def parse_plan(text: str, source: str = "<plan>") -> World:
-    """Parse a floor plan (see the module docstring) into a :class:`World`."""
+def routes(head: dict[str, tuple[str, int]]) -> list[str]:
+    """Names of the alternative routes a plan defines (``route.NAME: ...`` header lines)."""
+    return sorted(k[6:] for k in head if k.startswith("route."))
+
+
+def parse_plan(text: str, source: str = "<plan>", route: str | None = None) -> World:
+    """Parse a floor plan (see the module docstring) into a :class:`World`.
+
+    ``route`` picks one of the plan's named routes (``route.NAME``) instead of its
+    ``route``; the world is then called ``NAME:route``.
+    """
     lines = text.splitlines()
     head, start = _header(lines, source)
+    if route is not None:
+        if f"route.{route}" not in head:
+            raise InputError(f"no route '{route}' in this plan (named routes: "
+                             f"{', '.join(routes(head)) or 'none'})", source)
+        head["route"] = head[f"route.{route}"]
+        head.pop("path", None)
 
     def num(key: str, default: float) -> float:
         if key not in head:
@@ -155,8 +171,10 @@ def parse_plan(text: str, source: str = "<plan>") -> World:
     # each plan character becomes a k × k block of grid cells
     occ = np.kron(walls, np.ones((k, k), dtype=bool))
     name = head["name"][0] if "name" in head else Path(source).stem
+    if route is not None:
+        name = f"{name}:{route}"
     world = World(occupied=occ, resolution=res, origin=np.array(origin), name=name,
-                  sim_defaults=_sim_defaults(head, source))
+                  sim_defaults=_sim_defaults(head, source), routes=routes(head))
     for ch, x, y in items:
         if ch == "o":
             add_circle(world, x, y, pillar)
@@ -204,11 +222,11 @@ def initial_heading(waypoints: np.ndarray, eps: float = 1e-6) -> float:
     return 0.0
 
 
-def load_plan(path: str | Path) -> World:
-    """Read a floor plan file into a :class:`World`."""
+def load_plan(path: str | Path, route: str | None = None) -> World:
+    """Read a floor plan file into a :class:`World` (``route``: one of its named routes)."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:
         raise InputError(f"cannot read floor plan: {err}", p) from None
-    return parse_plan(text, str(p))
+    return parse_plan(text, str(p), route)

@@ -52,6 +52,7 @@ class World:
     obstacles : shapes drawn with the ``add_*`` functions
     unknown : optional (rows, cols) mask of cells of unknown state (image
         maps); beams pass through them, generated paths avoid them
+    routes : names of the plan's alternative routes (``load_world("NAME:ROUTE")``)
     sim_defaults : per-world :class:`~evoslam.sim.config.SimConfig` values
         that apply where the caller's configuration does not set a field
     """
@@ -64,6 +65,7 @@ class World:
     name: str = "world"
     obstacles: list[Obstacle] = field(default_factory=list)
     unknown: Mask | None = None
+    routes: list[str] = field(default_factory=list)
     sim_defaults: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
