@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from evoslam.errors import ConfigError
@@ -212,3 +213,47 @@ def test_sigkill_then_resume_gives_one_complete_row_per_run(tmp_path):
         assert len(v) == 7 and len(v[6]) == 31  # generations 0..30 stored with the run
         if key in partial:
             assert partial[key] == v  # finished runs were not redone
+
+
+TRACK = """
+name = "track"
+runs = 2
+seed = 3
+[base]
+world = "room"
+pipeline = "path"
+population = 12
+generations = 100000
+segment_length = 1.0
+track_truth = true
+[zip]
+method = ["lbgaom", "ga"]
+max_evaluations = [480, 240]
+"""
+
+
+def test_tracked_runs_record_ate_and_time_per_generation_and_report_time_to_accuracy(tmp_path):
+    from evoslam.experiments.task import _load
+    from evoslam.metrics import trajectory_error
+    from evoslam.run import estimate
+
+    exp = load_experiment(write(tmp_path, TRACK))
+    store = Store(tmp_path / "t.db")
+    assert run_experiment(exp, store, workers=1)["error"] == 0
+    hist = store.history("track")
+    assert len(hist) == 4
+    for h in hist.values():
+        walls = [g["terms"]["wall_s"] for g in h]
+        assert np.all(np.diff(walls) >= 0)  # a clock
+        assert all(g["terms"]["ate"] >= 0 for g in h)
+    # the last generation's ATE is the returned path's
+    task_cfg = exp.config(exp.tests()[1], 7)
+    log, truth = _load(exp.data_source(exp.tests()[1]))
+    poses, _, history = estimate(log, task_cfg, truth=truth.trajectory)
+    err = trajectory_error(log.times, poses, truth.trajectory.times, truth.trajectory.poses)[0]
+    assert history[-1]["ate"] == pytest.approx(err["ate_rmse"])
+    write_report(store.path, tmp_path / "r")
+    md = (tmp_path / "r" / "track" / "tests.md").read_text()
+    assert "Accuracy against wall time" in md
+    assert "| lbgaom |" in md and "| ga |" in md
+    assert md.count("### ") == 1  # the per-method budget does not split the comparison

@@ -90,6 +90,9 @@ class GAConfig(_Model):
     """Bound of the heading gene per segment [rad] (default 1°)."""
     bound_heading_turn: float = Field(default=0.03, ge=0)
     """Extra heading bound per radian the segment turns (rotation noise grows with turning)."""
+    track_truth: bool = False
+    """With a known true path: record the best path's ATE and the wall time at every
+    generation (GA, HOM, LBGAOM), to measure the time to reach an accuracy."""
     mutation_step: float = Field(default=0.25, gt=0)
     """Fixed mutation value δ as a fraction of the gene's bound."""
     init_spread: float = Field(default=0.5, ge=0, le=1)
@@ -132,6 +135,10 @@ class HOMConfig(_Model):
     window of consecutive segments from a random point of the path by one common offset per
     gene kind (a drift correction); its length is log-uniform from 1 segment to this
     fraction of the path's segments."""
+    window_scale: float = Field(default=0.5, ge=0, le=1)
+    """A drift window of w segments divides the spread of half of its particles (chosen by
+    coin) by w^window_scale; the other half keep the per-segment spread, whose total
+    correction grows with w. 0.5: the fine particles' total grows like a random walk's."""
 
 
 class RMHCConfig(_Model):

@@ -84,6 +84,7 @@ class PathFitness:
         ref = log.odom if reference is None else reference
         stats = self._stats(ref[None])
         self.f1_reference = float(stats["n_hits"][0] / max(stats["n_cells"][0], 1))
+        self.cells_per_path = self.cell_updates  # primitives one evaluation scores
         self.evaluations = 0
         self.cell_updates = 0
 

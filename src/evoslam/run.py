@@ -23,7 +23,7 @@ from evoslam import geometry, metrics
 from evoslam.config import RunConfig, to_toml_dict
 from evoslam.evolve.baselines import run_de, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
-from evoslam.evolve.ga import GAResult, run_ga
+from evoslam.evolve.ga import GAResult, Track, run_ga
 from evoslam.evolve.hom import HOMMutation
 from evoslam.evolve.lbgaom import GaussianMutation, LineFitness
 from evoslam.fitness import PathFitness
@@ -86,13 +86,14 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
 
 
 def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
-             rng: np.random.Generator, progress: Progress | None = None) -> GAResult:
-    """Run the configured path optimiser on one fitness."""
+             rng: np.random.Generator, progress: Progress | None = None,
+             track: Track | None = None) -> GAResult:
+    """Run the configured path optimiser on one fitness (``track``: GA, HOM and LBGAOM)."""
     if cfg.method == "ga":
-        return run_ga(chrom, fitness, cfg.ga, rng, progress)
+        return run_ga(chrom, fitness, cfg.ga, rng, progress, track=track)
     if cfg.method == "hom":
         mutation = HOMMutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds)
-        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation)
+        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track)
     if cfg.method == "rmhc":
         return run_rmhc(chrom, fitness, cfg.ga, cfg.rmhc, rng, progress)
     if cfg.method == "pf":
@@ -103,7 +104,7 @@ def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
         lb = cfg.lbgaom
         mutation = (HOMMutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds) if lb.mutation == "hom"
                     else GaussianMutation(cfg.ga.p_mutation, lb.sigma, chrom.bounds))
-        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation)
+        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track)
     raise ValueError(f"no path optimiser {cfg.method!r}")
 
 
@@ -118,11 +119,13 @@ def line_fitness(log: Log, cfg: RunConfig) -> tuple[LineFitness, dict[str, Any]]
     return fit, info
 
 
-def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None
+def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None,
+             truth: Trajectory | None = None
              ) -> tuple[Array, dict[str, Any], list[dict[str, Any]]]:
     """The path of the chosen method (raw odometry is the baseline every optimiser must beat).
 
-    Returns the path, method-specific metrics and the per-generation history.
+    Returns the path, method-specific metrics and the per-generation history (with the
+    best path's ATE and the wall time when ``cfg.ga.track_truth`` and ``truth`` are given).
     """
     if cfg.method == "odometry":
         return log.odom.copy(), {}, []
@@ -134,8 +137,15 @@ def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None
         fitness = PathFitness(log, cfg.fitness)
     raw = fitness(log.odom).row(0)
     fitness.evaluations = 0  # count only the optimiser's own evaluations
+    if isinstance(fitness, PathFitness):
+        extra["primitives_per_evaluation"] = fitness.cells_per_path
+    track = None
+    if cfg.ga.track_truth and truth is not None:
+        def track(path: Array) -> dict[str, float]:
+            err = metrics.trajectory_error(log.times, path, truth.times, truth.poses)[0]
+            return {"ate": err["ate_rmse"], "wall_s": time.perf_counter() - t0}
     t0 = time.perf_counter()
-    res = optimise(cfg, chrom, fitness, np.random.default_rng(cfg.seed), progress)
+    res = optimise(cfg, chrom, fitness, np.random.default_rng(cfg.seed), progress, track)
     dt = time.perf_counter() - t0
     info = {
         "fitness": res.best,
@@ -172,7 +182,7 @@ def peak_memory_mb() -> float:
 def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
         progress: Progress | None = None) -> RunOutput:
     t0 = time.perf_counter()
-    poses, info, history = estimate(log, cfg, progress)
+    poses, info, history = estimate(log, cfg, progress, truth.trajectory if truth else None)
     t_est = time.perf_counter() - t0
     image = OccupancyGrid.from_log(log, poses, cfg.grid).to_image(cfg.grid)
     raw_image = None

@@ -23,6 +23,7 @@ from evoslam.fitness import FitnessResult
 Array = NDArray[np.float64]
 Fitness = Callable[[Array], FitnessResult]
 Progress = Callable[[int, dict[str, Any]], None]
+Track = Callable[[Array], dict[str, float]]  # best path (N, 3) -> extra history columns
 
 
 @dataclass
@@ -63,12 +64,14 @@ def _concat(a: FitnessResult, b: FitnessResult) -> FitnessResult:
 class Mutation(Protocol):
     """Mutates children in place of the GA's fixed mutation; may score them itself.
 
-    Returns the new genes, their fitness (or None: the GA scores them) and the
-    number of paths it scored.
+    ``done`` ∈ [0, 1] is how much of the run (generations or evaluation budget)
+    has passed. Returns the new genes, their fitness (or None: the GA scores
+    them) and the number of paths it scored.
     """
 
     def __call__(self, children: Array, parent_rank: Array, score: Fitness,
-                 rng: np.random.Generator) -> tuple[Array, FitnessResult | None, int]: ...
+                 rng: np.random.Generator, done: float = 0.0
+                 ) -> tuple[Array, FitnessResult | None, int]: ...
 
 
 @dataclass
@@ -80,7 +83,8 @@ class FixedMutation:
     bounds: Array
 
     def __call__(self, children: Array, parent_rank: Array, score: Fitness,
-                 rng: np.random.Generator) -> tuple[Array, FitnessResult | None, int]:
+                 rng: np.random.Generator, done: float = 0.0
+                 ) -> tuple[Array, FitnessResult | None, int]:
         out, _ = fixed_mutation(children, self.p, self.step, self.bounds, rng)
         return out, None, 0
 
@@ -94,11 +98,13 @@ def ranks(values: Array) -> Array:
 
 
 def run_ga(chrom: PathChromosome, fitness: Fitness, cfg: GAConfig, rng: np.random.Generator,
-           progress: Progress | None = None, mutation: Mutation | None = None) -> GAResult:
+           progress: Progress | None = None, mutation: Mutation | None = None,
+           track: Track | None = None) -> GAResult:
     """Run the GA; ``progress(generation, history_row)`` is called after every generation.
 
     It stops after ``cfg.generations`` or once ``cfg.max_evaluations`` paths were scored.
-    ``mutation`` replaces the fixed mutation (HOM passes its particle-filter mutation).
+    ``mutation`` replaces the fixed mutation (HOM passes its particle-filter mutation);
+    ``track(best path)`` adds its columns to every history row.
     """
     P = cfg.population
     mutation = mutation or FixedMutation(cfg.p_mutation, cfg.mutation_step * chrom.bounds,
@@ -106,7 +112,13 @@ def run_ga(chrom: PathChromosome, fitness: Fitness, cfg: GAConfig, rng: np.rando
     genes = initial_population(chrom, P, cfg.init_spread, rng)
     fit = fitness(chrom.decode(genes))
     evaluations = P
-    history = [history_row(0, evaluations, fit)]
+    def row(gen: int) -> dict[str, Any]:
+        r = history_row(gen, evaluations, fit)
+        if track:
+            r.update(track(chrom.decode(genes[int(np.argmax(fit.values))])[0]))
+        return r
+
+    history = [row(0)]
     if progress:
         progress(0, history[-1])
 
@@ -126,14 +138,15 @@ def run_ga(chrom: PathChromosome, fitness: Fitness, cfg: GAConfig, rng: np.rando
         children = np.concatenate([c1, c2])[:n_child]
         rank = ranks(fit.values)
         parent_rank = np.concatenate([rank[pa], rank[pb]])[:n_child]
-        children, child_fit, used = mutation(children, parent_rank, score, rng)
+        done = min(1.0, max((gen - 1) / cfg.generations, evaluations / budget))
+        children, child_fit, used = mutation(children, parent_rank, score, rng, done)
         if child_fit is None:
             child_fit = score(children)
             used += len(children)
         evaluations += used
         genes = np.concatenate([genes[elite], children])
         fit = _concat(_take(fit, elite), child_fit)
-        history.append(history_row(gen, evaluations, fit))
+        history.append(row(gen))
         if progress:
             progress(gen, history[-1])
     b = int(np.argmax(fit.values))

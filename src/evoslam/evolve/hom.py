@@ -6,9 +6,13 @@ particle-filter step around the selected individual:
 1. its rank r ∈ [0, 1] (1 = best of the generation) sets the spread
    σ = (ε·(1 − r) + σ_min) · bound per gene — poor individuals explore widely,
    good ones refine;
-2. ``n_mutation`` particles are drawn around it on the genes chosen for
-   mutation (probability ``p_mutation`` per gene) and scored in one batch with
-   every other mutated individual's particles;
+2. ``n_mutation`` particles are drawn around it and scored in one batch with
+   every other mutated individual's particles. A particle moves a *drift
+   window* (share ``p_window``): one common offset per gene kind over a run of
+   w consecutive segments from a random point (w log-uniform up to ``window``
+   of the path), the way odometry drifts; half of the particles divide their
+   spread by w^``window_scale`` (fine drifts), the others keep it (large
+   ones). Otherwise the genes chosen with ``p_mutation`` move independently;
 3. one particle is drawn with weights w ∝ exp((F − F_max) / τ), τ = ``tau`` ×
    the particles' fitness std, and replaces the individual.
 
@@ -50,11 +54,13 @@ class HOMMutation:
     bounds: Array
 
     def __call__(self, children: Array, parent_rank: Array, score: Fitness,
-                 rng: np.random.Generator) -> tuple[Array, FitnessResult, int]:
+                 rng: np.random.Generator, done: float = 0.0
+                 ) -> tuple[Array, FitnessResult, int]:
         n, G = children.shape
         K = self.cfg.n_mutation
         chosen = rng.random((n, G)) < self.p  # scattered genes
         drift = np.zeros(n, dtype=bool)
+        w = np.ones(n, dtype=np.intp)
         if self.cfg.window > 0:
             S = G // 2
             top = max(1.0, self.cfg.window * S)
@@ -69,12 +75,18 @@ class HOMMutation:
         idx = np.flatnonzero(mask.any(axis=1))
         sigma = spread(parent_rank[idx], self.bounds, self.cfg)
         raw = rng.normal(size=(len(idx), K, G))
+        shrink = np.ones((len(idx), K))
         if drift.any():
+            # a common offset over w segments adds up w times: divide by w^a, a = window_scale
+            # half of the particles (by coin) keep the per-segment spread: large drifts stay
+            # reachable while the others make fine ones
+            a = self.cfg.window_scale * (rng.random((len(idx), K)) < 0.5)
+            shrink = np.where(drift[idx][:, None], w[idx][:, None].astype(float) ** -a, 1.0)
             # drift particles: one offset per particle and gene kind over the window
             common = rng.normal(size=(len(idx), K, 1, 2))
             common = np.broadcast_to(common, (len(idx), K, G // 2, 2)).reshape(len(idx), K, G)
             raw = np.where(drift[idx][:, None, None], common, raw)
-        noise = raw * sigma[:, None, :] * mask[idx][:, None, :]
+        noise = raw * sigma[:, None, :] * shrink[:, :, None] * mask[idx][:, None, :]
         particles = np.clip(children[idx][:, None, :] + noise, -self.bounds, self.bounds)
         if self.cfg.keep_parent:
             particles[:, 0] = children[idx]

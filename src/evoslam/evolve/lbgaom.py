@@ -6,19 +6,23 @@ fitness looks only at them — tens of segments per scan instead of hundreds of
 beams and thousands of cells.
 
 Line fitness. A placed segment has an orientation φ ∈ [0, π) and an offset d
-of its (infinite) line from the world origin. Each segment's length is splatted
-bilinearly over the four nearest (φ, d) bins (3°, 8 cm), so collinear segments
-from different scans pile up in the same bins and the score is continuous in
-the poses. With L_b the length in bin b and K the number of occupied bins
-(line clusters):
+of its (infinite) line from the start of the path. Each segment's length is
+spread over the 4 × 4 nearest (φ, d) bins (3°, 8 cm) with a Gaussian kernel
+(σ = 0.85 bin), so collinear segments from different scans pile up in the same
+bins and the score is continuous in the poses. With L_b the length in bin b and
+K the number of occupied bins (in segment footprints of 16 bins):
 
     F_lines = (Σ_b L_b² / Σ_i l_i) / F_lines(raw odometry) − λ · K / M
 
 The first term rewards stacking (like Layer 1's hits per cell, for lengths);
-the second penalises a map that needs many distinct lines. Bins do not split a
-line along its length: binning the position along the line as well let the
-search gain fitness by sliding segments along walls into the same bin, which
-made the path worse (see docs/decisions.md).
+the second penalises a map that needs many distinct lines. Two properties keep
+the optimum at the true path: moving the whole map rigidly changes the score by
+about 1 % (a bilinear splat over 2 × 2 bins changed it by up to 60 %: the GA
+bent paths to put walls on bin centres), and a line whose orientation wraps
+past π meets itself at the mirrored offset (walls along x are not split in two).
+Bins do not split a line along its length: binning the position along the line
+as well let the search gain fitness by sliding segments along walls into the
+same bin, which made the path worse (see docs/decisions.md).
 
 The GA is the path GA with a Gaussian mutation (``--mutation gaussian``) or
 HOM's particle-filter mutation (``--mutation hom``).
@@ -39,32 +43,54 @@ from evoslam.lines import SCAN, X1, X2, Y1, Y2, Lines
 Array = NDArray[np.float64]
 
 
-_GOLDEN = np.int64(-7046029254386353131)  # 0x9E3779B97F4A7C15 as a signed 64-bit integer
+_TAPS = 4  # each coordinate spreads over its 4 nearest lattice points
+_S = 0.85  # Gaussian kernel std in bins: Σ w² then varies < 5 % between lattice positions,
+# so the score barely depends on where lines sit between bin centres
+_C1, _C2, _C3 = (np.exp(-0.5 * k * k / (_S * _S)) for k in (1.0, 2.0, 3.0))
+
+
+@numba.njit(cache=True, inline="always")
+def _gauss(f, w):
+    """Lattice index of the first of the 4 taps of coordinate ``f`` (bins) and their
+    normalised Gaussian weights; two exponentials instead of four (g(x − k) = g(x)·e^{kx/s²}
+    ·e^{−k²/2s²})."""
+    j0 = int(np.floor(f)) - 1
+    x = f - j0  # in [1, 2): distance of f from the first tap
+    inv = 1.0 / (_S * _S)
+    g = np.exp(-0.5 * x * x * inv)
+    e = np.exp(x * inv)
+    w[0] = g
+    w[1] = g * e * _C1
+    w[2] = g * e * e * _C2
+    w[3] = g * e * e * e * _C3
+    total = w[0] + w[1] + w[2] + w[3]
+    for t in range(_TAPS):
+        w[t] /= total
+    return j0
 
 
 @numba.njit(cache=True)
-def _one_path(path, seg, a_res, d_res, bits):
-    """(Σ L_b², occupied bins) of one path, each segment's length splatted bilinearly over
-    the four nearest (orientation, offset) bins.
+def _one_path(path, seg, n_a, n_d, origin, grid, touched):
+    """(Σ L_b², occupied bins / taps²) of one path; ``grid`` (n_a × n_d, flat) is zero on
+    entry and on return.
 
-    ``seg`` rows: scan, midpoint x, y (robot frame), cos φ, sin φ, φ, length.
+    ``seg`` rows: scan, midpoint x, y (robot frame), cos φ, sin φ, φ, length. Orientation
+    bins span [0, π) exactly; offsets are measured from ``origin`` on a lattice symmetric
+    about 0, so a line whose orientation wraps past π lands at the mirrored offset (it is the
+    same line with its direction reversed).
     """
-    size = 1 << bits
-    mask = size - 1
-    keys = np.full(size, -1, np.int64)
-    sums = np.zeros(size)
-    m = seg.shape[0]
-    used = np.empty(4 * m, np.int64)
-    n_used = 0
-    n_a = int(np.ceil(np.pi / a_res))
-    inv_a, inv_d = 1.0 / a_res, 1.0 / d_res
-    big = 1 << 20  # keeps bin coordinates positive so int() truncation is floor()
+    inv_a = n_a / np.pi
+    c_d = (n_d - 1) // 2
+    inv_d = 1.0 / origin[2]
+    wa = np.empty(_TAPS)
+    wd = np.empty(_TAPS)
+    n_touched = 0
     last = -1
     c = s = px = py = pt = 0.0
-    for i in range(m):
+    for i in range(seg.shape[0]):
         k = int(seg[i, 0])
         if k != last:
-            px, py, pt = path[k, 0], path[k, 1], path[k, 2]
+            px, py, pt = path[k, 0] - origin[0], path[k, 1] - origin[1], path[k, 2]
             c, s = np.cos(pt), np.sin(pt)
             last = k
         mx = px + c * seg[i, 1] - s * seg[i, 2]
@@ -72,44 +98,62 @@ def _one_path(path, seg, a_res, d_res, bits):
         ux = c * seg[i, 3] - s * seg[i, 4]  # world direction, by angle addition
         uy = s * seg[i, 3] + c * seg[i, 4]
         phi = seg[i, 5] + pt
-        while phi >= np.pi:  # orientation modulo π
-            phi -= np.pi
-        while phi < 0.0:
-            phi += np.pi
         if uy < 0.0 or (uy == 0.0 and ux < 0.0):
             ux, uy = -ux, -uy
-        fa = phi * inv_a
-        fd = (-uy * mx + ux * my) * inv_d + big
+            phi += np.pi
+        phi = phi % np.pi  # orientation in [0, π), consistent with the flipped direction
+        ia = _gauss(phi * inv_a, wa)
+        idd = _gauss((-uy * mx + ux * my) * inv_d + c_d, wd)
         length = seg[i, 6]
-        # bilinear splat over (orientation, offset): Σ L_b² becomes continuous in the pose
-        ia, idd = int(fa), int(fd)
-        wa, wd = fa - ia, fd - idd
-        for da in range(2):
-            for dd in range(2):
-                w = (wa if da else 1.0 - wa) * (wd if dd else 1.0 - wd)
-                key = ((ia + da) % n_a) * 4_194_319 + idd + dd
-                h = ((key * _GOLDEN) >> (64 - bits)) & mask  # Fibonacci hashing
-                while keys[h] != -1 and keys[h] != key:
-                    h = (h + 1) & mask
-                if keys[h] == -1:
-                    keys[h] = key
-                    used[n_used] = h
-                    n_used += 1
-                sums[h] += w * length
+        if ia >= 0 and ia + _TAPS <= n_a and idd >= 0 and idd + _TAPS <= n_d:
+            for ta in range(_TAPS):  # the common case: no wrap, no lattice edge
+                la = wa[ta] * length
+                base = (ia + ta) * n_d + idd
+                for td in range(_TAPS):
+                    b = base + td
+                    old = grid[b]
+                    grid[b] = old + la * wd[td]
+                    if old == 0.0:
+                        touched[n_touched] = b
+                        n_touched += (grid[b] != 0.0)
+            continue
+        for ta in range(_TAPS):
+            a = ia + ta
+            mirror = a < 0 or a >= n_a
+            a = a % n_a
+            la = wa[ta] * length
+            for td in range(_TAPS):
+                d = idd + td
+                if mirror:
+                    d = 2 * c_d - d
+                if d < 0 or d >= n_d:
+                    continue
+                b = a * n_d + d
+                old = grid[b]
+                grid[b] = old + la * wd[td]
+                if old == 0.0:
+                    touched[n_touched] = b
+                    n_touched += (grid[b] != 0.0)
     sq = 0.0
-    for j in range(n_used):
-        v = sums[used[j]]
+    for j in range(n_touched):
+        v = grid[touched[j]]
         sq += v * v
-    return sq, n_used
+        grid[touched[j]] = 0.0
+    return sq, n_touched / (_TAPS * _TAPS)
 
 
 @numba.njit(cache=True, parallel=True)
-def line_stats(paths, seg, a_res, d_res, bits):
-    """Per path (P, N, 3): (Σ L_b², occupied bins), averaged over two staggered lattices."""
+def line_stats(paths, seg, n_a, n_d, origin, threads):
+    """Per path (P, N, 3): (Σ L_b², occupied bins in segment footprints)."""
     P = paths.shape[0]
     out = np.zeros((P, 2))
-    for p in numba.prange(P):
-        out[p, 0], out[p, 1] = _one_path(paths[p], seg, a_res, d_res, bits)
+    chunks = max(1, min(P, threads))
+    grids = np.zeros((chunks, n_a * n_d))  # one flat scratch lattice per chunk of paths
+    touched = np.empty((chunks, _TAPS * _TAPS * seg.shape[0]), np.int64)
+    for t in numba.prange(chunks):
+        for p in range(t, P, chunks):
+            out[p, 0], out[p, 1] = _one_path(paths[p], seg, n_a, n_d, origin, grids[t],
+                                             touched[t])
     return out
 
 
@@ -136,8 +180,17 @@ class LineFitness:
         self.seg = np.ascontiguousarray(np.c_[t[:, SCAN], mid, np.cos(phi), np.sin(phi), phi,
                                               length])
         self.total_length = float(length.sum())
-        # at most 4 bins per segment: the table never fills beyond half
-        self.bits = max(10, int(np.ceil(np.log2(max(len(self.seg), 1) * 8))))
+        # lattice: orientation bins dividing π exactly; offsets from the reference path's start,
+        # symmetric about 0 and wide enough for every segment the reference path places
+        self.n_a = max(1, round(np.pi / self.angle_res))
+        ref = np.asarray(self.reference_path, dtype=np.float64)
+        reach = float(np.hypot(*(ref[:, :2] - ref[0, :2]).T).max()) if len(ref) else 0.0
+        if len(self.seg):
+            reach += float(np.hypot(self.seg[:, 1], self.seg[:, 2]).max())
+        c_d = int(np.ceil((1.2 * reach + 2.0) / self.offset_res))
+        self.n_d = 2 * c_d + 1
+        self.origin = np.array([ref[0, 0], ref[0, 1], self.offset_res]) if len(ref) else \
+            np.array([0.0, 0.0, self.offset_res])
         self.evaluations = 0
         self.f_reference = 1.0
         self.f_reference = float(self(self.reference_path).terms["stacking"][0])
@@ -156,8 +209,8 @@ class LineFitness:
             z = np.zeros(len(paths))
             self.evaluations += len(paths)
             return FitnessResult(z, {"stacking": z, "clusters": z, "segments": z})
-        st = line_stats(np.ascontiguousarray(paths), self.seg, self.angle_res, self.offset_res,
-                        self.bits)
+        st = line_stats(np.ascontiguousarray(paths), self.seg, self.n_a, self.n_d, self.origin,
+                        numba.get_num_threads())
         self.evaluations += len(paths)
         stacking = st[:, 0] / max(self.total_length, 1e-12)
         clusters = st[:, 1]
@@ -174,7 +227,8 @@ class GaussianMutation:
     sigma: float
     bounds: Array
 
-    def __call__(self, children: Array, parent_rank: Array, score, rng: np.random.Generator):
+    def __call__(self, children: Array, parent_rank: Array, score, rng: np.random.Generator,
+                 done: float = 0.0):
         mask = rng.random(children.shape) < self.p
         step = rng.normal(size=children.shape) * self.sigma * self.bounds
         return np.clip(children + mask * step, -self.bounds, self.bounds), None, 0

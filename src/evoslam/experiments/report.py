@@ -127,7 +127,11 @@ def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str,
         cells += [_num(v, ".3f") for v in row[n_params + n_runs + 3:]]
         md.append("| " + " | ".join(cells) + " |")
     if "method" in varied:
-        md += method_comparison(runs, varied, store.history(name), folder)
+        zipped = {k.split(".")[-1] for k in exp["spec"].get("zip", {})}
+        # parameters zipped with the method (a per-method budget) do not split the groups
+        tied = {k for k in varied if "method" in zipped and k.split(".")[-1] in zipped}
+        md += method_comparison(runs, [k for k in varied if k not in tied or k == "method"],
+                                store.history(name), folder)
     corr = fitness_accuracy(runs)
     if corr is not None:
         md += ["", f"Fitness against true accuracy over all {corr['n']} runs: Spearman "
@@ -227,6 +231,7 @@ def method_comparison(runs: list[dict[str, Any]], varied: list[str],
                              p_a])
             curves[method] = [hist[(r["test"], r["run"])] for r in rs
                               if (r["test"], r["run"]) in hist]
+        md += time_to_accuracy(by_method, hist)
         fig = f"fitness_vs_evaluations_{_slug(label)}.png"
         plot_fitness_vs_evaluations(folder / fig, curves, title=f"{label}: best fitness "
                                     "against evaluations (median, IQR band)")
@@ -235,6 +240,58 @@ def method_comparison(runs: list[dict[str, Any]], varied: list[str],
                ["group", "method", "runs", "evaluations", "fitness_median", "fitness_q25",
                 "fitness_q75", "p_fitness", "ate_median", "ate_q25", "ate_q75", "p_ate"],
                rows_csv)
+    return md
+
+
+def _ate_at(h: list[dict[str, Any]], t: float) -> float:
+    """ATE of the best path found within ``t`` seconds (the start's if none)."""
+    ate = h[0]["terms"]["ate"]
+    for g in h:
+        if g["terms"]["wall_s"] > t:
+            break
+        ate = g["terms"]["ate"]
+    return ate
+
+
+def _time_to(h: list[dict[str, Any]], level: float) -> float | None:
+    """Seconds until the best path's ATE first fell to ``level`` (None: never)."""
+    return next((g["terms"]["wall_s"] for g in h if g["terms"]["ate"] <= level), None)
+
+
+def time_to_accuracy(by_method: dict[str, list[dict[str, Any]]],
+                     hist: dict[tuple[str, int], list[dict[str, Any]]]) -> list[str]:
+    """Search space, speed and accuracy against wall time per method, from runs recorded
+    with ``ga.track_truth`` (per-generation ATE and wall time); empty without them.
+
+    The level is the worst method's median final ATE (so every method reaches it in about
+    half of its runs or more) and the time budget the fastest method's median run time.
+    """
+    tracked = {m: [hist[(r["test"], r["run"])] for r in rs if (r["test"], r["run"]) in hist
+                   and "wall_s" in hist[(r["test"], r["run"])][-1]["terms"]]
+               for m, rs in by_method.items()}
+    tracked = {m: hs for m, hs in tracked.items() if hs}
+    if not tracked:
+        return []
+    final = {m: float(np.median([h[-1]["terms"]["ate"] for h in hs])) for m, hs in tracked.items()}
+    wall = {m: float(np.median([h[-1]["terms"]["wall_s"] for h in hs]))
+            for m, hs in tracked.items()}
+    level, budget = max(final.values()), min(wall.values())
+    md = ["", f"Accuracy against wall time (per-generation ATE of the best path): ATE at "
+          f"{budget:.2f} s (the fastest method's median run time), and the time to reach an ATE "
+          f"of {level:.3f} m (the worst method's median final ATE).", "",
+          "| method | primitives per evaluation | evaluations/s | run time [s] | final ATE [m] "
+          f"| ATE at {budget:.2f} s [m] | time to {level:.3f} m [s] | runs reaching it |",
+          "|---|---|---|---|---|---|---|---|"]
+    for m, hs in tracked.items():
+        rs = by_method[m]
+        prim = np.median([r["metrics"].get("primitives_per_evaluation", np.nan) for r in rs])
+        speed = np.median([r["evaluations"] / max(r["metrics"].get("optimise_s", np.nan), 1e-9)
+                           for r in rs])
+        times = [t for t in (_time_to(h, level) for h in hs) if t is not None]
+        at = float(np.median([_ate_at(h, budget) for h in hs]))
+        md.append(f"| {m} | {prim:.0f} | {speed:.0f} | {wall[m]:.2f} | {final[m]:.3f} | "
+                  f"{at:.3f} | {_num(float(np.median(times)) if times else None, '.2f')} | "
+                  f"{len(times)}/{len(hs)} |")
     return md
 
 

@@ -60,6 +60,15 @@ CREATE TABLE IF NOT EXISTS history (
 """
 
 
+_ROW = {"generation", "evaluations", "best", "mean", "worst"}
+
+
+def _terms(h: dict[str, Any]) -> dict[str, Any]:
+    """A history row's extra columns: the best's fitness terms (``best_f1`` → ``f1``) and
+    tracked values (``ate``, ``wall_s``)."""
+    return {k[5:] if k.startswith("best_") else k: v for k, v in h.items() if k not in _ROW}
+
+
 class Store:
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -109,7 +118,7 @@ class Store:
                 "INSERT INTO history VALUES (?,?,?,?,?,?,?,?,?)",
                 [(experiment, task.test_key, task.run, h["generation"], h["evaluations"],
                   h["best"], h["mean"], h["worst"],
-                  json.dumps({k[5:]: v for k, v in h.items() if k.startswith("best_")}))
+                  json.dumps(_terms(h)))
                  for h in result["history"]])
 
     def experiments(self) -> list[dict[str, Any]]:

@@ -64,7 +64,7 @@ def execute(task: RunTask, threads: int | None = None) -> dict[str, Any]:
 
         cfg = RunConfig.model_validate(task.config)
         log, truth = _load(task.source)
-        poses, info, history = estimate(log, cfg)
+        poses, info, history = estimate(log, cfg, truth=truth.trajectory if truth else None)
         metrics: dict[str, Any] = {k: v for k, v in info.items()}
         if truth:
             image = OccupancyGrid.from_log(log, poses, cfg.grid).to_image(cfg.grid)

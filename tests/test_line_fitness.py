@@ -1,0 +1,50 @@
+"""LBGAOM's line fitness: the true path is its optimum, rigid motions leave it unchanged."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evoslam import geometry
+from evoslam.config import RunConfig
+from evoslam.run import line_fitness
+from evoslam.sim import load_world, simulate
+
+
+@pytest.fixture(scope="module")
+def offices():
+    sim = simulate(load_world("thesis:offices"), None, 1)
+    return sim, line_fitness(sim.log, RunConfig(method="lbgaom"))[0]
+
+
+def moved(path: np.ndarray, dx: float, dy: float, dphi: float) -> np.ndarray:
+    return geometry.compose(np.broadcast_to(np.array([dx, dy, dphi]), path.shape), path)
+
+
+def test_rigid_motion_of_the_whole_path_barely_changes_the_score(offices):
+    sim, fit = offices
+    shifts = [(dx, dy, np.radians(a)) for a in (0.0, 0.7, 1.5, 2.2, 3.0, 45.0, 90.0)
+              for dx, dy in ((0.0, 0.0), (0.02, 0.0), (0.04, 0.03))]
+    v = fit(np.stack([moved(sim.truth, *s) for s in shifts])).values
+    assert v.max() / v.min() < 1.05
+
+
+def test_truth_scores_far_above_odometry_and_perturbed_paths(offices):
+    sim, fit = offices
+    rng = np.random.default_rng(0)
+    noisy = geometry.integrate(sim.truth[0], geometry.increments(sim.truth)
+                               + rng.normal(0, [0.002, 0.002, 0.003], (len(sim.truth) - 1, 3)))
+    v = fit(np.stack([sim.truth, noisy, sim.log.odom])).values
+    assert v[0] > v[1] > v[2]
+    assert v[0] > 2 * v[2]
+
+
+def test_a_wall_along_x_is_one_line_whichever_way_its_orientation_wraps(offices):
+    _, fit = offices
+    # the same path, turned by ±0.5°: walls along x fall just above 0 or just below π
+    base = np.zeros((len(fit.reference_path), 3))
+    base[:, :2] = fit.reference_path[:, :2]
+    base[:, 2] = fit.reference_path[:, 2]
+    a = fit(moved(base, 0.0, 0.0, np.radians(0.5))).values[0]
+    b = fit(moved(base, 0.0, 0.0, np.radians(-0.5))).values[0]
+    assert a == pytest.approx(b, rel=0.03)
