@@ -66,7 +66,7 @@ def extraction() -> None:
 def evaluation_speed() -> None:
     sim = simulate(load_world("thesis"), None, 1)
     log = sim.log
-    cfg = RunConfig(method="lbgaom")
+    cfg = RunConfig(pipeline="path", method="lbgaom")
     lf, info = line_fitness(log, cfg)
     pf = PathFitness(log, cfg.fitness)
     rng = np.random.default_rng(0)
@@ -97,13 +97,13 @@ def equal_time(seeds: int, seconds: float) -> None:
 
             out = {}
             for method in ("ga", "lbgaom"):
-                cfg = RunConfig(method=method, seed=seed)
+                cfg = RunConfig(pipeline="path", method=method, seed=seed)
                 chrom = PathChromosome.from_odometry(log.odom, cfg.ga)
                 fit = line_fitness(log, cfg)[0] if method == "lbgaom" else PathFitness(
                     log, cfg.fitness)
                 per = per_call(fit, np.repeat(log.odom[None], cfg.ga.population, axis=0), 3)
                 n = max(cfg.ga.population * 2, int(seconds / max(per, 1e-6)))
-                cfg = RunConfig(method=method, seed=seed,
+                cfg = RunConfig(pipeline="path", method=method, seed=seed,
                                 ga={"generations": 100000, "max_evaluations": n})
                 fit.evaluations = 0
                 t0 = time.perf_counter()

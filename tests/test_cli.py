@@ -53,7 +53,8 @@ def test_eval_log_against_relations(cli, datasets, name, mean, std):
 
 def test_run_odometry_mit_writes_results_folder(cli, datasets, tmp_path):
     out = tmp_path / "R"
-    r = cli("run", datasets / "mit-csail.clf.gz", "--method", "odometry", "--out", out)
+    r = cli("run", datasets / "mit-csail.clf.gz", "--pipeline", "path", "--method", "odometry",
+            "--out", out)
     assert r.returncode == 0, r.stderr
     assert {p.name for p in out.iterdir()} >= RESULT_FILES
     tr = read_tum(out / "trajectory.tum")

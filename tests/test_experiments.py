@@ -25,6 +25,7 @@ runs = 2
 seed = 3
 [base]
 world = "room"
+pipeline = "path"
 method = "ga"
 generations = 4
 population = 8
@@ -169,6 +170,7 @@ runs = 3
 seed = 5
 [base]
 world = "thesis"
+pipeline = "path"
 method = "ga"
 generations = 30
 population = 24

@@ -27,7 +27,8 @@ def test_ga_layer2_halves_odometry_ate(cli, thesis3, tmp_path):
     assert r.returncode == 0, r.stderr
     assert {"history.csv", "convergence.png", "map.png", "trajectory.tum"} <= {
         p.name for p in ga.iterdir()}
-    assert cli("run", thesis3 / "log.clf", "--method", "odometry", "--out", odo).returncode == 0
+    assert cli("run", thesis3 / "log.clf", "--pipeline", "path", "--method", "odometry",
+               "--out", odo).returncode == 0
     ate = {}
     for name, folder in (("ga", ga), ("odometry", odo)):
         e = cli("eval", folder, "--truth", thesis3 / "truth.tum", "--json")
@@ -46,7 +47,8 @@ def test_same_seed_same_history_through_cli(cli, thesis3, tmp_path):
     outs = []
     for i in range(2):
         out = tmp_path / f"R{i}"
-        r = cli("run", thesis3 / "log.clf", "--method", "ga", "--generations", "4",
+        r = cli("run", thesis3 / "log.clf", "--pipeline", "path", "--method", "ga",
+                "--generations", "4",
                 "--population", "10", "--seed", "9", "--out", out)
         assert r.returncode == 0, r.stderr
         outs.append((out / "history.csv").read_text())
@@ -62,7 +64,8 @@ def test_same_seed_same_history_through_cli(cli, thesis3, tmp_path):
 ])
 def test_invalid_ga_parameters_fail_before_work(cli, thesis3, tmp_path, flags, match):
     out = tmp_path / "R"
-    r = cli("run", thesis3 / "log.clf", "--method", "ga", *flags, "--out", out)
+    r = cli("run", thesis3 / "log.clf", "--pipeline", "path", "--method", "ga", *flags,
+            "--out", out)
     assert r.returncode == 2 and match in r.stderr and "Traceback" not in r.stderr
     assert not out.exists()
 
@@ -71,14 +74,15 @@ def test_log_too_short_to_segment(cli, tmp_path):
     p = tmp_path / "short.clf"
     p.write_text("".join(f"FLASER 3 1 2 3 {0.1 * i} 0 0 {0.1 * i} 0 0 {i}.0 h {i}.0\n"
                          for i in range(5)))
-    r = cli("run", p, "--method", "ga", "--out", tmp_path / "R")
+    r = cli("run", p, "--pipeline", "path", "--method", "ga", "--out", tmp_path / "R")
     assert r.returncode == 2 and "too short for two segments" in r.stderr
     assert f"{p}" in r.stderr
 
 
 def test_config_file_and_flags_precedence(tmp_path):
     f = tmp_path / "c.toml"
-    f.write_text("method = 'ga'\n[ga]\npopulation = 20\ngenerations = 5\n[fitness]\nlayer = 1\n")
+    f.write_text("pipeline = 'path'\nmethod = 'ga'\n[ga]\npopulation = 20\ngenerations = 5\n"
+                 "[fitness]\nlayer = 1\n")
     cfg = load_config(RunConfig, f, {"ga": {"generations": 7}})
     assert (cfg.ga.population, cfg.ga.generations, cfg.fitness.layer) == (20, 7, 1)
     f.write_text("[ga]\npopulaton = 20\n")
@@ -91,7 +95,8 @@ def test_config_file_and_flags_precedence(tmp_path):
 @pytest.mark.parametrize("method", ["hom", "rmhc", "pf", "de", "lbgaom"])
 def test_every_path_method_runs_through_the_cli(cli, thesis3, tmp_path, method):
     out = tmp_path / method
-    r = cli("run", thesis3 / "log.clf", "--method", method, "--max-evaluations", "1000",
+    r = cli("run", thesis3 / "log.clf", "--pipeline", "path", "--method", method,
+            "--max-evaluations", "1000",
             "--out", out)
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "metrics.json").read_text())

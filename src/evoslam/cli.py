@@ -128,8 +128,11 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
 def run(
     log: LogOpt,
     method: Annotated[str | None, typer.Option(
-        help="Path estimator: odometry, ga, hom, rmhc, pf, de, lbgaom")] = None,
-    pipeline: Annotated[str | None, typer.Option(help="Pipeline: path")] = None,
+        help="Optimiser: hom (online default), ga, lbgaom, rmhc, odometry (path default); "
+             "pf, de on the path pipeline")] = None,
+    pipeline: Annotated[str | None, typer.Option(
+        help="online (default: scan matching, submaps, loop closure, pose graph) or path "
+             "(the thesis' whole-path optimisation)")] = None,
     out: Annotated[Path | None, typer.Option(help="Results folder [default: "
                                                   "results/<UTC time>/, results/latest]")] = None,
     config: Annotated[Path | None, typer.Option(help="TOML settings file")] = None,
@@ -190,15 +193,22 @@ def run(
         with stage("writing results"):
             write_results(folder, lg, res, cfg, gt)
     final = out if out is not None else Path("results/latest").resolve()
+    for w in res.metrics.get("warnings", []):
+        err_console.print(f"warning: {escape(w)}")
     _print_run_summary(res.metrics)
     out_console.print(f"results: {final}")
 
 
 @contextmanager
 def generation_progress(cfg: Any) -> Iterator[Any]:
-    """A progress bar over generations with the best fitness and an ETA (none for odometry)."""
-    if cfg.method == "odometry" or not err_console.is_terminal:
+    """A progress bar over generations with the best fitness and an ETA (none for odometry);
+    for the online pipeline over scans, with scans per second and loop closures."""
+    if not err_console.is_terminal or (cfg.method == "odometry" and cfg.pipeline == "path"):
         yield None
+        return
+    if cfg.pipeline == "online":
+        with online_progress() as update:
+            yield update
         return
     from evoslam.evolve.baselines import budget_of
 
@@ -212,6 +222,22 @@ def generation_progress(cfg: Any) -> Iterator[Any]:
         def update(gen: int, row: dict[str, Any]) -> None:
             prog.update(task, completed=min(row["evaluations"], budget),
                         best=f"{row['best']:.4f}")
+
+        yield update
+
+
+@contextmanager
+def online_progress() -> Iterator[Any]:
+    """Scans done of the log, scans per second, loop closures accepted."""
+    with Progress(TextColumn("online SLAM"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[rate]} scans/s, {task.fields[loops]} loops"),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=err_console,
+                  transient=True) as prog:
+        task = prog.add_task("scans", total=None, rate="-", loops=0)
+
+        def update(done: int, row: dict[str, Any]) -> None:
+            prog.update(task, completed=done, total=row["total"],
+                        rate=f"{row['scans_per_s']:.0f}", loops=row["loops"])
 
         yield update
 
@@ -230,6 +256,12 @@ def _print_run_summary(m: dict[str, Any]) -> None:
                   f"{m['fitness_odometry']['fitness']:.4f}")
         t.add_row("evaluations", f"{m['evaluations']} ({m['ms_per_evaluation']:.2f} ms each)",
                   "")
+    if "processed_scans" in m:
+        t.add_row("processed scans", f"{m['processed_scans']} ({m['submaps']} submaps)",
+                  *([""] if has_raw else []))
+        t.add_row("loop closures", f"{m['loops_accepted']} accepted, "
+                  f"{m['loops_rejected']} rejected", *([""] if has_raw else []))
+        t.add_row("peak memory", f"{m['peak_memory_mb']:.0f} MB", *([""] if has_raw else []))
     t.add_row("wall time", f"{m['wall_s']:.2f} s", *([""] if has_raw else []))
     for k, v in m.get("truth", {}).items():
         if isinstance(v, float):
@@ -376,7 +408,7 @@ def demo(
         gt = find_truth(folder / "world" / "log.clf")
         rows = []
         for method in ("odometry", "ga"):
-            cfg = RunConfig(method=method, seed=seed)
+            cfg = RunConfig(pipeline="path", method=method, seed=seed)
             with generation_progress(cfg) as progress:
                 res = run_log(lg, cfg, gt, progress)
                 (folder / method).mkdir()

@@ -196,11 +196,80 @@ class LBGAOMConfig(_Model):
     """Split-and-merge thresholds of the line extraction."""
 
 
+class OnlineConfig(_Model):
+    """The online pipeline (DESIGN §4.6): motion filter, submaps, front-end, loops, back-end."""
+
+    min_travel: float = Field(default=0.2, gt=0)
+    """Motion filter: process a scan after this much travel [m] ..."""
+    min_turn: float = Field(default=0.1, gt=0)
+    """... or this much turning [rad] ..."""
+    max_interval: float = Field(default=10.0, gt=0)
+    """... or this much time [s] since the last processed scan."""
+    scan_min_range: float = Field(default=0.1, ge=0)
+    """Readings below this are invalid [m]."""
+    scan_max_range: float = Field(default=30.0, gt=0)
+    """Returns beyond this are not used for matching and mapping [m]."""
+    max_points: int = Field(default=180, ge=8)
+    """Matching uses at most this many endpoints per scan (evenly thinned)."""
+    field_resolution: float = Field(default=0.05, gt=0)
+    """Cell size of the submaps' likelihood fields [m]."""
+    field_sigma: float = Field(default=0.1, gt=0)
+    """Likelihood field exp(−d²/2σ²) of the front-end [m]."""
+    submap_scans: int = Field(default=20, ge=2)
+    """A new submap starts every this many processed scans; each holds twice as many."""
+    field_refresh: int = Field(default=5, ge=1)
+    """Rebuild an active submap's field from its occupied cells every this many scans."""
+    submap_size: float = Field(default=80.0, gt=0)
+    """Side of an active submap's grid [m] (cropped when the submap is finished)."""
+    front_population: int = Field(default=32, ge=2)
+    front_generations: int = Field(default=8, ge=1)
+    odom_noise: tuple[float, float, float, float] = (0.02, 0.1, 0.02, 0.1)
+    """Odometry error model of one step: σ_xy = a + b·travel [m], σ_θ = c + d·|turn| [rad]."""
+    front_window: float = Field(default=3.0, gt=0)
+    """Front-end search window around the odometry prediction, in σ of the error model."""
+    motion_prior: float = Field(default=0.01, ge=0)
+    """Weight of the odometry motion prior (×|Δ|²/2σ² of the error model) against the scan's
+    mean d²/2σ_field² (0: no prior; the search then slides along corridors)."""
+    refine_iterations: int = Field(default=10, ge=0)
+    """Gauss–Newton iterations of the local refinement (0: none)."""
+    loops: bool = True
+    loop_every: int = Field(default=3, ge=1)
+    """Search loop closures at every k-th processed scan."""
+    loop_radius: float = Field(default=6.0, gt=0)
+    """Candidate submaps: centre within this distance of the current estimate [m]."""
+    loop_candidates: int = Field(default=2, ge=1)
+    """At most this many (nearest) candidate submaps per search."""
+    loop_window_xy: float = Field(default=2.0, gt=0)
+    loop_window_theta: float = Field(default=0.4, gt=0)
+    loop_population: int = Field(default=96, ge=2)
+    loop_generations: int = Field(default=16, ge=1)
+    loop_sigma: float = Field(default=0.3, gt=0)
+    """Coarse likelihood field of the wide loop search [m]."""
+    loop_min_score: float = Field(default=0.55, ge=0, le=1)
+    """Accept a closure only if its mean likelihood is at least this ..."""
+    loop_max_free: float = Field(default=0.05, ge=0, le=1)
+    """... and at most this share of its endpoints falls in the submap's free space."""
+    loop_history: int = Field(default=3, ge=1)
+    """Loop query: the current scan and this many previous processed scans (a local map)."""
+    odom_sigma_xy: float = Field(default=0.02, gt=0)
+    """Front-end edges' noise [m] ..."""
+    odom_sigma_theta: float = Field(default=0.01, gt=0)
+    """... and [rad]."""
+    loop_sigma_xy: float = Field(default=0.05, gt=0)
+    loop_sigma_theta: float = Field(default=0.02, gt=0)
+    robust: Literal["huber", "cauchy"] = "huber"
+    robust_k: float = Field(default=1.0, gt=0)
+    """Robust kernel width, in units of the loop edge's sigma."""
+    max_jump: float = Field(default=2.0, gt=0)
+    """An odometry step between two scans longer than this [m] is a jump."""
+
+
 class RunConfig(_Model):
     """Everything ``evoslam run`` uses."""
 
-    method: Literal["odometry", "ga", "hom", "rmhc", "pf", "de", "lbgaom"] = "odometry"
-    pipeline: Literal["path"] = "path"
+    method: Literal["odometry", "ga", "hom", "rmhc", "pf", "de", "lbgaom"] = "hom"
+    """Default: hom for the online pipeline, odometry for the path pipeline."""
+    pipeline: Literal["online", "path"] = "online"
     seed: int = 1
     log: LogConfig = LogConfig()
     grid: GridConfig = GridConfig()
@@ -211,6 +280,21 @@ class RunConfig(_Model):
     pf: PFConfig = PFConfig()
     de: DEConfig = DEConfig()
     lbgaom: LBGAOMConfig = LBGAOMConfig()
+    online: OnlineConfig = OnlineConfig()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_method(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("method") is None:
+            data = {**data, "method": "odometry" if data.get("pipeline") == "path" else "hom"}
+        return data
+
+    @model_validator(mode="after")
+    def _check_method(self) -> RunConfig:
+        if self.pipeline == "online" and self.method in ("pf", "de"):
+            raise ValueError(f"method {self.method!r} works on the path pipeline only; the "
+                             "online pipeline takes hom, ga, lbgaom, rmhc or odometry")
+        return self
 
 
 def deep_update(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -81,7 +81,7 @@ Progress = Callable[[int, dict[str, Any]], None]
 
 def check_ready(log: Log, cfg: RunConfig) -> None:
     """Fail before any work when the log cannot be optimised with these settings."""
-    if cfg.method != "odometry":
+    if cfg.pipeline == "path" and cfg.method != "odometry":
         PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
 
 
@@ -124,6 +124,11 @@ def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None
 
     Returns the path, method-specific metrics and the per-generation history.
     """
+    if cfg.pipeline == "online":
+        from evoslam.online.pipeline import run_online
+
+        poses, info = run_online(log, cfg, progress)
+        return poses, info, []
     if cfg.method == "odometry":
         return log.odom.copy(), {}, []
     chrom = PathChromosome.from_odometry(log.odom, cfg.ga, log.source)

@@ -1,0 +1,106 @@
+"""The back-end: a GTSAM pose graph over the processed scans, optimised incrementally (iSAM2).
+
+Front-end edges are Gaussian; loop edges carry a robust noise model (Cauchy or
+Huber) so that a wrong closure that slipped past verification is
+down-weighted instead of bending the map. A final batch Levenberg–Marquardt
+pass polishes the incremental solution.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+def _pose(p: Array) -> gtsam.Pose2:
+    return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
+
+
+def robust_noise(sigmas: Array, kind: str, k: float) -> gtsam.noiseModel.Base:
+    base = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))
+    est = (gtsam.noiseModel.mEstimator.Cauchy.Create(k) if kind == "cauchy"
+           else gtsam.noiseModel.mEstimator.Huber.Create(k))
+    return gtsam.noiseModel.Robust.Create(est, base)
+
+
+class PoseGraph:
+    """Nodes 0..n-1 (processed scans); ``add_node`` with its front-end edge, ``add_loop``."""
+
+    def __init__(self, first: Array, odom_sigmas: Array, loop_sigmas: Array,
+                 robust: str = "huber", robust_k: float = 1.0):
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.01)
+        params.relinearizeSkip = 1
+        self.isam = gtsam.ISAM2(params)
+        self.graph = gtsam.NonlinearFactorGraph()  # everything, for the final batch pass
+        self.odom_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(odom_sigmas, float))
+        self.loop_noise = robust_noise(loop_sigmas, robust, robust_k)
+        self.n = 0
+        self.loops = 0
+        self._pending = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        prior = gtsam.PriorFactorPose2(0, _pose(first),
+                                       gtsam.noiseModel.Diagonal.Sigmas(np.full(3, 1e-6)))
+        self._add(prior)
+        self._values.insert(0, _pose(first))
+        self._estimate = [np.asarray(first, dtype=np.float64).copy()]
+        self.n = 1
+        self.update()
+
+    def _add(self, factor: gtsam.NonlinearFactor) -> None:
+        self._pending.add(factor)
+        self.graph.add(factor)
+
+    def add_node(self, relative: Array, guess: Array) -> int:
+        """Node n with a front-end edge from node n−1; returns its key."""
+        k = self.n
+        self._add(gtsam.BetweenFactorPose2(k - 1, k, _pose(relative), self.odom_noise))
+        self._values.insert(k, _pose(guess))
+        self._estimate.append(np.asarray(guess, dtype=np.float64).copy())
+        self.n += 1
+        return k
+
+    def add_loop(self, i: int, j: int, relative: Array) -> None:
+        """A loop edge: pose of node j in the frame of node i."""
+        self._add(gtsam.BetweenFactorPose2(i, j, _pose(relative), self.loop_noise))
+        self.loops += 1
+
+    def update(self, extra: int = 0) -> None:
+        """Feed pending factors to iSAM2 (plus ``extra`` relinearisation steps)."""
+        self.isam.update(self._pending, self._values)
+        for _ in range(extra):
+            self.isam.update()
+        self._pending = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+
+    def refresh(self) -> None:
+        """Pull iSAM2's current estimate of every node."""
+        self._estimate = list(_poses(self.isam.calculateEstimate(), self.n))
+
+    def pose(self, k: int) -> Array:
+        return self._estimate[k]
+
+    def poses(self) -> Array:
+        return np.array(self._estimate)
+
+    def optimise_batch(self) -> Array:
+        """Levenberg–Marquardt over the whole graph from the incremental solution."""
+        if self._pending.size():
+            self.update()
+        init = self.isam.calculateEstimate()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(50)
+        res = gtsam.LevenbergMarquardtOptimizer(self.graph, init, params).optimize()
+        self._estimate = list(_poses(res, self.n))
+        return self.poses()
+
+
+def _poses(values: gtsam.Values, n: int) -> Array:
+    out = np.empty((n, 3))
+    for k in range(n):
+        p = values.atPose2(k)
+        out[k] = (p.x(), p.y(), p.theta())
+    return out

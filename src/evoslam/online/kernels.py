@@ -1,0 +1,165 @@
+"""Numba kernels of the online pipeline: distance splatting, batched scoring, Gauss–Newton.
+
+A field here is a truncated distance field: per cell the distance [m] from its
+centre to the nearest wall point, capped. It grows incrementally by splatting
+each point with a running minimum, so a submap's field never needs a distance
+transform while it grows. Scores use the likelihood exp(−d²/2σ²); the local
+refinement minimises mean d²/2σ² (its second-order twin, quadratic where the
+likelihood is quartic) with a Huber weight, plus the motion prior.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+@numba.njit(cache=True, nogil=True)
+def splat(field, cells, res, radius):
+    """field[r, c] = min(field, distance [m]) around each point (K, 2) in cell units (x, y)."""
+    rows, cols = field.shape
+    for k in range(cells.shape[0]):
+        px = cells[k, 0]
+        py = cells[k, 1]
+        c0 = math.floor(px) - radius
+        r0 = math.floor(py) - radius
+        for r in range(max(r0, 0), min(r0 + 2 * radius + 1, rows)):
+            dy = r + 0.5 - py
+            for c in range(max(c0, 0), min(c0 + 2 * radius + 1, cols)):
+                dx = c + 0.5 - px
+                v = math.sqrt(dx * dx + dy * dy) * res
+                if v < field[r, c]:
+                    field[r, c] = v
+
+
+@numba.njit(cache=True, nogil=True)
+def score_poses(field, origin, res, sigma, poses, points):
+    """Mean likelihood exp(−d²/2σ²) (nearest cell, 0 outside) of ``points`` (B, 2) at each
+    pose (P, 3)."""
+    rows, cols = field.shape
+    inv = 0.5 / (sigma * sigma)
+    P = poses.shape[0]
+    B = points.shape[0]
+    out = np.zeros(P)
+    for p in range(P):
+        c = math.cos(poses[p, 2])
+        s = math.sin(poses[p, 2])
+        acc = 0.0
+        for b in range(B):
+            x = c * points[b, 0] - s * points[b, 1] + poses[p, 0]
+            y = s * points[b, 0] + c * points[b, 1] + poses[p, 1]
+            ci = math.floor((x - origin[0]) / res)
+            ri = math.floor((y - origin[1]) / res)
+            if 0 <= ri < rows and 0 <= ci < cols:
+                d = field[ri, ci]
+                acc += math.exp(-d * d * inv)
+        out[p] = acc / max(B, 1)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def count_in(mask, origin, res, pose, points):
+    """How many of ``points`` (B, 2) placed at ``pose`` fall in True cells of ``mask``."""
+    rows, cols = mask.shape
+    c = math.cos(pose[2])
+    s = math.sin(pose[2])
+    n = 0
+    for b in range(points.shape[0]):
+        x = c * points[b, 0] - s * points[b, 1] + pose[0]
+        y = s * points[b, 0] + c * points[b, 1] + pose[1]
+        ci = math.floor((x - origin[0]) / res)
+        ri = math.floor((y - origin[1]) / res)
+        if 0 <= ri < rows and 0 <= ci < cols and mask[ri, ci]:
+            n += 1
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def normal_equations(field, origin, res, sigma, pose, points, prior, w_xy, w_th):
+    """Cost, gradient (3,) and Gauss–Newton Hessian (3, 3) of
+    mean ρ(d)/2σ² + w_xy·|xy − prior_xy|² + w_th·(θ − prior_θ)², d bilinear in the field,
+    ρ Huber with knee σ (points off the field's support count as a constant)."""
+    rows, cols = field.shape
+    c = math.cos(pose[2])
+    s = math.sin(pose[2])
+    H = np.zeros((3, 3))
+    g = np.zeros(3)
+    cost = 0.0
+    B = points.shape[0]
+    inv_b = 1.0 / (max(B, 1) * sigma * sigma)
+    J = np.zeros(3)
+    for b in range(B):
+        px = points[b, 0]
+        py = points[b, 1]
+        x = c * px - s * py + pose[0]
+        y = s * px + c * py + pose[1]
+        u = (x - origin[0]) / res - 0.5  # continuous index of cell centres
+        v = (y - origin[1]) / res - 0.5
+        i = math.floor(u)
+        j = math.floor(v)
+        if i < 0 or j < 0 or i + 1 >= cols or j + 1 >= rows:
+            cost += 4.5 * sigma * sigma * inv_b
+            continue
+        fu = u - i
+        fv = v - j
+        f00 = field[j, i]
+        f10 = field[j, i + 1]
+        f01 = field[j + 1, i]
+        f11 = field[j + 1, i + 1]
+        f = (f00 * (1 - fu) * (1 - fv) + f10 * fu * (1 - fv) + f01 * (1 - fu) * fv
+             + f11 * fu * fv)
+        dfx = ((f10 - f00) * (1 - fv) + (f11 - f01) * fv) / res
+        dfy = ((f01 - f00) * (1 - fu) + (f11 - f10) * fu) / res
+        e = f
+        w = 1.0 if e <= sigma else sigma / e  # Huber
+        J[0] = dfx
+        J[1] = dfy
+        J[2] = dfx * (-s * px - c * py) + dfy * (c * px - s * py)
+        cost += (0.5 * e * e if e <= sigma else sigma * (e - 0.5 * sigma)) * inv_b
+        for a in range(3):
+            g[a] += w * J[a] * e * inv_b
+            for k in range(3):
+                H[a, k] += w * J[a] * J[k] * inv_b
+    d0 = pose[0] - prior[0]
+    d1 = pose[1] - prior[1]
+    d2 = pose[2] - prior[2]
+    d2 = math.atan2(math.sin(d2), math.cos(d2))
+    cost += w_xy * (d0 * d0 + d1 * d1) + w_th * d2 * d2
+    g[0] += 2 * w_xy * d0
+    g[1] += 2 * w_xy * d1
+    g[2] += 2 * w_th * d2
+    H[0, 0] += 2 * w_xy
+    H[1, 1] += 2 * w_xy
+    H[2, 2] += 2 * w_th
+    return cost, g, H
+
+
+def gauss_newton(field: NDArray[np.float32], origin: Array, res: float, sigma: float,
+                 pose: Array, points: Array, prior: Array, w_xy: float, w_th: float,
+                 iterations: int) -> tuple[Array, float]:
+    """Levenberg–Marquardt-damped Gauss–Newton on the cost of :func:`normal_equations`."""
+    pose = np.asarray(pose, dtype=np.float64).copy()
+    cost, g, H = normal_equations(field, origin, res, sigma, pose, points, prior, w_xy, w_th)
+    lam = 1e-3
+    for _ in range(iterations):
+        A = H + lam * np.diag(np.diag(H) + 1e-9)
+        try:
+            step = np.linalg.solve(A, -g)
+        except np.linalg.LinAlgError:
+            break
+        cand = pose + step
+        c2, g2, H2 = normal_equations(field, origin, res, sigma, cand, points, prior, w_xy,
+                                      w_th)
+        if c2 < cost:
+            pose, cost, g, H = cand, c2, g2, H2
+            lam *= 0.3
+            if np.abs(step[:2]).max() < 1e-4 and abs(step[2]) < 1e-4:
+                break
+        else:
+            lam *= 10.0
+    return pose, float(cost)

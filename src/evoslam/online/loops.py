@@ -1,0 +1,65 @@
+"""Loop closure: a wide evolutionary search of a local map against older submaps, verified.
+
+The query is the current scan with the previous few processed scans (a local
+map in the current scan's frame). For each candidate (finished submaps whose
+centre lies near the current estimate, nearest first) the chosen optimiser
+searches a wide window on the submap's coarse field, Gauss–Newton refines on
+the fine field, and the match is accepted only when
+
+1. its mean fine likelihood is at least ``loop_min_score``, and
+2. (a second, independent criterion) at most ``loop_max_free`` of the query's
+   endpoints fall in cells that the submap's own rays saw as free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from evoslam import geometry
+from evoslam.config import OnlineConfig
+from evoslam.online.kernels import count_in
+from evoslam.online.matcher import Search, match
+from evoslam.online.submap import Submap
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class Closure:
+    submap: Submap
+    local: Array  # the query scan's pose in the submap frame
+    score: float
+    free: float
+    accepted: bool
+
+
+def candidates(submaps: list[Submap], graph_poses: Array, current: Array, exclude_from: int,
+               cfg: OnlineConfig) -> list[Submap]:
+    """Finished submaps older than ``exclude_from`` whose centre is near ``current``."""
+    out = []
+    for sm in submaps[:exclude_from]:
+        if not sm.finished:
+            continue
+        c = geometry.transform_points(graph_poses[sm.anchor], sm.centre[None])[0]
+        d = float(np.hypot(*(c - current[:2])))
+        if d <= cfg.loop_radius:
+            out.append((d, sm))
+    out.sort(key=lambda t: t[0])
+    return [sm for _, sm in out[: cfg.loop_candidates]]
+
+
+def search_loop(sm: Submap, query: Array, guess: Array, method: str, cfg: OnlineConfig,
+                rng: np.random.Generator) -> Closure:
+    """Wide search of ``query`` (robot-frame points) around ``guess`` (submap frame)."""
+    s = Search(method, cfg.loop_population, cfg.loop_generations,
+               np.array([cfg.loop_window_xy, cfg.loop_window_xy, cfg.loop_window_theta]))
+    assert sm.coarse is not None and sm.free is not None
+    pose, like, _ = match(sm.coarse, query, guess, guess, s, rng, cfg.refine_iterations,
+                          refine_field=sm.fine)
+    f = sm.fine
+    free = count_in(sm.free, f.origin, f.res, pose, query) / max(len(query), 1)
+    ok = like >= cfg.loop_min_score and free <= cfg.loop_max_free
+    return Closure(sm, pose, like, free, ok)

@@ -1,0 +1,116 @@
+"""Scan-to-submap matching: an evolutionary search over one pose, then Gauss–Newton.
+
+The search maximises ``mean f − w_xy·|Δxy|² − w_θ·Δθ²`` where f is the
+likelihood field at the scan's endpoints and Δ the deviation from the
+odometry prediction (the motion prior; without it the search slides along
+corridors). Genes are the offset (dx, dy, dθ) from the window's centre,
+bounded by the window. Methods (every candidate set scored in one batch):
+
+- ``hom``: GA with HOM's particle-filter mutation (DESIGN §4.4): a child's
+  spread shrinks with its parent's rank and with the generation; particles are
+  resampled with weights ∝ exp((F − F_max)/τ).
+- ``ga``: tournament, uniform crossover, Gaussian mutation, elitism.
+- ``rmhc``: random-mutation hill climbing with a batch of mutants per step.
+- ``lbgaom``: HOM on points sampled along the scan's extracted lines (fewer,
+  cleaner primitives than the raw beams).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from evoslam.evolve.ga import ranks
+from evoslam.evolve.operators import tournament
+from evoslam.online.kernels import gauss_newton, score_poses
+from evoslam.online.submap import Field
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Search:
+    method: str  # hom, ga, rmhc, lbgaom
+    population: int
+    generations: int
+    window: Array  # (3,) half-widths (m, m, rad)
+    w_xy: float = 0.0
+    w_th: float = 0.0
+    tau: float = 0.5  # HOM resampling temperature (units of the particles' std)
+    particles: int = 2  # HOM Nmutation
+
+
+def objective(fld: Field, points: Array, poses: Array, prior: Array, w_xy: float,
+              w_th: float) -> Array:
+    """Score of candidate poses (P, 3): mean likelihood minus the motion prior."""
+    like = score_poses(fld.values, fld.origin, fld.res, fld.sigma, poses, points)
+    d = poses - prior
+    d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
+    return like - w_xy * (d[:, 0] ** 2 + d[:, 1] ** 2) - w_th * d[:, 2] ** 2
+
+
+def evolve(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
+           rng: np.random.Generator) -> tuple[Array, float, int]:
+    """Best pose, its score and the number of candidates scored."""
+    P, b = s.population, s.window
+
+    def score(genes: Array) -> Array:
+        return objective(fld, points, centre + genes, prior, s.w_xy, s.w_th)
+
+    pop = rng.uniform(-1.0, 1.0, (P, 3)) * b
+    pop[0] = 0.0  # the prediction itself
+    fit = score(pop)
+    evals = P
+    for g in range(s.generations):
+        shrink = 1.0 - 0.8 * g / max(s.generations - 1, 1)  # spread shrinks per generation
+        best = int(np.argmax(fit))
+        if s.method == "rmhc":
+            kids = pop[best] + rng.normal(size=(P - 1, 3)) * 0.3 * shrink * b
+            kids = np.clip(kids, -b, b)
+            kf = score(kids)
+            evals += len(kids)
+            j = int(np.argmax(kf))
+            if kf[j] >= fit[best]:
+                pop[best], fit[best] = kids[j], kf[j]
+            continue
+        r = ranks(fit)
+        par = tournament(fit, 2 * (P - 1), 2, rng)
+        a, c = pop[par[: P - 1]], pop[par[P - 1:]]
+        kids = np.where(rng.random((P - 1, 3)) < 0.5, a, c)  # uniform crossover
+        kid_rank = r[par[: P - 1]]
+        if s.method == "ga":
+            kids = np.clip(kids + rng.normal(size=kids.shape) * 0.2 * shrink * b, -b, b)
+            kf = score(kids)
+            evals += len(kids)
+        else:  # hom / lbgaom: particle-filter mutation
+            K = s.particles
+            sig = ((0.5 * (1.0 - kid_rank) + 0.05) * shrink)[:, None] * b
+            parts = kids[:, None, :] + rng.normal(size=(P - 1, K, 3)) * sig[:, None, :]
+            parts = np.clip(parts, -b, b).reshape(-1, 3)
+            pf = score(parts).reshape(P - 1, K)
+            evals += parts.shape[0]
+            scale = s.tau * pf.std(axis=1, keepdims=True) + 1e-12
+            logw = (pf - pf.max(axis=1, keepdims=True)) / scale
+            pick = np.argmax(logw + rng.gumbel(size=logw.shape), axis=1)  # weighted draw
+            kids = parts.reshape(P - 1, K, 3)[np.arange(P - 1), pick]
+            kf = pf[np.arange(P - 1), pick]
+        pop = np.concatenate([pop[best][None], kids])
+        fit = np.concatenate([fit[best][None], kf])
+    best = int(np.argmax(fit))
+    return centre + pop[best], float(fit[best]), evals
+
+
+def match(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
+          rng: np.random.Generator, iterations: int,
+          refine_field: Field | None = None) -> tuple[Array, float, int]:
+    """Evolutionary search around ``centre`` then local refinement; (pose, mean f, evals)."""
+    pose, _, evals = evolve(fld, points, centre, prior, s, rng)
+    stages = [fld] if refine_field is None else [fld, refine_field]  # coarse to fine
+    for f in stages if iterations > 0 else []:
+        pose, _ = gauss_newton(f.values, f.origin, f.res, f.sigma, pose, points, prior,
+                               s.w_xy, s.w_th, iterations)
+    rf = stages[-1]
+    like = float(score_poses(rf.values, rf.origin, rf.res, rf.sigma, pose[None], points)[0])
+    return pose, like, evals

@@ -1,0 +1,190 @@
+"""The online pipeline (DESIGN §4.6): filter, match, build submaps, close loops, optimise.
+
+For each scan the motion filter lets through: predict its pose with odometry,
+match it against the oldest active submap with the chosen evolutionary
+optimiser (motion prior in the score) and Gauss–Newton, insert it into the
+active submaps, add a node with its front-end edge to the GTSAM pose graph,
+and every few scans search older nearby submaps for a loop closure. At the
+end the graph is optimised in batch and every scan gets a pose (the others
+interpolated with odometry between processed scans).
+
+Front-end poses live in their own frame (never moved by loop closures), so
+submaps stay rigid; the graph moves whole submaps with their anchor nodes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from evoslam import geometry
+from evoslam.config import OnlineConfig, RunConfig
+from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
+from evoslam.log import Log
+from evoslam.online.graph import PoseGraph
+from evoslam.online.loops import candidates, search_loop
+from evoslam.online.matcher import Search, match
+from evoslam.online.motion import (
+    check_input,
+    interpolate_poses,
+    motion_filter,
+    scan_points,
+    single,
+    thin,
+)
+from evoslam.online.submap import Submap
+
+Array = NDArray[np.float64]
+Progress = Callable[[int, dict[str, Any]], None]
+FREE_RANGE = 8.0  # no-returns mark free space this far [m]
+
+
+def beam_ends(log: Log, i: int, min_range: float, max_range: float) -> tuple[Array, NDArray]:
+    """Ends (K, 2, robot frame) of the valid beams of scan ``i`` and which are returns;
+    no-returns (and returns beyond ``max_range``) end as free space at ``FREE_RANGE``."""
+    r = single(log.ranges[i])
+    ok = np.isfinite(r) & (r >= min_range)
+    hit = (r < min(max_range, log.max_range))[ok]
+    length = np.where(hit, r[ok], np.minimum(r[ok], FREE_RANGE))
+    a = np.round(log.angles, 6)[ok] + log.laser_pose[2]
+    lp = log.laser_pose
+    ends = np.stack([lp[0] + length * np.cos(a), lp[1] + length * np.sin(a)], -1)
+    return np.ascontiguousarray(ends), hit
+
+
+def line_points(log: Log, index: NDArray[np.intp], step: float) -> list[Array]:
+    """LBGAOM's primitives: points every ``step`` along each processed scan's lines."""
+    lines = extract_lines(log.subset(index))
+    out: list[list[Array]] = [[] for _ in index]
+    for row in lines.table:
+        a, b = row[[X1, Y1]], row[[X2, Y2]]
+        n = max(2, int(np.hypot(*(b - a)) / step) + 1)
+        out[int(row[SCAN])].append(a + np.linspace(0, 1, n)[:, None] * (b - a))
+    lp = log.laser_pose
+    return [geometry.transform_points(lp, np.concatenate(p)) if p else np.zeros((0, 2))
+            for p in out]
+
+
+def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
+               ) -> tuple[Array, dict[str, Any]]:
+    """Poses for every scan of ``log`` and what the run did (counts, timings)."""
+    oc = cfg.online
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(cfg.seed)
+    chk = check_input(log, oc)
+    index = motion_filter(chk.odom, log.times, chk.usable, oc)
+    if len(index) == 0:
+        return chk.odom.copy(), {"processed_scans": 0, "submaps": 0, "loops_accepted": 0,
+                                 "loops_rejected": 0, "input": chk.counts,
+                                 "warnings": chk.warnings()}
+    method = cfg.method
+    prims = line_points(log, index, 2 * oc.field_resolution) if method == "lbgaom" else None
+    N = oc.submap_scans
+    submaps: list[Submap] = []
+    front: list[Array] = []
+    pts_hist: list[Array] = []
+    graph: PoseGraph | None = None
+    stats = {"evaluations": 0, "loop_searches": 0, "loops_accepted": 0, "loops_rejected": 0}
+    t_match = t_loop = 0.0
+    for k, i in enumerate(index):
+        full = scan_points(log, int(i), oc)
+        pts = thin(full, oc.max_points)
+        if prims is not None and len(prims[k]) >= 8:
+            pts = thin(prims[k], oc.max_points)
+        if k == 0:
+            F = chk.odom[i].copy()
+        else:
+            step = geometry.relative(chk.odom[index[k - 1]], chk.odom[i])
+            F = geometry.compose(front[-1], step)
+            active = [s for s in submaps if not s.finished]
+            if method != "odometry" and active and len(pts) >= 3:
+                ta = time.perf_counter()
+                sm = active[0]
+                pred = sm.to_local(F)
+                local, _, ev = match(sm.fine, pts, pred, pred, front_search(method, step, oc),
+                                     rng, oc.refine_iterations)
+                F = geometry.compose(sm.anchor_pose, local)
+                stats["evaluations"] += ev
+                t_match += time.perf_counter() - ta
+        front.append(F)
+        pts_hist.append(pts)
+        if graph is None:
+            graph = PoseGraph(F, np.array([oc.odom_sigma_xy] * 2 + [oc.odom_sigma_theta]),
+                              np.array([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]),
+                              oc.robust, oc.robust_k)
+        else:
+            rel = geometry.relative(front[-2], F)
+            graph.add_node(rel, geometry.compose(graph.pose(k - 1), rel))
+        if k % N == 0:
+            submaps.append(Submap.start(k, F, oc.submap_size, oc.field_resolution, oc.field_sigma,
+                                       oc.field_refresh))
+        ends, is_hit = beam_ends(log, int(i), oc.scan_min_range, oc.scan_max_range)
+        for sm in submaps:
+            if not sm.finished:
+                sm.insert(k, F, ends, is_hit)
+                if len(sm.nodes) >= 2 * N:
+                    sm.finish(oc.loop_sigma)
+        if oc.loops and method != "odometry" and k % oc.loop_every == 0 and len(pts) >= 3:
+            ta = time.perf_counter()
+            found = close_loops(k, front, pts_hist, submaps, graph, method, cfg, rng, stats)
+            if found:
+                graph.update(extra=2)
+                graph.refresh()
+            t_loop += time.perf_counter() - ta
+        if k % 25 == 0:
+            graph.update()
+        if progress is not None:
+            progress(int(i) + 1, {"total": len(log), "processed": k + 1,
+                                  "loops": stats["loops_accepted"],
+                                  "scans_per_s": (int(i) + 1) / (time.perf_counter() - t0)})
+    assert graph is not None
+    tb = time.perf_counter()
+    nodes = graph.optimise_batch()
+    poses = interpolate_poses(chk.odom, log.times, index, nodes)
+    info = {"processed_scans": len(index), "submaps": len(submaps), **stats,
+            "match_s": t_match, "loop_s": t_loop, "backend_s": time.perf_counter() - tb,
+            "online_s": time.perf_counter() - t0, "input": chk.counts,
+            "warnings": chk.warnings()}
+    return poses, info
+
+
+def front_search(method: str, step: Array, oc: OnlineConfig) -> Search:
+    """The front-end search of one step: window and prior from the odometry error model."""
+    a, b, c, d = oc.odom_noise
+    s_xy = a + b * float(np.hypot(step[0], step[1]))
+    s_th = c + d * abs(float(step[2]))
+    window = oc.front_window * np.array([s_xy, s_xy, s_th])
+    return Search(method, oc.front_population, oc.front_generations, window,
+                  oc.motion_prior / (2 * s_xy**2), oc.motion_prior / (2 * s_th**2))
+
+
+def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list[Submap],
+                graph: PoseGraph, method: str, cfg: RunConfig, rng: np.random.Generator,
+                stats: dict[str, int]) -> bool:
+    """Search the older submaps near node ``k``; add accepted closures to the graph."""
+    oc = cfg.online
+    # submaps that share scans with the current ones are not loops
+    recent = max(0, len(submaps) - 3)
+    cands = candidates(submaps, graph.poses(), graph.pose(k), recent, oc)
+    if not cands:
+        return False
+    # the query: this scan and the previous few, in this scan's frame
+    parts = [geometry.transform_points(geometry.relative(front[k], front[j]), pts_hist[j])
+             for j in range(max(0, k - oc.loop_history), k + 1)]
+    query = thin(np.concatenate(parts), 2 * oc.max_points)
+    found = False
+    for sm in cands:
+        guess = geometry.relative(graph.pose(sm.anchor), graph.pose(k))
+        cl = search_loop(sm, query, guess, method, oc, rng)
+        stats["loop_searches"] += 1
+        if cl.accepted:
+            graph.add_loop(sm.anchor, k, cl.local)
+            stats["loops_accepted"] += 1
+            found = True
+        else:
+            stats["loops_rejected"] += 1
+    return found

@@ -1,0 +1,164 @@
+"""The online pipeline: motion filter, interpolation, matcher, robust graph, bad input, e2e."""
+
+from __future__ import annotations
+
+import json
+from functools import cache
+
+import numpy as np
+import pytest
+
+from evoslam import geometry, metrics
+from evoslam.config import OnlineConfig, RunConfig
+from evoslam.io import read_log
+from evoslam.io.carmen import write_carmen
+from evoslam.io.trajectory import read_tum
+from evoslam.log import Log
+from evoslam.online.graph import PoseGraph
+from evoslam.online.matcher import Search, match
+from evoslam.online.motion import check_input, interpolate_poses, motion_filter, scan_points
+from evoslam.online.pipeline import beam_ends, run_online
+from evoslam.online.submap import Submap
+from evoslam.sim import load_world, simulate
+
+
+@cache
+def loops_world():
+    res = simulate(load_world("loops"), None, 1)
+    return res.log, res.truth
+
+
+def straight_log(n: int, step: float, turn: float = 0.0, dt: float = 0.1) -> Log:
+    odom = geometry.integrate(np.zeros(3), np.tile([step, 0.0, turn], (n - 1, 1)))
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 31)
+    return Log(np.arange(n) * dt, np.full((n, 31), 2.0), angles, odom, 10.0)
+
+
+def test_motion_filter_travel_turn_and_time():
+    cfg = OnlineConfig(min_travel=0.2, min_turn=0.1, max_interval=10.0)
+    lg = straight_log(41, 0.0501)
+    idx = motion_filter(lg.odom, lg.times, np.ones(41, bool), cfg)
+    assert list(idx) == list(range(0, 41, 4))  # every 0.2 m
+    lg = straight_log(21, 0.0, turn=0.0501)
+    idx = motion_filter(lg.odom, lg.times, np.ones(21, bool), cfg)
+    assert list(idx) == list(range(0, 21, 2))  # every 0.1 rad
+    lg = straight_log(30, 0.0, dt=1.0)
+    idx = motion_filter(lg.odom, lg.times, np.ones(30, bool), cfg)
+    assert list(idx) == [0, 10, 20]  # standing still: every 10 s
+    usable = np.ones(41, bool)
+    usable[4] = False
+    idx = motion_filter(straight_log(41, 0.0501).odom, np.arange(41) * 0.1, usable, cfg)
+    assert 4 not in idx and 5 in idx
+
+
+def test_interpolation_gives_a_pose_per_scan():
+    lg = straight_log(9, 0.1)
+    index = np.array([0, 4, 8])
+    corrected = lg.odom[index] + [0.0, 0.3, 0.0]  # the processed scans moved sideways
+    poses = interpolate_poses(lg.odom, lg.times, index, corrected)
+    assert poses.shape == (9, 3) and np.isfinite(poses).all()
+    np.testing.assert_allclose(poses[index], corrected)
+    np.testing.assert_allclose(poses[:, 1], 0.3, atol=1e-12)  # carried by odometry
+    np.testing.assert_allclose(poses[:, 0], lg.odom[:, 0], atol=1e-12)
+
+
+def test_matcher_recovers_a_known_offset():
+    log, truth = loops_world()
+    oc = OnlineConfig()
+    sm = Submap.start(0, truth[0], 40.0, 0.05, 0.1)
+    for i in range(0, 10):  # a few scans at their true poses
+        ends, hit = beam_ends(log, i, 0.1, 30.0)
+        sm.insert(i, truth[i], ends, hit)
+    pts = scan_points(log, 12, oc)
+    true_local = sm.to_local(truth[12])
+    guess = true_local + np.array([0.12, -0.1, 0.06])
+    s = Search("hom", 32, 8, np.array([0.3, 0.3, 0.15]))
+    pose, like, _ = match(sm.fine, pts, guess, guess, s, np.random.default_rng(0), 10)
+    err = geometry.relative(true_local, pose)
+    assert np.hypot(err[0], err[1]) < 0.03 and abs(err[2]) < 0.01
+    assert like > 0.8
+
+
+def square(n_side: int = 10) -> np.ndarray:
+    """True poses on a 4 m square, counter-clockwise."""
+    steps = np.tile([0.4, 0.0, 0.0], (4 * n_side, 1))
+    steps[n_side - 1::n_side, 2] = np.pi / 2
+    return geometry.integrate(np.zeros(3), steps[:-1])
+
+
+@pytest.mark.parametrize(("robust", "k"), [("huber", 1.0), ("cauchy", 3.0)])
+def test_robust_loop_closure_survives_a_wrong_constraint(robust, k):
+    truth = square()
+    n = len(truth)
+    rng = np.random.default_rng(0)
+    rel = geometry.increments(truth)
+    drift = rel + np.array([0.0, 0.0, 0.003])  # heading drift: the loop does not close
+    right = [(0, n - 1), (1, n - 2), (2, n - 3)]
+    wrong = (5, 25)  # a closure between opposite sides of the square
+
+    def solve(kind: str, k: float, with_wrong: bool) -> float:
+        g = PoseGraph(truth[0], np.array([0.02, 0.02, 0.005]), np.array([0.05, 0.05, 0.02]),
+                      kind, k)
+        for r in drift:
+            g.add_node(r, geometry.compose(g.pose(g.n - 1), r))
+        for i, j in right:
+            g.add_loop(i, j, geometry.relative(truth[i], truth[j]) + rng.normal(0, 1e-3, 3))
+        if with_wrong:
+            g.add_loop(*wrong, np.array([0.3, 0.2, 0.1]))
+        est = g.optimise_batch()
+        return float(np.abs(est[:, :2] - truth[:, :2]).max())
+
+    odom_err = float(np.abs(geometry.integrate(truth[0], drift)[:, :2] - truth[:, :2]).max())
+    assert solve(robust, k, False) < 0.25 * odom_err  # the right closures fix the drift
+    assert solve(robust, k, True) < 0.1  # the wrong closure is down-weighted
+    assert solve(robust, 1e6, True) > 1.0  # as a Gaussian edge it bends the map
+
+
+def test_bad_input_is_counted_and_every_scan_gets_a_pose():
+    log, _ = loops_world()
+    lg = log.subset(np.arange(300))
+    lg.times = lg.times.copy()
+    lg.times[50] = lg.times[40]  # backwards
+    lg.odom = lg.odom.copy()
+    lg.odom[100:] += [5.0, 0.0, 0.0]  # an odometry jump
+    lg.ranges = lg.ranges.copy()
+    lg.ranges[150] = 0.0  # no valid reading
+    chk = check_input(lg, OnlineConfig())
+    assert chk.counts == {"time_backwards": 1, "odometry_jumps": 1, "empty_scans": 1,
+                          "bad_odometry": 0}
+    poses, info = run_online(lg, RunConfig())
+    assert poses.shape == (300, 3) and np.isfinite(poses).all()
+    assert len(info["warnings"]) == 3
+    step = np.hypot(*np.diff(poses[:, :2], axis=0).T)
+    assert step.max() < 1.0  # the jump is not in the result
+
+
+def test_online_end_to_end_on_the_loops_world():
+    log, truth = loops_world()
+    poses, info = run_online(log, RunConfig(seed=1))
+    m, _ = metrics.trajectory_error(log.times, poses, log.times, truth)
+    raw, _ = metrics.trajectory_error(log.times, log.odom, log.times, truth)
+    assert info["loops_accepted"] >= 1
+    assert m["ate_rmse"] < 0.1 * raw["ate_rmse"]
+    assert m["ate_rmse"] < 0.25  # measured 0.08 (raw odometry 5.5)
+
+
+def test_same_result_from_carmen_and_a_converted_bag(cli, tmp_path):
+    log, _ = loops_world()
+    clf = tmp_path / "small.clf"
+    write_carmen(clf, log.subset(np.arange(400)), odometry=True)
+    bag = tmp_path / "small.bag"
+    assert cli("convert", clf, bag).returncode == 0
+    outs = []
+    for src, name in ((clf, "A"), (bag, "B")):
+        r = cli("run", src, "--out", tmp_path / name)
+        assert r.returncode == 0, r.stderr
+        outs.append(read_tum(tmp_path / name / "trajectory.tum"))
+    assert len(outs[0]) == len(outs[1]) == 400
+    # identical for a long stretch; afterwards last-bit differences of the bag's float32
+    # fields may flip one optimiser decision, which leaves both equally good
+    np.testing.assert_allclose(outs[0].poses[:200], outs[1].poses[:200], atol=1e-4)
+    assert np.abs(outs[0].poses[:, :2] - outs[1].poses[:, :2]).max() < 0.3
+    m = json.loads((tmp_path / "A" / "metrics.json").read_text())
+    assert m["pipeline"] == "online" and m["method"] == "hom" and m["processed_scans"] > 0
+    assert read_log(bag).n_beams == log.n_beams
