@@ -6,9 +6,9 @@ Prints:
 2. one LBGAOM (line) fitness evaluation of a candidate path against one Layer 2
    evaluation on the same simulated log, their ratio, and the primitives each scores;
 3. ATE reached by LBGAOM and by the pixel-based GA (Layer 2) at an equal wall-time
-   budget on the indoor worlds, over seeds.
+   budget on the three indoor navigation paths of chapter 6, over seeds.
 
-    python benchmarks/lines.py [--seeds 3] [--seconds 3]
+    python benchmarks/lines.py [--seeds 3] [--evaluations 3000]
 """
 
 from __future__ import annotations
@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from evoslam.config import RunConfig
-from evoslam.evolve.chromosome import PathChromosome
 from evoslam.fitness import PathFitness
 from evoslam.io.carmen import read_carmen
+from evoslam.io.trajectory import Trajectory
 from evoslam.lines import extract_lines
 from evoslam.metrics import trajectory_error
-from evoslam.run import line_fitness, optimise
+from evoslam.run import estimate, line_fitness
 from evoslam.sim import load_world, simulate
 
 
@@ -81,49 +81,43 @@ def evaluation_speed() -> None:
     print(f"   ratio Layer 2 / lines: {t_l2 / t_line:.1f}x (target >= 10x)")
 
 
-def equal_time(seeds: int, seconds: float) -> None:
-    print(f"3. equal wall-time budget ({seconds:g} s per run): ATE [m]")
-    print(f"{'world':>8} {'seed':>4} {'odometry':>9} {'GA L2':>7} {'LBGAOM':>7} {'GA evals':>9} "
-          f"{'LB evals':>9}")
-    wins = 0
-    total = 0
-    for world in ("thesis", "room"):
+def equal_time(seeds: int, evaluations: int) -> None:
+    print(f"3. equal wall time on the chapter 6 navigation paths: the GA (Layer 2) runs "
+          f"{evaluations} evaluations; LBGAOM's ATE is read at the GA's run time")
+    print(f"{'path':>15} {'seed':>4} {'odometry':>9} {'GA time':>8} {'GA ATE':>7} "
+          f"{'LB ATE':>7} {'GA evals':>9} {'LB evals':>9}")
+    wins = total = 0
+    for world in ("thesis:offices", "thesis:lab", "thesis:hall"):
         for seed in range(1, seeds + 1):
             sim = simulate(load_world(world), None, seed)
-            log = sim.log
-
-            def ate(p, log=log, truth=sim.truth):
-                return trajectory_error(log.times, p, log.times, truth)[0]["ate_rmse"]
-
+            truth = Trajectory(sim.log.times, sim.truth)
             out = {}
-            for method in ("ga", "lbgaom"):
-                cfg = RunConfig(pipeline="path", method=method, seed=seed)
-                chrom = PathChromosome.from_odometry(log.odom, cfg.ga)
-                fit = line_fitness(log, cfg)[0] if method == "lbgaom" else PathFitness(
-                    log, cfg.fitness)
-                per = per_call(fit, np.repeat(log.odom[None], cfg.ga.population, axis=0), 3)
-                n = max(cfg.ga.population * 2, int(seconds / max(per, 1e-6)))
+            for method, n in (("ga", evaluations), ("lbgaom", 8 * evaluations)):
                 cfg = RunConfig(pipeline="path", method=method, seed=seed,
-                                ga={"generations": 100000, "max_evaluations": n})
-                fit.evaluations = 0
-                t0 = time.perf_counter()
-                res = optimise(cfg, chrom, fit, np.random.default_rng(seed))
-                out[method] = (ate(res.path), res.evaluations, time.perf_counter() - t0)
+                                ga={"generations": 100000, "max_evaluations": n,
+                                    "track_truth": True})
+                out[method] = estimate(sim.log, cfg, truth=truth)[2]
+            t = out["ga"][-1]["wall_s"]
+            within = [h for h in out["lbgaom"] if h["wall_s"] <= t] or out["lbgaom"][:1]
+            ga_ate, lb_ate = out["ga"][-1]["ate"], within[-1]["ate"]
             total += 1
-            wins += out["lbgaom"][0] <= out["ga"][0]
-            print(f"{world:>8} {seed:>4} {ate(log.odom):>9.3f} {out['ga'][0]:>7.3f} "
-                  f"{out['lbgaom'][0]:>7.3f} {out['ga'][1]:>9} {out['lbgaom'][1]:>9}")
-    print(f"   LBGAOM no worse than the GA on {wins} of {total} runs")
+            wins += lb_ate <= ga_ate
+            odo = trajectory_error(sim.log.times, sim.log.odom, truth.times, truth.poses)[0]
+            print(f"{world:>15} {seed:>4} {odo['ate_rmse']:>9.3f} {t:>7.2f}s {ga_ate:>7.3f} "
+                  f"{lb_ate:>7.3f} {out['ga'][-1]['evaluations']:>9} "
+                  f"{within[-1]['evaluations']:>9}")
+    print(f"   LBGAOM no worse than the GA at equal wall time on {wins} of {total} runs")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--seconds", type=float, default=3.0)
+    ap.add_argument("--evaluations", type=int, default=3000,
+                    help="the GA's budget; LBGAOM runs until the GA's wall time")
     a = ap.parse_args()
     extraction()
     evaluation_speed()
-    equal_time(a.seeds, a.seconds)
+    equal_time(a.seeds, a.evaluations)
 
 
 if __name__ == "__main__":

@@ -48,3 +48,20 @@ def test_a_wall_along_x_is_one_line_whichever_way_its_orientation_wraps(offices)
     a = fit(moved(base, 0.0, 0.0, np.radians(0.5))).values[0]
     b = fit(moved(base, 0.0, 0.0, np.radians(-0.5))).values[0]
     assert a == pytest.approx(b, rel=0.03)
+
+
+def test_merging_consecutive_scans_keeps_the_score_and_halves_the_primitives(offices):
+    sim, merged = offices
+    single = line_fitness(sim.log, RunConfig(method="lbgaom",
+                                             lbgaom={"merge_scans": 1}))[0]
+    assert single.primitives == single.n_segments  # nothing merged: one primitive per segment
+    assert merged.primitives < 0.6 * single.primitives
+    assert merged.total_length == pytest.approx(single.total_length)
+    rng = np.random.default_rng(1)
+    paths = np.stack([sim.truth, sim.log.odom] + [
+        geometry.integrate(sim.truth[0], geometry.increments(sim.truth)
+                           + rng.normal(0, [0.003, 0.003, 0.004], (len(sim.truth) - 1, 3)))
+        for _ in range(3)])
+    a, b = merged(paths).values, single(paths).values
+    np.testing.assert_allclose(a, b, rtol=0.1)
+    assert np.array_equal(np.argsort(a), np.argsort(b))  # the same ranking of paths

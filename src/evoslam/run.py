@@ -113,7 +113,7 @@ def line_fitness(log: Log, cfg: RunConfig) -> tuple[LineFitness, dict[str, Any]]
     lb = cfg.lbgaom
     lines = extract_lines(log, lb.lines)
     fit = LineFitness(lines, log.laser_pose, log.odom, lb.angle_res, lb.offset_res,
-                      lb.penalty)
+                      lb.penalty, lb.merge_scans)
     info = {"line_segments": len(lines), "scans_without_lines": lines.scans_without_lines,
             "primitives_per_evaluation": fit.primitives}
     return fit, info

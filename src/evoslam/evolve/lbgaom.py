@@ -2,15 +2,17 @@
 
 The search space is a set of lines instead of pixels: every scan's segments
 (:mod:`evoslam.lines`, extracted once) are placed by the candidate path, and the
-fitness looks only at them — tens of segments per scan instead of hundreds of
-beams and thousands of cells.
+fitness looks only at them — a few segments per scan instead of hundreds of
+beams and thousands of cells. Collinear segments of 4 consecutive scans are
+merged into one primitive placed by the middle scan's pose (see
+:func:`merge_blocks`), which halves what an evaluation places.
 
 Line fitness. A placed segment has an orientation φ ∈ [0, π) and an offset d
 of its (infinite) line from the start of the path. Each segment's length is
-spread over the 4 × 4 nearest (φ, d) bins (3°, 8 cm) with a Gaussian kernel
+spread over the 5 × 5 nearest (φ, d) bins (3°, 8 cm) with a Gaussian kernel
 (σ = 0.85 bin), so collinear segments from different scans pile up in the same
 bins and the score is continuous in the poses. With L_b the length in bin b and
-K the number of occupied bins (in segment footprints of 16 bins):
+K the number of occupied bins (in segment footprints of 25 bins):
 
     F_lines = (Σ_b L_b² / Σ_i l_i) / F_lines(raw odometry) − λ · K / M
 
@@ -43,27 +45,26 @@ from evoslam.lines import SCAN, X1, X2, Y1, Y2, Lines
 Array = NDArray[np.float64]
 
 
-_TAPS = 4  # each coordinate spreads over its 4 nearest lattice points
-_S = 0.85  # Gaussian kernel std in bins: Σ w² then varies < 5 % between lattice positions,
-# so the score barely depends on where lines sit between bin centres
-_C1, _C2, _C3 = (np.exp(-0.5 * k * k / (_S * _S)) for k in (1.0, 2.0, 3.0))
+_TAPS = 5  # each coordinate spreads over its 5 nearest lattice points
+_S = 0.85  # Gaussian kernel std in bins: Σ w² then varies by 0.6 % between lattice positions,
+# so the score barely depends on where lines sit between bin centres (4 taps: 4 %)
+_C = tuple(float(np.exp(-0.5 * k * k / (_S * _S))) for k in range(_TAPS))
 
 
 @numba.njit(cache=True, inline="always")
 def _gauss(f, w):
-    """Lattice index of the first of the 4 taps of coordinate ``f`` (bins) and their
-    normalised Gaussian weights; two exponentials instead of four (g(x − k) = g(x)·e^{kx/s²}
-    ·e^{−k²/2s²})."""
-    j0 = int(np.floor(f)) - 1
-    x = f - j0  # in [1, 2): distance of f from the first tap
+    """Lattice index of the first of the 5 taps nearest coordinate ``f`` (bins) and their
+    normalised Gaussian weights, from two exponentials: g(x − k) = g(x)·e^{kx/s²}·e^{−k²/2s²}."""
+    j0 = int(np.floor(f + 0.5)) - 2
+    x = f - j0  # in [1.5, 2.5): distance of f from the first tap
     inv = 1.0 / (_S * _S)
     g = np.exp(-0.5 * x * x * inv)
     e = np.exp(x * inv)
-    w[0] = g
-    w[1] = g * e * _C1
-    w[2] = g * e * e * _C2
-    w[3] = g * e * e * e * _C3
-    total = w[0] + w[1] + w[2] + w[3]
+    total = 0.0
+    for t in range(_TAPS):
+        w[t] = g * _C[t]
+        g *= e
+        total += w[t]
     for t in range(_TAPS):
         w[t] /= total
     return j0
@@ -157,6 +158,45 @@ def line_stats(paths, seg, n_a, n_d, origin, threads):
     return out
 
 
+def merge_blocks(scan: NDArray[np.intp], mid: Array, phi: Array, length: Array, odom: Array,
+                 block: int, tol_a: float, tol_d: float) -> Array:
+    """The fitness's primitives: segments of ``block`` consecutive scans that lie on one line
+    merged into one (summed length, length-weighted midpoint and direction), expressed in the
+    robot frame of the block's middle scan and placed by its pose.
+
+    Within a block the scans keep their odometry poses relative to the middle one: over
+    ``block`` scans (a few decimetres of travel) a path's corrections move them by
+    millimetres, while the fitness has 4× fewer primitives to place. Returns rows scan
+    (the anchor), midpoint x, y, cos φ, sin φ, φ, length, sorted by scan.
+    """
+    if len(scan) == 0:
+        return np.zeros((0, 7))
+    if block <= 1:  # every segment on its own
+        return np.ascontiguousarray(np.c_[scan, mid, np.cos(phi), np.sin(phi), phi, length])
+    anchor = np.minimum((scan // block) * block + block // 2, len(odom) - 1)
+    rel = geometry.relative(odom[anchor], odom[scan])  # each scan in its anchor's frame
+    mid = geometry.transform_points(rel, mid[:, None, :])[:, 0]
+    phi = phi + rel[:, 2]
+    scan = anchor
+    phi = np.mod(phi, np.pi)  # a line's orientation, direction-free
+    offset = -np.sin(phi) * mid[:, 0] + np.cos(phi) * mid[:, 1]
+    key = np.c_[scan, np.round(phi / tol_a), np.round(offset / tol_d)].astype(np.int64)
+    _, group = np.unique(key, axis=0, return_inverse=True)
+    group = group.ravel()
+    n = int(group.max()) + 1
+    w = np.bincount(group, weights=length, minlength=n)
+    mx = np.bincount(group, weights=length * mid[:, 0], minlength=n) / w
+    my = np.bincount(group, weights=length * mid[:, 1], minlength=n) / w
+    # mean direction of the doubled angle: orientations near 0 and near π agree
+    c2 = np.bincount(group, weights=length * np.cos(2 * phi), minlength=n)
+    s2 = np.bincount(group, weights=length * np.sin(2 * phi), minlength=n)
+    ang = 0.5 * np.arctan2(s2, c2)
+    first = np.zeros(n, dtype=np.intp)
+    first[group[::-1]] = scan[::-1]
+    out = np.c_[first, mx, my, np.cos(ang), np.sin(ang), ang, w]
+    return np.ascontiguousarray(out[np.argsort(out[:, 0], kind="stable")])
+
+
 @dataclass
 class LineFitness:
     """Scores populations of paths (P, N, 3) on the log's extracted lines."""
@@ -167,6 +207,7 @@ class LineFitness:
     angle_res: float = np.radians(3.0)
     offset_res: float = 0.08
     penalty: float = 0.5
+    merge_scans: int = 4
 
     def __post_init__(self) -> None:
         t = self.lines.table
@@ -177,8 +218,10 @@ class LineFitness:
         length = np.hypot(d[:, 0], d[:, 1])
         phi = np.arctan2(d[:, 1], d[:, 0])
         mid = 0.5 * (p1 + p2)
-        self.seg = np.ascontiguousarray(np.c_[t[:, SCAN], mid, np.cos(phi), np.sin(phi), phi,
-                                              length])
+        self.n_segments = len(t)
+        self.seg = merge_blocks(t[:, SCAN].astype(np.intp), mid, phi, length,
+                                np.asarray(self.reference_path, dtype=np.float64),
+                                self.merge_scans, 0.5 * self.angle_res, 0.5 * self.offset_res)
         self.total_length = float(length.sum())
         # lattice: orientation bins dividing π exactly; offsets from the reference path's start,
         # symmetric about 0 and wide enough for every segment the reference path places
@@ -214,7 +257,7 @@ class LineFitness:
         self.evaluations += len(paths)
         stacking = st[:, 0] / max(self.total_length, 1e-12)
         clusters = st[:, 1]
-        values = stacking / self.f_reference - self.penalty * clusters / len(self.seg)
+        values = stacking / self.f_reference - self.penalty * clusters / self.n_segments
         return FitnessResult(values, {"stacking": stacking, "clusters": clusters,
                                       "segments": np.full(len(paths), float(len(self.seg)))})
 
