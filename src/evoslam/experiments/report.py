@@ -155,6 +155,7 @@ def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str,
                 curves[what].append((t["label"], series))
         plot_best_per_generation(folder / f"best_per_generation_{t['index']}.png",
                                  curves["best"][-1:], title=f"{name}: {t['label']}")
+    write_generations(folder / "generations.md", name, curves["best"])
     titles = {"best": ("comparison.png", "average best fitness"),
               "f1": ("comparison_fitness1.png", "average fitness1 (f1) of the best"),
               "f2": ("comparison_fitness2.png", "average fitness2 (f2) of the best")}
@@ -169,6 +170,23 @@ def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str,
                    default=None)
     return {"name": name, "folder": folder.name, "tests": len(table), "runs": len(runs),
             "failed": len(failed), "best": best, "best_ate": best_ate, "corr": corr}
+
+
+def write_generations(path: Path, name: str, series: list[tuple[str, list[np.ndarray]]],
+                      columns: int = 9) -> None:
+    """The average best fitness of each test at evenly spaced generations (the thesis'
+    per-generation tables); runs of unequal length are cut to the shortest."""
+    if not series:
+        return
+    n = min(len(s) for _, runs in series for s in runs)
+    gens = sorted({round(i * (n - 1) / (columns - 1)) for i in range(columns)})
+    md = [f"# {name}: average best fitness per generation", "",
+          "| test | " + " | ".join(f"gen {g}" for g in gens) + " |",
+          "|---|" + "---|" * len(gens)]
+    for label, runs in series:
+        mean = np.mean([s[:n] for s in runs], axis=0)
+        md.append(f"| {label} | " + " | ".join(f"{mean[g]:.4f}" for g in gens) + " |")
+    path.write_text("\n".join(md) + "\n")
 
 
 def _q(x: list[float]) -> tuple[float, float, float]:
