@@ -113,5 +113,7 @@ def test_lbgaom_reports_its_lines(cli, thesis3, tmp_path):
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "metrics.json").read_text())
     assert m["line_segments"] > 4 * m["scans"] and m["scans_without_lines"] == 0
-    assert m["primitives_per_evaluation"] == m["line_segments"]
+    # collinear segments of 4 consecutive scans are one primitive: fewer, but at least one per
+    # block of scans
+    assert m["scans"] / 4 <= m["primitives_per_evaluation"] < 0.7 * m["line_segments"]
     assert "fitness (lines)" in r.stdout
