@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import re
 from pathlib import Path
 from typing import Any
@@ -131,7 +132,7 @@ def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str,
         # parameters zipped with the method (a per-method budget) do not split the groups
         tied = {k for k in varied if "method" in zipped and k.split(".")[-1] in zipped}
         md += method_comparison(runs, [k for k in varied if k not in tied or k == "method"],
-                                store.history(name), folder)
+                                store.history(name), folder, variants=sorted(tied - {"method"}))
     corr = fitness_accuracy(runs)
     if corr is not None:
         md += ["", f"Fitness against true accuracy over all {corr['n']} runs: Spearman "
@@ -194,10 +195,30 @@ def _q(x: list[float]) -> tuple[float, float, float]:
     return tuple(float(v) for v in np.percentile(a, [50, 25, 75]))  # type: ignore[return-value]
 
 
+def method_label(runs: list[dict[str, Any]], variants: list[str]) -> dict[int, str]:
+    """Label per run index: its method, plus the ``variants`` parameters in which runs of the
+    same method differ (e.g. ``lbgaom (mutation=hom)``)."""
+    values: dict[str, dict[str, set]] = {}
+    for r in runs:
+        for k in variants:
+            values.setdefault(r["params"]["method"], {}).setdefault(k, set()).add(
+                json.dumps(r["params"].get(k)))
+    labels = {}
+    for i, r in enumerate(runs):
+        m = r["params"]["method"]
+        extra = [f"{k.split('.')[-1]}={r['params'].get(k)}" for k in variants
+                 if len(values[m][k]) > 1]
+        labels[i] = f"{m} ({', '.join(extra)})" if extra else m
+    return labels
+
+
 def method_comparison(runs: list[dict[str, Any]], varied: list[str],
                       hist: dict[tuple[str, int], list[dict[str, Any]]], folder: Path,
-                      reference: str = "hom") -> list[str]:
+                      reference: str = "hom", variants: list[str] | None = None) -> list[str]:
     """Methods compared within each setting of the other varied parameters.
+
+    Runs of one method that differ in a ``variants`` parameter (zipped with the method)
+    are compared as separate entries.
 
     Median and interquartile range of best fitness and ATE per method, a two-sided
     Mann–Whitney U test of ``reference`` against each other method, and a figure of
@@ -208,12 +229,13 @@ def method_comparison(runs: list[dict[str, Any]], varied: list[str],
     from evoslam.plots import plot_fitness_vs_evaluations
 
     others = [k for k in varied if k != "method"]
+    label_of = method_label(runs, variants or [])
     groups: dict[tuple, dict[str, list[dict[str, Any]]]] = {}
-    for r in runs:
+    for i, r in enumerate(runs):
         if r["status"] != "ok":
             continue
         g = tuple(r["params"].get(k) for k in others)
-        groups.setdefault(g, {}).setdefault(r["params"]["method"], []).append(r)
+        groups.setdefault(g, {}).setdefault(label_of[i], []).append(r)
     md = ["", "## Comparison of methods", "",
           f"Median [interquartile range] over runs; p: two-sided Mann–Whitney U test of "
           f"{reference} against each method.", ""]
