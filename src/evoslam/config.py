@@ -250,6 +250,8 @@ class OnlineConfig(_Model):
     loop_window_theta: float = Field(default=0.4, gt=0)
     loop_population: int = Field(default=96, ge=2)
     loop_generations: int = Field(default=16, ge=1)
+    loop_points: int = Field(default=120, ge=8)
+    """The wide loop search scores at most this many of the query's points."""
     loop_sigma: float = Field(default=0.3, gt=0)
     """Coarse likelihood field of the wide loop search [m]."""
     loop_min_score: float = Field(default=0.55, ge=0, le=1)
@@ -267,6 +269,14 @@ class OnlineConfig(_Model):
     robust: Literal["huber", "cauchy"] = "huber"
     robust_k: float = Field(default=1.0, gt=0)
     """Robust kernel width, in units of the loop edge's sigma."""
+    final_rounds: int = Field(default=2, ge=0)
+    """After the batch optimisation: rounds of re-matching every processed scan against one
+    global map built from the optimised poses (0: none)."""
+    final_sigma: float = Field(default=0.05, gt=0)
+    """Huber knee [m] of that re-match (its field is an exact distance transform)."""
+    final_prior: float = Field(default=0.01, ge=0)
+    """Weight of the pull towards the optimised pose in that re-match (×|Δ|²/2σ² of the
+    front-end edges' noise)."""
     max_jump: float = Field(default=2.0, gt=0)
     """An odometry step between two scans longer than this [m] is a jump."""
 

@@ -21,7 +21,8 @@ from numpy.typing import NDArray
 from evoslam import geometry
 from evoslam.config import OnlineConfig
 from evoslam.online.kernels import count_in
-from evoslam.online.matcher import Search, match
+from evoslam.online.matcher import Search, evolve, refine
+from evoslam.online.motion import thin
 from evoslam.online.submap import Submap
 
 Array = NDArray[np.float64]
@@ -53,12 +54,29 @@ def candidates(submaps: list[Submap], graph_poses: Array, current: Array, exclud
 
 def search_loop(sm: Submap, query: Array, guess: Array, method: str, cfg: OnlineConfig,
                 rng: np.random.Generator) -> Closure:
-    """Wide search of ``query`` (robot-frame points) around ``guess`` (submap frame)."""
+    """Match ``query`` (robot-frame points) against ``sm`` near ``guess`` (submap frame).
+
+    First the cheap test: Gauss–Newton from the graph's guess (right whenever the
+    graph already holds this place, e.g. after an earlier closure nearby); only
+    if that match fails verification, the wide evolutionary search (on at most
+    ``loop_points`` of the query) and Gauss–Newton with the whole query.
+    """
+    assert sm.coarse is not None and sm.free is not None
+    stages = [sm.coarse, sm.fine]
+    pose, like = refine(stages, query, guess, guess, 0.0, 0.0, cfg.refine_iterations)
+    cl = verify(sm, query, pose, like, cfg)
+    if cl.accepted:
+        return cl
     s = Search(method, cfg.loop_population, cfg.loop_generations,
                np.array([cfg.loop_window_xy, cfg.loop_window_xy, cfg.loop_window_theta]))
-    assert sm.coarse is not None and sm.free is not None
-    pose, like, _ = match(sm.coarse, query, guess, guess, s, rng, cfg.refine_iterations,
-                          refine_field=sm.fine)
+    pose, _, _ = evolve(sm.coarse, thin(query, cfg.loop_points), guess, guess, s, rng)
+    pose, like = refine(stages, query, pose, guess, 0.0, 0.0, cfg.refine_iterations)
+    return verify(sm, query, pose, like, cfg)
+
+
+def verify(sm: Submap, query: Array, pose: Array, like: float, cfg: OnlineConfig) -> Closure:
+    """The closure of ``query`` at ``pose``, accepted if its score and free-space test pass."""
+    assert sm.free is not None
     f = sm.fine
     free = count_in(sm.free, f.origin, f.res, pose, query) / max(len(query), 1)
     ok = like >= cfg.loop_min_score and free <= cfg.loop_max_free

@@ -108,9 +108,16 @@ def match(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
     """Evolutionary search around ``centre`` then local refinement; (pose, mean f, evals)."""
     pose, _, evals = evolve(fld, points, centre, prior, s, rng)
     stages = [fld] if refine_field is None else [fld, refine_field]  # coarse to fine
+    pose, like = refine(stages, points, pose, prior, s.w_xy, s.w_th, iterations)
+    return pose, like, evals
+
+
+def refine(stages: list[Field], points: Array, pose: Array, prior: Array, w_xy: float,
+           w_th: float, iterations: int) -> tuple[Array, float]:
+    """Gauss–Newton on each field in turn (coarse to fine); (pose, mean f on the last)."""
     for f in stages if iterations > 0 else []:
         pose, _ = gauss_newton(f.values, f.origin, f.res, f.sigma, pose, points, prior,
-                               s.w_xy, s.w_th, iterations)
+                               w_xy, w_th, iterations)
     rf = stages[-1]
     like = float(score_poses(rf.values, rf.origin, rf.res, rf.sigma, pose[None], points)[0])
-    return pose, like, evals
+    return pose, like

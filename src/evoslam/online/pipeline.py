@@ -36,6 +36,7 @@ from evoslam.online.motion import (
     single,
     thin,
 )
+from evoslam.online.refine import rematch
 from evoslam.online.submap import Submap
 
 Array = NDArray[np.float64]
@@ -87,6 +88,8 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     submaps: list[Submap] = []
     front: list[Array] = []
     pts_hist: list[Array] = []
+    ends_hist: list[Array] = []
+    hit_hist: list[NDArray[np.bool_]] = []
     graph: PoseGraph | None = None
     stats = {"evaluations": 0, "loop_searches": 0, "loops_accepted": 0, "loops_rejected": 0}
     t_match = t_loop = 0.0
@@ -123,6 +126,8 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
             submaps.append(Submap.start(k, F, oc.submap_size, oc.field_resolution, oc.field_sigma,
                                        oc.field_refresh))
         ends, is_hit = beam_ends(log, int(i), oc.scan_min_range, oc.scan_max_range)
+        ends_hist.append(ends)
+        hit_hist.append(is_hit)
         for sm in submaps:
             if not sm.finished:
                 sm.insert(k, F, ends, is_hit)
@@ -144,6 +149,11 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     assert graph is not None
     tb = time.perf_counter()
     nodes = graph.optimise_batch()
+    if oc.final_rounds and method != "odometry":
+        w = oc.final_prior
+        nodes = rematch(nodes, ends_hist, hit_hist, oc.field_resolution, oc.final_sigma,
+                        w / (2 * oc.odom_sigma_xy**2), w / (2 * oc.odom_sigma_theta**2),
+                        oc.refine_iterations, oc.final_rounds)
     poses = interpolate_poses(chk.odom, log.times, index, nodes)
     info = {"processed_scans": len(index), "submaps": len(submaps), **stats,
             "match_s": t_match, "loop_s": t_loop, "backend_s": time.perf_counter() - tb,

@@ -1,0 +1,59 @@
+"""The final pass: every processed scan re-matched against one map built from the optimised poses.
+
+The pose graph makes the submaps globally consistent but leaves each scan where
+its front-end put it inside its (rigid) submap, so errors of the front-end
+inside a submap and the seams between submaps stay. After the batch
+optimisation one global occupancy grid is cast from all processed scans at
+their optimised poses (its occupied cells only: what was seen through later
+leaves the map), its distance transform gives one field, and Gauss–Newton
+moves every scan (all of its returns, not the thinned set) to that field,
+held near its optimised pose by a prior. Repeated ``rounds`` times, each
+round's map built from the previous round's poses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from evoslam import geometry
+from evoslam.grid.raycast import cast_scans, empty_counts
+from evoslam.online.kernels import gauss_newton
+from evoslam.online.submap import occupied
+
+Array = NDArray[np.float64]
+
+
+def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
+                 res: float) -> tuple[NDArray[np.float32], Array]:
+    """Distance field [m] to the occupied cells of the grid cast from all scans at ``poses``,
+    and its lower-left corner."""
+    world = [geometry.transform_points(p, e) for p, e in zip(poses, ends, strict=True)]
+    allp = np.concatenate([*world, poses[:, :2]])
+    origin = allp.min(axis=0) - 1.0
+    shape = tuple((np.ceil((allp.max(axis=0) + 1.0 - origin) / res).astype(int))[::-1])
+    hit_grid, miss_grid = empty_counts(shape)
+    for p, w, h in zip(poses, world, hits, strict=True):
+        cast_scans(hit_grid, miss_grid, ((p[:2] - origin) / res)[None], ((w - origin) / res)[None],
+                   h[None])
+    occ = occupied(hit_grid, miss_grid)
+    if not occ.any():
+        return np.full(shape, 1e3, dtype=np.float32), origin
+    return (ndimage.distance_transform_edt(~occ) * res).astype(np.float32), origin
+
+
+def rematch(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]], res: float,
+            sigma: float, w_xy: float, w_th: float, iterations: int, rounds: int) -> Array:
+    """Poses of the processed scans after ``rounds`` of map-from-poses, poses-from-map."""
+    poses = np.array(poses, dtype=np.float64)
+    pts = [np.ascontiguousarray(e[h]) for e, h in zip(ends, hits, strict=True)]
+    for _ in range(rounds):
+        fld, origin = global_field(poses, ends, hits, res)
+        out = poses.copy()
+        for k, p in enumerate(poses):
+            if len(pts[k]) >= 3:
+                out[k], _ = gauss_newton(fld, origin, res, sigma, p, pts[k], p, w_xy, w_th,
+                                         iterations)
+        poses = out
+    return poses
