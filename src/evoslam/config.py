@@ -250,6 +250,9 @@ class OnlineConfig(_Model):
     loop_window_theta: float = Field(default=0.4, gt=0)
     loop_population: int = Field(default=96, ge=2)
     loop_generations: int = Field(default=16, ge=1)
+    loop_retry: int = Field(default=10, ge=1)
+    """After a failed wide search against a submap, only the cheap test (Gauss–Newton from
+    the graph's guess) for this many processed scans."""
     loop_points: int = Field(default=120, ge=8)
     """The wide loop search scores at most this many of the query's points."""
     loop_sigma: float = Field(default=0.3, gt=0)

@@ -13,6 +13,7 @@ the fine field, and the match is accepted only when
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,14 +38,15 @@ class Closure:
     accepted: bool
 
 
-def candidates(submaps: list[Submap], graph_poses: Array, current: Array, exclude_from: int,
-               cfg: OnlineConfig) -> list[Submap]:
-    """Finished submaps older than ``exclude_from`` whose centre is near ``current``."""
+def candidates(submaps: list[Submap], node_pose: Callable[[int], Array], current: Array,
+               exclude_from: int, cfg: OnlineConfig) -> list[Submap]:
+    """Finished submaps older than ``exclude_from`` whose centre is near ``current``
+    (``node_pose``: a node's current graph estimate)."""
     out = []
     for sm in submaps[:exclude_from]:
         if not sm.finished:
             continue
-        c = geometry.transform_points(graph_poses[sm.anchor], sm.centre[None])[0]
+        c = geometry.transform_points(node_pose(sm.anchor), sm.centre[None])[0]
         d = float(np.hypot(*(c - current[:2])))
         if d <= cfg.loop_radius:
             out.append((d, sm))
@@ -53,19 +55,20 @@ def candidates(submaps: list[Submap], graph_poses: Array, current: Array, exclud
 
 
 def search_loop(sm: Submap, query: Array, guess: Array, method: str, cfg: OnlineConfig,
-                rng: np.random.Generator) -> Closure:
+                rng: np.random.Generator, wide: bool = True) -> Closure:
     """Match ``query`` (robot-frame points) against ``sm`` near ``guess`` (submap frame).
 
     First the cheap test: Gauss–Newton from the graph's guess (right whenever the
     graph already holds this place, e.g. after an earlier closure nearby); only
     if that match fails verification, the wide evolutionary search (on at most
-    ``loop_points`` of the query) and Gauss–Newton with the whole query.
+    ``loop_points`` of the query) and Gauss–Newton with the whole query — unless
+    ``wide`` is False.
     """
     assert sm.coarse is not None and sm.free is not None
     stages = [sm.coarse, sm.fine]
     pose, like = refine(stages, query, guess, guess, 0.0, 0.0, cfg.refine_iterations)
     cl = verify(sm, query, pose, like, cfg)
-    if cl.accepted:
+    if cl.accepted or not wide:
         return cl
     s = Search(method, cfg.loop_population, cfg.loop_generations,
                np.array([cfg.loop_window_xy, cfg.loop_window_xy, cfg.loop_window_theta]))

@@ -91,7 +91,8 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     ends_hist: list[Array] = []
     hit_hist: list[NDArray[np.bool_]] = []
     graph: PoseGraph | None = None
-    stats = {"evaluations": 0, "loop_searches": 0, "loops_accepted": 0, "loops_rejected": 0}
+    stats = {"evaluations": 0, "loop_searches": 0, "wide_searches": 0, "loops_accepted": 0,
+             "loops_rejected": 0}
     t_match = t_loop = 0.0
     for k, i in enumerate(index):
         full = scan_points(log, int(i), oc)
@@ -179,7 +180,7 @@ def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list
     oc = cfg.online
     # submaps that share scans with the current ones are not loops
     recent = max(0, len(submaps) - 3)
-    cands = candidates(submaps, graph.poses(), graph.pose(k), recent, oc)
+    cands = candidates(submaps, graph.pose, graph.pose(k), recent, oc)
     if not cands:
         return False
     # the query: this scan and the previous few, in this scan's frame
@@ -189,8 +190,13 @@ def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list
     found = False
     for sm in cands:
         guess = geometry.relative(graph.pose(sm.anchor), graph.pose(k))
-        cl = search_loop(sm, query, guess, method, oc, rng)
+        # a wide search that failed here a moment ago would fail again: the cheap test only
+        wide = k - sm.failed_at >= oc.loop_retry
+        cl = search_loop(sm, query, guess, method, oc, rng, wide)
         stats["loop_searches"] += 1
+        stats["wide_searches"] += int(wide and not cl.accepted)
+        if not cl.accepted and wide:
+            sm.failed_at = k
         if cl.accepted:
             graph.add_loop(sm.anchor, k, cl.local)
             stats["loops_accepted"] += 1

@@ -71,6 +71,7 @@ class Submap:
     coarse: Field | None = None
     free: NDArray[np.bool_] | None = None
     centre: Array = field(default_factory=lambda: np.zeros(2))  # mean scan position (anchor)
+    failed_at: int = -(1 << 30)  # the node of the last failed wide loop search against it
 
     @classmethod
     def start(cls, anchor: int, pose: Array, size: float, res: float, sigma: float,
