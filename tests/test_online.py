@@ -18,6 +18,7 @@ from evoslam.online.graph import PoseGraph
 from evoslam.online.matcher import Search, match
 from evoslam.online.motion import check_input, interpolate_poses, motion_filter, scan_points
 from evoslam.online.pipeline import beam_ends, run_online
+from evoslam.online.refine import rematch
 from evoslam.online.submap import Submap
 from evoslam.sim import load_world, simulate
 
@@ -133,6 +134,23 @@ def test_bad_input_is_counted_and_every_scan_gets_a_pose():
     assert step.max() < 1.0  # the jump is not in the result
 
 
+def test_final_rematch_pulls_a_displaced_scan_back_onto_the_map():
+    log, truth = loops_world()
+    idx = np.arange(0, 60, 2)
+    ends, hits = zip(*(beam_ends(log, int(i), 0.1, 30.0) for i in idx), strict=True)
+    poses = truth[idx].copy()
+    poses[15] += [0.06, -0.05, 0.02]  # one scan off by 8 cm and 1.1 deg
+
+    def step_error(p):  # error of each step between consecutive scans (gauge-free)
+        d = geometry.relative(p[:-1], p[1:]) - geometry.relative(truth[idx][:-1], truth[idx][1:])
+        return np.hypot(d[:, 0], d[:, 1]), np.abs(d[:, 2])
+
+    assert step_error(poses)[0][14] > 0.07
+    t, th = step_error(rematch(poses, list(ends), list(hits), 0.05, 0.05, 0.0, 0.0, 10, 1))
+    assert t[14] < 0.015 and t[15] < 0.015 and th[14] < 0.003 and th[15] < 0.003  # 3, 7 mm
+    assert np.delete(t, [14, 15]).max() < 0.03  # the rest stays in place (measured 2 cm)
+
+
 def test_online_end_to_end_on_the_loops_world():
     log, truth = loops_world()
     poses, info = run_online(log, RunConfig(seed=1))
@@ -149,9 +167,12 @@ def test_same_result_from_carmen_and_a_converted_bag(cli, tmp_path):
     write_carmen(clf, log.subset(np.arange(400)), odometry=True)
     bag = tmp_path / "small.bag"
     assert cli("convert", clf, bag).returncode == 0
+    # without the final global re-match, which would spread a late difference to every pose
+    settings = tmp_path / "settings.toml"
+    settings.write_text("[online]\nfinal_rounds = 0\n")
     outs = []
     for src, name in ((clf, "A"), (bag, "B")):
-        r = cli("run", src, "--out", tmp_path / name)
+        r = cli("run", src, "--out", tmp_path / name, "--config", settings)
         assert r.returncode == 0, r.stderr
         outs.append(read_tum(tmp_path / name / "trajectory.tum"))
     assert len(outs[0]) == len(outs[1]) == 400

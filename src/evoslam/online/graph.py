@@ -99,8 +99,7 @@ class PoseGraph:
 
 
 def _poses(values: gtsam.Values, n: int) -> Array:
-    out = np.empty((n, 3))
-    for k in range(n):
-        p = values.atPose2(k)
-        out[k] = (p.x(), p.y(), p.theta())
+    """Nodes 0..n−1 (the only values, keys in order) as an (n, 3) array, in one call."""
+    out = np.asarray(gtsam.utilities.extractPose2(values), dtype=np.float64)
+    assert out.shape == (n, 3)
     return out

@@ -26,9 +26,10 @@ Array = NDArray[np.float64]
 
 
 def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
-                 res: float) -> tuple[NDArray[np.float32], Array]:
-    """Distance field [m] to the occupied cells of the grid cast from all scans at ``poses``,
-    and its lower-left corner."""
+                 res: float, min_hits: int = 2) -> tuple[NDArray[np.float32], Array]:
+    """Distance field [m] to the occupied cells of the grid cast from all scans at ``poses``
+    that at least ``min_hits`` returns fell in (one scan's own stray imprint does not hold
+    it in place), and the field's lower-left corner."""
     world = [geometry.transform_points(p, e) for p, e in zip(poses, ends, strict=True)]
     allp = np.concatenate([*world, poses[:, :2]])
     origin = allp.min(axis=0) - 1.0
@@ -37,7 +38,7 @@ def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
     for p, w, h in zip(poses, world, hits, strict=True):
         cast_scans(hit_grid, miss_grid, ((p[:2] - origin) / res)[None], ((w - origin) / res)[None],
                    h[None])
-    occ = occupied(hit_grid, miss_grid)
+    occ = occupied(hit_grid, miss_grid) & (hit_grid >= min_hits)
     if not occ.any():
         return np.full(shape, 1e3, dtype=np.float32), origin
     return (ndimage.distance_transform_edt(~occ) * res).astype(np.float32), origin
