@@ -138,7 +138,7 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
             ta = time.perf_counter()
             found = close_loops(k, front, pts_hist, submaps, graph, method, cfg, rng, stats)
             if found:
-                graph.update(extra=2)
+                graph.update()
                 graph.refresh()
             t_loop += time.perf_counter() - ta
         if k % 25 == 0:
