@@ -13,6 +13,7 @@ the fine field, and the match is accepted only when
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +22,8 @@ from numpy.typing import NDArray
 from evoslam import geometry
 from evoslam.config import OnlineConfig
 from evoslam.online.kernels import count_in
-from evoslam.online.matcher import Search, match
+from evoslam.online.matcher import Search, evolve, refine
+from evoslam.online.motion import thin
 from evoslam.online.submap import Submap
 
 Array = NDArray[np.float64]
@@ -36,14 +38,15 @@ class Closure:
     accepted: bool
 
 
-def candidates(submaps: list[Submap], graph_poses: Array, current: Array, exclude_from: int,
-               cfg: OnlineConfig) -> list[Submap]:
-    """Finished submaps older than ``exclude_from`` whose centre is near ``current``."""
+def candidates(submaps: list[Submap], node_pose: Callable[[int], Array], current: Array,
+               exclude_from: int, cfg: OnlineConfig) -> list[Submap]:
+    """Finished submaps older than ``exclude_from`` whose centre is near ``current``
+    (``node_pose``: a node's current graph estimate)."""
     out = []
     for sm in submaps[:exclude_from]:
         if not sm.finished:
             continue
-        c = geometry.transform_points(graph_poses[sm.anchor], sm.centre[None])[0]
+        c = geometry.transform_points(node_pose(sm.anchor), sm.centre[None])[0]
         d = float(np.hypot(*(c - current[:2])))
         if d <= cfg.loop_radius:
             out.append((d, sm))
@@ -52,13 +55,31 @@ def candidates(submaps: list[Submap], graph_poses: Array, current: Array, exclud
 
 
 def search_loop(sm: Submap, query: Array, guess: Array, method: str, cfg: OnlineConfig,
-                rng: np.random.Generator) -> Closure:
-    """Wide search of ``query`` (robot-frame points) around ``guess`` (submap frame)."""
+                rng: np.random.Generator, wide: bool = True) -> Closure:
+    """Match ``query`` (robot-frame points) against ``sm`` near ``guess`` (submap frame).
+
+    First the cheap test: Gauss–Newton from the graph's guess (right whenever the
+    graph already holds this place, e.g. after an earlier closure nearby); only
+    if that match fails verification, the wide evolutionary search (on at most
+    ``loop_points`` of the query) and Gauss–Newton with the whole query — unless
+    ``wide`` is False.
+    """
+    assert sm.coarse is not None and sm.free is not None
+    stages = [sm.coarse, sm.fine]
+    pose, like = refine(stages, query, guess, guess, 0.0, 0.0, cfg.refine_iterations)
+    cl = verify(sm, query, pose, like, cfg)
+    if cl.accepted or not wide:
+        return cl
     s = Search(method, cfg.loop_population, cfg.loop_generations,
                np.array([cfg.loop_window_xy, cfg.loop_window_xy, cfg.loop_window_theta]))
-    assert sm.coarse is not None and sm.free is not None
-    pose, like, _ = match(sm.coarse, query, guess, guess, s, rng, cfg.refine_iterations,
-                          refine_field=sm.fine)
+    pose, _, _ = evolve(sm.coarse, thin(query, cfg.loop_points), guess, guess, s, rng)
+    pose, like = refine(stages, query, pose, guess, 0.0, 0.0, cfg.refine_iterations)
+    return verify(sm, query, pose, like, cfg)
+
+
+def verify(sm: Submap, query: Array, pose: Array, like: float, cfg: OnlineConfig) -> Closure:
+    """The closure of ``query`` at ``pose``, accepted if its score and free-space test pass."""
+    assert sm.free is not None
     f = sm.fine
     free = count_in(sm.free, f.origin, f.res, pose, query) / max(len(query), 1)
     ok = like >= cfg.loop_min_score and free <= cfg.loop_max_free

@@ -36,6 +36,7 @@ from evoslam.online.motion import (
     single,
     thin,
 )
+from evoslam.online.refine import rematch
 from evoslam.online.submap import Submap
 
 Array = NDArray[np.float64]
@@ -87,8 +88,11 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     submaps: list[Submap] = []
     front: list[Array] = []
     pts_hist: list[Array] = []
+    ends_hist: list[Array] = []
+    hit_hist: list[NDArray[np.bool_]] = []
     graph: PoseGraph | None = None
-    stats = {"evaluations": 0, "loop_searches": 0, "loops_accepted": 0, "loops_rejected": 0}
+    stats = {"evaluations": 0, "loop_searches": 0, "wide_searches": 0, "loops_accepted": 0,
+             "loops_rejected": 0}
     t_match = t_loop = 0.0
     for k, i in enumerate(index):
         full = scan_points(log, int(i), oc)
@@ -123,6 +127,8 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
             submaps.append(Submap.start(k, F, oc.submap_size, oc.field_resolution, oc.field_sigma,
                                        oc.field_refresh))
         ends, is_hit = beam_ends(log, int(i), oc.scan_min_range, oc.scan_max_range)
+        ends_hist.append(ends)
+        hit_hist.append(is_hit)
         for sm in submaps:
             if not sm.finished:
                 sm.insert(k, F, ends, is_hit)
@@ -132,7 +138,7 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
             ta = time.perf_counter()
             found = close_loops(k, front, pts_hist, submaps, graph, method, cfg, rng, stats)
             if found:
-                graph.update(extra=2)
+                graph.update()
                 graph.refresh()
             t_loop += time.perf_counter() - ta
         if k % 25 == 0:
@@ -144,6 +150,11 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     assert graph is not None
     tb = time.perf_counter()
     nodes = graph.optimise_batch()
+    if oc.final_rounds and method != "odometry":
+        w = oc.final_prior
+        nodes = rematch(nodes, ends_hist, hit_hist, oc.field_resolution, oc.final_sigma,
+                        w / (2 * oc.odom_sigma_xy**2), w / (2 * oc.odom_sigma_theta**2),
+                        oc.refine_iterations, oc.final_rounds)
     poses = interpolate_poses(chk.odom, log.times, index, nodes)
     info = {"processed_scans": len(index), "submaps": len(submaps), **stats,
             "match_s": t_match, "loop_s": t_loop, "backend_s": time.perf_counter() - tb,
@@ -169,7 +180,7 @@ def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list
     oc = cfg.online
     # submaps that share scans with the current ones are not loops
     recent = max(0, len(submaps) - 3)
-    cands = candidates(submaps, graph.poses(), graph.pose(k), recent, oc)
+    cands = candidates(submaps, graph.pose, graph.pose(k), recent, oc)
     if not cands:
         return False
     # the query: this scan and the previous few, in this scan's frame
@@ -179,8 +190,13 @@ def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list
     found = False
     for sm in cands:
         guess = geometry.relative(graph.pose(sm.anchor), graph.pose(k))
-        cl = search_loop(sm, query, guess, method, oc, rng)
+        # a wide search that failed here a moment ago would fail again: the cheap test only
+        wide = k - sm.failed_at >= oc.loop_retry
+        cl = search_loop(sm, query, guess, method, oc, rng, wide)
         stats["loop_searches"] += 1
+        stats["wide_searches"] += int(wide and not cl.accepted)
+        if not cl.accepted and wide:
+            sm.failed_at = k
         if cl.accepted:
             graph.add_loop(sm.anchor, k, cl.local)
             stats["loops_accepted"] += 1
