@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tomllib
 from functools import cache
 
 import numpy as np
@@ -182,4 +183,6 @@ def test_same_result_from_carmen_and_a_converted_bag(cli, tmp_path):
     assert np.abs(outs[0].poses[:, :2] - outs[1].poses[:, :2]).max() < 0.3
     m = json.loads((tmp_path / "A" / "metrics.json").read_text())
     assert m["pipeline"] == "online" and m["method"] == "hom" and m["processed_scans"] > 0
+    used = tomllib.loads((tmp_path / "A" / "config.toml").read_text())
+    assert used["online"]["final_rounds"] == 0  # the settings file took effect
     assert read_log(bag).n_beams == log.n_beams
