@@ -21,12 +21,19 @@ def moved(path: np.ndarray, dx: float, dy: float, dphi: float) -> np.ndarray:
     return geometry.compose(np.broadcast_to(np.array([dx, dy, dphi]), path.shape), path)
 
 
-def test_rigid_motion_of_the_whole_path_barely_changes_the_score(offices):
-    sim, fit = offices
-    shifts = [(dx, dy, np.radians(a)) for a in (0.0, 0.7, 1.5, 2.2, 3.0, 45.0, 90.0)
-              for dx, dy in ((0.0, 0.0), (0.02, 0.0), (0.04, 0.03))]
-    v = fit(np.stack([moved(sim.truth, *s) for s in shifts])).values
-    assert v.max() / v.min() < 1.05
+@pytest.mark.parametrize("route", ["offices", "lab", "hall"])
+def test_rigid_motion_of_the_whole_path_barely_changes_the_score(route):
+    sim = simulate(load_world(f"thesis:{route}"), None, 1)
+    fit = line_fitness(sim.log, RunConfig(method="lbgaom"))[0]
+    start = sim.truth[0]
+    local = geometry.relative(np.broadcast_to(start, sim.truth.shape), sim.truth)
+    paths = []
+    for a in (0.0, 0.7, 1.5, 2.2, 3.0, 45.0, 90.0):  # turned about the start, then shifted
+        for dx, dy in ((0.0, 0.0), (0.02, 0.0), (0.04, 0.03)):
+            pose = geometry.compose(start, np.array([dx, dy, np.radians(a)]))
+            paths.append(geometry.compose(np.broadcast_to(pose, local.shape), local))
+    v = fit(np.stack(paths)).values
+    assert v.max() / v.min() < 1.01  # measured ≤ 0.6 %; the bilinear 2 × 2 kernel: 60 %
 
 
 def test_truth_scores_far_above_odometry_and_perturbed_paths(offices):
@@ -47,7 +54,7 @@ def test_a_wall_along_x_is_one_line_whichever_way_its_orientation_wraps(offices)
     base[:, 2] = fit.reference_path[:, 2]
     a = fit(moved(base, 0.0, 0.0, np.radians(0.5))).values[0]
     b = fit(moved(base, 0.0, 0.0, np.radians(-0.5))).values[0]
-    assert a == pytest.approx(b, rel=0.03)
+    assert a == pytest.approx(b, rel=0.01)  # measured 0.5 %; without the mirroring 1.9 %
 
 
 def test_merging_consecutive_scans_keeps_the_score_and_halves_the_primitives(offices):

@@ -304,3 +304,21 @@ def test_heading_of_generated_path_faces_first_waypoint(tmp_path):
     w = load_world(str(tmp_path / "r.png"))
     d = w.waypoints[1] - w.waypoints[0]
     assert w.start_heading == pytest.approx(math.atan2(d[1], d[0]))
+
+
+def test_named_routes_are_listed_loaded_and_checked(tmp_path):
+    thesis = load_world("thesis")
+    assert thesis.routes == ["hall", "lab", "offices"]
+    lab = load_world("thesis:lab")
+    assert lab.name == "thesis:lab" and lab.routes == thesis.routes
+    assert len(lab.waypoints) == 12 and not np.array_equal(lab.waypoints[:12],
+                                                             thesis.waypoints[:12])
+    with pytest.raises(InputError, match="no route 'attic'.*hall, lab, offices"):
+        load_world("thesis:attic")
+    plan = tmp_path / "two.txt"
+    plan.write_text("route: S 1 S\nroute.back: 1 S 1\nplan:\n#####\n#S.1#\n#####\n")
+    assert load_world(plan).routes == ["back"]
+    back = load_world(f"{plan}:back")
+    np.testing.assert_allclose(back.waypoints[0], load_world(plan).waypoints[1])
+    with pytest.raises(InputError, match="no route"):
+        load_world(f"{plan}:front")

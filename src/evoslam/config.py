@@ -193,8 +193,8 @@ class LBGAOMConfig(_Model):
     mutation: Literal["gaussian", "hom"] = "gaussian"
     sigma: float = Field(default=0.25, gt=0)
     """Gaussian mutation step as a fraction of each gene's bound."""
-    angle_res: float = Field(default=0.0523599, gt=0)
-    """Orientation bin of the line clusters [rad] (default 3°)."""
+    angle_res: float = Field(default=0.0523599, gt=0, le=0.5236)
+    """Orientation bin of the line clusters [rad] (default 3°, at most 30°)."""
     offset_res: float = Field(default=0.08, gt=0)
     """Offset bin of the line clusters [m]."""
     penalty: float = Field(default=0.5, ge=0)

@@ -145,11 +145,12 @@ def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None,
     if isinstance(fitness, PathFitness):
         extra["primitives_per_evaluation"] = fitness.cells_per_path
     track = None
+    t0 = time.perf_counter()
     if cfg.ga.track_truth and truth is not None:
         def track(path: Array) -> dict[str, float]:
+            wall = time.perf_counter() - t0  # before the ATE, whose cost is not the search's
             err = metrics.trajectory_error(log.times, path, truth.times, truth.poses)[0]
-            return {"ate": err["ate_rmse"], "wall_s": time.perf_counter() - t0}
-    t0 = time.perf_counter()
+            return {"ate": err["ate_rmse"], "wall_s": wall}
     res = optimise(cfg, chrom, fitness, np.random.default_rng(cfg.seed), progress, track)
     dt = time.perf_counter() - t0
     info = {

@@ -98,11 +98,10 @@ def _one_path(path, seg, n_a, n_d, origin, grid, touched):
         my = py + s * seg[i, 1] + c * seg[i, 2]
         ux = c * seg[i, 3] - s * seg[i, 4]  # world direction, by angle addition
         uy = s * seg[i, 3] + c * seg[i, 4]
-        phi = seg[i, 5] + pt
         if uy < 0.0 or (uy == 0.0 and ux < 0.0):
             ux, uy = -ux, -uy
-            phi += np.pi
-        phi = phi % np.pi  # orientation in [0, π), consistent with the flipped direction
+        # orientation in [0, π) from the flipped direction itself, so the two always agree
+        phi = np.arctan2(uy, ux)
         ia = _gauss(phi * inv_a, wa)
         idd = _gauss((-uy * mx + ux * my) * inv_d + c_d, wd)
         length = seg[i, 6]
@@ -166,9 +165,11 @@ def merge_blocks(scan: NDArray[np.intp], mid: Array, phi: Array, length: Array, 
 
     Within a block the scans keep their odometry poses relative to the middle one: over
     ``block`` scans (a few decimetres of travel) a path's corrections move them by
-    millimetres, while the fitness has 4× fewer primitives to place. Returns rows scan
+    millimetres, while the fitness has about half as many primitives to place. Returns rows scan
     (the anchor), midpoint x, y, cos φ, sin φ, φ, length, sorted by scan.
     """
+    keep = length > 0  # a zero-length segment has no direction
+    scan, mid, phi, length = scan[keep], mid[keep], phi[keep], length[keep]
     if len(scan) == 0:
         return np.zeros((0, 7))
     if block <= 1:  # every segment on its own
@@ -227,10 +228,12 @@ class LineFitness:
         # symmetric about 0 and wide enough for every segment the reference path places
         self.n_a = max(1, round(np.pi / self.angle_res))
         ref = np.asarray(self.reference_path, dtype=np.float64)
-        reach = float(np.hypot(*(ref[:, :2] - ref[0, :2]).T).max()) if len(ref) else 0.0
+        # a decoded path stays within its arc length (stretched by at most the distance bound,
+        # < 10 %) of its start, so no candidate places a line off the lattice
+        reach = 1.1 * float(np.hypot(*np.diff(ref[:, :2], axis=0).T).sum()) if len(ref) else 0.0
         if len(self.seg):
             reach += float(np.hypot(self.seg[:, 1], self.seg[:, 2]).max())
-        c_d = int(np.ceil((1.2 * reach + 2.0) / self.offset_res))
+        c_d = int(np.ceil((reach + 2.0) / self.offset_res))
         self.n_d = 2 * c_d + 1
         self.origin = np.array([ref[0, 0], ref[0, 1], self.offset_res]) if len(ref) else \
             np.array([0.0, 0.0, self.offset_res])
@@ -248,6 +251,9 @@ class LineFitness:
         paths = np.asarray(paths, dtype=np.float64)
         if paths.ndim == 2:
             paths = paths[None]
+        if paths.shape[1:] != (len(self.reference_path), 3):
+            raise ValueError(f"paths of shape {paths.shape[1:]}: expected one pose per scan, "
+                             f"({len(self.reference_path)}, 3)")
         if len(self.seg) == 0:
             z = np.zeros(len(paths))
             self.evaluations += len(paths)

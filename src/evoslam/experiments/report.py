@@ -54,6 +54,12 @@ def _std(xs: list[float | None]) -> float | None:
     return float(np.std(v, ddof=1)) if len(v) > 1 else (0.0 if v else None)
 
 
+def fitness_kind(run: dict[str, Any]) -> str:
+    """Which fitness scored a run: line fitness (LBGAOM) and Layer 1/2 are different scales."""
+    m = run.get("metrics") or {}
+    return "lines" if "line_segments" in m else f"layer {m.get('layer', '?')}"
+
+
 def test_table(runs: list[dict[str, Any]], varied: list[str]) -> list[dict[str, Any]]:
     """Per test (in test order): parameters, per-run best fitness, mean/std, ATE, IoU, failures."""
     tests: dict[str, dict[str, Any]] = {}
@@ -166,7 +172,9 @@ def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str,
             plot_best_per_generation(folder / fname, series, ylabel=label,
                                      title=f"{name}: {label} per generation")
     ok = [t for t in table if t["mean"] is not None]
-    best = max(ok, key=lambda t: t["mean"]) if ok else None
+    mixed = len({fitness_kind(r) for r in runs if r["status"] == "ok"}) > 1
+    # fitness values of different kinds are not comparable: no "best" across them
+    best = max(ok, key=lambda t: t["mean"]) if ok and not mixed else None
     best_ate = min((t for t in ok if t["ate_mean"] is not None), key=lambda t: t["ate_mean"],
                    default=None)
     return {"name": name, "folder": folder.name, "tests": len(table), "runs": len(runs),
@@ -176,17 +184,22 @@ def report_experiment(store: Store, exp: dict[str, Any], out: Path) -> dict[str,
 def write_generations(path: Path, name: str, series: list[tuple[str, list[np.ndarray]]],
                       columns: int = 9) -> None:
     """The average best fitness of each test at evenly spaced generations (the thesis'
-    per-generation tables); runs of unequal length are cut to the shortest."""
+    per-generation tables); each test's runs are cut to its shortest run."""
     if not series:
         return
-    n = min(len(s) for _, runs in series for s in runs)
-    gens = sorted({round(i * (n - 1) / (columns - 1)) for i in range(columns)})
+    lengths = {len(s) for _, runs in series for s in runs}
+    same = len({min(len(s) for s in runs) for _, runs in series}) == 1
+    head = [f"{round(100 * i / (columns - 1))} %" for i in range(columns)]
     md = [f"# {name}: average best fitness per generation", "",
-          "| test | " + " | ".join(f"gen {g}" for g in gens) + " |",
-          "|---|" + "---|" * len(gens)]
+          "Columns: generation as a share of each test's shortest run"
+          + (f" ({min(lengths) - 1} generations)." if same else " (generation in brackets)."),
+          "", "| test | " + " | ".join(head) + " |", "|---|" + "---|" * columns]
     for label, runs in series:
+        n = min(len(s) for s in runs)
         mean = np.mean([s[:n] for s in runs], axis=0)
-        md.append(f"| {label} | " + " | ".join(f"{mean[g]:.4f}" for g in gens) + " |")
+        gens = [round(i * (n - 1) / (columns - 1)) for i in range(columns)]
+        cells = [f"{mean[g]:.4f}" if same else f"{mean[g]:.4f} ({g})" for g in gens]
+        md.append(f"| {label} | " + " | ".join(cells) + " |")
     path.write_text("\n".join(md) + "\n")
 
 
@@ -253,8 +266,9 @@ def method_comparison(runs: list[dict[str, Any]], varied: list[str],
             fm, f25, f75 = _q(fit)
             p_f = p_a = None
             if ref is not None and method != reference:
-                p_f = float(mannwhitneyu([r["best_fitness"] for r in ref], fit,
-                                         alternative="two-sided").pvalue)
+                if fitness_kind(ref[0]) == fitness_kind(rs[0]):  # only on the same scale
+                    p_f = float(mannwhitneyu([r["best_fitness"] for r in ref], fit,
+                                             alternative="two-sided").pvalue)
                 ref_ate = [r["ate"] for r in ref if r["ate"] is not None]
                 if ate and ref_ate:
                     p_a = float(mannwhitneyu(ref_ate, ate, alternative="two-sided").pvalue)
@@ -309,6 +323,7 @@ def time_to_accuracy(by_method: dict[str, list[dict[str, Any]]],
     tracked = {m: [hist[(r["test"], r["run"])] for r in rs if (r["test"], r["run"]) in hist
                    and "wall_s" in hist[(r["test"], r["run"])][-1]["terms"]]
                for m, rs in by_method.items()}
+    untracked = sorted(m for m, hs in tracked.items() if not hs)
     tracked = {m: hs for m, hs in tracked.items() if hs}
     if not tracked:
         return []
@@ -332,6 +347,9 @@ def time_to_accuracy(by_method: dict[str, list[dict[str, Any]]],
         md.append(f"| {m} | {prim:.0f} | {speed:.0f} | {wall[m]:.2f} | {final[m]:.3f} | "
                   f"{at:.3f} | {_num(float(np.median(times)) if times else None, '.2f')} | "
                   f"{len(times)}/{len(hs)} |")
+    if untracked:
+        md += ["", f"Not tracked (GA, HOM and LBGAOM record per-generation ATE): "
+               f"{', '.join(untracked)}."]
     return md
 
 
@@ -339,8 +357,11 @@ def fitness_accuracy(runs: list[dict[str, Any]]) -> dict[str, float] | None:
     """Spearman correlation of best fitness and ATE over the successful runs (None: no truth)."""
     from scipy.stats import spearmanr
 
-    pairs = [(r["best_fitness"], r["ate"]) for r in runs
-             if r["status"] == "ok" and r["ate"] is not None and r["best_fitness"] is not None]
+    ok = [r for r in runs if r["status"] == "ok"]
+    if len({fitness_kind(r) for r in ok}) > 1:
+        return None  # line and pixel fitness are different scales
+    pairs = [(r["best_fitness"], r["ate"]) for r in ok
+             if r["ate"] is not None and r["best_fitness"] is not None]
     if len(pairs) < 3:
         return None
     f, a = np.array(pairs).T
