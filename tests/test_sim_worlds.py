@@ -313,7 +313,7 @@ def test_named_routes_are_listed_loaded_and_checked(tmp_path):
     assert lab.name == "thesis:lab" and lab.routes == thesis.routes
     assert len(lab.waypoints) == 12 and not np.array_equal(lab.waypoints[:12],
                                                              thesis.waypoints[:12])
-    with pytest.raises(InputError, match="no route 'attic'.*hall, lab, offices"):
+    with pytest.raises(InputError, match=r"no route 'attic'.*hall, lab, offices"):
         load_world("thesis:attic")
     plan = tmp_path / "two.txt"
     plan.write_text("route: S 1 S\nroute.back: 1 S 1\nplan:\n#####\n#S.1#\n#####\n")
