@@ -19,7 +19,7 @@ from evoslam.online.graph import PoseGraph
 from evoslam.online.matcher import Search, match
 from evoslam.online.motion import check_input, interpolate_poses, motion_filter, scan_points
 from evoslam.online.pipeline import beam_ends, run_online
-from evoslam.online.refine import rematch
+from evoslam.online.refine import match_all, rematch
 from evoslam.online.submap import Submap
 from evoslam.sim import load_world, simulate
 
@@ -150,6 +150,28 @@ def test_final_rematch_pulls_a_displaced_scan_back_onto_the_map():
     t, th = step_error(rematch(poses, list(ends), list(hits), 0.05, 0.05, 0.0, 0.0, 10, 1))
     assert t[14] < 0.015 and t[15] < 0.015 and th[14] < 0.003 and th[15] < 0.003  # 3, 7 mm
     assert np.delete(t, [14, 15]).max() < 0.03  # the rest stays in place (measured 2 cm)
+
+
+def test_skipped_scans_are_matched_to_the_final_map():
+    log, truth = loops_world()
+    idx = np.arange(0, 60, 2)  # the processed scans; the odd ones were skipped
+    ends, hits = zip(*(beam_ends(log, int(i), 0.1, 30.0) for i in idx), strict=True)
+    fields = []
+    done = rematch(truth[idx], list(ends), list(hits), 0.05, 0.05, 0.0, 0.0, 10, 1,
+                   lambda f, o: fields.append((f, o)))
+    assert len(fields) == 1
+    odd = idx + 1
+    guess = truth[odd] + [0.05, -0.04, 0.015]  # interpolation off by 6 cm and 0.9 deg
+    pts = [scan_points(log, int(i), OnlineConfig()) for i in odd]
+    out = match_all(*fields[0], 0.05, 0.05, guess, pts, 0.0, 0.0, 10)
+
+    def step_error(p):  # the step from each processed scan to the skipped one after it
+        d = geometry.relative(done, p) - geometry.relative(truth[idx], truth[odd])
+        return np.hypot(d[:, 0], d[:, 1]), np.abs(geometry.wrap(d[:, 2]))
+
+    assert np.median(step_error(guess)[0]) > 0.06
+    t, th = step_error(out)
+    assert np.median(t) < 0.025 and th.max() < 0.006  # measured 1.8 cm, 0.004 rad
 
 
 def test_online_end_to_end_on_the_loops_world():

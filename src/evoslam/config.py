@@ -280,6 +280,9 @@ class OnlineConfig(_Model):
     global map built from the optimised poses (0: none)."""
     final_sigma: float = Field(default=0.05, gt=0)
     """Huber knee [m] of that re-match (its field is an exact distance transform)."""
+    final_all: bool = True
+    """Also match the scans the motion filter skipped against the final global map
+    (Gauss–Newton from their odometry-interpolated pose), so every pose comes from the laser."""
     final_prior: float = Field(default=0.01, ge=0)
     """Weight of the pull towards the optimised pose in that re-match (×|Δ|²/2σ² of the
     front-end edges' noise)."""

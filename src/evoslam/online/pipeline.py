@@ -36,7 +36,7 @@ from evoslam.online.motion import (
     single,
     thin,
 )
-from evoslam.online.refine import rematch
+from evoslam.online.refine import match_all, rematch
 from evoslam.online.submap import Submap
 
 Array = NDArray[np.float64]
@@ -150,12 +150,19 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     assert graph is not None
     tb = time.perf_counter()
     nodes = graph.optimise_batch()
+    final: list[tuple[NDArray[np.float32], Array]] = []
+    w = oc.final_prior
+    w_xy, w_th = w / (2 * oc.odom_sigma_xy**2), w / (2 * oc.odom_sigma_theta**2)
     if oc.final_rounds and method != "odometry":
-        w = oc.final_prior
         nodes = rematch(nodes, ends_hist, hit_hist, oc.field_resolution, oc.final_sigma,
-                        w / (2 * oc.odom_sigma_xy**2), w / (2 * oc.odom_sigma_theta**2),
-                        oc.refine_iterations, oc.final_rounds)
+                        w_xy, w_th, oc.refine_iterations, oc.final_rounds,
+                        (lambda f, o: final.append((f, o))) if oc.final_all else None)
     poses = interpolate_poses(chk.odom, log.times, index, nodes)
+    if final:
+        rest = np.setdiff1d(np.flatnonzero(chk.usable), index)
+        pts = [scan_points(log, int(i), oc) for i in rest]
+        poses[rest] = match_all(*final[0], oc.field_resolution, oc.final_sigma, poses[rest],
+                                pts, w_xy, w_th, oc.refine_iterations)
     info = {"processed_scans": len(index), "submaps": len(submaps), **stats,
             "match_s": t_match, "loop_s": t_loop, "backend_s": time.perf_counter() - tb,
             "online_s": time.perf_counter() - t0, "input": chk.counts,

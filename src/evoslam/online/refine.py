@@ -13,6 +13,8 @@ round's map built from the previous round's poses.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
@@ -45,8 +47,11 @@ def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
 
 
 def rematch(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]], res: float,
-            sigma: float, w_xy: float, w_th: float, iterations: int, rounds: int) -> Array:
-    """Poses of the processed scans after ``rounds`` of map-from-poses, poses-from-map."""
+            sigma: float, w_xy: float, w_th: float, iterations: int, rounds: int,
+            extra: Callable[[NDArray[np.float32], Array], None] | None = None) -> Array:
+    """Poses of the processed scans after ``rounds`` of map-from-poses, poses-from-map;
+    ``extra(field, origin)`` is then called with the map built from the final poses (to
+    match other scans against it)."""
     poses = np.array(poses, dtype=np.float64)
     pts = [np.ascontiguousarray(e[h]) for e, h in zip(ends, hits, strict=True)]
     for _ in range(rounds):
@@ -57,4 +62,19 @@ def rematch(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]], res:
                 out[k], _ = gauss_newton(fld, origin, res, sigma, p, pts[k], p, w_xy, w_th,
                                          iterations)
         poses = out
+    if extra is not None:
+        extra(*global_field(poses, ends, hits, res))
     return poses
+
+
+def match_all(fld: NDArray[np.float32], origin: Array, res: float, sigma: float,
+              guesses: Array, points: list[Array], w_xy: float, w_th: float,
+              iterations: int) -> Array:
+    """Gauss–Newton of each scan (points (K, 2), robot frame) to ``fld`` from its guess,
+    held near it by the prior; scans with fewer than 3 points keep their guess."""
+    out = np.array(guesses, dtype=np.float64)
+    for k, p in enumerate(out):
+        if len(points[k]) >= 3:
+            out[k], _ = gauss_newton(fld, origin, res, sigma, p.copy(), points[k], p.copy(),
+                                     w_xy, w_th, iterations)
+    return out
