@@ -139,19 +139,17 @@ def normal_equations(field, origin, res, sigma, pose, points, prior, w_xy, w_th)
     return cost, g, H
 
 
-def gauss_newton(field: NDArray[np.float32], origin: Array, res: float, sigma: float,
-                 pose: Array, points: Array, prior: Array, w_xy: float, w_th: float,
-                 iterations: int) -> tuple[Array, float]:
-    """Levenberg–Marquardt-damped Gauss–Newton on the cost of :func:`normal_equations`."""
-    pose = np.asarray(pose, dtype=np.float64).copy()
+@numba.njit(cache=True, nogil=True)
+def _lm(field, origin, res, sigma, pose, points, prior, w_xy, w_th, iterations):
+    """The loop of :func:`gauss_newton`, compiled (no Python overhead per iteration)."""
+    pose = pose.copy()
     cost, g, H = normal_equations(field, origin, res, sigma, pose, points, prior, w_xy, w_th)
     lam = 1e-3
     for _ in range(iterations):
         A = H + lam * np.diag(np.diag(H) + 1e-9)
-        try:
-            step = np.linalg.solve(A, -g)
-        except np.linalg.LinAlgError:
+        if abs(np.linalg.det(A)) < 1e-300:
             break
+        step = np.linalg.solve(A, -g)
         cand = pose + step
         c2, g2, H2 = normal_equations(field, origin, res, sigma, cand, points, prior, w_xy,
                                       w_th)
@@ -162,4 +160,15 @@ def gauss_newton(field: NDArray[np.float32], origin: Array, res: float, sigma: f
                 break
         else:
             lam *= 10.0
-    return pose, float(cost)
+    return pose, cost
+
+
+def gauss_newton(field: NDArray[np.float32], origin: Array, res: float, sigma: float,
+                 pose: Array, points: Array, prior: Array, w_xy: float, w_th: float,
+                 iterations: int) -> tuple[Array, float]:
+    """Levenberg–Marquardt-damped Gauss–Newton on the cost of :func:`normal_equations`."""
+    out, cost = _lm(field, np.asarray(origin, dtype=np.float64), float(res), float(sigma),
+                    np.asarray(pose, dtype=np.float64), np.ascontiguousarray(points, np.float64),
+                    np.asarray(prior, dtype=np.float64), float(w_xy), float(w_th),
+                    int(iterations))
+    return out, float(cost)
