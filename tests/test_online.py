@@ -19,7 +19,7 @@ from evoslam.online.graph import PoseGraph
 from evoslam.online.matcher import Search, match
 from evoslam.online.motion import check_input, interpolate_poses, motion_filter, scan_points
 from evoslam.online.pipeline import beam_ends, run_online
-from evoslam.online.refine import match_all, rematch
+from evoslam.online.refine import global_field, match_all, rematch
 from evoslam.online.submap import Submap
 from evoslam.sim import load_world, simulate
 
@@ -150,6 +150,20 @@ def test_final_rematch_pulls_a_displaced_scan_back_onto_the_map():
     t, th = step_error(rematch(poses, list(ends), list(hits), 0.05, 0.05, 0.0, 0.0, 10, 1))
     assert t[14] < 0.015 and t[15] < 0.015 and th[14] < 0.003 and th[15] < 0.003  # 3, 7 mm
     assert np.delete(t, [14, 15]).max() < 0.03  # the rest stays in place (measured 2 cm)
+
+
+def test_final_map_places_a_wall_between_cell_centres():
+    x = np.arange(-1.0, 1.0, 0.01)
+    wall = np.stack([x, np.full_like(x, 1.013)], -1)  # 1.3 cm above a cell's lower edge
+    poses = np.zeros((2, 3))
+    ends, hits = [wall, wall], [np.ones(len(x), bool)] * 2
+    plain, origin = global_field(poses, ends, hits, 0.05)
+    sub, origin2 = global_field(poses, ends, hits, 0.05, centroids=True)
+    assert np.allclose(origin, origin2)
+    col = int((0.0 - origin[0]) / 0.05)
+    row = int((1.125 - origin[1]) / 0.05)  # the cell centre two cells above the wall's
+    assert abs(plain[row, col] - 0.1) < 1e-6  # to the wall cell's centre (1.025)
+    assert abs(sub[row, col] - 0.112) < 1e-3  # to the wall itself
 
 
 def test_skipped_scans_are_matched_to_the_final_map():

@@ -278,11 +278,14 @@ class OnlineConfig(_Model):
     final_rounds: int = Field(default=2, ge=0)
     """After the batch optimisation: rounds of re-matching every processed scan against one
     global map built from the optimised poses (0: none)."""
-    final_sigma: float = Field(default=0.05, gt=0)
+    final_sigma: float = Field(default=0.03, gt=0)
     """Huber knee [m] of that re-match (its field is an exact distance transform)."""
     final_all: bool = True
     """Also match the scans the motion filter skipped against the final global map
     (Gauss–Newton from their odometry-interpolated pose), so every pose comes from the laser."""
+    final_centroids: bool = True
+    """The final map's distances are to the mean of the returns in the nearest occupied cell
+    (walls between cell centres) instead of to the cell's centre."""
     final_prior: float = Field(default=0.01, ge=0)
     """Weight of the pull towards the optimised pose in that re-match (×|Δ|²/2σ² of the
     front-end edges' noise)."""

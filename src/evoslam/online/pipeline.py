@@ -156,7 +156,8 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     if oc.final_rounds and method != "odometry":
         nodes = rematch(nodes, ends_hist, hit_hist, oc.field_resolution, oc.final_sigma,
                         w_xy, w_th, oc.refine_iterations, oc.final_rounds,
-                        (lambda f, o: final.append((f, o))) if oc.final_all else None)
+                        (lambda f, o: final.append((f, o))) if oc.final_all else None,
+                        oc.final_centroids)
     poses = interpolate_poses(chk.odom, log.times, index, nodes)
     if final:
         rest = np.setdiff1d(np.flatnonzero(chk.usable), index)

@@ -28,10 +28,12 @@ Array = NDArray[np.float64]
 
 
 def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
-                 res: float, min_hits: int = 2) -> tuple[NDArray[np.float32], Array]:
+                 res: float, min_hits: int = 2, centroids: bool = False
+                 ) -> tuple[NDArray[np.float32], Array]:
     """Distance field [m] to the occupied cells of the grid cast from all scans at ``poses``
     that at least ``min_hits`` returns fell in (one scan's own stray imprint does not hold
-    it in place), and the field's lower-left corner."""
+    it in place), and the field's lower-left corner. ``centroids``: distances to the mean
+    of the returns in the nearest such cell instead of its centre (walls off the grid)."""
     world = [geometry.transform_points(p, e) for p, e in zip(poses, ends, strict=True)]
     allp = np.concatenate([*world, poses[:, :2]])
     origin = allp.min(axis=0) - 1.0
@@ -43,19 +45,42 @@ def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
     occ = occupied(hit_grid, miss_grid) & (hit_grid >= min_hits)
     if not occ.any():
         return np.full(shape, 1e3, dtype=np.float32), origin
-    return (ndimage.distance_transform_edt(~occ) * res).astype(np.float32), origin
+    if not centroids:
+        return (ndimage.distance_transform_edt(~occ) * res).astype(np.float32), origin
+    # sub-cell walls: the distance to the mean of the returns in the nearest occupied cell
+    ret = np.concatenate([w[h] for w, h in zip(world, hits, strict=True)]) - origin
+    col = np.clip((ret[:, 0] / res).astype(np.intp), 0, shape[1] - 1)
+    row = np.clip((ret[:, 1] / res).astype(np.intp), 0, shape[0] - 1)
+    flat = row * shape[1] + col
+    n = np.bincount(flat, minlength=occ.size).astype(np.float64)
+    cx = np.bincount(flat, ret[:, 0], occ.size) / np.maximum(n, 1)
+    cy = np.bincount(flat, ret[:, 1], occ.size) / np.maximum(n, 1)
+    empty = n == 0  # an occupied cell no return fell in (cast rounding): its centre
+    rr, cc = np.divmod(np.arange(occ.size), shape[1])
+    cx[empty] = (cc[empty] + 0.5) * res
+    cy[empty] = (rr[empty] + 0.5) * res
+    ir, ic = ndimage.distance_transform_edt(~occ, return_distances=False,
+                                            return_indices=True)
+    near = (ir * shape[1] + ic).ravel()
+    del ir, ic
+    gx = (np.arange(shape[1]) + 0.5) * res
+    gy = (np.arange(shape[0]) + 0.5) * res
+    dx = gx[None, :] - cx[near].reshape(shape)
+    dy = gy[:, None] - cy[near].reshape(shape)
+    return np.hypot(dx, dy).astype(np.float32), origin
 
 
 def rematch(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]], res: float,
             sigma: float, w_xy: float, w_th: float, iterations: int, rounds: int,
-            extra: Callable[[NDArray[np.float32], Array], None] | None = None) -> Array:
+            extra: Callable[[NDArray[np.float32], Array], None] | None = None,
+            centroids: bool = False) -> Array:
     """Poses of the processed scans after ``rounds`` of map-from-poses, poses-from-map;
     ``extra(field, origin)`` is then called with the map built from the final poses (to
     match other scans against it)."""
     poses = np.array(poses, dtype=np.float64)
     pts = [np.ascontiguousarray(e[h]) for e, h in zip(ends, hits, strict=True)]
     for _ in range(rounds):
-        fld, origin = global_field(poses, ends, hits, res)
+        fld, origin = global_field(poses, ends, hits, res, centroids=centroids)
         out = poses.copy()
         for k, p in enumerate(poses):
             if len(pts[k]) >= 3:
@@ -63,7 +88,7 @@ def rematch(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]], res:
                                          iterations)
         poses = out
     if extra is not None:
-        extra(*global_field(poses, ends, hits, res))
+        extra(*global_field(poses, ends, hits, res, centroids=centroids))
     return poses
 
 
