@@ -5,8 +5,9 @@ match it against the oldest active submap with the chosen evolutionary
 optimiser (motion prior in the score) and Gauss–Newton, insert it into the
 active submaps, add a node with its front-end edge to the GTSAM pose graph,
 and every few scans search older nearby submaps for a loop closure. At the
-end the graph is optimised in batch and every scan gets a pose (the others
-interpolated with odometry between processed scans).
+end the graph is optimised in batch, every processed scan is re-matched against
+one global map, and every scan gets a pose (the others interpolated with
+odometry between processed scans, then matched against the final map).
 
 Front-end poses live in their own frame (never moved by loop closures), so
 submaps stay rigid; the graph moves whole submaps with their anchor nodes.

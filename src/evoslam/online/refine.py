@@ -8,7 +8,10 @@ their optimised poses (its occupied cells only: what was seen through later
 leaves the map), its distance transform gives one field, and Gauss–Newton
 moves every scan (all of its returns, not the thinned set) to that field,
 held near its optimised pose by a prior. Repeated ``rounds`` times, each
-round's map built from the previous round's poses.
+round's map built from the previous round's poses. The field's distances go to
+the mean of the returns in the nearest occupied cell (walls lie between cell
+centres). Then the scans the motion filter skipped are matched once against
+the map from the final poses (:func:`match_all`), from their interpolated poses.
 """
 
 from __future__ import annotations
