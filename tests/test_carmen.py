@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from evoslam.errors import InputError
+from evoslam.errors import InputError, InputWarning
 from evoslam.io import read_log
 from evoslam.io.carmen import flaser_angles, infer_max_range, read_carmen, write_carmen
 
@@ -115,8 +115,28 @@ def test_gzip_plain_and_truncated(tmp_path):
     assert len(read_carmen(gz)) == 2000
     cut = tmp_path / "cut.clf.gz"
     cut.write_bytes(gz.read_bytes()[: len(gz.read_bytes()) // 2])
-    with pytest.raises(InputError, match="truncated or corrupt"):
-        read_carmen(cut)
+    with pytest.warns(InputWarning, match=r"cut\.clf\.gz:\d+: the compressed data ends"):
+        head = read_carmen(cut)
+    # every complete line before the cut, none after; the scans are the first ones, intact
+    assert 100 < len(head) < 2000
+    np.testing.assert_array_equal(head.times, np.arange(len(head), dtype=float))
+    broken = bytearray(gz.read_bytes())
+    broken[len(broken) // 2: len(broken) // 2 + 64] = bytes(64)  # corrupt in the middle
+    bad = tmp_path / "bad.clf.gz"
+    bad.write_bytes(bytes(broken))
+    with pytest.raises(InputError, match=r"bad\.clf\.gz:\d+: "):  # garbage is an error
+        read_carmen(bad)
+
+
+def test_a_log_that_ends_mid_line_keeps_its_complete_lines(tmp_path):
+    text = "".join(flaser(t=float(i)) for i in range(5))
+    p = write(tmp_path, text + flaser(t=5.0)[:25])  # the last line cut off, no newline
+    with pytest.warns(InputWarning, match=r"log\.clf:6: the log ends mid-line"):
+        log = read_carmen(p)
+    assert len(log) == 5
+    # a malformed line that is not the last is still an error
+    with pytest.raises(InputError, match=r":6:"):
+        read_carmen(write(tmp_path, text + flaser(t=5.0)[:25] + "\n" + flaser(t=6.0)))
 
 
 def test_max_range_inference():

@@ -11,6 +11,7 @@ import json
 import math
 import sys
 import time
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -32,7 +33,7 @@ from rich.progress import (
 from rich.table import Table
 
 from evoslam import __version__
-from evoslam.errors import ConfigError, EvoslamError, InputError
+from evoslam.errors import ConfigError, EvoslamError, InputError, InputWarning
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   rich_markup_mode=None,
@@ -570,7 +571,19 @@ def _main(version: Annotated[bool, typer.Option("--version", callback=_version,
     """2D laser SLAM by evolutionary optimisation."""
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Input warnings are one line for the user; others keep Python's format."""
+    if issubclass(category, InputWarning):
+        sys.stderr.write(f"warning: {message}\n")
+    else:
+        _python_showwarning(message, category, filename, lineno, file, line)
+
+
+_python_showwarning = warnings.showwarning
+
+
 def main() -> None:
+    warnings.showwarning = _show_warning
     try:
         app()
     except EvoslamError as exc:

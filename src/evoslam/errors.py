@@ -26,5 +26,10 @@ class InputError(EvoslamError):
         super().__init__(where + message)
 
 
+class InputWarning(UserWarning):
+    """Bad input that evoslam works around (a partial last line, a truncated .gz): the result
+    is correct for the rest of the input. The CLI prints it as ``warning: ...``."""
+
+
 class ConfigError(EvoslamError):
     """An invalid setting; the message names the key."""

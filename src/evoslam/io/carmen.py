@@ -21,6 +21,7 @@ import gzip
 import io
 import math
 import os
+import warnings
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -32,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam import geometry
-from evoslam.errors import InputError
+from evoslam.errors import InputError, InputWarning
 from evoslam.log import Log, OdometryStream
 
 Array = NDArray[np.float64]
@@ -226,8 +227,26 @@ _PARSERS = {**{k: _parse_flaser for k in FLASER_TYPES},
             **{k: _parse_rawlaser for k in RAWLASER_TYPES}}
 
 
+def _record(ln: _Line) -> LaserRecord | OdomRecord | None:
+    """The record of one line (None: a message type evoslam skips)."""
+    kind = ln.fields[0]
+    if kind == "ODOM":
+        return _parse_odom(ln)
+    if kind in _PARSERS:
+        return _PARSERS[kind](ln)
+    if kind not in SKIPPED_TYPES:
+        raise ln.fail(f"unknown message type {kind[:40]!r}; expected a CARMEN message "
+                      "(FLASER, ROBOTLASER1, RAWLASER1..4, ODOM, PARAM, SYNC, ...) or a # "
+                      "comment")
+    return None
+
+
 def iter_records(path: str | Path) -> Iterator[LaserRecord | OdomRecord]:
-    """Stream the laser and odometry records of a CARMEN log, line by line."""
+    """Stream the laser and odometry records of a CARMEN log, line by line.
+
+    A log cut off mid-line (a partial last line without its newline, or a .gz stream that
+    ends early) keeps every complete line before the cut, with an :class:`InputWarning`.
+    """
     spath = str(path)
     lineno = 0
     with open_text(path) as fh:
@@ -236,19 +255,24 @@ def iter_records(path: str | Path) -> Iterator[LaserRecord | OdomRecord]:
                 fields = text.split()
                 if not fields or fields[0].startswith("#"):
                     continue
-                kind = fields[0]
-                ln = _Line(spath, lineno, fields)
-                if kind == "ODOM":
-                    yield _parse_odom(ln)
-                elif kind in _PARSERS:
-                    yield _PARSERS[kind](ln)
-                elif kind not in SKIPPED_TYPES:
-                    raise ln.fail(f"unknown message type {kind[:40]!r}; expected a CARMEN "
-                                  "message (FLASER, ROBOTLASER1, RAWLASER1..4, ODOM, PARAM, "
-                                  "SYNC, ...) or a # comment")
-        except (EOFError, gzip.BadGzipFile, zlib.error) as exc:
-            raise InputError(f"compressed data ends or breaks after this line ({exc}); "
-                             "the .gz file is truncated or corrupt", spath, lineno) from None
+                try:
+                    rec = _record(_Line(spath, lineno, fields))
+                except InputError:
+                    if text.endswith("\n"):
+                        raise
+                    warnings.warn(InputWarning(
+                        f"{spath}:{lineno}: the log ends mid-line; its partial last line is "
+                        "ignored"), stacklevel=2)
+                    return
+                if rec is not None:
+                    yield rec
+        except EOFError:
+            warnings.warn(InputWarning(
+                f"{spath}:{lineno}: the compressed data ends here (truncated .gz); the lines "
+                "before are used"), stacklevel=2)
+        except (gzip.BadGzipFile, zlib.error) as exc:
+            raise InputError(f"compressed data breaks after this line ({exc}); the .gz file "
+                             "is corrupt", spath, lineno) from None
 
 
 def infer_max_range(ranges: Array) -> float:
