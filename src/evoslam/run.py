@@ -193,7 +193,10 @@ def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
     image = OccupancyGrid.from_log(log, poses, cfg.grid).to_image(cfg.grid)
     raw_image = None
     if cfg.method != "odometry":
-        raw_image = OccupancyGrid.from_log(log, log.odom, cfg.grid).to_image(cfg.grid)
+        # the raw-odometry map is a picture only, unless a true map is there to score it
+        raw_grid = cfg.grid if truth else cfg.grid.model_copy(
+            update={"beam_stride": max(2, cfg.grid.beam_stride)})
+        raw_image = OccupancyGrid.from_log(log, log.odom, raw_grid).to_image(raw_grid)
     m: dict[str, Any] = {
         "method": cfg.method,
         "pipeline": cfg.pipeline,

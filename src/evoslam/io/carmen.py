@@ -351,7 +351,10 @@ def read_carmen(path: str | Path, laser: str | None = None,
 
 
 def _fmt(values: Array, spec: str) -> str:
-    return " ".join(format(float(v), spec) for v in values)
+    """Space-separated numbers; ``%``-formatting a whole row at once (the same digits as
+    ``format(v, spec)``) is several times faster than formatting each number."""
+    vals = values.tolist()
+    return " ".join([f"%{spec}"] * len(vals)) % tuple(vals)
 
 
 def write_carmen(path: str | Path, log: Log, poses: Array | None = None,
