@@ -92,9 +92,10 @@ def test_store_resumes_without_duplicates_and_records_failures(tmp_path):
     exp = load_experiment(p)
     store = Store(tmp_path / "x.db")
     counts = run_experiment(exp, store, workers=1)
-    assert counts == {"total": 4, "skipped": 0, "ok": 2, "error": 2}
+    assert counts == {"total": 4, "skipped": 0, "ok": 2, "error": 2, "stale": 0,
+                      "stale_example": None}
     again = run_experiment(exp, store, workers=1)  # failed runs are retried, ok ones skipped
-    assert again["skipped"] == 2 and again["error"] == 2
+    assert again["skipped"] == 2 and again["error"] == 2 and again["stale"] == 0
     store.close()
     rows = stored(tmp_path / "x.db")
     assert len(rows) == 4
@@ -259,3 +260,17 @@ def test_tracked_runs_record_ate_and_time_per_generation_and_report_time_to_accu
     assert "Accuracy against wall time" in md
     assert "| lbgaom |" in md and "| ga |" in md
     assert md.count("### ") == 1  # the per-method budget does not split the comparison
+
+
+def test_resume_warns_when_stored_runs_have_other_settings(cli, tmp_path):
+    p = write(tmp_path, TRACK.replace("track_truth = true", "track_truth = false"))
+    db = tmp_path / "s.db"
+    first = cli("experiment", p, "--db", db, "--workers", "1")
+    assert first.returncode == 0 and "warning" not in first.stderr
+    again = cli("experiment", p, "--db", db, "--workers", "1")
+    assert again.returncode == 0 and "warning" not in again.stderr  # same settings: silent
+    changed = cli("experiment", p, "--db", db, "--workers", "1", "--set", "base.q=5")
+    assert changed.returncode == 0
+    assert "4 already stored" in changed.stdout
+    assert "warning: 4 stored runs were made with other settings" in changed.stderr
+    assert "ga.q: 3 → 5" in changed.stderr

@@ -534,6 +534,10 @@ def experiment(
         store.close()
     out_console.print(f"{exp.name}: {counts['ok']} runs done, {counts['error']} failed, "
                       f"{counts['skipped']} already stored (of {counts['total']}); store: {path}")
+    if counts["stale"]:
+        sys.stderr.write(f"warning: {counts['stale']} stored runs were made with other settings "
+                         f"than these (e.g. {counts['stale_example']}); they are kept — delete "
+                         "them or use a new --db to re-run them\n")
 
 
 @app.command()

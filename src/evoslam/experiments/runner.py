@@ -23,20 +23,37 @@ from evoslam.experiments.task import RunTask, execute
 Progress = Callable[[dict[str, Any]], None]
 
 
-def pending_tasks(exp: Experiment, store: Store) -> tuple[list[RunTask], dict[str, dict]]:
-    """Tasks of the runs not yet stored, and each test's parameters by test key."""
+def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
+    """The first key (dotted) whose value differs between two settings trees, as
+    ``key: old → new``."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            d = _first_difference(a.get(k), b.get(k), f"{prefix}{k}.")
+            if d:
+                return d
+        return None
+    return None if a == b else f"{prefix[:-1]}: {a!r} → {b!r}"
+
+
+def pending_tasks(exp: Experiment, store: Store
+                  ) -> tuple[list[RunTask], dict[str, dict], list[str]]:
+    """Tasks of the runs not yet stored, each test's parameters by test key, and how the
+    stored runs' settings differ from the current ones (one entry per stale run)."""
     done = store.finished(exp.name)
-    tasks, params = [], {}
+    tasks, params, stale = [], {}, []
     for test in exp.tests():
         params[test.key] = test.params
         for run in range(exp.runs):
-            if (test.key, run) in done:
-                continue
             seed = exp.run_seed(test, run)
-            cfg = exp.config(test, seed)
-            tasks.append(RunTask(exp.name, test.key, test.index, run, seed,
-                                 cfg.model_dump(mode="json"), exp.data_source(test)))
-    return tasks, params
+            cfg = exp.config(test, seed).model_dump(mode="json")
+            if (test.key, run) in done:
+                diff = _first_difference(done[(test.key, run)], cfg)
+                if diff:
+                    stale.append(diff)
+                continue
+            tasks.append(RunTask(exp.name, test.key, test.index, run, seed, cfg,
+                                 exp.data_source(test)))
+    return tasks, params, stale
 
 
 def _local(tasks: list[RunTask], workers: int) -> Iterator[dict[str, Any]]:
@@ -78,12 +95,17 @@ def _dask(tasks: list[RunTask], scheduler: str) -> Iterator[dict[str, Any]]:
 
 def run_experiment(exp: Experiment, store: Store, workers: int | None = None,
                    scheduler: str | None = None, progress: Progress | None = None
-                   ) -> dict[str, int]:
-    """Execute the pending runs of ``exp``, storing each as it finishes."""
+                   ) -> dict[str, Any]:
+    """Execute the pending runs of ``exp``, storing each as it finishes.
+
+    Stored runs are kept even when their settings differ from the current ones (a default
+    changed since): ``counts["stale"]`` says how many, ``stale_example`` how."""
     store.register(exp.name, exp.source, exp.to_dict(), exp.varied)
-    tasks, params = pending_tasks(exp, store)
+    tasks, params, stale = pending_tasks(exp, store)
     total = len(exp.tests()) * exp.runs
-    counts = {"total": total, "skipped": total - len(tasks), "ok": 0, "error": 0}
+    counts: dict[str, Any] = {"total": total, "skipped": total - len(tasks), "ok": 0,
+                              "error": 0, "stale": len(stale),
+                              "stale_example": stale[0] if stale else None}
     if not tasks:
         return counts
     stream = _dask(tasks, scheduler) if scheduler else _local(

@@ -92,11 +92,12 @@ class Store:
                 " varied=excluded.varied",
                 (name, source, json.dumps(spec, sort_keys=True), json.dumps(varied), time.time()))
 
-    def finished(self, experiment: str) -> set[tuple[str, int]]:
-        """(test, run) pairs stored with status ok (failed runs are retried on resume)."""
-        rows = self.db.execute("SELECT test, run FROM runs WHERE experiment=? AND status='ok'",
-                               (experiment,))
-        return {(t, r) for t, r in rows}
+    def finished(self, experiment: str) -> dict[tuple[str, int], dict[str, Any]]:
+        """(test, run) → stored configuration of the runs with status ok (failed runs are
+        retried on resume)."""
+        rows = self.db.execute("SELECT test, run, config FROM runs WHERE experiment=? AND "
+                               "status='ok'", (experiment,))
+        return {(t, r): json.loads(c) for t, r, c in rows}
 
     def save(self, experiment: str, params: dict[str, Any], result: dict[str, Any]) -> None:
         """Store one finished run and its history in one transaction."""
