@@ -64,14 +64,12 @@ def _concat(a: FitnessResult, b: FitnessResult) -> FitnessResult:
 class Mutation(Protocol):
     """Mutates children in place of the GA's fixed mutation; may score them itself.
 
-    ``done`` ∈ [0, 1] is how much of the run (generations or evaluation budget)
-    has passed. Returns the new genes, their fitness (or None: the GA scores
-    them) and the number of paths it scored.
+    Returns the new genes, their fitness (or None: the GA scores them) and the
+    number of paths it scored.
     """
 
     def __call__(self, children: Array, parent_rank: Array, score: Fitness,
-                 rng: np.random.Generator, done: float = 0.0
-                 ) -> tuple[Array, FitnessResult | None, int]: ...
+                 rng: np.random.Generator) -> tuple[Array, FitnessResult | None, int]: ...
 
 
 @dataclass
@@ -83,8 +81,7 @@ class FixedMutation:
     bounds: Array
 
     def __call__(self, children: Array, parent_rank: Array, score: Fitness,
-                 rng: np.random.Generator, done: float = 0.0
-                 ) -> tuple[Array, FitnessResult | None, int]:
+                 rng: np.random.Generator) -> tuple[Array, FitnessResult | None, int]:
         out, _ = fixed_mutation(children, self.p, self.step, self.bounds, rng)
         return out, None, 0
 
@@ -138,8 +135,7 @@ def run_ga(chrom: PathChromosome, fitness: Fitness, cfg: GAConfig, rng: np.rando
         children = np.concatenate([c1, c2])[:n_child]
         rank = ranks(fit.values)
         parent_rank = np.concatenate([rank[pa], rank[pb]])[:n_child]
-        done = min(1.0, max((gen - 1) / cfg.generations, evaluations / budget))
-        children, child_fit, used = mutation(children, parent_rank, score, rng, done)
+        children, child_fit, used = mutation(children, parent_rank, score, rng)
         if child_fit is None:
             child_fit = score(children)
             used += len(children)

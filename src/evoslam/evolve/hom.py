@@ -54,8 +54,7 @@ class HOMMutation:
     bounds: Array
 
     def __call__(self, children: Array, parent_rank: Array, score: Fitness,
-                 rng: np.random.Generator, done: float = 0.0
-                 ) -> tuple[Array, FitnessResult, int]:
+                 rng: np.random.Generator) -> tuple[Array, FitnessResult, int]:
         n, G = children.shape
         K = self.cfg.n_mutation
         chosen = rng.random((n, G)) < self.p  # scattered genes

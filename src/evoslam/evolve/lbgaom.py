@@ -276,8 +276,7 @@ class GaussianMutation:
     sigma: float
     bounds: Array
 
-    def __call__(self, children: Array, parent_rank: Array, score, rng: np.random.Generator,
-                 done: float = 0.0):
+    def __call__(self, children: Array, parent_rank: Array, score, rng: np.random.Generator):
         mask = rng.random(children.shape) < self.p
         step = rng.normal(size=children.shape) * self.sigma * self.bounds
         return np.clip(children + mask * step, -self.bounds, self.bounds), None, 0
