@@ -182,7 +182,7 @@ def merge_blocks(scan: NDArray[np.intp], mid: Array, phi: Array, length: Array, 
     phi = np.mod(phi, np.pi)  # a line's orientation, direction-free
     offset = -np.sin(phi) * mid[:, 0] + np.cos(phi) * mid[:, 1]
     key = np.c_[scan, np.round(phi / tol_a), np.round(offset / tol_d)].astype(np.int64)
-    _, group = np.unique(key, axis=0, return_inverse=True)
+    groups, group = np.unique(key, axis=0, return_inverse=True)  # sorted: by scan first
     group = group.ravel()
     n = int(group.max()) + 1
     w = np.bincount(group, weights=length, minlength=n)
@@ -192,10 +192,7 @@ def merge_blocks(scan: NDArray[np.intp], mid: Array, phi: Array, length: Array, 
     c2 = np.bincount(group, weights=length * np.cos(2 * phi), minlength=n)
     s2 = np.bincount(group, weights=length * np.sin(2 * phi), minlength=n)
     ang = 0.5 * np.arctan2(s2, c2)
-    first = np.zeros(n, dtype=np.intp)
-    first[group[::-1]] = scan[::-1]
-    out = np.c_[first, mx, my, np.cos(ang), np.sin(ang), ang, w]
-    return np.ascontiguousarray(out[np.argsort(out[:, 0], kind="stable")])
+    return np.ascontiguousarray(np.c_[groups[:, 0], mx, my, np.cos(ang), np.sin(ang), ang, w])
 
 
 @dataclass
