@@ -109,3 +109,21 @@ def test_decode_zero_genes_is_odometry_and_genes_act():
     assert path.shape == odom.shape
     turned = chrom.decode(genes)[0]
     assert turned[-1, 2] - odom[-1, 2] == pytest.approx(0.01 * chrom.n_segments)
+
+
+def test_decode_is_the_integral_of_the_corrected_increments():
+    """The numba decoder against the definition: scale each step's translation, add its share
+    of the segment's heading correction, compose with geometry.integrate."""
+    from evoslam import geometry
+
+    rng = np.random.default_rng(5)
+    steps = np.c_[rng.uniform(0.05, 0.2, 300), rng.normal(0, 0.01, 300), rng.normal(0, 0.1, 300)]
+    odom = geometry.integrate(np.array([2.0, 1.0, 3.0]), steps)
+    chrom = PathChromosome.from_odometry(odom, GAConfig(segment_length=1.5))
+    genes = rng.uniform(-1, 1, (7, chrom.n_genes)) * chrom.bounds
+    scale = 1.0 + genes[:, 0::2][:, chrom.segment]
+    corrected = np.broadcast_to(chrom.steps, (7, *chrom.steps.shape)).copy()
+    corrected[..., :2] *= scale[..., None]
+    corrected[..., 2] += genes[:, 1::2][:, chrom.segment] * chrom.share
+    np.testing.assert_allclose(chrom.decode(genes), geometry.integrate(chrom.start, corrected),
+                               atol=1e-9)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -68,11 +69,28 @@ class PathChromosome:
 
     def decode(self, genes: Array) -> Array:
         """Paths (P, N, 3) of genes (P, G)."""
-        genes = np.atleast_2d(np.asarray(genes, dtype=np.float64))
-        scale = 1.0 + genes[:, 0::2][:, self.segment]  # (P, N-1)
-        dphi = genes[:, 1::2][:, self.segment] * self.share
-        steps = np.empty((len(genes), *self.steps.shape))
-        steps[..., 0] = self.steps[:, 0] * scale
-        steps[..., 1] = self.steps[:, 1] * scale
-        steps[..., 2] = self.steps[:, 2] + dphi
-        return geometry.integrate(self.start, steps)
+        genes = np.ascontiguousarray(np.atleast_2d(np.asarray(genes, dtype=np.float64)))
+        return _decode(self.start, self.steps, self.segment, self.share, genes)
+
+
+@numba.njit(cache=True, parallel=True)
+def _decode(start, steps, segment, share, genes):
+    """:func:`geometry.integrate` of the corrected increments, one path per thread: the
+    population's paths are decoded in one pass instead of through (P, N) temporaries."""
+    P = genes.shape[0]
+    n = steps.shape[0]
+    out = np.empty((P, n + 1, 3))
+    for p in numba.prange(P):
+        x, y, th = start[0], start[1], start[2]
+        out[p, 0, 0], out[p, 0, 1] = x, y
+        out[p, 0, 2] = (th + np.pi) % (2.0 * np.pi) - np.pi
+        for i in range(n):
+            g = 2 * segment[i]
+            scale = 1.0 + genes[p, g]
+            c, s = np.cos(th), np.sin(th)
+            x += (c * steps[i, 0] - s * steps[i, 1]) * scale
+            y += (s * steps[i, 0] + c * steps[i, 1]) * scale
+            th += steps[i, 2] + genes[p, g + 1] * share[i]
+            out[p, i + 1, 0], out[p, i + 1, 1] = x, y
+            out[p, i + 1, 2] = (th + np.pi) % (2.0 * np.pi) - np.pi
+    return out
