@@ -86,32 +86,37 @@ def equal_time(seeds: int, evaluations: int) -> None:
           f"{evaluations} evaluations; LBGAOM's ATE is read at the GA's run time")
     print(f"{'path':>15} {'seed':>4} {'odometry':>9} {'GA time':>8} {'GA ATE':>7} "
           f"{'LB ATE':>7} {'GA evals':>9} {'LB evals':>9}")
-    wins = total = 0
+    verdicts = []
     for world in ("thesis:offices", "thesis:lab", "thesis:hall"):
+        ates: dict[str, list[float]] = {"ga": [], "lbgaom": []}
         for seed in range(1, seeds + 1):
             sim = simulate(load_world(world), None, seed)
             truth = Trajectory(sim.log.times, sim.truth)
             out = {}
-            for method, n in (("ga", evaluations), ("lbgaom", 8 * evaluations)):
+            for method, n in (("ga", evaluations), ("lbgaom", 12 * evaluations)):
                 cfg = RunConfig(pipeline="path", method=method, seed=seed,
                                 ga={"generations": 100000, "max_evaluations": n,
                                     "track_truth": True})
                 out[method] = estimate(sim.log, cfg, truth=truth)[2]
             t = out["ga"][-1]["wall_s"]
             within = [h for h in out["lbgaom"] if h["wall_s"] <= t] or out["lbgaom"][:1]
-            ga_ate, lb_ate = out["ga"][-1]["ate"], within[-1]["ate"]
-            total += 1
-            wins += lb_ate <= ga_ate
+            ates["ga"].append(out["ga"][-1]["ate"])
+            ates["lbgaom"].append(within[-1]["ate"])
             odo = trajectory_error(sim.log.times, sim.log.odom, truth.times, truth.poses)[0]
-            print(f"{world:>15} {seed:>4} {odo['ate_rmse']:>9.3f} {t:>7.2f}s {ga_ate:>7.3f} "
-                  f"{lb_ate:>7.3f} {out['ga'][-1]['evaluations']:>9} "
-                  f"{within[-1]['evaluations']:>9}")
-    print(f"   LBGAOM no worse than the GA at equal wall time on {wins} of {total} runs")
+            print(f"{world:>15} {seed:>4} {odo['ate_rmse']:>9.3f} {t:>7.2f}s "
+                  f"{ates['ga'][-1]:>7.3f} {ates['lbgaom'][-1]:>7.3f} "
+                  f"{out['ga'][-1]['evaluations']:>9} {within[-1]['evaluations']:>9}")
+        ga, lb = float(np.median(ates["ga"])), float(np.median(ates["lbgaom"]))
+        verdicts.append(f"{world}: median ATE LBGAOM {lb:.3f} m, GA {ga:.3f} m "
+                        f"({'no worse' if lb <= ga else 'worse'})")
+    print("   at equal wall time (median over seeds; target: LBGAOM no worse on every path):")
+    for v in verdicts:
+        print(f"   {v}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--evaluations", type=int, default=3000,
                     help="the GA's budget; LBGAOM runs until the GA's wall time")
     a = ap.parse_args()

@@ -199,7 +199,7 @@ class LBGAOMConfig(_Model):
     """Offset bin of the line clusters [m]."""
     penalty: float = Field(default=0.5, ge=0)
     """Weight of the line-cluster count (clusters per segment)."""
-    merge_scans: int = Field(default=4, ge=1)
+    merge_scans: int = Field(default=12, ge=1)
     """Consecutive scans whose collinear segments become one primitive, placed by the
     block's middle scan (1: every scan's segments on their own)."""
     lines: LineConfig = LineConfig()

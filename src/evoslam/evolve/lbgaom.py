@@ -3,9 +3,9 @@
 The search space is a set of lines instead of pixels: every scan's segments
 (:mod:`evoslam.lines`, extracted once) are placed by the candidate path, and the
 fitness looks only at them — a few segments per scan instead of hundreds of
-beams and thousands of cells. Collinear segments of 4 consecutive scans are
+beams and thousands of cells. Collinear segments of 12 consecutive scans are
 merged into one primitive placed by the middle scan's pose (see
-:func:`merge_blocks`), which halves what an evaluation places.
+:func:`merge_blocks`), which leaves about a sixth of the segments to place.
 
 Line fitness. A placed segment has an orientation φ ∈ [0, π) and an offset d
 of its (infinite) line from the start of the path. Each segment's length is
@@ -48,26 +48,27 @@ Array = NDArray[np.float64]
 _TAPS = 5  # each coordinate spreads over its 5 nearest lattice points
 _S = 0.85  # Gaussian kernel std in bins: Σ w² then varies by 0.6 % between lattice positions,
 # so the score barely depends on where lines sit between bin centres (4 taps: 4 %)
-_C = tuple(float(np.exp(-0.5 * k * k / (_S * _S))) for k in range(_TAPS))
+_TABLE = 4096  # the weights are tabulated over a bin in steps of 1/4096 (0.02 mm, 0.0007°)
+
+
+def _weight_table() -> Array:
+    """Normalised Gaussian weights of the 5 taps nearest a coordinate, for each of _TABLE + 1
+    positions of the coordinate between two bin centres (row j: fraction j / _TABLE)."""
+    frac = np.arange(_TABLE + 1) / _TABLE  # f − round(f) + 0.5 ∈ [0, 1]
+    k = np.arange(_TAPS) - _TAPS // 2
+    g = np.exp(-0.5 * ((frac[:, None] - 0.5) - k[None, :]) ** 2 / (_S * _S))
+    return np.ascontiguousarray(g / g.sum(axis=1, keepdims=True))
+
+
+_W = _weight_table()
 
 
 @numba.njit(cache=True, inline="always")
-def _gauss(f, w):
-    """Lattice index of the first of the 5 taps nearest coordinate ``f`` (bins) and their
-    normalised Gaussian weights, from two exponentials: g(x − k) = g(x)·e^{kx/s²}·e^{−k²/2s²}."""
-    j0 = int(np.floor(f + 0.5)) - 2
-    x = f - j0  # in [1.5, 2.5): distance of f from the first tap
-    inv = 1.0 / (_S * _S)
-    g = np.exp(-0.5 * x * x * inv)
-    e = np.exp(x * inv)
-    total = 0.0
-    for t in range(_TAPS):
-        w[t] = g * _C[t]
-        g *= e
-        total += w[t]
-    for t in range(_TAPS):
-        w[t] /= total
-    return j0
+def _taps(f):
+    """Lattice index of the first of the 5 taps nearest coordinate ``f`` (bins) and the row
+    of their weights in ``_W``: a table lookup instead of five exponentials."""
+    c = np.floor(f + 0.5)
+    return int(c) - _TAPS // 2, int((f - c + 0.5) * _TABLE + 0.5)
 
 
 @numba.njit(cache=True)
@@ -80,11 +81,8 @@ def _one_path(path, seg, n_a, n_d, origin, grid, touched):
     about 0, so a line whose orientation wraps past π lands at the mirrored offset (it is the
     same line with its direction reversed).
     """
-    inv_a = n_a / np.pi
     c_d = (n_d - 1) // 2
     inv_d = 1.0 / origin[2]
-    wa = np.empty(_TAPS)
-    wd = np.empty(_TAPS)
     n_touched = 0
     last = -1
     c = s = px = py = pt = 0.0
@@ -98,12 +96,17 @@ def _one_path(path, seg, n_a, n_d, origin, grid, touched):
         my = py + s * seg[i, 1] + c * seg[i, 2]
         ux = c * seg[i, 3] - s * seg[i, 4]  # world direction, by angle addition
         uy = s * seg[i, 3] + c * seg[i, 4]
-        if uy < 0.0 or (uy == 0.0 and ux < 0.0):
+        # orientation in [0, π): the direction's angle less whole turns of π; an odd number
+        # of them reverses the direction, so orientation and offset always agree
+        theta = (seg[i, 5] + pt) / np.pi
+        half = np.floor(theta)
+        phi = theta - half  # in units of π
+        if half % 2 != 0:
             ux, uy = -ux, -uy
-        # orientation in [0, π) from the flipped direction itself, so the two always agree
-        phi = np.arctan2(uy, ux)
-        ia = _gauss(phi * inv_a, wa)
-        idd = _gauss((-uy * mx + ux * my) * inv_d + c_d, wd)
+        ia, ra = _taps(phi * n_a)
+        idd, rd = _taps((-uy * mx + ux * my) * inv_d + c_d)
+        wa = _W[ra]
+        wd = _W[rd]
         length = seg[i, 6]
         if ia >= 0 and ia + _TAPS <= n_a and idd >= 0 and idd + _TAPS <= n_d:
             for ta in range(_TAPS):  # the common case: no wrap, no lattice edge
@@ -157,16 +160,59 @@ def line_stats(paths, seg, n_a, n_d, origin, threads):
     return out
 
 
+@numba.njit(cache=True)
+def _cluster(block, phi, offset, length, tol_a, tol_d):
+    """Cluster id of each segment: within a block, segments are taken longest first and join
+    the first cluster whose line (that of its longest segment) is within ``tol_a`` in
+    orientation and ``tol_d`` in offset, else start one. Orientations are in [0, π): a line
+    near π is compared with the one near 0 at the mirrored offset. ``block`` is sorted."""
+    n = len(block)
+    out = np.empty(n, np.int64)
+    rep_a = np.empty(n)
+    rep_d = np.empty(n)
+    n_clusters = 0
+    i = 0
+    while i < n:
+        j = i
+        while j < n and block[j] == block[i]:
+            j += 1
+        first = n_clusters
+        for k in np.argsort(-length[i:j]) + i:
+            hit = -1
+            for c in range(first, n_clusters):
+                da = phi[k] - rep_a[c]
+                dd = offset[k] - rep_d[c]
+                if da > 0.5 * np.pi:  # the same line seen with its direction reversed
+                    da -= np.pi
+                    dd = -offset[k] - rep_d[c]
+                elif da < -0.5 * np.pi:
+                    da += np.pi
+                    dd = -offset[k] - rep_d[c]
+                if abs(da) <= tol_a and abs(dd) <= tol_d:
+                    hit = c
+                    break
+            if hit < 0:
+                rep_a[n_clusters] = phi[k]
+                rep_d[n_clusters] = offset[k]
+                hit = n_clusters
+                n_clusters += 1
+            out[k] = hit
+        i = j
+    return out
+
+
 def merge_blocks(scan: NDArray[np.intp], mid: Array, phi: Array, length: Array, odom: Array,
                  block: int, tol_a: float, tol_d: float) -> Array:
     """The fitness's primitives: segments of ``block`` consecutive scans that lie on one line
-    merged into one (summed length, length-weighted midpoint and direction), expressed in the
-    robot frame of the block's middle scan and placed by its pose.
+    (within ``tol_a`` and ``tol_d`` of its longest segment) merged into one (summed length,
+    length-weighted midpoint and direction), expressed in the robot frame of the block's
+    middle scan and placed by its pose.
 
-    Within a block the scans keep their odometry poses relative to the middle one: over
-    ``block`` scans (a few decimetres of travel) a path's corrections move them by
-    millimetres, while the fitness has about half as many primitives to place. Returns rows scan
-    (the anchor), midpoint x, y, cos φ, sin φ, φ, length, sorted by scan.
+    Within a block the scans keep their odometry poses relative to the middle one: a path's
+    corrections would move them by at most the distance bound times half the block's travel
+    (about 2 cm for 12 scans on the simulated worlds, a quarter of an offset bin), while the
+    fitness has several times fewer primitives to place. Returns rows scan (the anchor),
+    midpoint x, y, cos φ, sin φ, φ, length, sorted by scan.
     """
     keep = length > 0  # a zero-length segment has no direction
     scan, mid, phi, length = scan[keep], mid[keep], phi[keep], length[keep]
@@ -177,13 +223,12 @@ def merge_blocks(scan: NDArray[np.intp], mid: Array, phi: Array, length: Array, 
     anchor = np.minimum((scan // block) * block + block // 2, len(odom) - 1)
     rel = geometry.relative(odom[anchor], odom[scan])  # each scan in its anchor's frame
     mid = geometry.transform_points(rel, mid[:, None, :])[:, 0]
-    phi = phi + rel[:, 2]
-    scan = anchor
-    phi = np.mod(phi, np.pi)  # a line's orientation, direction-free
+    phi = np.mod(phi + rel[:, 2], np.pi)  # a line's orientation, direction-free
     offset = -np.sin(phi) * mid[:, 0] + np.cos(phi) * mid[:, 1]
-    key = np.c_[scan, np.round(phi / tol_a), np.round(offset / tol_d)].astype(np.int64)
-    groups, group = np.unique(key, axis=0, return_inverse=True)  # sorted: by scan first
-    group = group.ravel()
+    order = np.argsort(anchor, kind="stable")
+    anchor, mid, phi, offset, length = (anchor[order], mid[order], phi[order], offset[order],
+                                        length[order])
+    group = _cluster(anchor, phi, offset, length, tol_a, tol_d)
     n = int(group.max()) + 1
     w = np.bincount(group, weights=length, minlength=n)
     mx = np.bincount(group, weights=length * mid[:, 0], minlength=n) / w
@@ -192,7 +237,9 @@ def merge_blocks(scan: NDArray[np.intp], mid: Array, phi: Array, length: Array, 
     c2 = np.bincount(group, weights=length * np.cos(2 * phi), minlength=n)
     s2 = np.bincount(group, weights=length * np.sin(2 * phi), minlength=n)
     ang = 0.5 * np.arctan2(s2, c2)
-    return np.ascontiguousarray(np.c_[groups[:, 0], mx, my, np.cos(ang), np.sin(ang), ang, w])
+    first = np.zeros(n, np.intp)
+    first[group[::-1]] = np.arange(len(group))[::-1]  # a member of each cluster: its block
+    return np.ascontiguousarray(np.c_[anchor[first], mx, my, np.cos(ang), np.sin(ang), ang, w])
 
 
 @dataclass
