@@ -145,14 +145,18 @@ def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None,
     if isinstance(fitness, PathFitness):
         extra["primitives_per_evaluation"] = fitness.cells_per_path
     track = None
+    spent = [0.0]  # time taken by tracked ATEs so far: not the search's, so not in its time
     t0 = time.perf_counter()
     if cfg.ga.track_truth and truth is not None:
+
         def track(path: Array) -> dict[str, float]:
-            wall = time.perf_counter() - t0  # before the ATE, whose cost is not the search's
+            t = time.perf_counter()
+            wall = t - t0 - spent[0]  # the search's time so far
             err = metrics.trajectory_error(log.times, path, truth.times, truth.poses)[0]
+            spent[0] += time.perf_counter() - t
             return {"ate": err["ate_rmse"], "wall_s": wall}
     res = optimise(cfg, chrom, fitness, np.random.default_rng(cfg.seed), progress, track)
-    dt = time.perf_counter() - t0
+    dt = time.perf_counter() - t0 - spent[0]
     info = {
         "fitness": res.best,
         "fitness_odometry": raw,
