@@ -93,10 +93,11 @@ def equal_time(seeds: int, evaluations: int) -> None:
             sim = simulate(load_world(world), None, seed)
             truth = Trajectory(sim.log.times, sim.truth)
             out = {}
-            for method, n in (("ga", evaluations), ("lbgaom", 12 * evaluations)):
+            # LBGAOM's cheap evaluations afford a population twice the GA's at equal time
+            for method, n, pop in (("ga", evaluations, 40), ("lbgaom", 15 * evaluations, 80)):
                 cfg = RunConfig(pipeline="path", method=method, seed=seed,
                                 ga={"generations": 100000, "max_evaluations": n,
-                                    "track_truth": True})
+                                    "population": pop, "track_truth": True})
                 out[method] = estimate(sim.log, cfg, truth=truth)[2]
             t = out["ga"][-1]["wall_s"]
             within = [h for h in out["lbgaom"] if h["wall_s"] <= t] or out["lbgaom"][:1]
