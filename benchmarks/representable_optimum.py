@@ -3,9 +3,12 @@
 Fits each segment's genes to the true path of a simulated world (distance scale and
 heading change per segment), clips them to the gene bounds, and prints the Layer 2 fitness
 and ATE of raw odometry, the fitted ("oracle") path, the clipped one and the truth, and the
-share of true corrections that lie outside the bounds.
+share of true corrections that lie outside the bounds. Then it runs the GA and HOM for
+``--evaluations`` with the clipped path as individual 0 instead of raw odometry: where they end
+shows whether the fitness's optimum near the truth is accurate (then a method that ends
+elsewhere from raw odometry failed to find that basin, not the fitness).
 
-    python benchmarks/representable_optimum.py [--world thesis] [--sim-seed 1]
+    python benchmarks/representable_optimum.py [--world thesis] [--sim-seed 1] [--seeds 2]
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ import numpy as np
 from evoslam import geometry
 from evoslam.config import RunConfig
 from evoslam.evolve.chromosome import PathChromosome
+from evoslam.evolve.ga import initial_population, run_ga
+from evoslam.evolve.hom import HOMMutation
 from evoslam.fitness import PathFitness
 from evoslam.metrics import trajectory_error
 from evoslam.sim import load_world, simulate
@@ -40,6 +45,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--world", default="thesis")
     ap.add_argument("--sim-seed", type=int, default=1)
+    ap.add_argument("--seeds", type=int, default=2, help="optimiser seeds per method")
+    ap.add_argument("--evaluations", type=int, default=8000)
     a = ap.parse_args()
     sim = simulate(load_world(a.world), None, a.sim_seed)
     cfg = RunConfig(pipeline="path", method="ga")
@@ -57,6 +64,28 @@ def main() -> None:
                        ("truth", sim.truth)):
         ate = trajectory_error(sim.log.times, path, sim.log.times, sim.truth)[0]["ate_rmse"]
         print(f"{name:>22} {fit(path).values[0]:>16.4f} {ate:>8.3f}")
+    clipped = np.clip(genes, -chrom.bounds, chrom.bounds)
+
+    def start_there(ch, size, spread, rng):
+        pop = initial_population(ch, size, spread, rng)
+        pop[0] = clipped
+        return pop
+
+    ga = cfg.ga.model_copy(update={"generations": 100000, "max_evaluations": a.evaluations})
+    print(f"GA and HOM, {a.evaluations} evaluations, from raw odometry and from the clipped path:")
+    for method in ("ga", "hom"):
+        for seed in range(1, a.seeds + 1):
+            row = []
+            for initial in (None, start_there):
+                mutation = HOMMutation(cfg.hom, ga.p_mutation, chrom.bounds) if method == "hom" \
+                    else None
+                res = run_ga(chrom, fit, ga, np.random.default_rng(seed), mutation=mutation,
+                             initial=initial)
+                ate = trajectory_error(sim.log.times, res.path, sim.log.times,
+                                       sim.truth)[0]["ate_rmse"]
+                row.append(f"fitness {res.best['fitness']:.4f}, ATE {ate:.3f}")
+            print(f"{method:>4} seed {seed}: from odometry {row[0]}; "
+                  f"from the clipped path {row[1]}")
 
 
 if __name__ == "__main__":

@@ -127,3 +127,18 @@ def test_decode_is_the_integral_of_the_corrected_increments():
     corrected[..., 2] += genes[:, 1::2][:, chrom.segment] * chrom.share
     np.testing.assert_allclose(chrom.decode(genes), geometry.integrate(chrom.start, corrected),
                                atol=1e-9)
+
+
+def test_an_initial_population_hook_replaces_the_random_start():
+    chrom, fitness = _toy()
+    cfg = GAConfig(population=8, generations=1, segment_length=2.0)
+    start = np.tile(chrom.bounds * 0.3, (8, 1))
+
+    def initial(ch, size, spread, rng):
+        assert (ch, size, spread) == (chrom, 8, cfg.init_spread)
+        return start.copy()
+
+    res = run_ga(chrom, fitness, cfg, np.random.default_rng(1), initial=initial)
+    # generation 0 is the hook's population: all eight individuals score alike
+    assert res.history[0]["best"] == pytest.approx(res.history[0]["worst"])
+    assert res.history[0]["best"] == pytest.approx(fitness(chrom.decode(start[:1])).values[0])

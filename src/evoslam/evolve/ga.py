@@ -94,19 +94,23 @@ def ranks(values: Array) -> Array:
     return r
 
 
+Initial = Callable[[PathChromosome, int, float, np.random.Generator], Array]
+
+
 def run_ga(chrom: PathChromosome, fitness: Fitness, cfg: GAConfig, rng: np.random.Generator,
            progress: Progress | None = None, mutation: Mutation | None = None,
-           track: Track | None = None) -> GAResult:
+           track: Track | None = None, initial: Initial | None = None) -> GAResult:
     """Run the GA; ``progress(generation, history_row)`` is called after every generation.
 
     It stops after ``cfg.generations`` or once ``cfg.max_evaluations`` paths were scored.
     ``mutation`` replaces the fixed mutation (HOM passes its particle-filter mutation);
-    ``track(best path)`` adds its columns to every history row.
+    ``track(best path)`` adds its columns to every history row; ``initial`` replaces
+    :func:`initial_population` (HOM draws drift particles).
     """
     P = cfg.population
     mutation = mutation or FixedMutation(cfg.p_mutation, cfg.mutation_step * chrom.bounds,
                                          chrom.bounds)
-    genes = initial_population(chrom, P, cfg.init_spread, rng)
+    genes = (initial or initial_population)(chrom, P, cfg.init_spread, rng)
     fit = fitness(chrom.decode(genes))
     evaluations = P
     def row(gen: int) -> dict[str, Any]:
