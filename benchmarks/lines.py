@@ -5,10 +5,11 @@ Prints:
    time to read it;
 2. one LBGAOM (line) fitness evaluation of a candidate path against one Layer 2
    evaluation on the same simulated log, their ratio, and the primitives each scores;
-3. ATE reached by LBGAOM and by the pixel-based GA (Layer 2) at an equal wall-time
-   budget on the three indoor navigation paths of chapter 6, over seeds.
+3. ATE reached by LBGAOM (population 80) and by the pixel-based GA (Layer 2, population
+   40) at an equal wall-time budget on the three indoor navigation paths of chapter 6, one
+   simulated log per seed, and per path the median over seeds against the target.
 
-    python benchmarks/lines.py [--seeds 3] [--evaluations 3000]
+    python benchmarks/lines.py [--seeds 5] [--evaluations 3000]
 """
 
 from __future__ import annotations
