@@ -7,6 +7,7 @@ import pytest
 
 from evoslam import geometry
 from evoslam.config import RunConfig
+from evoslam.evolve.lbgaom import merge_blocks
 from evoslam.run import line_fitness
 from evoslam.sim import load_world, simulate
 
@@ -63,7 +64,7 @@ def test_merging_consecutive_scans_keeps_the_ranking_with_a_sixth_of_the_primiti
                                              lbgaom={"merge_scans": 1}))[0]
     assert single.primitives == single.n_segments  # nothing merged: one primitive per segment
     assert merged.primitives < 0.2 * single.primitives  # measured 305 of 1984
-    assert merged.total_length == pytest.approx(single.total_length)
+    assert merged.seg[:, 6].sum() == pytest.approx(single.total_length)  # no length lost
     rng = np.random.default_rng(1)
     paths = np.stack([sim.truth, sim.log.odom] + [
         geometry.integrate(sim.truth[0], geometry.increments(sim.truth)
@@ -72,3 +73,19 @@ def test_merging_consecutive_scans_keeps_the_ranking_with_a_sixth_of_the_primiti
     a, b = merged(paths).values, single(paths).values
     np.testing.assert_allclose(a, b, rtol=0.15)  # measured: within 14 % (the truth's)
     assert np.array_equal(np.argsort(a), np.argsort(b))  # the same ranking of paths
+
+
+def test_segments_of_one_wall_merge_across_the_orientation_wrap():
+    """A wall along x seen at orientation just above 0 by one scan and just below π by
+    another (the same line, its direction reversed) is one primitive, at the mean line."""
+    odom = np.zeros((4, 3))
+    scan = np.array([0, 1])
+    mid = np.array([[0.0, 1.0], [0.5, 1.0]])
+    phi = np.array([0.001, np.pi - 0.001])
+    merged = merge_blocks(scan, mid, phi, np.array([1.0, 1.0]), odom, 4, 0.03, 0.04)
+    assert len(merged) == 1
+    assert merged[0, 6] == pytest.approx(2.0)
+    assert abs(np.sin(merged[0, 5])) < 1e-6  # the mean orientation is along x
+    shifted = mid + np.array([[0.0, 0.0], [0.0, 0.2]])
+    apart = merge_blocks(scan, shifted, phi, np.array([1.0, 1.0]), odom, 4, 0.03, 0.04)
+    assert len(apart) == 2  # 20 cm apart: two lines

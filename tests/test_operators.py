@@ -120,6 +120,7 @@ def test_decode_is_the_integral_of_the_corrected_increments():
     steps = np.c_[rng.uniform(0.05, 0.2, 300), rng.normal(0, 0.01, 300), rng.normal(0, 0.1, 300)]
     odom = geometry.integrate(np.array([2.0, 1.0, 3.0]), steps)
     chrom = PathChromosome.from_odometry(odom, GAConfig(segment_length=1.5))
+    chrom.start = np.array([2.0, 1.0, 3.0 + 4 * np.pi])  # an unwrapped start heading
     genes = rng.uniform(-1, 1, (7, chrom.n_genes)) * chrom.bounds
     scale = 1.0 + genes[:, 0::2][:, chrom.segment]
     corrected = np.broadcast_to(chrom.steps, (7, *chrom.steps.shape)).copy()
@@ -135,7 +136,7 @@ def test_an_initial_population_hook_replaces_the_random_start():
     start = np.tile(chrom.bounds * 0.3, (8, 1))
 
     def initial(ch, size, spread, rng):
-        assert (ch, size, spread) == (chrom, 8, cfg.init_spread)
+        assert ch is chrom and size == 8 and spread == cfg.init_spread
         return start.copy()
 
     res = run_ga(chrom, fitness, cfg, np.random.default_rng(1), initial=initial)

@@ -105,7 +105,7 @@ def run_ga(chrom: PathChromosome, fitness: Fitness, cfg: GAConfig, rng: np.rando
     It stops after ``cfg.generations`` or once ``cfg.max_evaluations`` paths were scored.
     ``mutation`` replaces the fixed mutation (HOM passes its particle-filter mutation);
     ``track(best path)`` adds its columns to every history row; ``initial`` replaces
-    :func:`initial_population` (HOM draws drift particles).
+    :func:`initial_population` (e.g. to start from a given path).
     """
     P = cfg.population
     mutation = mutation or FixedMutation(cfg.p_mutation, cfg.mutation_step * chrom.bounds,

@@ -181,14 +181,11 @@ def _cluster(block, phi, offset, length, tol_a, tol_d):
             hit = -1
             for c in range(first, n_clusters):
                 da = phi[k] - rep_a[c]
-                dd = offset[k] - rep_d[c]
-                if da > 0.5 * np.pi:  # the same line seen with its direction reversed
-                    da -= np.pi
-                    dd = -offset[k] - rep_d[c]
-                elif da < -0.5 * np.pi:
-                    da += np.pi
-                    dd = -offset[k] - rep_d[c]
-                if abs(da) <= tol_a and abs(dd) <= tol_d:
+                off = offset[k]
+                if abs(da) > 0.5 * np.pi:  # across the wrap: the same line, direction reversed
+                    da -= np.copysign(np.pi, da)
+                    off = -off
+                if abs(da) <= tol_a and abs(off - rep_d[c]) <= tol_d:
                     hit = c
                     break
             if hit < 0:
@@ -209,10 +206,11 @@ def merge_blocks(scan: NDArray[np.intp], mid: Array, phi: Array, length: Array, 
     middle scan and placed by its pose.
 
     Within a block the scans keep their odometry poses relative to the middle one: a path's
-    corrections would move them by at most the distance bound times half the block's travel
-    (about 2 cm for 12 scans on the simulated worlds, a quarter of an offset bin), while the
-    fitness has several times fewer primitives to place. Returns rows scan (the anchor),
-    midpoint x, y, cos φ, sin φ, φ, length, sorted by scan.
+    corrections would move them by a few centimetres (the 4 % distance bound over half a
+    block's travel, about 0.7 m for 12 scans on the simulated worlds, is 2.8 cm; heading
+    corrections add to it), while the fitness has several times fewer primitives to place.
+    The last, shorter block is anchored at the log's last scan. Returns rows scan (the
+    anchor), midpoint x, y, cos φ, sin φ, φ, length, sorted by scan.
     """
     keep = length > 0  # a zero-length segment has no direction
     scan, mid, phi, length = scan[keep], mid[keep], phi[keep], length[keep]
@@ -252,7 +250,7 @@ class LineFitness:
     angle_res: float = np.radians(3.0)
     offset_res: float = 0.08
     penalty: float = 0.5
-    merge_scans: int = 4
+    merge_scans: int = 12
 
     def __post_init__(self) -> None:
         t = self.lines.table
