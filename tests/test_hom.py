@@ -81,11 +81,13 @@ def test_window_mode_moves_a_contiguous_block_by_one_offset():
     assert min(lengths) >= 1 and max(lengths) <= 10  # up to 25 % of 40 segments
 
 
-@pytest.mark.parametrize(("a", "small"), [(0.0, 0.197), (1.0, 0.599)])
-def test_half_of_the_window_particles_shrink_their_spread_by_window_length(a, small):
+@pytest.mark.parametrize(("a", "fine", "small"), [(0.0, 0.5, 0.197), (1.0, 0.5, 0.599),
+                                                   (1.0, 1.0, 1.0), (1.0, 0.0, 0.197)])
+def test_a_share_of_the_window_particles_shrink_their_spread_by_window_length(a, fine, small):
     # best-ranked children, all mutated by a drift window; bounds wide enough never to clip
     bounds = np.tile([1.0, 1.0], 64)
-    cfg = HOMConfig(n_mutation=2, window=1.0, window_scale=a, epsilon=0.0, sigma_min=0.01)
+    cfg = HOMConfig(n_mutation=2, window=1.0, window_scale=a, fine_share=fine, epsilon=0.0,
+                    sigma_min=0.01)
     seen = []
 
     def score(g):
@@ -98,7 +100,8 @@ def test_half_of_the_window_particles_shrink_their_spread_by_window_length(a, sm
     w = (heading != 0).sum(axis=1)
     offset = np.abs(heading).max(axis=1) / 0.01  # in units of the unshrunk spread
     # windows of ≥ 16 segments: a shrunk particle (÷ w) stays below 0.25 σ, an unshrunk one
-    # does with P(|N(0,1)| < 0.25) = 0.197; with a coin per particle the share is 0.5 + 0.5 × that
+    # does with P(|N(0,1)| < 0.25) = 0.197; with a coin per particle the share is
+    # fine + (1 − fine) × that
     share = np.mean(offset[w >= 16] < 0.25)
     assert share == pytest.approx(small, abs=0.05)
 

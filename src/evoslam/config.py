@@ -136,9 +136,11 @@ class HOMConfig(_Model):
     gene kind (a drift correction); its length is log-uniform from 1 segment to this
     fraction of the path's segments."""
     window_scale: float = Field(default=0.5, ge=0, le=1)
-    """A drift window of w segments divides the spread of half of its particles (chosen by
-    coin) by w^window_scale; the other half keep the per-segment spread, whose total
-    correction grows with w. 0.5: the fine particles' total grows like a random walk's."""
+    """A drift window of w segments divides the spread of its fine particles by
+    w^window_scale; the others keep the per-segment spread, whose total correction grows with
+    w. 0.5: the fine particles' total grows like a random walk's."""
+    fine_share: float = Field(default=0.5, ge=0, le=1)
+    """Share of a drift window's particles (by coin per particle) that are fine."""
 
 
 class RMHCConfig(_Model):

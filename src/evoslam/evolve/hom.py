@@ -10,9 +10,9 @@ particle-filter step around the selected individual:
    every other mutated individual's particles. A particle moves a *drift
    window* (share ``p_window``): one common offset per gene kind over a run of
    w consecutive segments from a random point (w log-uniform up to ``window``
-   of the path), the way odometry drifts; half of the particles divide their
-   spread by w^``window_scale`` (fine drifts), the others keep it (large
-   ones). Otherwise the genes chosen with ``p_mutation`` move independently;
+   of the path), the way odometry drifts; a share ``fine_share`` of the particles
+   (half by default) divide their spread by w^``window_scale`` (fine drifts), the
+   others keep it (large ones). Otherwise the genes chosen with ``p_mutation`` move independently;
 3. one particle is drawn with weights w ∝ exp((F − F_max) / τ), τ = ``tau`` ×
    the particles' fitness std, and replaces the individual.
 
@@ -77,9 +77,9 @@ class HOMMutation:
         shrink = np.ones((len(idx), K))
         if drift.any():
             # a common offset over w segments adds up w times: divide by w^a, a = window_scale
-            # half of the particles (by coin) keep the per-segment spread: large drifts stay
-            # reachable while the others make fine ones
-            a = self.cfg.window_scale * (rng.random((len(idx), K)) < 0.5)
+            # the others (by coin, 1 − fine_share) keep the per-segment spread: large drifts
+            # stay reachable while the fine ones refine
+            a = self.cfg.window_scale * (rng.random((len(idx), K)) < self.cfg.fine_share)
             shrink = np.where(drift[idx][:, None], w[idx][:, None].astype(float) ** -a, 1.0)
             # drift particles: one offset per particle and gene kind over the window
             common = rng.normal(size=(len(idx), K, 1, 2))
