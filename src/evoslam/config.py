@@ -295,6 +295,10 @@ class OnlineConfig(_Model):
     """An odometry step between two scans longer than this [m] is a jump."""
 
 
+LBGAOM_POPULATION = 80
+LBGAOM_EVALUATIONS = 30_000
+
+
 class RunConfig(_Model):
     """Everything ``evoslam run`` uses."""
 
@@ -325,7 +329,23 @@ class RunConfig(_Model):
         if self.pipeline == "online" and self.method in ("pf", "de"):
             raise ValueError(f"method {self.method!r} works on the path pipeline only; the "
                              "online pipeline takes hom, ga, lbgaom, rmhc or odometry")
+        if self.pipeline == "path" and self.method == "lbgaom":
+            self._lbgaom_budget()
         return self
+
+    def _lbgaom_budget(self) -> None:
+        """LBGAOM's evaluations are ~15x cheaper than Layer 2's, so unless the GA's population
+        or budget was set, it gets population 80 and 30 000 evaluations (about a second on
+        the chapter 6 paths; with the GA's 40 × 80 some runs stall, docs/decisions.md). The
+        values are written into the settings, so a saved config.toml reproduces the run."""
+        given = self.ga.model_fields_set
+        update: dict[str, Any] = {}
+        if "population" not in given:
+            update["population"] = LBGAOM_POPULATION
+        if not given & {"generations", "max_evaluations"}:
+            update.update(generations=100_000, max_evaluations=LBGAOM_EVALUATIONS)
+        if update:
+            object.__setattr__(self, "ga", self.ga.model_copy(update=update))
 
 
 def deep_update(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
