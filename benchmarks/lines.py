@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evoslam.config import RunConfig
+from evoslam.config import LBGAOM_POPULATION, GAConfig, RunConfig
 from evoslam.fitness import PathFitness
 from evoslam.io.carmen import read_carmen
 from evoslam.io.trajectory import Trajectory
@@ -95,7 +95,8 @@ def equal_time(seeds: int, evaluations: int) -> None:
             truth = Trajectory(sim.log.times, sim.truth)
             out = {}
             # LBGAOM's cheap evaluations afford a population twice the GA's at equal time
-            for method, n, pop in (("ga", evaluations, 40), ("lbgaom", 15 * evaluations, 80)):
+            for method, n, pop in (("ga", evaluations, GAConfig().population),
+                                   ("lbgaom", 15 * evaluations, LBGAOM_POPULATION)):
                 cfg = RunConfig(pipeline="path", method=method, seed=seed,
                                 ga={"generations": 100000, "max_evaluations": n,
                                     "population": pop, "track_truth": True})

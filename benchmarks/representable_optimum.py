@@ -20,10 +20,10 @@ import numpy as np
 from evoslam import geometry
 from evoslam.config import RunConfig
 from evoslam.evolve.chromosome import PathChromosome
-from evoslam.evolve.ga import initial_population, run_ga
-from evoslam.evolve.hom import HOMMutation
+from evoslam.evolve.ga import initial_population
 from evoslam.fitness import PathFitness
 from evoslam.metrics import trajectory_error
+from evoslam.run import optimise
 from evoslam.sim import load_world, simulate
 
 
@@ -71,16 +71,14 @@ def main() -> None:
         pop[0] = clipped
         return pop
 
-    ga = cfg.ga.model_copy(update={"generations": 100000, "max_evaluations": a.evaluations})
     print(f"GA and HOM, {a.evaluations} evaluations, from raw odometry and from the clipped path:")
     for method in ("ga", "hom"):
+        run = RunConfig(pipeline="path", method=method,
+                        ga={"generations": 100000, "max_evaluations": a.evaluations})
         for seed in range(1, a.seeds + 1):
             row = []
             for initial in (None, start_there):
-                mutation = HOMMutation(cfg.hom, ga.p_mutation, chrom.bounds) if method == "hom" \
-                    else None
-                res = run_ga(chrom, fit, ga, np.random.default_rng(seed), mutation=mutation,
-                             initial=initial)
+                res = optimise(run, chrom, fit, np.random.default_rng(seed), initial=initial)
                 ate = trajectory_error(sim.log.times, res.path, sim.log.times,
                                        sim.truth)[0]["ate_rmse"]
                 row.append(f"fitness {res.best['fitness']:.4f}, ATE {ate:.3f}")

@@ -23,7 +23,7 @@ from evoslam import geometry, metrics
 from evoslam.config import RunConfig, to_toml_dict
 from evoslam.evolve.baselines import run_de, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
-from evoslam.evolve.ga import GAResult, Track, run_ga
+from evoslam.evolve.ga import GAResult, Initial, Track, run_ga
 from evoslam.evolve.hom import HOMMutation
 from evoslam.evolve.lbgaom import GaussianMutation, LineFitness
 from evoslam.fitness import PathFitness
@@ -87,13 +87,14 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
 
 def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
              rng: np.random.Generator, progress: Progress | None = None,
-             track: Track | None = None) -> GAResult:
-    """Run the configured path optimiser on one fitness (``track``: GA, HOM and LBGAOM)."""
+             track: Track | None = None, initial: Initial | None = None) -> GAResult:
+    """Run the configured path optimiser on one fitness (``track`` and ``initial``: GA, HOM
+    and LBGAOM)."""
     if cfg.method == "ga":
-        return run_ga(chrom, fitness, cfg.ga, rng, progress, track=track)
+        return run_ga(chrom, fitness, cfg.ga, rng, progress, track=track, initial=initial)
     if cfg.method == "hom":
         mutation = HOMMutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds)
-        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track)
+        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial)
     if cfg.method == "rmhc":
         return run_rmhc(chrom, fitness, cfg.ga, cfg.rmhc, rng, progress)
     if cfg.method == "pf":
@@ -104,7 +105,7 @@ def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
         lb = cfg.lbgaom
         mutation = (HOMMutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds) if lb.mutation == "hom"
                     else GaussianMutation(cfg.ga.p_mutation, lb.sigma, chrom.bounds))
-        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track)
+        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial)
     raise ValueError(f"no path optimiser {cfg.method!r}")
 
 
