@@ -12,7 +12,8 @@ particle-filter step around the selected individual:
    w consecutive segments from a random point (w log-uniform up to ``window``
    of the path), the way odometry drifts; a share ``fine_share`` of the particles
    (half by default) divide their spread by w^``window_scale`` (fine drifts), the
-   others keep it (large ones). Otherwise the genes chosen with ``p_mutation`` move independently;
+   others keep it (large ones). Otherwise the genes chosen with ``p_mutation`` move
+   independently;
 3. one particle is drawn with weights w ∝ exp((F − F_max) / τ), τ = ``tau`` ×
    the particles' fitness std, and replaces the individual.
 

@@ -235,9 +235,9 @@ def merge_blocks(scan: NDArray[np.intp], mid: Array, phi: Array, length: Array, 
     c2 = np.bincount(group, weights=length * np.cos(2 * phi), minlength=n)
     s2 = np.bincount(group, weights=length * np.sin(2 * phi), minlength=n)
     ang = 0.5 * np.arctan2(s2, c2)
-    first = np.zeros(n, np.intp)
-    first[group[::-1]] = np.arange(len(group))[::-1]  # a member of each cluster: its block
-    return np.ascontiguousarray(np.c_[anchor[first], mx, my, np.cos(ang), np.sin(ang), ang, w])
+    block_of = np.empty(n, np.int64)
+    block_of[group] = anchor  # every member of a cluster has its block's anchor
+    return np.ascontiguousarray(np.c_[block_of, mx, my, np.cos(ang), np.sin(ang), ang, w])
 
 
 @dataclass
