@@ -6,7 +6,9 @@ and ATE of raw odometry, the fitted ("oracle") path, the clipped one and the tru
 share of true corrections that lie outside the bounds. Then it runs the GA and HOM for
 ``--evaluations`` with the clipped path as individual 0 instead of raw odometry: where they end
 shows whether the fitness's optimum near the truth is accurate (then a method that ends
-elsewhere from raw odometry failed to find that basin, not the fitness).
+elsewhere from raw odometry failed to find that basin, not the fitness). Last, it prints the
+fitness along the straight line in gene space between the two ends of each pair of runs: a
+barrier would show as a dip.
 
     python benchmarks/representable_optimum.py [--world thesis] [--sim-seed 1] [--seeds 2]
 """
@@ -77,13 +79,20 @@ def main() -> None:
                         ga={"generations": 100000, "max_evaluations": a.evaluations})
         for seed in range(1, a.seeds + 1):
             row = []
+            ends = []
             for initial in (None, start_there):
                 res = optimise(run, chrom, fit, np.random.default_rng(seed), initial=initial)
                 ate = trajectory_error(sim.log.times, res.path, sim.log.times,
                                        sim.truth)[0]["ate_rmse"]
                 row.append(f"fitness {res.best['fitness']:.4f}, ATE {ate:.3f}")
+                ends.append(res.genes)
             print(f"{method:>4} seed {seed}: from odometry {row[0]}; "
                   f"from the clipped path {row[1]}")
+            # is there a barrier between the two ends? fitness along the straight line
+            t = np.linspace(0.0, 1.0, 11)[:, None]
+            line = fit(chrom.decode((1 - t) * ends[0] + t * ends[1])).values
+            print(f"{'':>4}   fitness on the straight line from the first to the second: "
+                  + " ".join(f"{v:.3f}" for v in line))
 
 
 if __name__ == "__main__":

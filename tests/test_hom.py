@@ -1,4 +1,4 @@
-"""HOM's particle-filter mutation and the baselines (RMHC, PF, DE): behaviour and honest counts."""
+"""HOM's mutation and the baselines (RMHC, PF, DE, ES): behaviour and honest counts."""
 
 from __future__ import annotations
 
@@ -7,8 +7,16 @@ import itertools
 import numpy as np
 import pytest
 
-from evoslam.config import DEConfig, FitnessConfig, GAConfig, HOMConfig, PFConfig, RMHCConfig
-from evoslam.evolve.baselines import run_de, run_pf, run_rmhc, systematic_resample
+from evoslam.config import (
+    DEConfig,
+    ESConfig,
+    FitnessConfig,
+    GAConfig,
+    HOMConfig,
+    PFConfig,
+    RMHCConfig,
+)
+from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc, systematic_resample
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.ga import run_ga
 from evoslam.evolve.hom import HOMMutation, resample_one, spread
@@ -141,7 +149,7 @@ def test_hom_mutation_with_parent_never_worsens_a_child(room):
     np.testing.assert_allclose(f(chrom.decode(out)).values, fit.values)
 
 
-@pytest.mark.parametrize("method", ["rmhc", "pf", "de"])
+@pytest.mark.parametrize("method", ["rmhc", "pf", "de", "es"])
 def test_baselines_respect_budget_count_honestly_and_improve(room, method):
     _, chrom, f = room
     cfg = GAConfig(segment_length=1.0, population=10, max_evaluations=300)
@@ -151,10 +159,41 @@ def test_baselines_respect_budget_count_honestly_and_improve(room, method):
         res = run_rmhc(chrom, fit, cfg, RMHCConfig(), rng)
     elif method == "pf":
         res = run_pf(chrom, fit, cfg, PFConfig(), rng)
-    else:
+    elif method == "de":
         res = run_de(chrom, fit, cfg, DEConfig(), rng)
+    else:
+        res = run_es(chrom, fit, cfg, ESConfig(offspring=10), rng)
     assert res.evaluations == fit.rows == res.history[-1]["evaluations"]
     assert res.evaluations <= 300 + 10
     raw = f(chrom.decode(np.zeros(chrom.n_genes))).values[0]
     assert res.best["fitness"] > raw
     np.testing.assert_allclose(f(res.path).values[0], res.best["fitness"])
+
+
+class _Identity:
+    """A stand-in chromosome whose "path" is the genes themselves (for a known optimum)."""
+
+    def __init__(self, bounds):
+        self.bounds, self.n_genes = bounds, len(bounds)
+
+    def decode(self, genes):
+        return np.atleast_2d(genes)[:, None, :]
+
+
+def test_es_converges_on_a_sphere_and_is_deterministic():
+    """On −Σ((g − t)/bound)², sep-CMA-ES closes in on t by orders of magnitude within the
+    box; the same seed gives the same result."""
+    rng = np.random.default_rng(9)
+    bounds = rng.uniform(0.01, 0.1, 120)
+    target = rng.uniform(-0.8, 0.8, 120) * bounds
+    chrom = _Identity(bounds)
+
+    def sphere(paths):
+        return FitnessResult(-np.sum(((paths[:, 0] - target) / bounds) ** 2, axis=1), {})
+
+    cfg = GAConfig(max_evaluations=8000)
+    runs = [run_es(chrom, sphere, cfg, ESConfig(), np.random.default_rng(3)) for _ in range(2)]
+    np.testing.assert_array_equal(runs[0].genes, runs[1].genes)
+    start = -sphere(np.zeros((1, 1, 120))).values[0]
+    assert -runs[0].best["fitness"] < 1e-3 * start
+    assert runs[0].evaluations == runs[0].history[-1]["evaluations"] == 8000

@@ -130,7 +130,7 @@ def run(
     log: LogOpt,
     method: Annotated[str | None, typer.Option(
         help="Optimiser: hom (online default), ga, lbgaom, rmhc, odometry (path default); "
-             "pf, de on the path pipeline")] = None,
+             "pf, de, es on the path pipeline")] = None,
     pipeline: Annotated[str | None, typer.Option(
         help="online (default: scan matching, submaps, loop closure, pose graph) or path "
              "(the thesis' whole-path optimisation)")] = None,

@@ -175,6 +175,15 @@ class DEConfig(_Model):
     """Crossover rate."""
 
 
+class ESConfig(_Model):
+    """Separable CMA-ES (Ros & Hansen 2008) over the genes in units of their bounds."""
+
+    offspring: int = Field(default=20, ge=4)
+    """λ: paths sampled around the mean per iteration; the best half is recombined."""
+    step: float = Field(default=0.3, gt=0)
+    """Initial step size σ, as a fraction of each gene's bound."""
+
+
 class LineConfig(_Model):
     """Split-and-merge thresholds (metres, radians)."""
 
@@ -302,7 +311,7 @@ LBGAOM_EVALUATIONS = 30_000
 class RunConfig(_Model):
     """Everything ``evoslam run`` uses."""
 
-    method: Literal["odometry", "ga", "hom", "rmhc", "pf", "de", "lbgaom"] = "hom"
+    method: Literal["odometry", "ga", "hom", "rmhc", "pf", "de", "es", "lbgaom"] = "hom"
     """Default: hom for the online pipeline, odometry for the path pipeline."""
     pipeline: Literal["online", "path"] = "online"
     seed: int = 1
@@ -314,6 +323,7 @@ class RunConfig(_Model):
     rmhc: RMHCConfig = RMHCConfig()
     pf: PFConfig = PFConfig()
     de: DEConfig = DEConfig()
+    es: ESConfig = ESConfig()
     lbgaom: LBGAOMConfig = LBGAOMConfig()
     online: OnlineConfig = OnlineConfig()
 
@@ -326,7 +336,7 @@ class RunConfig(_Model):
 
     @model_validator(mode="after")
     def _check_method(self) -> RunConfig:
-        if self.pipeline == "online" and self.method in ("pf", "de"):
+        if self.pipeline == "online" and self.method in ("pf", "de", "es"):
             raise ValueError(f"method {self.method!r} works on the path pipeline only; the "
                              "online pipeline takes hom, ga, lbgaom, rmhc or odometry")
         if self.pipeline == "path" and self.method == "lbgaom":

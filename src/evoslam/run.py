@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from evoslam import geometry, metrics
 from evoslam.config import RunConfig, to_toml_dict
-from evoslam.evolve.baselines import run_de, run_pf, run_rmhc
+from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.ga import GAResult, Initial, Track, run_ga
 from evoslam.evolve.hom import HOMMutation
@@ -101,6 +101,8 @@ def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
         return run_pf(chrom, fitness, cfg.ga, cfg.pf, rng, progress)
     if cfg.method == "de":
         return run_de(chrom, fitness, cfg.ga, cfg.de, rng, progress)
+    if cfg.method == "es":
+        return run_es(chrom, fitness, cfg.ga, cfg.es, rng, progress)
     if cfg.method == "lbgaom":
         lb = cfg.lbgaom
         mutation = (HOMMutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds) if lb.mutation == "hom"
