@@ -19,7 +19,7 @@ from evoslam.config import (
 from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc, systematic_resample
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.ga import run_ga
-from evoslam.evolve.hom import HOMMutation, resample_one, spread
+from evoslam.evolve.hom import HOMMutation, drift_particles, resample_one, run_hom_mean, spread
 from evoslam.fitness import FitnessResult, PathFitness
 from evoslam.sim import load_world, simulate
 
@@ -197,3 +197,39 @@ def test_es_converges_on_a_sphere_and_is_deterministic():
     start = -sphere(np.zeros((1, 1, 120))).values[0]
     assert -runs[0].best["fitness"] < 1e-3 * start
     assert runs[0].evaluations == runs[0].history[-1]["evaluations"] == 8000
+
+
+def test_drift_particles_move_one_window_by_one_offset_per_gene_kind():
+    cfg = HOMConfig(window=0.25, window_scale=1.0, fine_share=0.5)
+    spread = np.full(3000, 0.5)
+    d = drift_particles(3000, 40, spread, cfg, np.random.default_rng(2)).reshape(3000, 40, 2)
+    w = []
+    for particle in d:
+        moved = np.flatnonzero(particle[:, 1] != 0)
+        assert moved.size and np.all(np.diff(moved) == 1)
+        assert np.allclose(particle[moved], particle[moved[0]])  # one offset per gene kind
+        assert np.all(particle[np.setdiff1d(np.arange(40), moved)] == 0)
+        w.append(moved.size)
+    w = np.array(w)
+    assert w.min() == 1 and w.max() <= 10
+    # long windows: half keep the spread (|offset| often above 0.25), half are ÷ w (below)
+    big = np.abs(d[w >= 8, :, 1]).max(axis=1)
+    share_small = np.mean(big < 0.5 / 8 * 3)
+    assert 0.35 < share_small < 0.75
+
+
+def test_hom_mean_search_counts_every_path_is_deterministic_and_improves(room):
+    _, chrom, f = room
+    cfg = GAConfig(segment_length=1.0, max_evaluations=600)
+    runs = []
+    for _ in range(2):
+        fit = Counting(f)
+        runs.append((run_hom_mean(chrom, fit, cfg, HOMConfig(), ESConfig(offspring=10),
+                                  np.random.default_rng(8)), fit.rows))
+    (res, rows), (res2, _) = runs
+    assert res.evaluations == rows == res.history[-1]["evaluations"] <= 600
+    np.testing.assert_array_equal(res.genes, res2.genes)
+    assert np.all(np.abs(res.genes) <= chrom.bounds + 1e-12)
+    raw = f(chrom.decode(np.zeros(chrom.n_genes))).values[0]
+    assert res.best["fitness"] > raw
+    np.testing.assert_allclose(f(res.path).values[0], res.best["fitness"])

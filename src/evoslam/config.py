@@ -141,6 +141,15 @@ class HOMConfig(_Model):
     w. 0.5: the fine particles' total grows like a random walk's."""
     fine_share: float = Field(default=0.5, ge=0, le=1)
     """Share of a drift window's particles (by coin per particle) that are fine."""
+    search: Literal["ga", "mean"] = "ga"
+    """Around what the particles are drawn (path pipeline). "ga": every child of the GA's
+    population (the thesis: tournament, crossover, this mutation). "mean" (experimental,
+    chapter 5 page): one recombined mean path, which moves to the weighted mean of its best
+    particles, with the step-size and per-gene variance adaptation of a separable CMA-ES
+    (``es.offspring`` particles per iteration); only the GA's evaluation budget applies."""
+    inject: float = Field(default=0.25, ge=0, le=1)
+    """``search = "mean"``: share of the particles that are drift particles; the others are
+    the ES's Gaussian ones."""
 
 
 class RMHCConfig(_Model):

@@ -24,7 +24,7 @@ from evoslam.config import RunConfig, to_toml_dict
 from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.ga import GAResult, Initial, Track, run_ga
-from evoslam.evolve.hom import HOMMutation
+from evoslam.evolve.hom import HOMMutation, run_hom_mean
 from evoslam.evolve.lbgaom import GaussianMutation, LineFitness
 from evoslam.fitness import PathFitness
 from evoslam.grid.occupancy import OccupancyGrid
@@ -92,6 +92,10 @@ def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
     and LBGAOM)."""
     if cfg.method == "ga":
         return run_ga(chrom, fitness, cfg.ga, rng, progress, track=track, initial=initial)
+    if cfg.method == "hom" and cfg.hom.search == "mean":
+        if initial is not None:
+            raise ValueError("hom.search = 'mean' starts from raw odometry: no initial hook")
+        return run_hom_mean(chrom, fitness, cfg.ga, cfg.hom, cfg.es, rng, progress, track)
     if cfg.method == "hom":
         mutation = HOMMutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds)
         return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial)

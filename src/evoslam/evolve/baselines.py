@@ -7,9 +7,9 @@
   predict the segment's corrections with the odometry noise model, weight the
   particles by the fitness of the path so far, resample systematically.
 - :func:`run_de`: differential evolution, DE/rand/1/bin (Moreno et al. 2009).
-- :func:`run_es`: separable CMA-ES (Ros & Hansen 2008): one mean path, λ Gaussian
-  offspring around it, the mean moves to the weighted mean of the best half, with
-  cumulative step-size control and a per-gene (diagonal) covariance.
+- :func:`run_es`: separable CMA-ES (Ros & Hansen 2008, :mod:`evoslam.evolve.es`): one
+  mean path, λ Gaussian offspring around it, the mean moves to the weighted mean of the best
+  half, with cumulative step-size control and a per-gene (diagonal) covariance.
 
 Each returns a :class:`~evoslam.evolve.ga.GAResult` whose history has one row
 per iteration and counts every scored path.
@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from evoslam.config import DEConfig, ESConfig, GAConfig, PFConfig, RMHCConfig
 from evoslam.evolve.chromosome import PathChromosome
+from evoslam.evolve.es import SepCMA
 from evoslam.evolve.ga import Fitness, GAResult, Progress, history_row, initial_population
 from evoslam.fitness import FitnessResult, PathFitness
 
@@ -149,58 +150,34 @@ def run_de(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: DEConfig,
 
 def run_es(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: ESConfig,
            rng: np.random.Generator, progress: Progress | None = None) -> GAResult:
-    """sep-CMA-ES from raw odometry, in genes divided by their bounds (the box [-1, 1]).
-
-    Offspring outside the box are clipped before scoring and the clipped step is what the
-    update learns from (repair). Standard parameters (Hansen's tutorial, with the
-    separable variant's faster covariance rates).
-    """
-    n = chrom.n_genes
-    lam = cfg.offspring
-    mu = lam // 2
-    w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
-    w /= w.sum()
-    mu_eff = 1.0 / float(np.sum(w ** 2))
-    c_s = (mu_eff + 2) / (n + mu_eff + 5)
-    d_s = 1 + 2 * max(0.0, np.sqrt((mu_eff - 1) / (n + 1)) - 1) + c_s
-    c_c = (4 + mu_eff / n) / (n + 4 + 2 * mu_eff / n)
-    sep = (n + 2) / 3  # the diagonal model may learn faster than a full covariance
-    c_1 = min(1.0, sep * 2 / ((n + 1.3) ** 2 + mu_eff))
-    c_mu = min(1 - c_1, sep * 2 * (mu_eff - 2 + 1 / mu_eff) / ((n + 2) ** 2 + mu_eff))
-    chi_n = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n ** 2))
-    mean, diag = np.zeros(n), np.ones(n)  # diag: the covariance's diagonal
-    p_s, p_c = np.zeros(n), np.zeros(n)
-    sigma = cfg.step
+    """sep-CMA-ES (:class:`~evoslam.evolve.es.SepCMA`) from raw odometry, in genes divided by
+    their bounds; the best path ever scored is the result (the ES has no elitism)."""
+    es = SepCMA(chrom.n_genes, cfg.offspring, cfg.step)
     budget = budget_of(ga)
-    best_x = mean[None].copy()
+    best_x = es.mean[None].copy()
     best = fitness(chrom.decode(best_x * chrom.bounds))
     evals, it = 1, 0
     history: list[dict] = []
     _log(history, progress, 0, evals, best)
     while evals < budget:
         it += 1
-        k = min(lam, budget - evals)
-        z = rng.normal(size=(k, n))
-        x = np.clip(mean + sigma * np.sqrt(diag) * z, -1.0, 1.0)
+        k = min(es.lam, budget - evals)
+        x = es.ask(rng, k)
         fit = fitness(chrom.decode(x * chrom.bounds))
         evals += k
-        b = int(np.argmax(fit.values))
-        if fit.values[b] > best.values[0]:
-            best_x = x[b: b + 1].copy()
-            best = FitnessResult(fit.values[b: b + 1],
-                                 {key: v[b: b + 1] for key, v in fit.terms.items()})
+        best_x, best = keep_best(best_x, best, x, fit)
         _log(history, progress, it, evals, best)
-        if k < lam:
+        if k < es.lam:
             break  # the budget ended mid-iteration: no update from a partial sample
-        y = (x[np.argsort(-fit.values, kind="stable")[:mu]] - mean) / sigma
-        y_w = w @ y
-        mean = mean + sigma * y_w
-        p_s = (1 - c_s) * p_s + np.sqrt(c_s * (2 - c_s) * mu_eff) * y_w / np.sqrt(diag)
-        norm = float(np.linalg.norm(p_s))
-        h_s = norm / np.sqrt(1 - (1 - c_s) ** (2 * it)) < (1.4 + 2 / (n + 1)) * chi_n
-        p_c = (1 - c_c) * p_c + h_s * np.sqrt(c_c * (2 - c_c) * mu_eff) * y_w
-        diag = ((1 - c_1 - c_mu) * diag
-                + c_1 * (p_c ** 2 + (not h_s) * c_c * (2 - c_c) * diag)
-                + c_mu * (w @ y ** 2))
-        sigma *= float(np.exp(c_s / d_s * (norm / chi_n - 1)))
+        es.tell(x, fit.values)
     return _result(chrom, best_x * chrom.bounds, best, history, evals)
+
+
+def keep_best(best_x: Array, best: FitnessResult, x: Array, fit: FitnessResult
+              ) -> tuple[Array, FitnessResult]:
+    """The better of the best so far (one row) and the best row of a new batch."""
+    b = int(np.argmax(fit.values))
+    if fit.values[b] > best.values[0]:
+        return x[b: b + 1].copy(), FitnessResult(fit.values[b: b + 1],
+                                                 {k: v[b: b + 1] for k, v in fit.terms.items()})
+    return best_x, best

@@ -27,8 +27,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam.config import HOMConfig
-from evoslam.evolve.ga import Fitness
+from evoslam.config import ESConfig, GAConfig, HOMConfig
+from evoslam.evolve.baselines import budget_of, keep_best
+from evoslam.evolve.chromosome import PathChromosome
+from evoslam.evolve.es import SepCMA
+from evoslam.evolve.ga import Fitness, GAResult, Progress, Track, history_row
 from evoslam.fitness import FitnessResult
 
 Array = NDArray[np.float64]
@@ -48,6 +51,31 @@ def resample_one(values: Array, tau: float, rng: np.random.Generator) -> int:
     return int(rng.choice(len(values), p=w / w.sum()))
 
 
+def drift_windows(n: int, S: int, window: float, rng: np.random.Generator
+                  ) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
+    """``n`` runs of consecutive segments out of ``S``: lengths w (n,), log-uniform from 1 to
+    ``window`` × S (drifts at every scale), from uniform start points; and their masks (n, S)."""
+    top = max(1.0, window * S)
+    w = np.minimum(np.exp(rng.uniform(0, np.log(top + 1), n)).astype(int), S)
+    w = np.maximum(w, 1)
+    start = rng.integers(0, S - w + 1)
+    seg = np.arange(S)[None, :]
+    return w, (seg >= start[:, None]) & (seg < (start + w)[:, None])
+
+
+def drift_particles(n: int, S: int, spread: Array, cfg: HOMConfig, rng: np.random.Generator
+                    ) -> Array:
+    """Offsets (n, 2S) in units of the gene bounds: each moves one drift window by one
+    common offset per gene kind, N(0, spread²) (``spread`` (n,)); fine ones (by coin,
+    ``fine_share``) divide it by w^``window_scale``."""
+    w, in_win = drift_windows(n, S, cfg.window, rng)
+    fine = rng.random(n) < cfg.fine_share
+    scale = spread * np.where(fine, w.astype(float) ** -cfg.window_scale, 1.0)
+    common = rng.normal(size=(n, 1, 2)) * scale[:, None, None]
+    return (np.broadcast_to(common, (n, S, 2)).reshape(n, 2 * S)
+            * np.repeat(in_win, 2, axis=1))
+
+
 @dataclass
 class HOMMutation:
     cfg: HOMConfig
@@ -62,13 +90,7 @@ class HOMMutation:
         drift = np.zeros(n, dtype=bool)
         w = np.ones(n, dtype=np.intp)
         if self.cfg.window > 0:
-            S = G // 2
-            top = max(1.0, self.cfg.window * S)
-            w = np.minimum(np.exp(rng.uniform(0, np.log(top + 1), n)).astype(int), S)
-            w = np.maximum(w, 1)  # log-uniform lengths: drifts at every scale
-            start = rng.integers(0, S - w + 1)
-            seg = np.arange(S)[None, :]
-            in_win = (seg >= start[:, None]) & (seg < (start + w)[:, None])
+            w, in_win = drift_windows(n, G // 2, self.cfg.window, rng)
             drift = rng.random(n) < self.cfg.p_window
             chosen = np.where(drift[:, None], np.repeat(in_win, 2, axis=1), chosen)
         mask = chosen & (rng.random(n) < self.cfg.p_individual)[:, None]
@@ -101,3 +123,50 @@ class HOMMutation:
             pick[i] = j * K + resample_one(vals[j], self.cfg.tau, rng)
         out = FitnessResult(fit.values[pick], {k: v[pick] for k, v in fit.terms.items()})
         return batch[pick], out, len(batch)
+
+
+def run_hom_mean(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: HOMConfig,
+                 es_cfg: ESConfig, rng: np.random.Generator, progress: Progress | None = None,
+                 track: Track | None = None) -> GAResult:
+    """HOM around one recombined mean path instead of a GA population (``hom.search = "mean"``).
+
+    Each iteration draws λ = ``es.offspring`` particles around the mean path: a share
+    ``hom.inject`` are HOM's drift particles, the rest Gaussian ones of the separable CMA-ES.
+    The mean's rank r among its particles (1: fitter than all) sets the drift spread
+    ε·(1 − r) + σ_min, as a GA child's rank does in the GA search. All λ particles and the
+    mean are scored in one batch, and the mean moves to the weighted mean of the best half.
+    Every scored path is an evaluation; the result is the best path scored.
+    """
+    S = chrom.n_segments
+    es = SepCMA(chrom.n_genes, es_cfg.offspring, es_cfg.step)
+    k = round(cfg.inject * es.lam)
+    budget = budget_of(ga)
+    best_x = es.mean[None].copy()
+    best = fitness(chrom.decode(best_x * chrom.bounds))
+    evals, it, rank = 1, 0, 0.0
+    history: list[dict] = []
+
+    def log() -> None:
+        history.append(history_row(it, evals, best))
+        if track:
+            history[-1].update(track(chrom.decode(best_x * chrom.bounds)[0]))
+        if progress:
+            progress(it, history[-1])
+
+    log()
+    while evals + es.lam + 1 <= budget:
+        it += 1
+        x = es.ask(rng)
+        spread = np.full(k, cfg.epsilon * (1.0 - rank) + cfg.sigma_min)
+        x[:k] = np.clip(es.mean + drift_particles(k, S, spread, cfg, rng), -1.0, 1.0)
+        batch = np.concatenate([x, es.mean[None]])
+        fit = fitness(chrom.decode(batch * chrom.bounds))
+        evals += len(batch)
+        best_x, best = keep_best(best_x, best, batch, fit)
+        rank = float(np.mean(fit.values[:-1] < fit.values[-1]))
+        injected = np.zeros(es.lam, dtype=bool)
+        injected[:k] = True
+        es.tell(x, fit.values[:-1], injected)
+        log()
+    return GAResult(best_x[0] * chrom.bounds, chrom.decode(best_x * chrom.bounds)[0],
+                    best.row(0), history, evals)
