@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from evoslam.config import RunConfig
 from evoslam.errors import ConfigError
 from evoslam.experiments.report import write_report
 from evoslam.experiments.runner import run_experiment
@@ -274,3 +275,21 @@ def test_resume_warns_when_stored_runs_have_other_settings(cli, tmp_path):
     assert "4 already stored" in changed.stdout
     assert "warning: 4 stored runs were made with other settings" in changed.stderr
     assert "ga.q: 3 → 5" in changed.stderr
+
+
+def test_stored_settings_without_a_newer_key_are_not_other_settings():
+    """A run stored before a key existed (here: ``es`` and ``hom.search``) matches the current
+    settings when the key's default is what it ran with; a changed value still differs."""
+    from evoslam.experiments.runner import _filled, _first_difference
+
+    cfg = RunConfig(pipeline="path", method="hom").model_dump(mode="json")
+    old = {k: v for k, v in cfg.items() if k != "es"}
+    old["hom"] = {k: v for k, v in cfg["hom"].items() if k != "search"}
+    assert _first_difference(old, cfg) is not None  # raw: the missing keys differ
+    assert _first_difference(_filled(old), cfg) is None
+    old["ga"] = {**cfg["ga"], "q": 5}
+    assert _first_difference(_filled(old), cfg) == "ga.q: 5 → 3"
+    old["lbgaom"] = {**cfg["lbgaom"], "min_length": 0.3}  # a key evoslam no longer has
+    assert _first_difference(_filled(old), cfg) == "ga.q: 5 → 3"
+    old["ga"] = cfg["ga"]
+    assert _first_difference(_filled(old), cfg) == "lbgaom.min_length: 0.3 → None"

@@ -15,6 +15,7 @@ import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
+from evoslam.config import RunConfig
 from evoslam.errors import ConfigError
 from evoslam.experiments.spec import Experiment
 from evoslam.experiments.store import Store
@@ -35,6 +36,18 @@ def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
     return None if a == b else f"{prefix[:-1]}: {a!r} → {b!r}"
 
 
+def _filled(stored: dict[str, Any]) -> dict[str, Any]:
+    """A stored run's settings with the keys added to evoslam since filled in with their
+    defaults: a new option whose default keeps the old behaviour is no difference, while a
+    stored key that no longer exists still shows (``key: value → None``)."""
+    def merge(default: Any, old: Any) -> Any:
+        if isinstance(default, dict) and isinstance(old, dict):
+            return {**default, **{k: merge(default.get(k), v) for k, v in old.items()}}
+        return old
+
+    return merge(RunConfig().model_dump(mode="json"), stored)
+
+
 def pending_tasks(exp: Experiment, store: Store
                   ) -> tuple[list[RunTask], dict[str, dict], list[str]]:
     """Tasks of the runs not yet stored, each test's parameters by test key, and how the
@@ -47,7 +60,7 @@ def pending_tasks(exp: Experiment, store: Store
             seed = exp.run_seed(test, run)
             cfg = exp.config(test, seed).model_dump(mode="json")
             if (test.key, run) in done:
-                diff = _first_difference(done[(test.key, run)], cfg)
+                diff = _first_difference(_filled(done[(test.key, run)]), cfg)
                 if diff:
                     stale.append(diff)
                 continue
