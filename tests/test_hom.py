@@ -195,7 +195,7 @@ def test_es_converges_on_a_sphere_and_is_deterministic():
     runs = [run_es(chrom, sphere, cfg, ESConfig(), np.random.default_rng(3)) for _ in range(2)]
     np.testing.assert_array_equal(runs[0].genes, runs[1].genes)
     start = -sphere(np.zeros((1, 1, 120))).values[0]
-    assert -runs[0].best["fitness"] < 1e-3 * start
+    assert -runs[0].best["fitness"] < 1e-5 * start
     assert runs[0].evaluations == runs[0].history[-1]["evaluations"] == 8000
 
 
@@ -233,3 +233,42 @@ def test_hom_mean_search_counts_every_path_is_deterministic_and_improves(room):
     raw = f(chrom.decode(np.zeros(chrom.n_genes))).values[0]
     assert res.best["fitness"] > raw
     np.testing.assert_allclose(f(res.path).values[0], res.best["fitness"])
+
+
+def test_es_learns_per_gene_scales_on_an_ellipsoid():
+    """Scales 1–100 between genes: the per-gene (diagonal) covariance and the separable
+    variant's learning rates are what get sep-CMA-ES below 5e-4 of the start here (4e-5; a
+    scalar covariance or the full-covariance rates stay near 1e-2)."""
+    n = 60
+    bounds = np.ones(n)
+    target = np.random.default_rng(4).uniform(-0.5, 0.5, n)
+    scale = 10.0 ** np.linspace(0, 2, n)
+
+    def ellipsoid(paths):
+        return FitnessResult(-np.sum((scale * (paths[:, 0] - target)) ** 2, axis=1), {})
+
+    res = run_es(_Identity(bounds), ellipsoid, GAConfig(max_evaluations=6000), ESConfig(),
+                 np.random.default_rng(1))
+    start = -ellipsoid(np.zeros((1, 1, n))).values[0]
+    assert -res.best["fitness"] < 5e-4 * start
+
+
+def test_injected_steps_are_shortened_to_a_gaussian_steps_length():
+    """Hansen's injection rule: an injected offspring far from the mean enters the update with
+    Mahalanobis length √n + 2n/(n + 2); a Gaussian offspring is used as drawn."""
+    from evoslam.evolve.es import SepCMA
+
+    n = 20
+    for injected, expect in ((True, np.sqrt(n) + 2 * n / (n + 2)), (False, None)):
+        es = SepCMA(n, 4, 0.1)
+        es.diag = np.linspace(0.5, 2.0, n)
+        far = np.zeros((4, n))
+        far[0] = 0.9  # the best offspring, 9 σ from the mean in every gene
+        mask = np.array([injected, False, False, False])
+        es.tell(far, np.array([1.0, 0.0, 0.0, 0.0]), mask)
+        step = es.mean / 0.1 / es.w[0]  # only offspring 0 moved: mean = σ·w0·y0
+        length = np.linalg.norm(step / np.sqrt(np.linspace(0.5, 2.0, n)))
+        if expect is None:
+            assert length == pytest.approx(np.linalg.norm(9.0 / np.sqrt(np.linspace(0.5, 2.0, n))))
+        else:
+            assert length == pytest.approx(expect)

@@ -131,3 +131,11 @@ def test_lbgaom_gets_a_larger_population_and_budget_unless_they_are_set():
     assert (mine.ga.population, mine.ga.generations, mine.ga.max_evaluations) == (40, 80, None)
     assert RunConfig(pipeline="path", method="ga").ga.population == 40  # other methods: as set
     assert RunConfig(method="lbgaom").ga.population == 40  # the online front-end: untouched
+
+
+def test_hom_mean_search_is_rejected_where_it_does_not_apply():
+    with pytest.raises(ValueError, match="path pipeline only"):
+        RunConfig(pipeline="online", method="hom", hom={"search": "mean"})
+    with pytest.raises(ValueError, match="path pipeline only"):
+        RunConfig(pipeline="path", method="lbgaom", hom={"search": "mean"})
+    assert RunConfig(pipeline="path", method="hom", hom={"search": "mean"}).hom.search == "mean"

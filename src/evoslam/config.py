@@ -348,6 +348,9 @@ class RunConfig(_Model):
         if self.pipeline == "online" and self.method in ("pf", "de", "es"):
             raise ValueError(f"method {self.method!r} works on the path pipeline only; the "
                              "online pipeline takes hom, ga, lbgaom, rmhc or odometry")
+        if self.hom.search == "mean" and (self.pipeline != "path" or self.method != "hom"):
+            raise ValueError("hom.search = 'mean' applies to --method hom on the path pipeline "
+                             "only; elsewhere HOM's mutation runs inside the GA (search 'ga')")
         if self.pipeline == "path" and self.method == "lbgaom":
             self._lbgaom_budget()
         return self

@@ -132,9 +132,10 @@ def run_hom_mean(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: HOM
 
     Each iteration draws λ = ``es.offspring`` particles around the mean path: a share
     ``hom.inject`` are HOM's drift particles, the rest Gaussian ones of the separable CMA-ES.
-    The mean's rank r among its particles (1: fitter than all) sets the drift spread
-    ε·(1 − r) + σ_min, as a GA child's rank does in the GA search. All λ particles and the
-    mean are scored in one batch, and the mean moves to the weighted mean of the best half.
+    The mean's rank r among the previous iteration's particles (1: fitter than all; 0 at the
+    start) sets the drift spread ε·(1 − r) + σ_min, as a parent's rank does in the GA search.
+    All λ particles and the mean are scored in one batch, and the mean moves to the weighted
+    mean of the best half.
     Every scored path is an evaluation; the result is the best path scored.
     """
     S = chrom.n_segments
