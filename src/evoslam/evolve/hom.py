@@ -146,6 +146,7 @@ def run_hom_mean(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: HOM
     best = fitness(chrom.decode(best_x * chrom.bounds))
     evals, it, rank = 1, 0, 0.0
     history: list[dict] = []
+    injected = np.arange(es.lam) < k  # the first k offspring are drift particles
 
     def log() -> None:
         history.append(history_row(it, evals, best))
@@ -165,8 +166,6 @@ def run_hom_mean(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: HOM
         evals += len(batch)
         best_x, best = keep_best(best_x, best, batch, fit)
         rank = float(np.mean(fit.values[:-1] < fit.values[-1]))
-        injected = np.zeros(es.lam, dtype=bool)
-        injected[:k] = True
         es.tell(x, fit.values[:-1], injected)
         log()
     return GAResult(best_x[0] * chrom.bounds, chrom.decode(best_x * chrom.bounds)[0],

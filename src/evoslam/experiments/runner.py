@@ -36,16 +36,17 @@ def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
     return None if a == b else f"{prefix[:-1]}: {a!r} → {b!r}"
 
 
-def _filled(stored: dict[str, Any]) -> dict[str, Any]:
+def _filled(stored: dict[str, Any], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
     """A stored run's settings with the keys added to evoslam since filled in with their
-    defaults: a new option whose default keeps the old behaviour is no difference, while a
-    stored key that no longer exists still shows (``key: value → None``)."""
+    ``defaults`` (``RunConfig()``'s; pass them when filling many runs): a new option whose
+    default keeps the old behaviour is no difference, while a stored key that no longer
+    exists still shows (``key: value → None``)."""
     def merge(default: Any, old: Any) -> Any:
         if isinstance(default, dict) and isinstance(old, dict):
             return {**default, **{k: merge(default.get(k), v) for k, v in old.items()}}
         return old
 
-    return merge(RunConfig().model_dump(mode="json"), stored)
+    return merge(defaults or RunConfig().model_dump(mode="json"), stored)
 
 
 def pending_tasks(exp: Experiment, store: Store
@@ -53,6 +54,7 @@ def pending_tasks(exp: Experiment, store: Store
     """Tasks of the runs not yet stored, each test's parameters by test key, and how the
     stored runs' settings differ from the current ones (one entry per stale run)."""
     done = store.finished(exp.name)
+    defaults = RunConfig().model_dump(mode="json")
     tasks, params, stale = [], {}, []
     for test in exp.tests():
         params[test.key] = test.params
@@ -60,7 +62,7 @@ def pending_tasks(exp: Experiment, store: Store
             seed = exp.run_seed(test, run)
             cfg = exp.config(test, seed).model_dump(mode="json")
             if (test.key, run) in done:
-                diff = _first_difference(_filled(done[(test.key, run)]), cfg)
+                diff = _first_difference(_filled(done[(test.key, run)], defaults), cfg)
                 if diff:
                     stale.append(diff)
                 continue
