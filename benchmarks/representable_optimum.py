@@ -19,7 +19,6 @@ import argparse
 
 import numpy as np
 
-from evoslam import geometry
 from evoslam.config import RunConfig
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.ga import initial_population
@@ -27,20 +26,6 @@ from evoslam.fitness import PathFitness
 from evoslam.metrics import trajectory_error
 from evoslam.run import optimise
 from evoslam.sim import load_world, simulate
-
-
-def fitted_genes(chrom: PathChromosome, truth: np.ndarray) -> np.ndarray:
-    """Per segment: the true travel over the odometry's, minus 1, and the true heading change
-    minus the odometry's."""
-    true_steps = geometry.increments(truth)
-    true_travel = np.hypot(true_steps[:, 0], true_steps[:, 1])
-    odo_travel = np.hypot(chrom.steps[:, 0], chrom.steps[:, 1])
-    S = chrom.n_segments
-    seg = chrom.segment
-    genes = np.empty(2 * S)
-    genes[0::2] = (np.bincount(seg, true_travel, S) / np.bincount(seg, odo_travel, S)) - 1.0
-    genes[1::2] = np.bincount(seg, true_steps[:, 2], S) - np.bincount(seg, chrom.steps[:, 2], S)
-    return genes
 
 
 def main() -> None:
@@ -53,7 +38,7 @@ def main() -> None:
     sim = simulate(load_world(a.world), None, a.sim_seed)
     cfg = RunConfig(pipeline="path", method="ga")
     chrom = PathChromosome.from_odometry(sim.log.odom, cfg.ga)
-    genes = fitted_genes(chrom, sim.truth)
+    genes = chrom.genes_of(sim.truth)
     outside = np.abs(genes) > chrom.bounds
     fit = PathFitness(sim.log, cfg.fitness)
     print(f"{a.world} (simulation seed {a.sim_seed}): {chrom.n_segments} segments; "

@@ -130,6 +130,19 @@ def test_decode_is_the_integral_of_the_corrected_increments():
                                atol=1e-9)
 
 
+
+def test_genes_of_a_decoded_path_are_its_genes():
+    """genes_of inverts decode, beyond the bounds too (the analyses fit it to true paths)."""
+    from evoslam import geometry
+
+    rng = np.random.default_rng(6)
+    steps = np.c_[rng.uniform(0.05, 0.2, 300), rng.normal(0, 0.01, 300), rng.normal(0, 0.1, 300)]
+    odom = geometry.integrate(np.array([-4.0, 7.0, 2.5]), steps)
+    chrom = PathChromosome.from_odometry(odom, GAConfig(segment_length=1.5))
+    genes = rng.uniform(-3, 3, chrom.n_genes) * chrom.bounds
+    np.testing.assert_allclose(chrom.genes_of(chrom.decode(genes)[0]), genes, atol=1e-9)
+    np.testing.assert_allclose(chrom.genes_of(odom), 0.0, atol=1e-9)
+
 def test_an_initial_population_hook_replaces_the_random_start():
     chrom, fitness = _toy()
     cfg = GAConfig(population=8, generations=1, segment_length=2.0)

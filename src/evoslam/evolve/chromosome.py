@@ -72,6 +72,20 @@ class PathChromosome:
         genes = np.ascontiguousarray(np.atleast_2d(np.asarray(genes, dtype=np.float64)))
         return _decode(self.start, self.steps, self.segment, self.share, genes)
 
+    def genes_of(self, path: Array) -> Array:
+        """Genes (G,) whose decoded path follows ``path`` (N, 3) segment by segment: its travel
+        over the odometry's minus 1, its heading change minus the odometry's. Not clipped to
+        the bounds; ``genes_of(decode(g)[0]) == g``. For analyses against a true path."""
+        steps = geometry.increments(np.asarray(path, dtype=np.float64))
+        S = self.n_segments
+        travel = np.bincount(self.segment, np.hypot(steps[:, 0], steps[:, 1]), S)
+        odo = np.bincount(self.segment, np.hypot(self.steps[:, 0], self.steps[:, 1]), S)
+        genes = np.empty(2 * S)
+        genes[0::2] = travel / odo - 1.0
+        genes[1::2] = (np.bincount(self.segment, steps[:, 2], S)
+                       - np.bincount(self.segment, self.steps[:, 2], S))
+        return genes
+
 
 @numba.njit(cache=True, parallel=True)
 def _decode(start, steps, segment, share, genes):
