@@ -13,6 +13,7 @@ path's gene error by the truth's — whether fixing only the global shape of a p
 local fit.
 
     python benchmarks/fitness_vs_accuracy.py [--world thesis] [--seeds 3] [--methods ga,hom,es,pf]
+        [--plot docs/results/ch5/fitness_vs_accuracy.png]
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ from scipy.stats import spearmanr
 from evoslam.config import FitnessConfig, RunConfig
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.fitness import PathFitness
+from evoslam.io.mapfile import MapImage
 from evoslam.metrics import trajectory_error
+from evoslam.plots import plot_paths_and_profiles
 from evoslam.run import optimise
 from evoslam.sim import load_world, simulate
 
@@ -51,6 +54,8 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=101)
     ap.add_argument("--methods", default="ga,hom,es,pf")
     ap.add_argument("--evaluations", type=int, default=8000)
+    ap.add_argument("--plot", metavar="PNG", help="draw each method's median-ATE path and "
+                    "its heading error along the path")
     a = ap.parse_args()
     sim = simulate(load_world(a.world), None, a.sim_seed)
     base = RunConfig(pipeline="path")
@@ -104,6 +109,21 @@ def main() -> None:
           + " ".join(f"{c:>4}" for c in cols))
     for m in dict.fromkeys(methods):
         print(f"{m:>52} " + " ".join(f"{np.median(cum[names == m, c]):>4.1f}" for c in cols))
+
+    if a.plot:
+        median_run = {m: int(np.flatnonzero(names == m)[np.argsort(A[names == m])[
+            (names == m).sum() // 2]]) for m in dict.fromkeys(methods)}
+        w = sim.world
+        plot_paths_and_profiles(
+            a.plot, MapImage(np.where(w.occupied, 0, 254).astype(np.uint8), w.resolution,
+                             np.asarray(w.origin, dtype=float)), sim.truth,
+            {f"{m} (ATE {A[i]:.3f} m)": P[i] for m, i in median_run.items()},
+            np.searchsorted(chrom.segment, np.arange(chrom.n_segments)),
+            {m: np.median(cum[names == m], axis=0) for m in dict.fromkeys(methods)},
+            "median |heading error| accumulated [°]",
+            f"{a.world}: each method's run of median ATE (left) and its heading error "
+            f"(right, median over {a.seeds} runs)")
+        print(f"wrote {a.plot}")
 
     print("replacing the K lowest frequencies of the gene error by the truth's "
           "(median fitness / ATE over all runs):")

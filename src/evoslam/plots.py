@@ -201,3 +201,35 @@ def plot_scan_lines(path: str | Path, points: Array, segments: Array, title: str
     ax.plot(0, 0, "^", color="k", ms=8, label="laser")
     ax.set_aspect("equal")
     _finish(fig, ax, path, "x [m] (forward)", "y [m] (left)", title, loc="upper right")
+
+
+def plot_paths_and_profiles(path: str | Path, img: MapImage, truth: Array,
+                            paths: dict[str, Array], marks: Array,
+                            profiles: dict[str, Array], ylabel: str, title: str = "") -> None:
+    """Left: the world with the true path (numbered at ``marks``, indices into it) and one
+    path per label. Right: a profile per label against the mark number (its x axis)."""
+    lo, hi = _view(img, [truth, *paths.values()])
+    width, height = _size(lo, hi, panels=2)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(width, height), dpi=130,
+                                 gridspec_kw={"width_ratios": [1.2, 1.0]})
+    ax.imshow(img.data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=_extent(img),
+              interpolation="nearest", alpha=0.5)
+    ax.plot(truth[:, 0], truth[:, 1], "-", color="black", lw=1.4, label="true path")
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for (label, p), c in zip(paths.items(), colours, strict=False):
+        ax.plot(p[:, 0], p[:, 1], "-", color=c, lw=0.9, label=label)
+    for k, i in enumerate(marks):
+        if k % 5 == 0:
+            ax.annotate(str(k), truth[i, :2], fontsize=7, color="black",
+                        xytext=(2, 2), textcoords="offset points")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=7, loc="upper right", framealpha=0.8)
+    for (label, prof), c in zip(profiles.items(), colours, strict=False):
+        bx.plot(np.arange(len(prof)), prof, "-", color=c, lw=1.2, label=label)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    _finish(fig, bx, path, "segment", ylabel, "", legend_size=7)
