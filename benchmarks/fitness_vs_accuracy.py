@@ -85,21 +85,19 @@ def main() -> None:
 
     def report(label: str, values: np.ndarray, truth: float) -> None:
         per = ", ".join(f"{m} {np.median(values[names == m]):.4f}" for m in dict.fromkeys(methods))
-        print(f"{label:>34}: ρ(fitness, ATE) {spearmanr(values, A)[0]:+.2f}; "
+        rho = f"{spearmanr(values, A)[0]:+.2f}" if len(A) >= 3 else "n/a (< 3 runs)"
+        print(f"{label:>34}: ρ(fitness, ATE) {rho}; "
               f"truth {truth:.4f}; median {per}")
 
     for label, over in VARIANTS.items():
         f = PathFitness(sim.log, FitnessConfig(**{**base.fitness.model_dump(), **over}))
-        report(label, np.concatenate([f(P[i:i + 10]).values for i in range(0, len(P), 10)]),
-               float(f(sim.truth[None]).values[0]))
-    default = np.concatenate([fit(P[i:i + 10]).values for i in range(0, len(P), 10)])
+        report(label, f(P).values, float(f(sim.truth[None]).values[0]))
+    default = fit(P).values
     true = chrom.genes_of(sim.truth)
     prior = ((G / chrom.bounds) ** 2).mean(axis=1)
     for lam in PRIORS:
         report(f"default − {lam} × mean (gene/bound)²", default - lam * prior,
-               float(fit(sim.truth[None]).values[0]
-                     - lam * np.mean((np.clip(true, -chrom.bounds, chrom.bounds)
-                                      / chrom.bounds) ** 2)))
+               float(fit(sim.truth[None]).values[0] - lam * np.mean((true / chrom.bounds) ** 2)))
 
     # where the error is: the heading error accumulated up to each segment (the path's heading
     # genes minus the truth's, summed), median of its magnitude over each method's runs
@@ -134,7 +132,7 @@ def main() -> None:
             err[:, K:] = 0.0
             fixed[:, kind] = G[:, kind] - idct(err, norm="ortho", axis=1)
         fp = chrom.decode(fixed)
-        fv = np.concatenate([fit(fp[i:i + 10]).values for i in range(0, len(fp), 10)])
+        fv = fit(fp).values
         print(f"  K = {K:>2}: {np.median(fv):.4f} / {np.median([ate(p) for p in fp]):.3f} m "
               f"(before {np.median(default):.4f} / {np.median(A):.3f} m)")
 
