@@ -4,6 +4,13 @@ A :class:`Log` holds one laser stream as arrays (fast, vectorised); iterating
 it yields :class:`Scan` records. Readers stream records line by line
 (:func:`evoslam.io.carmen.iter_records`), so a consumer can also process a
 log without holding it.
+
+Beam geometry is either shared, ``angles`` (B,) for every scan, or per scan,
+``angles`` (N, B) with one row per scan (a laser whose scans differ in start
+angle, resolution or count, e.g. a SICK in interlaced mode). B is then the
+largest count; a shorter scan's trailing entries are NaN in both ``ranges``
+and ``angles``. A NaN range is an invalid reading (neither a hit nor free
+space) everywhere.
 """
 
 from __future__ import annotations
@@ -12,7 +19,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from evoslam import geometry
 
@@ -23,8 +30,9 @@ Array = NDArray[np.float64]
 class Scan:
     """One laser scan.
 
-    ``ranges`` in metres (a reading >= ``max_range`` is a no-return), ``angles``
-    in the laser frame, ``odom`` the robot's odometry pose (x, y, theta) at
+    ``ranges`` in metres (a reading >= ``max_range`` is a no-return, NaN an
+    invalid reading), ``angles`` in the laser frame (NaN where ``ranges`` pads
+    a short scan of a per-scan log), ``odom`` the robot's odometry pose (x, y, theta) at
     ``time``, ``laser_pose`` the laser's pose in the robot frame.
     """
 
@@ -82,8 +90,9 @@ class Log:
     Attributes
     ----------
     times : (N,) scan time stamps [s]
-    ranges : (N, B) ranges [m]
-    angles : (B,) beam angles in the laser frame [rad]
+    ranges : (N, B) ranges [m]; NaN is an invalid reading (and pads short scans)
+    angles : (B,) beam angles in the laser frame [rad], shared by every scan, or (N, B)
+        one row per scan, NaN-padded like ``ranges`` (see the module docstring)
     odom : (N, 3) odometry pose of the robot at each scan
     max_range : readings >= this are no-returns (free space only)
     laser_pose : (3,) laser pose in the robot frame
@@ -107,8 +116,23 @@ class Log:
         n = len(self.times)
         if self.ranges.shape[0] != n or self.odom.shape != (n, 3):
             raise ValueError("times, ranges and odom disagree in length")
-        if self.ranges.ndim != 2 or self.ranges.shape[1] != len(self.angles):
-            raise ValueError("ranges and angles disagree in beam count")
+        self.angles = np.asarray(self.angles)
+        if self.ranges.ndim != 2:
+            raise ValueError("ranges must be (N, B)")
+        if self.angles.ndim == 1:
+            if self.ranges.shape[1] != len(self.angles):
+                raise ValueError("ranges and angles disagree in beam count")
+        elif self.angles.ndim == 2:
+            if self.angles.shape != self.ranges.shape:
+                raise ValueError(f"a per-scan angle table must match ranges {self.ranges.shape}, "
+                                 f"not {self.angles.shape}")
+            pad = np.isnan(self.angles)
+            if np.any(pad & ~np.isnan(self.ranges)):
+                raise ValueError("a beam without an angle (NaN) must have a NaN range")
+            if np.any(pad[:, :-1] & ~pad[:, 1:]):
+                raise ValueError("NaN angles may only pad the end of a scan")
+        else:
+            raise ValueError(f"angles must be (B,) or (N, B), not {self.angles.shape}")
         if self.odometry is None:
             self.odometry = OdometryStream(self.times.copy(), self.odom.copy())
 
@@ -117,10 +141,33 @@ class Log:
 
     @property
     def n_beams(self) -> int:
+        """B: the beam count, the largest one when scans differ."""
         return int(self.ranges.shape[1])
 
+    @property
+    def per_scan_geometry(self) -> bool:
+        """Whether each scan has its own row of beam angles."""
+        return self.angles.ndim == 2
+
+    def scan_angles(self, i: int) -> Array:
+        """Beam angles (B,) of scan ``i`` (NaN-padded when it has fewer readings)."""
+        return self.angles[i] if self.angles.ndim == 2 else self.angles
+
+    def angle_table(self) -> Array:
+        """Beam angles (N, B) of every scan: the per-scan table, or a read-only broadcast
+        view of the shared angles."""
+        if self.angles.ndim == 2:
+            return self.angles
+        return np.broadcast_to(self.angles, self.ranges.shape)
+
+    def beam_counts(self) -> NDArray[np.intp]:
+        """Readings (N,) of each scan without the NaN padding."""
+        if self.angles.ndim == 1:
+            return np.full(len(self), self.n_beams, dtype=np.intp)
+        return np.count_nonzero(~np.isnan(self.angles), axis=1).astype(np.intp)
+
     def scan(self, i: int) -> Scan:
-        return Scan(float(self.times[i]), self.ranges[i], self.angles, self.odom[i],
+        return Scan(float(self.times[i]), self.ranges[i], self.scan_angles(i), self.odom[i],
                     self.max_range, self.laser_pose)
 
     def __iter__(self) -> Iterator[Scan]:
@@ -130,14 +177,21 @@ class Log:
     @classmethod
     def from_scans(cls, scans: Iterable[Scan], source: str = "",
                    odometry: OdometryStream | None = None) -> Log:
-        """Collect scans of one laser (same beam count) into a Log."""
+        """Collect scans of one laser into a Log: shared angles when every scan has the same,
+        else a per-scan table with shorter scans NaN-padded."""
         scans = list(scans)
         if not scans:
             raise ValueError("no scans")
+        first = np.asarray(scans[0].angles, dtype=np.float64)
+        if all(np.array_equal(s.angles, first, equal_nan=True) for s in scans):
+            ranges, angles = np.stack([s.ranges for s in scans]), first
+        else:
+            ranges = pad_rows([s.ranges for s in scans])
+            angles = pad_rows([s.angles for s in scans])
         return cls(
             times=np.array([s.time for s in scans]),
-            ranges=np.stack([s.ranges for s in scans]),
-            angles=np.asarray(scans[0].angles, dtype=np.float64),
+            ranges=ranges,
+            angles=angles,
             odom=np.stack([s.odom for s in scans]),
             max_range=float(scans[0].max_range),
             laser_pose=np.asarray(scans[0].laser_pose, dtype=np.float64),
@@ -147,7 +201,8 @@ class Log:
 
     def subset(self, index: NDArray[np.intp]) -> Log:
         """The scans at ``index`` (same sensor, same odometry stream)."""
-        return Log(self.times[index], self.ranges[index], self.angles, self.odom[index],
+        angles = self.angles[index] if self.per_scan_geometry else self.angles
+        return Log(self.times[index], self.ranges[index], angles, self.odom[index],
                    self.max_range, self.laser_pose, self.odometry, self.source, self.fov,
                    list(self.notes))
 
@@ -168,9 +223,44 @@ class Log:
 
     @property
     def field_of_view(self) -> float:
-        """Field of view [rad]: as the log states it, else first to last beam."""
+        """Field of view [rad]: as the log states it, else first to last beam (per-scan: the
+        largest such span over the scans)."""
         if self.fov is not None:
             return float(self.fov)
         if self.n_beams < 2:
             return 0.0
-        return float(abs(self.angles[-1] - self.angles[0]))
+        if not self.per_scan_geometry:
+            return float(abs(self.angles[-1] - self.angles[0]))
+        counts = self.beam_counts()
+        rows = np.flatnonzero(counts >= 2)
+        if rows.size == 0:
+            return 0.0
+        a = self.angles[rows]
+        return float(np.max(np.abs(a[np.arange(len(rows)), counts[rows] - 1] - a[:, 0])))
+
+
+def pad_rows(rows: Iterable[ArrayLike]) -> Array:
+    """Rows of different lengths as one (N, B) array, B the longest, padded with NaN."""
+    rows = [np.asarray(r, dtype=np.float64) for r in rows]
+    out = np.full((len(rows), max((len(r) for r in rows), default=0)), np.nan)
+    for i, r in enumerate(rows):
+        out[i, :len(r)] = r
+    return out
+
+
+def geometry_note(log: Log) -> str | None:
+    """What differs between the scans of a per-scan log, e.g. "per-scan beam geometry:
+    4 start angles, 180–181 readings" (None for shared angles)."""
+    if not log.per_scan_geometry or len(log) == 0:
+        return None
+    counts = log.beam_counts()
+    a = log.angles
+    starts = np.unique(np.round(a[counts > 0, 0], 9))
+    two = counts >= 2
+    steps = np.unique(np.round(a[two, 1] - a[two, 0], 9))
+    parts = [f"{len(starts)} start angle{'s' * (len(starts) != 1)}"]
+    if len(steps) > 1:
+        parts.append(f"{len(steps)} resolutions")
+    lo, hi = int(counts.min()), int(counts.max())
+    parts.append(f"{lo}–{hi} readings" if lo != hi else f"{lo} readings")
+    return "per-scan beam geometry: " + ", ".join(parts)
