@@ -1,4 +1,4 @@
-"""CARMEN log files: a streaming reader and a FLASER writer.
+"""CARMEN log files: a streaming reader and a FLASER / ROBOTLASER1 writer.
 
 Read: ``FLASER``/``RLASER`` (old front/rear laser), ``ROBOTLASER1/2`` (angles,
 field of view, maximum range, laser and robot pose given), ``RAWLASER1..4``
@@ -13,6 +13,16 @@ beams, 0.5° for 360/361 (in general 180°/(2·⌊n/2⌋)); ``centered`` uses th
 same spacing centred on 0°. FLASER lines carry no maximum range either: it is
 inferred as the largest reading when readings pile up at it (those are
 no-returns), unless given.
+
+ROBOTLASER and RAWLASER lines state their own start angle, resolution and
+count. When all lines of the stream agree the log shares one angle array;
+when they differ (a SICK laser in interlaced mode cycles through start angles
+with 181 or 180 readings) the log gets per-scan geometry, one NaN-padded row
+of angles per scan (see :mod:`evoslam.log`).
+
+Write: FLASER lines when the angles are shared and follow the ``carmen``
+convention (so existing logs are written as before), ROBOTLASER1 lines
+otherwise, which keep every scan's own angles.
 """
 
 from __future__ import annotations
@@ -34,7 +44,7 @@ from numpy.typing import NDArray
 
 from evoslam import geometry
 from evoslam.errors import InputError, InputWarning
-from evoslam.log import Log, OdometryStream
+from evoslam.log import Log, OdometryStream, geometry_note, pad_rows
 
 Array = NDArray[np.float64]
 
@@ -276,12 +286,15 @@ def iter_records(path: str | Path) -> Iterator[LaserRecord | OdomRecord]:
 
 
 def infer_max_range(ranges: Array) -> float:
-    """The no-return value of a log: its largest reading if readings pile up there, else inf."""
-    if ranges.size == 0:
+    """The no-return value of a log: its largest reading if readings pile up there, else inf.
+
+    NaN readings (invalid, or the padding of short scans) are not counted."""
+    finite = int(np.count_nonzero(~np.isnan(ranges)))
+    if finite == 0:
         return math.inf
-    top = float(ranges.max())
+    top = float(np.nanmax(ranges))
     piled = int(np.count_nonzero(ranges >= top - 1e-9))
-    return top if top > 0 and piled >= max(3, _MAX_RANGE_PILE * ranges.size) else math.inf
+    return top if top > 0 and piled >= max(3, _MAX_RANGE_PILE * finite) else math.inf
 
 
 def read_carmen(path: str | Path, laser: str | None = None,
@@ -311,19 +324,30 @@ def read_carmen(path: str | Path, laser: str | None = None,
                          "lines", spath)
     kind = laser or next(k for k in LASER_TYPES if k in lasers)
     recs = lasers[kind]
-    n = len(recs[0].ranges)
-    for r in recs:
-        if len(r.ranges) != n:
-            raise InputError(f"{kind} has {len(r.ranges)} readings, expected {n} like the "
-                             f"first {kind} line (line {recs[0].line})", spath, r.line)
+    first = recs[0]
+    n = len(first.ranges)
+    # lines that state their own angles may differ (a SICK in interlaced mode cycles through
+    # start angles and counts); FLASER lines carry none, so theirs must share one layout
+    per_scan = first.start_angle is not None and any(
+        len(r.ranges) != n or r.start_angle != first.start_angle
+        or r.resolution != first.resolution for r in recs)
+    if first.start_angle is None:
+        for r in recs:
+            if len(r.ranges) != n:
+                raise InputError(f"{kind} has {len(r.ranges)} readings, expected {n} like the "
+                                 f"first {kind} line (line {first.line}): {kind} lines carry "
+                                 "no beam angles, so every line needs the same count",
+                                 spath, r.line)
     times = np.array([r.time for r in recs])
-    ranges = np.stack([r.ranges for r in recs]) if n else np.zeros((len(recs), 0))
+    if per_scan:
+        ranges = pad_rows([r.ranges for r in recs])
+    else:
+        ranges = np.stack([r.ranges for r in recs]) if n else np.zeros((len(recs), 0))
     notes: list[str] = []
     odometry = None
     if odoms:
         odometry = OdometryStream(np.array([o.time for o in odoms]),
                                   np.stack([o.pose for o in odoms]))
-    first = recs[0]
     if pose_field == "estimate" and first.estimate is not None:
         odom = np.stack([r.estimate for r in recs])
     elif first.odom is not None:
@@ -337,6 +361,11 @@ def read_carmen(path: str | Path, laser: str | None = None,
         angles = flaser_angles(n, BeamConvention(beams))
         fov = math.pi
         stated_max = None
+    elif per_scan:
+        angles = pad_rows([r.start_angle + np.arange(len(r.ranges)) * r.resolution
+                           for r in recs])
+        fov = max(r.fov for r in recs)
+        stated_max = first.max_range
     else:
         angles = first.start_angle + np.arange(n) * first.resolution
         fov = first.fov
@@ -346,8 +375,11 @@ def read_carmen(path: str | Path, laser: str | None = None,
         if stated_max is None:
             notes.append(f"maximum range inferred: {max_range:g} m")
     laser_pose = first.laser_pose if first.laser_pose is not None else np.zeros(3)
-    return Log(times=times, ranges=ranges, angles=angles, odom=odom, max_range=float(max_range),
-               laser_pose=laser_pose, odometry=odometry, source=spath, fov=fov, notes=notes)
+    log = Log(times=times, ranges=ranges, angles=angles, odom=odom, max_range=float(max_range),
+              laser_pose=laser_pose, odometry=odometry, source=spath, fov=fov, notes=notes)
+    if per_scan:
+        log.notes.append(geometry_note(log))
+    return log
 
 
 def _fmt(values: Array, spec: str) -> str:
@@ -360,35 +392,82 @@ def _fmt(values: Array, spec: str) -> str:
 def write_carmen(path: str | Path, log: Log, poses: Array | None = None,
                  odometry: bool = False, hostname: str = "evoslam",
                  header: str = "") -> None:
-    """Write ``log`` as FLASER lines, both pose triples set to ``poses`` (default the odometry).
+    """Write ``log`` with every scan's robot pose set to ``poses`` (default the odometry).
 
-    With ``odometry`` the log's odometry stream is written as ODOM lines,
-    interleaved by time. Ranges keep millimetres; the file appears only when
-    complete (written to a temporary name, then renamed).
+    Shared angles in CARMEN's FLASER convention (what the reader assumes for
+    FLASER lines) are written as FLASER lines, both pose triples set to the
+    pose. Any other geometry (a per-scan log, or angles FLASER cannot express)
+    is written as ROBOTLASER1 lines, each with its scan's own start angle,
+    resolution and count, so the reader recovers the angles. With ``odometry``
+    the log's odometry stream is written as ODOM lines, interleaved by time.
+    Ranges keep millimetres (NaN, an invalid reading, is written as 0); the
+    file appears only when complete (written to a temporary name, then renamed).
     """
     path = Path(path)
     poses = log.odom if poses is None else np.asarray(poses, dtype=np.float64)
     if poses.shape != (len(log), 3):
         raise ValueError(f"need one pose per scan: {poses.shape} for {len(log)} scans")
     ranges = np.minimum(log.ranges, log.max_range) if math.isfinite(log.max_range) else log.ranges
+    ranges = np.where(np.isnan(ranges), 0.0, ranges)
+    as_flaser = not log.per_scan_geometry and np.allclose(
+        log.angles, flaser_angles(log.n_beams), rtol=0.0, atol=1e-6)
     lines: list[tuple[float, int, str]] = []
-    for i in range(len(log)):
-        t = float(log.times[i])
-        p = _fmt(poses[i], ".6f")
-        lines.append((t, 1, f"FLASER {log.n_beams} {_fmt(ranges[i], '.3f')} {p} {p} "
-                            f"{t:.6f} {hostname} {t:.6f}"))
+    if as_flaser:
+        for i in range(len(log)):
+            t = float(log.times[i])
+            p = _fmt(poses[i], ".6f")
+            lines.append((t, 1, f"FLASER {log.n_beams} {_fmt(ranges[i], '.3f')} {p} {p} "
+                                f"{t:.6f} {hostname} {t:.6f}"))
+    else:
+        lines += _robotlaser_lines(path, log, poses, ranges, hostname)
     if odometry and log.odometry is not None:
         for t, pose in zip(log.odometry.times, log.odometry.poses, strict=True):
             lines.append((float(t), 0, f"ODOM {_fmt(pose, '.6f')} 0 0 0 {t:.6f} {hostname} "
                                        f"{t:.6f}"))
     lines.sort(key=lambda x: (x[0], x[1]))
-    head = ["# written by evoslam", "# FLASER num_readings [range_readings] x y theta odom_x "
-            "odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp"]
+    if as_flaser:
+        head = ["# written by evoslam", "# FLASER num_readings [range_readings] x y theta "
+                "odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp"]
+    else:
+        head = ["# written by evoslam", "# ROBOTLASER1 laser_type start_angle field_of_view "
+                "angular_resolution maximum_range accuracy remission_mode num_readings "
+                "[range_readings] num_remissions [remissions] laser_pose_x laser_pose_y "
+                "laser_pose_theta robot_pose_x robot_pose_y robot_pose_theta laser_tv laser_rv "
+                "forward_safety_dist side_safty_dist turn_axis ipc_timestamp ipc_hostname "
+                "logger_timestamp"]
     if odometry:
         head.append("# ODOM x y theta tv rv accel ipc_timestamp ipc_hostname logger_timestamp")
     head += [f"# {h}" for h in header.splitlines() if h]
     text = "\n".join(head + [s for _, _, s in lines]) + "\n"
     atomic_write_text(path, text)
+
+
+def _robotlaser_lines(path: Path, log: Log, poses: Array, ranges: Array,
+                      hostname: str) -> list[tuple[float, int, str]]:
+    """ROBOTLASER1 lines of every scan: its own start angle, resolution and count (the
+    angles exactly, as ``repr`` digits), the laser's world pose = robot pose ∘ laser pose."""
+    counts = log.beam_counts()
+    fov = log.field_of_view
+    # an infinite maximum range cannot be written: 0 makes the reader infer it again
+    max_range = log.max_range if math.isfinite(log.max_range) else 0.0
+    lp = np.asarray(log.laser_pose, dtype=np.float64)
+    mounted = bool(np.any(lp != 0.0))
+    laser_world = geometry.compose(poses, lp) if mounted else poses
+    out: list[tuple[float, int, str]] = []
+    for i in range(len(log)):
+        n = int(counts[i])
+        a = log.scan_angles(i)[:n]
+        start = float(a[0]) if n else 0.0
+        res = float(a[-1] - a[0]) / (n - 1) if n > 1 else 0.0
+        if n > 2 and np.max(np.abs(a - (start + res * np.arange(n)))) > 1e-6:
+            raise InputError(f"the beam angles of scan {i} are not evenly spaced: a ROBOTLASER1 "
+                             "line cannot hold them", path)
+        t = float(log.times[i])
+        rng = _fmt(ranges[i, :n], ".3f")
+        out.append((t, 1, f"ROBOTLASER1 0 {start!r} {fov!r} {res!r} {max_range!r} 0.01 0 {n}"
+                          f"{' ' if n else ''}{rng} 0 {_fmt(laser_world[i], '.6f')} "
+                          f"{_fmt(poses[i], '.6f')} 0 0 0 0 0 {t:.6f} {hostname} {t:.6f}"))
+    return out
 
 
 def atomic_write_text(path: Path, text: str) -> None:
