@@ -8,9 +8,11 @@ Decisions:
   end so epoch times lose nothing); a zero stamp falls back to the record time.
   Scans and odometry are sorted by time.
 - Beams: angle_min + i * angle_increment; fov = |angle_max - angle_min|;
-  max_range = range_max of the first scan. NaN, inf and readings outside
-  [range_min, range_max] become max_range (no return). The writer stores
-  no-returns as +inf (REP 117).
+  max_range = range_max of the first scan. Messages that differ in angle_min,
+  angle_increment or count give a log with per-scan geometry (one NaN-padded
+  row of angles per scan, fov the largest); the writer writes each scan's own.
+  NaN, inf and readings outside [range_min, range_max] become max_range (no
+  return). The writer stores no-returns as +inf (REP 117).
 - Odometry at a scan: linear in x, y and the unwrapped heading between
   samples; scans outside the odometry time span take the nearest sample
   (counted in ``log.notes``).
@@ -30,7 +32,7 @@ import numpy as np
 
 from evoslam import geometry
 from evoslam.errors import InputError
-from evoslam.log import Log, OdometryStream
+from evoslam.log import Log, OdometryStream, geometry_note, pad_rows
 
 LASERSCAN = "sensor_msgs/msg/LaserScan"
 ODOMETRY = "nav_msgs/msg/Odometry"
@@ -163,6 +165,7 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
 
     scan_ns: list[int] = []
     ranges: list[np.ndarray] = []
+    geometry_of: list[tuple[float, float, float]] = []  # angle_min, increment, max per scan
     first: Any = None
     odo_ns: list[int] = []
     odo: list[tuple[float, float, float]] = []
@@ -193,15 +196,20 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
             continue
         if first is None:
             first = msg
-        if len(msg.ranges) != len(first.ranges):
-            raise InputError(f"topic {scan}: scan at message index {len(ranges)} has "
-                             f"{len(msg.ranges)} beams, the first has {len(first.ranges)}")
         scan_ns.append(ns)
         ranges.append(np.asarray(msg.ranges, dtype=np.float64))
+        geometry_of.append((float(msg.angle_min), float(msg.angle_increment),
+                            float(msg.angle_max)))
     if first is None:
         raise InputError(f"topic {scan} has no messages")
 
-    notes = [f"scans from {scan}: {len(ranges)} scans of {len(first.ranges)} beams"]
+    # each message states its own angles; the log is per-scan only when they differ
+    per_scan = any(len(r) != len(ranges[0]) or g[:2] != geometry_of[0][:2]
+                   for r, g in zip(ranges, geometry_of, strict=True))
+    counts = [len(r) for r in ranges]
+    beams = (f"{min(counts)}–{max(counts)}" if min(counts) != max(counts)
+             else f"{len(first.ranges)}")
+    notes = [f"scans from {scan}: {len(ranges)} scans of {beams} beams"]
     odom_frame = (odom_frame or "odom").lstrip("/")
     base_frame = base_frame.lstrip("/") if base_frame else None
     if use_tf:
@@ -228,9 +236,19 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
     stream = OdometryStream(_seconds(odo_ns)[order], np.asarray(odo, dtype=np.float64)[order])
     order = np.argsort(np.asarray(scan_ns, dtype=np.int64), kind="stable")
     times = _seconds(scan_ns)[order]
-    r = np.stack(ranges)[order]
+    if per_scan:
+        r = pad_rows(ranges)[order]
+        angles = pad_rows([g[0] + np.arange(len(x)) * g[1]
+                           for x, g in zip(ranges, geometry_of, strict=True)])[order]
+        fov = max(abs(g[2] - g[0]) for g in geometry_of)
+    else:
+        r = np.stack(ranges)[order]
+        angles = first.angle_min + np.arange(len(first.ranges)) * float(first.angle_increment)
+        fov = abs(float(first.angle_max) - float(first.angle_min))
     max_range = float(first.range_max)
     bad = ~np.isfinite(r) | (r < first.range_min) | (r > first.range_max)
+    if per_scan:
+        bad &= ~np.isnan(angles)  # the padding of short scans stays NaN
     r[bad] = max_range
     if bad.any():
         notes.append(f"{int(bad.sum())} readings inf, NaN or outside [range_min, range_max]: "
@@ -247,15 +265,38 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
     if laser_pose is None:
         notes.append(f"no transform {base} -> {laser} in /tf_static or /tf: laser pose zero")
         laser_pose = np.zeros(3)
-    angles = first.angle_min + np.arange(len(first.ranges)) * float(first.angle_increment)
-    return Log(times=times, ranges=r, angles=angles, odom=stream.interpolate(times),
-               max_range=max_range, laser_pose=laser_pose, odometry=stream, source=source,
-               fov=abs(float(first.angle_max) - float(first.angle_min)), notes=notes)
+    log = Log(times=times, ranges=r, angles=angles, odom=stream.interpolate(times),
+              max_range=max_range, laser_pose=laser_pose, odometry=stream, source=source,
+              fov=fov, notes=notes)
+    if per_scan:
+        log.notes.append(geometry_note(log))
+    return log
 
 
 def _to_ns(t: float) -> int:
     sec = math.floor(t)
     return sec * _NS + round((t - sec) * 1e9)
+
+
+def _scan_geometry(log: Log, path: Path) -> list[tuple[float, float, int]]:
+    """angle_min, angle_increment and count of every scan's LaserScan (padding dropped)."""
+    if not log.per_scan_geometry:
+        b, a = log.n_beams, log.angles
+        inc = float(a[-1] - a[0]) / (b - 1) if b > 1 else 0.0
+        if np.max(np.abs(a - (a[0] + inc * np.arange(b)))) > 1e-6:
+            raise InputError("beam angles are not evenly spaced: a LaserScan cannot hold them",
+                             path)
+        return [(float(a[0]), inc, b)] * len(log)
+    out = []
+    for i, b in enumerate(log.beam_counts()):
+        a = log.angles[i, :b]
+        inc = float(a[-1] - a[0]) / (b - 1) if b > 1 else 0.0
+        a0 = float(a[0]) if b else 0.0
+        if b > 2 and np.max(np.abs(a - (a0 + inc * np.arange(b)))) > 1e-6:
+            raise InputError(f"the beam angles of scan {i} are not evenly spaced: a LaserScan "
+                             "cannot hold them", path)
+        out.append((a0, inc, int(b)))
+    return out
 
 
 def write_bag(log: Log, path: str | Path, version: int = 1, scan_topic: str = "/scan",
@@ -278,10 +319,7 @@ def write_bag(log: Log, path: str | Path, version: int = 1, scan_topic: str = "/
         raise InputError("exists and is not a ROS 2 bag: not overwriting", path)
     if len(log) == 0:
         raise InputError("the log has no scans to write", path)
-    b, a = log.n_beams, log.angles
-    inc = float(a[-1] - a[0]) / (b - 1) if b > 1 else 0.0
-    if np.max(np.abs(a - (a[0] + inc * np.arange(b)))) > 1e-6:
-        raise InputError("beam angles are not evenly spaced: a LaserScan cannot hold them", path)
+    geometry_of = _scan_geometry(log, path)
 
     ts_mod = rb.typesys
     ros1 = version == 1
@@ -303,13 +341,13 @@ def write_bag(log: Log, path: str | Path, version: int = 1, scan_topic: str = "/
 
     msgs: list[tuple[int, str, str, Any]] = []
     valid = log.valid_mask()
-    for t, r, ok in zip(log.times, log.ranges, valid, strict=True):
+    for t, r, ok, (a0, inc, b) in zip(log.times, log.ranges, valid, geometry_of, strict=True):
         ns = _to_ns(float(t))
         msgs.append((ns, scan_topic, LASERSCAN, T["LaserScan"](
-            header=header(ns, laser_frame), angle_min=float(a[0]),
-            angle_max=float(a[0]) + inc * (b - 1), angle_increment=inc, time_increment=0.0,
+            header=header(ns, laser_frame), angle_min=a0,
+            angle_max=a0 + inc * (b - 1), angle_increment=inc, time_increment=0.0,
             scan_time=0.0, range_min=0.0, range_max=float(log.max_range),
-            ranges=np.where(ok, r, np.inf).astype(np.float32),
+            ranges=np.where(ok, r, np.inf)[:b].astype(np.float32),
             intensities=np.zeros(0, np.float32))))
     assert log.odometry is not None
     for t, p in zip(log.odometry.times, log.odometry.poses, strict=True):
