@@ -90,15 +90,18 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
     """Summarise a log: scans, beams, field of view, max range, duration, odometry path."""
     lg = _read(log, _log_options(beams, laser, max_range, scan_topic, odom_topic))
     valid = lg.valid_mask()
+    # over every scan's own angles (NaN pads the short scans of a per-scan log)
+    has_angles = lg.n_beams > 0 and not np.all(np.isnan(lg.angles))
     data = {
         "file": str(log),
         "scans": len(lg),
         "beams": lg.n_beams,
         "fov_deg": math.degrees(lg.field_of_view),
-        "angle_min_deg": math.degrees(float(lg.angles[0])) if lg.n_beams else None,
-        "angle_max_deg": math.degrees(float(lg.angles[-1])) if lg.n_beams else None,
+        "angle_min_deg": math.degrees(float(np.nanmin(lg.angles))) if has_angles else None,
+        "angle_max_deg": math.degrees(float(np.nanmax(lg.angles))) if has_angles else None,
         "max_range_m": lg.max_range if math.isfinite(lg.max_range) else None,
-        "valid_readings": float(valid.mean()) if valid.size else 0.0,
+        "per_scan_geometry": lg.per_scan_geometry,
+        "valid_readings": _valid_share(lg, valid),
         "duration_s": lg.duration,
         "start_time": float(lg.times[0]),
         "odometry_samples": len(lg.odometry),
@@ -112,8 +115,9 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
     t.add_row("scans", f"{data['scans']}")
     t.add_row("beams", f"{data['beams']}")
     fov = data["fov_deg"]
-    t.add_row("field of view", f"{fov:.1f}° ({data['angle_min_deg']:.1f}° … "
-                               f"{data['angle_max_deg']:.1f}°)")
+    span = (f" ({data['angle_min_deg']:.1f}° … {data['angle_max_deg']:.1f}°)" if has_angles
+            else "")
+    t.add_row("field of view", f"{fov:.1f}°{span}")
     mr = data["max_range_m"]
     t.add_row("max range", "none (no pile of no-returns)" if mr is None else f"{mr:g} m")
     t.add_row("valid readings", f"{100 * data['valid_readings']:.1f} %")
@@ -123,6 +127,14 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
     for n in lg.notes:
         t.add_row("note", escape(n))
     out_console.print(t)
+
+
+def _valid_share(lg: Any, valid: np.ndarray) -> float:
+    """Share of the readings that are returns (a per-scan log's padding is no reading)."""
+    if not lg.per_scan_geometry:
+        return float(valid.mean()) if valid.size else 0.0
+    total = int(lg.beam_counts().sum())
+    return float(valid.sum()) / total if total else 0.0
 
 
 @app.command()
@@ -475,7 +487,7 @@ def lines(
         raise ConfigError(f"--scan {scan} is outside the log's {len(lg)} scans (0..{len(lg) - 1})")
     sub = lg.subset(np.array([scan]))
     segs = extract_lines(sub, LineConfig()).table
-    r, a = sub.ranges[0], sub.angles
+    r, a = sub.ranges[0], sub.scan_angles(0)
     ok = (r > 0) & (r < sub.max_range)
     pts = np.c_[r[ok] * np.cos(a[ok]), r[ok] * np.sin(a[ok])]
     plot_scan_lines(out, pts, segs, title=f"{log.name}, scan {scan}: split-and-merge")

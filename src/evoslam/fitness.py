@@ -42,16 +42,17 @@ class FitnessResult:
 def beam_points(log: Log, cfg: FitnessConfig) -> tuple[Array, Array, Array]:
     """Hit endpoints (N, B, 2), free points (N, F, 2) in the robot frame, and the sensor pose.
 
-    Invalid entries are NaN. With ``free_samples = 0`` the free points are the
+    Invalid entries (and NaN readings) are NaN. With ``free_samples = 0`` the free points are the
     ends of each beam's free segment (to be traced cell by cell).
     """
     r = log.ranges[:, :: cfg.beam_stride]
-    ang = log.angles[:: cfg.beam_stride]
+    # (B,) shared by every scan, or (N, B) with each scan's own angles (NaN padding)
+    ang = log.angles[..., :: cfg.beam_stride]
     hit = (r > 0) & (r < log.max_range)
     if cfg.hit_range is not None:
         hit &= r <= cfg.hit_range
     lp = log.laser_pose
-    dirs = np.stack([np.cos(lp[2] + ang), np.sin(lp[2] + ang)], axis=-1)  # (B, 2)
+    dirs = np.stack([np.cos(lp[2] + ang), np.sin(lp[2] + ang)], axis=-1)  # (B, 2) or (N, B, 2)
     origin = lp[:2]
     hits = origin + r[..., None] * dirs
     hits[~hit] = np.nan
@@ -65,7 +66,7 @@ def beam_points(log: Log, cfg: FitnessConfig) -> tuple[Array, Array, Array]:
     else:
         k = np.arange(1, cfg.free_samples + 1) / cfg.free_samples  # (S,)
         d = free_len[..., None] * k  # (N, B, S)
-        free = origin + d[..., None] * dirs[None, :, None, :]
+        free = origin + d[..., None] * dirs[..., None, :]
         free = free.reshape(len(log), -1, 2)
     return np.ascontiguousarray(hits), np.ascontiguousarray(free), lp.copy()
 

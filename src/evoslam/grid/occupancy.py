@@ -24,17 +24,18 @@ def scan_endpoints(log: Log, poses: Array, cfg: GridConfig) -> tuple[Array, Arra
     """Sensor positions (N, 2), beam endpoints (N, B', 2) in the world, and hit flags (N, B').
 
     No-returns (and returns beyond ``hit_range``) end at ``free_range`` as misses;
-    invalid readings (zero) get NaN endpoints and are skipped.
+    invalid readings (zero or NaN, which also pads short scans) get NaN endpoints and are
+    skipped.
     """
     sensor = geometry.compose(poses, log.laser_pose)
     r = log.ranges[:, :: cfg.beam_stride]
-    ang = log.angles[:: cfg.beam_stride]
+    ang = log.angle_table()[:, :: cfg.beam_stride]  # each scan's own angles
     hit = (r > 0) & (r < log.max_range)
     if cfg.hit_range is not None:
         hit &= r <= cfg.hit_range
     length = np.where(hit, r, np.minimum(r, cfg.free_range))
     length = np.where(r > 0, length, np.nan)
-    heading = sensor[:, 2, None] + ang[None, :]
+    heading = sensor[:, 2, None] + ang
     end = np.stack([sensor[:, 0, None] + length * np.cos(heading),
                     sensor[:, 1, None] + length * np.sin(heading)], axis=-1)
     return sensor[:, :2], end, hit

@@ -28,7 +28,7 @@ def scan_points(log: Log, i: int, cfg: OnlineConfig) -> Array:
     r = single(log.ranges[i])
     ok = np.isfinite(r) & (r >= cfg.scan_min_range) & (r < min(cfg.scan_max_range, log.max_range))
     lp = log.laser_pose
-    a = np.round(log.angles, 6)[ok] + lp[2]  # bags store angles as float32 sums
+    a = np.round(log.scan_angles(i), 6)[ok] + lp[2]  # bags store angles as float32 sums
     pts = np.stack([lp[0] + r[ok] * np.cos(a), lp[1] + r[ok] * np.sin(a)], axis=-1)
     return np.ascontiguousarray(pts)
 

@@ -52,7 +52,7 @@ def beam_ends(log: Log, i: int, min_range: float, max_range: float) -> tuple[Arr
     ok = np.isfinite(r) & (r >= min_range)
     hit = (r < min(max_range, log.max_range))[ok]
     length = np.where(hit, r[ok], np.minimum(r[ok], FREE_RANGE))
-    a = np.round(log.angles, 6)[ok] + log.laser_pose[2]
+    a = np.round(log.scan_angles(i), 6)[ok] + log.laser_pose[2]
     lp = log.laser_pose
     ends = np.stack([lp[0] + length * np.cos(a), lp[1] + length * np.sin(a)], -1)
     return np.ascontiguousarray(ends), hit
