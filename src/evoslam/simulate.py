@@ -1,6 +1,7 @@
 """``evoslam simulate``: write a simulated log with its ground truth.
 
-Files: ``log.clf`` (ODOM + FLASER, CARMEN), ``truth.tum`` (true pose at every
+Files: ``log.clf`` (ODOM + FLASER, CARMEN; ROBOTLASER1 lines instead when the
+beams are not FLASER's, e.g. with ``interlace`` > 1), ``truth.tum`` (true pose at every
 scan), ``truth_map.pgm`` + ``truth_map.yaml`` (the world's occupancy, map_server
 format) and ``world.png`` (world, obstacles, true path, odometry). The same
 world, settings and seed give byte-identical files.

@@ -15,7 +15,13 @@ Examples
 """
 
 from evoslam.sim.config import SimConfig, resolve
-from evoslam.sim.laser import beam_angles, cast_rays, lasserDirection, true_ranges
+from evoslam.sim.laser import (
+    beam_angles,
+    cast_rays,
+    interlaced_angles,
+    lasserDirection,
+    true_ranges,
+)
 from evoslam.sim.load import builtin_worlds, load_image, load_world
 from evoslam.sim.paths import default_path
 from evoslam.sim.plan import load_plan, parse_plan
@@ -47,6 +53,7 @@ __all__ = [
     "decompose",
     "default_path",
     "follow_path",
+    "interlaced_angles",
     "lasserDirection",
     "load_image",
     "load_plan",

@@ -21,6 +21,12 @@ over a path of length L in steps of length l grows like sqrt(L·l): at the
 defaults (l = 5 cm) about 0.2 m over 100 m. The systematic biases
 (``scale_bias``, ``heading_bias``) do not average out and dominate the drift
 (1.5 m and 15° over 100 m), as in real wheel odometry.
+
+``interlace`` = k > 1 shifts the beams of scan j by (j mod k)·step/k, step =
+fov/(n_beams − 1), and drops the beams beyond +fov/2: the default 181 beams
+over 180° with k = 4 cycle through start angles −90°, −89.75°, −89.5°,
+−89.25° with 181, 180, 180, 180 readings, like a SICK laser in interlaced
+mode. The log then has per-scan beam geometry (see :mod:`evoslam.log`).
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class SimConfig(BaseModel):
@@ -65,6 +71,15 @@ class SimConfig(BaseModel):
     range_sigma: float = Field(0.01, ge=0, description="Gaussian range noise std [m]")
     dropout: float = Field(0.005, ge=0, le=1, description="probability a beam returns "
                            "max_range")
+    interlace: int = Field(1, ge=1, description="k > 1: scan j starts (j mod k)/k of a beam "
+                           "step later, keeping the beams up to +fov/2 (a SICK laser in "
+                           "interlaced mode); 1: every scan has the same beams")
+
+    @model_validator(mode="after")
+    def _interlace_needs_a_step(self) -> SimConfig:
+        if self.interlace > 1 and self.n_beams < 2:
+            raise ValueError("interlace > 1 needs n_beams >= 2 (a beam step to shift by)")
+        return self
 
 
 def resolve(cfg: SimConfig | None, world_defaults: dict[str, Any]) -> SimConfig:

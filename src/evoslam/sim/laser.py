@@ -37,6 +37,14 @@ def beam_angles(fov: float, n_beams: int) -> Array:
     return -0.5 * fov + np.arange(n_beams, dtype=np.float64) * (fov / (n_beams - 1))
 
 
+def interlaced_angles(fov: float, n_beams: int, phase: int, interlace: int) -> Array:
+    """Beam angles of an interlaced scan: :func:`beam_angles` shifted by ``phase``/``interlace``
+    of a step, only those up to +fov/2 (phase 0 gives exactly :func:`beam_angles`)."""
+    step = fov / (n_beams - 1)
+    a = -0.5 * fov + (phase * step / interlace) + np.arange(n_beams, dtype=np.float64) * step
+    return a[a <= 0.5 * fov + 1e-9]
+
+
 @numba.njit(cache=True)
 def _cast(occ, gx, gy, dx, dy, t_max):
     """Grid-unit distance along unit direction (dx, dy) from (gx, gy) to the first hit."""
@@ -97,15 +105,30 @@ def true_ranges(world: World, poses: ArrayLike, angles: ArrayLike, max_range: fl
 
 def lasserDirection(world: World, poses: ArrayLike, cfg: SimConfig,  # noqa: N802 (thesis name)
                     rng: np.random.Generator) -> tuple[Array, Array]:
-    """Simulated scans from poses (N, 3): ranges (N, B) at full precision, angles (B,).
+    """Simulated scans from poses (N, 3): ranges (N, B) at full precision, angles (B,), or
+    with ``cfg.interlace`` > 1 angles (N, B), a row per scan, short scans NaN-padded.
 
-    Draws range noise (N, B) then dropouts (N, B) from ``rng``.
+    Draws range noise (N, B) then dropouts (N, B) from ``rng`` (padding included, so the
+    draws do not depend on the beam layout).
     """
     angles = beam_angles(cfg.fov, cfg.n_beams)
-    r = true_ranges(world, poses, angles, cfg.max_range)
+    if cfg.interlace == 1:
+        r = true_ranges(world, poses, angles, cfg.max_range)
+    else:
+        p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+        phase = np.arange(len(p)) % cfg.interlace
+        rows = [interlaced_angles(cfg.fov, cfg.n_beams, k, cfg.interlace)
+                for k in range(cfg.interlace)]
+        angles = np.full((len(p), cfg.n_beams), np.nan)
+        r = np.full((len(p), cfg.n_beams), np.nan)
+        for k, a in enumerate(rows):
+            angles[phase == k, :len(a)] = a
+            r[phase == k, :len(a)] = true_ranges(world, p[phase == k], a, cfg.max_range)
     noise = rng.standard_normal(r.shape) * cfg.range_sigma
     drop = rng.random(r.shape) < cfg.dropout
     hit = r < cfg.max_range
     r = np.where(hit, np.clip(r + noise, 0.0, cfg.max_range), cfg.max_range)
     r[drop] = cfg.max_range
+    if cfg.interlace > 1:
+        r[np.isnan(angles)] = np.nan
     return r, angles
