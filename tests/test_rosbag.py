@@ -165,9 +165,13 @@ def test_scan_contents_checked(log: Log, tmp_path: Path) -> None:
         if i == 7:
             msg.ranges = msg.ranges[:-1]
 
-    bad = rewrite(src, tmp_path / "short.bag", edit=shorter)
-    with pytest.raises(InputError, match=r"/scan: scan at message index 7 has 89 beams"):
-        read_bag(bad)
+    # a message with its own count makes a per-scan log: that scan's last beam is padding
+    short = read_bag(rewrite(src, tmp_path / "short.bag", edit=shorter))
+    assert short.per_scan_geometry and short.n_beams == B
+    assert list(np.flatnonzero(short.beam_counts() != B)) == [7] and short.beam_counts()[7] == B - 1
+    assert np.isnan(short.angles[7, -1]) and np.isnan(short.ranges[7, -1])
+    np.testing.assert_allclose(short.angles[7, :-1], log.angles[:-1], rtol=0, atol=1e-6)
+    assert any("89–90 beams" in n for n in short.notes)
 
     def invalid(i: int, msg: Any) -> None:
         msg.range_min = np.float32(0.3)
@@ -178,6 +182,26 @@ def test_scan_contents_checked(log: Log, tmp_path: Path) -> None:
     assert np.all(got.ranges[:, :4] == MAX_RANGE)
     assert not got.valid_mask()[:, :4].any()
     np.testing.assert_allclose(got.ranges[:, 4:], log.ranges[:, 4:], rtol=1e-6)
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_per_message_geometry_round_trip(log: Log, tmp_path: Path, version: int) -> None:
+    """Scans of their own start angle, resolution and count are written and read back so."""
+    counts = [B, B - 3, B - 1, B]
+    starts, steps = [-1.5, -1.4, -1.3, -1.5], [0.03, 0.03, 0.031, 0.03]
+    rows = [starts[i % 4] + np.arange(counts[i % 4]) * steps[i % 4] for i in range(N)]
+    angles = np.full((N, B), np.nan)
+    ranges = log.ranges.copy()
+    for i, a in enumerate(rows):
+        angles[i, :len(a)] = a
+        ranges[i, len(a):] = np.nan
+    per = Log(log.times, ranges, angles, log.odom, log.max_range, log.laser_pose, log.odometry)
+    got = read_bag(write_bag(per, bag_path(tmp_path, version), version=version))
+    assert got.per_scan_geometry
+    np.testing.assert_array_equal(got.beam_counts(), per.beam_counts())
+    np.testing.assert_allclose(got.angles, per.angles, rtol=0, atol=1e-6)  # NaN where padded
+    np.testing.assert_allclose(got.ranges, per.ranges, rtol=1e-6, atol=1e-6)
+    assert any("start angles" in n and "2 resolutions" in n for n in got.notes)
 
 
 def test_missing_laser_mounting(log: Log, tmp_path: Path) -> None:
