@@ -326,7 +326,7 @@ def test_online_run_maps_an_interlaced_log(cli, interlaced_sim, sim_folder, tmp_
                     log.laser_pose, log.odometry, log.source, log.fov)
     poses, _ = run_online(wrong_log, RunConfig(seed=1))
     wrong = phase_heading_spread(poses, truth)
-    assert right < 0.15 and wrong > 0.5, (right, wrong)  # measured 0.03° and 0.74°
+    assert right < 0.15 and wrong > 0.5, (right, wrong)  # measured 0.02° and 0.74°
 
 
 def test_path_pipeline_runs_on_an_interlaced_log(cli, sim_folder, tmp_path):
