@@ -262,6 +262,50 @@ class OnlineConfig(_Model):
     mean d²/2σ_field² (0: no prior; the search then slides along corridors)."""
     refine_iterations: int = Field(default=10, ge=0)
     """Gauss–Newton iterations of the local refinement (0: none)."""
+    front_observed: bool = True
+    """Refine the front-end match once more on the points that fall where the submap has
+    seen anything (points beyond its known area otherwise pull every step short)."""
+    bridge_gap: float = Field(default=3.0, ge=0)
+    """Submaps join neighbouring returns up to this far apart [m] when the returns on both
+    sides continue their line (a wall seen at a grazing angle, not a row of dots)."""
+    bridge_tol: float = Field(default=0.05, gt=0)
+    """... within this distance of the line [m]."""
+    match_kappa: float = Field(default=30.0, gt=0)
+    """A match's covariance: κ·σ̂²·(Σ w·JJᵀ)⁻¹ (κ: returns on one wall do not err
+    independently)."""
+    match_sigma: float = Field(default=0.02, gt=0)
+    """Smallest residual standard deviation σ̂ a match's covariance assumes [m]."""
+    match_floor_xy: float = Field(default=0.01, ge=0)
+    """Smallest standard deviation a match can claim [m] ..."""
+    match_floor_theta: float = Field(default=0.005, ge=0)
+    """... and [rad]."""
+    match_probe_xy: float = Field(default=0.3, ge=0)
+    """Degeneracy at the scale of the search: the score is probed this far [m] ..."""
+    match_probe_theta: float = Field(default=0.1, ge=0)
+    """... and this far [rad] along each principal direction of a match's covariance
+    (0: the Hessian alone) ..."""
+    match_min_drop: float = Field(default=0.1, ge=0, le=1)
+    """... and a direction in which it falls by less than this share is unconstrained
+    (a featureless corridor's axis): no information there."""
+    edge_covariance: Literal["match", "constant"] = "match"
+    """Front-end edges: the match's covariance fused with odometry's, or the constant
+    odom_sigma_xy / odom_sigma_theta."""
+    front_check: bool = True
+    """Judge every front-end match against odometry (see front_gate)."""
+    front_gate: float = Field(default=16.27, gt=0)
+    """A match whose squared Mahalanobis distance from the odometry prediction exceeds this
+    (χ², 3 dof, 0.999) is doubtful: a wider search without the prior decides."""
+    front_retry_window: float = Field(default=3.0, gt=1)
+    """That search's window, in multiples of front_window."""
+    front_min_margin: float = Field(default=0.05, ge=0)
+    """It overrules odometry (in the directions the scan constrains) only if its score beats
+    its runner-up's by this much ..."""
+    front_min_score: float = Field(default=0.3, ge=0, le=1)
+    """... and its mean likelihood is at least this; else the odometry prediction is kept."""
+    match_distinct: float = Field(default=11.34, gt=0)
+    """A candidate is another explanation of a scan (a runner-up) when its squared
+    Mahalanobis distance from the match under the match's covariance exceeds this (χ², 3
+    dof, 0.99)."""
     loops: bool = True
     loop_every: int = Field(default=3, ge=1)
     """Search loop closures at every k-th processed scan."""
@@ -292,6 +336,8 @@ class OnlineConfig(_Model):
     """... and [rad]."""
     loop_sigma_xy: float = Field(default=0.05, gt=0)
     loop_sigma_theta: float = Field(default=0.02, gt=0)
+    loop_covariance: Literal["match", "constant"] = "match"
+    """Loop edges: the match's covariance, or the constant loop_sigma_xy / _theta."""
     robust: Literal["huber", "cauchy"] = "huber"
     robust_k: float = Field(default=1.0, gt=0)
     """Robust kernel width, in units of the loop edge's sigma."""

@@ -19,8 +19,15 @@ def _pose(p: Array) -> gtsam.Pose2:
     return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
 
 
-def robust_noise(sigmas: Array, kind: str, k: float) -> gtsam.noiseModel.Base:
-    base = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))
+def gaussian(cov: Array) -> gtsam.noiseModel.Base:
+    """A Gaussian noise model of a full covariance (3, 3) of a between-factor's error."""
+    return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=np.float64))
+
+
+def robust_noise(sigmas: Array, kind: str, k: float,
+                 cov: Array | None = None) -> gtsam.noiseModel.Base:
+    base = (gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))
+            if cov is None else gaussian(cov))
     est = (gtsam.noiseModel.mEstimator.Cauchy.Create(k) if kind == "cauchy"
            else gtsam.noiseModel.mEstimator.Huber.Create(k))
     return gtsam.noiseModel.Robust.Create(est, base)
@@ -38,6 +45,7 @@ class PoseGraph:
         self.graph = gtsam.NonlinearFactorGraph()  # everything, for the final batch pass
         self.odom_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(odom_sigmas, float))
         self.loop_noise = robust_noise(loop_sigmas, robust, robust_k)
+        self.robust, self.robust_k = robust, robust_k
         self.n = 0
         self.loops = 0
         self._pending = gtsam.NonlinearFactorGraph()
@@ -54,18 +62,23 @@ class PoseGraph:
         self._pending.add(factor)
         self.graph.add(factor)
 
-    def add_node(self, relative: Array, guess: Array) -> int:
-        """Node n with a front-end edge from node n−1; returns its key."""
+    def add_node(self, relative: Array, guess: Array, cov: Array | None = None) -> int:
+        """Node n with a front-end edge from node n−1 (``cov``: its covariance in node n's
+        frame, else the constant odometry noise); returns its key."""
         k = self.n
-        self._add(gtsam.BetweenFactorPose2(k - 1, k, _pose(relative), self.odom_noise))
+        noise = self.odom_noise if cov is None else gaussian(cov)
+        self._add(gtsam.BetweenFactorPose2(k - 1, k, _pose(relative), noise))
         self._values.insert(k, _pose(guess))
         self._estimate.append(np.asarray(guess, dtype=np.float64).copy())
         self.n += 1
         return k
 
-    def add_loop(self, i: int, j: int, relative: Array) -> None:
-        """A loop edge: pose of node j in the frame of node i."""
-        self._add(gtsam.BetweenFactorPose2(i, j, _pose(relative), self.loop_noise))
+    def add_loop(self, i: int, j: int, relative: Array, cov: Array | None = None) -> None:
+        """A loop edge: pose of node j in the frame of node i (``cov``: its covariance in
+        node j's frame, else the constant loop noise), with the robust kernel."""
+        noise = self.loop_noise if cov is None else robust_noise(np.zeros(3), self.robust,
+                                                                 self.robust_k, cov)
+        self._add(gtsam.BetweenFactorPose2(i, j, _pose(relative), noise))
         self.loops += 1
 
     def update(self, extra: int = 0) -> None:

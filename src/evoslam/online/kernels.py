@@ -173,3 +173,76 @@ def gauss_newton(field: NDArray[np.float32], origin: Array, res: float, sigma: f
                     np.asarray(prior, dtype=np.float64), float(w_xy), float(w_th),
                     int(iterations))
     return out, float(cost)
+
+
+@numba.njit(cache=True, nogil=True)
+def information(field, origin, res, sigma, pose, points):
+    """What the points (B, 2) at ``pose`` tell about it: Σ w·JJᵀ (3, 3) of the distances
+    d(pose) (bilinear, Huber weight w with knee σ), Σ w·d², and how many points lie where
+    the field has a slope (the others carry no information). Same model as
+    :func:`normal_equations` without the prior and without its 1/(B·σ²) scaling."""
+    rows, cols = field.shape
+    c = math.cos(pose[2])
+    s = math.sin(pose[2])
+    H = np.zeros((3, 3))
+    J = np.zeros(3)
+    r2 = 0.0
+    n = 0
+    for b in range(points.shape[0]):
+        px = points[b, 0]
+        py = points[b, 1]
+        x = c * px - s * py + pose[0]
+        y = s * px + c * py + pose[1]
+        u = (x - origin[0]) / res - 0.5
+        v = (y - origin[1]) / res - 0.5
+        i = math.floor(u)
+        j = math.floor(v)
+        if i < 0 or j < 0 or i + 1 >= cols or j + 1 >= rows:
+            continue
+        fu = u - i
+        fv = v - j
+        f00 = field[j, i]
+        f10 = field[j, i + 1]
+        f01 = field[j + 1, i]
+        f11 = field[j + 1, i + 1]
+        e = (f00 * (1 - fu) * (1 - fv) + f10 * fu * (1 - fv) + f01 * (1 - fu) * fv
+             + f11 * fu * fv)
+        dfx = ((f10 - f00) * (1 - fv) + (f11 - f01) * fv) / res
+        dfy = ((f01 - f00) * (1 - fu) + (f11 - f10) * fu) / res
+        if dfx == 0.0 and dfy == 0.0:
+            continue  # on a plateau (beyond the field's truncation): no information
+        w = 1.0 if e <= sigma else sigma / e
+        J[0] = dfx
+        J[1] = dfy
+        J[2] = dfx * (-s * px - c * py) + dfy * (c * px - s * py)
+        for a in range(3):
+            for k in range(3):
+                H[a, k] += w * J[a] * J[k]
+        r2 += w * e * e
+        n += 1
+    return H, r2, n
+
+
+@numba.njit(cache=True, nogil=True)
+def observed(hits, misses, origin, res, pose, points, reach):
+    """Which of ``points`` (B, 2) placed at ``pose`` lie within ``reach`` cells of a cell
+    that some beam of the grid's scans ended in or crossed (hits + misses > 0; an empty
+    ``misses`` array: hits > 0 alone, e.g. a mask of the known cells)."""
+    rows, cols = hits.shape
+    both = misses.size > 0
+    c = math.cos(pose[2])
+    s = math.sin(pose[2])
+    out = np.zeros(points.shape[0], dtype=np.bool_)
+    for b in range(points.shape[0]):
+        x = c * points[b, 0] - s * points[b, 1] + pose[0]
+        y = s * points[b, 0] + c * points[b, 1] + pose[1]
+        ci = math.floor((x - origin[0]) / res)
+        ri = math.floor((y - origin[1]) / res)
+        for r in range(max(ri - reach, 0), min(ri + reach + 1, rows)):
+            for q in range(max(ci - reach, 0), min(ci + reach + 1, cols)):
+                if hits[r, q] > 0 or (both and misses[r, q] > 0):
+                    out[b] = True
+                    break
+            if out[b]:
+                break
+    return out

@@ -21,12 +21,13 @@ from numpy.typing import NDArray
 
 from evoslam import geometry
 from evoslam.config import OnlineConfig
-from evoslam.online.kernels import count_in
-from evoslam.online.matcher import Search, evolve, refine
+from evoslam.online.kernels import count_in, observed
+from evoslam.online.matcher import Found, Search, evolve, refine
 from evoslam.online.motion import thin
 from evoslam.online.submap import Submap
 
 Array = NDArray[np.float64]
+NO_MASK = np.zeros((0, 0), dtype=np.uint8)
 
 
 @dataclass
@@ -36,6 +37,8 @@ class Closure:
     score: float
     free: float
     accepted: bool
+    used: Array | None = None  # the points the pose rests on (for its covariance)
+    found: Found | None = None  # the wide search, when it ran
 
 
 def candidates(submaps: list[Submap], node_pose: Callable[[int], Array], current: Array,
@@ -67,20 +70,45 @@ def search_loop(sm: Submap, query: Array, guess: Array, method: str, cfg: Online
     assert sm.coarse is not None and sm.free is not None
     stages = [sm.coarse, sm.fine]
     pose, like = refine(stages, query, guess, guess, 0.0, 0.0, cfg.refine_iterations)
-    cl = verify(sm, query, pose, like, cfg)
+    pose, like, used = _on_known(sm, query, pose, guess, cfg)
+    cl = verify(sm, query, pose, like, cfg, used)
     if cl.accepted or not wide:
         return cl
     s = Search(method, cfg.loop_population, cfg.loop_generations,
                np.array([cfg.loop_window_xy, cfg.loop_window_xy, cfg.loop_window_theta]))
-    pose, _, _ = evolve(sm.coarse, thin(query, cfg.loop_points), guess, guess, s, rng)
-    pose, like = refine(stages, query, pose, guess, 0.0, 0.0, cfg.refine_iterations)
-    return verify(sm, query, pose, like, cfg)
+    found = evolve(sm.coarse, thin(query, cfg.loop_points), guess, guess, s, rng)
+    pose, like = refine(stages, query, found.pose, guess, 0.0, 0.0, cfg.refine_iterations)
+    pose, like, used = _on_known(sm, query, pose, guess, cfg)
+    cl = verify(sm, query, pose, like, cfg, used)
+    cl.found = found
+    return cl
 
 
-def verify(sm: Submap, query: Array, pose: Array, like: float, cfg: OnlineConfig) -> Closure:
-    """The closure of ``query`` at ``pose``, accepted if its score and free-space test pass."""
+def _on_known(sm: Submap, query: Array, pose: Array, guess: Array, cfg: OnlineConfig
+              ) -> tuple[Array, float, Array]:
+    """Gauss–Newton once more on the query's points that fall where the submap saw
+    anything (as the front-end's; points beyond it say nothing about the pose); returns
+    the pose, the mean likelihood of the whole query there (what acceptance judges) and
+    the points the pose rests on."""
+    assert sm.known is not None
+    f = sm.fine
+    if cfg.front_observed:
+        keep = observed(sm.known, NO_MASK, f.origin, f.res, pose, query, 1)
+        if int(keep.sum()) >= 8:
+            used = np.ascontiguousarray(query[keep])
+            pose, _ = refine([f], used, pose, guess, 0.0, 0.0, cfg.refine_iterations)
+            _, like = refine([f], query, pose, guess, 0.0, 0.0, 0)  # acceptance: all points
+            return pose, like, used
+    _, like = refine([f], query, pose, guess, 0.0, 0.0, 0)
+    return pose, like, query
+
+
+def verify(sm: Submap, query: Array, pose: Array, like: float, cfg: OnlineConfig,
+           used: Array | None = None) -> Closure:
+    """The closure of ``query`` at ``pose``, accepted if its score and free-space test pass;
+    ``used``: the points the pose rests on (for its covariance)."""
     assert sm.free is not None
     f = sm.fine
     free = count_in(sm.free, f.origin, f.res, pose, query) / max(len(query), 1)
     ok = like >= cfg.loop_min_score and free <= cfg.loop_max_free
-    return Closure(sm, pose, like, free, ok)
+    return Closure(sm, pose, like, free, ok, query if used is None else used)

@@ -51,13 +51,42 @@ def objective(fld: Field, points: Array, poses: Array, prior: Array, w_xy: float
     return like - w_xy * (d[:, 0] ** 2 + d[:, 1] ** 2) - w_th * d[:, 2] ** 2
 
 
+@dataclass(frozen=True)
+class Found:
+    """The result of one evolutionary search: the best pose, its score, how many candidates
+    were scored, and every candidate scored (poses (E, 3), scores (E,))."""
+
+    pose: Array
+    score: float
+    evaluations: int
+    poses: Array
+    scores: Array
+
+    def margin(self, cov: Array, min_d2: float, basin: tuple[float, float]) -> float:
+        """The best score minus the runner-up's: the best candidate that is another
+        explanation of the scan — outside the score's own basin around the best (``basin``:
+        m, rad; its neighbours there score nearly as well because the likelihood is smooth)
+        and at a squared Mahalanobis distance (under the match's covariance ``cov``) above
+        ``min_d2``, so that candidates along a direction the scan does not constrain do
+        not count either (inf when there is none)."""
+        d = self.poses - self.pose
+        d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
+        d2 = np.einsum("ij,jk,ik->i", d, np.linalg.inv(cov), d)
+        out = (np.hypot(d[:, 0], d[:, 1]) > basin[0]) | (np.abs(d[:, 2]) > basin[1])
+        far = (d2 > min_d2) & out
+        return float(self.score - self.scores[far].max()) if far.any() else np.inf
+
+
 def evolve(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
-           rng: np.random.Generator) -> tuple[Array, float, int]:
-    """Best pose, its score and the number of candidates scored."""
+           rng: np.random.Generator) -> Found:
+    """The best pose of the search around ``centre`` (see :class:`Found`)."""
     P, b = s.population, s.window
+    archive: list[tuple[Array, Array]] = []
 
     def score(genes: Array) -> Array:
-        return objective(fld, points, centre + genes, prior, s.w_xy, s.w_th)
+        f = objective(fld, points, centre + genes, prior, s.w_xy, s.w_th)
+        archive.append((genes.copy(), f))
+        return f
 
     pop = rng.uniform(-1.0, 1.0, (P, 3)) * b
     pop[0] = 0.0  # the prediction itself
@@ -99,17 +128,19 @@ def evolve(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
         pop = np.concatenate([pop[best][None], kids])
         fit = np.concatenate([fit[best][None], kf])
     best = int(np.argmax(fit))
-    return centre + pop[best], float(fit[best]), evals
+    return Found(centre + pop[best], float(fit[best]), evals,
+                 centre + np.concatenate([a for a, _ in archive]),
+                 np.concatenate([f for _, f in archive]))
 
 
 def match(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
           rng: np.random.Generator, iterations: int,
-          refine_field: Field | None = None) -> tuple[Array, float, int]:
-    """Evolutionary search around ``centre`` then local refinement; (pose, mean f, evals)."""
-    pose, _, evals = evolve(fld, points, centre, prior, s, rng)
+          refine_field: Field | None = None) -> tuple[Array, float, Found]:
+    """Evolutionary search around ``centre`` then local refinement; (pose, mean f, search)."""
+    found = evolve(fld, points, centre, prior, s, rng)
     stages = [fld] if refine_field is None else [fld, refine_field]  # coarse to fine
-    pose, like = refine(stages, points, pose, prior, s.w_xy, s.w_th, iterations)
-    return pose, like, evals
+    pose, like = refine(stages, points, found.pose, prior, s.w_xy, s.w_th, iterations)
+    return pose, like, found
 
 
 def refine(stages: list[Field], points: Array, pose: Array, prior: Array, w_xy: float,

@@ -23,12 +23,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam import geometry
-from evoslam.config import OnlineConfig, RunConfig
+from evoslam.config import RunConfig
 from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
+from evoslam.online.frontend import VERDICTS, judge, match_scan
 from evoslam.online.graph import PoseGraph
 from evoslam.online.loops import candidates, search_loop
-from evoslam.online.matcher import Search, match
 from evoslam.online.motion import (
     check_input,
     interpolate_poses,
@@ -37,6 +37,7 @@ from evoslam.online.motion import (
     single,
     thin,
 )
+from evoslam.online.quality import odometry_cov, to_local
 from evoslam.online.refine import match_all, rematch
 from evoslam.online.submap import Submap
 
@@ -93,27 +94,31 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     hit_hist: list[NDArray[np.bool_]] = []
     graph: PoseGraph | None = None
     stats = {"evaluations": 0, "loop_searches": 0, "wide_searches": 0, "loops_accepted": 0,
-             "loops_rejected": 0}
+             "loops_rejected": 0, **{f"front_{v}": 0 for v in VERDICTS}}
     t_match = t_loop = 0.0
     for k, i in enumerate(index):
         full = scan_points(log, int(i), oc)
         pts = thin(full, oc.max_points)
         if prims is not None and len(prims[k]) >= 8:
             pts = thin(prims[k], oc.max_points)
+        cov = None  # the front-end edge's covariance (None: the constant odometry noise)
         if k == 0:
             F = chk.odom[i].copy()
         else:
             step = geometry.relative(chk.odom[index[k - 1]], chk.odom[i])
             F = geometry.compose(front[-1], step)
+            if oc.edge_covariance == "match":
+                cov = odometry_cov(step, oc.odom_noise)  # unless a match says more
             active = [s for s in submaps if not s.finished]
             if method != "odometry" and active and len(pts) >= 3:
                 ta = time.perf_counter()
                 sm = active[0]
-                pred = sm.to_local(F)
-                local, _, ev = match(sm.fine, pts, pred, pred, front_search(method, step, oc),
-                                     rng, oc.refine_iterations)
-                F = geometry.compose(sm.anchor_pose, local)
-                stats["evaluations"] += ev
+                fm = match_scan(sm, pts, sm.to_local(F), step, method, oc, rng)
+                F = geometry.compose(sm.anchor_pose, fm.local)
+                if oc.edge_covariance == "match":
+                    cov = to_local(fm.cov, float(fm.local[2]))
+                stats["evaluations"] += fm.evaluations
+                stats[f"front_{fm.verdict}"] += 1
                 t_match += time.perf_counter() - ta
         front.append(F)
         pts_hist.append(pts)
@@ -123,10 +128,10 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
                               oc.robust, oc.robust_k)
         else:
             rel = geometry.relative(front[-2], F)
-            graph.add_node(rel, geometry.compose(graph.pose(k - 1), rel))
+            graph.add_node(rel, geometry.compose(graph.pose(k - 1), rel), cov)
         if k % N == 0:
             submaps.append(Submap.start(k, F, oc.submap_size, oc.field_resolution, oc.field_sigma,
-                                       oc.field_refresh))
+                                       oc.field_refresh, oc.bridge_gap, oc.bridge_tol))
         ends, is_hit = beam_ends(log, int(i), oc.scan_min_range, oc.scan_max_range)
         ends_hist.append(ends)
         hit_hist.append(is_hit)
@@ -172,16 +177,6 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     return poses, info
 
 
-def front_search(method: str, step: Array, oc: OnlineConfig) -> Search:
-    """The front-end search of one step: window and prior from the odometry error model."""
-    a, b, c, d = oc.odom_noise
-    s_xy = a + b * float(np.hypot(step[0], step[1]))
-    s_th = c + d * abs(float(step[2]))
-    window = oc.front_window * np.array([s_xy, s_xy, s_th])
-    return Search(method, oc.front_population, oc.front_generations, window,
-                  oc.motion_prior / (2 * s_xy**2), oc.motion_prior / (2 * s_th**2))
-
-
 def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list[Submap],
                 graph: PoseGraph, method: str, cfg: RunConfig, rng: np.random.Generator,
                 stats: dict[str, int]) -> bool:
@@ -207,7 +202,11 @@ def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list
         if not cl.accepted and wide:
             sm.failed_at = k
         if cl.accepted:
-            graph.add_loop(sm.anchor, k, cl.local)
+            cov = None
+            if oc.loop_covariance == "match":
+                q = judge(sm.fine, cl.used, cl.local, oc, query)
+                cov = to_local(q.cov, float(cl.local[2]))
+            graph.add_loop(sm.anchor, k, cl.local, cov)
             stats["loops_accepted"] += 1
             found = True
         else:

@@ -1,0 +1,119 @@
+"""The front-end: one processed scan matched against its submap, judged, and its edge's covariance.
+
+The evolutionary search runs around the odometry prediction (motion prior in the
+score), Gauss–Newton refines it; then Gauss–Newton once more on the points that
+fall where the submap has seen anything (points beyond its known area say
+nothing about the pose, but scored as misses they pull the scan back into the
+known area: along a corridor every step came out short). Then the match is
+judged (:mod:`evoslam.online.quality`):
+
+- it agrees with the odometry prediction within the χ² gate: accepted, its
+  covariance fused with odometry's (``degenerate`` when the scan constrains some
+  direction less than odometry does — along a corridor — and counted);
+- it disagrees: a wider search without the motion prior decides. If that finds a
+  distinct match (a good score, and a clear margin over its runner-up — the best other
+  explanation in a direction the scan constrains), the scan is trusted over odometry in
+  the directions it constrains, odometry in the others (``rescued``: a slip, or
+  odometry worse than its error model); otherwise the odometry prediction is kept with
+  odometry's covariance (``fallback``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from evoslam.config import OnlineConfig
+from evoslam.online.kernels import observed, score_poses
+from evoslam.online.matcher import Found, Search, match, refine
+from evoslam.online.quality import Quality, assess, fuse, mahalanobis2, odometry_cov
+from evoslam.online.submap import Field, Submap
+
+Array = NDArray[np.float64]
+VERDICTS = ("ok", "degenerate", "rescued", "fallback")
+
+
+@dataclass(frozen=True)
+class FrontMatch:
+    """A processed scan's pose in its submap's frame, that pose's covariance (same frame),
+    the verdict (one of :data:`VERDICTS`) and the candidates scored."""
+
+    local: Array
+    cov: Array
+    verdict: str
+    evaluations: int
+
+
+def front_search(method: str, step: Array, oc: OnlineConfig, scale: float = 1.0,
+                 prior: bool = True) -> Search:
+    """The search of one step: window (``scale`` × ``front_window`` σ) and prior from the
+    odometry error model."""
+    odo = odometry_cov(step, oc.odom_noise)
+    s_xy, s_th = float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2]))
+    window = scale * oc.front_window * np.array([s_xy, s_xy, s_th])
+    w = oc.motion_prior if prior else 0.0
+    return Search(method, oc.front_population, oc.front_generations * (2 if scale > 1 else 1),
+                  window, w / (2 * s_xy**2), w / (2 * s_th**2))
+
+
+def match_scan(sm: Submap, pts: Array, pred: Array, step: Array, method: str,
+               oc: OnlineConfig, rng: np.random.Generator) -> FrontMatch:
+    """Match ``pts`` (robot frame) against active submap ``sm`` from the prediction ``pred``
+    (submap frame) of an odometry ``step``; see the module docstring."""
+    odo = odometry_cov(step, oc.odom_noise)
+    s = front_search(method, step, oc)
+    local, used, found = _match(sm, pts, pred, s, oc, rng)
+    evals = found.evaluations
+    q = judge(sm.fine, used, local, oc)
+    if not oc.front_check or mahalanobis2(local - pred, odo + q.cov) <= oc.front_gate:
+        weak = q.degenerate(float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2])))
+        return FrontMatch(local, fuse(q.cov, odo), "degenerate" if weak else "ok", evals)
+    # odometry and the scan disagree: which one is wrong?
+    wide = front_search(method, step, oc, oc.front_retry_window, prior=False)
+    local2, used2, found2 = _match(sm, pts, pred, wide, oc, rng)
+    evals += found2.evaluations
+    q2 = judge(sm.fine, used2, local2, oc)
+    if (_score(sm, used2, local2) >= oc.front_min_score
+            and found2.margin(q2.cov, oc.match_distinct, _basin(oc)) >= oc.front_min_margin):
+        # the scan, where it constrains the pose; odometry along what it does not
+        gain = odo @ np.linalg.inv(odo + q2.cov)
+        d = local2 - pred
+        d[2] = np.arctan2(np.sin(d[2]), np.cos(d[2]))
+        return FrontMatch(pred + gain @ d, fuse(q2.cov, odo), "rescued", evals)
+    return FrontMatch(np.asarray(pred, dtype=np.float64).copy(), odo, "fallback", evals)
+
+
+def _match(sm: Submap, pts: Array, pred: Array, s: Search, oc: OnlineConfig,
+           rng: np.random.Generator) -> tuple[Array, Array, Found]:
+    """Search and refine; then refine again on the points in the submap's known area.
+    Returns the pose, the points it rests on, and the search's result."""
+    local, _, found = match(sm.fine, pts, pred, pred, s, rng, oc.refine_iterations)
+    used = pts
+    if oc.front_observed:
+        f = sm.fine
+        keep = observed(sm.hits, sm.misses, f.origin, f.res, local, pts, 1)
+        if 8 <= int(keep.sum()) < len(pts):
+            used = np.ascontiguousarray(pts[keep])
+            local, _ = refine([f], used, local, pred, s.w_xy, s.w_th, oc.refine_iterations)
+    return local, used, found
+
+
+def _score(sm: Submap, pts: Array, pose: Array) -> float:
+    f = sm.fine
+    return float(score_poses(f.values, f.origin, f.res, f.sigma, pose[None], pts)[0])
+
+
+def _basin(oc: OnlineConfig) -> tuple[float, float]:
+    """The likelihood's basin around a match: 2 σ of the field, and the heading that moves
+    a return at 4 m by as much."""
+    return 2 * oc.field_sigma, 2 * oc.field_sigma / 4.0
+
+
+def judge(fld: Field, pts: Array, pose: Array, oc: OnlineConfig,
+          score_points: Array | None = None) -> Quality:
+    """:func:`~evoslam.online.quality.assess` with the settings of ``oc``."""
+    return assess(fld, pts, pose, oc.match_sigma, oc.match_kappa,
+                  np.array([oc.match_floor_xy, oc.match_floor_xy, oc.match_floor_theta]),
+                  (oc.match_probe_xy, oc.match_probe_theta), oc.match_min_drop, score_points)
