@@ -338,6 +338,12 @@ class OnlineConfig(_Model):
     loop_sigma_theta: float = Field(default=0.02, gt=0)
     loop_covariance: Literal["match", "constant"] = "match"
     """Loop edges: the match's covariance, or the constant loop_sigma_xy / _theta."""
+    loop_check: bool = True
+    """Verify every matched closure against the graph before adding it (loop_gate)."""
+    loop_gate: float = Field(default=16.27, gt=0)
+    """A closure whose squared Mahalanobis distance from the graph's estimate (under both
+    covariances, the graph's from iSAM2's marginals) exceeds this (χ², 3 dof, 0.999) is
+    inconsistent and left out."""
     robust: Literal["huber", "cauchy"] = "huber"
     robust_k: float = Field(default=1.0, gt=0)
     """Robust kernel width, in units of the loop edge's sigma."""
@@ -357,6 +363,30 @@ class OnlineConfig(_Model):
     front-end edges' noise)."""
     max_jump: float = Field(default=2.0, gt=0)
     """An odometry step between two scans longer than this [m] is a jump."""
+
+
+class FaultConfig(_Model):
+    """Faults injected into a run, to measure what it survives (default: none). The faults'
+    random choices come from their own streams spawned from the run's seed, so the method's
+    own random choices are the same with and without them."""
+
+    false_loops: float = Field(default=0.0, ge=0, le=10)
+    """False loop closures added, as a share of the accepted ones: whenever the accepted
+    closures reach another 1/share, a constraint between the current scan and a random
+    finished submap at least ``false_loop_distance`` away (in the current estimate) is sent
+    through the same verification and back-end, with a plausible-looking pose (somewhere in
+    that submap, any heading) and a real closure's covariance (online pipeline only)."""
+    false_loop_distance: float = Field(default=10.0, gt=0)
+    """How far apart [m] the two places of a false loop closure are at least."""
+    dropout: float = Field(default=0.0, ge=0, lt=1)
+    """Share of the readings removed at random (made invalid: neither hit nor free)."""
+    slip: int = Field(default=0, ge=0, le=10_000)
+    """Odometry slip bursts added at random times: during ``slip_duration`` the odometry
+    gains up to ``slip_distance`` of travel and ``slip_turn`` of turning that did not happen
+    (random signs, at least half of each), which every later odometry pose keeps."""
+    slip_distance: float = Field(default=0.5, ge=0)
+    slip_turn: float = Field(default=0.2, ge=0)
+    slip_duration: float = Field(default=1.0, gt=0)
 
 
 LBGAOM_POPULATION = 80
@@ -381,6 +411,7 @@ class RunConfig(_Model):
     es: ESConfig = ESConfig()
     lbgaom: LBGAOMConfig = LBGAOMConfig()
     online: OnlineConfig = OnlineConfig()
+    faults: FaultConfig = FaultConfig()
 
     @model_validator(mode="before")
     @classmethod
@@ -394,6 +425,9 @@ class RunConfig(_Model):
         if self.pipeline == "online" and self.method in ("pf", "de", "es"):
             raise ValueError(f"method {self.method!r} works on the path pipeline only; the "
                              "online pipeline takes hom, ga, lbgaom, rmhc or odometry")
+        if self.faults.false_loops and (self.pipeline != "online" or self.method == "odometry"):
+            raise ValueError("faults.false_loops needs loop closure: the online pipeline with "
+                             "a matching method (not odometry)")
         if self.hom.search == "mean" and (self.pipeline != "path" or self.method != "hom"):
             raise ValueError("hom.search = 'mean' applies to --method hom on the path pipeline "
                              "only; elsewhere HOM's mutation runs inside the GA (search 'ga')")

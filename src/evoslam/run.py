@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam import geometry, metrics
+from evoslam import faults, geometry, metrics
 from evoslam.config import RunConfig, to_toml_dict
 from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
@@ -198,8 +198,15 @@ def peak_memory_mb() -> float:
 
 def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
         progress: Progress | None = None) -> RunOutput:
+    """Estimate, map and measure one log (with the ``[faults]`` it is given, if any: the
+    faulty log is what the run sees, maps and writes)."""
     t0 = time.perf_counter()
+    injected: dict[str, Any] = {}
+    if faults.active(cfg.faults):
+        log, injected = faults.inject(log, cfg.faults, cfg.seed)
     poses, info, history = estimate(log, cfg, progress, truth.trajectory if truth else None)
+    if injected or "faults" in info:
+        info["faults"] = {**to_toml_dict(cfg.faults), **injected, **info.get("faults", {})}
     t_est = time.perf_counter() - t0
     image = OccupancyGrid.from_log(log, poses, cfg.grid).to_image(cfg.grid)
     raw_image = None

@@ -81,6 +81,21 @@ class PoseGraph:
         self._add(gtsam.BetweenFactorPose2(i, j, _pose(relative), noise))
         self.loops += 1
 
+    def consistency(self, i: int, j: int, relative: Array, cov: Array) -> float:
+        """Squared Mahalanobis distance of a loop measurement (pose of node j in node i's
+        frame, covariance ``cov`` in node j's frame) from the graph's current estimate of
+        it, under both uncertainties: the estimate's from iSAM2's marginals of the two nodes
+        (their correlation left out, which errs towards accepting), the measurement's own."""
+        if self._pending.size():
+            self.update()
+        si = self.isam.marginalCovariance(i)
+        sj = self.isam.marginalCovariance(j)
+        est = _pose(self._estimate[i]).between(_pose(self._estimate[j]))
+        h = -est.inverse().AdjointMap()  # d between / d pose i (pose j's Jacobian is I)
+        s_est = h @ si @ h.T + sj
+        r = _pose(relative).localCoordinates(est)
+        return float(r @ np.linalg.solve(s_est + np.asarray(cov, dtype=np.float64), r))
+
     def update(self, extra: int = 0) -> None:
         """Feed pending factors to iSAM2 (plus ``extra`` relinearisation steps)."""
         self.isam.update(self._pending, self._values)

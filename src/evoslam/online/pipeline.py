@@ -23,7 +23,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam import geometry
-from evoslam.config import RunConfig
+from evoslam.config import OnlineConfig, RunConfig
+from evoslam.faults import FalseLoops, streams
 from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
 from evoslam.online.frontend import VERDICTS, judge, match_scan
@@ -94,7 +95,11 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     hit_hist: list[NDArray[np.bool_]] = []
     graph: PoseGraph | None = None
     stats = {"evaluations": 0, "loop_searches": 0, "wide_searches": 0, "loops_accepted": 0,
-             "loops_rejected": 0, **{f"front_{v}": 0 for v in VERDICTS}}
+             "loops_rejected": 0, "loops_inconsistent": 0,
+             **{f"front_{v}": 0 for v in VERDICTS}}
+    fc = cfg.faults
+    false_loops = (FalseLoops(fc.false_loops, fc.false_loop_distance, streams(cfg.seed)[1])
+                   if fc.false_loops else None)
     t_match = t_loop = 0.0
     for k, i in enumerate(index):
         full = scan_points(log, int(i), oc)
@@ -142,7 +147,8 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
                     sm.finish(oc.loop_sigma)
         if oc.loops and method != "odometry" and k % oc.loop_every == 0 and len(pts) >= 3:
             ta = time.perf_counter()
-            found = close_loops(k, front, pts_hist, submaps, graph, method, cfg, rng, stats)
+            found = close_loops(k, front, pts_hist, submaps, graph, method, cfg, rng, stats,
+                                false_loops)
             if found:
                 graph.update()
                 graph.refresh()
@@ -174,24 +180,26 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
             "match_s": t_match, "loop_s": t_loop, "backend_s": time.perf_counter() - tb,
             "online_s": time.perf_counter() - t0, "input": chk.counts,
             "warnings": chk.warnings()}
+    if false_loops is not None:
+        info["faults"] = false_loops.report()
     return poses, info
 
 
 def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list[Submap],
                 graph: PoseGraph, method: str, cfg: RunConfig, rng: np.random.Generator,
-                stats: dict[str, int]) -> bool:
-    """Search the older submaps near node ``k``; add accepted closures to the graph."""
+                stats: dict[str, int], false_loops: FalseLoops | None = None) -> bool:
+    """Search the older submaps near node ``k``; add the closures that pass verification
+    (and the false ones the faults owe, through the same verification) to the graph."""
     oc = cfg.online
     # submaps that share scans with the current ones are not loops
     recent = max(0, len(submaps) - 3)
     cands = candidates(submaps, graph.pose, graph.pose(k), recent, oc)
-    if not cands:
-        return False
-    # the query: this scan and the previous few, in this scan's frame
-    parts = [geometry.transform_points(geometry.relative(front[k], front[j]), pts_hist[j])
-             for j in range(max(0, k - oc.loop_history), k + 1)]
-    query = thin(np.concatenate(parts), 2 * oc.max_points)
-    found = False
+    found = 0
+    if cands:
+        # the query: this scan and the previous few, in this scan's frame
+        parts = [geometry.transform_points(geometry.relative(front[k], front[j]), pts_hist[j])
+                 for j in range(max(0, k - oc.loop_history), k + 1)]
+        query = thin(np.concatenate(parts), 2 * oc.max_points)
     for sm in cands:
         guess = geometry.relative(graph.pose(sm.anchor), graph.pose(k))
         # a wide search that failed here a moment ago would fail again: the cheap test only
@@ -201,14 +209,49 @@ def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list
         stats["wide_searches"] += int(wide and not cl.accepted)
         if not cl.accepted and wide:
             sm.failed_at = k
-        if cl.accepted:
-            cov = None
-            if oc.loop_covariance == "match":
-                q = judge(sm.fine, cl.used, cl.local, oc, query)
-                cov = to_local(q.cov, float(cl.local[2]))
+        if not cl.accepted:
+            stats["loops_rejected"] += 1
+            continue
+        cov = None
+        if oc.loop_covariance == "match":
+            q = judge(sm.fine, cl.used, cl.local, oc, query)
+            cov = to_local(q.cov, float(cl.local[2]))
+        if verified(graph, sm.anchor, k, cl.local, cov, oc, stats):
             graph.add_loop(sm.anchor, k, cl.local, cov)
             stats["loops_accepted"] += 1
-            found = True
-        else:
-            stats["loops_rejected"] += 1
-    return found
+            found += 1
+    if false_loops is not None:
+        found += add_false_loops(k, submaps[:recent], graph, false_loops, found, oc, stats)
+    return found > 0
+
+
+def verified(graph: PoseGraph, i: int, k: int, local: Array, cov: Array | None,
+             oc: OnlineConfig, stats: dict[str, int]) -> bool:
+    """Does a matched closure agree with the graph (χ² gate, ``loop_gate``)?"""
+    if not oc.loop_check:
+        return True
+    c = cov if cov is not None else np.diag([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]) ** 2
+    if graph.consistency(i, k, local, c) <= oc.loop_gate:
+        return True
+    stats["loops_inconsistent"] += 1
+    return False
+
+
+def add_false_loops(k: int, finished: list[Submap], graph: PoseGraph, fl: FalseLoops,
+                    accepted: int, oc: OnlineConfig, stats: dict[str, int]) -> int:
+    """The false closures owed after ``accepted`` real ones, through verification into the
+    graph; returns how many the verification let through."""
+    anchors = [(sm.anchor, graph.pose(sm.anchor), sm.centre, 0.5 * oc.loop_radius)
+               for sm in finished if sm.finished]
+    cov = np.diag([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]) ** 2  # a closure's
+    n = 0
+    for _ in range(fl.owed(accepted)):
+        made = fl.draw(k, graph.pose(k), anchors)
+        if made is None:
+            fl.debt += 1  # no place far enough yet: owed later
+            break
+        if verified(graph, made[0], k, made[1], cov, oc, stats):
+            graph.add_loop(made[0], k, made[1], cov)
+            fl.accepted += 1
+            n += 1
+    return n
