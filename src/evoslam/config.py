@@ -280,13 +280,15 @@ class OnlineConfig(_Model):
     match_floor_theta: float = Field(default=0.005, ge=0)
     """... and [rad]."""
     match_probe_xy: float = Field(default=0.3, ge=0)
-    """Degeneracy at the scale of the search: the score is probed this far [m] ..."""
+    """Information verified at the scale of the search: the scan is moved this far [m] ...
+    """
     match_probe_theta: float = Field(default=0.1, ge=0)
-    """... and this far [rad] along each principal direction of a match's covariance
-    (0: the Hessian alone) ..."""
-    match_min_drop: float = Field(default=0.1, ge=0, le=1)
-    """... and a direction in which it falls by less than this share is unconstrained
-    (a featureless corridor's axis): no information there."""
+    """... and turned this far [rad] both ways; where its mean likelihood falls by a share f,
+    the match holds at most the information of (f − match_min_drop) / (1 − match_min_drop)
+    of its returns with full slopes along that direction (the end of what a submap saw of a
+    corridor's wall has a slope but no information). 0: the Hessian alone."""
+    match_min_drop: float = Field(default=0.1, ge=0, lt=1)
+    """A profile that falls by less than this share holds no information."""
     edge_covariance: Literal["match", "constant"] = "match"
     """Front-end edges: the match's covariance fused with odometry's, or the constant
     odom_sigma_xy / odom_sigma_theta."""
@@ -358,6 +360,14 @@ class OnlineConfig(_Model):
     final_centroids: bool = True
     """The final map's distances are to the mean of the returns in the nearest occupied cell
     (walls between cell centres) instead of to the cell's centre."""
+    final_check: bool = True
+    """In the final re-matches a scan's motion is fused with its pose from the graph by their
+    covariances (the match's as front-end matches'): along a corridor's axis it keeps the
+    graph's pose instead of sliding to wherever its few features fit."""
+    final_guess_sigma_xy: float = Field(default=0.1, gt=0)
+    """The graph pose's standard deviation in that fusion [m] ..."""
+    final_guess_sigma_theta: float = Field(default=0.05, gt=0)
+    """... and [rad]."""
     final_prior: float = Field(default=0.01, ge=0)
     """Weight of the pull towards the optimised pose in that re-match (×|Δ|²/2σ² of the
     front-end edges' noise)."""

@@ -111,9 +111,8 @@ def _basin(oc: OnlineConfig) -> tuple[float, float]:
     return 2 * oc.field_sigma, 2 * oc.field_sigma / 4.0
 
 
-def judge(fld: Field, pts: Array, pose: Array, oc: OnlineConfig,
-          score_points: Array | None = None) -> Quality:
+def judge(fld: Field, pts: Array, pose: Array, oc: OnlineConfig) -> Quality:
     """:func:`~evoslam.online.quality.assess` with the settings of ``oc``."""
     return assess(fld, pts, pose, oc.match_sigma, oc.match_kappa,
                   np.array([oc.match_floor_xy, oc.match_floor_xy, oc.match_floor_theta]),
-                  (oc.match_probe_xy, oc.match_probe_theta), oc.match_min_drop, score_points)
+                  (oc.match_probe_xy, oc.match_probe_theta), oc.match_min_drop)

@@ -176,19 +176,20 @@ def gauss_newton(field: NDArray[np.float32], origin: Array, res: float, sigma: f
 
 
 @numba.njit(cache=True, nogil=True)
-def information(field, origin, res, sigma, pose, points):
-    """What the points (B, 2) at ``pose`` tell about it: Σ w·JJᵀ (3, 3) of the distances
-    d(pose) (bilinear, Huber weight w with knee σ), Σ w·d², and how many points lie where
-    the field has a slope (the others carry no information). Same model as
-    :func:`normal_equations` without the prior and without its 1/(B·σ²) scaling."""
+def jacobians(field, origin, res, sigma, pose, points):
+    """Per point (B, 2) at ``pose``: the Jacobian (B, 3) of its distance d(pose) (bilinear
+    in the field), d itself, its Huber weight (knee σ), and whether it carries information
+    (inside the field, on a slope: beyond the field's truncation it has none). The model of
+    :func:`normal_equations`, point by point and without the prior."""
     rows, cols = field.shape
     c = math.cos(pose[2])
     s = math.sin(pose[2])
-    H = np.zeros((3, 3))
-    J = np.zeros(3)
-    r2 = 0.0
-    n = 0
-    for b in range(points.shape[0]):
+    B = points.shape[0]
+    J = np.zeros((B, 3))
+    e = np.zeros(B)
+    w = np.zeros(B)
+    ok = np.zeros(B, dtype=np.bool_)
+    for b in range(B):
         px = points[b, 0]
         py = points[b, 1]
         x = c * px - s * py + pose[0]
@@ -205,22 +206,42 @@ def information(field, origin, res, sigma, pose, points):
         f10 = field[j, i + 1]
         f01 = field[j + 1, i]
         f11 = field[j + 1, i + 1]
-        e = (f00 * (1 - fu) * (1 - fv) + f10 * fu * (1 - fv) + f01 * (1 - fu) * fv
+        d = (f00 * (1 - fu) * (1 - fv) + f10 * fu * (1 - fv) + f01 * (1 - fu) * fv
              + f11 * fu * fv)
         dfx = ((f10 - f00) * (1 - fv) + (f11 - f01) * fv) / res
         dfy = ((f01 - f00) * (1 - fu) + (f11 - f10) * fu) / res
         if dfx == 0.0 and dfy == 0.0:
-            continue  # on a plateau (beyond the field's truncation): no information
-        w = 1.0 if e <= sigma else sigma / e
-        J[0] = dfx
-        J[1] = dfy
-        J[2] = dfx * (-s * px - c * py) + dfy * (c * px - s * py)
-        for a in range(3):
-            for k in range(3):
-                H[a, k] += w * J[a] * J[k]
-        r2 += w * e * e
-        n += 1
-    return H, r2, n
+            continue
+        J[b, 0] = dfx
+        J[b, 1] = dfy
+        J[b, 2] = dfx * (-s * px - c * py) + dfy * (c * px - s * py)
+        e[b] = d
+        w[b] = 1.0 if d <= sigma else sigma / d
+        ok[b] = True
+    return J, e, w, ok
+
+
+@numba.njit(cache=True, nogil=True)
+def point_likelihoods(field, origin, res, sigma, poses, points):
+    """Likelihood exp(−d²/2σ²) (nearest cell, 0 outside) of each point (B, 2) at each pose
+    (P, 3): (P, B)."""
+    rows, cols = field.shape
+    inv = 0.5 / (sigma * sigma)
+    P = poses.shape[0]
+    B = points.shape[0]
+    out = np.zeros((P, B))
+    for p in range(P):
+        c = math.cos(poses[p, 2])
+        s = math.sin(poses[p, 2])
+        for b in range(B):
+            x = c * points[b, 0] - s * points[b, 1] + poses[p, 0]
+            y = s * points[b, 0] + c * points[b, 1] + poses[p, 1]
+            ci = math.floor((x - origin[0]) / res)
+            ri = math.floor((y - origin[1]) / res)
+            if 0 <= ri < rows and 0 <= ci < cols:
+                d = field[ri, ci]
+                out[p, b] = math.exp(-d * d * inv)
+    return out
 
 
 @numba.njit(cache=True, nogil=True)

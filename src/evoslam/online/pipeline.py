@@ -38,9 +38,9 @@ from evoslam.online.motion import (
     single,
     thin,
 )
-from evoslam.online.quality import odometry_cov, to_local
-from evoslam.online.refine import match_all, rematch
-from evoslam.online.submap import Submap
+from evoslam.online.quality import keep_constrained, odometry_cov, to_local
+from evoslam.online.refine import Check, match_all, rematch
+from evoslam.online.submap import Field, Submap
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
@@ -165,17 +165,18 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     final: list[tuple[NDArray[np.float32], Array]] = []
     w = oc.final_prior
     w_xy, w_th = w / (2 * oc.odom_sigma_xy**2), w / (2 * oc.odom_sigma_theta**2)
+    check = final_check(oc) if oc.final_check else None
     if oc.final_rounds and method != "odometry":
         nodes = rematch(nodes, ends_hist, hit_hist, oc.field_resolution, oc.final_sigma,
                         w_xy, w_th, oc.refine_iterations, oc.final_rounds,
                         (lambda f, o: final.append((f, o))) if oc.final_all else None,
-                        oc.final_centroids)
+                        oc.final_centroids, check)
     poses = interpolate_poses(chk.odom, log.times, index, nodes)
     if final:
         rest = np.setdiff1d(np.flatnonzero(chk.usable), index)
         pts = [scan_points(log, int(i), oc) for i in rest]
         poses[rest] = match_all(*final[0], oc.field_resolution, oc.final_sigma, poses[rest],
-                                pts, w_xy, w_th, oc.refine_iterations)
+                                pts, w_xy, w_th, oc.refine_iterations, check)
     info = {"processed_scans": len(index), "submaps": len(submaps), **stats,
             "match_s": t_match, "loop_s": t_loop, "backend_s": time.perf_counter() - tb,
             "online_s": time.perf_counter() - t0, "input": chk.counts,
@@ -183,6 +184,17 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     if false_loops is not None:
         info["faults"] = false_loops.report()
     return poses, info
+
+
+def final_check(oc: OnlineConfig) -> Check:
+    """The final re-match keeps a scan's motion only along what the scan constrains: along
+    a corridor's axis the scan stays at its pose from the graph."""
+    start_cov = np.diag([oc.final_guess_sigma_xy] * 2 + [oc.final_guess_sigma_theta]) ** 2
+
+    def check(moved: Array, start: Array, fld: Field, pts: Array) -> Array:
+        return keep_constrained(moved, start, judge(fld, pts, moved, oc), start_cov)
+
+    return check
 
 
 def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list[Submap],
@@ -214,7 +226,7 @@ def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list
             continue
         cov = None
         if oc.loop_covariance == "match":
-            q = judge(sm.fine, cl.used, cl.local, oc, query)
+            q = judge(sm.fine, cl.used, cl.local, oc)
             cov = to_local(q.cov, float(cl.local[2]))
         if verified(graph, sm.anchor, k, cl.local, cov, oc, stats):
             graph.add_loop(sm.anchor, k, cl.local, cov)

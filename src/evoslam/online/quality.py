@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam.online.kernels import information, score_poses
+from evoslam.online.kernels import jacobians, score_poses
 from evoslam.online.submap import Field
 
 Array = NDArray[np.float64]
@@ -53,55 +53,91 @@ class Quality:
 
 
 def assess(fld: Field, points: Array, pose: Array, sigma: float, kappa: float,
-           floor: Array, probe: tuple[float, float] = (0.0, 0.0), min_drop: float = 0.0,
-           score_points: Array | None = None) -> Quality:
+           floor: Array, probe: tuple[float, float] = (0.0, 0.0),
+           min_drop: float = 0.0) -> Quality:
     """The quality of ``points`` (robot frame) matched at ``pose`` on ``fld``; ``floor``
     (3,) the smallest standard deviations a match can claim (m, m, rad).
 
-    ``probe`` (m, rad) > 0: the score profile decides degeneracy at the scale of the
-    search, where the Hessian only sees the slope at the optimum (which the ends of what a
-    submap saw of a wall give, along a featureless corridor too). Along each principal
-    direction of the covariance (the two of the translation, and the heading) the mean
-    likelihood of ``score_points`` (default ``points``) is taken at ± the probe; where it
-    falls by less than ``min_drop`` of its value at ``pose``, moving the scan costs nothing
-    and the direction gets the variance of no information."""
-    H, r2, n = information(fld.values, np.asarray(fld.origin, dtype=np.float64), float(fld.res),
-                           float(fld.sigma), np.asarray(pose, dtype=np.float64),
-                           np.ascontiguousarray(points, dtype=np.float64))
+    ``probe`` (m, rad) > 0: the information is bounded by the score profile at the scale of
+    the search, where the Hessian only sees slopes at the optimum — and the ripple of a
+    wall's field, the end of what a submap saw of a wall, or a row of grazing returns give
+    slopes along a featureless corridor too. The scan is moved by ± the probe along eight
+    translation directions and turned by ± the probe; where its mean likelihood falls by a
+    share f of its value, the match holds at most the information of
+    (f − min_drop) / (1 − min_drop) of its points with full slopes along that direction:
+    none below ``min_drop`` (a profile that flat is the ripple of the fields, not a
+    feature), all of it for a fall to zero."""
+    J, e, w, ok = _jacobians(fld, points, pose)
+    q = from_points(J[ok], e[ok], w[ok], sigma, kappa, floor)
+    if probe[0] <= 0 or q.points < MIN_POINTS:
+        return q
+    s2 = max(float(np.sum(w[ok] * e[ok] ** 2)) / max(q.points - 3, 1), sigma * sigma)
+    full = q.points / (kappa * s2)  # the information of all points with unit slopes [1/m²]
+    r2 = float(np.mean(np.sum(np.asarray(points)[ok] ** 2, axis=1)))  # for the heading
+    return describe(bounded(q.cov, fld, points, pose, probe, min_drop, full, full * r2),
+                    q.points)
+
+
+def _jacobians(fld: Field, points: Array, pose: Array) -> tuple[Array, Array, Array, NDArray]:
+    return jacobians(fld.values, np.asarray(fld.origin, dtype=np.float64), float(fld.res),
+                     float(fld.sigma), np.asarray(pose, dtype=np.float64),
+                     np.ascontiguousarray(points, dtype=np.float64))
+
+
+def profile(fld: Field, points: Array, pose: Array, probe: tuple[float, float]
+            ) -> tuple[Array, Array]:
+    """The probe directions (FAN + 1, 3) — eight translations, then the heading — and the
+    share by which the mean likelihood of ``points`` falls there (mean of both sides)."""
+    angles = np.arange(FAN) * np.pi / FAN
+    dirs = np.array([[np.cos(a), np.sin(a), 0.0] for a in angles] + [[0.0, 0.0, 1.0]])
+    step = dirs * np.array([probe[0], probe[0], probe[1]])
+    probes = np.concatenate([pose + step, pose - step, np.asarray(pose)[None]])
+    s = score_poses(fld.values, np.asarray(fld.origin, dtype=np.float64), float(fld.res),
+                    float(fld.sigma), probes, np.ascontiguousarray(points, dtype=np.float64))
+    n = len(dirs)
+    base = max(float(s[-1]), 1e-9)
+    return dirs, np.clip((base - 0.5 * (s[:n] + s[n:2 * n])) / base, 0.0, 1.0)
+
+
+def bounded(cov: Array, fld: Field, points: Array, pose: Array, probe: tuple[float, float],
+            min_drop: float, full_xy: float, full_theta: float) -> Array:
+    """``cov`` widened so that along the flattest translation direction of the profile, the
+    one across it, and the heading, its information is at most the profile's (see
+    :func:`assess`)."""
+    dirs, fall = profile(fld, points, pose, probe)
+    fall = np.clip((fall - min_drop) / max(1.0 - min_drop, 1e-9), 0.0, 1.0)
+    j = int(np.argmin(fall[:FAN]))
+    out = cov.copy()
+    for k, full in ((j, full_xy), ((j + FAN // 2) % FAN, full_xy), (FAN, full_theta)):
+        v = dirs[k]
+        var = float(v @ out @ v)
+        least = 1.0 / max(fall[k] * full, 1.0 / UNKNOWN[0, 0])
+        if k == FAN:
+            least = min(least, UNKNOWN[2, 2])
+        if var < least:
+            out += (least - var) * np.outer(v, v)
+    return out
+
+
+def from_points(J: Array, e: Array, w: Array, sigma: float, kappa: float,
+                floor: Array) -> Quality:
+    """The quality of a match from its informative points' Jacobians, distances, weights."""
+    n = len(e)
     if n < MIN_POINTS:
         return describe(UNKNOWN.copy(), n)
-    s2 = max(r2 / max(n - 3, 1), sigma * sigma)
+    H = (J * w[:, None]).T @ J
+    s2 = max(float(np.sum(w * e * e)) / max(n - 3, 1), sigma * sigma)
     cov = invert(H / (kappa * s2)) + np.diag(np.asarray(floor, dtype=np.float64) ** 2)
-    if probe[0] > 0:
-        cov = flatten(cov, fld, points if score_points is None else score_points, pose, probe,
-                      min_drop)
     return describe(cov, n)
 
 
-def flatten(cov: Array, fld: Field, points: Array, pose: Array, probe: tuple[float, float],
-            min_drop: float) -> Array:
-    """``cov`` with "no information" along the directions in which the score profile of
-    ``points`` is flat (see :func:`assess`): the flattest of eight translation directions
-    (the Hessian's own axes can be tilted by the very slopes the probe distrusts), and the
-    heading."""
-    angles = np.arange(FAN) * np.pi / FAN
-    dirs = [np.array([np.cos(a) * probe[0], np.sin(a) * probe[0], 0.0]) for a in angles]
-    dirs.append(np.array([0.0, 0.0, probe[1]]))
-    probes = np.array([pose + sign * d for d in dirs for sign in (1.0, -1.0)] + [pose])
-    s = score_poses(fld.values, np.asarray(fld.origin, dtype=np.float64), float(fld.res),
-                    float(fld.sigma), probes, np.ascontiguousarray(points, dtype=np.float64))
-    base = max(float(s[-1]), 1e-9)
-    drop = np.array([base - 0.5 * (s[2 * j] + s[2 * j + 1]) for j in range(FAN + 1)]) / base
-    out = cov.copy()
-    j = int(np.argmin(drop[:FAN]))
-    if drop[j] < min_drop:  # no information along that translation direction
-        v = np.array([np.cos(angles[j]), np.sin(angles[j]), 0.0])
-        out += UNKNOWN[0, 0] * np.outer(v, v)
-        if drop[(j + FAN // 2) % FAN] < min_drop:  # nor across it
-            out[:2, :2] += UNKNOWN[0, 0] * np.eye(2)
-    if drop[FAN] < min_drop:
-        out[2, 2] += UNKNOWN[2, 2]
-    return out
+def keep_constrained(moved: Array, start: Array, match: Quality, start_cov: Array) -> Array:
+    """``moved`` (a match from ``start``, its quality ``match``) fused with ``start`` (its
+    covariance ``start_cov``): along what the scan constrains the match, along what it does
+    not the start."""
+    d = np.array(moved, dtype=np.float64) - start
+    d[2] = np.arctan2(np.sin(d[2]), np.cos(d[2]))
+    return start + start_cov @ np.linalg.solve(start_cov + match.cov, d)
 
 
 def describe(cov: Array, points: int = 0) -> Quality:

@@ -25,9 +25,11 @@ from scipy import ndimage
 from evoslam import geometry
 from evoslam.grid.raycast import cast_scans, empty_counts
 from evoslam.online.kernels import gauss_newton
-from evoslam.online.submap import occupied
+from evoslam.online.submap import Field, occupied
 
 Array = NDArray[np.float64]
+# a check of one match: (matched pose, start, field, points) -> the pose to keep
+Check = Callable[[Array, Array, Field, Array], Array]
 
 
 def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
@@ -76,10 +78,11 @@ def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
 def rematch(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]], res: float,
             sigma: float, w_xy: float, w_th: float, iterations: int, rounds: int,
             extra: Callable[[NDArray[np.float32], Array], None] | None = None,
-            centroids: bool = False) -> Array:
+            centroids: bool = False, check: Check | None = None) -> Array:
     """Poses of the processed scans after ``rounds`` of map-from-poses, poses-from-map;
     ``extra(field, origin)`` is then called with the map built from the final poses (to
-    match other scans against it)."""
+    match other scans against it). ``check``: what of each match to keep (e.g. only its
+    motion along what the scan constrains)."""
     poses = np.array(poses, dtype=np.float64)
     pts = [np.ascontiguousarray(e[h]) for e, h in zip(ends, hits, strict=True)]
     for _ in range(rounds):
@@ -89,6 +92,8 @@ def rematch(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]], res:
             if len(pts[k]) >= 3:
                 out[k], _ = gauss_newton(fld, origin, res, sigma, p, pts[k], p, w_xy, w_th,
                                          iterations)
+                if check is not None:
+                    out[k] = check(out[k], p, Field(fld, origin, res, sigma), pts[k])
         poses = out
     if extra is not None:
         extra(*global_field(poses, ends, hits, res, centroids=centroids))
@@ -97,12 +102,16 @@ def rematch(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]], res:
 
 def match_all(fld: NDArray[np.float32], origin: Array, res: float, sigma: float,
               guesses: Array, points: list[Array], w_xy: float, w_th: float,
-              iterations: int) -> Array:
+              iterations: int, check: Check | None = None) -> Array:
     """Gauss–Newton of each scan (points (K, 2), robot frame) to ``fld`` from its guess,
-    held near it by the prior; scans with fewer than 3 points keep their guess."""
+    held near it by the prior; scans with fewer than 3 points keep their guess.
+    ``check``: as :func:`rematch`'s."""
     out = np.array(guesses, dtype=np.float64)
     for k, p in enumerate(out):
         if len(points[k]) >= 3:
-            out[k], _ = gauss_newton(fld, origin, res, sigma, p.copy(), points[k], p.copy(),
+            start = p.copy()
+            out[k], _ = gauss_newton(fld, origin, res, sigma, start, points[k], start,
                                      w_xy, w_th, iterations)
+            if check is not None:
+                out[k] = check(out[k], start, Field(fld, origin, res, sigma), points[k])
     return out
