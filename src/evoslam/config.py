@@ -371,6 +371,13 @@ class OnlineConfig(_Model):
     final_prior: float = Field(default=0.01, ge=0)
     """Weight of the pull towards the optimised pose in that re-match (×|Δ|²/2σ² of the
     front-end edges' noise)."""
+    smooth: bool = True
+    """Last: smooth every scan's pose with point-to-line ICP against its neighbours in time
+    (one pose graph: ICP edges and a prior at each map-matched pose)."""
+    smooth_sigma_xy: float = Field(default=0.03, gt=0)
+    """That prior's standard deviation [m] ..."""
+    smooth_sigma_theta: float = Field(default=0.01, gt=0)
+    """... and [rad]."""
     max_jump: float = Field(default=2.0, gt=0)
     """An odometry step between two scans longer than this [m] is a jump."""
 

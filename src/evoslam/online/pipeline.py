@@ -40,7 +40,9 @@ from evoslam.online.motion import (
 )
 from evoslam.online.quality import keep_constrained, odometry_cov, to_local
 from evoslam.online.refine import Check, match_all, rematch
+from evoslam.online.smooth import smooth
 from evoslam.online.submap import Field, Submap
+from evoslam.online.verify import Gate, LoopEdge
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
@@ -95,8 +97,9 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     hit_hist: list[NDArray[np.bool_]] = []
     graph: PoseGraph | None = None
     stats = {"evaluations": 0, "loop_searches": 0, "wide_searches": 0, "loops_accepted": 0,
-             "loops_rejected": 0, "loops_inconsistent": 0,
+             "loops_rejected": 0, "loops_inconsistent": 0, "loops_by_consensus": 0,
              **{f"front_{v}": 0 for v in VERDICTS}}
+    gate = Gate(oc.loop_gate) if oc.loop_check else None
     fc = cfg.faults
     false_loops = (FalseLoops(fc.false_loops, fc.false_loop_distance, streams(cfg.seed)[1])
                    if fc.false_loops else None)
@@ -148,7 +151,7 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
         if oc.loops and method != "odometry" and k % oc.loop_every == 0 and len(pts) >= 3:
             ta = time.perf_counter()
             found = close_loops(k, front, pts_hist, submaps, graph, method, cfg, rng, stats,
-                                false_loops)
+                                false_loops, gate)
             if found:
                 graph.update()
                 graph.refresh()
@@ -177,6 +180,14 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
         pts = [scan_points(log, int(i), oc) for i in rest]
         poses[rest] = match_all(*final[0], oc.field_resolution, oc.final_sigma, poses[rest],
                                 pts, w_xy, w_th, oc.refine_iterations, check)
+    if oc.smooth and method != "odometry":
+        use = np.flatnonzero(chk.usable)
+        pts = [scan_points(log, int(i), oc) if chk.usable[i] else np.zeros((0, 2))
+               for i in range(len(log))]
+        poses, stats["smooth_edges"] = smooth(
+            poses, pts, log.laser_pose, use, np.array([oc.smooth_sigma_xy] * 2
+                                                      + [oc.smooth_sigma_theta]),
+            kappa=oc.match_kappa)
     info = {"processed_scans": len(index), "submaps": len(submaps), **stats,
             "match_s": t_match, "loop_s": t_loop, "backend_s": time.perf_counter() - tb,
             "online_s": time.perf_counter() - t0, "input": chk.counts,
@@ -199,7 +210,8 @@ def final_check(oc: OnlineConfig) -> Check:
 
 def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list[Submap],
                 graph: PoseGraph, method: str, cfg: RunConfig, rng: np.random.Generator,
-                stats: dict[str, int], false_loops: FalseLoops | None = None) -> bool:
+                stats: dict[str, int], false_loops: FalseLoops | None = None,
+                gate: Gate | None = None) -> bool:
     """Search the older submaps near node ``k``; add the closures that pass verification
     (and the false ones the faults owe, through the same verification) to the graph."""
     oc = cfg.online
@@ -228,29 +240,40 @@ def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list
         if oc.loop_covariance == "match":
             q = judge(sm.fine, cl.used, cl.local, oc)
             cov = to_local(q.cov, float(cl.local[2]))
-        if verified(graph, sm.anchor, k, cl.local, cov, oc, stats):
-            graph.add_loop(sm.anchor, k, cl.local, cov)
+        for e in verified(graph, sm.anchor, k, cl.local, cov, oc, stats, gate):
+            graph.add_loop(e.i, e.k, e.z, e.cov)
             stats["loops_accepted"] += 1
             found += 1
+            if false_loops is not None and (e.i, e.k) in false_loops.made:
+                false_loops.accepted += 1
     if false_loops is not None:
-        found += add_false_loops(k, submaps[:recent], graph, false_loops, found, oc, stats)
+        found += add_false_loops(k, submaps[:recent], graph, false_loops, found, oc, stats,
+                                 gate)
     return found > 0
 
 
 def verified(graph: PoseGraph, i: int, k: int, local: Array, cov: Array | None,
-             oc: OnlineConfig, stats: dict[str, int]) -> bool:
-    """Does a matched closure agree with the graph (χ² gate, ``loop_gate``)?"""
-    if not oc.loop_check:
-        return True
+             oc: OnlineConfig, stats: dict[str, int], gate: Gate | None) -> list[LoopEdge]:
+    """The closures a new one lets into the graph: itself when it agrees with the graph
+    (the calibrated χ² gate), or — when it does not — itself and the earlier held-back
+    closures it agrees with, once enough of them agree with each other (a correction the
+    graph did not expect, made by several matches; see :class:`Gate`)."""
     c = cov if cov is not None else np.diag([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]) ** 2
-    if graph.consistency(i, k, local, c) <= oc.loop_gate:
-        return True
-    stats["loops_inconsistent"] += 1
-    return False
+    edge = LoopEdge(i, k, np.asarray(local, dtype=np.float64), c)
+    if gate is None:
+        return [edge]
+    out = gate.admit(edge, graph)
+    if not out:
+        stats["loops_inconsistent"] += 1
+    elif len(out) > 1:
+        stats["loops_inconsistent"] -= len(out) - 1  # held back before, in after all
+        stats["loops_by_consensus"] += len(out)
+    return out
 
 
 def add_false_loops(k: int, finished: list[Submap], graph: PoseGraph, fl: FalseLoops,
-                    accepted: int, oc: OnlineConfig, stats: dict[str, int]) -> int:
+                    accepted: int, oc: OnlineConfig, stats: dict[str, int],
+                    gate: Gate | None) -> int:
     """The false closures owed after ``accepted`` real ones, through verification into the
     graph; returns how many the verification let through."""
     anchors = [(sm.anchor, graph.pose(sm.anchor), sm.centre, 0.5 * oc.loop_radius)
@@ -262,8 +285,8 @@ def add_false_loops(k: int, finished: list[Submap], graph: PoseGraph, fl: FalseL
         if made is None:
             fl.debt += 1  # no place far enough yet: owed later
             break
-        if verified(graph, made[0], k, made[1], cov, oc, stats):
-            graph.add_loop(made[0], k, made[1], cov)
-            fl.accepted += 1
+        for e in verified(graph, made[0], k, made[1], cov, oc, stats, gate):
+            graph.add_loop(e.i, e.k, e.z, e.cov)
+            fl.accepted += int((e.i, e.k) in fl.made)
             n += 1
     return n
