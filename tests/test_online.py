@@ -204,9 +204,10 @@ def test_same_result_from_carmen_and_a_converted_bag(cli, tmp_path):
     write_carmen(clf, log.subset(np.arange(400)), odometry=True)
     bag = tmp_path / "small.bag"
     assert cli("convert", clf, bag).returncode == 0
-    # without the final global re-match, which would spread a late difference to every pose
+    # without the final global re-match and smoothing, which would spread a late difference
+    # to every pose
     settings = tmp_path / "settings.toml"
-    settings.write_text("[online]\nfinal_rounds = 0\n")
+    settings.write_text("[online]\nfinal_rounds = 0\nsmooth = false\n")
     outs = []
     for src, name in ((clf, "A"), (bag, "B")):
         r = cli("run", src, "--out", tmp_path / name, "--config", settings)
