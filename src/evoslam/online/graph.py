@@ -55,7 +55,9 @@ class PoseGraph:
         self._add(prior)
         self._values.insert(0, _pose(first))
         self._estimate = [np.asarray(first, dtype=np.float64).copy()]
+        self._edges: list[tuple[Array, Array]] = [(np.zeros(3), np.zeros((3, 3)))]
         self.n = 1
+        self.solved = 0  # nodes iSAM2 holds
         self.update()
 
     def _add(self, factor: gtsam.NonlinearFactor) -> None:
@@ -68,6 +70,8 @@ class PoseGraph:
         k = self.n
         noise = self.odom_noise if cov is None else gaussian(cov)
         self._add(gtsam.BetweenFactorPose2(k - 1, k, _pose(relative), noise))
+        self._edges.append((np.asarray(relative, dtype=np.float64).copy(),
+                            np.asarray(noise.covariance(), dtype=np.float64)))
         self._values.insert(k, _pose(guess))
         self._estimate.append(np.asarray(guess, dtype=np.float64).copy())
         self.n += 1
@@ -85,20 +89,31 @@ class PoseGraph:
         """Squared Mahalanobis distance of a loop measurement (pose of node j in node i's
         frame, covariance ``cov`` in node j's frame) from the graph's current estimate of
         it, under both uncertainties: the estimate's from iSAM2's marginals of the two nodes
-        (their correlation left out, which errs towards accepting), the measurement's own."""
-        if self._pending.size():
-            self.update()
-        si = self.isam.marginalCovariance(i)
-        sj = self.isam.marginalCovariance(j)
+        (their correlation left out, which errs towards accepting; a node iSAM2 does not hold
+        yet gets the last one's carried along the front-end edges since), the
+        measurement's own."""
+        si = self.marginal(i)
+        sj = self.marginal(j)
         est = _pose(self._estimate[i]).between(_pose(self._estimate[j]))
         h = -est.inverse().AdjointMap()  # d between / d pose i (pose j's Jacobian is I)
         s_est = h @ si @ h.T + sj
         r = _pose(relative).localCoordinates(est)
         return float(r @ np.linalg.solve(s_est + np.asarray(cov, dtype=np.float64), r))
 
+    def marginal(self, k: int) -> Array:
+        """Node k's marginal covariance (in its own frame)."""
+        last = min(k, self.solved - 1)
+        cov = np.asarray(self.isam.marginalCovariance(last), dtype=np.float64)
+        for j in range(last + 1, k + 1):  # x_j = x_j-1 ∘ rel: δ_j = Ad(rel⁻¹) δ_j-1 + δ_rel
+            rel, edge = self._edges[j]
+            ad = _pose(rel).inverse().AdjointMap()
+            cov = ad @ cov @ ad.T + edge
+        return cov
+
     def update(self, extra: int = 0) -> None:
         """Feed pending factors to iSAM2 (plus ``extra`` relinearisation steps)."""
         self.isam.update(self._pending, self._values)
+        self.solved = self.n
         for _ in range(extra):
             self.isam.update()
         self._pending = gtsam.NonlinearFactorGraph()

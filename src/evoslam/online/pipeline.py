@@ -174,6 +174,7 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
                         w_xy, w_th, oc.refine_iterations, oc.final_rounds,
                         (lambda f, o: final.append((f, o))) if oc.final_all else None,
                         oc.final_centroids, check)
+    before = interpolate_poses(chk.odom, log.times, index, graph.poses())
     poses = interpolate_poses(chk.odom, log.times, index, nodes)
     if final:
         rest = np.setdiff1d(np.flatnonzero(chk.usable), index)
@@ -185,7 +186,7 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
         pts = [scan_points(log, int(i), oc) if chk.usable[i] else np.zeros((0, 2))
                for i in range(len(log))]
         poses, stats["smooth_edges"] = smooth(
-            poses, pts, log.laser_pose, use, np.array([oc.smooth_sigma_xy] * 2
+            poses, before, pts, log.laser_pose, use, np.array([oc.smooth_sigma_xy] * 2
                                                       + [oc.smooth_sigma_theta]),
             kappa=oc.match_kappa)
     info = {"processed_scans": len(index), "submaps": len(submaps), **stats,

@@ -156,15 +156,18 @@ def icp_edges(poses: Array, points: list[Array], lp: Array, index: NDArray[np.in
     return edges
 
 
-def smooth(poses: Array, points: list[Array], lp: Array, index: NDArray[np.intp],
-           prior_sigmas: Array, gaps: tuple[int, ...] = (1, 2), kappa: float = 30.0,
-           sigma: float = 0.01, floor: Array | None = None,
+def smooth(poses: Array, start: Array, points: list[Array], lp: Array,
+           index: NDArray[np.intp], prior_sigmas: Array, gaps: tuple[int, ...] = (1, 2),
+           kappa: float = 30.0, sigma: float = 0.01, floor: Array | None = None,
            max_jump: tuple[float, float] = (0.1, 0.05)) -> tuple[Array, int]:
     """``poses`` (N, 3) of every scan with the scans ``index`` smoothed (see the module
-    docstring); ``points``: each scan's returns in the robot frame. Returns the poses and
-    the number of ICP edges used."""
+    docstring); ``points``: each scan's returns in the robot frame. The ICP runs from, and
+    is checked against, the relative poses of ``start`` (the poses before the map-matching,
+    smooth along the scans: a scan the map-matching displaced does not drag its ICP along;
+    robust priors at ``poses``, so that such a scan's prior would give way, were tried and
+    cost more than they gained). Returns the poses and the number of ICP edges used."""
     floor = np.array([0.002, 0.002, 0.001]) if floor is None else floor
-    edges = icp_edges(poses, points, lp, index, gaps, kappa, sigma, floor, max_jump)
+    edges = icp_edges(start, points, lp, index, gaps, kappa, sigma, floor, max_jump)
     if not edges:
         return poses, 0
     graph = gtsam.NonlinearFactorGraph()
