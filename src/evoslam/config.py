@@ -270,7 +270,7 @@ class OnlineConfig(_Model):
     sides continue their line (a wall seen at a grazing angle, not a row of dots)."""
     bridge_tol: float = Field(default=0.05, gt=0)
     """... within this distance of the line [m]."""
-    match_kappa: float = Field(default=30.0, gt=0)
+    match_kappa: float = Field(default=10.0, gt=0)
     """A match's covariance: κ·σ̂²·(Σ w·JJᵀ)⁻¹ (κ: returns on one wall do not err
     independently)."""
     match_sigma: float = Field(default=0.02, gt=0)

@@ -126,33 +126,34 @@ def _order(points: Array, lp: Array) -> tuple[Array, Array]:
     return np.ascontiguousarray(points[o]), np.ascontiguousarray(th[o])
 
 
-def icp_edges(poses: Array, points: list[Array], lp: Array, index: NDArray[np.intp],
-              gaps: tuple[int, ...], kappa: float, sigma: float, floor: Array,
-              max_jump: tuple[float, float]) -> list[tuple[int, int, Array, Array]]:
-    """ICP edges (i, j, pose of j in i's frame, its covariance in j's frame) between the
-    scans ``index`` and their ``gaps``-th successors in it, from their current ``poses``."""
-    ordered = [_order(points[i], lp) if len(points[i]) else None for i in range(len(points))]
+def icp_edges(poses: Array, points: list[Array], lp: Array, pairs: list[tuple[int, int]],
+              kappa: float, sigma: float, floor: Array, max_jump: tuple[float, float]
+              ) -> list[tuple[int, int, Array, Array]]:
+    """ICP edges (i, j, pose of j in i's frame, its covariance in j's frame) of the scan
+    ``pairs``, from and checked against their current ``poses``."""
+    ordered: dict[int, tuple[Array, Array]] = {}
     lp = np.asarray(lp, dtype=np.float64)
     edges = []
-    for g in gaps:
-        for a, b in zip(index[:-g], index[g:], strict=True):
-            ref = ordered[a]
-            if ref is None or len(points[b]) < 6 or len(ref[0]) < 6:
-                continue
-            init = geometry.relative(poses[a], poses[b])
-            pose, H, r2, m = pl_icp(ref[0], ref[1], lp, np.ascontiguousarray(points[b]), init,
-                                    15, 0.3, 0.1, 0.5, 6, 0.03)
-            if m < 20:
-                continue
-            d = pose - init
-            d[2] = math.remainder(d[2], 2 * math.pi)
-            if math.hypot(d[0], d[1]) > max_jump[0] or abs(d[2]) > max_jump[1]:
-                continue
-            s2 = max(r2 / max(m - 3, 1), sigma * sigma)
-            cov = invert(H / (kappa * s2)) + np.diag(floor**2)
-            c, s = math.cos(pose[2]), math.sin(pose[2])
-            rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-            edges.append((int(a), int(b), pose, rot @ cov @ rot.T))
+    for a, b in pairs:
+        if a not in ordered:
+            ordered[a] = _order(points[a], lp)
+        ref = ordered[a]
+        if len(points[b]) < 6 or len(ref[0]) < 6:
+            continue
+        init = geometry.relative(poses[a], poses[b])
+        pose, H, r2, m = pl_icp(ref[0], ref[1], lp, np.ascontiguousarray(points[b]), init,
+                                15, 0.3, 0.1, 0.5, 6, 0.03)
+        if m < 20:
+            continue
+        d = pose - init
+        d[2] = math.remainder(d[2], 2 * math.pi)
+        if math.hypot(d[0], d[1]) > max_jump[0] or abs(d[2]) > max_jump[1]:
+            continue
+        s2 = max(r2 / max(m - 3, 1), sigma * sigma)
+        cov = invert(H / (kappa * s2)) + np.diag(floor**2)
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        edges.append((int(a), int(b), pose, rot @ cov @ rot.T))
     return edges
 
 
@@ -167,7 +168,8 @@ def smooth(poses: Array, start: Array, points: list[Array], lp: Array,
     robust priors at ``poses``, so that such a scan's prior would give way, were tried and
     cost more than they gained). Returns the poses and the number of ICP edges used."""
     floor = np.array([0.002, 0.002, 0.001]) if floor is None else floor
-    edges = icp_edges(start, points, lp, index, gaps, kappa, sigma, floor, max_jump)
+    seq = [(int(a), int(b)) for g in gaps for a, b in zip(index[:-g], index[g:], strict=True)]
+    edges = icp_edges(start, points, lp, seq, kappa, sigma, floor, max_jump)
     if not edges:
         return poses, 0
     graph = gtsam.NonlinearFactorGraph()
