@@ -24,7 +24,7 @@ demo: $(VENV)/.run-installed
 
 test: $(VENV)/.test-installed
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -n 2 -q
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
 
 # the code is wrapped by hand at 100 columns (pyproject's line-length), not by `ruff format`,
 # whose layout differs in 53 files: lint is the rule check that `make test` also runs

@@ -9,6 +9,10 @@ from pathlib import Path
 
 import pytest
 
+# one numba thread per test worker: `make test` runs a worker per core, and numba's
+# threads beside another busy process wait for each other (results do not depend on it)
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
 REPO = Path(__file__).resolve().parent.parent
 
 

@@ -382,6 +382,16 @@ class OnlineConfig(_Model):
     """An odometry step between two scans longer than this [m] is a jump."""
 
 
+UNJUDGED: dict[str, Any] = {
+    "front_observed": False, "bridge_gap": 0.0, "edge_covariance": "constant",
+    "loop_covariance": "constant", "loop_check": False, "front_check": False,
+    "final_check": False, "smooth": False, "match_probe_xy": 0.0, "match_probe_theta": 0.0,
+}
+"""``[online]`` settings that turn off every judgement of a match (covariances, checks,
+gates) and the fixes of the corridor failures: the online pipeline as it was without them,
+result for result, for comparisons (``benchmarks/stress.py``, the tests)."""
+
+
 class FaultConfig(_Model):
     """Faults injected into a run, to measure what it survives (default: none). The faults'
     random choices come from their own streams spawned from the run's seed, so the method's

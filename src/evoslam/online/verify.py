@@ -8,9 +8,9 @@ can still be wrong: two similar places. Two tests keep such closures out:
    iSAM2's marginals). The graph's covariances come from the matches' and can be off by a
    factor on a log nobody tuned them on; gating on them as they are would either let
    wrong closures through or keep right ones out. So the distance is divided by the
-   factor by which the median over the recent closures exceeds χ²'s median (3 dof: 2.37),
-   never below 1, before it meets the gate (χ² 0.999: 16.27). A minority of wrong
-   closures moves that median little.
+   factor by which the median over the recent closures (once there are ten) exceeds χ²'s
+   median (3 dof: 2.37), never below 1, before it meets the gate (χ² 0.999: 16.27). A
+   minority of wrong closures moves that median little.
 2. **Against each other** — after a long excursion, the first right closures disagree
    with the graph (the drift it is about to correct), so a closure the gate holds back is
    kept for a while; when ``group`` held-back closures agree with each other (each
@@ -31,6 +31,7 @@ from evoslam.online.graph import PoseGraph
 
 Array = NDArray[np.float64]
 CHI2_MEDIAN = 2.366  # of χ² with 3 degrees of freedom
+MIN_SAMPLES = 10  # closures before the gate calibrates itself
 CHAIN = np.diag([0.05, 0.05, 0.02]) ** 2  # the graph's short chains between two closures' ends
 
 
@@ -54,8 +55,9 @@ class Gate:
         self.held: list[LoopEdge] = []
 
     def scale(self) -> float:
-        """How far the recent closures' distances exceed χ²'s (at least 1)."""
-        if not self.recent:
+        """How far the recent closures' distances exceed χ²'s (at least 1; 1 until there
+        are ``MIN_SAMPLES``: the median of a few is the few themselves)."""
+        if len(self.recent) < MIN_SAMPLES:
             return 1.0
         return max(1.0, float(np.median(self.recent)) / CHI2_MEDIAN)
 
