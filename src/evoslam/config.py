@@ -452,9 +452,10 @@ class RunConfig(_Model):
         if self.pipeline == "online" and self.method in ("pf", "de", "es"):
             raise ValueError(f"method {self.method!r} works on the path pipeline only; the "
                              "online pipeline takes hom, ga, lbgaom, rmhc or odometry")
-        if self.faults.false_loops and (self.pipeline != "online" or self.method == "odometry"):
+        if self.faults.false_loops and (self.pipeline != "online" or self.method == "odometry"
+                                        or not self.online.loops):
             raise ValueError("faults.false_loops needs loop closure: the online pipeline with "
-                             "a matching method (not odometry)")
+                             "a matching method (not odometry) and online.loops = true")
         if self.hom.search == "mean" and (self.pipeline != "path" or self.method != "hom"):
             raise ValueError("hom.search = 'mean' applies to --method hom on the path pipeline "
                              "only; elsewhere HOM's mutation runs inside the GA (search 'ga')")

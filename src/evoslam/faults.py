@@ -18,7 +18,8 @@ so a difference in the result is the fault's.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -31,10 +32,12 @@ from evoslam.log import Log, OdometryStream
 Array = NDArray[np.float64]
 
 
-def streams(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
-    """The faults' two generators (log faults, false loops), spawned from ``seed``'s."""
-    a, b = np.random.default_rng(seed).spawn(2)
-    return a, b
+def streams(seed: int) -> tuple[np.random.Generator, np.random.Generator,
+                                 np.random.Generator]:
+    """The faults' generators (dropout, slip, false loops), spawned from ``seed``'s: one
+    each, so that turning one fault on does not change another."""
+    a, b, c = np.random.default_rng(seed).spawn(3)
+    return a, b, c
 
 
 def active(cfg: FaultConfig) -> bool:
@@ -43,16 +46,16 @@ def active(cfg: FaultConfig) -> bool:
 
 def inject(log: Log, cfg: FaultConfig, seed: int) -> tuple[Log, dict[str, Any]]:
     """``log`` with its dropout and slip faults, and what was injected."""
-    rng, _ = streams(seed)
+    rng_drop, rng_slip, _ = streams(seed)
     report: dict[str, Any] = {}
     ranges = log.ranges
     if cfg.dropout:
-        drop = (rng.random(ranges.shape) < cfg.dropout) & np.isfinite(ranges)
+        drop = (rng_drop.random(ranges.shape) < cfg.dropout) & np.isfinite(ranges)
         ranges = np.where(drop, np.nan, ranges)
         report["dropout_readings"] = int(drop.sum())
     odom, stream = log.odom, log.odometry
     if cfg.slip and len(log) > 1:
-        bursts = slip_bursts(log.times, cfg, rng)
+        bursts = slip_bursts(log.times, cfg, rng_slip)
         odom = slipped(log.times, log.odom, bursts)
         if stream is not None:
             stream = OdometryStream(stream.times.copy(),
@@ -61,9 +64,8 @@ def inject(log: Log, cfg: FaultConfig, seed: int) -> tuple[Log, dict[str, Any]]:
                                   "turn": float(b[3])} for b in bursts]
     if not report:
         return log, report
-    out = Log(log.times, ranges, log.angles, odom, log.max_range, log.laser_pose, stream,
-              log.source, log.fov, list(log.notes))
-    return out, report
+    return (dataclasses.replace(log, ranges=ranges, odom=odom, odometry=stream,
+                                notes=list(log.notes)), report)
 
 
 def slip_bursts(times: Array, cfg: FaultConfig, rng: np.random.Generator) -> Array:
@@ -99,7 +101,6 @@ class FalseLoops:
     debt: float = 0.0
     injected: int = 0
     accepted: int = 0
-    made: list[tuple[int, int]] = field(default_factory=list)
 
     def owed(self, accepted: int) -> int:
         """How many false closures are due after ``accepted`` more real ones."""
@@ -125,7 +126,6 @@ class FalseLoops:
         pose = np.array([centre[0] + r * np.cos(a), centre[1] + r * np.sin(a),
                          self.rng.uniform(-np.pi, np.pi)])
         self.injected += 1
-        self.made.append((node, k))
         return node, pose
 
     def report(self) -> dict[str, int]:

@@ -28,7 +28,15 @@ from numpy.typing import NDArray
 from evoslam.config import OnlineConfig
 from evoslam.online.kernels import observed, score_poses
 from evoslam.online.matcher import Found, Search, match, refine
-from evoslam.online.quality import Quality, assess, fuse, mahalanobis2, odometry_cov
+from evoslam.online.quality import (
+    MIN_POINTS,
+    Quality,
+    assess,
+    fuse,
+    keep_constrained,
+    mahalanobis2,
+    odometry_cov,
+)
 from evoslam.online.submap import Field, Submap
 
 Array = NDArray[np.float64]
@@ -66,6 +74,8 @@ def match_scan(sm: Submap, pts: Array, pred: Array, step: Array, method: str,
     s = front_search(method, step, oc)
     local, used, found = _match(sm, pts, pred, s, oc, rng)
     evals = found.evaluations
+    if not oc.front_check and oc.edge_covariance == "constant":
+        return FrontMatch(local, odo, "ok", evals)  # nothing would use the judgement
     q = judge(sm.fine, used, local, oc)
     if not oc.front_check or mahalanobis2(local - pred, odo + q.cov) <= oc.front_gate:
         weak = q.degenerate(float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2])))
@@ -75,13 +85,11 @@ def match_scan(sm: Submap, pts: Array, pred: Array, step: Array, method: str,
     local2, used2, found2 = _match(sm, pts, pred, wide, oc, rng)
     evals += found2.evaluations
     q2 = judge(sm.fine, used2, local2, oc)
-    if (_score(sm, used2, local2) >= oc.front_min_score
+    if (q2.points >= MIN_POINTS and _score(sm, used2, local2) >= oc.front_min_score
             and found2.margin(q2.cov, oc.match_distinct, _basin(oc)) >= oc.front_min_margin):
         # the scan, where it constrains the pose; odometry along what it does not
-        gain = odo @ np.linalg.inv(odo + q2.cov)
-        d = local2 - pred
-        d[2] = np.arctan2(np.sin(d[2]), np.cos(d[2]))
-        return FrontMatch(pred + gain @ d, fuse(q2.cov, odo), "rescued", evals)
+        return FrontMatch(keep_constrained(local2, pred, q2, odo), fuse(q2.cov, odo),
+                          "rescued", evals)
     return FrontMatch(np.asarray(pred, dtype=np.float64).copy(), odo, "fallback", evals)
 
 

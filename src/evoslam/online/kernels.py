@@ -222,29 +222,6 @@ def jacobians(field, origin, res, sigma, pose, points):
 
 
 @numba.njit(cache=True, nogil=True)
-def point_likelihoods(field, origin, res, sigma, poses, points):
-    """Likelihood exp(−d²/2σ²) (nearest cell, 0 outside) of each point (B, 2) at each pose
-    (P, 3): (P, B)."""
-    rows, cols = field.shape
-    inv = 0.5 / (sigma * sigma)
-    P = poses.shape[0]
-    B = points.shape[0]
-    out = np.zeros((P, B))
-    for p in range(P):
-        c = math.cos(poses[p, 2])
-        s = math.sin(poses[p, 2])
-        for b in range(B):
-            x = c * points[b, 0] - s * points[b, 1] + poses[p, 0]
-            y = s * points[b, 0] + c * points[b, 1] + poses[p, 1]
-            ci = math.floor((x - origin[0]) / res)
-            ri = math.floor((y - origin[1]) / res)
-            if 0 <= ri < rows and 0 <= ci < cols:
-                d = field[ri, ci]
-                out[p, b] = math.exp(-d * d * inv)
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
 def observed(hits, misses, origin, res, pose, points, reach):
     """Which of ``points`` (B, 2) placed at ``pose`` lie within ``reach`` cells of a cell
     that some beam of the grid's scans ended in or crossed (hits + misses > 0; an empty

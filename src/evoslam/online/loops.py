@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from evoslam import geometry
 from evoslam.config import OnlineConfig
 from evoslam.online.kernels import count_in, observed
-from evoslam.online.matcher import Found, Search, evolve, refine
+from evoslam.online.matcher import Search, evolve, refine
 from evoslam.online.motion import thin
 from evoslam.online.submap import Submap
 
@@ -38,7 +38,6 @@ class Closure:
     free: float
     accepted: bool
     used: Array | None = None  # the points the pose rests on (for its covariance)
-    found: Found | None = None  # the wide search, when it ran
 
 
 def candidates(submaps: list[Submap], node_pose: Callable[[int], Array], current: Array,
@@ -79,9 +78,7 @@ def search_loop(sm: Submap, query: Array, guess: Array, method: str, cfg: Online
     found = evolve(sm.coarse, thin(query, cfg.loop_points), guess, guess, s, rng)
     pose, like = refine(stages, query, found.pose, guess, 0.0, 0.0, cfg.refine_iterations)
     pose, like, used = _on_known(sm, query, pose, guess, cfg)
-    cl = verify(sm, query, pose, like, cfg, used)
-    cl.found = found
-    return cl
+    return verify(sm, query, pose, like, cfg, used)
 
 
 def _on_known(sm: Submap, query: Array, pose: Array, guess: Array, cfg: OnlineConfig

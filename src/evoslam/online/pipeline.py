@@ -2,12 +2,15 @@
 
 For each scan the motion filter lets through: predict its pose with odometry,
 match it against the oldest active submap with the chosen evolutionary
-optimiser (motion prior in the score) and Gauss–Newton, insert it into the
-active submaps, add a node with its front-end edge to the GTSAM pose graph,
-and every few scans search older nearby submaps for a loop closure. At the
-end the graph is optimised in batch, every processed scan is re-matched against
-one global map, and every scan gets a pose (the others interpolated with
-odometry between processed scans, then matched against the final map).
+optimiser (motion prior in the score) and Gauss–Newton, judge the match
+(:mod:`evoslam.online.frontend`), insert it into the active submaps, add a node
+with its front-end edge (the match's covariance) to the GTSAM pose graph, and
+every few scans search older nearby submaps for a loop closure, verified
+against the graph and other closures (:mod:`evoslam.online.verify`). At the end
+the graph is optimised in batch, every processed scan is re-matched against one
+global map, every scan gets a pose (the others interpolated with odometry
+between processed scans, then matched against the final map), and every pose is
+smoothed with ICP against its neighbours (:mod:`evoslam.online.smooth`).
 
 Front-end poses live in their own frame (never moved by loop closures), so
 submaps stay rigid; the graph moves whole submaps with their anchor nodes.
@@ -84,9 +87,8 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     chk = check_input(log, oc)
     index = motion_filter(chk.odom, log.times, chk.usable, oc)
     if len(index) == 0:
-        return chk.odom.copy(), {"processed_scans": 0, "submaps": 0, "loops_accepted": 0,
-                                 "loops_rejected": 0, "input": chk.counts,
-                                 "warnings": chk.warnings()}
+        return chk.odom.copy(), {"processed_scans": 0, "submaps": 0, **new_stats(),
+                                 "input": chk.counts, "warnings": chk.warnings()}
     method = cfg.method
     prims = line_points(log, index, 2 * oc.field_resolution) if method == "lbgaom" else None
     N = oc.submap_scans
@@ -96,12 +98,10 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     ends_hist: list[Array] = []
     hit_hist: list[NDArray[np.bool_]] = []
     graph: PoseGraph | None = None
-    stats = {"evaluations": 0, "loop_searches": 0, "wide_searches": 0, "loops_accepted": 0,
-             "loops_rejected": 0, "loops_inconsistent": 0, "loops_by_consensus": 0,
-             **{f"front_{v}": 0 for v in VERDICTS}}
+    stats = new_stats()
     gate = Gate(oc.loop_gate) if oc.loop_check else None
     fc = cfg.faults
-    false_loops = (FalseLoops(fc.false_loops, fc.false_loop_distance, streams(cfg.seed)[1])
+    false_loops = (FalseLoops(fc.false_loops, fc.false_loop_distance, streams(cfg.seed)[2])
                    if fc.false_loops else None)
     t_match = t_loop = 0.0
     for k, i in enumerate(index):
@@ -198,6 +198,13 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     return poses, info
 
 
+def new_stats() -> dict[str, int]:
+    """The counts a run reports in metrics.json, at zero."""
+    return {"evaluations": 0, "loop_searches": 0, "wide_searches": 0, "loops_accepted": 0,
+            "loops_rejected": 0, "loops_inconsistent": 0, "loops_by_consensus": 0,
+            "smooth_edges": 0, **{f"front_{v}": 0 for v in VERDICTS}}
+
+
 def final_check(oc: OnlineConfig) -> Check:
     """The final re-match keeps a scan's motion only along what the scan constrains: along
     a corridor's axis the scan stays at its pose from the graph."""
@@ -219,6 +226,7 @@ def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list
     # submaps that share scans with the current ones are not loops
     recent = max(0, len(submaps) - 3)
     cands = candidates(submaps, graph.pose, graph.pose(k), recent, oc)
+    before = stats["loops_accepted"]
     found = 0
     if cands:
         # the query: this scan and the previous few, in this scan's frame
@@ -237,57 +245,59 @@ def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list
         if not cl.accepted:
             stats["loops_rejected"] += 1
             continue
-        cov = None
+        cov = loop_cov(oc)
         if oc.loop_covariance == "match":
             q = judge(sm.fine, cl.used, cl.local, oc)
             cov = to_local(q.cov, float(cl.local[2]))
-        for e in verified(graph, sm.anchor, k, cl.local, cov, oc, stats, gate):
-            graph.add_loop(e.i, e.k, e.z, e.cov)
-            stats["loops_accepted"] += 1
-            found += 1
-            if false_loops is not None and (e.i, e.k) in false_loops.made:
-                false_loops.accepted += 1
+        found += enter(graph, LoopEdge(sm.anchor, k, cl.local, cov), gate, stats, false_loops)
     if false_loops is not None:
-        found += add_false_loops(k, submaps[:recent], graph, false_loops, found, oc, stats,
-                                 gate)
+        found += add_false_loops(k, submaps[:recent], graph, false_loops,
+                                 stats["loops_accepted"] - before, oc, stats, gate)
     return found > 0
 
 
-def verified(graph: PoseGraph, i: int, k: int, local: Array, cov: Array | None,
-             oc: OnlineConfig, stats: dict[str, int], gate: Gate | None) -> list[LoopEdge]:
-    """The closures a new one lets into the graph: itself when it agrees with the graph
-    (the calibrated χ² gate), or — when it does not — itself and the earlier held-back
-    closures it agrees with, once enough of them agree with each other (a correction the
-    graph did not expect, made by several matches; see :class:`Gate`)."""
-    c = cov if cov is not None else np.diag([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]) ** 2
-    edge = LoopEdge(i, k, np.asarray(local, dtype=np.float64), c)
-    if gate is None:
-        return [edge]
-    out = gate.admit(edge, graph)
-    if not out:
+def loop_cov(oc: OnlineConfig) -> Array:
+    """The constant covariance of a loop closure (loop_sigma_xy, loop_sigma_theta)."""
+    return np.diag([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]) ** 2
+
+
+def enter(graph: PoseGraph, edge: LoopEdge, gate: Gate | None, stats: dict[str, int],
+          fl: FalseLoops | None) -> int:
+    """Verify a closure and add what that lets in to the graph: the closure itself when it
+    agrees with the graph (the calibrated χ² gate), or — when it does not — itself and the
+    held-back closures, once enough agree with each other (a correction the graph did not
+    expect, made by several matches; see :class:`~evoslam.online.verify.Gate`). Counts real
+    closures in ``stats``, false ones in ``fl``; returns how many entered."""
+    out = [edge] if gate is None else gate.admit(edge, graph)
+    if not out and not edge.false:
         stats["loops_inconsistent"] += 1
-    elif len(out) > 1:
-        stats["loops_inconsistent"] -= len(out) - 1  # held back before, in after all
-        stats["loops_by_consensus"] += len(out)
-    return out
+    grouped = len(out) > 1
+    for e in out:
+        graph.add_loop(e.i, e.k, e.z, e.cov)
+        if e.false:
+            assert fl is not None
+            fl.accepted += 1
+            continue
+        stats["loops_accepted"] += 1
+        stats["loops_by_consensus"] += int(grouped)
+        stats["loops_inconsistent"] -= int(e is not edge)  # held back before, in after all
+    return len(out)
 
 
 def add_false_loops(k: int, finished: list[Submap], graph: PoseGraph, fl: FalseLoops,
                     accepted: int, oc: OnlineConfig, stats: dict[str, int],
                     gate: Gate | None) -> int:
-    """The false closures owed after ``accepted`` real ones, through verification into the
-    graph; returns how many the verification let through."""
+    """The false closures owed after ``accepted`` more real ones, through verification
+    into the graph; returns how many entries that made."""
     anchors = [(sm.anchor, graph.pose(sm.anchor), sm.centre, 0.5 * oc.loop_radius)
                for sm in finished if sm.finished]
-    cov = np.diag([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]) ** 2  # a closure's
+    owed = fl.owed(accepted)
     n = 0
-    for _ in range(fl.owed(accepted)):
+    for j in range(owed):
         made = fl.draw(k, graph.pose(k), anchors)
         if made is None:
-            fl.debt += 1  # no place far enough yet: owed later
+            fl.debt += owed - j  # no place far enough yet: owed later
             break
-        for e in verified(graph, made[0], k, made[1], cov, oc, stats, gate):
-            graph.add_loop(e.i, e.k, e.z, e.cov)
-            fl.accepted += int((e.i, e.k) in fl.made)
-            n += 1
+        n += enter(graph, LoopEdge(made[0], k, made[1], loop_cov(oc), false=True), gate,
+                   stats, fl)
     return n

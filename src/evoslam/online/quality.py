@@ -3,7 +3,7 @@
 Every front-end match and every loop closure is judged before it is used:
 
 - **Covariance from the match.** The Gauss–Newton information Σ w·JJᵀ of the scan's
-  distances at the matched pose (:func:`~evoslam.online.kernels.information`), scaled by
+  distances at the matched pose (:func:`~evoslam.online.kernels.jacobians`), scaled by
   the residual variance (at least ``sigma²``) and inflated by ``kappa`` (neighbouring
   returns on one wall do not err independently): Σ = κ·σ̂²·(Σ w·JJᵀ)⁻¹, plus a floor.
 - **Degeneracy.** The largest standard deviation of the translation and its direction:
@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from evoslam.geometry import wrap
 from evoslam.online.kernels import jacobians, score_poses
 from evoslam.online.submap import Field
 
@@ -36,6 +37,9 @@ Array = NDArray[np.float64]
 MIN_POINTS = 6
 UNKNOWN = np.diag([1e4, 1e4, 1e2])  # the covariance of "no information"
 FAN = 8  # translation directions the score profile is probed in
+_A = np.arange(FAN) * np.pi / FAN
+DIRS = np.array([[np.cos(a), np.sin(a), 0.0] for a in _A] + [[0.0, 0.0, 1.0]])
+"""The probe directions: eight translations, then the heading."""
 
 
 @dataclass(frozen=True)
@@ -68,14 +72,25 @@ def assess(fld: Field, points: Array, pose: Array, sigma: float, kappa: float,
     none below ``min_drop`` (a profile that flat is the ripple of the fields, not a
     feature), all of it for a fall to zero."""
     J, e, w, ok = _jacobians(fld, points, pose)
-    q = from_points(J[ok], e[ok], w[ok], sigma, kappa, floor)
-    if probe[0] <= 0 or q.points < MIN_POINTS:
-        return q
-    s2 = max(float(np.sum(w[ok] * e[ok] ** 2)) / max(q.points - 3, 1), sigma * sigma)
-    full = q.points / (kappa * s2)  # the information of all points with unit slopes [1/m²]
-    r2 = float(np.mean(np.sum(np.asarray(points)[ok] ** 2, axis=1)))  # for the heading
-    return describe(bounded(q.cov, fld, points, pose, probe, min_drop, full, full * r2),
-                    q.points)
+    n = int(ok.sum())
+    if n < MIN_POINTS:
+        return describe(UNKNOWN.copy(), n)
+    J, e, w = J[ok], e[ok], w[ok]
+    cov, s2 = covariance((J * w[:, None]).T @ J, float(np.sum(w * e * e)), n, sigma, kappa,
+                         floor)
+    if probe[0] > 0:
+        full = n / (kappa * s2)  # the information of all points with unit slopes [1/m²]
+        r2 = float(np.mean(np.sum(np.asarray(points)[ok] ** 2, axis=1)))  # for the heading
+        cov = bounded(cov, fld, points, pose, probe, min_drop, full, full * r2)
+    return describe(cov, n)
+
+
+def covariance(H: Array, r2: float, n: int, sigma: float, kappa: float, floor: Array
+               ) -> tuple[Array, float]:
+    """κ·σ̂²·H⁻¹ + floor² for the information ``H`` = Σ w·JJᵀ of ``n`` residuals whose
+    weighted squares sum to ``r2`` (σ̂² = r2 / (n − 3), at least ``sigma``²); and σ̂²."""
+    s2 = max(r2 / max(n - 3, 1), sigma * sigma)
+    return invert(H / (kappa * s2)) + np.diag(np.asarray(floor, dtype=np.float64) ** 2), s2
 
 
 def _jacobians(fld: Field, points: Array, pose: Array) -> tuple[Array, Array, Array, NDArray]:
@@ -88,8 +103,7 @@ def profile(fld: Field, points: Array, pose: Array, probe: tuple[float, float]
             ) -> tuple[Array, Array]:
     """The probe directions (FAN + 1, 3) — eight translations, then the heading — and the
     share by which the mean likelihood of ``points`` falls there (mean of both sides)."""
-    angles = np.arange(FAN) * np.pi / FAN
-    dirs = np.array([[np.cos(a), np.sin(a), 0.0] for a in angles] + [[0.0, 0.0, 1.0]])
+    dirs = DIRS
     step = dirs * np.array([probe[0], probe[0], probe[1]])
     probes = np.concatenate([pose + step, pose - step, np.asarray(pose)[None]])
     s = score_poses(fld.values, np.asarray(fld.origin, dtype=np.float64), float(fld.res),
@@ -102,8 +116,10 @@ def profile(fld: Field, points: Array, pose: Array, probe: tuple[float, float]
 def bounded(cov: Array, fld: Field, points: Array, pose: Array, probe: tuple[float, float],
             min_drop: float, full_xy: float, full_theta: float) -> Array:
     """``cov`` widened so that along the flattest translation direction of the profile, the
-    one across it, and the heading, its information is at most the profile's (see
-    :func:`assess`)."""
+    one across it, and the heading, its variance is at least the inverse of the profile's
+    information (see :func:`assess`). Where the directions are correlated this leaves more
+    information along them than a cut in information form would; that cut was measured
+    and was worse (MIT CSAIL seeds 1-3: 0.0290-0.0299 m against 0.0287-0.0294 m)."""
     dirs, fall = profile(fld, points, pose, probe)
     fall = np.clip((fall - min_drop) / max(1.0 - min_drop, 1e-9), 0.0, 1.0)
     j = int(np.argmin(fall[:FAN]))
@@ -119,24 +135,12 @@ def bounded(cov: Array, fld: Field, points: Array, pose: Array, probe: tuple[flo
     return out
 
 
-def from_points(J: Array, e: Array, w: Array, sigma: float, kappa: float,
-                floor: Array) -> Quality:
-    """The quality of a match from its informative points' Jacobians, distances, weights."""
-    n = len(e)
-    if n < MIN_POINTS:
-        return describe(UNKNOWN.copy(), n)
-    H = (J * w[:, None]).T @ J
-    s2 = max(float(np.sum(w * e * e)) / max(n - 3, 1), sigma * sigma)
-    cov = invert(H / (kappa * s2)) + np.diag(np.asarray(floor, dtype=np.float64) ** 2)
-    return describe(cov, n)
-
-
 def keep_constrained(moved: Array, start: Array, match: Quality, start_cov: Array) -> Array:
     """``moved`` (a match from ``start``, its quality ``match``) fused with ``start`` (its
     covariance ``start_cov``): along what the scan constrains the match, along what it does
     not the start."""
     d = np.array(moved, dtype=np.float64) - start
-    d[2] = np.arctan2(np.sin(d[2]), np.cos(d[2]))
+    d[2] = wrap(d[2])
     return start + start_cov @ np.linalg.solve(start_cov + match.cov, d)
 
 
@@ -164,7 +168,7 @@ def fuse(a: Array, b: Array) -> Array:
 def mahalanobis2(delta: Array, cov: Array) -> float:
     """δᵀ Σ⁻¹ δ with the heading difference wrapped."""
     d = np.array(delta, dtype=np.float64)
-    d[2] = np.arctan2(np.sin(d[2]), np.cos(d[2]))
+    d[2] = wrap(d[2])
     return float(d @ np.linalg.solve(cov, d))
 
 

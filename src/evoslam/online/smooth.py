@@ -10,8 +10,8 @@ neighbour: polar correspondences, as in Censi's PL-ICP). Then one pose graph
 over all scans: those ICP edges (their covariance from the point-to-line
 information, which is large along a corridor's axis on its own) and a prior at
 every scan's map-matched pose. Locally the poses follow the scans, globally the
-map. An ICP edge that disagrees with the map-matched poses beyond ``max_jump``
-is left out (a wrong correspondence set, or a scan the map placed better).
+map. ICP starts from the graph's poses, and an edge that disagrees with them beyond
+``max_jump`` is left out (a wrong correspondence set).
 """
 
 from __future__ import annotations
@@ -24,15 +24,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam import geometry
-from evoslam.online.quality import invert
+from evoslam.online.quality import covariance, to_local
 
 Array = NDArray[np.float64]
 
 
 @numba.njit(cache=True, nogil=True)
-def _correspond(ref, bearings, lp, pose, pts, d_max, gap, window, A, b, wts):
+def _correspond(ref, bearings, lp, pose, pts, d_max, gap, window, A, b):
     """Point-to-line residual rows of ``pts`` at ``pose`` against ``ref`` (rows of the
-    linear system in A (M, 3), b (M,), weights); returns how many were found."""
+    linear system in A (M, 3), b (M,)); returns how many were found."""
     c = math.cos(pose[2])
     s = math.sin(pose[2])
     n_ref = ref.shape[0]
@@ -43,6 +43,7 @@ def _correspond(ref, bearings, lp, pose, pts, d_max, gap, window, A, b, wts):
         x = c * px - s * py + pose[0]
         y = s * px + c * py + pose[1]
         th = math.atan2(y - lp[1], x - lp[0]) - lp[2]
+        th = math.atan2(math.sin(th), math.cos(th))  # wrapped, as the sorted bearings
         j0 = np.searchsorted(bearings, th)
         best = -1
         bd = d_max * d_max
@@ -78,7 +79,6 @@ def _correspond(ref, bearings, lp, pose, pts, d_max, gap, window, A, b, wts):
         A[m, 1] = ny
         A[m, 2] = nx * (-s * px - c * py) + ny * (c * px - s * py)
         b[m] = r
-        wts[m] = 1.0
         m += 1
     return m
 
@@ -92,13 +92,12 @@ def pl_icp(ref, bearings, lp, pts, init, iterations, d_max, d_min, gap, window, 
     M = pts.shape[0]
     A = np.zeros((M, 3))
     b = np.zeros(M)
-    wts = np.zeros(M)
     H = np.zeros((3, 3))
     r2 = 0.0
     m = 0
     for it in range(iterations):
         d = d_max + (d_min - d_max) * it / max(iterations - 1, 1)
-        m = _correspond(ref, bearings, lp, pose, pts, d, gap, window, A, b, wts)
+        m = _correspond(ref, bearings, lp, pose, pts, d, gap, window, A, b)
         if m < 6:
             return pose, np.zeros((3, 3)), 0.0, m
         H[:, :] = 0.0
@@ -121,7 +120,7 @@ def pl_icp(ref, bearings, lp, pts, init, iterations, d_max, d_min, gap, window, 
 
 def _order(points: Array, lp: Array) -> tuple[Array, Array]:
     """A scan's returns sorted by bearing from the laser, and the bearings."""
-    th = np.arctan2(points[:, 1] - lp[1], points[:, 0] - lp[0]) - lp[2]
+    th = geometry.wrap(np.arctan2(points[:, 1] - lp[1], points[:, 0] - lp[0]) - lp[2])
     o = np.argsort(th, kind="stable")
     return np.ascontiguousarray(points[o]), np.ascontiguousarray(th[o])
 
@@ -130,14 +129,14 @@ def icp_edges(poses: Array, points: list[Array], lp: Array, pairs: list[tuple[in
               kappa: float, sigma: float, floor: Array, max_jump: tuple[float, float]
               ) -> list[tuple[int, int, Array, Array]]:
     """ICP edges (i, j, pose of j in i's frame, its covariance in j's frame) of the scan
-    ``pairs``, from and checked against their current ``poses``."""
-    ordered: dict[int, tuple[Array, Array]] = {}
+    ``pairs`` (those of one reference scan one after another), from and checked against
+    their current ``poses``."""
     lp = np.asarray(lp, dtype=np.float64)
     edges = []
+    last, ref = -1, (np.zeros((0, 2)), np.zeros(0))
     for a, b in pairs:
-        if a not in ordered:
-            ordered[a] = _order(points[a], lp)
-        ref = ordered[a]
+        if a != last:
+            last, ref = a, _order(points[a], lp)
         if len(points[b]) < 6 or len(ref[0]) < 6:
             continue
         init = geometry.relative(poses[a], poses[b])
@@ -149,11 +148,8 @@ def icp_edges(poses: Array, points: list[Array], lp: Array, pairs: list[tuple[in
         d[2] = math.remainder(d[2], 2 * math.pi)
         if math.hypot(d[0], d[1]) > max_jump[0] or abs(d[2]) > max_jump[1]:
             continue
-        s2 = max(r2 / max(m - 3, 1), sigma * sigma)
-        cov = invert(H / (kappa * s2)) + np.diag(floor**2)
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-        edges.append((int(a), int(b), pose, rot @ cov @ rot.T))
+        cov, _ = covariance(H, r2, m, sigma, kappa, floor)
+        edges.append((int(a), int(b), pose, to_local(cov, float(pose[2]))))
     return edges
 
 
@@ -168,7 +164,8 @@ def smooth(poses: Array, start: Array, points: list[Array], lp: Array,
     robust priors at ``poses``, so that such a scan's prior would give way, were tried and
     cost more than they gained). Returns the poses and the number of ICP edges used."""
     floor = np.array([0.002, 0.002, 0.001]) if floor is None else floor
-    seq = [(int(a), int(b)) for g in gaps for a, b in zip(index[:-g], index[g:], strict=True)]
+    seq = [(int(index[p]), int(index[p + g])) for p in range(len(index)) for g in gaps
+           if p + g < len(index)]
     edges = icp_edges(start, points, lp, seq, kappa, sigma, floor, max_jump)
     if not edges:
         return poses, 0
@@ -186,6 +183,6 @@ def smooth(poses: Array, start: Array, points: list[Array], lp: Array,
     params.setMaxIterations(20)
     res = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
     out = poses.copy()
-    out[index] = np.array([[res.atPose2(int(i)).x(), res.atPose2(int(i)).y(),
-                            res.atPose2(int(i)).theta()] for i in index])
+    got = np.asarray(gtsam.utilities.extractPose2(res), dtype=np.float64)  # in key order
+    out[np.sort(index)] = got
     return out, len(edges)

@@ -9,13 +9,15 @@ can still be wrong: two similar places. Two tests keep such closures out:
    factor on a log nobody tuned them on; gating on them as they are would either let
    wrong closures through or keep right ones out. So the distance is divided by the
    factor by which the median over the recent closures (once there are ten) exceeds χ²'s
-   median (3 dof: 2.37), never below 1, before it meets the gate (χ² 0.999: 16.27). A
-   minority of wrong closures moves that median little.
+   median (3 dof: 2.37), between 1 and 4, before it meets the gate (χ² 0.999: 16.27). A
+   minority of wrong closures moves that median little; the cap keeps a majority from
+   opening the gate for themselves.
 2. **Against each other** — after a long excursion, the first right closures disagree
    with the graph (the drift it is about to correct), so a closure the gate holds back is
-   kept for a while; when ``group`` held-back closures agree with each other (each
-   predicts the others' relative poses through the graph's short chains between their
-   ends: pairwise consistency, as in PCM), they enter together. A wrong closure, made by
+   kept for a while (``window`` nodes); when ``group`` held-back closures agree with each
+   other — every pair: each predicts the other's relative pose through the graph's short
+   chains between their ends, PCM's pairwise test, and the group is grown greedily from
+   the newest — they enter together. A wrong closure, made by
    one pair of similar places, finds no such group.
 """
 
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
@@ -32,17 +35,20 @@ from evoslam.online.graph import PoseGraph
 Array = NDArray[np.float64]
 CHI2_MEDIAN = 2.366  # of χ² with 3 degrees of freedom
 MIN_SAMPLES = 10  # closures before the gate calibrates itself
+MAX_SCALE = 4.0  # the most the calibration may widen the gate
 CHAIN = np.diag([0.05, 0.05, 0.02]) ** 2  # the graph's short chains between two closures' ends
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # identity: two closures may share (i, k)
 class LoopEdge:
-    """A closure: the pose of node k in node i's frame, its covariance in k's frame."""
+    """A closure: the pose of node k in node i's frame, its covariance in k's frame;
+    ``false``: injected by the faults (for their accounting only: verified the same)."""
 
     i: int
     k: int
     z: Array
     cov: Array
+    false: bool = False
 
 
 class Gate:
@@ -55,11 +61,12 @@ class Gate:
         self.held: list[LoopEdge] = []
 
     def scale(self) -> float:
-        """How far the recent closures' distances exceed χ²'s (at least 1; 1 until there
-        are ``MIN_SAMPLES``: the median of a few is the few themselves)."""
+        """How far the recent closures' distances exceed χ²'s: at least 1, at most
+        ``MAX_SCALE`` (wrong closures in the window must not open the gate for more of
+        them), 1 until there are ``MIN_SAMPLES`` (the median of a few is the few)."""
         if len(self.recent) < MIN_SAMPLES:
             return 1.0
-        return max(1.0, float(np.median(self.recent)) / CHI2_MEDIAN)
+        return min(MAX_SCALE, max(1.0, float(np.median(self.recent)) / CHI2_MEDIAN))
 
     def admit(self, e: LoopEdge, graph: PoseGraph) -> list[LoopEdge]:
         """The closures that enter the graph now: ``e`` if the graph agrees, else ``e``
@@ -70,10 +77,14 @@ class Gate:
         if d2 <= self.gate * scale:
             return [e]
         self.held = [h for h in self.held if e.k - h.k <= self.window]
-        agree = [h for h in self.held if self.pairwise(h, e, graph) <= self.gate * scale]
-        if len(agree) + 1 >= self.group:
-            self.held = [h for h in self.held if h not in agree]
-            return [*agree, e]
+        limit = self.gate * scale
+        group = [e]  # grown greedily: each member agrees with every one before it
+        for h in reversed(self.held):
+            if all(self.pairwise(h, g, graph) <= limit for g in group):
+                group.append(h)
+        if len(group) >= self.group:
+            self.held = [h for h in self.held if not any(h is g for g in group)]
+            return group[::-1]
         self.held.append(e)
         return []
 
@@ -86,8 +97,8 @@ class Gate:
         pred = geometry.compose(geometry.compose(geometry.inverse(ii), a.z), kk)
         r = geometry.relative(b.z, pred)
         r[2] = geometry.wrap(r[2])
-        # a's covariance carried into b.k's frame, roughly: both closures' uncertainty
-        c, s = np.cos(kk[2]), np.sin(kk[2])
-        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-        cov = rot @ a.cov @ rot.T + b.cov + CHAIN
+        # a's covariance carried from a.k's frame into b.k's (with its lever arm), b's own,
+        # and the short chains between the ends
+        ad = gtsam.Pose2(*map(float, kk)).inverse().AdjointMap()
+        cov = ad @ a.cov @ ad.T + b.cov + CHAIN
         return float(r @ np.linalg.solve(cov, r))
