@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from evoslam import geometry, metrics
+from evoslam import faults, geometry, metrics
 from evoslam.config import UNJUDGED, RunConfig
 from evoslam.io.trajectory import Trajectory
 from evoslam.plots import plot_maps
@@ -71,7 +71,8 @@ def one(case: Case, seed: int, judged: bool) -> dict[str, Any]:
     m = out.metrics
     est, tru = out.poses, sim.truth
     step = geometry.relative(est[:-1], est[1:]) - geometry.relative(tru[:-1], tru[1:])
-    raw, _ = metrics.trajectory_error(sim.log.times, sim.log.odom, sim.log.times, sim.truth)
+    seen = faults.inject(sim.log, cfg.faults, seed)[0]  # the odometry the run saw
+    raw, _ = metrics.trajectory_error(sim.log.times, seen.odom, sim.log.times, sim.truth)
     return {"case": case.name, "seed": seed, "judged": judged, "ate": m["truth"]["ate_rmse"],
             "odometry_ate": raw["ate_rmse"],
             "max_step_error": float(np.hypot(step[:, 0], step[:, 1]).max()),
@@ -80,6 +81,13 @@ def one(case: Case, seed: int, judged: bool) -> dict[str, Any]:
             "fallback": m.get("front_fallback", 0),
             "false_accepted": m.get("faults", {}).get("false_loops_accepted", ""),
             "wall_s": wall, "_out": out, "_sim": sim}
+
+
+def false_in(case: Case, rows: list[dict[str, Any]]) -> str:
+    """False closures let in, per seed ('-' for a case without them)."""
+    if "false_loops" not in case.faults:
+        return "-"
+    return "/".join(str(r["false_accepted"]) for r in rows)
 
 
 def summary(rows: list[dict[str, Any]], key: str) -> str:
@@ -124,7 +132,7 @@ def main() -> None:
             f"{sum(r['loops'] for r in d)} ({sum(r['inconsistent'] for r in d)}) | "
             f"{sum(r['degenerate'] for r in d)} / {sum(r['rescued'] for r in d)} / "
             f"{sum(r['fallback'] for r in d)} | "
-            f"{'/'.join(str(r['false_accepted']) for r in d) or '-'} |")
+            f"{false_in(case, d)} |")
         print(lines[-1], flush=True)
         pics.append(picture(case, d[0], u[0]))
         rows_csv += [{k: v for k, v in r.items() if not k.startswith("_")} for r in u + d]
