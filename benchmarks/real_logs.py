@@ -74,7 +74,15 @@ def run_one(log: Path, relations: Path, method: str, seed: int, work: Path,
             "scans": m["scans"], "loops": m.get("loops_accepted"),
             "inconsistent": m.get("loops_inconsistent"),
             "false_accepted": m.get("faults", {}).get("false_loops_accepted", ""),
+            "false_injected": m.get("faults", {}).get("false_loops_injected", ""),
             "folder": str(out)}
+
+
+def let_in(rows: list[dict[str, object]]) -> str:
+    """False closures accepted / injected per seed ('-' for a fault that injects none)."""
+    if rows[0]["false_injected"] == "":
+        return "-"
+    return ", ".join(f"{r['false_accepted']} / {r['false_injected']}" for r in rows)
 
 
 def spread(values: list[float], fmt: str = ".4f") -> str:
@@ -150,7 +158,7 @@ def main() -> None:
     fault_text = ""
     if fault_rows:
         lines = ["| dataset | fault | trans. error [m] with it | without | ratio (per seed) | "
-                 "false closures let in |", "|---|---|---|---|---|---|"]
+                 "false closures let in / injected, per seed |", "|---|---|---|---|---|---|"]
         for (name, _method), rows in groups.items():
             for fault in FAULTS:
                 fr = [r for r in fault_rows if r["dataset"] == name and r["faults"] == fault]
@@ -161,7 +169,7 @@ def main() -> None:
                 lines.append(f"| {name} | {fault} = 0.2 | {spread([r['trans_mean'] for r in fr])}"
                              f" | {spread([r['trans_mean'] for r in rows])} | "
                              f"{spread(ratios, '.3f')} | "
-                             f"{'/'.join(str(r['false_accepted']) for r in fr)} |")
+                             f"{let_in(fr)} |")
         fault_text = "\n\n## Under faults\n\n" + "\n".join(lines)
         print(fault_text)
     print(text)

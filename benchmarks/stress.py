@@ -50,6 +50,8 @@ class Case:
 CASES = [
     Case("building", "building", "dead-end corridors, turn-arounds 0.8 m from the end walls"),
     Case("corridor", "corridor", "a featureless 32 m corridor, there and back"),
+    Case("loops", "loops", "the reference for the three below: six blocks, loops at seven "
+         "places, no fault"),
     Case("interlaced", "loops", "a laser interlacing four start angles (181/180 readings)",
          sim={"interlace": 4}),
     Case("dropout", "loops", "20 % of the readings removed", faults={"dropout": 0.2}),
