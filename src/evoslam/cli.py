@@ -150,6 +150,8 @@ def run(
                                                   "results/<UTC time>/, results/latest]")] = None,
     config: Annotated[Path | None, typer.Option(help="TOML settings file")] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed")] = None,
+    threads: Annotated[int | None, typer.Option(
+        help="Threads to use [default: 0, all cores (NUMBA_NUM_THREADS)]")] = None,
     resolution: Annotated[float | None, typer.Option(help="Map resolution [m]")] = None,
     truth: Annotated[Path | None, typer.Option(help="True trajectory (TUM) [default: "
                                                     "truth.tum beside the log]")] = None,
@@ -187,7 +189,7 @@ def run(
     from evoslam.run import run as run_log
 
     cfg = load_config(RunConfig, config, {
-        "method": method, "pipeline": pipeline, "seed": seed,
+        "method": method, "pipeline": pipeline, "seed": seed, "threads": threads,
         "grid": {"resolution": resolution},
         "fitness": {"layer": layer},
         "ga": {"generations": generations, "population": population, "p_crossover": p_crossover,

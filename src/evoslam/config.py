@@ -313,7 +313,7 @@ class OnlineConfig(_Model):
     """Search loop closures at every k-th processed scan."""
     loop_radius: float = Field(default=6.0, gt=0)
     """Candidate submaps: centre within this distance of the current estimate [m]."""
-    loop_candidates: int = Field(default=2, ge=1)
+    loop_candidates: int = Field(default=3, ge=1)
     """At most this many (nearest) candidate submaps per search."""
     loop_window_xy: float = Field(default=2.0, gt=0)
     loop_window_theta: float = Field(default=0.4, gt=0)
@@ -388,8 +388,9 @@ UNJUDGED: dict[str, Any] = {
     "final_check": False, "smooth": False, "match_probe_xy": 0.0, "match_probe_theta": 0.0,
 }
 """``[online]`` settings that turn off every judgement of a match (covariances, checks,
-gates) and the fixes of the corridor failures: the online pipeline as it was without them,
-result for result, for comparisons (``benchmarks/stress.py``, the tests)."""
+gates) and the fixes of the corridor failures: the online pipeline without them (with
+today's loop search and random streams), for comparisons (``benchmarks/stress.py``, the
+tests)."""
 
 
 class FaultConfig(_Model):
@@ -427,6 +428,9 @@ class RunConfig(_Model):
     """Default: hom for the online pipeline, odometry for the path pipeline."""
     pipeline: Literal["online", "path"] = "online"
     seed: int = 1
+    threads: int = Field(0, ge=0)
+    """Threads a run uses (numba's and evoslam's own); 0: all that numba may use
+    (``NUMBA_NUM_THREADS``, by default every core); more than that: that many."""
     log: LogConfig = LogConfig()
     grid: GridConfig = GridConfig()
     fitness: FitnessConfig = FitnessConfig()

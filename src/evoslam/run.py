@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam import faults, geometry, metrics
+from evoslam import faults, geometry, metrics, parallel
 from evoslam.config import RunConfig, to_toml_dict
 from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
@@ -192,8 +192,12 @@ def truth_metrics(times: Array, poses: Array, image: MapImage, truth: Truth) -> 
 
 
 def peak_memory_mb() -> float:
-    """Peak resident memory of this process [MB] (Linux reports ru_maxrss in kB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    """Peak resident memory of the run [MB]: this process's plus that of its largest worker
+    process (they run at once; an upper bound, as pages they share count twice). Linux
+    reports ru_maxrss in kB."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return (own + kids) / 1024.0
 
 
 def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
@@ -201,6 +205,7 @@ def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
     """Estimate, map and measure one log (with the ``[faults]`` it is given, if any: the
     faulty log is what the run sees, maps and writes)."""
     t0 = time.perf_counter()
+    used = parallel.set_threads(cfg.threads)
     injected: dict[str, Any] = {}
     if faults.active(cfg.faults):
         log, injected = faults.inject(log, cfg.faults, cfg.seed)
@@ -224,6 +229,7 @@ def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
         "poses": len(poses),
         "log_duration_s": log.duration,
         "estimate_s": t_est,
+        "threads": used,
         "wall_s": time.perf_counter() - t0,
         "map_cells": list(image.data.shape),
         "map_occupied_cells": int(np.count_nonzero(image.occupied)),

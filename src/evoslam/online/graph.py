@@ -40,7 +40,7 @@ class PoseGraph:
                  robust: str = "huber", robust_k: float = 1.0):
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
-        params.relinearizeSkip = 1
+        params.relinearizeSkip = 10  # GTSAM's default: checking every update grew with the log
         self.isam = gtsam.ISAM2(params)
         self.graph = gtsam.NonlinearFactorGraph()  # everything, for the final batch pass
         self.odom_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(odom_sigmas, float))
@@ -54,7 +54,10 @@ class PoseGraph:
                                        gtsam.noiseModel.Diagonal.Sigmas(np.full(3, 1e-6)))
         self._add(prior)
         self._values.insert(0, _pose(first))
-        self._estimate = [np.asarray(first, dtype=np.float64).copy()]
+        self._estimate = np.zeros((256, 3))  # rows 0..n-1: the current estimate (grows)
+        self._estimate[0] = first
+        self._fresh = np.ones(256, dtype=bool)  # rows not yet pulled since refresh(): False
+        self._marginals: dict[int, Array] = {}  # iSAM2's, since the last update
         self._edges: list[tuple[Array, Array]] = [(np.zeros(3), np.zeros((3, 3)))]
         self.n = 1
         self.solved = 0  # nodes iSAM2 holds
@@ -73,7 +76,11 @@ class PoseGraph:
         self._edges.append((np.asarray(relative, dtype=np.float64).copy(),
                             np.asarray(noise.covariance(), dtype=np.float64)))
         self._values.insert(k, _pose(guess))
-        self._estimate.append(np.asarray(guess, dtype=np.float64).copy())
+        if k == len(self._estimate):
+            self._estimate = np.concatenate([self._estimate, np.zeros_like(self._estimate)])
+            self._fresh = np.concatenate([self._fresh, np.ones_like(self._fresh)])
+        self._estimate[k] = guess
+        self._fresh[k] = True
         self.n += 1
         return k
 
@@ -94,7 +101,7 @@ class PoseGraph:
         measurement's own."""
         si = self.marginal(i)
         sj = self.marginal(j)
-        est = _pose(self._estimate[i]).between(_pose(self._estimate[j]))
+        est = _pose(self.pose(i)).between(_pose(self.pose(j)))
         h = -est.inverse().AdjointMap()  # d between / d pose i (pose j's Jacobian is I)
         s_est = h @ si @ h.T + sj
         r = _pose(relative).localCoordinates(est)
@@ -103,7 +110,10 @@ class PoseGraph:
     def marginal(self, k: int) -> Array:
         """Node k's marginal covariance (in its own frame)."""
         last = min(k, self.solved - 1)
-        cov = np.asarray(self.isam.marginalCovariance(last), dtype=np.float64)
+        if last not in self._marginals:
+            self._marginals[last] = np.asarray(self.isam.marginalCovariance(last),
+                                               dtype=np.float64)
+        cov = self._marginals[last]
         for j in range(last + 1, k + 1):  # x_j = x_j-1 ∘ rel: δ_j = Ad(rel⁻¹) δ_j-1 + δ_rel
             rel, edge = self._edges[j]
             ad = _pose(rel).inverse().AdjointMap()
@@ -118,16 +128,32 @@ class PoseGraph:
             self.isam.update()
         self._pending = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
+        self._marginals.clear()
 
     def refresh(self) -> None:
-        """Pull iSAM2's current estimate of every node."""
-        self._estimate = list(_poses(self.isam.calculateEstimate(), self.n))
+        """From now on, a node's estimate is iSAM2's current one (pulled when asked for:
+        pulling every node after every closure made time per scan grow with the log)."""
+        self._fresh[: self.solved] = False
+
+    def _pull(self, keys: NDArray[np.intp]) -> None:
+        for k in keys[~self._fresh[keys]]:
+            p = self.isam.calculateEstimatePose2(int(k))
+            self._estimate[k] = (p.x(), p.y(), p.theta())
+            self._fresh[k] = True
 
     def pose(self, k: int) -> Array:
-        return self._estimate[k]
+        if not self._fresh[k]:
+            self._pull(np.array([k]))
+        return self._estimate[k].copy()
 
     def poses(self) -> Array:
-        return np.array(self._estimate)
+        self._pull(np.arange(self.n))
+        return self._estimate[: self.n].copy()
+
+    def poses_of(self, keys: NDArray[np.intp]) -> Array:
+        """The current estimate of nodes ``keys`` (K, 3)."""
+        self._pull(keys)
+        return self._estimate[keys]
 
     def optimise_batch(self) -> Array:
         """Levenberg–Marquardt over the whole graph from the incremental solution."""
@@ -137,7 +163,8 @@ class PoseGraph:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(50)
         res = gtsam.LevenbergMarquardtOptimizer(self.graph, init, params).optimize()
-        self._estimate = list(_poses(res, self.n))
+        self._estimate[: self.n] = _poses(res, self.n)
+        self._fresh[: self.n] = True
         return self.poses()
 
 

@@ -37,17 +37,17 @@ def splat(field, cells, res, radius):
                     field[r, c] = v
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
+@numba.njit(cache=True, nogil=True)
 def score_poses(field, origin, res, sigma, poses, points):
     """Mean likelihood exp(−d²/2σ²) (nearest cell, 0 outside) of ``points`` (B, 2) at each
-    pose (P, 3). Poses are scored in parallel; each pose's sum runs in the same order, so
-    the result does not depend on the number of threads."""
+    pose (P, 3). Serial: one call is a few thousand points, too little to pay for a
+    parallel region's join (see :mod:`evoslam.parallel`)."""
     rows, cols = field.shape
     inv = 0.5 / (sigma * sigma)
     P = poses.shape[0]
     B = points.shape[0]
     out = np.zeros(P)
-    for p in numba.prange(P):
+    for p in range(P):
         c = math.cos(poses[p, 2])
         s = math.sin(poses[p, 2])
         acc = 0.0

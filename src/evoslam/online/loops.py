@@ -19,7 +19,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam import geometry
 from evoslam.config import OnlineConfig
 from evoslam.online.kernels import count_in, observed
 from evoslam.online.matcher import Search, evolve, refine
@@ -32,7 +31,7 @@ NO_MASK = np.zeros((0, 0), dtype=np.uint8)
 
 @dataclass
 class Closure:
-    submap: Submap
+    anchor: int  # the submap's anchor node
     local: Array  # the query scan's pose in the submap frame
     score: float
     free: float
@@ -40,20 +39,22 @@ class Closure:
     used: Array | None = None  # the points the pose rests on (for its covariance)
 
 
-def candidates(submaps: list[Submap], node_pose: Callable[[int], Array], current: Array,
-               exclude_from: int, cfg: OnlineConfig) -> list[Submap]:
+def candidates(submaps: list[Submap], poses_of: Callable[[NDArray[np.intp]], Array],
+               current: Array, exclude_from: int, cfg: OnlineConfig) -> list[Submap]:
     """Finished submaps older than ``exclude_from`` whose centre is near ``current``
-    (``node_pose``: a node's current graph estimate)."""
-    out = []
-    for sm in submaps[:exclude_from]:
-        if not sm.finished:
-            continue
-        c = geometry.transform_points(node_pose(sm.anchor), sm.centre[None])[0]
-        d = float(np.hypot(*(c - current[:2])))
-        if d <= cfg.loop_radius:
-            out.append((d, sm))
-    out.sort(key=lambda t: t[0])
-    return [sm for _, sm in out[: cfg.loop_candidates]]
+    (``poses_of``: the graph's current estimate of some nodes), nearest first."""
+    fin = [sm for sm in submaps[:exclude_from] if sm.finished]
+    if not fin:
+        return []
+    anchors = poses_of(np.array([sm.anchor for sm in fin], dtype=np.intp))
+    local = np.array([sm.centre for sm in fin])
+    c, s = np.cos(anchors[:, 2]), np.sin(anchors[:, 2])
+    cx = anchors[:, 0] + c * local[:, 0] - s * local[:, 1]
+    cy = anchors[:, 1] + s * local[:, 0] + c * local[:, 1]
+    d = np.hypot(cx - current[0], cy - current[1])
+    near = np.flatnonzero(d <= cfg.loop_radius)
+    order = near[np.argsort(d[near], kind="stable")]
+    return [fin[j] for j in order[: cfg.loop_candidates]]
 
 
 def search_loop(sm: Submap, query: Array, guess: Array, method: str, cfg: OnlineConfig,
@@ -108,4 +109,4 @@ def verify(sm: Submap, query: Array, pose: Array, like: float, cfg: OnlineConfig
     f = sm.fine
     free = count_in(sm.free, f.origin, f.res, pose, query) / max(len(query), 1)
     ok = like >= cfg.loop_min_score and free <= cfg.loop_max_free
-    return Closure(sm, pose, like, free, ok, query if used is None else used)
+    return Closure(sm.anchor, pose, like, free, ok, query if used is None else used)

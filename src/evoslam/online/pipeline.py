@@ -23,6 +23,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import psutil
 from numpy.typing import NDArray
 
 from evoslam import geometry
@@ -32,7 +33,7 @@ from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
 from evoslam.online.frontend import VERDICTS, judge, match_scan
 from evoslam.online.graph import PoseGraph
-from evoslam.online.loops import candidates, search_loop
+from evoslam.online.loops import Closure, candidates
 from evoslam.online.motion import (
     check_input,
     interpolate_poses,
@@ -46,10 +47,13 @@ from evoslam.online.refine import Check, match_all, rematch
 from evoslam.online.smooth import smooth
 from evoslam.online.submap import Field, Submap
 from evoslam.online.verify import Gate, LoopEdge
+from evoslam.online.worker import LoopJob, LoopWorker, loop_cov
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
 FREE_RANGE = 8.0  # no-returns mark free space this far [m]
+TRACE_EVERY = 250  # processed scans between two rows of the time and memory trace
+LOOP_STREAM = 3  # spawned child of the seed for loop searches (0-2: the faults')
 
 
 def beam_ends(log: Log, i: int, min_range: float, max_range: float) -> tuple[Array, NDArray]:
@@ -104,65 +108,85 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     false_loops = (FalseLoops(fc.false_loops, fc.false_loop_distance, streams(cfg.seed)[2])
                    if fc.false_loops else None)
     t_match = t_loop = 0.0
-    for k, i in enumerate(index):
-        full = scan_points(log, int(i), oc)
-        pts = thin(full, oc.max_points)
-        if prims is not None and len(prims[k]) >= 8:
-            pts = thin(prims[k], oc.max_points)
-        cov = None  # the front-end edge's covariance (None: the constant odometry noise)
-        if k == 0:
-            F = chk.odom[i].copy()
-        else:
-            step = geometry.relative(chk.odom[index[k - 1]], chk.odom[i])
-            F = geometry.compose(front[-1], step)
-            if oc.edge_covariance == "match":
-                cov = odometry_cov(step, oc.odom_noise)  # unless a match says more
-            active = [s for s in submaps if not s.finished]
-            if method != "odometry" and active and len(pts) >= 3:
-                ta = time.perf_counter()
-                sm = active[0]
-                fm = match_scan(sm, pts, sm.to_local(F), step, method, oc, rng)
-                F = geometry.compose(sm.anchor_pose, fm.local)
+    # the loop searches' generators: one each, from a stream of the seed's own (the
+    # faults have theirs), so that where a search runs does not change what it draws
+    loop_seeds = np.random.SeedSequence(cfg.seed).spawn(LOOP_STREAM + 1)[LOOP_STREAM]
+    trace: list[list[float]] = []  # [scans of the log done, seconds, resident MB]
+    searching = oc.loops and method != "odometry"  # a loop-closure worker is worth starting
+    with LoopWorker(submaps, method, oc, searching) as worker:
+        for k, i in enumerate(index):
+            full = scan_points(log, int(i), oc)
+            pts = thin(full, oc.max_points)
+            if prims is not None and len(prims[k]) >= 8:
+                pts = thin(prims[k], oc.max_points)
+            cov = None  # the front-end edge's covariance (None: the constant odometry noise)
+            if k == 0:
+                F = chk.odom[i].copy()
+            else:
+                step = geometry.relative(chk.odom[index[k - 1]], chk.odom[i])
+                F = geometry.compose(front[-1], step)
                 if oc.edge_covariance == "match":
-                    cov = to_local(fm.cov, float(fm.local[2]))
-                stats["evaluations"] += fm.evaluations
-                stats[f"front_{fm.verdict}"] += 1
-                t_match += time.perf_counter() - ta
-        front.append(F)
-        pts_hist.append(pts)
-        if graph is None:
-            graph = PoseGraph(F, np.array([oc.odom_sigma_xy] * 2 + [oc.odom_sigma_theta]),
-                              np.array([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]),
-                              oc.robust, oc.robust_k)
-        else:
-            rel = geometry.relative(front[-2], F)
-            graph.add_node(rel, geometry.compose(graph.pose(k - 1), rel), cov)
-        if k % N == 0:
-            submaps.append(Submap.start(k, F, oc.submap_size, oc.field_resolution, oc.field_sigma,
-                                       oc.field_refresh, oc.bridge_gap, oc.bridge_tol))
-        ends, is_hit = beam_ends(log, int(i), oc.scan_min_range, oc.scan_max_range)
-        ends_hist.append(ends)
-        hit_hist.append(is_hit)
-        for sm in submaps:
-            if not sm.finished:
-                sm.insert(k, F, ends, is_hit)
-                if len(sm.nodes) >= 2 * N:
-                    sm.finish(oc.loop_sigma)
-        if oc.loops and method != "odometry" and k % oc.loop_every == 0 and len(pts) >= 3:
-            ta = time.perf_counter()
-            found = close_loops(k, front, pts_hist, submaps, graph, method, cfg, rng, stats,
-                                false_loops, gate)
-            if found:
+                    cov = odometry_cov(step, oc.odom_noise)  # unless a match says more
+                active = [s for s in submaps if not s.finished]
+                if method != "odometry" and active and len(pts) >= 3:
+                    ta = time.perf_counter()
+                    sm = active[0]
+                    fm = match_scan(sm, pts, sm.to_local(F), step, method, oc, rng)
+                    F = geometry.compose(sm.anchor_pose, fm.local)
+                    if oc.edge_covariance == "match":
+                        cov = to_local(fm.cov, float(fm.local[2]))
+                    stats["evaluations"] += fm.evaluations
+                    stats[f"front_{fm.verdict}"] += 1
+                    t_match += time.perf_counter() - ta
+            front.append(F)
+            pts_hist.append(pts)
+            if graph is None:
+                graph = PoseGraph(F, np.array([oc.odom_sigma_xy] * 2 + [oc.odom_sigma_theta]),
+                                  np.array([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]),
+                                  oc.robust, oc.robust_k)
+            else:
+                rel = geometry.relative(front[-2], F)
+                graph.add_node(rel, geometry.compose(graph.pose(k - 1), rel), cov)
+            if k % N == 0:
+                submaps.append(Submap.start(k, F, oc.submap_size, oc.field_resolution,
+                                            oc.field_sigma, oc.field_refresh, oc.bridge_gap,
+                                            oc.bridge_tol))
+            ends, is_hit = beam_ends(log, int(i), oc.scan_min_range, oc.scan_max_range)
+            ends_hist.append(ends)
+            hit_hist.append(is_hit)
+            for j, sm in enumerate(submaps):
+                if not sm.finished:
+                    sm.insert(k, F, ends, is_hit)
+                    if len(sm.nodes) >= 2 * N:
+                        sm.finish(oc.loop_sigma)
+                        worker.finished(j)
+            if oc.loops and method != "odometry" and k % oc.loop_every == 0 and len(pts) >= 3:
+                ta = time.perf_counter()
+                # the previous search's closures enter first: this one starts from their graph
+                got = worker.take()
+                if got is not None and apply_loops(*got, submaps, graph, oc, stats, false_loops,
+                                                   gate):
+                    graph.update()
+                    graph.refresh()
+                worker.submit(prepare_loops(k, front, pts_hist, submaps, graph, oc,
+                                            np.random.default_rng(loop_seeds.spawn(1)[0])))
+                t_loop += time.perf_counter() - ta
+            if k % 25 == 0:
                 graph.update()
-                graph.refresh()
-            t_loop += time.perf_counter() - ta
-        if k % 25 == 0:
+            if k % TRACE_EVERY == 0:
+                trace.append([int(i) + 1, round(time.perf_counter() - t0, 3), rss_mb()])
+            if progress is not None:
+                progress(int(i) + 1, {"total": len(log), "processed": k + 1,
+                                      "loops": stats["loops_accepted"],
+                                      "scans_per_s": (int(i) + 1) / (time.perf_counter() - t0)})
+        assert graph is not None
+        ta = time.perf_counter()
+        got = worker.take()
+        if got is not None and apply_loops(*got, submaps, graph, oc, stats, false_loops,
+                                           gate):
             graph.update()
-        if progress is not None:
-            progress(int(i) + 1, {"total": len(log), "processed": k + 1,
-                                  "loops": stats["loops_accepted"],
-                                  "scans_per_s": (int(i) + 1) / (time.perf_counter() - t0)})
-    assert graph is not None
+        t_loop += time.perf_counter() - ta
+    stats_s = {"loop_search_s": worker.search_s, "loop_wait_s": worker.wait_s}
     tb = time.perf_counter()
     nodes = graph.optimise_batch()
     final: list[tuple[NDArray[np.float32], Array]] = []
@@ -190,12 +214,18 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
                                                       + [oc.smooth_sigma_theta]),
             kappa=oc.match_kappa)
     info = {"processed_scans": len(index), "submaps": len(submaps), **stats,
-            "match_s": t_match, "loop_s": t_loop, "backend_s": time.perf_counter() - tb,
+            "match_s": t_match, "loop_s": t_loop, **stats_s,
+            "backend_s": time.perf_counter() - tb,
             "online_s": time.perf_counter() - t0, "input": chk.counts,
-            "warnings": chk.warnings()}
+            "warnings": chk.warnings(), "trace": trace}
     if false_loops is not None:
         info["faults"] = false_loops.report()
     return poses, info
+
+
+def rss_mb() -> float:
+    """This process's resident memory now [MB]."""
+    return round(psutil.Process().memory_info().rss / 2**20, 1)
 
 
 def new_stats() -> dict[str, int]:
@@ -216,49 +246,48 @@ def final_check(oc: OnlineConfig) -> Check:
     return check
 
 
-def close_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list[Submap],
-                graph: PoseGraph, method: str, cfg: RunConfig, rng: np.random.Generator,
-                stats: dict[str, int], false_loops: FalseLoops | None = None,
-                gate: Gate | None = None) -> bool:
-    """Search the older submaps near node ``k``; add the closures that pass verification
-    (and the false ones the faults owe, through the same verification) to the graph."""
-    oc = cfg.online
+def prepare_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list[Submap],
+                  graph: PoseGraph, oc: OnlineConfig, rng: np.random.Generator) -> LoopJob:
+    """The search of node ``k`` against the older submaps near it (their guesses from the
+    graph as it is now); ``rng``: the search's own generator."""
     # submaps that share scans with the current ones are not loops
     recent = max(0, len(submaps) - 3)
-    cands = candidates(submaps, graph.pose, graph.pose(k), recent, oc)
-    before = stats["loops_accepted"]
-    found = 0
+    cands = candidates(submaps, graph.poses_of, graph.pose(k), recent, oc)
+    query = np.zeros((0, 2))
     if cands:
         # the query: this scan and the previous few, in this scan's frame
         parts = [geometry.transform_points(geometry.relative(front[k], front[j]), pts_hist[j])
                  for j in range(max(0, k - oc.loop_history), k + 1)]
         query = thin(np.concatenate(parts), 2 * oc.max_points)
-    for sm in cands:
-        guess = geometry.relative(graph.pose(sm.anchor), graph.pose(k))
-        # a wide search that failed here a moment ago would fail again: the cheap test only
-        wide = k - sm.failed_at >= oc.loop_retry
-        cl = search_loop(sm, query, guess, method, oc, rng, wide)
+    guesses = [geometry.relative(graph.pose(sm.anchor), graph.pose(k)) for sm in cands]
+    # a wide search that failed here a moment ago would fail again: the cheap test only
+    wide = [k - sm.failed_at >= oc.loop_retry for sm in cands]
+    return LoopJob(k, recent, [submaps.index(sm) for sm in cands], guesses, wide, query, rng)
+
+
+def apply_loops(job: LoopJob, found: list[tuple[Closure, Array | None]], submaps: list[Submap],
+                graph: PoseGraph, oc: OnlineConfig, stats: dict[str, int],
+                false_loops: FalseLoops | None = None, gate: Gate | None = None) -> bool:
+    """Count the searches of ``job``; enter the closures that pass verification (and the
+    false ones the faults owe, through the same verification) into the graph."""
+    before = stats["loops_accepted"]
+    entered = 0
+    for j, wide, (cl, cov) in zip(job.cands, job.wide, found, strict=True):
+        sm = submaps[j]
         stats["loop_searches"] += 1
         stats["wide_searches"] += int(wide and not cl.accepted)
-        if not cl.accepted and wide:
-            sm.failed_at = k
         if not cl.accepted:
+            if wide:
+                sm.failed_at = job.k
             stats["loops_rejected"] += 1
             continue
-        cov = loop_cov(oc)
-        if oc.loop_covariance == "match":
-            q = judge(sm.fine, cl.used, cl.local, oc)
-            cov = to_local(q.cov, float(cl.local[2]))
-        found += enter(graph, LoopEdge(sm.anchor, k, cl.local, cov), gate, stats, false_loops)
+        assert cov is not None
+        entered += enter(graph, LoopEdge(sm.anchor, job.k, cl.local, cov), gate, stats,
+                         false_loops)
     if false_loops is not None:
-        found += add_false_loops(k, submaps[:recent], graph, false_loops,
-                                 stats["loops_accepted"] - before, oc, stats, gate)
-    return found > 0
-
-
-def loop_cov(oc: OnlineConfig) -> Array:
-    """The constant covariance of a loop closure (loop_sigma_xy, loop_sigma_theta)."""
-    return np.diag([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]) ** 2
+        entered += add_false_loops(job.k, submaps[:job.recent], graph, false_loops,
+                                   stats["loops_accepted"] - before, oc, stats, gate)
+    return entered > 0
 
 
 def enter(graph: PoseGraph, edge: LoopEdge, gate: Gate | None, stats: dict[str, int],

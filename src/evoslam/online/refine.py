@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from evoslam import geometry
+from evoslam import geometry, parallel
 from evoslam.grid.raycast import cast_scans, empty_counts
 from evoslam.online.kernels import gauss_newton
 from evoslam.online.submap import Field, occupied
@@ -30,6 +30,7 @@ from evoslam.online.submap import Field, occupied
 Array = NDArray[np.float64]
 # a check of one match: (matched pose, start, field, points) -> the pose to keep
 Check = Callable[[Array, Array, Field, Array], Array]
+MIN_CHUNK = 200  # scans a thread takes at least (a chunk's work must pay for its thread)
 
 
 def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
@@ -87,14 +88,7 @@ def rematch(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]], res:
     pts = [np.ascontiguousarray(e[h]) for e, h in zip(ends, hits, strict=True)]
     for _ in range(rounds):
         fld, origin = global_field(poses, ends, hits, res, centroids=centroids)
-        out = poses.copy()
-        for k, p in enumerate(poses):
-            if len(pts[k]) >= 3:
-                out[k], _ = gauss_newton(fld, origin, res, sigma, p, pts[k], p, w_xy, w_th,
-                                         iterations)
-                if check is not None:
-                    out[k] = check(out[k], p, Field(fld, origin, res, sigma), pts[k])
-        poses = out
+        poses = match_all(fld, origin, res, sigma, poses, pts, w_xy, w_th, iterations, check)
     if extra is not None:
         extra(*global_field(poses, ends, hits, res, centroids=centroids))
     return poses
@@ -105,13 +99,19 @@ def match_all(fld: NDArray[np.float32], origin: Array, res: float, sigma: float,
               iterations: int, check: Check | None = None) -> Array:
     """Gauss–Newton of each scan (points (K, 2), robot frame) to ``fld`` from its guess,
     held near it by the prior; scans with fewer than 3 points keep their guess.
-    ``check``: as :func:`rematch`'s."""
-    out = np.array(guesses, dtype=np.float64)
-    for k, p in enumerate(out):
-        if len(points[k]) >= 3:
-            start = p.copy()
-            out[k], _ = gauss_newton(fld, origin, res, sigma, start, points[k], start,
-                                     w_xy, w_th, iterations)
-            if check is not None:
-                out[k] = check(out[k], start, Field(fld, origin, res, sigma), points[k])
-    return out
+    ``check``: as :func:`rematch`'s. Chunks of scans run in parallel (each scan on its
+    own: the result does not depend on how they are cut)."""
+    start = np.array(guesses, dtype=np.float64)
+    whole = Field(fld, origin, res, sigma)
+
+    def fit(lo: int, hi: int) -> Array:
+        out = start[lo:hi].copy()
+        for k in range(lo, hi):
+            if len(points[k]) >= 3:
+                p = start[k]
+                moved, _ = gauss_newton(fld, origin, res, sigma, p, points[k], p, w_xy, w_th,
+                                        iterations)
+                out[k - lo] = moved if check is None else check(moved, p, whole, points[k])
+        return out
+
+    return np.concatenate(parallel.chunks(fit, len(start), MIN_CHUNK)).reshape(-1, 3)

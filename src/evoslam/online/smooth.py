@@ -23,10 +23,11 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam import geometry
+from evoslam import geometry, parallel
 from evoslam.online.quality import covariance, to_local
 
 Array = NDArray[np.float64]
+MIN_CHUNK = 400  # scan pairs a thread takes at least
 
 
 @numba.njit(cache=True, nogil=True)
@@ -132,6 +133,16 @@ def icp_edges(poses: Array, points: list[Array], lp: Array, pairs: list[tuple[in
     ``pairs`` (those of one reference scan one after another), from and checked against
     their current ``poses``."""
     lp = np.asarray(lp, dtype=np.float64)
+
+    def part(lo: int, hi: int) -> list[tuple[int, int, Array, Array]]:
+        return _icp_edges(poses, points, lp, pairs[lo:hi], kappa, sigma, floor, max_jump)
+
+    return [e for chunk in parallel.chunks(part, len(pairs), MIN_CHUNK) for e in chunk]
+
+
+def _icp_edges(poses: Array, points: list[Array], lp: Array, pairs: list[tuple[int, int]],
+               kappa: float, sigma: float, floor: Array, max_jump: tuple[float, float]
+               ) -> list[tuple[int, int, Array, Array]]:
     edges = []
     last, ref = -1, (np.zeros((0, 2)), np.zeros(0))
     for a, b in pairs:

@@ -95,6 +95,7 @@ class Submap:
     known: NDArray[np.uint8] | None = None  # cells some beam saw (finished submaps)
     centre: Array = field(default_factory=lambda: np.zeros(2))  # mean scan position (anchor)
     failed_at: int = -(1 << 30)  # the node of the last failed wide loop search against it
+    done: bool = False  # finished
 
     @classmethod
     def start(cls, anchor: int, pose: Array, size: float, res: float, sigma: float,
@@ -109,7 +110,15 @@ class Submap:
 
     @property
     def finished(self) -> bool:
-        return self.free is not None
+        return self.done
+
+    def release(self) -> None:
+        """Drop the fields and masks of a finished submap (the loop-closure worker holds
+        them): what stays is what the main loop reads of it (anchor, centre, nodes)."""
+        assert self.done
+        self.fine = self.coarse = Field(np.zeros((0, 0), np.float32), self.fine.origin,
+                                        self.fine.res, self.fine.sigma)
+        self.free = self.known = None
 
     @property
     def radius(self) -> int:
@@ -188,3 +197,4 @@ class Submap:
         self.known = ((hits + misses) > 0).astype(np.uint8)
         self.centre = np.array(self.local_poses)[:, :2].mean(axis=0)
         self.hits = self.misses = np.zeros((0, 0), dtype=np.int32)  # no longer needed
+        self.done = True

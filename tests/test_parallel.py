@@ -1,0 +1,134 @@
+"""Parallel work: forked workers give the serial result, and a run does not depend on its cores."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evoslam import parallel
+from evoslam.io.trajectory import read_tum
+
+needs_fork = pytest.mark.skipif(not parallel.can_fork(), reason="no fork on this platform")
+
+
+@pytest.fixture
+def two_workers(monkeypatch):
+    """As on a machine with three cores, whatever NUMBA_NUM_THREADS the tests run with."""
+    monkeypatch.setattr(parallel, "workers", lambda: 2)
+
+
+@needs_fork
+def test_chunks_in_forked_workers_join_in_order(two_workers):
+    parents = []
+
+    def part(lo: int, hi: int) -> tuple[int, list[int]]:
+        parents.append(lo)  # only the chunk run here changes this process
+        return os.getpid(), [i * i for i in range(lo, hi)]
+
+    out = parallel.chunks(part, 1000, 100)
+    assert [x for _, chunk in out for x in chunk] == [i * i for i in range(1000)]
+    pids = [pid for pid, _ in out]
+    assert pids[0] == os.getpid() and len(set(pids)) == 3  # two of them were other processes
+    assert parents == [0]
+
+
+@needs_fork
+def test_small_work_stays_in_this_process(two_workers):
+    out = parallel.chunks(lambda lo, hi: (os.getpid(), hi - lo), 150, 100)
+    assert out == [(os.getpid(), 150)]
+
+
+@needs_fork
+def test_a_failing_worker_is_an_error_not_a_lost_chunk(two_workers):
+    def part(lo: int, hi: int) -> int:
+        if lo > 0:
+            raise ValueError(f"chunk at {lo}")
+        return hi - lo
+
+    with pytest.raises(parallel.WorkerError, match="ValueError: chunk at"):
+        parallel.chunks(part, 600, 100)
+
+
+def test_threads_setting_is_clamped_to_what_numba_may_use():
+    n = parallel.available()
+    try:
+        assert parallel.set_threads(0) == n
+        assert parallel.set_threads(n + 5) == n
+        assert parallel.set_threads(1) == 1 and parallel.workers() == 0
+    finally:
+        parallel.set_threads(0)
+
+
+def run_with(cli_dir: Path, log: Path, cores: int, out: Path) -> dict:
+    env = {**os.environ, "NUMBA_NUM_THREADS": str(cores)}
+    r = subprocess.run([sys.executable, "-m", "evoslam.cli", "run", str(log), "--out", str(out)],
+                       capture_output=True, text=True, env=env, cwd=cli_dir, check=False)
+    assert r.returncode == 0, r.stderr
+    return json.loads((out / "metrics.json").read_text())
+
+
+@needs_fork
+def test_a_run_gives_the_same_poses_on_one_core_and_on_two(cli, tmp_path):
+    # with two cores the loop closures are searched in a worker process beside the main
+    # loop and the final passes run in forked chunks; every search draws from its own
+    # generator and its closures enter the graph at the same scan, so nothing may change
+    r = cli("simulate", "--world", "thesis", "--seed", "2", "--out", tmp_path / "S")
+    assert r.returncode == 0, r.stderr
+    log = tmp_path / "S" / "log.clf"
+    one = run_with(tmp_path, log, 1, tmp_path / "one")
+    two = run_with(tmp_path, log, 2, tmp_path / "two")
+    assert one["threads"] == 1 and two["threads"] == 2
+    assert one["loops_accepted"] > 10  # closures were searched and entered
+    assert two["loops_accepted"] == one["loops_accepted"]
+    a = read_tum(tmp_path / "one" / "trajectory.tum").poses
+    b = read_tum(tmp_path / "two" / "trajectory.tum").poses
+    np.testing.assert_array_equal(a, b)
+    assert two["loop_search_s"] > 0 and len(two["trace"]) >= 2
+    scans, seconds, rss = np.array(two["trace"]).T
+    assert (np.diff(scans) > 0).all() and (np.diff(seconds) >= 0).all() and (rss > 0).all()
+
+
+def test_threads_flag(cli, tmp_path):
+    r = cli("simulate", "--world", "room", "--seed", "1", "--out", tmp_path / "S")
+    assert r.returncode == 0, r.stderr
+    r = cli("run", tmp_path / "S" / "log.clf", "--threads", "1", "--out", tmp_path / "R")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "R" / "metrics.json").read_text())["threads"] == 1
+    r = cli("run", tmp_path / "S" / "log.clf", "--threads", "-1", "--out", tmp_path / "R2")
+    assert r.returncode == 2 and "threads" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "R2").exists()
+
+
+def test_a_finished_submap_packs_small_and_unpacks_to_its_fields():
+    from evoslam.online.submap import Submap
+    from evoslam.online.worker import Packed, SubmapStore
+
+    rng = np.random.default_rng(3)
+    sm = Submap.start(0, np.zeros(3), 20.0, 0.05, 0.1)
+    a = np.linspace(-np.pi / 2, np.pi / 2, 181)
+    for k in range(6):
+        r = 3.0 + 0.02 * rng.standard_normal(181)
+        ends = np.stack([r * np.cos(a), r * np.sin(a)], -1)
+        sm.insert(k, np.array([0.1 * k, 0.0, 0.0]), ends, np.ones(181, dtype=bool))
+    sm.finish(0.3)
+    p = Packed.of(sm)
+    full = sm.fine.values.nbytes + sm.coarse.values.nbytes + sm.free.nbytes + sm.known.nbytes
+    assert p.nbytes < 0.3 * full
+    back = p.unpack()
+    for mine, theirs, step in ((back.fine, sm.fine, p.fine_step),
+                               (back.coarse, sm.coarse, p.coarse_step)):
+        assert mine.values.dtype == np.float32 and mine.sigma == theirs.sigma
+        assert np.abs(mine.values - theirs.values).max() <= 0.51 * step + 1e-7
+        np.testing.assert_array_equal(mine.origin, theirs.origin)
+    np.testing.assert_array_equal(back.free, sm.free)
+    np.testing.assert_array_equal(back.known, sm.known)
+    store = SubmapStore(cache=1)
+    store.add(0, sm)
+    store.add(1, sm)
+    assert store[0] is store[0] and store[1] is not store[0]  # one kept unpacked
