@@ -35,6 +35,7 @@ bench: $(VENV)/.test-installed
 	$(BIN)/python benchmarks/read_logs.py
 	$(BIN)/python benchmarks/path_fitness.py
 	$(BIN)/python benchmarks/lines.py
+	$(BIN)/python benchmarks/speed.py
 
 clean:
 	rm -rf $(VENV) results

@@ -46,12 +46,14 @@ def evoslam_cmd() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "evoslam.cli"]
 
 
-def run(log: Path, tag: str, env: dict[str, str] | None = None) -> dict[str, float]:
+def run(log: Path, tag: str, env: dict[str, str] | None = None,
+        args: list[str] | None = None) -> dict[str, float]:
     """One whole ``evoslam run``: wall [s], peak memory [MB], and its metrics."""
     out = WORK / tag
     t0 = time.perf_counter()
-    r = subprocess.run([*evoslam_cmd(), "run", str(log), "--out", str(out)],
-                       capture_output=True, text=True, env={**os.environ, **(env or {})},
+    base = {k: v for k, v in os.environ.items() if k != "NUMBA_NUM_THREADS"}  # the default
+    r = subprocess.run([*evoslam_cmd(), "run", str(log), "--out", str(out), *(args or [])],
+                       capture_output=True, text=True, env={**base, **(env or {})},
                        check=False)
     wall = time.perf_counter() - t0
     if r.returncode != 0:
@@ -61,9 +63,9 @@ def run(log: Path, tag: str, env: dict[str, str] | None = None) -> dict[str, flo
             "scans": m["scans"], "metrics": m}
 
 
-def median_run(log: Path, tag: str, repeat: int, env: dict[str, str] | None = None
-               ) -> dict[str, float]:
-    runs = [run(log, tag, env) for _ in range(repeat)]
+def median_run(log: Path, tag: str, repeat: int, env: dict[str, str] | None = None,
+               args: list[str] | None = None) -> dict[str, float]:
+    runs = [run(log, tag, env, args) for _ in range(repeat)]
     best = sorted(runs, key=lambda r: r["wall"])[len(runs) // 2]
     return {**best, "wall": statistics.median(r["wall"] for r in runs)}
 
@@ -84,21 +86,28 @@ class Busy:
 def threads_section(log: Path, repeat: int) -> list[str]:
     one = median_run(log, "threads-1", repeat, {"NUMBA_NUM_THREADS": "1"})
     default = median_run(log, "threads-default", repeat)
+    cores = os.cpu_count() or 1
+    every = median_run(log, "threads-all", repeat, args=["--threads", str(cores)])
     return [f"### Threads: `{log.name}`", "",
             "| threads | wall [s] | peak memory [MB] |", "|---|---|---|",
             f"| 1 (`NUMBA_NUM_THREADS=1`) | {one['wall']:.1f} | {one['peak_mb']:.0f} |",
             f"| default ({default['threads']}) | {default['wall']:.1f} | "
-            f"{default['peak_mb']:.0f} |", "",
-            f"Default threads are **{one['wall'] / default['wall']:.2f}×** as fast as one "
-            "(target ≥ 1.5×).", ""]
+            f"{default['peak_mb']:.0f} |",
+            f"| `--threads {cores}` (worker processes) | {every['wall']:.1f} | "
+            f"{every['peak_mb']:.0f} |", "",
+            f"Default threads are **{one['wall'] / default['wall']:.2f}×** as fast as one, "
+            f"`--threads {cores}` **{one['wall'] / every['wall']:.2f}×** (target ≥ 1.5×).", ""]
 
 
 def load_section(log: Path, repeat: int) -> list[str]:
     rows = []
-    for label, env in (("default", None), ("1 thread", {"NUMBA_NUM_THREADS": "1"})):
-        quiet = median_run(log, "load-quiet", repeat, env)
+    cores = str(os.cpu_count() or 1)
+    for label, env, args in (("default", None, None),
+                             ("1 thread", {"NUMBA_NUM_THREADS": "1"}, None),
+                             (f"`--threads {cores}`", None, ["--threads", cores])):
+        quiet = median_run(log, "load-quiet", repeat, env, args)
         with Busy():
-            busy = median_run(log, "load-busy", repeat, env)
+            busy = median_run(log, "load-busy", repeat, env, args)
         rows.append(f"| {label} | {quiet['wall']:.1f} | {busy['wall']:.1f} | "
                     f"**{busy['wall'] / quiet['wall']:.2f}×** |")
     return [f"### Beside a busy process: `{log.name}`", "",
@@ -147,17 +156,20 @@ def scale_section(laps: int) -> list[str]:
               title="time per scan along the log")
     ax[1].plot(tr[:, 0], tr[:, 2], ".-")
     ax[1].set(xlabel="scans of the log", ylabel="resident memory [MB]", ylim=(0, None),
-              title="memory along the log")
+              title="memory of the main process along the log")
     fig.suptitle(f"loops world x{laps}: {m['scans']} scans, {r['wall']:.0f} s, peak "
-                 f"{r['peak_mb']:.0f} MB")
+                 f"{r['peak_mb']:.0f} MB (the loop-closure worker's "
+                 f"{m.get('worker_memory_mb', 0):.0f} MB included)")
     fig.tight_layout()
     OUT.mkdir(parents=True, exist_ok=True)
     fig.savefig(OUT / "scale.png", dpi=110)
     plt.close(fig)
     return [f"### A long log: the `loops` world driven {laps} times", "",
-            "| scans | wall [s] | peak memory [MB] | s per 1000 scans, first / second half "
-            "| MB growth per 1000 scans, second half |", "|---|---|---|---|---|",
-            f"| {m['scans']} | {r['wall']:.1f} | {r['peak_mb']:.0f} | "
+            "| scans | wall [s] | peak memory [MB] (worker's) | s per 1000 scans, first / "
+            "second half | main process's MB growth per 1000 scans, second half |",
+            "|---|---|---|---|---|",
+            f"| {m['scans']} | {r['wall']:.1f} | {r['peak_mb']:.0f} "
+            f"({m.get('worker_memory_mb', 0):.0f}) | "
             f"{per[:half].mean():.2f} / {per[half:].mean():.2f} | "
             f"{np.polyfit(tr[half:, 0], tr[half:, 2], 1)[0] * 1000:.1f} |", "",
             "![time and memory along a long log](scale.png)", ""]
@@ -179,10 +191,10 @@ def main() -> None:
             "(median of the repeats) and its peak resident memory.", ""]
     if "threads" in parts:
         text += threads_section(data_dir() / args.threads_log, args.repeat)
-        print("\n".join(text[-9:]), flush=True)
+        print("\n".join(text[-10:]), flush=True)
     if "load" in parts:
         text += load_section(data_dir() / args.load_log, args.repeat)
-        print("\n".join(text[-9:]), flush=True)
+        print("\n".join(text[-10:]), flush=True)
     if "scale" in parts:
         text += scale_section(args.laps)
         print("\n".join(text[-7:]), flush=True)

@@ -61,13 +61,19 @@ def test_threads_setting_is_clamped_to_what_numba_may_use():
         assert parallel.set_threads(0) == n
         assert parallel.set_threads(n + 5) == n
         assert parallel.set_threads(1) == 1 and parallel.workers() == 0
+        if parallel.can_fork() and n == 2:
+            parallel.set_threads(0)
+            assert parallel.workers() == 0  # two cores by default: no worker processes
+            parallel.set_threads(2)
+            assert parallel.workers() == 1  # ... unless asked for
     finally:
         parallel.set_threads(0)
 
 
 def run_with(cli_dir: Path, log: Path, cores: int, out: Path) -> dict:
     env = {**os.environ, "NUMBA_NUM_THREADS": str(cores)}
-    r = subprocess.run([sys.executable, "-m", "evoslam.cli", "run", str(log), "--out", str(out)],
+    r = subprocess.run([sys.executable, "-m", "evoslam.cli", "run", str(log), "--out", str(out),
+                        "--threads", str(cores)],
                        capture_output=True, text=True, env=env, cwd=cli_dir, check=False)
     assert r.returncode == 0, r.stderr
     return json.loads((out / "metrics.json").read_text())
@@ -89,7 +95,10 @@ def test_a_run_gives_the_same_poses_on_one_core_and_on_two(cli, tmp_path):
     a = read_tum(tmp_path / "one" / "trajectory.tum").poses
     b = read_tum(tmp_path / "two" / "trajectory.tum").poses
     np.testing.assert_array_equal(a, b)
-    assert two["loop_search_s"] > 0 and len(two["trace"]) >= 2
+    # the searches ran in the worker (the main loop waited for it) and only there
+    assert two["loop_wait_s"] > 0 and one["loop_wait_s"] == 0 and two["loop_search_s"] > 0
+    assert two["worker_memory_mb"] > 0 and one["worker_memory_mb"] == 0
+    assert len(two["trace"]) >= 2
     scans, seconds, rss = np.array(two["trace"]).T
     assert (np.diff(scans) > 0).all() and (np.diff(seconds) >= 0).all() and (rss > 0).all()
 
@@ -131,4 +140,45 @@ def test_a_finished_submap_packs_small_and_unpacks_to_its_fields():
     store = SubmapStore(cache=1)
     store.add(0, sm)
     store.add(1, sm)
-    assert store[0] is store[0] and store[1] is not store[0]  # one kept unpacked
+    first = store[0]
+    assert store[0] is first  # kept unpacked
+    store[1]
+    assert len(store.cache) == 1 and store[0] is not first  # evicted, unpacked anew
+
+
+DEAD_WORKER = """
+import os, signal, sys
+import numpy as np
+from evoslam import parallel
+from evoslam.config import OnlineConfig
+from evoslam.online.submap import Submap
+from evoslam.online.worker import LoopJob, LoopWorker
+parallel.workers = lambda: 1
+subs = []
+for j in range(6):
+    sm = Submap.start(0, np.zeros(3), 40.0, 0.05, 0.1)
+    a = np.linspace(-1.5, 1.5, 181)
+    sm.insert(0, np.zeros(3), np.stack([3 * np.cos(a), 3 * np.sin(a)], -1), np.ones(181, bool))
+    sm.finish(0.3)
+    subs.append(sm)
+try:
+    with LoopWorker(subs, "hom", OnlineConfig()) as w:
+        os.kill(w.proc.pid, signal.SIGKILL)
+        w.proc.join()
+        for j in range(6):
+            w.finished(j)  # more than a pipe holds, to a process that is gone
+        w.submit(LoopJob(0, 0, [], [], [], np.zeros((0, 2)), np.random.default_rng(0)))
+        w.take()
+except parallel.WorkerError as exc:
+    print("raised:", exc)
+"""
+
+
+@needs_fork
+def test_a_dead_loop_worker_is_an_error_and_the_run_still_exits(tmp_path):
+    script = tmp_path / "dead.py"
+    script.write_text(DEAD_WORKER)
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                       timeout=120, check=False)
+    assert r.returncode == 0, r.stderr
+    assert "raised: the loop-closure worker died" in r.stdout

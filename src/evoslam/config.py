@@ -429,8 +429,9 @@ class RunConfig(_Model):
     pipeline: Literal["online", "path"] = "online"
     seed: int = 1
     threads: int = Field(0, ge=0)
-    """Threads a run uses (numba's and evoslam's own); 0: all that numba may use
-    (``NUMBA_NUM_THREADS``, by default every core); more than that: that many."""
+    """Cores a run keeps busy (numba's threads and evoslam's worker processes); 0: all that
+    numba may use (``NUMBA_NUM_THREADS``, by default every core); more than that: that
+    many, no more."""
     log: LogConfig = LogConfig()
     grid: GridConfig = GridConfig()
     fitness: FitnessConfig = FitnessConfig()

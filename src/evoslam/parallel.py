@@ -24,16 +24,22 @@ the chunks are joined in order.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
+import signal
 import sys
 from collections.abc import Callable
 from typing import TypeVar
 
 import numba
 
+from evoslam.errors import EvoslamError
+
 T = TypeVar("T")
 _used = 0  # 0: not set yet (all available)
+_explicit = False  # the number was asked for (--threads N), not left to the default
+AUTO_MIN = 3  # by default, worker processes only with this many cores or more
 
 
 def available() -> int:
@@ -48,24 +54,33 @@ def can_fork() -> bool:
 def set_threads(n: int) -> int:
     """Use ``n`` cores (0: all available; more than available: all available); returns the
     number used."""
-    global _used
+    global _used, _explicit
     _used = available() if n <= 0 else min(int(n), available())
+    _explicit = n > 0
     numba.set_num_threads(_used)
     return _used
 
 
 def threads() -> int:
-    """The number of cores in use."""
-    return _used or available()
+    """The number of cores in use: :func:`set_threads`'s, else numba's setting of this
+    thread (an experiment's runner gives each run its share that way)."""
+    return _used or int(numba.get_num_threads())
 
 
 def workers() -> int:
-    """How many processes beside this one a run may start (0: serial)."""
-    return threads() - 1 if can_fork() else 0
+    """How many processes beside this one a run may start (0: serial). By default none
+    below ``AUTO_MIN`` cores: on a 2-core machine the worker processes measured slower than
+    none (both processes ran 1.8× slower side by side; ``benchmarks/speed.py``), so two
+    cores take them only when asked for (``--threads 2``)."""
+    if not can_fork():
+        return 0
+    k = threads()
+    return k - 1 if _explicit or k >= AUTO_MIN else 0
 
 
-class WorkerError(RuntimeError):
-    """A forked worker failed; the message is its exception."""
+class WorkerError(EvoslamError):
+    """A forked worker failed (its exception, or it died: killed for memory, say); the
+    command reports it as one line, and ``--threads 1`` runs without workers."""
 
 
 def _read_all(fd: int) -> bytes:
@@ -108,18 +123,28 @@ def chunks(fn: Callable[[int, int], T], n: int, min_chunk: int) -> list[T]:
     if k == 1:
         return [fn(0, n)]
     bounds = [n * j // k for j in range(k + 1)]
-    kids = [_fork(fn, bounds[j], bounds[j + 1]) for j in range(1, k)]
+    kids: list[tuple[int, int]] = []
+    raw: list[bytes] = []
     try:
+        for j in range(1, k):
+            kids.append(_fork(fn, bounds[j], bounds[j + 1]))
         first = fn(bounds[0], bounds[1])
-    finally:
         raw = [_read_all(r) for _, r in kids]  # read before waiting: a full pipe blocks
-        for pid, _ in kids:
-            os.waitpid(pid, 0)
+    finally:
+        for pid, r in kids:  # whatever happened: no child left running or unreaped
+            if len(raw) < len(kids):
+                with contextlib.suppress(OSError):
+                    os.close(r)
+                with contextlib.suppress(OSError):
+                    os.kill(pid, signal.SIGKILL)
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, 0)
     out = [first]
     for data in raw:
-        if not data:
-            raise WorkerError("a worker process died without a result")
-        ok, value = pickle.loads(data)
+        try:
+            ok, value = pickle.loads(data)
+        except Exception as exc:
+            raise WorkerError(f"a worker process died without a result ({exc})") from None
         if not ok:
             raise WorkerError(value)
         out.append(value)

@@ -191,13 +191,11 @@ def truth_metrics(times: Array, poses: Array, image: MapImage, truth: Truth) -> 
     return out
 
 
-def peak_memory_mb() -> float:
-    """Peak resident memory of the run [MB]: this process's plus that of its largest worker
-    process (they run at once; an upper bound, as pages they share count twice). Linux
-    reports ru_maxrss in kB."""
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return (own + kids) / 1024.0
+def peak_memory_mb(worker_mb: float = 0.0) -> float:
+    """Peak resident memory of the run [MB]: this process's, plus ``worker_mb`` (the pages
+    of its own a worker process added; the chunks forked for the final passes share their
+    parent's pages and are left out). Linux reports ru_maxrss in kB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 + worker_mb
 
 
 def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
@@ -240,7 +238,7 @@ def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
         if raw_image is not None:
             m["truth_odometry"] = truth_metrics(log.times, log.odom, raw_image, truth)
         m["truth"]["files"] = truth.files
-    m["peak_memory_mb"] = peak_memory_mb()
+    m["peak_memory_mb"] = peak_memory_mb(float(info.get("worker_memory_mb", 0.0)))
     return RunOutput(poses, image, m, raw_image, history)
 
 

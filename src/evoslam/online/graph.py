@@ -131,8 +131,10 @@ class PoseGraph:
         self._marginals.clear()
 
     def refresh(self) -> None:
-        """From now on, a node's estimate is iSAM2's current one (pulled when asked for:
-        pulling every node after every closure made time per scan grow with the log)."""
+        """From now on, a node's estimate is iSAM2's current one, pulled when it is asked for
+        (pulling every node after every closure made time per scan grow with the log): so a
+        node asked for after a later update gets that update's estimate, while nodes added
+        since keep their guesses chained from the front-end (deterministic either way)."""
         self._fresh[: self.solved] = False
 
     def _pull(self, keys: NDArray[np.intp]) -> None:

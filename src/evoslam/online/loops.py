@@ -40,14 +40,15 @@ class Closure:
 
 
 def candidates(submaps: list[Submap], poses_of: Callable[[NDArray[np.intp]], Array],
-               current: Array, exclude_from: int, cfg: OnlineConfig) -> list[Submap]:
-    """Finished submaps older than ``exclude_from`` whose centre is near ``current``
-    (``poses_of``: the graph's current estimate of some nodes), nearest first."""
-    fin = [sm for sm in submaps[:exclude_from] if sm.finished]
+               current: Array, exclude_from: int, cfg: OnlineConfig) -> list[int]:
+    """The finished submaps older than ``exclude_from`` whose centre is near ``current``
+    (``poses_of``: the graph's current estimate of some nodes), nearest first: their
+    numbers."""
+    fin = [j for j, sm in enumerate(submaps[:exclude_from]) if sm.finished]
     if not fin:
         return []
-    anchors = poses_of(np.array([sm.anchor for sm in fin], dtype=np.intp))
-    local = np.array([sm.centre for sm in fin])
+    anchors = poses_of(np.array([submaps[j].anchor for j in fin], dtype=np.intp))
+    local = np.array([submaps[j].centre for j in fin])
     c, s = np.cos(anchors[:, 2]), np.sin(anchors[:, 2])
     cx = anchors[:, 0] + c * local[:, 0] - s * local[:, 1]
     cy = anchors[:, 1] + s * local[:, 0] + c * local[:, 1]

@@ -92,6 +92,8 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     index = motion_filter(chk.odom, log.times, chk.usable, oc)
     if len(index) == 0:
         return chk.odom.copy(), {"processed_scans": 0, "submaps": 0, **new_stats(),
+                                 "loop_search_s": 0.0, "loop_wait_s": 0.0,
+                                 "worker_memory_mb": 0.0, "trace": [],
                                  "input": chk.counts, "warnings": chk.warnings()}
     method = cfg.method
     prims = line_points(log, index, 2 * oc.field_resolution) if method == "lbgaom" else None
@@ -186,7 +188,8 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
                                            gate):
             graph.update()
         t_loop += time.perf_counter() - ta
-    stats_s = {"loop_search_s": worker.search_s, "loop_wait_s": worker.wait_s}
+    stats_s = {"loop_search_s": worker.search_s, "loop_wait_s": worker.wait_s,
+               "worker_memory_mb": round(worker.memory_mb, 1)}
     tb = time.perf_counter()
     nodes = graph.optimise_batch()
     final: list[tuple[NDArray[np.float32], Array]] = []
@@ -252,7 +255,8 @@ def prepare_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: li
     graph as it is now); ``rng``: the search's own generator."""
     # submaps that share scans with the current ones are not loops
     recent = max(0, len(submaps) - 3)
-    cands = candidates(submaps, graph.poses_of, graph.pose(k), recent, oc)
+    ids = candidates(submaps, graph.poses_of, graph.pose(k), recent, oc)
+    cands = [submaps[j] for j in ids]
     query = np.zeros((0, 2))
     if cands:
         # the query: this scan and the previous few, in this scan's frame
@@ -262,7 +266,7 @@ def prepare_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: li
     guesses = [geometry.relative(graph.pose(sm.anchor), graph.pose(k)) for sm in cands]
     # a wide search that failed here a moment ago would fail again: the cheap test only
     wide = [k - sm.failed_at >= oc.loop_retry for sm in cands]
-    return LoopJob(k, recent, [submaps.index(sm) for sm in cands], guesses, wide, query, rng)
+    return LoopJob(k, recent, ids, guesses, wide, query, rng)
 
 
 def apply_loops(job: LoopJob, found: list[tuple[Closure, Array | None]], submaps: list[Submap],

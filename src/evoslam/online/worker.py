@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import multiprocessing
 import queue
+import signal
 import time
 import zlib
 from collections import OrderedDict
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import psutil
 from numpy.typing import NDArray
 
 from evoslam import parallel
@@ -57,8 +59,8 @@ def loop_cov(oc: OnlineConfig) -> Array:
 
 
 def _pack(values: NDArray[np.float32]) -> tuple[bytes, float]:
-    """A field as 16-bit steps of its largest value (steps of µm: exact for matching),
-    deflated (most of a field is its cap)."""
+    """A field as 16-bit steps of its largest value (the fine field's: 5 µm; the coarse
+    one's: well under a millimetre), deflated (most of a field is its cap)."""
     step = max(float(values.max(initial=0.0)), 1e-6) / 65535.0
     return zlib.compress(np.round(values / step).astype(np.uint16).tobytes(), 1), step
 
@@ -159,11 +161,14 @@ def search_loops(job: LoopJob, submaps: SubmapStore, method: str,
 
 
 def _serve(requests: Any, results: Any, method: str, oc: OnlineConfig) -> None:
-    """The worker process: keep the submaps it is sent, answer the jobs in order."""
+    """The worker process: keep the submaps it is sent, answer the jobs in order; at the
+    end, report the memory it added to the run (its unique pages)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     submaps = SubmapStore()
     while True:
         msg = requests.get()
         if msg is None:
+            results.put(("memory", psutil.Process().memory_full_info().uss / 2**20))
             return
         kind, payload = msg
         if kind == "submap":
@@ -183,14 +188,18 @@ class LoopWorker:
 
     def __init__(self, submaps: list[Submap], method: str, oc: OnlineConfig,
                  start: bool = True) -> None:
-        """``start``: whether the run searches at all (else no process is started)."""
+        """``start``: whether the run searches at all (else no process is started and
+        finished submaps are only released)."""
         self.submaps, self.method, self.oc = submaps, method, oc
+        self.searching = start
         self.store = SubmapStore()  # when the searches run here
         self.proc: Any = None
         self.job: LoopJob | None = None
         self.search_s = 0.0  # time spent searching [s], wherever it ran
         self.wait_s = 0.0  # time the main loop waited for the worker [s]
-        if start and parallel.workers() > 0:
+        self.memory_mb = 0.0  # what the worker process added to the run's memory [MB]
+        # a daemonic process (e.g. a Dask worker) may not start processes: search here
+        if start and parallel.workers() > 0 and not multiprocessing.current_process().daemon:
             ctx = multiprocessing.get_context("fork")
             self.requests, self.results = ctx.Queue(), ctx.Queue()
             self.proc = ctx.Process(target=_serve, args=(self.requests, self.results, method,
@@ -201,12 +210,29 @@ class LoopWorker:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self.proc is not None:
+        if self.proc is None:
+            return
+        proc, self.proc = self.proc, None
+        if proc.is_alive():
             self.requests.put(None)
-            self.proc.join(timeout=5)
-            if self.proc.is_alive():
-                self.proc.kill()
-            self.proc = None
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline:  # skip a result nobody took (an error)
+                try:
+                    msg = self.results.get(timeout=max(deadline - time.monotonic(), 0.01))
+                except queue.Empty:
+                    break
+                if msg[0] == "memory":
+                    self.memory_mb = float(msg[1])
+                    break
+            proc.join(timeout=max(deadline - time.monotonic(), 0.1))
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+        if proc.exitcode != 0:  # what it did not read would keep this process from exiting
+            self.requests.cancel_join_thread()
+            self.results.cancel_join_thread()
+        self.requests.close()
+        self.results.close()
 
     def finished(self, j: int) -> None:
         """Submap ``j`` is finished: the worker gets it, the main process keeps only what
@@ -214,7 +240,7 @@ class LoopWorker:
         if self.proc is not None:
             # a shallow copy: the queue pickles it later, after release() below
             self.requests.put(("submap", (j, copy.copy(self.submaps[j]))))
-        else:
+        elif self.searching:
             self.store.add(j, self.submaps[j])
         self.submaps[j].release()
 
