@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam import faults, geometry, metrics
+from evoslam import faults, geometry, metrics, parallel
 from evoslam.config import RunConfig, to_toml_dict
 from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
@@ -191,9 +191,11 @@ def truth_metrics(times: Array, poses: Array, image: MapImage, truth: Truth) -> 
     return out
 
 
-def peak_memory_mb() -> float:
-    """Peak resident memory of this process [MB] (Linux reports ru_maxrss in kB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+def peak_memory_mb(worker_mb: float = 0.0) -> float:
+    """Peak resident memory of the run [MB]: this process's, plus ``worker_mb`` (the pages
+    of its own a worker process added; the chunks forked for the final passes share their
+    parent's pages and are left out). Linux reports ru_maxrss in kB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 + worker_mb
 
 
 def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
@@ -201,6 +203,7 @@ def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
     """Estimate, map and measure one log (with the ``[faults]`` it is given, if any: the
     faulty log is what the run sees, maps and writes)."""
     t0 = time.perf_counter()
+    used = parallel.set_threads(cfg.threads)
     injected: dict[str, Any] = {}
     if faults.active(cfg.faults):
         log, injected = faults.inject(log, cfg.faults, cfg.seed)
@@ -224,6 +227,7 @@ def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
         "poses": len(poses),
         "log_duration_s": log.duration,
         "estimate_s": t_est,
+        "threads": used,
         "wall_s": time.perf_counter() - t0,
         "map_cells": list(image.data.shape),
         "map_occupied_cells": int(np.count_nonzero(image.occupied)),
@@ -234,7 +238,7 @@ def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
         if raw_image is not None:
             m["truth_odometry"] = truth_metrics(log.times, log.odom, raw_image, truth)
         m["truth"]["files"] = truth.files
-    m["peak_memory_mb"] = peak_memory_mb()
+    m["peak_memory_mb"] = peak_memory_mb(float(info.get("worker_memory_mb", 0.0)))
     return RunOutput(poses, image, m, raw_image, history)
 
 
