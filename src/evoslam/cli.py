@@ -151,7 +151,8 @@ def run(
     config: Annotated[Path | None, typer.Option(help="TOML settings file")] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed")] = None,
     threads: Annotated[int | None, typer.Option(
-        help="Threads to use [default: 0, all cores (NUMBA_NUM_THREADS)]")] = None,
+        help="Cores to use [default: 0, all (NUMBA_NUM_THREADS); worker processes from "
+             "3 cores up, or when given]")] = None,
     resolution: Annotated[float | None, typer.Option(help="Map resolution [m]")] = None,
     truth: Annotated[Path | None, typer.Option(help="True trajectory (TUM) [default: "
                                                     "truth.tum beside the log]")] = None,
