@@ -51,7 +51,7 @@ class GridConfig(_Model):
 
 
 class FitnessConfig(_Model):
-    """Map fitness of a candidate path (DESIGN §4.2): Layer 1 or Layer 2."""
+    """Map fitness of a candidate path: Layer 1 or Layer 2."""
 
     layer: Literal[1, 2] = 2
     w1: float = Field(default=0.5, ge=0)
@@ -71,7 +71,7 @@ class FitnessConfig(_Model):
 
 
 class GAConfig(_Model):
-    """The original path GA (DESIGN §4.3), under the thesis' parameter names."""
+    """The original path GA, under the thesis' parameter names."""
 
     population: int = Field(default=40, ge=2)
     generations: int = Field(default=80, ge=1)
@@ -113,7 +113,7 @@ class GAConfig(_Model):
 
 
 class HOMConfig(_Model):
-    """HOM's particle-filter mutation (DESIGN §4.4, thesis chapter 5)."""
+    """HOM's particle-filter mutation (thesis chapter 5)."""
 
     epsilon: float = Field(default=0.25, ge=0)
     """Spread of the worst-ranked individual's particles, as a fraction of the gene bound."""
@@ -227,7 +227,7 @@ class LBGAOMConfig(_Model):
 
 
 class OnlineConfig(_Model):
-    """The online pipeline (DESIGN §4.6): motion filter, submaps, front-end, loops, back-end."""
+    """The online pipeline: motion filter, submaps, front-end, loops, back-end."""
 
     min_travel: float = Field(default=0.2, gt=0)
     """Motion filter: process a scan after this much travel [m] ..."""

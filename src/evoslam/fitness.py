@@ -1,6 +1,6 @@
 """Map fitness of candidate paths (Layer 1, Layer 2) and scan-to-map fitness of candidate poses.
 
-DESIGN §4.2. For a candidate path every scan is placed and its beams cast:
+Thesis chapter 4. For a candidate path every scan is placed and its beams cast:
 endpoints are hits H(c), cells along the beams misses M(c).
 
 - Layer 1: F1 = Σ H / |{c : H(c) > 0}|, the mean hits per occupied cell. A

@@ -1,6 +1,6 @@
 """``evoslam run``: estimate a path for a log, render its map, write the results folder.
 
-The results folder (DESIGN §3): ``map.pgm`` + ``map.yaml``, ``map.png``,
+The results folder: ``map.pgm`` + ``map.yaml``, ``map.png``,
 ``trajectory.tum`` (a pose for every scan), ``corrected.clf``,
 ``metrics.json``, ``config.toml``. When the simulator's truth files
 (``truth.tum``, ``truth_map.yaml``) sit beside the log, or are given, the

@@ -1,4 +1,4 @@
-"""The path chromosome "based on path" (DESIGN §4.3).
+"""The path chromosome "based on path" (thesis chapter 4).
 
 The odometry trace is cut into segments of ``segment_length`` metres of
 travel. Each segment has two genes: ``c_d`` scales its travelled distance by

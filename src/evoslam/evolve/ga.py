@@ -1,4 +1,4 @@
-"""The original GA over robot paths (thesis chapter 4, DESIGN §4.3).
+"""The original GA over robot paths (thesis chapter 4).
 
 Generation 0 holds raw odometry (individual 0) and random individuals; each
 generation keeps the ``elitism`` best, fills the rest by q-tournament
@@ -74,7 +74,7 @@ class Mutation(Protocol):
 
 @dataclass
 class FixedMutation:
-    """The thesis' common mutation: each gene with probability p gets ±δ (DESIGN §4.3)."""
+    """The thesis' common mutation: each gene with probability p gets ±δ."""
 
     p: float
     step: Array

@@ -1,4 +1,4 @@
-"""HOM: the GA with a particle-filter mutation (thesis chapter 5, DESIGN §4.4).
+"""HOM: the GA with a particle-filter mutation (thesis chapter 5).
 
 Instead of adding a fixed value to a random gene, the mutation runs one
 particle-filter step around the selected individual:

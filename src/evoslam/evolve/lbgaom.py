@@ -1,4 +1,4 @@
-"""LBGAOM: the line-based GA (thesis chapter 6, DESIGN §4.5).
+"""LBGAOM: the line-based GA (thesis chapter 6).
 
 The search space is a set of lines instead of pixels: every scan's segments
 (:mod:`evoslam.lines`, extracted once) are placed by the candidate path, and the

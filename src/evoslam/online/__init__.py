@@ -1,2 +1,2 @@
 """The online SLAM pipeline for real logs: motion filter, evolutionary scan-to-submap matching,
-loop closure and a GTSAM pose graph (DESIGN §4.6, issue #7)."""
+loop closure and a GTSAM pose graph."""

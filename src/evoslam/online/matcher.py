@@ -6,7 +6,7 @@ odometry prediction (the motion prior; without it the search slides along
 corridors). Genes are the offset (dx, dy, dθ) from the window's centre,
 bounded by the window. Methods (every candidate set scored in one batch):
 
-- ``hom``: GA with HOM's particle-filter mutation (DESIGN §4.4): a child's
+- ``hom``: GA with HOM's particle-filter mutation (thesis chapter 5): a child's
   spread shrinks with its parent's rank and with the generation; particles are
   resampled with weights ∝ exp((F − F_max)/τ).
 - ``ga``: tournament, uniform crossover, Gaussian mutation, elitism.

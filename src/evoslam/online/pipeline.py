@@ -1,4 +1,4 @@
-"""The online pipeline (DESIGN §4.6): filter, match, build submaps, close loops, optimise.
+"""The online pipeline: filter, match, build submaps, close loops, optimise.
 
 For each scan the motion filter lets through: predict its pose with odometry,
 match it against the oldest active submap with the chosen evolutionary
