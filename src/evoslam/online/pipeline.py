@@ -33,7 +33,7 @@ from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
 from evoslam.online.frontend import VERDICTS, judge, match_scan
 from evoslam.online.graph import PoseGraph
-from evoslam.online.loops import Closure, candidates
+from evoslam.online.loops import candidates
 from evoslam.online.motion import (
     check_input,
     interpolate_poses,
@@ -47,7 +47,7 @@ from evoslam.online.refine import Check, match_all, rematch
 from evoslam.online.smooth import smooth
 from evoslam.online.submap import Field, Submap
 from evoslam.online.verify import Gate, LoopEdge
-from evoslam.online.worker import LoopJob, LoopWorker, loop_cov
+from evoslam.online.worker import Found, LoopJob, LoopWorker, loop_cov
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
@@ -162,7 +162,7 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
                     if len(sm.nodes) >= 2 * N:
                         sm.finish(oc.loop_sigma)
                         worker.finished(j)
-            if oc.loops and method != "odometry" and k % oc.loop_every == 0 and len(pts) >= 3:
+            if searching and k % oc.loop_every == 0 and len(pts) >= 3:
                 ta = time.perf_counter()
                 # the previous search's closures enter first: this one starts from their graph
                 got = worker.take()
@@ -269,7 +269,7 @@ def prepare_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: li
     return LoopJob(k, recent, ids, guesses, wide, query, rng)
 
 
-def apply_loops(job: LoopJob, found: list[tuple[Closure, Array | None]], submaps: list[Submap],
+def apply_loops(job: LoopJob, found: Found, submaps: list[Submap],
                 graph: PoseGraph, oc: OnlineConfig, stats: dict[str, int],
                 false_loops: FalseLoops | None = None, gate: Gate | None = None) -> bool:
     """Count the searches of ``job``; enter the closures that pass verification (and the
