@@ -23,6 +23,7 @@ Array = NDArray[np.float64]
 def splat(field, cells, res, radius):
     """field[r, c] = min(field, distance [m]) around each point (K, 2) in cell units (x, y)."""
     rows, cols = field.shape
+    res2 = res * res
     for k in range(cells.shape[0]):
         px = cells[k, 0]
         py = cells[k, 1]
@@ -30,11 +31,23 @@ def splat(field, cells, res, radius):
         r0 = math.floor(py) - radius
         for r in range(max(r0, 0), min(r0 + 2 * radius + 1, rows)):
             dy = r + 0.5 - py
+            dy2 = dy * dy
             for c in range(max(c0, 0), min(c0 + 2 * radius + 1, cols)):
                 dx = c + 0.5 - px
-                v = math.sqrt(dx * dx + dy * dy) * res
-                if v < field[r, c]:
-                    field[r, c] = v
+                d2 = dx * dx + dy2
+                f = field[r, c]
+                if d2 * res2 < f * f:  # the square root only where the field changes
+                    v = math.sqrt(d2) * res
+                    if v < f:
+                        field[r, c] = v
+
+
+# exp(−u²/2) tabulated for u in [0, LUT_TOP] (beyond it the likelihood is below 2e-8 and
+# counts as 0), read with linear interpolation (error below 1e-6): the scoring kernel's
+# exp was half its time
+LUT_TOP = 6.0
+LUT_N = 2048
+_LUT = np.exp(-0.5 * (np.arange(LUT_N + 2) * (LUT_TOP / LUT_N)) ** 2)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -43,24 +56,49 @@ def score_poses(field, origin, res, sigma, poses, points):
     pose (P, 3). Serial: one call is a few thousand points, too little to pay for a
     parallel region's join (see :mod:`evoslam.parallel`)."""
     rows, cols = field.shape
-    inv = 0.5 / (sigma * sigma)
+    scale = LUT_N / (LUT_TOP * sigma)  # distance [m] to table index
+    inv_res = 1.0 / res
     P = poses.shape[0]
     B = points.shape[0]
     out = np.zeros(P)
     for p in range(P):
         c = math.cos(poses[p, 2])
         s = math.sin(poses[p, 2])
+        ox = (poses[p, 0] - origin[0]) * inv_res
+        oy = (poses[p, 1] - origin[1]) * inv_res
         acc = 0.0
         for b in range(B):
-            x = c * points[b, 0] - s * points[b, 1] + poses[p, 0]
-            y = s * points[b, 0] + c * points[b, 1] + poses[p, 1]
-            ci = math.floor((x - origin[0]) / res)
-            ri = math.floor((y - origin[1]) / res)
+            x = (c * points[b, 0] - s * points[b, 1]) * inv_res + ox
+            y = (s * points[b, 0] + c * points[b, 1]) * inv_res + oy
+            ci = math.floor(x)
+            ri = math.floor(y)
             if 0 <= ri < rows and 0 <= ci < cols:
-                d = field[ri, ci]
-                acc += math.exp(-d * d * inv)
+                t = field[ri, ci] * scale
+                if t < LUT_N:
+                    k = int(t)
+                    acc += _LUT[k] + (t - k) * (_LUT[k + 1] - _LUT[k])
         out[p] = acc / max(B, 1)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def score_offsets(field, origin, res, sigma, centre, genes, points, prior, w_xy, w_th):
+    """Poses ``centre`` + ``genes`` (P, 3) and their score: mean likelihood
+    (:func:`score_poses`) minus the motion prior w_xy·|xy − prior_xy|² + w_θ·(θ − prior_θ)²
+    (heading difference wrapped) — one call per generation of the pose search."""
+    poses = np.empty_like(genes)
+    for p in range(genes.shape[0]):
+        for a in range(3):
+            poses[p, a] = centre[a] + genes[p, a]
+    out = score_poses(field, origin, res, sigma, poses, points)
+    if w_xy != 0.0 or w_th != 0.0:
+        for p in range(genes.shape[0]):
+            d0 = poses[p, 0] - prior[0]
+            d1 = poses[p, 1] - prior[1]
+            d2 = poses[p, 2] - prior[2]
+            d2 = math.atan2(math.sin(d2), math.cos(d2))
+            out[p] -= w_xy * (d0 * d0 + d1 * d1) + w_th * d2 * d2
+    return poses, out
 
 
 @numba.njit(cache=True, nogil=True)

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from evoslam.evolve.ga import ranks
 from evoslam.evolve.operators import tournament
-from evoslam.online.kernels import gauss_newton, score_poses
+from evoslam.online.kernels import gauss_newton, score_offsets, score_poses
 from evoslam.online.submap import Field
 
 Array = NDArray[np.float64]
@@ -40,15 +40,6 @@ class Search:
     w_th: float = 0.0
     tau: float = 0.5  # HOM resampling temperature (units of the particles' std)
     particles: int = 2  # HOM Nmutation
-
-
-def objective(fld: Field, points: Array, poses: Array, prior: Array, w_xy: float,
-              w_th: float) -> Array:
-    """Score of candidate poses (P, 3): mean likelihood minus the motion prior."""
-    like = score_poses(fld.values, fld.origin, fld.res, fld.sigma, poses, points)
-    d = poses - prior
-    d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
-    return like - w_xy * (d[:, 0] ** 2 + d[:, 1] ** 2) - w_th * d[:, 2] ** 2
 
 
 @dataclass(frozen=True)
@@ -81,11 +72,16 @@ def evolve(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
            rng: np.random.Generator) -> Found:
     """The best pose of the search around ``centre`` (see :class:`Found`)."""
     P, b = s.population, s.window
-    archive: list[tuple[Array, Array]] = []
+    archive: list[tuple[Array, Array]] = []  # every candidate scored: poses, scores
+    c0 = np.asarray(centre, dtype=np.float64)
+    p0 = np.asarray(prior, dtype=np.float64)
+    pts = np.ascontiguousarray(points, dtype=np.float64)
 
     def score(genes: Array) -> Array:
-        f = objective(fld, points, centre + genes, prior, s.w_xy, s.w_th)
-        archive.append((genes.copy(), f))
+        poses, f = score_offsets(fld.values, fld.origin, fld.res, fld.sigma, c0,
+                                 np.ascontiguousarray(genes), pts, p0, float(s.w_xy),
+                                 float(s.w_th))
+        archive.append((poses, f))
         return f
 
     pop = rng.uniform(-1.0, 1.0, (P, 3)) * b
@@ -129,7 +125,7 @@ def evolve(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
         fit = np.concatenate([fit[best][None], kf])
     best = int(np.argmax(fit))
     return Found(centre + pop[best], float(fit[best]), evals,
-                 centre + np.concatenate([a for a, _ in archive]),
+                 np.concatenate([a for a, _ in archive]),
                  np.concatenate([f for _, f in archive]))
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -36,6 +37,7 @@ Array = NDArray[np.float64]
 # a match with fewer informative points than this is no match at all
 MIN_POINTS = 6
 UNKNOWN = np.diag([1e4, 1e4, 1e2])  # the covariance of "no information"
+CAP = float(UNKNOWN.max())
 FAN = 8  # translation directions the score profile is probed in
 _A = np.arange(FAN) * np.pi / FAN
 DIRS = np.array([[np.cos(a), np.sin(a), 0.0] for a in _A] + [[0.0, 0.0, 1.0]])
@@ -70,19 +72,78 @@ def assess(fld: Field, points: Array, pose: Array, sigma: float, kappa: float,
     share f of its value, the match holds at most the information of
     (f − min_drop) / (1 − min_drop) of its points with full slopes along that direction:
     none below ``min_drop`` (a profile that flat is the ripple of the fields, not a
-    feature), all of it for a fall to zero."""
-    J, e, w, ok = _jacobians(fld, points, pose)
-    n = int(ok.sum())
+    feature), all of it for a fall to zero. Compiled in one piece (:func:`_assess`): it
+    runs for every match and, in the final pass, for every scan."""
+    cov, n = _assess(fld.values, np.asarray(fld.origin, dtype=np.float64), float(fld.res),
+                     float(fld.sigma), np.ascontiguousarray(points, dtype=np.float64),
+                     np.asarray(pose, dtype=np.float64), float(sigma), float(kappa),
+                     np.asarray(floor, dtype=np.float64), float(probe[0]), float(probe[1]),
+                     float(min_drop))
+    return describe(cov, int(n))
+
+
+@numba.njit(cache=True, nogil=True)
+def _invert(m):
+    """:func:`invert`, compiled."""
+    vals, vecs = np.linalg.eigh(0.5 * (m + m.T))
+    inv = 1.0 / np.maximum(vals, 1.0 / CAP)
+    return (vecs * inv) @ vecs.T
+
+
+@numba.njit(cache=True, nogil=True)
+def _assess(values, origin, res, fsigma, points, pose, sigma, kappa, floor, probe_xy,
+            probe_th, min_drop):
+    """The covariance of :func:`assess` and the number of informative points. The profile
+    widens the covariance along its flattest translation direction, the one across it, and
+    the heading, to at least the inverse of the profile's information. Where the directions
+    are correlated this leaves more information along them than a cut in information form
+    would; that cut was measured and was worse (MIT CSAIL seeds 1-3: 0.0290-0.0299 m against
+    0.0287-0.0294 m)."""
+    J, e, w, ok = jacobians(values, origin, res, fsigma, pose, points)
+    n = 0
+    H = np.zeros((3, 3))
+    r2 = 0.0
+    rr = 0.0
+    for b in range(len(ok)):
+        if ok[b]:
+            n += 1
+            r2 += w[b] * e[b] * e[b]
+            rr += points[b, 0] ** 2 + points[b, 1] ** 2
+            for a in range(3):
+                for c in range(3):
+                    H[a, c] += w[b] * J[b, a] * J[b, c]
     if n < MIN_POINTS:
-        return describe(UNKNOWN.copy(), n)
-    J, e, w = J[ok], e[ok], w[ok]
-    cov, s2 = covariance((J * w[:, None]).T @ J, float(np.sum(w * e * e)), n, sigma, kappa,
-                         floor)
-    if probe[0] > 0:
-        full = n / (kappa * s2)  # the information of all points with unit slopes [1/m²]
-        r2 = float(np.mean(np.sum(np.asarray(points)[ok] ** 2, axis=1)))  # for the heading
-        cov = bounded(cov, fld, points, pose, probe, min_drop, full, full * r2)
-    return describe(cov, n)
+        return UNKNOWN.copy(), n
+    s2 = max(r2 / max(n - 3, 1), sigma * sigma)
+    cov = _invert(H / (kappa * s2)) + np.diag(floor**2)
+    if probe_xy <= 0:
+        return cov, n
+    # the profile: the mean likelihood at ± the probe along each direction, and at the pose
+    full = n / (kappa * s2)
+    fulls = (full, full, full * rr / n)
+    step = DIRS * np.array([probe_xy, probe_xy, probe_th])
+    m = DIRS.shape[0]
+    probes = np.empty((2 * m + 1, 3))
+    probes[:m] = pose + step
+    probes[m:2 * m] = pose - step
+    probes[2 * m] = pose
+    s = score_poses(values, origin, res, fsigma, probes, points)
+    base = max(s[2 * m], 1e-9)
+    fall = np.empty(m)
+    for k in range(m):
+        f = min(max((base - 0.5 * (s[k] + s[m + k])) / base, 0.0), 1.0)
+        fall[k] = min(max((f - min_drop) / max(1.0 - min_drop, 1e-9), 0.0), 1.0)
+    j = int(np.argmin(fall[:FAN]))
+    for t in range(3):
+        k = (j, (j + FAN // 2) % FAN, FAN)[t]
+        v = DIRS[k]
+        var = v @ cov @ v
+        least = 1.0 / max(fall[k] * fulls[t], 1.0 / UNKNOWN[0, 0])
+        if k == FAN:
+            least = min(least, UNKNOWN[2, 2])
+        if var < least:
+            cov = cov + (least - var) * np.outer(v, v)
+    return cov, n
 
 
 def covariance(H: Array, r2: float, n: int, sigma: float, kappa: float, floor: Array
@@ -91,48 +152,6 @@ def covariance(H: Array, r2: float, n: int, sigma: float, kappa: float, floor: A
     weighted squares sum to ``r2`` (σ̂² = r2 / (n − 3), at least ``sigma``²); and σ̂²."""
     s2 = max(r2 / max(n - 3, 1), sigma * sigma)
     return invert(H / (kappa * s2)) + np.diag(np.asarray(floor, dtype=np.float64) ** 2), s2
-
-
-def _jacobians(fld: Field, points: Array, pose: Array) -> tuple[Array, Array, Array, NDArray]:
-    return jacobians(fld.values, np.asarray(fld.origin, dtype=np.float64), float(fld.res),
-                     float(fld.sigma), np.asarray(pose, dtype=np.float64),
-                     np.ascontiguousarray(points, dtype=np.float64))
-
-
-def profile(fld: Field, points: Array, pose: Array, probe: tuple[float, float]
-            ) -> tuple[Array, Array]:
-    """The probe directions (FAN + 1, 3) — eight translations, then the heading — and the
-    share by which the mean likelihood of ``points`` falls there (mean of both sides)."""
-    dirs = DIRS
-    step = dirs * np.array([probe[0], probe[0], probe[1]])
-    probes = np.concatenate([pose + step, pose - step, np.asarray(pose)[None]])
-    s = score_poses(fld.values, np.asarray(fld.origin, dtype=np.float64), float(fld.res),
-                    float(fld.sigma), probes, np.ascontiguousarray(points, dtype=np.float64))
-    n = len(dirs)
-    base = max(float(s[-1]), 1e-9)
-    return dirs, np.clip((base - 0.5 * (s[:n] + s[n:2 * n])) / base, 0.0, 1.0)
-
-
-def bounded(cov: Array, fld: Field, points: Array, pose: Array, probe: tuple[float, float],
-            min_drop: float, full_xy: float, full_theta: float) -> Array:
-    """``cov`` widened so that along the flattest translation direction of the profile, the
-    one across it, and the heading, its variance is at least the inverse of the profile's
-    information (see :func:`assess`). Where the directions are correlated this leaves more
-    information along them than a cut in information form would; that cut was measured
-    and was worse (MIT CSAIL seeds 1-3: 0.0290-0.0299 m against 0.0287-0.0294 m)."""
-    dirs, fall = profile(fld, points, pose, probe)
-    fall = np.clip((fall - min_drop) / max(1.0 - min_drop, 1e-9), 0.0, 1.0)
-    j = int(np.argmin(fall[:FAN]))
-    out = cov.copy()
-    for k, full in ((j, full_xy), ((j + FAN // 2) % FAN, full_xy), (FAN, full_theta)):
-        v = dirs[k]
-        var = float(v @ out @ v)
-        least = 1.0 / max(fall[k] * full, 1.0 / UNKNOWN[0, 0])
-        if k == FAN:
-            least = min(least, UNKNOWN[2, 2])
-        if var < least:
-            out += (least - var) * np.outer(v, v)
-    return out
 
 
 def keep_constrained(moved: Array, start: Array, match: Quality, start_cov: Array) -> Array:
@@ -154,10 +173,7 @@ def describe(cov: Array, points: int = 0) -> Quality:
 def invert(m: Array) -> Array:
     """Inverse of a symmetric information or covariance matrix, eigenvalues clamped so that
     a direction without information gets the variance of "no information", not infinity."""
-    vals, vecs = np.linalg.eigh(0.5 * (m + m.T))
-    cap = float(UNKNOWN.max())
-    inv = 1.0 / np.clip(vals, 1.0 / cap, None)
-    return (vecs * inv) @ vecs.T
+    return _invert(np.ascontiguousarray(m, dtype=np.float64))
 
 
 def fuse(a: Array, b: Array) -> Array:

@@ -9,8 +9,10 @@ the small cropped grid) and a free-space mask from ray casting its scans.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
@@ -33,40 +35,97 @@ class Field:
     sigma: float
 
 
+@numba.njit(cache=True, nogil=True)
 def densify(points: Array, step: float, gap: float, max_gap: float = 0.0,
             tol: float = 1.0) -> Array:
     """The points (K, 2) of a scan plus points every ``step`` on the segments joining
     neighbours closer than ``gap`` (a wall seen as a polyline, not a row of dots), and on
     the longer ones, up to ``max_gap``, whose neighbours on both sides continue their line
     within ``tol`` (a wall seen at a grazing angle: its returns lie far apart on it)."""
-    if len(points) < 2:
+    K = len(points)
+    if K < 2:
         return points
-    d = np.diff(points, axis=0)
-    length = np.hypot(d[:, 0], d[:, 1])
-    join = length < gap
-    if max_gap > gap and len(points) >= 4:
-        join[1:-1] |= (length[1:-1] < max_gap) & collinear(points, tol)
-    n = np.where(join, np.ceil(length / step).astype(np.int64), 0)
-    seg = np.repeat(np.arange(len(d)), n)
-    if len(seg) == 0:
+    counts = np.zeros(K - 1, dtype=np.int64)
+    for i in range(K - 1):
+        length = math.hypot(points[i + 1, 0] - points[i, 0], points[i + 1, 1] - points[i, 1])
+        join = length < gap
+        if not join and max_gap > gap and K >= 4 and 1 <= i <= K - 3 and length < max_gap:
+            join = collinear(points, i, tol)
+        if join:
+            counts[i] = math.ceil(length / step)
+    total = counts.sum()
+    if total == 0:
         return points
-    t = (np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(np.maximum(n, 1), n)
-    extra = points[seg] + t[:, None] * d[seg]
-    return np.ascontiguousarray(np.concatenate([points, extra]))
+    out = np.empty((K + total, 2))
+    out[:K] = points
+    q = K
+    for i in range(K - 1):
+        n = counts[i]
+        for j in range(n):
+            t = j / n
+            out[q, 0] = points[i, 0] + t * (points[i + 1, 0] - points[i, 0])
+            out[q, 1] = points[i, 1] + t * (points[i + 1, 1] - points[i, 1])
+            q += 1
+    return out
 
 
-def collinear(points: Array, tol: float) -> NDArray[np.bool_]:
-    """For each inner segment (p_i, p_i+1), i = 1 … K−3: do p_i−1 and p_i+2 lie within
-    ``tol`` of its line, before and after it?"""
-    a, b = points[1:-2], points[2:-1]
-    u = b - a
-    u /= np.maximum(np.hypot(u[:, 0], u[:, 1]), 1e-12)[:, None]
-    before, after = points[:-3] - a, points[3:] - b
-    cross = np.abs(u[:, 0] * before[:, 1] - u[:, 1] * before[:, 0])
-    cross2 = np.abs(u[:, 0] * after[:, 1] - u[:, 1] * after[:, 0])
-    ahead = (u * before).sum(1) < 0
-    ahead2 = (u * after).sum(1) > 0
-    return (cross <= tol) & (cross2 <= tol) & ahead & ahead2
+@numba.njit(cache=True, nogil=True)
+def collinear(points: Array, i: int, tol: float) -> bool:
+    """For the segment (p_i, p_i+1), 1 ≤ i ≤ K−3: do p_i−1 and p_i+2 lie within ``tol`` of
+    its line, before and after it?"""
+    ax, ay = points[i, 0], points[i, 1]
+    bx, by = points[i + 1, 0], points[i + 1, 1]
+    ux, uy = bx - ax, by - ay
+    norm = max(math.hypot(ux, uy), 1e-12)
+    ux, uy = ux / norm, uy / norm
+    px, py = points[i - 1, 0] - ax, points[i - 1, 1] - ay
+    qx, qy = points[i + 2, 0] - bx, points[i + 2, 1] - by
+    return (abs(ux * py - uy * px) <= tol and abs(ux * qy - uy * qx) <= tol
+            and ux * px + uy * py < 0 and ux * qx + uy * qy > 0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _insert(hits, misses, values, box, ends, is_hit, local, origin, res, radius, gap,
+            max_gap, tol, bridge, splat_now):
+    """:meth:`Submap.insert` compiled: cast the beams, grow the box of touched cells, join
+    the returns (:func:`densify`; with ``bridge`` the joins count as hits, one per cell),
+    and splat them into the field unless it is about to be rebuilt."""
+    c = math.cos(local[2])
+    s = math.sin(local[2])
+    B = ends.shape[0]
+    cells = np.empty((1, B, 2))
+    for b in range(B):
+        cells[0, b, 0] = (c * ends[b, 0] - s * ends[b, 1] + local[0] - origin[0]) / res
+        cells[0, b, 1] = (s * ends[b, 0] + c * ends[b, 1] + local[1] - origin[1]) / res
+    sensor = np.empty((1, 2))
+    sensor[0, 0] = (local[0] - origin[0]) / res
+    sensor[0, 1] = (local[1] - origin[1]) / res
+    cast_scans(hits, misses, sensor, cells, is_hit.reshape(1, B))
+    lo_x = lo_y = np.inf
+    hi_x = hi_y = -np.inf
+    for b in range(-1, B):
+        x = sensor[0, 0] if b < 0 else cells[0, b, 0]
+        y = sensor[0, 1] if b < 0 else cells[0, b, 1]
+        lo_x, lo_y, hi_x, hi_y = min(lo_x, x), min(lo_y, y), max(hi_x, x), max(hi_y, y)
+    box[0] = min(box[0], math.floor(lo_y))
+    box[1] = min(box[1], math.floor(lo_x))
+    box[2] = max(box[2], math.floor(hi_y))
+    box[3] = max(box[3], math.floor(hi_x))
+    ret = np.ascontiguousarray(cells[0][is_hit])
+    dense = densify(ret, 0.5, gap, max_gap, tol)
+    if bridge and len(dense) > len(ret):
+        n = hits.shape[0]
+        flat = hits.reshape(-1)
+        seen = set()
+        for k in range(len(ret), len(dense)):
+            ex = math.floor(dense[k, 0])
+            ey = math.floor(dense[k, 1])
+            if 0 <= ex < n and 0 <= ey < n:
+                seen.add(ey * n + ex)
+        for q in seen:
+            flat[q] += 1
+    if splat_now:
+        splat(values, dense, res, radius)
 
 
 def occupied(hits: NDArray[np.int32], misses: NDArray[np.int32]) -> NDArray[np.bool_]:
@@ -137,28 +196,15 @@ class Submap:
         """
         local = self.to_local(pose)
         f = self.fine
-        cells = (geometry.transform_points(local, ends) - f.origin) / f.res
-        sensor = (local[:2] - f.origin) / f.res
-        cast_scans(self.hits, self.misses, sensor[None], cells[None], is_hit[None])
-        lo = np.floor(np.minimum(cells.min(0), sensor)).astype(np.int64)
-        hi = np.floor(np.maximum(cells.max(0), sensor)).astype(np.int64)
-        self.box = np.concatenate([np.minimum(self.box[:2], lo[::-1]),
-                                   np.maximum(self.box[2:], hi[::-1])])
+        rebuild = (len(self.nodes) + 1) % self.refresh == 0
+        _insert(self.hits, self.misses, f.values, self.box, np.ascontiguousarray(ends),
+                np.ascontiguousarray(is_hit), local, f.origin, f.res, self.radius,
+                self.gap / f.res, self.bridge / f.res, self.bridge_tol / f.res,
+                self.bridge > 0, not rebuild)
         self.nodes.append(node)
         self.local_poses.append(local)
-        ret = cells[is_hit]
-        dense = densify(ret, 0.5, self.gap / f.res, self.bridge / f.res, self.bridge_tol / f.res)
-        if self.bridge > 0 and len(dense) > len(ret):
-            # the joins count as returns, so the wall stays whole when the field is rebuilt
-            # from the occupied cells (one count per cell and scan)
-            ex = np.floor(dense[len(ret):]).astype(np.intp)
-            n = self.hits.shape[0]
-            ok = (ex >= 0).all(1) & (ex < n).all(1)
-            self.hits.ravel()[np.unique(ex[ok, 1] * n + ex[ok, 0])] += 1
-        if len(self.nodes) % self.refresh == 0:
+        if rebuild:
             self._rebuild()
-        else:
-            splat(f.values, dense, f.res, self.radius)
 
     def _rebuild(self) -> None:
         f = self.fine
