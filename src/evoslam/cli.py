@@ -149,7 +149,7 @@ def run(
     out: Annotated[Path | None, typer.Option(help="Results folder [default: "
                                                   "results/<UTC time>/, results/latest]")] = None,
     config: Annotated[Path | None, typer.Option(help="TOML settings file")] = None,
-    seed: Annotated[int | None, typer.Option(help="Random seed")] = None,
+    seed: Annotated[int | None, typer.Option(help="Random seed", min=0)] = None,
     threads: Annotated[int | None, typer.Option(
         help="Cores to use [default: 0, all (NUMBA_NUM_THREADS); worker processes from "
              "3 cores up, or when given]")] = None,
@@ -384,7 +384,7 @@ def eval_(
 def simulate(
     world: Annotated[str, typer.Option(help="Built-in world name or a floor plan / PGM / PNG "
                                             "file")] = "thesis",
-    seed: Annotated[int, typer.Option(help="Random seed")] = 1,
+    seed: Annotated[int, typer.Option(help="Random seed", min=0)] = 1,
     out: Annotated[Path | None, typer.Option(help="Output folder")] = None,
     config: Annotated[Path | None, typer.Option(help="TOML simulator settings")] = None,
 ) -> None:
@@ -405,7 +405,7 @@ def simulate(
 def demo(
     out: Annotated[Path | None, typer.Option(help="Output folder [default: results/<UTC "
                                                   "time>/]")] = None,
-    seed: Annotated[int, typer.Option(help="Random seed")] = 1,
+    seed: Annotated[int, typer.Option(help="Random seed", min=0)] = 1,
 ) -> None:
     """Simulate the thesis world, run the best available method, evaluate it against the truth."""
     from evoslam.config import RunConfig

@@ -12,11 +12,14 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from evoslam.errors import ConfigError
+from evoslam.errors import ConfigError, InputError
+from evoslam.io.files import read_text
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    # no setting is infinite or NaN: a limit that is never reached is not a setting, and
+    # config.toml (TOML has no inf in every reader) must hold every setting of a run
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class LogConfig(_Model):
@@ -427,7 +430,7 @@ class RunConfig(_Model):
     method: Literal["odometry", "ga", "hom", "rmhc", "pf", "de", "es", "lbgaom"] = "hom"
     """Default: hom for the online pipeline, odometry for the path pipeline."""
     pipeline: Literal["online", "path"] = "online"
-    seed: int = 1
+    seed: int = Field(1, ge=0, lt=2**63)
     threads: int = Field(0, ge=0)
     """Cores a run keeps busy (numba's threads and evoslam's worker processes); 0: all that
     numba may use (``NUMBA_NUM_THREADS``, by default every core); more than that: that
@@ -495,9 +498,11 @@ def read_toml(path: str | Path) -> dict[str, Any]:
     """A TOML file as a dict; a missing or malformed file is a ConfigError naming it."""
     p = Path(path)
     try:
-        return tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: file not found") from None
+        text = read_text(p, "TOML file")
+    except InputError as exc:
+        raise ConfigError(str(exc)) from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML ({exc})") from None
 

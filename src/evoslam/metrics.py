@@ -17,7 +17,7 @@ from scipy import ndimage
 
 from evoslam import geometry
 from evoslam.errors import InputError
-from evoslam.io.carmen import open_text
+from evoslam.io.files import number, text_lines
 from evoslam.io.mapfile import FREE, MapImage
 from evoslam.log import OdometryStream, nearest_index
 
@@ -37,22 +37,21 @@ class Relations:
 def read_relations(path: str | Path) -> Relations:
     """Read ``t1 t2 x y z roll pitch yaw`` lines (``#`` comments allowed)."""
     rows = []
-    with open_text(path) as fh:
-        for lineno, text in enumerate(fh, start=1):
-            fields = text.split("#", 1)[0].split()
-            if not fields:
-                continue
-            if len(fields) != 8:
-                raise InputError(f"relation has {len(fields)} fields, expected 8 "
-                                 "(t1 t2 x y z roll pitch yaw)", path, lineno)
-            try:
-                v = [float(f) for f in fields]
-            except ValueError:
-                raise InputError("relation holds a field that is not a number", path,
-                                 lineno) from None
-            if not np.all(np.isfinite(v)):
-                raise InputError("relation holds a NaN or infinite value", path, lineno)
-            rows.append(v)
+    for lineno, text in text_lines(path, "relations file"):
+        fields = text.split("#", 1)[0].split()
+        if not fields:
+            continue
+        if len(fields) != 8:
+            raise InputError(f"relation has {len(fields)} fields, expected 8 "
+                             "(t1 t2 x y z roll pitch yaw)", path, lineno)
+        try:
+            v = [number(f) for f in fields]
+        except ValueError:
+            raise InputError("relation holds a field that is not a number", path,
+                             lineno) from None
+        if not np.all(np.isfinite(v)):
+            raise InputError("relation holds a NaN or infinite value", path, lineno)
+        rows.append(v)
     if not rows:
         raise InputError("no relations in file", path)
     a = np.array(rows)

@@ -206,10 +206,13 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
         raise ConfigError(f"{src}: unknown key(s) {sorted(unknown)}; expected "
                           f"{sorted(TOP_KEYS)}")
     runs, seed = data.get("runs", 5), data.get("seed", 1)
-    if not isinstance(runs, int) or runs < 1:
+    if not isinstance(runs, int) or isinstance(runs, bool) or runs < 1:
         raise ConfigError(f"{src}: runs must be a whole number ≥ 1, not {runs!r}")
-    if not isinstance(seed, int):
-        raise ConfigError(f"{src}: seed must be a whole number, not {seed!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**63:
+        raise ConfigError(f"{src}: seed must be a whole number ≥ 0, not {seed!r}")
+    for key in ("name", "description"):
+        if key in data and not isinstance(data[key], str):
+            raise ConfigError(f"{src}: {key} must be a string, not {data[key]!r}")
     base: dict[str, Any] = {}
     for k, v in _flatten(data.get("base", {})).items():
         if k in BASE_EXTRA:

@@ -27,23 +27,20 @@ otherwise, which keep every scan's own angles.
 
 from __future__ import annotations
 
-import gzip
-import io
 import math
 import os
 import warnings
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
-from typing import TextIO
 
 import numpy as np
 from numpy.typing import NDArray
 
 from evoslam import geometry
 from evoslam.errors import InputError, InputWarning
+from evoslam.io.files import all_numbers, is_number, number, text_lines
 from evoslam.log import Log, OdometryStream, geometry_note, pad_rows
 
 Array = NDArray[np.float64]
@@ -108,18 +105,7 @@ class OdomRecord:
     pose: Array
 
 
-def open_text(path: str | Path) -> TextIO:
-    """Open a plain or gzip-compressed text file (by magic bytes, not by name)."""
-    p = Path(path)
-    if not p.exists():
-        raise InputError("file not found", p)
-    if p.is_dir():
-        raise InputError("is a directory, expected a log file", p)
-    with open(p, "rb") as fh:
-        magic = fh.read(2)
-    if magic == b"\x1f\x8b":
-        return io.TextIOWrapper(gzip.open(p, "rb"), encoding="utf-8", errors="replace")
-    return open(p, encoding="utf-8", errors="replace")
+MAX_READING = 1000.0  # [m] a range reading beyond this is no reading of a real laser
 
 
 class _Line:
@@ -133,7 +119,7 @@ class _Line:
 
     def number(self, i: int, what: str) -> float:
         try:
-            v = float(self.fields[i])
+            v = number(self.fields[i])
         except (ValueError, IndexError):
             raise self.fail(f"{self.fields[0]} field {i} ({what}) is "
                             f"{self._show(i)}, expected a number") from None
@@ -144,6 +130,8 @@ class _Line:
 
     def count(self, i: int, what: str) -> int:
         try:
+            if not self.fields[i].isascii() or "_" in self.fields[i]:
+                raise ValueError(self.fields[i])
             v = int(self.fields[i])
         except (ValueError, IndexError):
             raise self.fail(f"{self.fields[0]} field {i} ({what}) is {self._show(i)}, "
@@ -152,18 +140,28 @@ class _Line:
             raise self.fail(f"{self.fields[0]} field {i} ({what}) is {v}, expected >= 0")
         return v
 
+    def beams(self, i: int) -> int:
+        """The number of range readings (field ``i``): at least one."""
+        n = self.count(i, "num_readings")
+        if n == 0:
+            raise self.fail(f"{self.fields[0]} has 0 range readings, expected at least one "
+                            "beam")
+        return n
+
     def ranges(self, start: int, n: int) -> Array:
         try:
+            if not all_numbers(self.fields[start:start + n]):
+                raise ValueError
             r = np.array(self.fields[start:start + n], dtype=np.float64)
         except ValueError:
-            bad = next(j for j in range(n) if not _is_float(self.fields[start + j]))
+            bad = next(j for j in range(n) if not is_number(self.fields[start + j]))
             raise self.fail(f"range reading {bad + 1} is {self._show(start + bad)}, "
                             "expected a number") from None
-        bad = np.flatnonzero(~np.isfinite(r) | (r < 0))
+        bad = np.flatnonzero(~np.isfinite(r) | (r < 0) | (r > MAX_READING))
         if bad.size:
             j = int(bad[0])
-            raise self.fail(f"range reading {j + 1} is {self.fields[start + j]}, "
-                            "expected a finite non-negative number")
+            raise self.fail(f"range reading {j + 1} is {self.fields[start + j]}, expected a "
+                            f"finite number in [0, {MAX_READING:g}] m (no laser sees farther)")
         return r
 
     def pose(self, i: int, what: str) -> Array:
@@ -178,16 +176,8 @@ class _Line:
         return repr(self.fields[i]) if i < len(self.fields) else "missing"
 
 
-def _is_float(s: str) -> bool:
-    try:
-        float(s)
-    except ValueError:
-        return False
-    return True
-
-
 def _parse_flaser(ln: _Line) -> LaserRecord:
-    n = ln.count(1, "num_readings")
+    n = ln.beams(1)
     ln.need(n + 11, f"{ln.fields[0]} {n} then {n} ranges, x y θ, odom x y θ, timestamp, "
                     "hostname, logger timestamp")
     ranges = ln.ranges(2, n)
@@ -204,7 +194,7 @@ def _laser_header(ln: _Line) -> tuple[float, float, float, float]:
 
 def _parse_robotlaser(ln: _Line) -> LaserRecord:
     start, fov, res, max_range = _laser_header(ln)
-    n = ln.count(8, "num_readings")
+    n = ln.beams(8)
     nr = ln.count(9 + n, "num_remissions") if len(ln.fields) > 9 + n else 0
     ln.need(n + nr + 24, f"{ln.fields[0]} header, {n} ranges, {nr} remissions, laser pose, "
                          "robot pose, 5 velocity fields, timestamp, hostname, logger timestamp")
@@ -218,7 +208,7 @@ def _parse_robotlaser(ln: _Line) -> LaserRecord:
 
 def _parse_rawlaser(ln: _Line) -> LaserRecord:
     start, fov, res, max_range = _laser_header(ln)
-    n = ln.count(8, "num_readings")
+    n = ln.beams(8)
     nr = ln.count(9 + n, "num_remissions") if len(ln.fields) > 9 + n else 0
     ln.need(n + nr + 13, f"{ln.fields[0]} header, {n} ranges, {nr} remissions, timestamp, "
                          "hostname, logger timestamp")
@@ -258,31 +248,21 @@ def iter_records(path: str | Path) -> Iterator[LaserRecord | OdomRecord]:
     ends early) keeps every complete line before the cut, with an :class:`InputWarning`.
     """
     spath = str(path)
-    lineno = 0
-    with open_text(path) as fh:
+    for lineno, text in text_lines(path, "CARMEN log"):
+        fields = text.split()
+        if not fields or fields[0].startswith("#"):
+            continue
         try:
-            for lineno, text in enumerate(fh, start=1):
-                fields = text.split()
-                if not fields or fields[0].startswith("#"):
-                    continue
-                try:
-                    rec = _record(_Line(spath, lineno, fields))
-                except InputError:
-                    if text.endswith("\n"):
-                        raise
-                    warnings.warn(InputWarning(
-                        f"{spath}:{lineno}: the log ends mid-line; its partial last line is "
-                        "ignored"), stacklevel=2)
-                    return
-                if rec is not None:
-                    yield rec
-        except EOFError:
+            rec = _record(_Line(spath, lineno, fields))
+        except InputError:
+            if text.endswith("\n"):
+                raise
             warnings.warn(InputWarning(
-                f"{spath}:{lineno}: the compressed data ends here (truncated .gz); the lines "
-                "before are used"), stacklevel=2)
-        except (gzip.BadGzipFile, zlib.error) as exc:
-            raise InputError(f"compressed data breaks after this line ({exc}); the .gz file "
-                             "is corrupt", spath, lineno) from None
+                f"{spath}:{lineno}: the log ends mid-line; its partial last line is "
+                "ignored"), stacklevel=2)
+            return
+        if rec is not None:
+            yield rec
 
 
 def infer_max_range(ranges: Array) -> float:

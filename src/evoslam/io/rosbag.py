@@ -32,6 +32,7 @@ import numpy as np
 
 from evoslam import geometry
 from evoslam.errors import InputError
+from evoslam.io.carmen import MAX_READING
 from evoslam.log import Log, OdometryStream, geometry_note, pad_rows
 
 LASERSCAN = "sensor_msgs/msg/LaserScan"
@@ -124,6 +125,28 @@ def _mount(mounts: dict[str, tuple[str, Any]], laser: str, base: str) -> np.ndar
     return None
 
 
+def _check_scan(msg: Any, k: int, topic: str, source: str) -> None:
+    """A LaserScan whose geometry can place its beams, or an InputError naming it."""
+    where = f"message {k} of {topic}"
+
+    def bad(what: str) -> InputError:
+        return InputError(f"{where}: {what}", source)
+
+    if len(msg.ranges) == 0:
+        raise bad("a scan with no ranges, expected at least one beam")
+    if not (math.isfinite(msg.range_max) and 0 < msg.range_max <= MAX_READING):
+        raise bad(f"range_max is {msg.range_max}, expected a finite range in "
+                  f"(0, {MAX_READING:g}] m")
+    if not (math.isfinite(msg.range_min) and 0 <= msg.range_min < msg.range_max):
+        raise bad(f"range_min is {msg.range_min}, expected a finite range in "
+                  f"[0, range_max = {msg.range_max})")
+    if not (math.isfinite(msg.angle_increment) and msg.angle_increment != 0):
+        raise bad(f"angle_increment is {msg.angle_increment}, expected a finite non-zero angle")
+    if not (math.isfinite(msg.angle_min) and math.isfinite(msg.angle_max)):
+        raise bad(f"angle_min / angle_max are {msg.angle_min} / {msg.angle_max}, expected "
+                  "finite angles")
+
+
 def read_bag(path: str | Path, scan_topic: str | None = None, odom_topic: str | None = None,
              odom_source: str = "auto", odom_frame: str | None = None,
              base_frame: str | None = None) -> Log:
@@ -190,10 +213,15 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
         unstamped += ns == 0
         ns = ns or rec_ns
         if conn.topic == odom:
+            pose = _pose2d(msg.pose.pose.position, msg.pose.pose.orientation)
+            if not all(math.isfinite(v) for v in pose):
+                raise InputError(f"message {len(odo_ns) + 1} of {odom}: the pose holds a NaN "
+                                 "or infinite value, expected finite odometry", source)
             odo_ns.append(ns)
-            odo.append(_pose2d(msg.pose.pose.position, msg.pose.pose.orientation))
+            odo.append(pose)
             odo_child = odo_child or msg.child_frame_id.lstrip("/")
             continue
+        _check_scan(msg, len(scan_ns) + 1, scan, source)
         if first is None:
             first = msg
         scan_ns.append(ns)

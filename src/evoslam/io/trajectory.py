@@ -13,7 +13,8 @@ from numpy.typing import NDArray
 
 from evoslam import geometry
 from evoslam.errors import InputError
-from evoslam.io.carmen import atomic_write_text, open_text
+from evoslam.io.carmen import atomic_write_text
+from evoslam.io.files import number, text_lines
 
 Array = NDArray[np.float64]
 
@@ -40,23 +41,26 @@ def write_tum(path: str | Path, times: Array, poses: Array) -> None:
 def read_tum(path: str | Path) -> Trajectory:
     """Read a TUM file; the yaw is taken from the quaternion."""
     times, poses = [], []
-    with open_text(path) as fh:
-        for lineno, text in enumerate(fh, start=1):
-            fields = text.split()
-            if not fields or fields[0].startswith("#"):
-                continue
-            if len(fields) != 8:
-                raise InputError(f"TUM line has {len(fields)} fields, expected 8 "
-                                 "(t x y z qx qy qz qw)", path, lineno)
-            try:
-                v = np.array(fields, dtype=np.float64)
-            except ValueError:
-                raise InputError("TUM line holds a field that is not a number", path,
-                                 lineno) from None
-            if not np.all(np.isfinite(v)):
-                raise InputError("TUM line holds a NaN or infinite value", path, lineno)
-            times.append(v[0])
-            poses.append([v[1], v[2], geometry.quaternion_to_yaw(v[4:8])])
+    for lineno, text in text_lines(path, "TUM trajectory"):
+        fields = text.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        if len(fields) != 8:
+            raise InputError(f"TUM line has {len(fields)} fields, expected 8 "
+                             "(t x y z qx qy qz qw)", path, lineno)
+        try:
+            v = np.array([number(f) for f in fields], dtype=np.float64)
+        except ValueError:
+            raise InputError("TUM line holds a field that is not a number", path,
+                             lineno) from None
+        if not np.all(np.isfinite(v)):
+            raise InputError("TUM line holds a NaN or infinite value", path, lineno)
+        norm = float(np.linalg.norm(v[4:8]))
+        if not 0.9 < norm < 1.1:
+            raise InputError(f"TUM quaternion (qx qy qz qw) has norm {norm:.3g}, expected a "
+                             "unit quaternion", path, lineno)
+        times.append(v[0])
+        poses.append([v[1], v[2], geometry.quaternion_to_yaw(v[4:8])])
     if not times:
         raise InputError("no poses in TUM file", path)
     t = np.array(times)
