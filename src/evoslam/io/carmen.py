@@ -161,7 +161,8 @@ class _Line:
         if bad.size:
             j = int(bad[0])
             raise self.fail(f"range reading {j + 1} is {self.fields[start + j]}, expected a "
-                            f"finite number in [0, {MAX_READING:g}] m (no laser sees farther)")
+                            f"finite non-negative number of at most {MAX_READING:g} m (no "
+                            "laser sees farther)")
         return r
 
     def pose(self, i: int, what: str) -> Array:
