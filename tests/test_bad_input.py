@@ -6,6 +6,7 @@ from __future__ import annotations
 import gzip
 import os
 import shutil
+import socket
 
 import pytest
 
@@ -118,16 +119,97 @@ def test_a_replacement_killed_between_its_renames_is_undone(tmp_path):
     final.mkdir()
     (final / "metrics.json").write_text("{}")
     # what a kill between the two renames leaves: no R, its old copy under a dead pid
-    dead = 2**22 + 12345
+    dead = dead_pid()
+    mark = f"{socket.gethostname()} {dead}\n"
+    (final / results.MARK).write_text(mark)
     old = tmp_path / f".R.old-{dead}"
     os.replace(final, old)
     part = tmp_path / f".R.part-{dead}-abc"
     part.mkdir()
+    (part / results.MARK).write_text(mark)
+    # what is not evoslam's is never touched: a user's backup, a stray huge "pid"
+    mine = tmp_path / f".R.old-{dead + 1}"
+    mine.mkdir()
+    huge = tmp_path / ".R.part-99999999999999999999-x"
+    huge.mkdir()
+    (huge / results.MARK).write_text(mark)
     results.recover(final)
     assert (final / "metrics.json").exists() and not old.exists() and not part.exists()
+    assert mine.exists() and huge.exists()
+    shutil.rmtree(mine)
+    shutil.rmtree(huge)
     # and a replacement itself keeps exactly one R, the new one
     with results.results_folder(final) as tmp:
         (tmp / "new").write_text("x")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["R"]
     assert (final / "new").exists() and not (final / "metrics.json").exists()
     shutil.rmtree(final)
+
+
+def dead_pid() -> int:
+    """A pid no process has (the next free one after a child that has exited)."""
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                       capture_output=True, text=True, check=True)
+    return int(p.stdout)
+
+
+def test_a_folder_name_is_not_a_pattern(tmp_path):
+    other = tmp_path / ".xy.old-123"
+    other.mkdir()
+    (other / results.MARK).write_text(f"{socket.gethostname()} {dead_pid()}\n")
+    results.recover(tmp_path / "x?")
+    assert other.exists() and not (tmp_path / "x?").exists()
+
+
+def test_out_never_replaces_what_is_not_evoslams(cli, tmp_path):
+    mine = tmp_path / "Documents"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("years of work")
+    p = log(tmp_path)
+    clean_error(cli("run", p, "--pipeline", "path", "--out", mine), "not an evoslam results")
+    assert (mine / "thesis.tex").read_text() == "years of work"
+    # a simulation's folder is evoslam's, but it holds this run's log
+    sim = tmp_path / "S"
+    assert cli("simulate", "--out", sim).returncode == 0
+    clean_error(cli("run", sim / "log.clf", "--pipeline", "path", "--out", sim),
+                "holds an input")
+    assert (sim / "log.clf").exists()
+    # a link to nothing is refused before the run
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    clean_error(cli("run", p, "--pipeline", "path", "--out", tmp_path / "dangling"),
+                "link to nothing")
+
+
+def test_errors_of_the_work_are_not_blamed_on_the_results_folder(tmp_path):
+    with pytest.raises(FileNotFoundError), results.results_folder(tmp_path / "R"):
+        open(tmp_path / "missing")  # noqa: SIM115
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("line, needle", [
+    ("resolution: abc", "resolution is 'abc'"), ("resolution: 0", "resolution is 0"),
+    ("resolution: -0.05", "resolution is -0.05"), ("resolution: .nan", "resolution is nan"),
+    ("origin: zero", "origin is 'zero'"), ("negate: maybe", "negate is 'maybe'"),
+    ("occupied_thresh: 7", "occupied_thresh is 7")])
+def test_map_yaml_values_are_checked(tmp_path, line, needle):
+    import numpy as np
+
+    from evoslam.io.mapfile import MapImage, read_map, write_map
+
+    y = tmp_path / "m.yaml"
+    write_map(y, MapImage(np.zeros((4, 5), np.uint8), 0.05, np.zeros(2)))
+    fields = {"image": "m.pgm", "resolution": "0.05", "origin": "[0.0, 0.0, 0.0]",
+              "negate": "0"}
+    key, value = line.split(": ")
+    fields[key] = value
+    y.write_text("".join(f"{k}: {v}\n" for k, v in fields.items()))
+    with pytest.raises(InputError, match=f"{y}: {needle}"):
+        read_map(y)
+    y.write_bytes(b"image: m.pgm\nresolution: 0.05 # \xff\norigin: [0, 0, 0]\n")
+    with pytest.raises(InputError, match=f"{y}:2: .*UTF-8"):
+        read_map(y)
+    with pytest.raises(InputError, match="is a directory"):
+        read_map(tmp_path)

@@ -203,7 +203,8 @@ def run(
     lg = _read(log, cfg.log.model_dump())
     check_ready(lg, cfg)
     gt = find_truth(log, truth, truth_map)
-    with results_folder(out) as folder:
+    inputs = [p for p in (log, truth, truth_map, config) if p is not None]
+    with results_folder(out, inputs=inputs) as folder:
         with generation_progress(cfg) as progress:
             res = run_log(lg, cfg, gt, progress)
         with stage("writing results"):
@@ -392,7 +393,8 @@ def simulate(
     from evoslam.results import results_folder
     from evoslam.simulate import write_simulation
 
-    with results_folder(out) as folder, stage(f"simulating {world}"):
+    inputs = [p for p in (config, Path(world)) if p is not None and Path(p).exists()]
+    with results_folder(out, inputs=inputs) as folder, stage(f"simulating {world}"):
         res = write_simulation(folder, world, seed, config)
     final = out if out is not None else Path("results/latest").resolve()
     out_console.print(f"simulated {res.log.source}: {len(res.log)} scans, "

@@ -93,11 +93,11 @@ def text_lines(path: str | Path, what: str = "file", strict: bool = False
     try:
         with raw:
             while True:
-                line = raw.readline(MAX_LINE + 1)
+                line = raw.readline(MAX_LINE + 2)  # the line, its "\r\n", one byte more
                 if not line:
                     break
                 lineno += 1
-                if len(line) > MAX_LINE:
+                if len(line.rstrip(b"\r\n")) > MAX_LINE:
                     raise InputError(f"line longer than {MAX_LINE // 2**20} MiB; expected a "
                                      "text file of lines", p, lineno)
                 try:

@@ -7,6 +7,7 @@ Values: 254 free, 0 occupied, 205 unknown.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,7 @@ from PIL import Image, UnidentifiedImageError
 
 from evoslam.errors import InputError
 from evoslam.io.carmen import atomic_write_text
+from evoslam.io.files import read_text, regular_file
 
 FREE, OCCUPIED, UNKNOWN = 254, 0, 205
 OCCUPIED_THRESH, FREE_THRESH = 0.65, 0.196
@@ -71,10 +73,8 @@ def write_map(path_yaml: str | Path, image: MapImage) -> None:
 def read_map(path_yaml: str | Path) -> MapImage:
     """Read a map_server YAML and its image into a :class:`MapImage` (trinary)."""
     path_yaml = Path(path_yaml)
-    if not path_yaml.exists():
-        raise InputError("file not found", path_yaml)
     try:
-        meta = yaml.safe_load(path_yaml.read_text())
+        meta = yaml.safe_load(read_text(path_yaml, "map YAML"))
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         raise InputError(f"not valid YAML ({exc})", path_yaml,
@@ -85,16 +85,40 @@ def read_map(path_yaml: str | Path) -> MapImage:
         if key not in meta:
             raise InputError(f"missing key {key!r} (map_server YAML needs image, resolution, "
                              "origin)", path_yaml)
-    img_path = path_yaml.parent / str(meta["image"])
+
+    def real(key: str, default: float | None = None, lo: float = -math.inf,
+             hi: float = math.inf, open_lo: bool = False) -> float:
+        v = meta.get(key, default)
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        if ok:
+            ok = (v > lo if open_lo else v >= lo) and v <= hi
+        if not ok:
+            span = f"{'(' if open_lo else '['}{lo:g}, {hi:g}]"
+            raise InputError(f"{key} is {v!r}, expected a finite number in {span}", path_yaml)
+        return float(v)
+
+    res = real("resolution", lo=0.0, hi=1e3, open_lo=True)
+    origin = meta["origin"]
+    if (not isinstance(origin, list) or len(origin) not in (2, 3) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in origin)):
+        raise InputError(f"origin is {origin!r}, expected [x, y, yaw] (finite numbers)",
+                         path_yaml)
+    negate = meta.get("negate", 0)
+    if negate not in (0, 1) or isinstance(negate, float):
+        raise InputError(f"negate is {negate!r}, expected 0 or 1", path_yaml)
+    occ_t = real("occupied_thresh", OCCUPIED_THRESH, 0.0, 1.0)
+    free_t = real("free_thresh", FREE_THRESH, 0.0, 1.0)
+    if not isinstance(meta["image"], str) or not meta["image"]:
+        raise InputError(f"image is {meta['image']!r}, expected a file name", path_yaml)
+    img_path = path_yaml.parent / meta["image"]
     try:
+        regular_file(img_path, "map image")
         raw = np.asarray(Image.open(img_path).convert("L"), dtype=np.float64) / 255.0
-    except (FileNotFoundError, UnidentifiedImageError, OSError) as exc:
+    except (UnidentifiedImageError, OSError, InputError) as exc:
         raise InputError(f"cannot read map image {img_path} ({exc})", path_yaml) from None
-    occ = raw if int(meta.get("negate", 0)) else 1.0 - raw
-    occ_t = float(meta.get("occupied_thresh", OCCUPIED_THRESH))
-    free_t = float(meta.get("free_thresh", FREE_THRESH))
+    occ = raw if negate else 1.0 - raw
     data = np.full(raw.shape, UNKNOWN, dtype=np.uint8)
     data[occ > occ_t] = OCCUPIED
     data[occ < free_t] = FREE
-    origin = np.asarray(meta["origin"], dtype=np.float64)[:2]
-    return MapImage(np.flipud(data).copy(), float(meta["resolution"]), origin)
+    return MapImage(np.flipud(data).copy(), res, np.asarray(origin[:2], dtype=np.float64))

@@ -88,7 +88,12 @@ def _seconds(ns: list[int]) -> np.ndarray:
 
 
 def _pose2d(position: Any, q: Any) -> tuple[float, float, float]:
-    return (position.x, position.y, float(geometry.quaternion_to_yaw([q.x, q.y, q.z, q.w])))
+    """x, y, yaw of a pose; the yaw is NaN for a quaternion far from unit length (e.g. all
+    zeros, which has no heading), so that the checks of finite poses catch it."""
+    norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+    yaw = float(geometry.quaternion_to_yaw([q.x, q.y, q.z, q.w])) if 0.9 < norm < 1.1 else \
+        math.nan
+    return (position.x, position.y, yaw)
 
 
 def _listing(types: dict[str, str]) -> str:
@@ -216,7 +221,8 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
             pose = _pose2d(msg.pose.pose.position, msg.pose.pose.orientation)
             if not all(math.isfinite(v) for v in pose):
                 raise InputError(f"message {len(odo_ns) + 1} of {odom}: the pose holds a NaN "
-                                 "or infinite value, expected finite odometry", source)
+                                 "or infinite value or a quaternion that is not of unit "
+                                 "length, expected finite odometry", source)
             odo_ns.append(ns)
             odo.append(pose)
             odo_child = odo_child or msg.child_frame_id.lstrip("/")
@@ -250,6 +256,11 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
                              f"transforms on /tf: {pairs}")
         odo_ns = [ns for ns, _ in tf_series[key]]
         odo = [p for _, p in tf_series[key]]
+        for j, pose in enumerate(odo):
+            if not all(math.isfinite(v) for v in pose):
+                raise InputError(f"transform {j + 1} of {key[0]} -> {key[1]} on /tf holds a "
+                                 "NaN or infinite value or a quaternion that is not of unit "
+                                 "length, expected finite odometry", source)
         base = key[1]
         notes.append(f"odometry from /tf {key[0]} -> {key[1]}: {len(odo)} samples")
     else:
@@ -290,6 +301,9 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
     mounts = {c: (p, series[0][1]) for (p, c), series in tf_series.items()} | static
     laser = first.header.frame_id.lstrip("/")
     laser_pose = _mount(mounts, laser, base)
+    if laser_pose is not None and not np.all(np.isfinite(laser_pose)):
+        raise InputError(f"the transform {base} -> {laser} holds a NaN or infinite value or a "
+                         "quaternion that is not of unit length", source)
     if laser_pose is None:
         notes.append(f"no transform {base} -> {laser} in /tf_static or /tf: laser pose zero")
         laser_pose = np.zeros(3)

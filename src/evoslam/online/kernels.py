@@ -43,7 +43,7 @@ def splat(field, cells, res, radius):
 
 
 # exp(−u²/2) tabulated for u in [0, LUT_TOP] (beyond it the likelihood is below 2e-8 and
-# counts as 0), read with linear interpolation (error below 1e-6): the scoring kernel's
+# counts as 0), read with linear interpolation (error at most 1.1e-6): the scoring kernel's
 # exp was half its time
 LUT_TOP = 6.0
 LUT_N = 2048

@@ -81,7 +81,7 @@ def evolve(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
         poses, f = score_offsets(fld.values, fld.origin, fld.res, fld.sigma, c0,
                                  np.ascontiguousarray(genes), pts, p0, float(s.w_xy),
                                  float(s.w_th))
-        archive.append((poses, f))
+        archive.append((poses, f.copy()))  # rmhc writes into the returned scores
         return f
 
     pop = rng.uniform(-1.0, 1.0, (P, 3)) * b
