@@ -21,7 +21,7 @@ SCAN = "FLASER 3 {r} 1 2 0 0 0 0 0 0 {t} h {t}\n"
 
 def clean_error(r, *needles: str) -> None:
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
-    assert r.stderr.startswith("error:") or "Error:" in r.stderr, r.stderr
+    assert "\nerror:" in "\n" + r.stderr or "Error:" in r.stderr, r.stderr  # one error line
     assert "Traceback" not in r.stderr, r.stderr
     for n in needles:
         assert n in r.stderr, (n, r.stderr)
@@ -213,3 +213,105 @@ def test_map_yaml_values_are_checked(tmp_path, line, needle):
         read_map(y)
     with pytest.raises(InputError, match="is a directory"):
         read_map(tmp_path)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("--resolution", "1e-4"), "--resolution"),
+    (("--resolution", "1e-300"), "--resolution"),
+    (("--config", "margin.toml"), "margin 1e+07"),
+    (("--config", "field.toml"), "field_resolution"),
+])
+def test_grids_are_checked_against_memory_before_the_run(cli, tmp_path, args, needle):
+    (tmp_path / "margin.toml").write_text("[grid]\nmargin = 1e7\n")
+    (tmp_path / "field.toml").write_text("[online]\nfield_resolution = 1e-4\n")
+    out = tmp_path / "R"
+    r = cli("run", log(tmp_path), "--out", out, *args, cwd=tmp_path)
+    clean_error(r, needle, "memory available")
+    assert not out.exists()
+
+
+def test_an_experiment_whose_every_run_fails_is_an_error(cli, tmp_path):
+    exp = tmp_path / "e.toml"
+    exp.write_text('name = "e"\nruns = 2\n[base]\nlog = "missing.clf"\npipeline = "path"\n'
+                   'method = "odometry"\n')
+    r = cli("experiment", exp, "--db", tmp_path / "e.db", "--workers", "1", cwd=tmp_path)
+    clean_error(r, "every run failed")
+    (tmp_path / "file").write_text("x")
+    clean_error(cli("experiment", exp, "--db", tmp_path / "file" / "e.db", cwd=tmp_path),
+                "cannot open the experiment database")
+
+
+def test_options_of_the_other_format_are_rejected(cli, tmp_path, datasets):
+    clean_error(cli("info", log(tmp_path), "--scan-topic", "/scan"), "--scan-topic")
+    clean_error(cli("info", datasets / "bags" / "mit-csail.orig.bag", "--laser", "FLASER"),
+                "--laser")
+
+
+def test_scans_out_of_time_order(cli, tmp_path):
+    p = tmp_path / "shuffled.clf"
+    p.write_text("".join(SCAN.format(r="1", t=t) for t in (1, 2, 5, 3, 4)))
+    r = cli("info", p, "--json")
+    assert r.returncode == 0 and '"duration_s": 4.0' in r.stdout
+    assert '"time_backwards": 2' in r.stdout
+    clean_error(cli("run", p, "--pipeline", "path", "--out", tmp_path / "R"),
+                "scan 4 (t = 3.000000) is stamped before scan 3")
+    rel = tmp_path / "r.relations"
+    rel.write_text("1 2 0 0 0 0 0 0\n")
+    clean_error(cli("eval", p, "--relations", rel), "time order")
+
+
+def test_relations_are_scored_only_against_poses_near_their_ends(cli, tmp_path):
+    p = log(tmp_path)  # scans at 1 … 5 s
+    rel = tmp_path / "other.relations"
+    rel.write_text("".join(f"{t} {t + 1} 0 0 0 0 0 0\n" for t in range(1000, 1010)))
+    clean_error(cli("eval", p, "--relations", rel), "10 of 10 relations", "another log")
+    one = tmp_path / "one.tum"
+    one.write_text("1 0 0 0 0 0 0 1\n")
+    near = tmp_path / "near.relations"
+    near.write_text("".join(f"{t} {t + 1} 0 0 0 0 0 0\n" for t in range(1, 40)))
+    clean_error(cli("eval", one, "--relations", near), "another log")
+
+
+def test_an_unwritable_install_caches_its_kernels_in_the_temporary_folder(monkeypatch):
+    # (as root every folder is writable, so the decision is tested, not the permission)
+    import tempfile
+
+    import evoslam
+
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setattr(os, "access", lambda *a, **k: False)
+    evoslam._numba_cache()
+    assert os.environ["NUMBA_CACHE_DIR"].startswith(tempfile.gettempdir())
+    monkeypatch.setenv("NUMBA_CACHE_DIR", "/elsewhere")
+    evoslam._numba_cache()  # a user's own choice stays
+    assert os.environ["NUMBA_CACHE_DIR"] == "/elsewhere"
+
+
+def test_experiment_workers_die_with_a_killed_parent(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    exp = tmp_path / "k.toml"
+    exp.write_text('name = "k"\nruns = 4\n[base]\nworld = "thesis"\npipeline = "path"\n'
+                   'method = "ga"\n[base.ga]\ngenerations = 100000\n')
+    proc = subprocess.Popen([sys.executable, "-m", "evoslam.cli", "experiment", exp, "--db",
+                             tmp_path / "k.db", "--workers", "2"], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        parent = psutil.Process(proc.pid)
+        deadline = time.monotonic() + 60
+        while len(parent.children()) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        kids = parent.children(recursive=True)
+        assert len(kids) >= 2, "the pool's workers did not start"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        _, alive = psutil.wait_procs(kids, timeout=10)
+        assert not alive, f"workers outlived their parent: {alive}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from evoslam import geometry as g
-from evoslam.errors import InputError
+from evoslam.errors import EvoslamError, InputError
 from evoslam.io.carmen import read_carmen
 from evoslam.io.mapfile import FREE, OCCUPIED, MapImage
 from evoslam.log import OdometryStream
@@ -38,8 +38,12 @@ def test_relations_carry_with_odometry():
     odo_t = np.arange(0.0, 10.01, 0.5)
     odo = OdometryStream(odo_t, np.stack([odo_t, 0 * odo_t, 0 * odo_t], -1))
     rel = Relations(np.array([0.0]), np.array([4.0]), np.array([[4.0, 0.0, 0.0]]))
-    assert relations_error(est_t, est, rel)["trans_mean"] == pytest.approx(4.0)
+    # without odometry the nearest estimate is 4 s from the relation's end: not scored
+    with pytest.raises(EvoslamError, match="1 of 1 relations"):
+        relations_error(est_t, est, rel)
     assert relations_error(est_t, est, rel, odo)["trans_mean"] == pytest.approx(0.0)
+    near = Relations(np.array([0.0]), np.array([1.0]), np.array([[4.0, 0.0, 0.0]]))
+    assert relations_error(est_t, est, near)["trans_mean"] == pytest.approx(4.0)  # 1 s: paired
 
 
 def test_relations_file_errors(tmp_path):

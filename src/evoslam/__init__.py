@@ -6,3 +6,27 @@ Public entry points: :func:`evoslam.io.read_log` (CARMEN or ROS bag into a
 """
 
 __version__ = "0.1.0"
+
+
+def _numba_cache() -> None:
+    """Compiled kernels are cached beside the sources (numba's ``cache=True``); where that
+    folder is not writable (a system-wide install) and numba's user-wide fallback is not
+    either (no writable home), numba refuses to import the kernels at all. Then the cache
+    goes to a private folder of the temporary directory instead."""
+    import os
+    import tempfile
+
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    here = os.path.dirname(os.path.abspath(__file__))
+    cache = os.path.join(here, "__pycache__")
+    target = cache if os.path.isdir(cache) else here
+    home_cache = os.path.join(os.path.expanduser("~"), ".cache")
+    if os.access(target, os.W_OK) or (os.path.isdir(home_cache)
+                                      and os.access(home_cache, os.W_OK)):
+        return
+    uid = getattr(os, "getuid", lambda: 0)()
+    os.environ["NUMBA_CACHE_DIR"] = os.path.join(tempfile.gettempdir(), f"evoslam-numba-{uid}")
+
+
+_numba_cache()

@@ -107,6 +107,7 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
         "odometry_samples": len(lg.odometry),
         "odometry_length_m": lg.odometry_length,
         "notes": lg.notes,
+        "time_backwards": int(lg.backwards.size),
     }
     if as_json:
         out_console.print_json(json.dumps(data))
@@ -124,6 +125,10 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
     t.add_row("duration", f"{data['duration_s']:.1f} s")
     t.add_row("odometry", f"{data['odometry_samples']} samples, "
                           f"{data['odometry_length_m']:.1f} m path")
+    if data["time_backwards"]:
+        t.add_row("time order", f"[red]{data['time_backwards']} scans stamped before an "
+                                "earlier one[/red] (the online pipeline skips them; the path "
+                                "pipeline and eval refuse the log)")
     for n in lg.notes:
         t.add_row("note", escape(n))
     out_console.print(t)
@@ -309,6 +314,7 @@ def _load_estimate(result: Path, beams: str | None):
         return tr.times, tr.poses, image
     lg = read_log(result, beams=beams, pose_field="estimate") if not is_rosbag(result) else \
         read_log(result)
+    lg.check_time_order("evaluating its poses")
     return lg.times, lg.odom, image
 
 
@@ -555,6 +561,9 @@ def experiment(
         sys.stderr.write(f"warning: {counts['stale']} stored runs were made with other settings "
                          f"than these (e.g. {counts['stale_example']}); they are kept — delete "
                          "them or use a new --db to re-run them\n")
+    if counts["error"] and not counts["ok"] and not counts["skipped"]:
+        raise EvoslamError(f"{exp.source}: every run failed ({counts['error']}); see "
+                           f"`evoslam report {path}` for their errors")
 
 
 @app.command()

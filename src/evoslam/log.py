@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from evoslam import geometry
+from evoslam.errors import InputError
 
 Array = NDArray[np.float64]
 
@@ -213,7 +214,24 @@ class Log:
 
     @property
     def duration(self) -> float:
-        return float(self.times[-1] - self.times[0]) if len(self) > 1 else 0.0
+        """Time from the earliest to the latest stamp [s] (in any order)."""
+        return float(self.times.max() - self.times.min()) if len(self) > 1 else 0.0
+
+    @property
+    def backwards(self) -> NDArray[np.intp]:
+        """The scans stamped before some earlier scan (their indices)."""
+        if len(self) < 2:
+            return np.zeros(0, dtype=np.intp)
+        return np.flatnonzero(self.times[1:] < np.maximum.accumulate(self.times)[:-1]) + 1
+
+    def check_time_order(self, needs: str) -> None:
+        """An InputError unless the scans are in time order (``needs``: what requires it)."""
+        back = self.backwards
+        if back.size:
+            k = int(back[0])
+            raise InputError(f"scan {k + 1} (t = {self.times[k]:.6f}) is stamped before scan "
+                             f"{k} (t = {self.times[k - 1]:.6f}); {back.size} scans go back in "
+                             f"time, and {needs} needs the scans in time order", self.source)
 
     @property
     def odometry_length(self) -> float:

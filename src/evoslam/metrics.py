@@ -8,6 +8,7 @@ stream is given; errors of the relative motion; mean, sample std, min, max.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,13 +17,16 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from evoslam import geometry
-from evoslam.errors import InputError
+from evoslam.errors import EvoslamError, InputError, InputWarning
 from evoslam.io.files import number, text_lines
 from evoslam.io.mapfile import FREE, MapImage
 from evoslam.log import OdometryStream, nearest_index
 
 Array = NDArray[np.float64]
 CARRY_THRESHOLD = 0.1  # s: farther than this from an estimate, carry it with odometry
+MAX_PAIR_GAP = 2.0  # s: a relation end farther than this from every estimate is not scored
+MAX_CARRY_GAP = 60.0  # s: ... or, with odometry to carry it, this (within the odometry)
+MAX_UNPAIRED = 0.1  # more relations than this share unscored: they are of another log
 
 
 @dataclass
@@ -81,7 +85,35 @@ def _summary(x: Array) -> tuple[float, float, float, float]:
 
 def relations_error(times: Array, poses: Array, rel: Relations,
                     odometry: OdometryStream | None = None) -> dict[str, float | int]:
-    """The relations metric: translational [m] and rotational [deg] error statistics."""
+    """The relations metric: translational [m] and rotational [deg] error statistics.
+
+    A relation whose ends lie more than ``MAX_PAIR_GAP`` from every estimate (with
+    ``odometry``: ``MAX_CARRY_GAP``, and within the odometry's time span) cannot be scored
+    (relations of another log, a trajectory that covers part of the log): such relations
+    are left out with a warning, and when they are more than ``MAX_UNPAIRED`` of all, the
+    estimate and the relations do not belong together — an error."""
+    order = np.argsort(times, kind="stable")
+    ts = times[order]
+    gap = np.maximum(np.abs(ts[nearest_index(ts, rel.t1)] - rel.t1),
+                     np.abs(ts[nearest_index(ts, rel.t2)] - rel.t2))
+    limit = MAX_PAIR_GAP
+    far = gap > limit
+    if odometry is not None and len(odometry):  # odometry carries estimates to the ends
+        limit = MAX_CARRY_GAP
+        ot = odometry.times
+        far = (gap > limit) | (np.minimum(rel.t1, rel.t2) < ot[0] - MAX_PAIR_GAP) | (
+            np.maximum(rel.t1, rel.t2) > ot[-1] + MAX_PAIR_GAP)
+    if far.mean() > MAX_UNPAIRED:
+        raise EvoslamError(
+            f"{int(far.sum())} of {len(far)} relations have an end more than "
+            f"{limit:g} s from every estimated pose (estimate {ts[0]:.3f}–{ts[-1]:.3f} "
+            f"s, relations {min(rel.t1.min(), rel.t2.min()):.3f}–"
+            f"{max(rel.t1.max(), rel.t2.max()):.3f} s): are they of another log?")
+    if far.any():
+        warnings.warn(InputWarning(f"{int(far.sum())} of {len(far)} relations have an end more "
+                                   f"than {limit:g} s from every estimated pose; they "
+                                   "are left out"), stacklevel=2)
+        rel = Relations(rel.t1[~far], rel.t2[~far], rel.motion[~far])
     p1 = poses_at(times, poses, rel.t1, odometry)
     p2 = poses_at(times, poses, rel.t2, odometry)
     d = geometry.relative(p1, p2)

@@ -25,6 +25,7 @@ the chunks are joined in order.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import pickle
 import signal
@@ -83,6 +84,19 @@ class WorkerError(EvoslamError):
     command reports it as one line, and ``--threads 1`` runs without workers."""
 
 
+def die_with_parent(parent: int | None = None) -> None:
+    """Make this (forked) process end when its parent does, even by ``kill -9``: Linux's
+    parent-death signal. Without it a pool's workers wait forever on a pipe that they hold
+    open themselves. ``parent``: the parent's pid, to catch a parent that died before the
+    signal was armed. Elsewhere nothing is done."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            pr_set_pdeathsig = 1
+            ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
+    if parent is not None and os.getppid() != parent:
+        os._exit(1)
+
+
 def _read_all(fd: int) -> bytes:
     parts = []
     while chunk := os.read(fd, 1 << 20):
@@ -94,10 +108,12 @@ def _read_all(fd: int) -> bytes:
 def _fork(fn: Callable[[int, int], T], lo: int, hi: int) -> tuple[int, int]:
     """``fn(lo, hi)`` in a forked child; returns (pid, read end of its result pipe)."""
     r, w = os.pipe()
+    parent = os.getpid()
     pid = os.fork()
     if pid == 0:  # the child: compute, send, leave without running the parent's cleanup
         code = 0
         try:
+            die_with_parent(parent)
             os.close(r)
             try:
                 data = pickle.dumps((True, fn(lo, hi)), protocol=pickle.HIGHEST_PROTOCOL)

@@ -31,6 +31,7 @@ from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.carmen import write_carmen
 from evoslam.io.mapfile import MapImage, read_map, write_map
 from evoslam.io.trajectory import Trajectory, read_tum, write_tum
+from evoslam.limits import FIELD, check_extent, check_grid
 from evoslam.lines import extract_lines
 from evoslam.log import Log
 from evoslam.results import write_json, write_toml
@@ -80,9 +81,27 @@ Progress = Callable[[int, dict[str, Any]], None]
 
 
 def check_ready(log: Log, cfg: RunConfig) -> None:
-    """Fail before any work when the log cannot be optimised with these settings."""
+    """Fail before any work when the log cannot be optimised with these settings, or its
+    grids would not fit in memory (the map, and the online pipeline's submaps and final
+    field: their extent is the odometry's plus the farthest reading)."""
+    if cfg.pipeline == "path":
+        log.check_time_order("the path pipeline")
     if cfg.pipeline == "path" and cfg.method != "odometry":
         PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
+    r = log.ranges
+    finite = r[np.isfinite(r)]
+    reach = min(float(finite.max()) if finite.size else 0.0, log.max_range) + 1.0
+    xy = log.odom[:, :2]
+    g = cfg.grid
+    check_extent(xy, reach, g.margin, g.resolution, f"{log.source}: the map at --resolution "
+                 f"{g.resolution:g} m with margin {g.margin:g} m")
+    if cfg.pipeline == "online" and cfg.method != "odometry":
+        oc = cfg.online
+        n = oc.submap_size / oc.field_resolution
+        check_grid((n, n), f"a submap of {oc.submap_size:g} m at online.field_resolution "
+                   f"{oc.field_resolution:g} m", 3 * 12)  # up to 3 active: field, counts
+        check_extent(xy, reach, 1.0, oc.field_resolution, f"{log.source}: the final field at "
+                     f"online.field_resolution {oc.field_resolution:g} m", FIELD)
 
 
 def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,

@@ -15,6 +15,7 @@ import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
+from evoslam import parallel
 from evoslam.config import RunConfig
 from evoslam.errors import ConfigError
 from evoslam.experiments.spec import Experiment
@@ -80,7 +81,10 @@ def _local(tasks: list[RunTask], workers: int) -> Iterator[dict[str, Any]]:
     # equal share of the cores for numba's parallel fitness
     ctx = mp.get_context("fork")
     threads = max(1, (os.cpu_count() or 1) // workers)
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    # the workers end with this process, even when it is killed (kill -9)
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                initializer=parallel.die_with_parent,
+                                initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(execute, t, threads) for t in tasks]
         try:
             for f in cf.as_completed(futures):

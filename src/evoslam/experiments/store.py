@@ -78,6 +78,9 @@ class Store:
             self.db.execute("PRAGMA journal_mode=WAL")
             self.db.execute("PRAGMA synchronous=FULL")
             self.db.executescript(SCHEMA)
+        except (OSError, sqlite3.OperationalError) as exc:  # a folder below a file, no rights
+            msg = getattr(exc, "strerror", None) or str(exc)
+            raise InputError(f"cannot open the experiment database ({msg})", self.path) from None
         except sqlite3.DatabaseError as exc:
             raise InputError(f"not an evoslam experiment database ({exc})", self.path) from None
 

@@ -11,6 +11,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from evoslam.limits import check_grid
+
 END_NONE, END_HIT, END_MISS = 0, 1, 2
 
 
@@ -68,5 +70,8 @@ def cast_scans(hits, misses, sensors, endpoints, is_hit):
     return total
 
 
-def empty_counts(shape: tuple[int, int]) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+def empty_counts(shape: tuple[int, int], what: str = "map"
+                 ) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+    """Hit and miss counts of a grid of ``shape``, once it is known to fit in memory."""
+    check_grid(shape, what)
     return np.zeros(shape, dtype=np.int32), np.zeros(shape, dtype=np.int32)

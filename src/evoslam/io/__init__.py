@@ -27,8 +27,8 @@ def read_log(path: str | Path, **options: Any) -> Log:
     """Read a laser log from a CARMEN file or a ROS 1/2 bag.
 
     Options go to the reader: for CARMEN ``laser``, ``beams``, ``max_range``;
-    for bags ``scan_topic``, ``odom_topic``, ``odom_source``. Options that do
-    not apply to the detected format are ignored when None.
+    for bags ``scan_topic``, ``odom_topic``, ``odom_source``. An option given (not None)
+    that does not apply to the detected format is an error.
     """
     p = Path(path)
     if not p.exists():
@@ -38,12 +38,20 @@ def read_log(path: str | Path, **options: Any) -> Log:
 
         opts = {k: options[k] for k in ("scan_topic", "odom_topic", "odom_source")
                 if options.get(k) is not None}
+        if options.get("laser") is not None:
+            raise InputError("is a ROS bag: --laser (log.laser) names a CARMEN message type; "
+                             "choose the bag's LaserScan topic with --scan-topic", p)
         log = read_bag(p, **opts)
         if options.get("max_range") is not None:
             log.max_range = float(options["max_range"])
         return log
     from evoslam.io.carmen import read_carmen
 
+    for key in ("scan_topic", "odom_topic"):
+        if options.get(key) is not None:
+            flag = "--" + key.replace("_", "-")
+            raise InputError(f"is a CARMEN log, which has no topics: {flag} (log.{key}) "
+                             "applies to ROS bags only", p)
     opts = {k: options[k] for k in ("laser", "beams", "max_range", "pose_field")
             if options.get(k) is not None}
     return read_carmen(p, **opts)

@@ -182,7 +182,7 @@ def _parse_flaser(ln: _Line) -> LaserRecord:
     ln.need(n + 11, f"{ln.fields[0]} {n} then {n} ranges, x y θ, odom x y θ, timestamp, "
                     "hostname, logger timestamp")
     ranges = ln.ranges(2, n)
-    est = ln.pose(2 + n, "x y θ")
+    est = ln.pose(2 + n, "pose")
     odom = ln.pose(5 + n, "odom")
     return LaserRecord(ln.fields[0], ln.lineno, ln.number(8 + n, "timestamp"), ranges, odom,
                        estimate=est)
@@ -220,7 +220,7 @@ def _parse_rawlaser(ln: _Line) -> LaserRecord:
 
 def _parse_odom(ln: _Line) -> OdomRecord:
     ln.need(10, "ODOM x y θ tv rv accel timestamp hostname logger_timestamp")
-    return OdomRecord(ln.lineno, ln.number(7, "timestamp"), ln.pose(1, "x y θ"))
+    return OdomRecord(ln.lineno, ln.number(7, "timestamp"), ln.pose(1, "pose"))
 
 
 _PARSERS = {**{k: _parse_flaser for k in FLASER_TYPES},
@@ -297,6 +297,10 @@ def read_carmen(path: str | Path, laser: str | None = None,
             odoms.append(rec)
         else:
             lasers.setdefault(rec.kind, []).append(rec)
+    if laser is not None and laser not in LASER_TYPES:
+        raise InputError(f"--laser {laser} is not a laser message type; expected one of "
+                         f"{', '.join(LASER_TYPES)} (found in this log: "
+                         f"{', '.join(sorted(lasers)) or 'none'})", spath)
     if laser is not None and laser not in lasers:
         found = ", ".join(sorted(lasers)) or "none"
         raise InputError(f"no {laser} lines (laser messages found: {found})", spath)

@@ -19,6 +19,7 @@ from scipy import ndimage
 
 from evoslam import geometry
 from evoslam.grid.raycast import cast_scans, empty_counts
+from evoslam.limits import check_grid
 from evoslam.online.kernels import splat
 
 Array = NDArray[np.float64]
@@ -160,6 +161,7 @@ class Submap:
     def start(cls, anchor: int, pose: Array, size: float, res: float, sigma: float,
               refresh: int = 5, bridge: float = 0.0, bridge_tol: float = 0.05) -> Submap:
         n = int(np.ceil(size / res))
+        check_grid((n, n), f"a submap of {size:g} m at {res:g} m", 12)
         cap = np.ceil(3 * sigma / res) * res
         f = Field(np.full((n, n), cap, dtype=np.float32), np.array([-size / 2, -size / 2]), res,
                   sigma)

@@ -164,6 +164,7 @@ def _serve(requests: Any, results: Any, method: str, oc: OnlineConfig) -> None:
     """The worker process: keep the submaps it is sent, answer the jobs in order; at the
     end, report the memory it added to the run (its unique pages)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    parallel.die_with_parent()  # and a kill of it ends this process too
     submaps = SubmapStore()
     while True:
         msg = requests.get()
