@@ -217,7 +217,7 @@ def test_map_yaml_values_are_checked(tmp_path, line, needle):
 
 @pytest.mark.parametrize("args, needle", [
     (("--resolution", "1e-4"), "--resolution"),
-    (("--resolution", "1e-300"), "--resolution"),
+    (("--resolution", "1e-6"), "--resolution"),
     (("--config", "margin.toml"), "margin 1e+07"),
     (("--config", "field.toml"), "field_resolution"),
 ])

@@ -612,9 +612,37 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 _python_showwarning = warnings.showwarning
 
 
+def _check_numbers(argv: list[str]) -> None:
+    """Numeric options take plain ASCII numbers: click's int() / float() would also read
+    ``1_80`` as 180 and non-ASCII digits as digits."""
+    from evoslam.io.files import is_number
+
+    cmd = getattr(typer.main.get_command(app), "commands", {}).get(argv[0]) if argv else None
+    numeric: dict[str, str] = {}
+    for p in getattr(cmd, "params", []):
+        kind = getattr(getattr(p, "type_descriptor", None), "annotation", None)
+        if getattr(p, "param_type_name", "") == "option" and kind in (int, float):
+            for name in p.opts:
+                numeric[name] = "integer" if kind is int else "float"
+    for j, tok in enumerate(argv[1:], start=1):
+        name, eq, value = tok.partition("=")
+        if name not in numeric:
+            continue
+        if not eq:
+            if j + 1 >= len(argv):
+                continue
+            value = argv[j + 1]
+        ok = is_number(value) and (not numeric[name].startswith("integer")
+                                    or value.lstrip("+-").isdigit())
+        if not ok:
+            what = "a whole number" if numeric[name].startswith("integer") else "a number"
+            raise ConfigError(f"{name}: {value!r} is not {what} (plain digits, e.g. 180)")
+
+
 def main() -> None:
     warnings.showwarning = _show_warning
     try:
+        _check_numbers(sys.argv[1:])
         app()
     except EvoslamError as exc:
         sys.stderr.write(f"error: {exc}\n")

@@ -6,6 +6,7 @@ actually used are written as ``config.toml`` next to every result.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
@@ -15,11 +16,39 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from evoslam.errors import ConfigError, InputError
 from evoslam.io.files import read_text
 
+FLOAT_LIMIT = 1e9
+
 
 class _Model(BaseModel):
     # no setting is infinite or NaN: a limit that is never reached is not a setting, and
     # config.toml (TOML has no inf in every reader) must hold every setting of a run
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _plausible_numbers(cls, data: Any) -> Any:
+        """``true`` is not a number (pydantic would read it as 1 in a number setting), and no
+        real-valued setting — lengths, angles, times, weights, probabilities — lies beyond
+        ``FLOAT_LIMIT`` or, unless 0, below ``1 / FLOAT_LIMIT`` in magnitude (1e300 or 1e-300
+        overflow the arithmetic that uses them)."""
+        if not isinstance(data, dict):
+            return data
+        for key, value in data.items():
+            f = cls.model_fields.get(key)
+            if f is None:
+                continue
+            ann = str(f.annotation)
+            if isinstance(value, bool):
+                if ("int" in ann or "float" in ann) and "bool" not in ann:
+                    raise ValueError(f"{key}: {str(value).lower()} is not a number")
+                continue
+            values = value if isinstance(value, list | tuple) else [value]
+            for v in values:
+                if "float" in ann and isinstance(v, int | float) and math.isfinite(v) and (
+                        abs(v) > FLOAT_LIMIT or 0 < abs(v) < 1 / FLOAT_LIMIT):
+                    raise ValueError(f"{key}: {v:g} is outside the plausible range "
+                                     f"[{1 / FLOAT_LIMIT:g}, {FLOAT_LIMIT:g}] in magnitude")
+        return data
 
 
 class LogConfig(_Model):
@@ -29,7 +58,7 @@ class LogConfig(_Model):
     """FLASER beam-angle convention (see evoslam.io.carmen)."""
     laser: str | None = None
     """CARMEN laser message type to use (default: first of ROBOTLASER1, FLASER, RAWLASER1, ...)."""
-    max_range: float | None = Field(default=None, gt=0)
+    max_range: float | None = Field(default=None, gt=0, le=1000)
     """Override the log's (or inferred) maximum range [m]."""
     scan_topic: str | None = None
     odom_topic: str | None = None
@@ -39,11 +68,11 @@ class GridConfig(_Model):
     """Occupancy grid rendering."""
 
     resolution: float = Field(default=0.05, gt=0)
-    beam_stride: int = Field(default=1, ge=1)
+    beam_stride: int = Field(default=1, ge=1, le=1_000)
     """Use every k-th beam."""
-    free_range: float = Field(default=8.0, gt=0)
+    free_range: float = Field(default=8.0, gt=0, le=1000)
     """No-return readings mark free space up to this range only [m]."""
-    hit_range: float | None = Field(default=None, gt=0)
+    hit_range: float | None = Field(default=None, gt=0, le=1000)
     """Ignore returns farther than this [m] (None: use all)."""
     l_occ: float = 0.85
     """Log-odds added per hit."""
@@ -63,27 +92,27 @@ class FitnessConfig(_Model):
     """Layer 2 weight of f2 = 1 − Σmin(H, M) / ΣH (consistency)."""
     resolution: float = Field(default=0.1, gt=0)
     """Cell size of the fitness grid [m] (coarser than the output map, for speed)."""
-    beam_stride: int = Field(default=4, ge=1)
+    beam_stride: int = Field(default=4, ge=1, le=1_000)
     """Use every k-th beam."""
-    free_samples: int = Field(default=4, ge=0)
+    free_samples: int = Field(default=4, ge=0, le=1_000)
     """Free-space points per beam; 0 traces every cell of every beam (exact, slower)."""
-    free_range: float = Field(default=8.0, gt=0)
+    free_range: float = Field(default=8.0, gt=0, le=1000)
     """No-return readings give free space up to this range [m]."""
-    hit_range: float | None = Field(default=None, gt=0)
+    hit_range: float | None = Field(default=None, gt=0, le=1000)
     """Ignore returns farther than this [m]."""
 
 
 class GAConfig(_Model):
     """The original path GA, under the thesis' parameter names."""
 
-    population: int = Field(default=40, ge=2)
-    generations: int = Field(default=80, ge=1)
+    population: int = Field(default=40, ge=2, le=100_000)
+    generations: int = Field(default=80, ge=1, le=10_000_000)
     p_crossover: float = Field(default=0.8, ge=0, le=1)
     p_mutation: float = Field(default=0.05, ge=0, le=1)
-    q: int = Field(default=3, ge=1)
+    q: int = Field(default=3, ge=1, le=1_000)
     """Tournament size."""
     crossover: Literal["uniform", "one_point", "two_point"] = "uniform"
-    elitism: int = Field(default=1, ge=0)
+    elitism: int = Field(default=1, ge=0, le=100_000)
     """Best individuals copied unchanged into the next generation."""
     segment_length: float = Field(default=2.0, gt=0)
     """Odometry trace is cut into segments of this travelled distance [m]."""
@@ -100,7 +129,7 @@ class GAConfig(_Model):
     """Fixed mutation value δ as a fraction of the gene's bound."""
     init_spread: float = Field(default=0.5, ge=0, le=1)
     """Initial genes uniform in ±init_spread × bound (individual 0 is raw odometry)."""
-    max_evaluations: int | None = Field(default=None, ge=1)
+    max_evaluations: int | None = Field(default=None, ge=1, le=10**10)
     """Stop once this many paths were scored: the equal budget of every path optimiser (GA,
     HOM, RMHC, PF, DE). None: the GA's nominal population + generations × (population −
     elitism)."""
@@ -120,7 +149,7 @@ class HOMConfig(_Model):
 
     epsilon: float = Field(default=0.25, ge=0)
     """Spread of the worst-ranked individual's particles, as a fraction of the gene bound."""
-    n_mutation: int = Field(default=2, ge=1)
+    n_mutation: int = Field(default=2, ge=1, le=1_000)
     """Nmutation: particles drawn per mutated individual (all scored in one batch)."""
     sigma_min: float = Field(default=0.25, ge=0)
     """Spread of the best-ranked individual's particles, as a fraction of the bound."""
@@ -158,7 +187,7 @@ class HOMConfig(_Model):
 class RMHCConfig(_Model):
     """Random-mutation hill climbing (as BreezySLAM/CoreSLAM search poses)."""
 
-    batch: int = Field(default=8, ge=1)
+    batch: int = Field(default=8, ge=1, le=100_000)
     """Mutants of the current path scored per step (one batched call); the best replaces it
     when it is at least as fit."""
     sigma: float = Field(default=0.25, gt=0)
@@ -170,7 +199,7 @@ class RMHCConfig(_Model):
 class PFConfig(_Model):
     """A plain particle filter over the path: segment by segment, predict, weight, resample."""
 
-    particles: int | None = Field(default=None, ge=2)
+    particles: int | None = Field(default=None, ge=2, le=100_000)
     """Particles (None: the budget divided by the number of segments)."""
     sigma: float = Field(default=0.5, gt=0)
     """Prediction noise as a fraction of each gene's bound (the odometry noise model)."""
@@ -190,7 +219,7 @@ class DEConfig(_Model):
 class ESConfig(_Model):
     """Separable CMA-ES (Ros & Hansen 2008) over the genes in units of their bounds."""
 
-    offspring: int = Field(default=20, ge=4)
+    offspring: int = Field(default=20, ge=4, le=100_000)
     """λ: paths sampled around the mean per iteration; the best half is recombined."""
     step: float = Field(default=0.3, gt=0)
     """Initial step size σ, as a fraction of each gene's bound."""
@@ -204,9 +233,9 @@ class LineConfig(_Model):
     gap_ratio: float = Field(default=0.05, ge=0)
     merge_angle: float = Field(default=0.05, gt=0)
     merge_offset: float = Field(default=0.06, gt=0)
-    min_points: int = Field(default=6, ge=2)
+    min_points: int = Field(default=6, ge=2, le=100_000)
     min_length: float = Field(default=0.3, ge=0)
-    max_range: float | None = Field(default=None, gt=0)
+    max_range: float | None = Field(default=None, gt=0, le=1000)
     """Ignore returns beyond this [m] (they are sparse and noisy)."""
 
 
@@ -222,7 +251,7 @@ class LBGAOMConfig(_Model):
     """Offset bin of the line clusters [m]."""
     penalty: float = Field(default=0.5, ge=0)
     """Weight of the line-cluster count (clusters per segment)."""
-    merge_scans: int = Field(default=12, ge=1)
+    merge_scans: int = Field(default=12, ge=1, le=100_000)
     """Consecutive scans whose collinear segments become one primitive, placed by the
     block's middle scan (1: every scan's segments on their own)."""
     lines: LineConfig = LineConfig()
@@ -240,22 +269,22 @@ class OnlineConfig(_Model):
     """... or this much time [s] since the last processed scan."""
     scan_min_range: float = Field(default=0.1, ge=0)
     """Readings below this are invalid [m]."""
-    scan_max_range: float = Field(default=30.0, gt=0)
+    scan_max_range: float = Field(default=30.0, gt=0, le=1000)
     """Returns beyond this are not used for matching and mapping [m]."""
-    max_points: int = Field(default=180, ge=8)
+    max_points: int = Field(default=180, ge=8, le=100_000)
     """Matching uses at most this many endpoints per scan (evenly thinned)."""
     field_resolution: float = Field(default=0.05, gt=0)
     """Cell size of the submaps' likelihood fields [m]."""
-    field_sigma: float = Field(default=0.1, gt=0)
+    field_sigma: float = Field(default=0.1, gt=0, le=2)
     """Likelihood field exp(−d²/2σ²) of the front-end [m]."""
-    submap_scans: int = Field(default=20, ge=2)
+    submap_scans: int = Field(default=20, ge=2, le=100_000)
     """A new submap starts every this many processed scans; each holds twice as many."""
-    field_refresh: int = Field(default=5, ge=1)
+    field_refresh: int = Field(default=5, ge=1, le=100_000)
     """Rebuild an active submap's field from its occupied cells every this many scans."""
-    submap_size: float = Field(default=80.0, gt=0)
+    submap_size: float = Field(default=80.0, gt=0, le=1000)
     """Side of an active submap's grid [m] (cropped when the submap is finished)."""
-    front_population: int = Field(default=32, ge=2)
-    front_generations: int = Field(default=8, ge=1)
+    front_population: int = Field(default=32, ge=2, le=100_000)
+    front_generations: int = Field(default=8, ge=1, le=10_000)
     odom_noise: tuple[float, float, float, float] = (0.02, 0.1, 0.02, 0.1)
     """Odometry error model of one step: σ_xy = a + b·travel [m], σ_θ = c + d·|turn| [rad]."""
     front_window: float = Field(default=3.0, gt=0)
@@ -263,7 +292,7 @@ class OnlineConfig(_Model):
     motion_prior: float = Field(default=0.01, ge=0)
     """Weight of the odometry motion prior (×|Δ|²/2σ² of the error model) against the scan's
     mean d²/2σ_field² (0: no prior; the search then slides along corridors)."""
-    refine_iterations: int = Field(default=10, ge=0)
+    refine_iterations: int = Field(default=10, ge=0, le=10_000)
     """Gauss–Newton iterations of the local refinement (0: none)."""
     front_observed: bool = True
     """Refine the front-end match once more on the points that fall where the submap has
@@ -312,20 +341,20 @@ class OnlineConfig(_Model):
     Mahalanobis distance from the match under the match's covariance exceeds this (χ², 3
     dof, 0.99)."""
     loops: bool = True
-    loop_every: int = Field(default=3, ge=1)
+    loop_every: int = Field(default=3, ge=1, le=100_000)
     """Search loop closures at every k-th processed scan."""
     loop_radius: float = Field(default=6.0, gt=0)
     """Candidate submaps: centre within this distance of the current estimate [m]."""
-    loop_candidates: int = Field(default=3, ge=1)
+    loop_candidates: int = Field(default=3, ge=1, le=1_000)
     """At most this many (nearest) candidate submaps per search."""
     loop_window_xy: float = Field(default=2.0, gt=0)
     loop_window_theta: float = Field(default=0.4, gt=0)
-    loop_population: int = Field(default=96, ge=2)
-    loop_generations: int = Field(default=16, ge=1)
-    loop_retry: int = Field(default=10, ge=1)
+    loop_population: int = Field(default=96, ge=2, le=100_000)
+    loop_generations: int = Field(default=16, ge=1, le=10_000)
+    loop_retry: int = Field(default=10, ge=1, le=100_000)
     """After a failed wide search against a submap, only the cheap test (Gauss–Newton from
     the graph's guess) for this many processed scans."""
-    loop_points: int = Field(default=120, ge=8)
+    loop_points: int = Field(default=120, ge=8, le=100_000)
     """The wide loop search scores at most this many of the query's points."""
     loop_sigma: float = Field(default=0.3, gt=0)
     """Coarse likelihood field of the wide loop search [m]."""
@@ -333,7 +362,7 @@ class OnlineConfig(_Model):
     """Accept a closure only if its mean likelihood is at least this ..."""
     loop_max_free: float = Field(default=0.05, ge=0, le=1)
     """... and at most this share of its endpoints falls in the submap's free space."""
-    loop_history: int = Field(default=3, ge=1)
+    loop_history: int = Field(default=3, ge=1, le=1_000)
     """Loop query: the current scan and this many previous processed scans (a local map)."""
     odom_sigma_xy: float = Field(default=0.02, gt=0)
     """Front-end edges' noise [m] ..."""
@@ -352,7 +381,7 @@ class OnlineConfig(_Model):
     robust: Literal["huber", "cauchy"] = "huber"
     robust_k: float = Field(default=1.0, gt=0)
     """Robust kernel width, in units of the loop edge's sigma."""
-    final_rounds: int = Field(default=2, ge=0)
+    final_rounds: int = Field(default=2, ge=0, le=100)
     """After the batch optimisation: rounds of re-matching every processed scan against one
     global map built from the optimised poses (0: none)."""
     final_sigma: float = Field(default=0.03, gt=0)
@@ -431,7 +460,7 @@ class RunConfig(_Model):
     """Default: hom for the online pipeline, odometry for the path pipeline."""
     pipeline: Literal["online", "path"] = "online"
     seed: int = Field(1, ge=0, lt=2**63)
-    threads: int = Field(0, ge=0)
+    threads: int = Field(0, ge=0, le=4_096)
     """Cores a run keeps busy (numba's threads and evoslam's worker processes); 0: all that
     numba may use (``NUMBA_NUM_THREADS``, by default every core); more than that: that
     many, no more."""

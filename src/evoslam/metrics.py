@@ -18,12 +18,15 @@ from scipy import ndimage
 
 from evoslam import geometry
 from evoslam.errors import EvoslamError, InputError, InputWarning
+from evoslam.io.carmen import MAX_TIME
 from evoslam.io.files import number, text_lines
 from evoslam.io.mapfile import FREE, MapImage
 from evoslam.log import OdometryStream, nearest_index
 
 Array = NDArray[np.float64]
 CARRY_THRESHOLD = 0.1  # s: farther than this from an estimate, carry it with odometry
+PLANAR = 1e-3  # z [m], roll and pitch [rad] of a planar relation are 0, up to print rounding
+MAX_MOTION = 1e4  # m: no relation between two poses of one log is longer
 MAX_PAIR_GAP = 2.0  # s: a relation end farther than this from every estimate is not scored
 MAX_CARRY_GAP = 60.0  # s: ... or, with odometry to carry it, this (within the odometry)
 MAX_UNPAIRED = 0.1  # more relations than this share unscored: they are of another log
@@ -55,6 +58,15 @@ def read_relations(path: str | Path) -> Relations:
                              lineno) from None
         if not np.all(np.isfinite(v)):
             raise InputError("relation holds a NaN or infinite value", path, lineno)
+        if max(abs(v[0]), abs(v[1])) > MAX_TIME:
+            raise InputError(f"relation times {v[0]:g}, {v[1]:g}: beyond {MAX_TIME:g} s", path,
+                             lineno)
+        if max(abs(v[4]), abs(v[5]), abs(v[6])) > PLANAR:
+            raise InputError(f"relation has z, roll, pitch = {v[4]:g}, {v[5]:g}, {v[6]:g}; "
+                             "evoslam scores planar relations (all three 0)", path, lineno)
+        if max(abs(v[2]), abs(v[3])) > MAX_MOTION or abs(v[7]) > 4 * np.pi:
+            raise InputError(f"relation motion x, y, yaw = {v[2]:g}, {v[3]:g}, {v[7]:g} is "
+                             f"beyond {MAX_MOTION:g} m or 4π rad", path, lineno)
         rows.append(v)
     if not rows:
         raise InputError("no relations in file", path)

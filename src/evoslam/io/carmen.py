@@ -106,6 +106,9 @@ class OdomRecord:
 
 
 MAX_READING = 1000.0  # [m] a range reading beyond this is no reading of a real laser
+MAX_COORD = 1e6  # [m] a pose farther from the origin is no pose of a robot log
+MAX_ANGLE = 1e4  # [rad] headings may be unwrapped, not astronomical
+MAX_TIME = 1e11  # [s] about 3000 years of Unix time
 
 
 class _Line:
@@ -166,7 +169,19 @@ class _Line:
         return r
 
     def pose(self, i: int, what: str) -> Array:
-        return np.array([self.number(i + k, f"{what} {c}") for k, c in enumerate("xyθ")])
+        return np.array([self.bounded(i + k, f"{what} {c}", MAX_COORD if c != "θ" else
+                                      MAX_ANGLE) for k, c in enumerate("xyθ")])
+
+    def bounded(self, i: int, what: str, limit: float) -> float:
+        """A number of magnitude at most ``limit`` (a coordinate, an angle, a time)."""
+        v = self.number(i, what)
+        if abs(v) > limit:
+            raise self.fail(f"{self.fields[0]} field {i} ({what}) is {self.fields[i]}, "
+                            f"expected at most {limit:g} in magnitude")
+        return v
+
+    def stamp(self, i: int) -> float:
+        return self.bounded(i, "timestamp", MAX_TIME)
 
     def need(self, n: int, layout: str) -> None:
         if len(self.fields) != n:
@@ -184,7 +199,7 @@ def _parse_flaser(ln: _Line) -> LaserRecord:
     ranges = ln.ranges(2, n)
     est = ln.pose(2 + n, "pose")
     odom = ln.pose(5 + n, "odom")
-    return LaserRecord(ln.fields[0], ln.lineno, ln.number(8 + n, "timestamp"), ranges, odom,
+    return LaserRecord(ln.fields[0], ln.lineno, ln.stamp(8 + n), ranges, odom,
                        estimate=est)
 
 
@@ -203,7 +218,7 @@ def _parse_robotlaser(ln: _Line) -> LaserRecord:
     at = 10 + n + nr
     laser_world = ln.pose(at, "laser pose")
     robot = ln.pose(at + 3, "robot pose")
-    return LaserRecord(ln.fields[0], ln.lineno, ln.number(at + 11, "timestamp"), ranges, robot,
+    return LaserRecord(ln.fields[0], ln.lineno, ln.stamp(at + 11), ranges, robot,
                        start, fov, res, max_range, geometry.relative(robot, laser_world))
 
 
@@ -214,13 +229,13 @@ def _parse_rawlaser(ln: _Line) -> LaserRecord:
     ln.need(n + nr + 13, f"{ln.fields[0]} header, {n} ranges, {nr} remissions, timestamp, "
                          "hostname, logger timestamp")
     ranges = ln.ranges(9, n)
-    return LaserRecord(ln.fields[0], ln.lineno, ln.number(10 + n + nr, "timestamp"), ranges,
+    return LaserRecord(ln.fields[0], ln.lineno, ln.stamp(10 + n + nr), ranges,
                        None, start, fov, res, max_range)
 
 
 def _parse_odom(ln: _Line) -> OdomRecord:
     ln.need(10, "ODOM x y θ tv rv accel timestamp hostname logger_timestamp")
-    return OdomRecord(ln.lineno, ln.number(7, "timestamp"), ln.pose(1, "pose"))
+    return OdomRecord(ln.lineno, ln.stamp(7), ln.pose(1, "pose"))
 
 
 _PARSERS = {**{k: _parse_flaser for k in FLASER_TYPES},

@@ -32,7 +32,7 @@ import numpy as np
 
 from evoslam import geometry
 from evoslam.errors import InputError
-from evoslam.io.carmen import MAX_READING
+from evoslam.io.carmen import MAX_COORD, MAX_READING
 from evoslam.log import Log, OdometryStream, geometry_note, pad_rows
 
 LASERSCAN = "sensor_msgs/msg/LaserScan"
@@ -219,10 +219,10 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
         ns = ns or rec_ns
         if conn.topic == odom:
             pose = _pose2d(msg.pose.pose.position, msg.pose.pose.orientation)
-            if not all(math.isfinite(v) for v in pose):
+            if not (all(math.isfinite(v) for v in pose) and max(map(abs, pose[:2])) <= MAX_COORD):
                 raise InputError(f"message {len(odo_ns) + 1} of {odom}: the pose holds a NaN "
-                                 "or infinite value or a quaternion that is not of unit "
-                                 "length, expected finite odometry", source)
+                                 "or infinite value, a coordinate beyond 1e6 m or a quaternion "
+                                 "that is not of unit length, expected odometry", source)
             odo_ns.append(ns)
             odo.append(pose)
             odo_child = odo_child or msg.child_frame_id.lstrip("/")

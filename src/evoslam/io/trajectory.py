@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from evoslam import geometry
 from evoslam.errors import InputError
-from evoslam.io.carmen import atomic_write_text
+from evoslam.io.carmen import MAX_COORD, MAX_TIME, atomic_write_text
 from evoslam.io.files import number, text_lines
 
 Array = NDArray[np.float64]
@@ -55,6 +55,9 @@ def read_tum(path: str | Path) -> Trajectory:
                              lineno) from None
         if not np.all(np.isfinite(v)):
             raise InputError("TUM line holds a NaN or infinite value", path, lineno)
+        if abs(v[0]) > MAX_TIME or np.abs(v[1:4]).max() > MAX_COORD:
+            raise InputError(f"TUM time or position beyond {MAX_TIME:g} s / {MAX_COORD:g} m",
+                             path, lineno)
         norm = float(np.linalg.norm(v[4:8]))
         if not 0.9 < norm < 1.1:
             raise InputError(f"TUM quaternion (qx qy qz qw) has norm {norm:.3g}, expected a "
