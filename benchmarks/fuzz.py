@@ -35,6 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")  # before numba is imported
+from evoslam.io.files import is_number
+
 BEAMS = 61
 SCANS = 60
 TIME_LIMIT = 60  # seconds per case
@@ -143,15 +146,10 @@ def _numeric_fields(fields: list[str]) -> list[int]:
     return list(range(len(fields)))  # TUM, relations: all
 
 
-def name_is_tum(lines: list[str]) -> bool:
-    """Whether a file of 8-field rows is a TUM trajectory (qw = 1 in the base rows), not
-    relations (yaw last, 0 in the base)."""
-    rows = [ln.split() for ln in lines if ln.strip() and not ln.startswith("#")]
-    return bool(rows) and all(r[-1] == "1" for r in rows[:3] if len(r) == 8)
-
-
-def mutate_text(text: str, rng: np.random.Generator, kind: str) -> tuple[str | bytes, bool]:
-    """A mutation of a line-based file: the new content and whether it is wrong."""
+def mutate_text(text: str, rng: np.random.Generator, kind: str, fmt: str = "log"
+                ) -> tuple[str | bytes, bool]:
+    """A mutation of a line-based file (``fmt``: log, tum or rel): the new content and
+    whether it is wrong."""
     lines = text.splitlines(keepends=True)
     data = [i for i, ln in enumerate(lines) if _numeric_fields(ln.split())]
     i = int(rng.choice(data))
@@ -169,16 +167,16 @@ def mutate_text(text: str, rng: np.random.Generator, kind: str) -> tuple[str | b
             fields[0] == "FLASER" and j == 1)  # a plausible value may be right
         if fields[0] == "FLASER" and 2 <= j < 2 + BEAMS:
             legal = odd in ("0", "+.5")  # a reading: 0 or a plausible range
-        if fields[0] not in ("FLASER", "ODOM"):  # TUM (quaternion 4-7) or relation
-            tum = name_is_tum(lines)
-            legal = (odd in ("0", "-1", "+.5") and (not tum or j < 4)) or (
-                odd == "1000000" and j in ((1, 2, 3) if tum else (2, 3)))  # a far position
-            if tum and 4 <= j <= 7 and len(fields) == 8:  # still a unit quaternion: legal
+        if fmt == "tum":  # t x y z qx qy qz qw
+            legal = (odd in ("0", "-1", "+.5", "1000000") and j < 4)  # a time or a position
+            if 4 <= j <= 7 and len(fields) == 8 and is_number(odd):  # a unit quaternion still
                 with contextlib.suppress(ValueError):
                     q = np.array([float(f) for f in fields[4:8]])
-                    legal = legal or abs(float(np.linalg.norm(q)) - 1.0) < 1e-6
-        with contextlib.suppress(ValueError):
-            legal = legal or float(odd) == float(before)  # the same number written otherwise
+                    legal = abs(float(np.linalg.norm(q)) - 1.0) < 1e-6
+        elif fmt == "rel":  # t1 t2 x y z roll pitch yaw: planar, moves below 1e4 m
+            legal = odd in ("0", "-1", "+.5") and j in (0, 1, 2, 3, 7)
+        if is_number(odd) and is_number(before):  # the same number written otherwise
+            legal = legal or float(odd) == float(before)
         return "".join(lines), not legal
     if kind == "fields":
         j = int(rng.integers(0, len(fields)))
@@ -263,20 +261,24 @@ def make_cases(n: int, seed: int, d: Path) -> list[Case]:
         if roll < 0.55:  # a mutated file
             which = str(rng.choice(["log", "log", "log", "tum", "rel"]))
             kind = str(rng.choice(TEXT_KINDS))
-            content, wrong = mutate_text(base[which].read_text(), rng, kind)
+            content, wrong = mutate_text(base[which].read_text(), rng, kind, which)
             name = base[which].name
             p = c / name
             (p.write_bytes if isinstance(content, bytes) else p.write_text)(content)
             if which == "log":
-                cmd = str(rng.choice(["info", "path", "online", "eval"]))
+                cmd = str(rng.choice(["info", "path", "online", "eval", "ga"]))
                 if cmd == "info":
                     argv = ["info", str(p)]
                     wrong = wrong and kind != "shuffle"  # info reports the order
                 elif cmd == "eval":
                     argv = ["eval", str(p), "--relations", str(base["rel"])]
-                elif cmd == "path":
+                elif cmd == "path":  # odometry poses keep their stamps: order is no error
                     argv = ["run", str(p), "--pipeline", "path", "--method", "odometry",
                             "--out", str(out)]
+                    wrong = wrong and kind != "shuffle"
+                elif cmd == "ga":  # the chromosome follows the scans' order: shuffled is wrong
+                    argv = ["run", str(p), "--pipeline", "path", "--method", "ga",
+                            "--generations", "2", "--segment-length", "1", "--out", str(out)]
                 else:
                     argv = ["run", str(p), "--method", "odometry", "--out", str(out)]
                     wrong = wrong and kind != "shuffle"  # online skips scans back in time
@@ -331,7 +333,7 @@ def make_cases(n: int, seed: int, d: Path) -> list[Case]:
 
 # ------------------------------------------------------------------------------- running
 
-class _HangError(Exception):
+class _HangError(BaseException):  # not caught by the code under test
     pass
 
 
@@ -431,7 +433,7 @@ def main() -> None:
     for o in rep.failures + [o for o in rep.outcomes if o.status == "silent"]:
         print(f"\n## case {o.case.number} ({o.case.kind}): {o.status}\n"
               f"evoslam {' '.join(o.case.argv)}\n{o.detail}")
-    bad = len(rep.failures)
+    bad = len(rep.failures) + rep.count("silent")
     print(f"\n{len(rep.outcomes)} cases: {bad} crashes, hangs, bad exits or losses; "
           f"{rep.count('silent')} silent acceptances")
     sys.exit(1 if bad else 0)

@@ -253,11 +253,13 @@ def test_scans_out_of_time_order(cli, tmp_path):
     r = cli("info", p, "--json")
     assert r.returncode == 0 and '"duration_s": 4.0' in r.stdout
     assert '"time_backwards": 2' in r.stdout
-    clean_error(cli("run", p, "--pipeline", "path", "--out", tmp_path / "R"),
+    clean_error(cli("run", p, "--pipeline", "path", "--method", "ga", "--segment-length",
+                    "0.5", "--out", tmp_path / "R"),
                 "scan 4 (t = 3.000000) is stamped before scan 3")
     rel = tmp_path / "r.relations"
     rel.write_text("1 2 0 0 0 0 0 0\n")
-    clean_error(cli("eval", p, "--relations", rel), "time order")
+    r = cli("eval", p, "--relations", rel)  # pairs by time: a warning, not a wrong number
+    assert r.returncode == 0 and "warning:" in r.stderr and "stamped before" in r.stderr
 
 
 def test_relations_are_scored_only_against_poses_near_their_ends(cli, tmp_path):
@@ -315,3 +317,22 @@ def test_experiment_workers_die_with_a_killed_parent(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+@pytest.mark.parametrize("toml, needle", [
+    ("[grid]\nmargin = 1" + "0" * 400 + "\n", "401 digits"),
+    ('[fitness]\nresolution = "1e-300"\n', "plausible range"),
+    ('[ga]\npopulation = "1_80"\n', "is not a number"),
+    ("[online]\nodom_noise = [true, 0.1, 0.02, 0.1]\n", "true is not a number"),
+    ("[fitness]\nresolution = 1e-5\n", "fitness grids"),
+    ("[ga]\nsegment_length = 1e-8\n", "segment_length"),
+])
+def test_settings_that_would_overflow_or_exhaust_memory(cli, tmp_path, toml, needle):
+    p = tmp_path / "c.toml"
+    p.write_text(toml)
+    sim = tmp_path / "S"
+    assert cli("simulate", "--out", sim).returncode == 0
+    out = tmp_path / "R"
+    clean_error(cli("run", sim / "log.clf", "--pipeline", "path", "--method", "ga",
+                    "--config", p, "--out", out), needle)
+    assert not out.exists()

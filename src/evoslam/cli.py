@@ -314,7 +314,10 @@ def _load_estimate(result: Path, beams: str | None):
         return tr.times, tr.poses, image
     lg = read_log(result, beams=beams, pose_field="estimate") if not is_rosbag(result) else \
         read_log(result)
-    lg.check_time_order("evaluating its poses")
+    if lg.backwards.size:  # the metrics pair poses by time: order does not matter to them
+        warnings.warn(InputWarning(f"{result}: {lg.backwards.size} scans are stamped before "
+                                   "an earlier one; poses are paired with the truth by time"),
+                      stacklevel=2)
     return lg.times, lg.odom, image
 
 
@@ -652,6 +655,12 @@ def main() -> None:
         sys.exit(130)
     except np.linalg.LinAlgError as exc:  # degenerate input to alignment
         sys.stderr.write(f"error: {exc}\n")
+        sys.exit(2)
+    except (MemoryError, SystemError) as exc:  # numba wraps a MemoryError in a SystemError
+        if not isinstance(exc, MemoryError) and not isinstance(exc.__cause__, MemoryError):
+            raise
+        sys.stderr.write("error: out of memory (a grid or a log larger than this machine "
+                         "holds; try a coarser resolution)\n")
         sys.exit(2)
 
 

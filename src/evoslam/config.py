@@ -8,15 +8,29 @@ from __future__ import annotations
 
 import math
 import tomllib
+import typing
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from evoslam.errors import ConfigError, InputError
-from evoslam.io.files import read_text
+from evoslam.io.files import is_number, read_text
 
 FLOAT_LIMIT = 1e9
+
+
+def _number_kinds(annotation: Any) -> set[type]:
+    """The number types (int, float) a setting's annotation admits, tuples' elements
+    included; empty for booleans, strings, literals and sections."""
+    if annotation in (int, float):
+        return {annotation}
+    if typing.get_origin(annotation) is Literal:
+        return set()
+    out: set[type] = set()
+    for arg in typing.get_args(annotation):
+        out |= _number_kinds(arg)
+    return out
 
 
 class _Model(BaseModel):
@@ -37,16 +51,26 @@ class _Model(BaseModel):
             f = cls.model_fields.get(key)
             if f is None:
                 continue
-            ann = str(f.annotation)
-            if isinstance(value, bool):
-                if ("int" in ann or "float" in ann) and "bool" not in ann:
-                    raise ValueError(f"{key}: {str(value).lower()} is not a number")
+            kinds = _number_kinds(f.annotation)
+            if not kinds:
                 continue
-            values = value if isinstance(value, list | tuple) else [value]
-            for v in values:
-                if "float" in ann and isinstance(v, int | float) and math.isfinite(v) and (
-                        abs(v) > FLOAT_LIMIT or 0 < abs(v) < 1 / FLOAT_LIMIT):
-                    raise ValueError(f"{key}: {v:g} is outside the plausible range "
+            for v in value if isinstance(value, list | tuple) else [value]:
+                if isinstance(v, bool):
+                    raise ValueError(f"{key}: {str(v).lower()} is not a number")
+                if isinstance(v, str):  # e.g. from --set: only what a log would write
+                    if not is_number(v.strip()):
+                        raise ValueError(f"{key}: {v!r} is not a number")
+                    v = float(v)
+                if not isinstance(v, int | float):
+                    continue
+                try:
+                    fv = float(v)
+                except OverflowError:
+                    raise ValueError(f"{key}: a number of {len(str(v))} digits is out of "
+                                     "range") from None
+                if float in kinds and math.isfinite(fv) and (
+                        abs(fv) > FLOAT_LIMIT or 0 < abs(fv) < 1 / FLOAT_LIMIT):
+                    raise ValueError(f"{key}: {fv:g} is outside the plausible range "
                                      f"[{1 / FLOAT_LIMIT:g}, {FLOAT_LIMIT:g}] in magnitude")
         return data
 

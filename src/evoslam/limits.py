@@ -18,10 +18,11 @@ from numpy.typing import NDArray
 from evoslam.errors import EvoslamError
 
 SHARE = 0.5  # a grid may take at most this share of the memory available now
-# bytes per cell: hit and miss counts (int32), and the distance field with the
-# transform's indices where one is built (float32 + 2 × int64, its centroids: + 3 float64)
+# bytes per cell: hit and miss counts (int32); the final field's peak while it is built
+# (measured with tracemalloc: 86 with the centroids of the returns, 42 without)
 COUNTS = 8
-FIELD = 8 + 4 + 16 + 24
+FIELD = 96
+FIELD_PLAIN = 48
 
 
 class GridSizeError(EvoslamError):

@@ -31,7 +31,7 @@ from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.carmen import write_carmen
 from evoslam.io.mapfile import MapImage, read_map, write_map
 from evoslam.io.trajectory import Trajectory, read_tum, write_tum
-from evoslam.limits import FIELD, check_extent, check_grid
+from evoslam.limits import COUNTS, FIELD, FIELD_PLAIN, check_extent, check_grid
 from evoslam.lines import extract_lines
 from evoslam.log import Log
 from evoslam.results import write_json, write_toml
@@ -84,9 +84,8 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
     """Fail before any work when the log cannot be optimised with these settings, or its
     grids would not fit in memory (the map, and the online pipeline's submaps and final
     field: their extent is the odometry's plus the farthest reading)."""
-    if cfg.pipeline == "path":
-        log.check_time_order("the path pipeline")
     if cfg.pipeline == "path" and cfg.method != "odometry":
+        log.check_time_order("the path pipeline's optimisers")
         PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
     r = log.ranges
     finite = r[np.isfinite(r)]
@@ -95,13 +94,18 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
     g = cfg.grid
     check_extent(xy, reach, g.margin, g.resolution, f"{log.source}: the map at --resolution "
                  f"{g.resolution:g} m with margin {g.margin:g} m")
+    if cfg.pipeline == "path" and cfg.method != "odometry":
+        f = cfg.fitness  # one grid per individual scored at once: one per thread
+        check_extent(xy, reach, 1.0, f.resolution, f"{log.source}: the fitness grids at "
+                     f"fitness.resolution {f.resolution:g} m", COUNTS * parallel.threads())
     if cfg.pipeline == "online" and cfg.method != "odometry":
         oc = cfg.online
         n = oc.submap_size / oc.field_resolution
         check_grid((n, n), f"a submap of {oc.submap_size:g} m at online.field_resolution "
                    f"{oc.field_resolution:g} m", 3 * 12)  # up to 3 active: field, counts
-        check_extent(xy, reach, 1.0, oc.field_resolution, f"{log.source}: the final field at "
-                     f"online.field_resolution {oc.field_resolution:g} m", FIELD)
+        check_extent(xy, min(reach, oc.scan_max_range + 1.0), 1.0, oc.field_resolution,
+                     f"{log.source}: the final field at online.field_resolution "
+                     f"{oc.field_resolution:g} m", FIELD if oc.final_centroids else FIELD_PLAIN)
 
 
 def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,

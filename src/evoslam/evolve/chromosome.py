@@ -54,6 +54,11 @@ class PathChromosome:
             raise InputError(f"the odometry path is {total:.2f} m long: too short for two "
                              f"segments of {cfg.segment_length} m (set ga.segment_length lower)",
                              source or None)
+        if n_seg > len(steps):
+            raise InputError(f"ga.segment_length {cfg.segment_length:g} m cuts the "
+                             f"{total:.2f} m path into {n_seg} segments, more than its "
+                             f"{len(steps)} odometry steps (set it to at least "
+                             f"{total / len(steps):.3g} m)", source or None)
         before = np.concatenate([[0.0], np.cumsum(travel)[:-1]])
         # the remainder after the last whole segment joins the last segment
         segment = np.minimum((before // cfg.segment_length).astype(np.intp), n_seg - 1)

@@ -27,8 +27,9 @@ def read_log(path: str | Path, **options: Any) -> Log:
     """Read a laser log from a CARMEN file or a ROS 1/2 bag.
 
     Options go to the reader: for CARMEN ``laser``, ``beams``, ``max_range``;
-    for bags ``scan_topic``, ``odom_topic``, ``odom_source``. An option given (not None)
-    that does not apply to the detected format is an error.
+    for bags ``scan_topic``, ``odom_topic``, ``odom_source``. ``laser`` on a bag and the
+    topics on a CARMEN log are errors (``beams`` always has a value: a bag states its beam
+    angles, so it does not apply there).
     """
     p = Path(path)
     if not p.exists():

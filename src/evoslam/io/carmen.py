@@ -106,7 +106,7 @@ class OdomRecord:
 
 
 MAX_READING = 1000.0  # [m] a range reading beyond this is no reading of a real laser
-MAX_COORD = 1e6  # [m] a pose farther from the origin is no pose of a robot log
+MAX_COORD = 1e8  # [m] beyond UTM and ECEF coordinates: no pose of a robot log
 MAX_ANGLE = 1e4  # [rad] headings may be unwrapped, not astronomical
 MAX_TIME = 1e11  # [s] about 3000 years of Unix time
 

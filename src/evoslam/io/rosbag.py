@@ -221,7 +221,7 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
             pose = _pose2d(msg.pose.pose.position, msg.pose.pose.orientation)
             if not (all(math.isfinite(v) for v in pose) and max(map(abs, pose[:2])) <= MAX_COORD):
                 raise InputError(f"message {len(odo_ns) + 1} of {odom}: the pose holds a NaN "
-                                 "or infinite value, a coordinate beyond 1e6 m or a quaternion "
+                                 "or infinite value, a coordinate beyond 1e8 m or a quaternion "
                                  "that is not of unit length, expected odometry", source)
             odo_ns.append(ns)
             odo.append(pose)

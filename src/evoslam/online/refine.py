@@ -24,7 +24,7 @@ from scipy import ndimage
 
 from evoslam import geometry, parallel
 from evoslam.grid.raycast import cast_scans, empty_counts
-from evoslam.limits import FIELD, check_grid
+from evoslam.limits import FIELD, FIELD_PLAIN, check_grid
 from evoslam.online.kernels import gauss_newton
 from evoslam.online.submap import Field, occupied
 
@@ -45,7 +45,7 @@ def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
     allp = np.concatenate([*world, poses[:, :2]])
     origin = allp.min(axis=0) - 1.0
     shape = tuple((np.ceil((allp.max(axis=0) + 1.0 - origin) / res).astype(int))[::-1])
-    check_grid(shape, "the final field", FIELD)
+    check_grid(shape, "the final field", FIELD if centroids else FIELD_PLAIN)
     hit_grid, miss_grid = empty_counts(shape)
     for p, w, h in zip(poses, world, hits, strict=True):
         cast_scans(hit_grid, miss_grid, ((p[:2] - origin) / res)[None], ((w - origin) / res)[None],

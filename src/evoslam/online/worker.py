@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import multiprocessing
+import os
 import queue
 import signal
 import time
@@ -160,11 +161,11 @@ def search_loops(job: LoopJob, submaps: SubmapStore, method: str,
     return out
 
 
-def _serve(requests: Any, results: Any, method: str, oc: OnlineConfig) -> None:
+def _serve(requests: Any, results: Any, method: str, oc: OnlineConfig, parent: int) -> None:
     """The worker process: keep the submaps it is sent, answer the jobs in order; at the
     end, report the memory it added to the run (its unique pages)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
-    parallel.die_with_parent()  # and a kill of it ends this process too
+    parallel.die_with_parent(parent)  # and a kill of it ends this process too
     submaps = SubmapStore()
     while True:
         msg = requests.get()
@@ -204,7 +205,7 @@ class LoopWorker:
             ctx = multiprocessing.get_context("fork")
             self.requests, self.results = ctx.Queue(), ctx.Queue()
             self.proc = ctx.Process(target=_serve, args=(self.requests, self.results, method,
-                                                         oc), daemon=True)
+                                                         oc, os.getpid()), daemon=True)
             self.proc.start()
 
     def __enter__(self) -> LoopWorker:
