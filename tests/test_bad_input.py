@@ -336,3 +336,46 @@ def test_settings_that_would_overflow_or_exhaust_memory(cli, tmp_path, toml, nee
     clean_error(cli("run", sim / "log.clf", "--pipeline", "path", "--method", "ga",
                     "--config", p, "--out", out), needle)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("fault, needle", [
+    ("range_max", "range_max is nan"), ("odometry", "message 3 of"),
+    ("one_beam_angle", None)])
+def test_bags_with_impossible_scans_or_odometry(tmp_path, fault, needle):
+    import numpy as np
+
+    from evoslam.io.rosbag import read_bag, write_bag
+
+    lg = read_carmen(log(tmp_path))
+    if fault == "range_max":
+        lg.max_range = float("nan")
+    elif fault == "odometry":
+        lg.odom[2, 0] = np.nan
+        lg.odometry.poses[2, 0] = np.nan
+    else:  # one beam: a scan whose angle increment no reader can use
+        lg.ranges, lg.angles = lg.ranges[:, :1].copy(), lg.angles[:1].copy()
+    bag = tmp_path / "b.bag"
+    write_bag(lg, bag)
+    if needle is None:
+        with pytest.raises(InputError, match="angle_increment is 0"):
+            read_bag(bag)
+        return
+    with pytest.raises(InputError, match=needle):
+        read_bag(bag)
+
+
+def test_experiment_names_and_messages(cli, tmp_path):
+    exp = tmp_path / "e.toml"
+    exp.write_text('name = 1979-05-27T07:32:00\n[base]\nworld = "thesis"\n')
+    clean_error(cli("experiment", exp, "--db", tmp_path / "e.db"), "name must be a string")
+    p = tmp_path / "b.clf"
+    p.write_text("FLASER 3 1 2 3 x 0 0 0 0 0 1.0 h 1.0\n")
+    clean_error(cli("info", p), f"{p}:1", "field 5 (pose x)")
+    clean_error(cli("info", log(tmp_path), "--laser", "ODOM"), "not a laser message type")
+    clean_error(cli("run", log(tmp_path), "--p-mutation", "nan", "--out", tmp_path / "R"),
+                "finite number")
+    gz = tmp_path / "g.clf.gz"
+    gz.write_bytes(b"\x1f\x8b\x08\x00" + bytes(40))
+    r = cli("info", gz)
+    clean_error(r, "before its first line")
+    assert f"{gz}:0" not in r.stderr
