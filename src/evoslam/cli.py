@@ -127,8 +127,8 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
                           f"{data['odometry_length_m']:.1f} m path")
     if data["time_backwards"]:
         t.add_row("time order", f"[red]{data['time_backwards']} scans stamped before an "
-                                "earlier one[/red] (the online pipeline skips them; the path "
-                                "pipeline and eval refuse the log)")
+                                "earlier one[/red] (the online pipeline skips them, the path "
+                                "pipeline's optimisers refuse the log, eval pairs by time)")
     for n in lg.notes:
         t.add_row("note", escape(n))
     out_console.print(t)

@@ -1,4 +1,4 @@
-"""Limits checked before work: grids that fit in memory.
+"""Limits checked before work: plausible values in logs, grids that fit in memory.
 
 A grid's size follows from the area a log covers and the resolution, so one
 huge reading, a tiny resolution or a huge margin asks for more memory than the
@@ -16,6 +16,12 @@ import psutil
 from numpy.typing import NDArray
 
 from evoslam.errors import EvoslamError
+
+# what a robot log may hold: beyond these a value is no value of a real robot or laser
+MAX_READING = 1000.0  # [m] a range reading beyond this is no reading of a real laser
+MAX_COORD = 1e8  # [m] beyond UTM and ECEF coordinates: no pose of a robot log
+MAX_ANGLE = 1e4  # [rad] headings may be unwrapped, not astronomical
+MAX_TIME = 1e11  # [s] about 3000 years of Unix time
 
 SHARE = 0.5  # a grid may take at most this share of the memory available now
 # bytes per cell: hit and miss counts (int32); the final field's peak while it is built

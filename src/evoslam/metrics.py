@@ -18,9 +18,9 @@ from scipy import ndimage
 
 from evoslam import geometry
 from evoslam.errors import EvoslamError, InputError, InputWarning
-from evoslam.io.carmen import MAX_TIME
 from evoslam.io.files import number, text_lines
 from evoslam.io.mapfile import FREE, MapImage
+from evoslam.limits import MAX_TIME
 from evoslam.log import OdometryStream, nearest_index
 
 Array = NDArray[np.float64]

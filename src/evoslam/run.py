@@ -84,9 +84,6 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
     """Fail before any work when the log cannot be optimised with these settings, or its
     grids would not fit in memory (the map, and the online pipeline's submaps and final
     field: their extent is the odometry's plus the farthest reading)."""
-    if cfg.pipeline == "path" and cfg.method != "odometry":
-        log.check_time_order("the path pipeline's optimisers")
-        PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
     r = log.ranges
     finite = r[np.isfinite(r)]
     reach = min(float(finite.max()) if finite.size else 0.0, log.max_range) + 1.0
@@ -95,6 +92,8 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
     check_extent(xy, reach, g.margin, g.resolution, f"{log.source}: the map at --resolution "
                  f"{g.resolution:g} m with margin {g.margin:g} m")
     if cfg.pipeline == "path" and cfg.method != "odometry":
+        log.check_time_order("the path pipeline's optimisers")
+        PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
         f = cfg.fitness  # one grid per individual scored at once: one per thread
         check_extent(xy, reach, 1.0, f.resolution, f"{log.source}: the fitness grids at "
                      f"fitness.resolution {f.resolution:g} m", COUNTS * parallel.threads())

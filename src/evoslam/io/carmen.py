@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 from evoslam import geometry
 from evoslam.errors import InputError, InputWarning
 from evoslam.io.files import all_numbers, is_number, number, text_lines
+from evoslam.limits import MAX_ANGLE, MAX_COORD, MAX_READING, MAX_TIME
 from evoslam.log import Log, OdometryStream, geometry_note, pad_rows
 
 Array = NDArray[np.float64]
@@ -103,12 +104,6 @@ class OdomRecord:
     line: int
     time: float
     pose: Array
-
-
-MAX_READING = 1000.0  # [m] a range reading beyond this is no reading of a real laser
-MAX_COORD = 1e8  # [m] beyond UTM and ECEF coordinates: no pose of a robot log
-MAX_ANGLE = 1e4  # [rad] headings may be unwrapped, not astronomical
-MAX_TIME = 1e11  # [s] about 3000 years of Unix time
 
 
 class _Line:

@@ -85,13 +85,14 @@ def text_lines(path: str | Path, what: str = "file", strict: bool = False
     """(line number, text) of a plain or gzip-compressed text file (by magic bytes, not by
     name); ``strict``: a byte that is not UTF-8 is an error naming its line (else it reads
     as U+FFFD). A gzip stream cut short ends the lines with an InputWarning."""
-    p = regular_file(path, what)
-    with open_binary(p, what) as fh:
-        gz = fh.read(2) == b"\x1f\x8b"
-    raw = gzip.open(p, "rb") if gz else open_binary(p, what)  # noqa: SIM115 (closed below)
+    p = Path(path)
+    fh = open_binary(p, what)
+    gz = fh.read(2) == b"\x1f\x8b"
+    fh.seek(0)
+    raw = gzip.GzipFile(fileobj=fh, mode="rb") if gz else fh
     lineno = 0
     try:
-        with raw:
+        with fh, raw:
             while True:
                 line = raw.readline(MAX_LINE + 2)  # the line, its "\r\n", one byte more
                 if not line:

@@ -32,7 +32,7 @@ import numpy as np
 
 from evoslam import geometry
 from evoslam.errors import InputError
-from evoslam.io.carmen import MAX_COORD, MAX_READING
+from evoslam.limits import MAX_COORD, MAX_READING
 from evoslam.log import Log, OdometryStream, geometry_note, pad_rows
 
 LASERSCAN = "sensor_msgs/msg/LaserScan"
@@ -94,6 +94,15 @@ def _pose2d(position: Any, q: Any) -> tuple[float, float, float]:
     yaw = float(geometry.quaternion_to_yaw([q.x, q.y, q.z, q.w])) if 0.9 < norm < 1.1 else \
         math.nan
     return (position.x, position.y, yaw)
+
+
+def _check_pose(pose: Any, where: str, source: str) -> None:
+    """A pose (x, y, yaw) from a bag must be finite, within ``MAX_COORD``, and have had a
+    unit quaternion (:func:`_pose2d`'s NaN yaw otherwise); else an InputError naming it."""
+    if not (all(math.isfinite(v) for v in pose) and max(abs(pose[0]), abs(pose[1]))
+            <= MAX_COORD):
+        raise InputError(f"{where} holds a NaN or infinite value, a coordinate beyond "
+                         f"{MAX_COORD:g} m or a quaternion that is not of unit length", source)
 
 
 def _listing(types: dict[str, str]) -> str:
@@ -219,10 +228,7 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
         ns = ns or rec_ns
         if conn.topic == odom:
             pose = _pose2d(msg.pose.pose.position, msg.pose.pose.orientation)
-            if not (all(math.isfinite(v) for v in pose) and max(map(abs, pose[:2])) <= MAX_COORD):
-                raise InputError(f"message {len(odo_ns) + 1} of {odom}: the pose holds a NaN "
-                                 "or infinite value, a coordinate beyond 1e8 m or a quaternion "
-                                 "that is not of unit length, expected odometry", source)
+            _check_pose(pose, f"message {len(odo_ns) + 1} of {odom}: the pose", source)
             odo_ns.append(ns)
             odo.append(pose)
             odo_child = odo_child or msg.child_frame_id.lstrip("/")
@@ -257,10 +263,7 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
         odo_ns = [ns for ns, _ in tf_series[key]]
         odo = [p for _, p in tf_series[key]]
         for j, pose in enumerate(odo):
-            if not all(math.isfinite(v) for v in pose):
-                raise InputError(f"transform {j + 1} of {key[0]} -> {key[1]} on /tf holds a "
-                                 "NaN or infinite value or a quaternion that is not of unit "
-                                 "length, expected finite odometry", source)
+            _check_pose(pose, f"transform {j + 1} of {key[0]} -> {key[1]} on /tf", source)
         base = key[1]
         notes.append(f"odometry from /tf {key[0]} -> {key[1]}: {len(odo)} samples")
     else:
@@ -301,9 +304,8 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
     mounts = {c: (p, series[0][1]) for (p, c), series in tf_series.items()} | static
     laser = first.header.frame_id.lstrip("/")
     laser_pose = _mount(mounts, laser, base)
-    if laser_pose is not None and not np.all(np.isfinite(laser_pose)):
-        raise InputError(f"the transform {base} -> {laser} holds a NaN or infinite value or a "
-                         "quaternion that is not of unit length", source)
+    if laser_pose is not None:
+        _check_pose(laser_pose, f"the transform {base} -> {laser}", source)
     if laser_pose is None:
         notes.append(f"no transform {base} -> {laser} in /tf_static or /tf: laser pose zero")
         laser_pose = np.zeros(3)
