@@ -93,7 +93,7 @@ def threads_section(log: Path, repeat: int) -> list[str]:
             f"| 1 (`NUMBA_NUM_THREADS=1`) | {one['wall']:.1f} | {one['peak_mb']:.0f} |",
             f"| default ({default['threads']}) | {default['wall']:.1f} | "
             f"{default['peak_mb']:.0f} |",
-            f"| `--threads {cores}` (worker processes) | {every['wall']:.1f} | "
+            f"| `--threads {cores}` (graph process beside the front-end) | {every['wall']:.1f} | "
             f"{every['peak_mb']:.0f} |", "",
             f"Default threads are **{one['wall'] / default['wall']:.2f}×** as fast as one, "
             f"`--threads {cores}` **{one['wall'] / every['wall']:.2f}×** (target ≥ 1.5×).", ""]
@@ -156,17 +156,17 @@ def scale_section(laps: int) -> list[str]:
               title="time per scan along the log")
     ax[1].plot(tr[:, 0], tr[:, 2], ".-")
     ax[1].set(xlabel="scans of the log", ylabel="resident memory [MB]", ylim=(0, None),
-              title="memory of the main process along the log")
+              title="resident memory along the log")
     fig.suptitle(f"loops world x{laps}: {m['scans']} scans, {r['wall']:.0f} s, peak "
-                 f"{r['peak_mb']:.0f} MB (the loop-closure worker's "
+                 f"{r['peak_mb']:.0f} MB (the graph process's "
                  f"{m.get('worker_memory_mb', 0):.0f} MB included)")
     fig.tight_layout()
     OUT.mkdir(parents=True, exist_ok=True)
     fig.savefig(OUT / "scale.png", dpi=110)
     plt.close(fig)
     return [f"### A long log: the `loops` world driven {laps} times", "",
-            "| scans | wall [s] | peak memory [MB] (worker's) | s per 1000 scans, first / "
-            "second half | main process's MB growth per 1000 scans, second half |",
+            "| scans | wall [s] | peak memory [MB] (graph process's) | s per 1000 scans, first / "
+            "second half | memory growth per 1000 scans, second half [MB] |",
             "|---|---|---|---|---|",
             f"| {m['scans']} | {r['wall']:.1f} | {r['peak_mb']:.0f} "
             f"({m.get('worker_memory_mb', 0):.0f}) | "

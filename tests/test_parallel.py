@@ -81,8 +81,8 @@ def run_with(cli_dir: Path, log: Path, cores: int, out: Path) -> dict:
 
 @needs_fork
 def test_a_run_gives_the_same_poses_on_one_core_and_on_two(cli, tmp_path):
-    # with two cores the loop closures are searched in a worker process beside the main
-    # loop and the final passes run in forked chunks; every search draws from its own
+    # with two cores the graph side (graph, loop searches) runs in a process beside the
+    # front-end and the final passes run in forked chunks; every search draws from its own
     # generator and its closures enter the graph at the same scan, so nothing may change
     r = cli("simulate", "--world", "thesis", "--seed", "2", "--out", tmp_path / "S")
     assert r.returncode == 0, r.stderr
@@ -95,7 +95,7 @@ def test_a_run_gives_the_same_poses_on_one_core_and_on_two(cli, tmp_path):
     a = read_tum(tmp_path / "one" / "trajectory.tum").poses
     b = read_tum(tmp_path / "two" / "trajectory.tum").poses
     np.testing.assert_array_equal(a, b)
-    # the searches ran in the worker (the main loop waited for it) and only there
+    # the searches ran in the graph process (the front-end waited for it) and only there
     assert two["loop_wait_s"] > 0 and one["loop_wait_s"] == 0 and two["loop_search_s"] > 0
     assert two["worker_memory_mb"] > 0 and one["worker_memory_mb"] == 0
     assert len(two["trace"]) >= 2
@@ -115,8 +115,8 @@ def test_threads_flag(cli, tmp_path):
 
 
 def test_a_finished_submap_packs_small_and_unpacks_to_its_fields():
+    from evoslam.online.store import Packed, SubmapStore
     from evoslam.online.submap import Submap
-    from evoslam.online.worker import Packed, SubmapStore
 
     rng = np.random.default_rng(3)
     sm = Submap.start(0, np.zeros(3), 20.0, 0.05, 0.1)
@@ -146,39 +146,70 @@ def test_a_finished_submap_packs_small_and_unpacks_to_its_fields():
     assert len(store.cache) == 1 and store[0] is not first  # evicted, unpacked anew
 
 
-DEAD_WORKER = """
-import os, signal, sys
+DEAD_BACK = """
+import os, signal, sys, threading, time
 import numpy as np
 from evoslam import parallel
-from evoslam.config import OnlineConfig
+from evoslam.config import RunConfig
+from evoslam.online import back as bk
 from evoslam.online.submap import Submap
-from evoslam.online.worker import LoopJob, LoopWorker
-parallel.workers = lambda: 1
-subs = []
-for j in range(6):
-    sm = Submap.start(0, np.zeros(3), 40.0, 0.05, 0.1)
-    a = np.linspace(-1.5, 1.5, 181)
-    sm.insert(0, np.zeros(3), np.stack([3 * np.cos(a), 3 * np.sin(a)], -1), np.ones(181, bool))
-    sm.finish(0.3)
-    subs.append(sm)
+sm = Submap.start(0, np.zeros(3), 40.0, 0.05, 0.1)
+a = np.linspace(-1.5, 1.5, 181)
+sm.insert(0, np.zeros(3), np.stack([3 * np.cos(a), 3 * np.sin(a)], -1), np.ones(181, bool))
+sm.finish(0.3)
+when = sys.argv[1]
+if when == "end":  # killed while the main process waits for the outcome
+    bk.Back.end = lambda self: time.sleep(60)
 try:
-    with LoopWorker(subs, "hom", OnlineConfig()) as w:
-        os.kill(w.proc.pid, signal.SIGKILL)
-        w.proc.join()
-        for j in range(6):
-            w.finished(j)  # more than a pipe holds, to a process that is gone
-        w.submit(LoopJob(0, 0, [], [], [], np.zeros((0, 2)), np.random.default_rng(0)))
-        w.take()
+    with bk.Forked(RunConfig()) as back:
+        if when == "start":
+            os.kill(back.proc.pid, signal.SIGKILL)
+            back.proc.join()
+        for k in range(20):  # a finished submap: sent at once, to a process that may be gone
+            back.send(bk.Step(k, np.zeros(3), None, np.zeros((100, 2)), k == 0, [(0, sm)]))
+        if when == "end":
+            threading.Timer(1.0, os.kill, (back.proc.pid, signal.SIGKILL)).start()
+        back.end()
 except parallel.WorkerError as exc:
     print("raised:", exc)
 """
 
 
 @needs_fork
-def test_a_dead_loop_worker_is_an_error_and_the_run_still_exits(tmp_path):
+@pytest.mark.parametrize("when", ["start", "end"])
+def test_a_dead_graph_process_is_an_error_and_the_run_still_exits(tmp_path, when):
     script = tmp_path / "dead.py"
-    script.write_text(DEAD_WORKER)
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+    script.write_text(DEAD_BACK)
+    r = subprocess.run([sys.executable, str(script), when], capture_output=True, text=True,
                        timeout=120, check=False)
     assert r.returncode == 0, r.stderr
-    assert "raised: the loop-closure worker died" in r.stdout
+    assert "raised: the graph process died" in r.stdout
+
+
+@needs_fork
+def test_an_error_in_the_graph_process_reaches_the_main_process(monkeypatch):
+    from evoslam.config import RunConfig
+    from evoslam.online import back
+
+    def fail(self, s):
+        if s.k == 40:
+            raise ValueError("bad step 40")
+
+    monkeypatch.setattr(back.Back, "step", fail)  # the fork inherits it
+    with (pytest.raises(parallel.WorkerError, match="ValueError: bad step 40"),
+          back.Forked(RunConfig()) as b):
+        for k in range(2000):
+            b.send(back.Step(k, np.zeros(3), None, np.zeros((10, 2))))
+        b.end()
+    assert not b.proc.is_alive() and b.proc.exitcode == 0  # it ended on its own
+
+
+@needs_fork
+def test_an_error_in_the_front_end_leaves_no_graph_process():
+    from evoslam.config import RunConfig
+    from evoslam.online import back
+
+    with pytest.raises(RuntimeError, match="front-end"), back.Forked(RunConfig()) as b:
+        b.send(back.Step(0, np.zeros(3), None, np.zeros((10, 2))))
+        raise RuntimeError("front-end")
+    assert not b.proc.is_alive() and b.proc.exitcode == 0  # it read the end and left

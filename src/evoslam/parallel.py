@@ -6,8 +6,8 @@ all — is the number of cores a run keeps busy. "All" is what numba may use
 ``NUMBA_NUM_THREADS=1`` makes a whole run serial.
 
 The extra cores run *processes*, not threads: the work that can run in parallel here
-(the final re-match of thousands of scans, ICP between neighbouring scans, the
-loop-closure search) is Python around short compiled kernels, so threads would take
+(the final re-match of thousands of scans, ICP between neighbouring scans, the graph
+side of the main loop) is Python around short compiled kernels, so threads would take
 turns at the GIL (measured: two threads made Intel 1.4× slower, not faster). A
 process forked at the moment the work is there (:func:`chunks`) shares every array
 with its parent at no copying cost and returns only its results. Where ``fork`` is
@@ -71,7 +71,7 @@ def threads() -> int:
 def workers() -> int:
     """How many processes beside this one a run may start (0: serial). By default none
     below ``AUTO_MIN`` cores: on a 2-core machine the worker processes measured slower than
-    none (both processes ran 1.8× slower side by side; ``benchmarks/speed.py``), so two
+    none (together they spent 1.38× the CPU time of one; ``docs/decisions.md``), so two
     cores take them only when asked for (``--threads 2``)."""
     if not can_fork():
         return 0

@@ -152,9 +152,10 @@ class PoseGraph:
         self._pull(np.arange(self.n))
         return self._estimate[: self.n].copy()
 
-    def poses_of(self, keys: NDArray[np.intp]) -> Array:
-        """The current estimate of nodes ``keys`` (K, 3)."""
-        self._pull(keys)
+    def poses_of(self, keys: NDArray[np.intp], pull: NDArray[np.bool_] | None = None) -> Array:
+        """The current estimate of nodes ``keys`` (K, 3); with ``pull``, only those keys are
+        brought up to date, the others keep the estimate they had when last asked for."""
+        self._pull(keys if pull is None else keys[pull])
         return self._estimate[keys]
 
     def optimise_batch(self) -> Array:

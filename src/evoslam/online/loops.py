@@ -13,20 +13,24 @@ the fine field, and the match is accepted only when
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from evoslam.config import OnlineConfig
+from evoslam.online.frontend import judge
 from evoslam.online.kernels import count_in, observed
 from evoslam.online.matcher import Search, evolve, refine
 from evoslam.online.motion import thin
+from evoslam.online.quality import to_local
+from evoslam.online.store import SubmapStore
 from evoslam.online.submap import Submap
 
 Array = NDArray[np.float64]
 NO_MASK = np.zeros((0, 0), dtype=np.uint8)
+SWEEP = 32  # far anchors brought up to date per search, in turn
 
 
 @dataclass
@@ -39,23 +43,79 @@ class Closure:
     used: Array | None = None  # the points the pose rests on (for its covariance)
 
 
-def candidates(submaps: list[Submap], poses_of: Callable[[NDArray[np.intp]], Array],
-               current: Array, exclude_from: int, cfg: OnlineConfig) -> list[int]:
-    """The finished submaps older than ``exclude_from`` whose centre is near ``current``
-    (``poses_of``: the graph's current estimate of some nodes), nearest first: their
-    numbers."""
-    fin = [j for j, sm in enumerate(submaps[:exclude_from]) if sm.finished]
+@dataclass
+class LoopJob:
+    """The loop-closure search of node ``k`` against some older submaps."""
+
+    k: int
+    recent: int  # submaps before this one are old enough to close loops with
+    cands: list[int]  # candidate submaps (their numbers)
+    guesses: list[Array]  # node k's pose in each candidate's frame, from the graph
+    wide: list[bool]  # whether each may run the wide search
+    query: Array
+    rng: np.random.Generator
+
+
+Found = list[tuple[Closure, Array | None]]  # each candidate's closure, its covariance
+
+
+def loop_cov(oc: OnlineConfig) -> Array:
+    """The constant covariance of a loop closure (loop_sigma_xy, loop_sigma_theta)."""
+    return np.diag([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]) ** 2
+
+
+def search_loops(job: LoopJob, submaps: SubmapStore, method: str,
+                 oc: OnlineConfig) -> Found:
+    """Each candidate's closure and, when accepted, its covariance (node k's frame)."""
+    out: Found = []
+    for j, guess, wide in zip(job.cands, job.guesses, job.wide, strict=True):
+        sm = submaps[j]
+        cl = search_loop(sm, job.query, guess, method, oc, job.rng, wide)
+        cov = None
+        if cl.accepted:
+            cov = loop_cov(oc)
+            if oc.loop_covariance == "match":
+                q = judge(sm.fine, cl.used, cl.local, oc)
+                cov = to_local(q.cov, float(cl.local[2]))
+        out.append((cl, cov))
+    return out
+
+
+def candidates(submaps: Sequence[Submap | None],
+               poses_of: Callable[[NDArray[np.intp], NDArray[np.bool_]], Array],
+               current: Array, exclude_from: int, cfg: OnlineConfig, turn: int) -> list[int]:
+    """The finished submaps older than ``exclude_from`` (None: not finished) whose centre is
+    near ``current``, nearest first: their numbers. ``poses_of(keys, pull)``: the graph's
+    estimate of some nodes, brought up to date only where ``pull`` says — bringing every
+    anchor up to date after each closure cost time in proportion to the map. So only the
+    anchors whose last-known estimate lies within twice the radius are, and ``SWEEP`` others
+    in turn (``turn`` counts the searches), so that none stays stale for long."""
+    fin = [j for j, sm in enumerate(submaps[:exclude_from]) if sm is not None and sm.finished]
     if not fin:
         return []
-    anchors = poses_of(np.array([submaps[j].anchor for j in fin], dtype=np.intp))
-    local = np.array([submaps[j].centre for j in fin])
-    c, s = np.cos(anchors[:, 2]), np.sin(anchors[:, 2])
-    cx = anchors[:, 0] + c * local[:, 0] - s * local[:, 1]
-    cy = anchors[:, 1] + s * local[:, 0] + c * local[:, 1]
-    d = np.hypot(cx - current[0], cy - current[1])
+    keys = np.array([_finished(submaps, j).anchor for j in fin], dtype=np.intp)
+    local = np.array([_finished(submaps, j).centre for j in fin])
+    pull = _distance(poses_of(keys, np.zeros(len(keys), bool)), local, current) \
+        <= 2 * cfg.loop_radius
+    pull[(turn * SWEEP + np.arange(min(SWEEP, len(keys)))) % len(keys)] = True
+    d = _distance(poses_of(keys, pull), local, current)
     near = np.flatnonzero(d <= cfg.loop_radius)
     order = near[np.argsort(d[near], kind="stable")]
     return [fin[j] for j in order[: cfg.loop_candidates]]
+
+
+def _finished(submaps: Sequence[Submap | None], j: int) -> Submap:
+    sm = submaps[j]
+    assert sm is not None
+    return sm
+
+
+def _distance(anchors: Array, local: Array, current: Array) -> Array:
+    """Distances from ``current`` to centres ``local`` (in their anchors' frames)."""
+    c, s = np.cos(anchors[:, 2]), np.sin(anchors[:, 2])
+    cx = anchors[:, 0] + c * local[:, 0] - s * local[:, 1]
+    cy = anchors[:, 1] + s * local[:, 0] + c * local[:, 1]
+    return np.hypot(cx - current[0], cy - current[1])
 
 
 def search_loop(sm: Submap, query: Array, guess: Array, method: str, cfg: OnlineConfig,

@@ -28,12 +28,10 @@ from numpy.typing import NDArray
 
 from evoslam import geometry
 from evoslam.config import OnlineConfig, RunConfig
-from evoslam.faults import FalseLoops, streams
 from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
+from evoslam.online.back import Step, open_back
 from evoslam.online.frontend import VERDICTS, judge, match_scan
-from evoslam.online.graph import PoseGraph
-from evoslam.online.loops import candidates
 from evoslam.online.motion import (
     check_input,
     interpolate_poses,
@@ -46,14 +44,11 @@ from evoslam.online.quality import keep_constrained, odometry_cov, to_local
 from evoslam.online.refine import Check, match_all, rematch
 from evoslam.online.smooth import smooth
 from evoslam.online.submap import Field, Submap
-from evoslam.online.verify import Gate, LoopEdge
-from evoslam.online.worker import Found, LoopJob, LoopWorker, loop_cov
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
 FREE_RANGE = 8.0  # no-returns mark free space this far [m]
 TRACE_EVERY = 250  # processed scans between two rows of the time and memory trace
-LOOP_STREAM = 3  # spawned child of the seed for loop searches (0-2: the faults')
 
 
 def beam_ends(log: Log, i: int, min_range: float, max_range: float) -> tuple[Array, NDArray]:
@@ -100,22 +95,12 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     N = oc.submap_scans
     submaps: list[Submap] = []
     front: list[Array] = []
-    pts_hist: list[Array] = []
     ends_hist: list[Array] = []
     hit_hist: list[NDArray[np.bool_]] = []
-    graph: PoseGraph | None = None
-    stats = new_stats()
-    gate = Gate(oc.loop_gate) if oc.loop_check else None
-    fc = cfg.faults
-    false_loops = (FalseLoops(fc.false_loops, fc.false_loop_distance, streams(cfg.seed)[2])
-                   if fc.false_loops else None)
-    t_match = t_loop = 0.0
-    # the loop searches' generators: one each, from a stream of the seed's own (the
-    # faults have theirs), so that where a search runs does not change what it draws
-    loop_seeds = np.random.SeedSequence(cfg.seed).spawn(LOOP_STREAM + 1)[LOOP_STREAM]
+    stats = {"evaluations": 0, **{f"front_{v}": 0 for v in VERDICTS}}
+    t_match = 0.0
     trace: list[list[float]] = []  # [scans of the log done, seconds, resident MB]
-    searching = oc.loops and method != "odometry"  # a loop-closure worker is worth starting
-    with LoopWorker(submaps, method, oc, searching) as worker:
+    with open_back(cfg) as back:
         for k, i in enumerate(index):
             full = scan_points(log, int(i), oc)
             pts = thin(full, oc.max_points)
@@ -141,57 +126,39 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
                     stats[f"front_{fm.verdict}"] += 1
                     t_match += time.perf_counter() - ta
             front.append(F)
-            pts_hist.append(pts)
-            if graph is None:
-                graph = PoseGraph(F, np.array([oc.odom_sigma_xy] * 2 + [oc.odom_sigma_theta]),
-                                  np.array([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]),
-                                  oc.robust, oc.robust_k)
-            else:
-                rel = geometry.relative(front[-2], F)
-                graph.add_node(rel, geometry.compose(graph.pose(k - 1), rel), cov)
-            if k % N == 0:
+            started = k % N == 0
+            if started:
                 submaps.append(Submap.start(k, F, oc.submap_size, oc.field_resolution,
                                             oc.field_sigma, oc.field_refresh, oc.bridge_gap,
                                             oc.bridge_tol))
             ends, is_hit = beam_ends(log, int(i), oc.scan_min_range, oc.scan_max_range)
             ends_hist.append(ends)
             hit_hist.append(is_hit)
+            finished = []
             for j, sm in enumerate(submaps):
                 if not sm.finished:
                     sm.insert(k, F, ends, is_hit)
                     if len(sm.nodes) >= 2 * N:
                         sm.finish(oc.loop_sigma)
-                        worker.finished(j)
-            if searching and k % oc.loop_every == 0 and len(pts) >= 3:
-                ta = time.perf_counter()
-                # the previous search's closures enter first: this one starts from their graph
-                got = worker.take()
-                if got is not None and apply_loops(*got, submaps, graph, oc, stats, false_loops,
-                                                   gate):
-                    graph.update()
-                    graph.refresh()
-                worker.submit(prepare_loops(k, front, pts_hist, submaps, graph, oc,
-                                            np.random.default_rng(loop_seeds.spawn(1)[0])))
-                t_loop += time.perf_counter() - ta
-            if k % 25 == 0:
-                graph.update()
+                        finished.append((j, sm))
+            back.send(Step(k, F, cov, pts, started, finished))
+            for _, sm in finished:  # the graph side has what it needs of their fields
+                sm.release()
             if k % TRACE_EVERY == 0:
-                trace.append([int(i) + 1, round(time.perf_counter() - t0, 3), rss_mb()])
+                trace.append([int(i) + 1, round(time.perf_counter() - t0, 3),
+                              round(rss_mb() + back.memory_mb, 1)])
             if progress is not None:
                 progress(int(i) + 1, {"total": len(log), "processed": k + 1,
-                                      "loops": stats["loops_accepted"],
+                                      "loops": back.loops,
                                       "scans_per_s": (int(i) + 1) / (time.perf_counter() - t0)})
-        assert graph is not None
-        ta = time.perf_counter()
-        got = worker.take()
-        if got is not None and apply_loops(*got, submaps, graph, oc, stats, false_loops,
-                                           gate):
-            graph.update()
-        t_loop += time.perf_counter() - ta
-    stats_s = {"loop_search_s": worker.search_s, "loop_wait_s": worker.wait_s,
-               "worker_memory_mb": round(worker.memory_mb, 1)}
-    tb = time.perf_counter()
-    nodes = graph.optimise_batch()
+        tb = time.perf_counter()
+        out = back.end()
+    stats_s = {"loop_search_s": out.search_s, "loop_wait_s": out.wait_s,
+               "worker_memory_mb": round(out.memory_mb, 1)}
+    stats.update(out.stats)
+    stats["smooth_edges"] = 0
+    t_loop = out.loop_s
+    nodes = out.nodes
     final: list[tuple[NDArray[np.float32], Array]] = []
     w = oc.final_prior
     w_xy, w_th = w / (2 * oc.odom_sigma_xy**2), w / (2 * oc.odom_sigma_theta**2)
@@ -201,7 +168,7 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
                         w_xy, w_th, oc.refine_iterations, oc.final_rounds,
                         (lambda f, o: final.append((f, o))) if oc.final_all else None,
                         oc.final_centroids, check)
-    before = interpolate_poses(chk.odom, log.times, index, graph.poses())
+    before = interpolate_poses(chk.odom, log.times, index, out.nodes)
     poses = interpolate_poses(chk.odom, log.times, index, nodes)
     if final:
         rest = np.setdiff1d(np.flatnonzero(chk.usable), index)
@@ -221,8 +188,8 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
             "backend_s": time.perf_counter() - tb,
             "online_s": time.perf_counter() - t0, "input": chk.counts,
             "warnings": chk.warnings(), "trace": trace}
-    if false_loops is not None:
-        info["faults"] = false_loops.report()
+    if out.faults is not None:
+        info["faults"] = out.faults
     return poses, info
 
 
@@ -247,90 +214,3 @@ def final_check(oc: OnlineConfig) -> Check:
         return keep_constrained(moved, start, judge(fld, pts, moved, oc), start_cov)
 
     return check
-
-
-def prepare_loops(k: int, front: list[Array], pts_hist: list[Array], submaps: list[Submap],
-                  graph: PoseGraph, oc: OnlineConfig, rng: np.random.Generator) -> LoopJob:
-    """The search of node ``k`` against the older submaps near it (their guesses from the
-    graph as it is now); ``rng``: the search's own generator."""
-    # submaps that share scans with the current ones are not loops
-    recent = max(0, len(submaps) - 3)
-    ids = candidates(submaps, graph.poses_of, graph.pose(k), recent, oc)
-    cands = [submaps[j] for j in ids]
-    query = np.zeros((0, 2))
-    if cands:
-        # the query: this scan and the previous few, in this scan's frame
-        parts = [geometry.transform_points(geometry.relative(front[k], front[j]), pts_hist[j])
-                 for j in range(max(0, k - oc.loop_history), k + 1)]
-        query = thin(np.concatenate(parts), 2 * oc.max_points)
-    guesses = [geometry.relative(graph.pose(sm.anchor), graph.pose(k)) for sm in cands]
-    # a wide search that failed here a moment ago would fail again: the cheap test only
-    wide = [k - sm.failed_at >= oc.loop_retry for sm in cands]
-    return LoopJob(k, recent, ids, guesses, wide, query, rng)
-
-
-def apply_loops(job: LoopJob, found: Found, submaps: list[Submap],
-                graph: PoseGraph, oc: OnlineConfig, stats: dict[str, int],
-                false_loops: FalseLoops | None = None, gate: Gate | None = None) -> bool:
-    """Count the searches of ``job``; enter the closures that pass verification (and the
-    false ones the faults owe, through the same verification) into the graph."""
-    before = stats["loops_accepted"]
-    entered = 0
-    for j, wide, (cl, cov) in zip(job.cands, job.wide, found, strict=True):
-        sm = submaps[j]
-        stats["loop_searches"] += 1
-        stats["wide_searches"] += int(wide and not cl.accepted)
-        if not cl.accepted:
-            if wide:
-                sm.failed_at = job.k
-            stats["loops_rejected"] += 1
-            continue
-        assert cov is not None
-        entered += enter(graph, LoopEdge(sm.anchor, job.k, cl.local, cov), gate, stats,
-                         false_loops)
-    if false_loops is not None:
-        entered += add_false_loops(job.k, submaps[:job.recent], graph, false_loops,
-                                   stats["loops_accepted"] - before, oc, stats, gate)
-    return entered > 0
-
-
-def enter(graph: PoseGraph, edge: LoopEdge, gate: Gate | None, stats: dict[str, int],
-          fl: FalseLoops | None) -> int:
-    """Verify a closure and add what that lets in to the graph: the closure itself when it
-    agrees with the graph (the calibrated χ² gate), or — when it does not — itself and the
-    held-back closures, once enough agree with each other (a correction the graph did not
-    expect, made by several matches; see :class:`~evoslam.online.verify.Gate`). Counts real
-    closures in ``stats``, false ones in ``fl``; returns how many entered."""
-    out = [edge] if gate is None else gate.admit(edge, graph)
-    if not out and not edge.false:
-        stats["loops_inconsistent"] += 1
-    grouped = len(out) > 1
-    for e in out:
-        graph.add_loop(e.i, e.k, e.z, e.cov)
-        if e.false:
-            assert fl is not None
-            fl.accepted += 1
-            continue
-        stats["loops_accepted"] += 1
-        stats["loops_by_consensus"] += int(grouped)
-        stats["loops_inconsistent"] -= int(e is not edge)  # held back before, in after all
-    return len(out)
-
-
-def add_false_loops(k: int, finished: list[Submap], graph: PoseGraph, fl: FalseLoops,
-                    accepted: int, oc: OnlineConfig, stats: dict[str, int],
-                    gate: Gate | None) -> int:
-    """The false closures owed after ``accepted`` more real ones, through verification
-    into the graph; returns how many entries that made."""
-    anchors = [(sm.anchor, graph.pose(sm.anchor), sm.centre, 0.5 * oc.loop_radius)
-               for sm in finished if sm.finished]
-    owed = fl.owed(accepted)
-    n = 0
-    for j in range(owed):
-        made = fl.draw(k, graph.pose(k), anchors)
-        if made is None:
-            fl.debt += owed - j  # no place far enough yet: owed later
-            break
-        n += enter(graph, LoopEdge(made[0], k, made[1], loop_cov(oc), false=True), gate,
-                   stats, fl)
-    return n

@@ -174,8 +174,9 @@ class Submap:
         return self.done
 
     def release(self) -> None:
-        """Drop the fields and masks of a finished submap (the loop-closure worker holds
-        them): what stays is what the main loop reads of it (anchor, centre, nodes)."""
+        """Drop the fields and masks of a finished submap (the graph side holds them
+        packed): what stays is what the graph side reads of it to choose and place loop
+        candidates (anchor, centre) and its list of scans."""
         assert self.done
         self.fine = self.coarse = Field(np.zeros((0, 0), np.float32), self.fine.origin,
                                         self.fine.res, self.fine.sigma)

@@ -1,0 +1,399 @@
+"""The graph side of the online pipeline, beside the front-end on a second core.
+
+The front-end (match each scan against its submap, insert it, finish submaps) never
+reads the pose graph: front-end poses live in their own frame. Everything that reads
+or changes the graph — its nodes and updates, the loop-closure searches against
+finished submaps, their verification — is :class:`Back`, fed one :class:`Step` per
+processed scan. With a spare core it runs in a process forked at the start of the
+run (:class:`Forked`): the front-end sends its steps in batches through a pipe and
+goes on, and the two halves, each about half of the main loop's work, overlap.
+Otherwise the same object runs here (:class:`Here`). Either way it sees the same
+steps in the same order and every loop search draws from its own generator, so the
+result does not depend on where it ran.
+
+A loop search's closures enter the graph when the next search is prepared, as if
+the search had run in the meantime (it once did, in a worker of its own).
+"""
+
+from __future__ import annotations
+
+import copy
+import multiprocessing
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import psutil
+from numpy.typing import NDArray
+
+from evoslam import geometry, parallel
+from evoslam.config import RunConfig
+from evoslam.faults import FalseLoops, streams
+from evoslam.online.graph import PoseGraph
+from evoslam.online.loops import Found, LoopJob, candidates, loop_cov, search_loops
+from evoslam.online.motion import thin
+from evoslam.online.store import SubmapStore
+from evoslam.online.submap import Submap
+from evoslam.online.verify import Gate, LoopEdge
+
+Array = NDArray[np.float64]
+LOOP_STREAM = 3  # spawned child of the seed for loop searches (0-2: the faults')
+BATCH = 16  # steps sent to the forked graph side at once
+LOOP_STATS = ("loop_searches", "wide_searches", "loops_accepted", "loops_rejected",
+              "loops_inconsistent", "loops_by_consensus")
+
+
+@dataclass
+class Step:
+    """What the front-end hands over for processed scan ``k``."""
+
+    k: int
+    pose: Array  # the front-end pose
+    cov: Array | None  # the front-end edge's covariance (None: the odometry noise)
+    pts: Array  # the scan's points (robot frame): the loop queries are made of them
+    started: bool = False  # a submap starts at this scan
+    finished: list[tuple[int, Submap]] = field(default_factory=list)  # finished here
+
+
+@dataclass
+class Outcome:
+    """What the graph side gives back at the end of the main loop."""
+
+    nodes: Array  # every node after the final batch optimisation
+    batch_s: float  # the final batch optimisation's time [s]
+    stats: dict[str, int]  # the loop counts (LOOP_STATS)
+    loop_s: float  # time spent on loops (preparing, searching, entering) [s]
+    search_s: float  # of which searching [s]
+    faults: dict[str, Any] | None  # the false-loop faults' report
+    memory_mb: float = 0.0  # what a forked graph side added to the run's memory [MB]
+    wait_s: float = 0.0  # time the front-end waited for it [s]
+
+
+class Back:
+    """The pose graph, the finished submaps (packed) and the loop closures."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        oc = self.oc = cfg.online
+        self.method = cfg.method
+        self.searching = oc.loops and cfg.method != "odometry"
+        self.graph: PoseGraph | None = None
+        self.submaps: list[Submap | None] = []  # None: not finished yet
+        self.store = SubmapStore()
+        self.front: list[Array] = []
+        self.pts: list[Array] = []  # the last few scans' points (the loop query's)
+        self.stats = dict.fromkeys(LOOP_STATS, 0)
+        self.gate = Gate(oc.loop_gate) if oc.loop_check else None
+        fc = cfg.faults
+        self.false_loops = (FalseLoops(fc.false_loops, fc.false_loop_distance,
+                                       streams(cfg.seed)[2]) if fc.false_loops else None)
+        # the loop searches' generators: one each, from a stream of the seed's own (the
+        # faults have theirs)
+        self.loop_seeds = np.random.SeedSequence(cfg.seed).spawn(LOOP_STREAM + 1)[LOOP_STREAM]
+        self.pending: tuple[LoopJob, Found] | None = None
+        self.turn = 0  # searches prepared (whose far anchors are brought up to date in turn)
+        self.loop_s = self.search_s = 0.0
+
+    def step(self, s: Step) -> None:
+        oc, k = self.oc, s.k
+        self.front.append(s.pose)
+        self.pts = [*self.pts[max(0, len(self.pts) - oc.loop_history):], s.pts]
+        if self.graph is None:
+            self.graph = PoseGraph(s.pose, np.array([oc.odom_sigma_xy] * 2 + [oc.odom_sigma_theta]),
+                                   np.array([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]),
+                                   oc.robust, oc.robust_k)
+        else:
+            rel = geometry.relative(self.front[-2], s.pose)
+            self.graph.add_node(rel, geometry.compose(self.graph.pose(k - 1), rel), s.cov)
+        if s.started:
+            self.submaps.append(None)
+        for j, sm in s.finished:
+            if self.searching:
+                self.store.add(j, sm)
+            light = copy.copy(sm)
+            light.release()
+            self.submaps[j] = light
+        if self.searching and k % oc.loop_every == 0 and len(s.pts) >= 3:
+            ta = time.perf_counter()
+            self._enter_pending()
+            job = self._prepare(k)
+            tb = time.perf_counter()
+            self.pending = job, search_loops(job, self.store, self.method, oc)
+            self.search_s += time.perf_counter() - tb
+            self.loop_s += time.perf_counter() - ta
+        if k % 25 == 0:
+            self.graph.update()
+
+    def end(self) -> Outcome:
+        """The last closures in, the graph optimised in batch."""
+        assert self.graph is not None
+        ta = time.perf_counter()
+        self._enter_pending(refresh=False)
+        tb = time.perf_counter()
+        self.loop_s += tb - ta
+        nodes = self.graph.optimise_batch()
+        fl = self.false_loops
+        return Outcome(nodes, time.perf_counter() - tb, self.stats, self.loop_s, self.search_s,
+                       None if fl is None else fl.report())
+
+    @property
+    def loops(self) -> int:
+        return self.stats["loops_accepted"]
+
+    def _enter_pending(self, refresh: bool = True) -> None:
+        """The previous search's closures enter first: the next one starts from their graph."""
+        got, self.pending = self.pending, None
+        if got is not None and self._apply(*got):
+            assert self.graph is not None
+            self.graph.update()
+            if refresh:
+                self.graph.refresh()
+
+    def _prepare(self, k: int) -> LoopJob:
+        """The search of node ``k`` against the older submaps near it (their guesses from
+        the graph as it is now), with its own generator."""
+        oc, graph = self.oc, self.graph
+        assert graph is not None
+        # submaps that share scans with the current ones are not loops
+        recent = max(0, len(self.submaps) - 3)
+        ids = candidates(self.submaps, graph.poses_of, graph.pose(k), recent, oc, self.turn)
+        self.turn += 1
+        query = np.zeros((0, 2))
+        if ids:
+            # the query: this scan and the previous few, in this scan's frame
+            first = k + 1 - len(self.pts)
+            parts = [geometry.transform_points(
+                geometry.relative(self.front[k], self.front[first + j]), p)
+                for j, p in enumerate(self.pts)]
+            query = thin(np.concatenate(parts), 2 * oc.max_points)
+        guesses = [geometry.relative(graph.pose(self._sm(j).anchor), graph.pose(k))
+                   for j in ids]
+        # a wide search that failed here a moment ago would fail again: the cheap test only
+        wide = [k - self._sm(j).failed_at >= oc.loop_retry for j in ids]
+        rng = np.random.default_rng(self.loop_seeds.spawn(1)[0])
+        return LoopJob(k, recent, ids, guesses, wide, query, rng)
+
+    def _sm(self, j: int) -> Submap:
+        sm = self.submaps[j]
+        assert sm is not None
+        return sm
+
+    def _apply(self, job: LoopJob, found: Found) -> bool:
+        """Count the searches of ``job``; enter the closures that pass verification (and
+        the false ones the faults owe, through the same verification) into the graph."""
+        stats, graph = self.stats, self.graph
+        assert graph is not None
+        before = stats["loops_accepted"]
+        entered = 0
+        for j, wide, (cl, cov) in zip(job.cands, job.wide, found, strict=True):
+            sm = self._sm(j)
+            stats["loop_searches"] += 1
+            stats["wide_searches"] += int(wide and not cl.accepted)
+            if not cl.accepted:
+                if wide:
+                    sm.failed_at = job.k
+                stats["loops_rejected"] += 1
+                continue
+            assert cov is not None
+            entered += self._enter(LoopEdge(sm.anchor, job.k, cl.local, cov))
+        if self.false_loops is not None:
+            entered += self._false_loops(job.k, job.recent, stats["loops_accepted"] - before)
+        return entered > 0
+
+    def _enter(self, edge: LoopEdge) -> int:
+        """Verify a closure and add what that lets in to the graph: the closure itself when
+        it agrees with the graph (the calibrated χ² gate), or — when it does not — itself
+        and the held-back closures, once enough agree with each other (a correction the
+        graph did not expect, made by several matches; see
+        :class:`~evoslam.online.verify.Gate`). Counts real closures in the stats, false
+        ones in the faults' report; returns how many entered."""
+        stats, graph, fl = self.stats, self.graph, self.false_loops
+        assert graph is not None
+        out = [edge] if self.gate is None else self.gate.admit(edge, graph)
+        if not out and not edge.false:
+            stats["loops_inconsistent"] += 1
+        grouped = len(out) > 1
+        for e in out:
+            graph.add_loop(e.i, e.k, e.z, e.cov)
+            if e.false:
+                assert fl is not None
+                fl.accepted += 1
+                continue
+            stats["loops_accepted"] += 1
+            stats["loops_by_consensus"] += int(grouped)
+            stats["loops_inconsistent"] -= int(e is not edge)  # held back before, in after all
+        return len(out)
+
+    def _false_loops(self, k: int, recent: int, accepted: int) -> int:
+        """The false closures owed after ``accepted`` more real ones, through verification
+        into the graph; returns how many entries that made."""
+        graph, fl, oc = self.graph, self.false_loops, self.oc
+        assert graph is not None and fl is not None
+        anchors = [(sm.anchor, graph.pose(sm.anchor), sm.centre, 0.5 * oc.loop_radius)
+                   for sm in self.submaps[:recent] if sm is not None]
+        owed = fl.owed(accepted)
+        n = 0
+        for j in range(owed):
+            made = fl.draw(k, graph.pose(k), anchors)
+            if made is None:
+                fl.debt += owed - j  # no place far enough yet: owed later
+                break
+            n += self._enter(LoopEdge(made[0], k, made[1], loop_cov(oc), false=True))
+        return n
+
+
+class Here:
+    """The graph side in this process."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.back: Back | None = Back(cfg)
+        self.loops = 0
+
+    def __enter__(self) -> Here:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+    def send(self, s: Step) -> None:
+        assert self.back is not None
+        self.back.step(s)
+        self.loops = self.back.loops
+
+    @property
+    def memory_mb(self) -> float:
+        return 0.0
+
+    def end(self) -> Outcome:
+        """The outcome; the graph and the packed submaps are dropped (the final passes,
+        where the run's memory peaks, do not need them)."""
+        back, self.back = self.back, None
+        assert back is not None
+        return back.end()
+
+
+def _own_mb(me: psutil.Process) -> float:
+    """The pages of this process's own [MB] (its resident set would count the ones it
+    shares with its parent twice); 0 where that cannot be read."""
+    try:
+        return float(me.memory_full_info().uss) / 2**20
+    except (psutil.Error, OSError):
+        return 0.0
+
+
+def _serve(conn: Any, theirs: Any, cfg: RunConfig, loops: Any, memory: Any,
+           parent: int) -> None:
+    """The forked graph side: take batches of steps until None, then send the outcome
+    (or the error that stopped it). ``theirs``: the main process's end of the pipe, closed
+    here so that the main process closing it reads here as the end."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    parallel.die_with_parent(parent)  # and a kill of it ends this process too
+    theirs.close()
+    me = psutil.Process()
+    try:
+        back = Back(cfg)
+        n = 0
+        while (batch := conn.recv()) is not None:
+            for s in batch:
+                back.step(s)
+            loops.value = back.loops
+            if n % 16 == 0:
+                memory.value = _own_mb(me)
+            n += 1
+        out = back.end()
+        out.memory_mb = _own_mb(me)
+        conn.send((True, out))
+    except EOFError:  # the main process stopped (an error of its own): nothing to report
+        pass
+    except Exception as exc:  # reported to the main process, which raises it
+        conn.send((False, f"{type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
+
+
+class Forked:
+    """The graph side in a process of its own (a context manager: the process ends with
+    it). Steps go in batches of ``BATCH``; a finished submap travels with its fields,
+    which this process then drops."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        ctx = multiprocessing.get_context("fork")
+        self.conn, theirs = ctx.Pipe()
+        self.loops_v = ctx.Value("l", 0, lock=False)
+        self.memory_v = ctx.Value("d", 0.0, lock=False)
+        self.proc = ctx.Process(target=_serve, daemon=True,
+                                args=(theirs, self.conn, cfg, self.loops_v, self.memory_v,
+                                      os.getpid()))
+        self.proc.start()
+        theirs.close()  # so that its death reads here as a broken pipe
+        self.batch: list[Step] = []
+        self.wait_s = 0.0
+
+    def __enter__(self) -> Forked:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.conn.close()  # it ends when it reads that (it has sent all it had by now)
+        self.proc.join(timeout=5.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join()
+
+    def send(self, s: Step) -> None:
+        self.batch.append(s)
+        if len(self.batch) >= BATCH or s.finished:
+            self._flush()
+
+    def _flush(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            self.conn.send(self.batch)
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            self._failed()
+        self.batch = []
+        self.wait_s += time.perf_counter() - t0
+
+    def _failed(self) -> None:
+        """The graph side stopped: its error if it sent one, else that it died."""
+        try:
+            ok, value = self.conn.recv()
+        except (EOFError, OSError):
+            raise parallel.WorkerError("the graph process died") from None
+        raise parallel.WorkerError(value if not ok else "the graph process stopped early")
+
+    @property
+    def loops(self) -> int:
+        return int(self.loops_v.value)
+
+    @property
+    def memory_mb(self) -> float:
+        """The memory the graph process added to the run, lately [MB]."""
+        return float(self.memory_v.value)
+
+    def end(self) -> Outcome:
+        if self.batch:
+            self._flush()
+        t0 = time.perf_counter()
+        try:
+            self.conn.send(None)
+            ok, value = self.conn.recv()
+        except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
+            self._failed()
+        self.wait_s += time.perf_counter() - t0
+        if not ok:
+            raise parallel.WorkerError(value)
+        out: Outcome = value
+        out.wait_s = self.wait_s
+        return out
+
+
+def open_back(cfg: RunConfig) -> Here | Forked:
+    """The graph side: forked when it searches loops (else it is a few updates of the
+    graph) and a worker process may run beside this one (and this process may start one:
+    a Dask worker's may not), else here."""
+    searching = cfg.online.loops and cfg.method != "odometry"
+    if searching and parallel.workers() > 0 and not multiprocessing.current_process().daemon:
+        return Forked(cfg)
+    return Here(cfg)
