@@ -379,3 +379,13 @@ def test_experiment_names_and_messages(cli, tmp_path):
     r = cli("info", gz)
     clean_error(r, "before its first line")
     assert f"{gz}:0" not in r.stderr
+
+
+@pytest.mark.parametrize("flags", [["--generations", "1"], ["--epsilon", "1", "--q", "3"],
+                                   ["--layer", "1"], ["--mutation", "hom"]])
+def test_path_optimiser_flags_on_the_online_pipeline_are_refused(cli, tmp_path, flags):
+    # the online pipeline would run exactly as without them: refused, naming each one
+    out = tmp_path / "R"
+    r = cli("run", log(tmp_path), *flags, "--out", out)
+    clean_error(r, "online pipeline does not use", *[f for f in flags if f.startswith("--")])
+    assert not out.exists()

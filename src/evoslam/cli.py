@@ -205,6 +205,11 @@ def run(
         "lbgaom": {"mutation": mutation},
         "log": _log_options(beams, laser, max_range, scan_topic, odom_topic),
     })
+    _check_used(cfg.pipeline, {
+        "layer": layer, "generations": generations, "population": population,
+        "p-crossover": p_crossover, "p-mutation": p_mutation, "q": q, "crossover": crossover,
+        "segment-length": segment_length, "max-evaluations": max_evaluations,
+        "epsilon": epsilon, "n-mutation": n_mutation, "mutation": mutation})
     lg = _read(log, cfg.log.model_dump())
     check_ready(lg, cfg)
     gt = find_truth(log, truth, truth_map)
@@ -219,6 +224,20 @@ def run(
         err_console.print(f"warning: {escape(w)}")
     _print_run_summary(res.metrics)
     out_console.print(f"results: {final}")
+
+
+def _check_used(pipeline: str, path_flags: dict[str, object]) -> None:
+    """Refuse the path optimiser's flags on the online pipeline, which would ignore them
+    (its front-end and loop searches have their own settings, in the config's [online])."""
+    given = [f"--{name}" for name, value in path_flags.items() if value is not None]
+    if pipeline == "online" and given:
+        from evoslam.errors import ConfigError
+
+        raise ConfigError(
+            f"{', '.join(given)}: {'a setting' if len(given) == 1 else 'settings'} of the path "
+            "pipeline's optimiser, which the online pipeline does not use; add --pipeline "
+            "path, or set the online search in --config FILE ([online] front_population, "
+            "front_generations, loop_population, loop_generations)")
 
 
 @contextmanager
