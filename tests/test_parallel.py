@@ -201,7 +201,7 @@ def test_an_error_in_the_graph_process_reaches_the_main_process(monkeypatch):
         for k in range(2000):
             b.send(back.Step(k, np.zeros(3), None, np.zeros((10, 2))))
         b.end()
-    assert not b.proc.is_alive() and b.proc.exitcode == 0  # it ended on its own
+    assert b.exitcode == 0  # it ended on its own
 
 
 @needs_fork
@@ -212,4 +212,4 @@ def test_an_error_in_the_front_end_leaves_no_graph_process():
     with pytest.raises(RuntimeError, match="front-end"), back.Forked(RunConfig()) as b:
         b.send(back.Step(0, np.zeros(3), None, np.zeros((10, 2))))
         raise RuntimeError("front-end")
-    assert not b.proc.is_alive() and b.proc.exitcode == 0  # it read the end and left
+    assert b.exitcode == 0  # it read the end and left

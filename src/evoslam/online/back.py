@@ -17,6 +17,7 @@ the search had run in the meantime (it once did, in a worker of its own).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import multiprocessing
 import os
@@ -93,7 +94,7 @@ class Back:
         # faults have theirs)
         self.loop_seeds = np.random.SeedSequence(cfg.seed).spawn(LOOP_STREAM + 1)[LOOP_STREAM]
         self.pending: tuple[LoopJob, Found] | None = None
-        self.turn = 0  # searches prepared (whose far anchors are brought up to date in turn)
+        self.cursor = 0  # where the next search's far anchors, brought up to date in turn, start
         self.loop_s = self.search_s = 0.0
 
     def step(self, s: Step) -> None:
@@ -158,8 +159,8 @@ class Back:
         assert graph is not None
         # submaps that share scans with the current ones are not loops
         recent = max(0, len(self.submaps) - 3)
-        ids = candidates(self.submaps, graph.poses_of, graph.pose(k), recent, oc, self.turn)
-        self.turn += 1
+        ids, self.cursor = candidates(self.submaps, graph.poses_of, graph.pose(k), recent, oc,
+                                      self.cursor)
         query = np.zeros((0, 2))
         if ids:
             # the query: this scan and the previous few, in this scan's frame
@@ -304,11 +305,12 @@ def _serve(conn: Any, theirs: Any, cfg: RunConfig, loops: Any, memory: Any,
             n += 1
         out = back.end()
         out.memory_mb = _own_mb(me)
-        conn.send((True, out))
-    except EOFError:  # the main process stopped (an error of its own): nothing to report
-        pass
+        conn.send((True, out))  # a closed pipe here (Ctrl-C while it waited): OSError above
+    except (EOFError, OSError):  # the main process stopped (Ctrl-C, an error of its own)
+        pass  # mid-message or not: nobody to report to
     except Exception as exc:  # reported to the main process, which raises it
-        conn.send((False, f"{type(exc).__name__}: {exc}"))
+        with contextlib.suppress(OSError):  # unless it is gone too
+            conn.send((False, f"{type(exc).__name__}: {exc}"))
     finally:
         conn.close()
 
@@ -326,10 +328,17 @@ class Forked:
         self.proc = ctx.Process(target=_serve, daemon=True,
                                 args=(theirs, self.conn, cfg, self.loops_v, self.memory_v,
                                       os.getpid()))
-        self.proc.start()
+        try:
+            self.proc.start()
+        except OSError as exc:  # no memory or no process left for a fork
+            self.conn.close()
+            theirs.close()
+            raise parallel.WorkerError(f"could not start the graph process ({exc}); "
+                                       "--threads 1 runs without it") from None
         theirs.close()  # so that its death reads here as a broken pipe
         self.batch: list[Step] = []
         self.wait_s = 0.0
+        self.exitcode: int | None = None  # the process's, once it is joined
 
     def __enter__(self) -> Forked:
         return self
@@ -340,6 +349,8 @@ class Forked:
         if self.proc.is_alive():
             self.proc.kill()
             self.proc.join()
+        self.exitcode = self.proc.exitcode
+        self.proc.close()  # its sentinel's file descriptor
 
     def send(self, s: Step) -> None:
         self.batch.append(s)

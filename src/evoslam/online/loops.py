@@ -83,25 +83,30 @@ def search_loops(job: LoopJob, submaps: SubmapStore, method: str,
 
 def candidates(submaps: Sequence[Submap | None],
                poses_of: Callable[[NDArray[np.intp], NDArray[np.bool_]], Array],
-               current: Array, exclude_from: int, cfg: OnlineConfig, turn: int) -> list[int]:
+               current: Array, exclude_from: int, cfg: OnlineConfig, cursor: int
+               ) -> tuple[list[int], int]:
     """The finished submaps older than ``exclude_from`` (None: not finished) whose centre is
-    near ``current``, nearest first: their numbers. ``poses_of(keys, pull)``: the graph's
-    estimate of some nodes, brought up to date only where ``pull`` says — bringing every
-    anchor up to date after each closure cost time in proportion to the map. So only the
-    anchors whose last-known estimate lies within twice the radius are, and ``SWEEP`` others
-    in turn (``turn`` counts the searches), so that none stays stale for long."""
+    near ``current``, nearest first: their numbers, and the next ``cursor``.
+    ``poses_of(keys, pull)``: the graph's estimate of some nodes, brought up to date only
+    where ``pull`` says — bringing every anchor up to date after each closure cost time in
+    proportion to the map. So only the anchors whose last-known estimate lies within twice
+    the radius are, and ``SWEEP`` others in turn from ``cursor`` (a position in the list of
+    finished anchors, wrapped at its current length, so that the list growing does not set
+    it back): every anchor is brought up to date at least every ⌈n / SWEEP⌉ searches."""
     fin = [j for j, sm in enumerate(submaps[:exclude_from]) if sm is not None and sm.finished]
     if not fin:
-        return []
+        return [], cursor
     keys = np.array([_finished(submaps, j).anchor for j in fin], dtype=np.intp)
     local = np.array([_finished(submaps, j).centre for j in fin])
     pull = _distance(poses_of(keys, np.zeros(len(keys), bool)), local, current) \
         <= 2 * cfg.loop_radius
-    pull[(turn * SWEEP + np.arange(min(SWEEP, len(keys)))) % len(keys)] = True
+    n = len(keys)
+    start = cursor % n
+    pull[(start + np.arange(min(SWEEP, n))) % n] = True
     d = _distance(poses_of(keys, pull), local, current)
     near = np.flatnonzero(d <= cfg.loop_radius)
     order = near[np.argsort(d[near], kind="stable")]
-    return [fin[j] for j in order[: cfg.loop_candidates]]
+    return [fin[j] for j in order[: cfg.loop_candidates]], (start + SWEEP) % n
 
 
 def _finished(submaps: Sequence[Submap | None], j: int) -> Submap:

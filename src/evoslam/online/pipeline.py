@@ -185,7 +185,7 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
             kappa=oc.match_kappa)
     info = {"processed_scans": len(index), "submaps": len(submaps), **stats,
             "match_s": t_match, "loop_s": t_loop, **stats_s,
-            "backend_s": time.perf_counter() - tb,
+            "backend_s": time.perf_counter() - tb, "batch_s": out.batch_s,
             "online_s": time.perf_counter() - t0, "input": chk.counts,
             "warnings": chk.warnings(), "trace": trace}
     if out.faults is not None:
