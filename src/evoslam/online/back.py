@@ -34,7 +34,14 @@ from evoslam import geometry, parallel
 from evoslam.config import RunConfig
 from evoslam.faults import FalseLoops, streams
 from evoslam.online.graph import PoseGraph
-from evoslam.online.loops import Found, LoopJob, candidates, loop_cov, search_loops
+from evoslam.online.loops import (
+    Found,
+    LoopJob,
+    candidates,
+    finished,
+    loop_cov,
+    search_loops,
+)
 from evoslam.online.motion import thin
 from evoslam.online.store import SubmapStore
 from evoslam.online.submap import Submap
@@ -79,12 +86,13 @@ class Back:
     def __init__(self, cfg: RunConfig) -> None:
         oc = self.oc = cfg.online
         self.method = cfg.method
-        self.searching = oc.loops and cfg.method != "odometry"
+        self.searching = searches_loops(cfg)
         self.graph: PoseGraph | None = None
         self.submaps: list[Submap | None] = []  # None: not finished yet
         self.store = SubmapStore()
+        # the last few scans' front-end poses and points (a loop query is made of them)
         self.front: list[Array] = []
-        self.pts: list[Array] = []  # the last few scans' points (the loop query's)
+        self.pts: list[Array] = []
         self.stats = dict.fromkeys(LOOP_STATS, 0)
         self.gate = Gate(oc.loop_gate) if oc.loop_check else None
         fc = cfg.faults
@@ -99,8 +107,9 @@ class Back:
 
     def step(self, s: Step) -> None:
         oc, k = self.oc, s.k
-        self.front.append(s.pose)
-        self.pts = [*self.pts[max(0, len(self.pts) - oc.loop_history):], s.pts]
+        keep = max(0, len(self.pts) - oc.loop_history)
+        self.front = [*self.front[keep:], s.pose]
+        self.pts = [*self.pts[keep:], s.pts]
         if self.graph is None:
             self.graph = PoseGraph(s.pose, np.array([oc.odom_sigma_xy] * 2 + [oc.odom_sigma_theta]),
                                    np.array([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]),
@@ -164,22 +173,16 @@ class Back:
         query = np.zeros((0, 2))
         if ids:
             # the query: this scan and the previous few, in this scan's frame
-            first = k + 1 - len(self.pts)
-            parts = [geometry.transform_points(
-                geometry.relative(self.front[k], self.front[first + j]), p)
-                for j, p in enumerate(self.pts)]
+            parts = [geometry.transform_points(geometry.relative(self.front[-1], f), p)
+                     for f, p in zip(self.front, self.pts, strict=True)]
             query = thin(np.concatenate(parts), 2 * oc.max_points)
-        guesses = [geometry.relative(graph.pose(self._sm(j).anchor), graph.pose(k))
+        here = graph.pose(k)
+        guesses = [geometry.relative(graph.pose(finished(self.submaps, j).anchor), here)
                    for j in ids]
         # a wide search that failed here a moment ago would fail again: the cheap test only
-        wide = [k - self._sm(j).failed_at >= oc.loop_retry for j in ids]
+        wide = [k - finished(self.submaps, j).failed_at >= oc.loop_retry for j in ids]
         rng = np.random.default_rng(self.loop_seeds.spawn(1)[0])
         return LoopJob(k, recent, ids, guesses, wide, query, rng)
-
-    def _sm(self, j: int) -> Submap:
-        sm = self.submaps[j]
-        assert sm is not None
-        return sm
 
     def _apply(self, job: LoopJob, found: Found) -> bool:
         """Count the searches of ``job``; enter the closures that pass verification (and
@@ -189,7 +192,7 @@ class Back:
         before = stats["loops_accepted"]
         entered = 0
         for j, wide, (cl, cov) in zip(job.cands, job.wide, found, strict=True):
-            sm = self._sm(j)
+            sm = finished(self.submaps, j)
             stats["loop_searches"] += 1
             stats["wide_searches"] += int(wide and not cl.accepted)
             if not cl.accepted:
@@ -400,11 +403,16 @@ class Forked:
         return out
 
 
+def searches_loops(cfg: RunConfig) -> bool:
+    """Whether a run searches loop closures (odometry alone does not)."""
+    return cfg.online.loops and cfg.method != "odometry"
+
+
 def open_back(cfg: RunConfig) -> Here | Forked:
     """The graph side: forked when it searches loops (else it is a few updates of the
     graph) and a worker process may run beside this one (and this process may start one:
     a Dask worker's may not), else here."""
-    searching = cfg.online.loops and cfg.method != "odometry"
-    if searching and parallel.workers() > 0 and not multiprocessing.current_process().daemon:
+    if (searches_loops(cfg) and parallel.workers() > 0
+            and not multiprocessing.current_process().daemon):
         return Forked(cfg)
     return Here(cfg)

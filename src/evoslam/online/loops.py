@@ -96,8 +96,8 @@ def candidates(submaps: Sequence[Submap | None],
     fin = [j for j, sm in enumerate(submaps[:exclude_from]) if sm is not None and sm.finished]
     if not fin:
         return [], cursor
-    keys = np.array([_finished(submaps, j).anchor for j in fin], dtype=np.intp)
-    local = np.array([_finished(submaps, j).centre for j in fin])
+    keys = np.array([finished(submaps, j).anchor for j in fin], dtype=np.intp)
+    local = np.array([finished(submaps, j).centre for j in fin])
     pull = _distance(poses_of(keys, np.zeros(len(keys), bool)), local, current) \
         <= 2 * cfg.loop_radius
     n = len(keys)
@@ -109,7 +109,8 @@ def candidates(submaps: Sequence[Submap | None],
     return [fin[j] for j in order[: cfg.loop_candidates]], (start + SWEEP) % n
 
 
-def _finished(submaps: Sequence[Submap | None], j: int) -> Submap:
+def finished(submaps: Sequence[Submap | None], j: int) -> Submap:
+    """Submap ``j`` of a list whose unfinished entries are None (the graph side's)."""
     sm = submaps[j]
     assert sm is not None
     return sm
