@@ -344,7 +344,8 @@ def test_settings_that_would_overflow_or_exhaust_memory(cli, tmp_path, toml, nee
 def test_bags_with_impossible_scans_or_odometry(tmp_path, fault, needle):
     import numpy as np
 
-    from evoslam.io.rosbag import read_bag, write_bag
+    from evoslam.io.rosbag import read_bag
+    from evoslam.io.rosbag_writer import write_bag
 
     lg = read_carmen(log(tmp_path))
     if fault == "range_max":
@@ -387,5 +388,28 @@ def test_path_optimiser_flags_on_the_online_pipeline_are_refused(cli, tmp_path, 
     # the online pipeline would run exactly as without them: refused, naming each one
     out = tmp_path / "R"
     r = cli("run", log(tmp_path), *flags, "--out", out)
-    clean_error(r, "online pipeline does not use", *[f for f in flags if f.startswith("--")])
+    clean_error(r, "the online pipeline does not use", *[f for f in flags if f.startswith("--")])
     assert not out.exists()
+
+
+def test_config_file_settings_the_run_does_not_read_are_refused(cli, tmp_path):
+    src = log(tmp_path)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[ga]\ngenerations = 5\n[online]\nmin_travel = 0.3\n")
+    r = cli("run", src, "--config", bad, "--out", tmp_path / "R")
+    clean_error(r, f"{bad}: ga.generations", "the online pipeline does not use")
+    assert "online.min_travel" not in r.stderr and not (tmp_path / "R").exists()
+    # on the path pipeline the online section is the one ignored, and HOM's flags with ga
+    bad.write_text("pipeline = 'path'\nmethod = 'ga'\n[online.search]\nepsilon = 0.1\n")
+    clean_error(cli("run", src, "--config", bad, "--out", tmp_path / "R"),
+                f"{bad}: online.search.epsilon", "ga on the path pipeline does not use")
+    clean_error(cli("run", src, "--pipeline", "path", "--method", "ga", "--epsilon", "0.3",
+                    "--generations", "2", "--out", tmp_path / "R"), "--epsilon")
+    # a results folder's own config.toml holds every section, and runs again as it is
+    good = tmp_path / "good.toml"
+    good.write_text("[online]\nmin_travel = 0.3\n")
+    assert cli("run", src, "--config", good, "--out", tmp_path / "A").returncode == 0
+    r = cli("run", src, "--config", tmp_path / "A" / "config.toml", "--out", tmp_path / "B")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "A" / "trajectory.tum").read_text() == \
+        (tmp_path / "B" / "trajectory.tum").read_text()

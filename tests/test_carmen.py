@@ -10,7 +10,8 @@ import pytest
 
 from evoslam.errors import InputError, InputWarning
 from evoslam.io import read_log
-from evoslam.io.carmen import flaser_angles, infer_max_range, read_carmen, write_carmen
+from evoslam.io.carmen import flaser_angles, infer_max_range, read_carmen
+from evoslam.io.carmen_writer import write_carmen
 
 
 def flaser(n=4, ranges=None, pose=(0, 0, 0), t=1.0):

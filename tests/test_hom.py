@@ -18,8 +18,9 @@ from evoslam.config import (
 )
 from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc, systematic_resample
 from evoslam.evolve.chromosome import PathChromosome
+from evoslam.evolve.core import resample_one, spread
 from evoslam.evolve.ga import run_ga
-from evoslam.evolve.hom import HOMMutation, drift_particles, resample_one, run_hom_mean, spread
+from evoslam.evolve.hom import drift_particles, hom_mutation, run_hom_mean
 from evoslam.fitness import FitnessResult, PathFitness
 from evoslam.sim import load_world, simulate
 
@@ -48,13 +49,13 @@ def test_spread_narrows_for_better_ranked_individuals():
     cfg = HOMConfig(epsilon=0.5, sigma_min=0.05)
     bounds = np.array([0.04, 0.02, 0.04, 0.03])
     rank = np.linspace(0, 1, 11)
-    s = spread(rank, bounds, cfg)
+    s = spread(rank, bounds, cfg.epsilon, cfg.sigma_min)
     assert np.all(np.diff(s, axis=0) < 0)  # strictly narrower as rank rises
     np.testing.assert_allclose(s[-1], 0.05 * bounds)
     np.testing.assert_allclose(s[0], 0.55 * bounds)
     # and the particles drawn follow it: worst-ranked spread wider than best-ranked
     rng = np.random.default_rng(0)
-    mut = HOMMutation(HOMConfig(n_mutation=200, keep_parent=False, epsilon=0.5, sigma_min=0.05,
+    mut = hom_mutation(HOMConfig(n_mutation=200, keep_parent=False, epsilon=0.5, sigma_min=0.05,
                                 window=0.0), 1.0, bounds)
     seen = {}
 
@@ -70,7 +71,7 @@ def test_spread_narrows_for_better_ranked_individuals():
 
 def test_window_mode_moves_a_contiguous_block_by_one_offset():
     bounds = np.tile([0.04, 0.02], 40)
-    mut = HOMMutation(HOMConfig(n_mutation=5, window=0.25), 0.05, bounds)
+    mut = hom_mutation(HOMConfig(n_mutation=5, window=0.25), 0.05, bounds)
     seen = []
 
     def score(g):
@@ -102,7 +103,7 @@ def test_a_share_of_the_window_particles_shrink_their_spread_by_window_length(a,
         seen.append(g)
         return FitnessResult(np.zeros(len(g)))
 
-    HOMMutation(cfg, 0.05, bounds)(np.zeros((4000, 128)), np.ones(4000), score,
+    hom_mutation(cfg, 0.05, bounds)(np.zeros((4000, 128)), np.ones(4000), score,
                                    np.random.default_rng(3))
     heading = seen[0].reshape(-1, 64, 2)[:, :, 1]
     w = (heading != 0).sum(axis=1)
@@ -129,7 +130,7 @@ def test_resampling_prefers_fitter_particles():
 def test_hom_counts_every_particle(room, keep):
     cfg, chrom, f = room
     fit = Counting(f)
-    hom = HOMMutation(HOMConfig(n_mutation=3, keep_parent=keep), 0.1, chrom.bounds)
+    hom = hom_mutation(HOMConfig(n_mutation=3, keep_parent=keep), 0.1, chrom.bounds)
     res = run_ga(chrom, fit, cfg, np.random.default_rng(2), mutation=hom)
     assert res.evaluations == fit.rows == res.history[-1]["evaluations"]
     assert res.evaluations > cfg.population + cfg.generations * (cfg.population - 1)
@@ -142,7 +143,7 @@ def test_hom_mutation_with_parent_never_worsens_a_child(room):
     rng = np.random.default_rng(3)
     children = rng.uniform(-0.5, 0.5, (8, chrom.n_genes)) * chrom.bounds
     base = f(chrom.decode(children)).values
-    hom = HOMMutation(HOMConfig(n_mutation=4, keep_parent=True, tau=1e-6), 0.2, chrom.bounds)
+    hom = hom_mutation(HOMConfig(n_mutation=4, keep_parent=True, tau=1e-6), 0.2, chrom.bounds)
     out, fit, used = hom(children, np.linspace(0, 1, 8), lambda g: f(chrom.decode(g)), rng)
     assert used == 8 * 4  # every child had genes chosen (p = 0.2 over its genes)
     assert np.all(fit.values >= base - 1e-12)

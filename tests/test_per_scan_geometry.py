@@ -16,7 +16,8 @@ from evoslam.errors import InputError
 from evoslam.fitness import beam_points
 from evoslam.grid.occupancy import scan_endpoints
 from evoslam.io import read_log
-from evoslam.io.carmen import flaser_angles, infer_max_range, read_carmen, write_carmen
+from evoslam.io.carmen import flaser_angles, infer_max_range, read_carmen
+from evoslam.io.carmen_writer import write_carmen
 from evoslam.io.trajectory import read_tum, write_tum
 from evoslam.lines import ALPHA, R, extract_lines
 from evoslam.log import Log, Scan

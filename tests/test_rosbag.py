@@ -12,7 +12,8 @@ import pytest
 
 from evoslam import geometry
 from evoslam.errors import InputError
-from evoslam.io.rosbag import LASERSCAN, read_bag, write_bag
+from evoslam.io.rosbag import LASERSCAN, read_bag
+from evoslam.io.rosbag_writer import write_bag
 from evoslam.log import Log, OdometryStream
 
 N, B, MAX_RANGE = 50, 90, 30.0

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam import geometry
+from evoslam import beams, geometry
 from evoslam.config import FitnessConfig
 from evoslam.grid.counts import as_stats, population_stats
 from evoslam.log import Log
@@ -52,21 +52,20 @@ def beam_points(log: Log, cfg: FitnessConfig) -> tuple[Array, Array, Array]:
     if cfg.hit_range is not None:
         hit &= r <= cfg.hit_range
     lp = log.laser_pose
-    dirs = np.stack([np.cos(lp[2] + ang), np.sin(lp[2] + ang)], axis=-1)  # (B, 2) or (N, B, 2)
-    origin = lp[:2]
-    hits = origin + r[..., None] * dirs
+    a = lp[2] + ang  # (B,) or (N, B)
+    hits = beams.ends(lp[0], lp[1], a, r)
     hits[~hit] = np.nan
     # sampled free space ends 1.5 cells before a hit so the wall's own cell is not
     # marked free; traced beams stop just before the hit's cell by construction
     before = 0.0 if cfg.free_samples == 0 else 1.5 * cfg.resolution
-    free_len = np.where(hit, r - before, np.minimum(r, cfg.free_range))
+    free_len = beams.lengths(r, hit, cfg.free_range, before)
     free_len = np.where((r > 0) & (free_len > 0), free_len, np.nan)
     if cfg.free_samples == 0:
-        free = origin + free_len[..., None] * dirs
+        free = beams.ends(lp[0], lp[1], a, free_len)
     else:
         k = np.arange(1, cfg.free_samples + 1) / cfg.free_samples  # (S,)
         d = free_len[..., None] * k  # (N, B, S)
-        free = origin + d[..., None] * dirs[..., None, :]
+        free = beams.ends(lp[0], lp[1], a[..., None], d)
         free = free.reshape(len(log), -1, 2)
     return np.ascontiguousarray(hits), np.ascontiguousarray(free), lp.copy()
 

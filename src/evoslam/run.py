@@ -23,18 +23,20 @@ from evoslam import faults, geometry, metrics, parallel
 from evoslam.config import RunConfig, to_toml_dict
 from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
+from evoslam.evolve.core import GaussianMutation
 from evoslam.evolve.ga import GAResult, Initial, Track, run_ga
-from evoslam.evolve.hom import HOMMutation, run_hom_mean
-from evoslam.evolve.lbgaom import GaussianMutation, LineFitness
+from evoslam.evolve.hom import hom_mutation, run_hom_mean
+from evoslam.evolve.lbgaom import LineFitness
 from evoslam.fitness import PathFitness
 from evoslam.grid.occupancy import OccupancyGrid
-from evoslam.io.carmen import write_carmen
+from evoslam.io.carmen_writer import write_carmen
 from evoslam.io.mapfile import MapImage, read_map, write_map
 from evoslam.io.trajectory import Trajectory, read_tum, write_tum
 from evoslam.limits import COUNTS, FIELD, FIELD_PLAIN, check_extent, check_grid
 from evoslam.lines import extract_lines
 from evoslam.log import Log
 from evoslam.results import write_json, write_toml
+from evoslam.simulate import TRUTH_MAP, TRUTH_TRAJECTORY
 
 Array = NDArray[np.float64]
 
@@ -57,11 +59,11 @@ def find_truth(log_path: str | Path, truth: str | Path | None = None,
     the log."""
     here = Path(log_path).parent
     out = Truth()
-    tum = Path(truth) if truth else here / "truth.tum"
+    tum = Path(truth) if truth else here / TRUTH_TRAJECTORY
     if truth or tum.exists():
         out.trajectory = read_tum(tum)
         out.files["truth"] = str(tum)
-    yml = Path(truth_map) if truth_map else here / "truth_map.yaml"
+    yml = Path(truth_map) if truth_map else here / TRUTH_MAP
     if truth_map or yml.exists():
         out.map = read_map(yml)
         out.files["truth_map"] = str(yml)
@@ -119,7 +121,7 @@ def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
             raise ValueError("hom.search = 'mean' starts from raw odometry: no initial hook")
         return run_hom_mean(chrom, fitness, cfg.ga, cfg.hom, cfg.es, rng, progress, track)
     if cfg.method == "hom":
-        mutation = HOMMutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds)
+        mutation = hom_mutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds)
         return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial)
     if cfg.method == "rmhc":
         return run_rmhc(chrom, fitness, cfg.ga, cfg.rmhc, rng, progress)
@@ -131,7 +133,7 @@ def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
         return run_es(chrom, fitness, cfg.ga, cfg.es, rng, progress)
     if cfg.method == "lbgaom":
         lb = cfg.lbgaom
-        mutation = (HOMMutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds) if lb.mutation == "hom"
+        mutation = (hom_mutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds) if lb.mutation == "hom"
                     else GaussianMutation(cfg.ga.p_mutation, lb.sigma, chrom.bounds))
         return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial)
     raise ValueError(f"no path optimiser {cfg.method!r}")

@@ -14,9 +14,13 @@ from pathlib import Path
 import numpy as np
 
 from evoslam.config import load_config
-from evoslam.io.carmen import write_carmen
+from evoslam.io.carmen_writer import write_carmen
 from evoslam.io.mapfile import FREE, OCCUPIED, MapImage, write_map
 from evoslam.io.trajectory import write_tum
+
+# the truth files the simulator writes beside its log; ``evoslam run`` and ``eval`` find them there
+TRUTH_TRAJECTORY = "truth.tum"
+TRUTH_MAP = "truth_map.yaml"
 
 
 def truth_map(world) -> MapImage:
@@ -38,8 +42,8 @@ def write_simulation(folder: Path, world: str, seed: int, config: Path | None = 
         folder.mkdir(parents=True, exist_ok=False)
     write_carmen(folder / "log.clf", res.log, odometry=True,
                  header=f"simulated by evoslam: world {w.name}, seed {seed}")
-    write_tum(folder / "truth.tum", res.log.times, res.truth)
-    write_map(folder / "truth_map.yaml", truth_map(w))
+    write_tum(folder / TRUTH_TRAJECTORY, res.log.times, res.truth)
+    write_map(folder / TRUTH_MAP, truth_map(w))
     plot_world(folder / "world.png", w.occupied, w.resolution, np.asarray(w.origin), res.truth,
                res.log.odom, np.asarray(w.waypoints),
                title=f"world {w.name}: true path (green), odometry (red)")

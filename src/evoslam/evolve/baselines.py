@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from evoslam.config import DEConfig, ESConfig, GAConfig, PFConfig, RMHCConfig
 from evoslam.evolve.chromosome import PathChromosome
+from evoslam.evolve.core import hill_climb
 from evoslam.evolve.es import SepCMA
 from evoslam.evolve.ga import Fitness, GAResult, Progress, history_row, initial_population
 from evoslam.fitness import FitnessResult, PathFitness
@@ -51,28 +52,19 @@ def _log(history: list[dict], progress: Progress | None, it: int, evals: int,
 
 def run_rmhc(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: RMHCConfig,
              rng: np.random.Generator, progress: Progress | None = None) -> GAResult:
+    """The core's hill climber (:func:`evoslam.evolve.core.hill_climb`) from raw odometry."""
     budget = budget_of(ga)
     current = np.zeros((1, chrom.n_genes))  # raw odometry
     cur_fit = fitness(chrom.decode(current))
-    evals, it = 1, 0
     history: list[dict] = []
-    _log(history, progress, 0, evals, cur_fit)
-    sigma = cfg.sigma * chrom.bounds
-    while evals < budget:
-        it += 1
-        n = min(cfg.batch, budget - evals)
-        mask = rng.random((n, chrom.n_genes)) < cfg.p_gene
-        mask[np.arange(n), rng.integers(0, chrom.n_genes, n)] = True
-        cand = np.clip(current + mask * rng.normal(size=mask.shape) * sigma, -chrom.bounds,
-                       chrom.bounds)
-        fit = fitness(chrom.decode(cand))
-        evals += n
-        b = int(np.argmax(fit.values))
-        if fit.values[b] >= cur_fit.values[0]:
-            current = cand[b: b + 1]
-            cur_fit = FitnessResult(fit.values[b: b + 1],
-                                    {k: v[b: b + 1] for k, v in fit.terms.items()})
-        _log(history, progress, it, evals, cur_fit)
+    _log(history, progress, 0, 1, cur_fit)
+
+    def log(it: int, evals: int, genes: Array, fit: FitnessResult) -> None:
+        _log(history, progress, it, evals, fit)
+
+    current, cur_fit, evals = hill_climb(current, cur_fit, lambda g: fitness(chrom.decode(g)),
+                                         chrom.bounds, budget, cfg.batch, cfg.sigma, cfg.p_gene,
+                                         rng, on_step=log)
     return _result(chrom, current, cur_fit, history, evals)
 
 

@@ -17,7 +17,10 @@ particle-filter step around the selected individual:
 3. one particle is drawn with weights w ∝ exp((F − F_max) / τ), τ = ``tau`` ×
    the particles' fitness std, and replaces the individual.
 
-Every particle scored counts as an evaluation.
+Every particle scored counts as an evaluation. The mutation itself is the evolutionary
+core's (:class:`evoslam.evolve.core.HOMMutation`, which the online pose matcher uses too);
+this module adds what is the path's own: the drift windows, plugged in as a proposal, and
+HOM around one mean path (:func:`run_hom_mean`).
 """
 
 from __future__ import annotations
@@ -30,25 +33,11 @@ from numpy.typing import NDArray
 from evoslam.config import ESConfig, GAConfig, HOMConfig
 from evoslam.evolve.baselines import budget_of, keep_best
 from evoslam.evolve.chromosome import PathChromosome
+from evoslam.evolve.core import HOMMutation
 from evoslam.evolve.es import SepCMA
 from evoslam.evolve.ga import Fitness, GAResult, Progress, Track, history_row
-from evoslam.fitness import FitnessResult
 
 Array = NDArray[np.float64]
-
-
-def spread(rank: Array, bounds: Array, cfg: HOMConfig) -> Array:
-    """Per-gene σ (n, G) of particles around individuals of rank ``rank`` (n,)."""
-    return (cfg.epsilon * (1.0 - rank)[:, None] + cfg.sigma_min) * bounds[None, :]
-
-
-def resample_one(values: Array, tau: float, rng: np.random.Generator) -> int:
-    """Index drawn with weights ∝ exp((F − F_max)/τ), τ in units of the values' std."""
-    scale = tau * float(np.std(values))
-    if scale <= 0:
-        return int(rng.integers(len(values)))
-    w = np.exp((values - values.max()) / scale)
-    return int(rng.choice(len(values), p=w / w.sum()))
 
 
 def drift_windows(n: int, S: int, window: float, rng: np.random.Generator
@@ -63,66 +52,62 @@ def drift_windows(n: int, S: int, window: float, rng: np.random.Generator
     return w, (seg >= start[:, None]) & (seg < (start + w)[:, None])
 
 
+@dataclass
+class DriftWindows:
+    """The path's own proposal inside HOM's mutation (:class:`~evoslam.evolve.core.Proposal`):
+    a share ``cfg.p_window`` of the children move a drift window (:func:`drift_windows`) by
+    one common offset per gene kind; a share ``cfg.fine_share`` of those particles divide
+    their spread by w^``window_scale`` (a common offset over w segments adds up w times)."""
+
+    cfg: HOMConfig
+    segments: int
+
+    def choose(self, chosen: NDArray[np.bool_], rng: np.random.Generator
+               ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.intp]]:
+        n = len(chosen)
+        w, in_win = drift_windows(n, self.segments, self.cfg.window, rng)
+        drift = rng.random(n) < self.cfg.p_window
+        return np.where(drift[:, None], np.repeat(in_win, 2, axis=1), chosen), drift, w
+
+    def fine(self, w: NDArray[np.intp], shape: tuple[int, ...], rng: np.random.Generator
+             ) -> Array:
+        """Spread factors (``shape``, broadcast against ``w``): w^−window_scale for the fine
+        particles (by coin), 1 for the others (large drifts stay reachable)."""
+        coin = rng.random(shape) < self.cfg.fine_share
+        return np.where(coin, w.astype(float) ** -self.cfg.window_scale, 1.0)
+
+    def particles(self, raw: Array, taken: NDArray[np.bool_], size: NDArray[np.intp],
+                  rng: np.random.Generator) -> tuple[Array, Array]:
+        m, K, _ = raw.shape
+        shrink = np.where(taken[:, None], self.fine(size[:, None], (m, K), rng), 1.0)
+        common = over_segments(rng.normal(size=(m, K, 1, 2)), self.segments)
+        return np.where(taken[:, None, None], common, raw), shrink
+
+
+def over_segments(common: Array, S: int) -> Array:
+    """One offset per gene kind (..., 1, 2) repeated over ``S`` segments (..., 2S)."""
+    lead = common.shape[:-2]
+    return np.broadcast_to(common, (*lead, S, 2)).reshape(*lead, 2 * S)
+
+
+def hom_mutation(cfg: HOMConfig, p: float, bounds: Array) -> HOMMutation:
+    """HOM's mutation over path genes (2 per segment), with the drift windows when
+    ``cfg.window`` > 0."""
+    drift = DriftWindows(cfg, len(bounds) // 2) if cfg.window > 0 else None
+    return HOMMutation(cfg.epsilon, cfg.sigma_min, cfg.n_mutation, cfg.tau, p, bounds,
+                       cfg.keep_parent, cfg.p_individual, drift)
+
+
 def drift_particles(n: int, S: int, spread: Array, cfg: HOMConfig, rng: np.random.Generator
                     ) -> Array:
     """Offsets (n, 2S) in units of the gene bounds: each moves one drift window by one
     common offset per gene kind, N(0, spread²) (``spread`` (n,)); fine ones (by coin,
     ``fine_share``) divide it by w^``window_scale``."""
+    windows = DriftWindows(cfg, S)
     w, in_win = drift_windows(n, S, cfg.window, rng)
-    fine = rng.random(n) < cfg.fine_share
-    scale = spread * np.where(fine, w.astype(float) ** -cfg.window_scale, 1.0)
+    scale = spread * windows.fine(w, (n,), rng)
     common = rng.normal(size=(n, 1, 2)) * scale[:, None, None]
-    return (np.broadcast_to(common, (n, S, 2)).reshape(n, 2 * S)
-            * np.repeat(in_win, 2, axis=1))
-
-
-@dataclass
-class HOMMutation:
-    cfg: HOMConfig
-    p: float  # p_mutation: probability that a gene takes part in the mutation
-    bounds: Array
-
-    def __call__(self, children: Array, parent_rank: Array, score: Fitness,
-                 rng: np.random.Generator) -> tuple[Array, FitnessResult, int]:
-        n, G = children.shape
-        K = self.cfg.n_mutation
-        chosen = rng.random((n, G)) < self.p  # scattered genes
-        drift = np.zeros(n, dtype=bool)
-        w = np.ones(n, dtype=np.intp)
-        if self.cfg.window > 0:
-            w, in_win = drift_windows(n, G // 2, self.cfg.window, rng)
-            drift = rng.random(n) < self.cfg.p_window
-            chosen = np.where(drift[:, None], np.repeat(in_win, 2, axis=1), chosen)
-        mask = chosen & (rng.random(n) < self.cfg.p_individual)[:, None]
-        idx = np.flatnonzero(mask.any(axis=1))
-        sigma = spread(parent_rank[idx], self.bounds, self.cfg)
-        raw = rng.normal(size=(len(idx), K, G))
-        shrink = np.ones((len(idx), K))
-        if drift.any():
-            # a common offset over w segments adds up w times: divide by w^a, a = window_scale
-            # the others (by coin, 1 − fine_share) keep the per-segment spread: large drifts
-            # stay reachable while the fine ones refine
-            a = self.cfg.window_scale * (rng.random((len(idx), K)) < self.cfg.fine_share)
-            shrink = np.where(drift[idx][:, None], w[idx][:, None].astype(float) ** -a, 1.0)
-            # drift particles: one offset per particle and gene kind over the window
-            common = rng.normal(size=(len(idx), K, 1, 2))
-            common = np.broadcast_to(common, (len(idx), K, G // 2, 2)).reshape(len(idx), K, G)
-            raw = np.where(drift[idx][:, None, None], common, raw)
-        noise = raw * sigma[:, None, :] * shrink[:, :, None] * mask[idx][:, None, :]
-        particles = np.clip(children[idx][:, None, :] + noise, -self.bounds, self.bounds)
-        if self.cfg.keep_parent:
-            particles[:, 0] = children[idx]
-        rest = np.setdiff1d(np.arange(n), idx)
-        # one batched call: every particle of every mutated child, then the unmutated children
-        batch = np.concatenate([particles.reshape(-1, G), children[rest]])
-        fit = score(batch)
-        vals = fit.values[: len(idx) * K].reshape(len(idx), K)
-        pick = np.arange(n)  # row of each child's chosen genome in ``batch``
-        pick[rest] = len(idx) * K + np.arange(len(rest))
-        for j, i in enumerate(idx):
-            pick[i] = j * K + resample_one(vals[j], self.cfg.tau, rng)
-        out = FitnessResult(fit.values[pick], {k: v[pick] for k, v in fit.terms.items()})
-        return batch[pick], out, len(batch)
+    return over_segments(common, S) * np.repeat(in_win, 2, axis=1)
 
 
 def run_hom_mean(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: HOMConfig,

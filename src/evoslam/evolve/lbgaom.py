@@ -308,17 +308,3 @@ class LineFitness:
         values = stacking / self.f_reference - self.penalty * clusters / self.n_segments
         return FitnessResult(values, {"stacking": stacking, "clusters": clusters,
                                       "segments": np.full(len(paths), float(len(self.seg)))})
-
-
-@dataclass
-class GaussianMutation:
-    """LBGAOM's mutation: each gene with probability p gets N(0, (sigma · bound)²), clipped."""
-
-    p: float
-    sigma: float
-    bounds: Array
-
-    def __call__(self, children: Array, parent_rank: Array, score, rng: np.random.Generator):
-        mask = rng.random(children.shape) < self.p
-        step = rng.normal(size=children.shape) * self.sigma * self.bounds
-        return np.clip(children + mask * step, -self.bounds, self.bounds), None, 0

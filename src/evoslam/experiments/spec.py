@@ -78,9 +78,15 @@ def canonical_key(key: str, where: str) -> str:
             raise ConfigError(f"{where}: {key!r} is ambiguous: say "
                               + " or ".join(f"{o}.{key}" for o in owners))
         raise ConfigError(f"{where}: unknown setting {key!r}")
-    if len(parts) == 2 and parts[0] in SECTIONS:
-        model = type(getattr(RunConfig(), parts[0]))
-        if parts[1] in model.model_fields:
+    if parts[0] in SECTIONS:
+        model: type[BaseModel] = type(getattr(RunConfig(), parts[0]))
+        for part in parts[1:-1]:  # nested sections (online.search.epsilon)
+            f = model.model_fields.get(part)
+            if f is None or not (isinstance(f.annotation, type)
+                                 and issubclass(f.annotation, BaseModel)):
+                raise ConfigError(f"{where}: unknown setting {key!r}")
+            model = f.annotation
+        if parts[-1] in model.model_fields:
             return key
     raise ConfigError(f"{where}: unknown setting {key!r}")
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam import geometry
+from evoslam import beams, geometry
 from evoslam.config import GridConfig
 from evoslam.grid.raycast import cast_scans, empty_counts
 from evoslam.io.mapfile import MapImage
@@ -33,11 +33,8 @@ def scan_endpoints(log: Log, poses: Array, cfg: GridConfig) -> tuple[Array, Arra
     hit = (r > 0) & (r < log.max_range)
     if cfg.hit_range is not None:
         hit &= r <= cfg.hit_range
-    length = np.where(hit, r, np.minimum(r, cfg.free_range))
-    length = np.where(r > 0, length, np.nan)
-    heading = sensor[:, 2, None] + ang
-    end = np.stack([sensor[:, 0, None] + length * np.cos(heading),
-                    sensor[:, 1, None] + length * np.sin(heading)], axis=-1)
+    length = np.where(r > 0, beams.lengths(r, hit, cfg.free_range), np.nan)
+    end = beams.ends(sensor[:, 0, None], sensor[:, 1, None], sensor[:, 2, None] + ang, length)
     return sensor[:, :2], end, hit
 
 

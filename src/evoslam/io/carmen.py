@@ -1,4 +1,4 @@
-"""CARMEN log files: a streaming reader and a FLASER / ROBOTLASER1 writer.
+"""CARMEN log files: a streaming reader (the writer: :mod:`evoslam.io.carmen_writer`).
 
 Read: ``FLASER``/``RLASER`` (old front/rear laser), ``ROBOTLASER1/2`` (angles,
 field of view, maximum range, laser and robot pose given), ``RAWLASER1..4``
@@ -19,16 +19,11 @@ count. When all lines of the stream agree the log shares one angle array;
 when they differ (a SICK laser in interlaced mode cycles through start angles
 with 181 or 180 readings) the log gets per-scan geometry, one NaN-padded row
 of angles per scan (see :mod:`evoslam.log`).
-
-Write: FLASER lines when the angles are shared and follow the ``carmen``
-convention (so existing logs are written as before), ROBOTLASER1 lines
-otherwise, which keep every scan's own angles.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -375,103 +370,3 @@ def read_carmen(path: str | Path, laser: str | None = None,
     if per_scan:
         log.notes.append(geometry_note(log))
     return log
-
-
-def _fmt(values: Array, spec: str) -> str:
-    """Space-separated numbers; ``%``-formatting a whole row at once (the same digits as
-    ``format(v, spec)``) is several times faster than formatting each number."""
-    vals = values.tolist()
-    return " ".join([f"%{spec}"] * len(vals)) % tuple(vals)
-
-
-def write_carmen(path: str | Path, log: Log, poses: Array | None = None,
-                 odometry: bool = False, hostname: str = "evoslam",
-                 header: str = "") -> None:
-    """Write ``log`` with every scan's robot pose set to ``poses`` (default the odometry).
-
-    Shared angles in CARMEN's FLASER convention (what the reader assumes for
-    FLASER lines) are written as FLASER lines, both pose triples set to the
-    pose. Any other geometry (a per-scan log, or angles FLASER cannot express)
-    is written as ROBOTLASER1 lines, each with its scan's own start angle,
-    resolution and count, so the reader recovers the angles. With ``odometry``
-    the log's odometry stream is written as ODOM lines, interleaved by time.
-    Ranges keep millimetres (NaN, an invalid reading, is written as 0); the
-    file appears only when complete (written to a temporary name, then renamed).
-    """
-    path = Path(path)
-    poses = log.odom if poses is None else np.asarray(poses, dtype=np.float64)
-    if poses.shape != (len(log), 3):
-        raise ValueError(f"need one pose per scan: {poses.shape} for {len(log)} scans")
-    ranges = np.minimum(log.ranges, log.max_range) if math.isfinite(log.max_range) else log.ranges
-    ranges = np.where(np.isnan(ranges), 0.0, ranges)
-    as_flaser = not log.per_scan_geometry and np.allclose(
-        log.angles, flaser_angles(log.n_beams), rtol=0.0, atol=1e-6)
-    lines: list[tuple[float, int, str]] = []
-    if as_flaser:
-        for i in range(len(log)):
-            t = float(log.times[i])
-            p = _fmt(poses[i], ".6f")
-            lines.append((t, 1, f"FLASER {log.n_beams} {_fmt(ranges[i], '.3f')} {p} {p} "
-                                f"{t:.6f} {hostname} {t:.6f}"))
-    else:
-        lines += _robotlaser_lines(path, log, poses, ranges, hostname)
-    if odometry and log.odometry is not None:
-        for t, pose in zip(log.odometry.times, log.odometry.poses, strict=True):
-            lines.append((float(t), 0, f"ODOM {_fmt(pose, '.6f')} 0 0 0 {t:.6f} {hostname} "
-                                       f"{t:.6f}"))
-    lines.sort(key=lambda x: (x[0], x[1]))
-    if as_flaser:
-        head = ["# written by evoslam", "# FLASER num_readings [range_readings] x y theta "
-                "odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp"]
-    else:
-        head = ["# written by evoslam", "# ROBOTLASER1 laser_type start_angle field_of_view "
-                "angular_resolution maximum_range accuracy remission_mode num_readings "
-                "[range_readings] num_remissions [remissions] laser_pose_x laser_pose_y "
-                "laser_pose_theta robot_pose_x robot_pose_y robot_pose_theta laser_tv laser_rv "
-                "forward_safety_dist side_safty_dist turn_axis ipc_timestamp ipc_hostname "
-                "logger_timestamp"]
-    if odometry:
-        head.append("# ODOM x y theta tv rv accel ipc_timestamp ipc_hostname logger_timestamp")
-    head += [f"# {h}" for h in header.splitlines() if h]
-    text = "\n".join(head + [s for _, _, s in lines]) + "\n"
-    atomic_write_text(path, text)
-
-
-def _robotlaser_lines(path: Path, log: Log, poses: Array, ranges: Array,
-                      hostname: str) -> list[tuple[float, int, str]]:
-    """ROBOTLASER1 lines of every scan: its own start angle, resolution and count (the
-    angles exactly, as ``repr`` digits), the laser's world pose = robot pose ∘ laser pose."""
-    counts = log.beam_counts()
-    fov = log.field_of_view
-    # an infinite maximum range cannot be written: 0 makes the reader infer it again
-    max_range = log.max_range if math.isfinite(log.max_range) else 0.0
-    lp = np.asarray(log.laser_pose, dtype=np.float64)
-    mounted = bool(np.any(lp != 0.0))
-    laser_world = geometry.compose(poses, lp) if mounted else poses
-    out: list[tuple[float, int, str]] = []
-    for i in range(len(log)):
-        n = int(counts[i])
-        a = log.scan_angles(i)[:n]
-        start = float(a[0]) if n else 0.0
-        res = float(a[-1] - a[0]) / (n - 1) if n > 1 else 0.0
-        if n > 2 and np.max(np.abs(a - (start + res * np.arange(n)))) > 1e-6:
-            raise InputError(f"the beam angles of scan {i} are not evenly spaced: a ROBOTLASER1 "
-                             "line cannot hold them", path)
-        t = float(log.times[i])
-        rng = _fmt(ranges[i, :n], ".3f")
-        out.append((t, 1, f"ROBOTLASER1 0 {start!r} {fov!r} {res!r} {max_range!r} 0.01 0 {n}"
-                          f"{' ' if n else ''}{rng} 0 {_fmt(laser_world[i], '.6f')} "
-                          f"{_fmt(poses[i], '.6f')} 0 0 0 0 0 {t:.6f} {hostname} {t:.6f}"))
-    return out
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()

@@ -120,3 +120,15 @@ def text_lines(path: str | Path, what: str = "file", strict: bool = False
 def read_text(path: str | Path, what: str = "file") -> str:
     """The whole of a UTF-8 text file (plain or gzip), checked as :func:`text_lines`."""
     return "".join(text for _, text in text_lines(path, what, strict=True))
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()

@@ -18,8 +18,7 @@ from numpy.typing import NDArray
 from PIL import Image, UnidentifiedImageError
 
 from evoslam.errors import InputError
-from evoslam.io.carmen import atomic_write_text
-from evoslam.io.files import read_text, regular_file
+from evoslam.io.files import atomic_write_text, read_text, regular_file
 
 FREE, OCCUPIED, UNKNOWN = 254, 0, 205
 OCCUPIED_THRESH, FREE_THRESH = 0.65, 0.196

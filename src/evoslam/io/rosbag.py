@@ -23,8 +23,6 @@ Decisions:
 from __future__ import annotations
 
 import math
-import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -40,16 +38,8 @@ ODOMETRY = "nav_msgs/msg/Odometry"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
 TF_TYPES = (TFMESSAGE, "tf/msg/tfMessage")  # old ROS 1 bags use tf/tfMessage, same layout
 BASE_FRAMES = ("base_link", "base_footprint")
-_NS = 10**9
-_WRITE_TYPES = ("builtin_interfaces/msg/Time", "std_msgs/msg/Header", "geometry_msgs/msg/Point",
-                "geometry_msgs/msg/Quaternion", "geometry_msgs/msg/Pose",
-                "geometry_msgs/msg/PoseWithCovariance", "geometry_msgs/msg/Vector3",
-                "geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistWithCovariance",
-                "geometry_msgs/msg/Transform", "geometry_msgs/msg/TransformStamped",
-                LASERSCAN, ODOMETRY, TFMESSAGE)
-
-
-def _rosbags(path: str | Path, verb: str) -> Any:
+NS = 10**9
+def rosbags_api(path: str | Path, verb: str) -> Any:
     try:
         import rosbags.highlevel
         import rosbags.rosbag1
@@ -61,7 +51,7 @@ def _rosbags(path: str | Path, verb: str) -> Any:
     return rosbags
 
 
-def _bag_path(p: Path) -> Path:
+def bag_path(p: Path) -> Path:
     """What AnyReader opens: a .bag file, a ROS 2 directory or a bare .db3/.mcap."""
     if not p.exists():
         raise InputError("no such file or directory", p)
@@ -84,7 +74,7 @@ def _bag_path(p: Path) -> Path:
 
 def _seconds(ns: list[int]) -> np.ndarray:
     a = np.asarray(ns, dtype=np.int64)
-    return (a // _NS).astype(np.float64) + (a % _NS) * 1e-9
+    return (a // NS).astype(np.float64) + (a % NS) * 1e-9
 
 
 def _pose2d(position: Any, q: Any) -> tuple[float, float, float]:
@@ -172,9 +162,9 @@ def read_bag(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
     """
     if odom_source not in ("auto", "topic", "tf"):
         raise InputError(f"odom_source must be 'auto', 'topic' or 'tf', not {odom_source!r}", path)
-    rb = _rosbags(path, "reading")
+    rb = rosbags_api(path, "reading")
     try:
-        bag = _bag_path(Path(path))
+        bag = bag_path(Path(path))
         store = rb.typesys.get_typestore(rb.typesys.Stores.ROS2_HUMBLE)
         with rb.highlevel.AnyReader([bag], default_typestore=store) as reader:
             return _read(reader, str(path), scan_topic, odom_topic, odom_source, odom_frame,
@@ -215,7 +205,7 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
         msg = reader.deserialize(raw, conn.msgtype)
         if conn.topic in ("/tf", "/tf_static"):
             for tr in msg.transforms:
-                ns = tr.header.stamp.sec * _NS + tr.header.stamp.nanosec or rec_ns
+                ns = tr.header.stamp.sec * NS + tr.header.stamp.nanosec or rec_ns
                 key = (tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/"))
                 pose = _pose2d(tr.transform.translation, tr.transform.rotation)
                 if conn.topic == "/tf_static":
@@ -223,7 +213,7 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
                 else:
                     tf_series.setdefault(key, []).append((ns, pose))
             continue
-        ns = msg.header.stamp.sec * _NS + msg.header.stamp.nanosec
+        ns = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
         unstamped += ns == 0
         ns = ns or rec_ns
         if conn.topic == odom:
@@ -315,120 +305,3 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
     if per_scan:
         log.notes.append(geometry_note(log))
     return log
-
-
-def _to_ns(t: float) -> int:
-    sec = math.floor(t)
-    return sec * _NS + round((t - sec) * 1e9)
-
-
-def _scan_geometry(log: Log, path: Path) -> list[tuple[float, float, int]]:
-    """angle_min, angle_increment and count of every scan's LaserScan (padding dropped)."""
-    if not log.per_scan_geometry:
-        b, a = log.n_beams, log.angles
-        inc = float(a[-1] - a[0]) / (b - 1) if b > 1 else 0.0
-        if np.max(np.abs(a - (a[0] + inc * np.arange(b)))) > 1e-6:
-            raise InputError("beam angles are not evenly spaced: a LaserScan cannot hold them",
-                             path)
-        return [(float(a[0]), inc, b)] * len(log)
-    out = []
-    for i, b in enumerate(log.beam_counts()):
-        a = log.angles[i, :b]
-        inc = float(a[-1] - a[0]) / (b - 1) if b > 1 else 0.0
-        a0 = float(a[0]) if b else 0.0
-        if b > 2 and np.max(np.abs(a - (a0 + inc * np.arange(b)))) > 1e-6:
-            raise InputError(f"the beam angles of scan {i} are not evenly spaced: a LaserScan "
-                             "cannot hold them", path)
-        out.append((a0, inc, int(b)))
-    return out
-
-
-def write_bag(log: Log, path: str | Path, version: int = 1, scan_topic: str = "/scan",
-              odom_topic: str | None = "/odom", laser_frame: str = "laser", tf: bool = False,
-              odom_frame: str = "odom", base_frame: str = "base_link") -> Path:
-    """Write ``log`` as a ROS 1 .bag (``version=1``) or ROS 2 sqlite3 bag directory (2).
-
-    LaserScan on ``scan_topic`` at every scan; the odometry stream as
-    nav_msgs/Odometry on ``odom_topic`` (none when None), or as /tf
-    ``odom_frame`` -> ``base_frame`` when ``tf``; the laser mounting on
-    /tf_static. Written beside ``path`` and renamed, so a failure leaves no bag.
-    """
-    rb = _rosbags(path, "writing")
-    path = Path(path)
-    if version not in (1, 2):
-        raise InputError(f"bag version must be 1 or 2, not {version!r}", path)
-    if version == 1 and path.suffix != ".bag":
-        raise InputError("a ROS 1 bag must be named *.bag", path)
-    if path.is_dir() and not (path / "metadata.yaml").exists():
-        raise InputError("exists and is not a ROS 2 bag: not overwriting", path)
-    if len(log) == 0:
-        raise InputError("the log has no scans to write", path)
-    geometry_of = _scan_geometry(log, path)
-
-    ts_mod = rb.typesys
-    ros1 = version == 1
-    ts = ts_mod.get_typestore(ts_mod.Stores.ROS1_NOETIC if ros1 else ts_mod.Stores.ROS2_HUMBLE)
-    if ros1:  # the Noetic store lacks tf2_msgs
-        ts.register(ts_mod.get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
-                                              TFMESSAGE))
-    T = {name.rsplit("/", 1)[-1]: ts.types[name] for name in _WRITE_TYPES}
-
-    def header(ns: int, frame: str) -> Any:
-        stamp = T["Time"](sec=ns // _NS, nanosec=ns % _NS)
-        return T["Header"](stamp=stamp, frame_id=frame, **({"seq": 0} if ros1 else {}))
-
-    def transform(ns: int, parent: str, child: str, p: np.ndarray) -> Any:
-        q = T["Quaternion"](*geometry.yaw_to_quaternion(p[2]))
-        tr = T["Transform"](translation=T["Vector3"](p[0], p[1], 0.0), rotation=q)
-        return T["TFMessage"](transforms=[T["TransformStamped"](
-            header=header(ns, parent), child_frame_id=child, transform=tr)])
-
-    msgs: list[tuple[int, str, str, Any]] = []
-    valid = log.valid_mask()
-    for t, r, ok, (a0, inc, b) in zip(log.times, log.ranges, valid, geometry_of, strict=True):
-        ns = _to_ns(float(t))
-        msgs.append((ns, scan_topic, LASERSCAN, T["LaserScan"](
-            header=header(ns, laser_frame), angle_min=a0,
-            angle_max=a0 + inc * (b - 1), angle_increment=inc, time_increment=0.0,
-            scan_time=0.0, range_min=0.0, range_max=float(log.max_range),
-            ranges=np.where(ok, r, np.inf)[:b].astype(np.float32),
-            intensities=np.zeros(0, np.float32))))
-    assert log.odometry is not None
-    for t, p in zip(log.odometry.times, log.odometry.poses, strict=True):
-        ns = _to_ns(float(t))
-        if tf:
-            msgs.append((ns, "/tf", TFMESSAGE, transform(ns, odom_frame, base_frame, p)))
-        elif odom_topic is not None:
-            q = T["Quaternion"](*geometry.yaw_to_quaternion(p[2]))
-            pose = T["Pose"](position=T["Point"](p[0], p[1], 0.0), orientation=q)
-            zero = T["Vector3"](0.0, 0.0, 0.0)
-            msgs.append((ns, odom_topic, ODOMETRY, T["Odometry"](
-                header=header(ns, odom_frame), child_frame_id=base_frame,
-                pose=T["PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
-                twist=T["TwistWithCovariance"](twist=T["Twist"](linear=zero, angular=zero),
-                                               covariance=np.zeros(36)))))
-    t0 = min(m[0] for m in msgs)
-    msgs.append((t0, "/tf_static", TFMESSAGE,
-                 transform(t0, base_frame, laser_frame, np.asarray(log.laser_pose))))
-
-    tmpdir = path.parent / f".{path.name}.{os.getpid()}.tmp"
-    shutil.rmtree(tmpdir, ignore_errors=True)
-    try:
-        tmpdir.mkdir(parents=True)
-        tmp = tmpdir / path.name
-        serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
-        writer = rb.rosbag1.Writer(tmp) if ros1 else rb.rosbag2.Writer(tmp, version=9)
-        with writer:
-            conns: dict[str, Any] = {}
-            for ns, topic, msgtype, msg in sorted(msgs, key=lambda m: m[0]):
-                if topic not in conns:
-                    conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
-                writer.write(conns[topic], ns, serialize(msg, msgtype))
-        if path.is_dir():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
-    except Exception as err:  # rosbags or I/O: report as a bad output path, not a traceback
-        raise InputError(f"cannot write ROS bag: {err}", path) from err
-    finally:
-        shutil.rmtree(tmpdir, ignore_errors=True)
-    return path

@@ -13,8 +13,7 @@ from numpy.typing import NDArray
 
 from evoslam import geometry
 from evoslam.errors import InputError
-from evoslam.io.carmen import atomic_write_text
-from evoslam.io.files import number, text_lines
+from evoslam.io.files import atomic_write_text, number, text_lines
 from evoslam.limits import MAX_COORD, MAX_TIME
 
 Array = NDArray[np.float64]

@@ -63,7 +63,7 @@ def front_search(method: str, step: Array, oc: OnlineConfig, scale: float = 1.0,
     window = scale * oc.front_window * np.array([s_xy, s_xy, s_th])
     w = oc.motion_prior if prior else 0.0
     return Search(method, oc.front_population, oc.front_generations * (2 if scale > 1 else 1),
-                  window, w / (2 * s_xy**2), w / (2 * s_th**2))
+                  window, w / (2 * s_xy**2), w / (2 * s_th**2), oc.search)
 
 
 def match_scan(sm: Submap, pts: Array, pred: Array, step: Array, method: str,

@@ -142,7 +142,8 @@ def search_loop(sm: Submap, query: Array, guess: Array, method: str, cfg: Online
     if cl.accepted or not wide:
         return cl
     s = Search(method, cfg.loop_population, cfg.loop_generations,
-               np.array([cfg.loop_window_xy, cfg.loop_window_xy, cfg.loop_window_theta]))
+               np.array([cfg.loop_window_xy, cfg.loop_window_xy, cfg.loop_window_theta]),
+               ops=cfg.search)
     found = evolve(sm.coarse, thin(query, cfg.loop_points), guess, guess, s, rng)
     pose, like = refine(stages, query, found.pose, guess, 0.0, 0.0, cfg.refine_iterations)
     pose, like, used = _on_known(sm, query, pose, guess, cfg)

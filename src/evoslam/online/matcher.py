@@ -4,11 +4,13 @@ The search maximises ``mean f − w_xy·|Δxy|² − w_θ·Δθ²`` where f is t
 likelihood field at the scan's endpoints and Δ the deviation from the
 odometry prediction (the motion prior; without it the search slides along
 corridors). Genes are the offset (dx, dy, dθ) from the window's centre,
-bounded by the window. Methods (every candidate set scored in one batch):
+bounded by the window: a problem for the evolutionary core
+(:mod:`evoslam.evolve.core`), the same loop and operators as the path
+optimisers', with the settings of ``online.search``
+(:class:`~evoslam.config.PoseSearchConfig`). Methods (every candidate set
+scored in one batch):
 
-- ``hom``: GA with HOM's particle-filter mutation (thesis chapter 5): a child's
-  spread shrinks with its parent's rank and with the generation; particles are
-  resampled with weights ∝ exp((F − F_max)/τ).
+- ``hom``: the GA with HOM's particle-filter mutation (thesis chapter 5).
 - ``ga``: tournament, uniform crossover, Gaussian mutation, elitism.
 - ``rmhc``: random-mutation hill climbing with a batch of mutants per step.
 - ``lbgaom``: HOM on points sampled along the scan's extracted lines (fewer,
@@ -17,13 +19,23 @@ bounded by the window. Methods (every candidate set scored in one batch):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam.evolve.ga import ranks
-from evoslam.evolve.operators import tournament
+from evoslam.config import PoseSearchConfig
+from evoslam.evolve.core import (
+    GaussianMutation,
+    HOMMutation,
+    Loop,
+    Mutation,
+    hill_climb,
+    initial,
+    take,
+)
+from evoslam.evolve.core import evolve as run
+from evoslam.fitness import FitnessResult
 from evoslam.online.kernels import gauss_newton, score_offsets, score_poses
 from evoslam.online.submap import Field
 
@@ -38,8 +50,7 @@ class Search:
     window: Array  # (3,) half-widths (m, m, rad)
     w_xy: float = 0.0
     w_th: float = 0.0
-    tau: float = 0.5  # HOM resampling temperature (units of the particles' std)
-    particles: int = 2  # HOM Nmutation
+    ops: PoseSearchConfig = field(default_factory=PoseSearchConfig)
 
 
 @dataclass(frozen=True)
@@ -71,61 +82,34 @@ class Found:
 def evolve(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
            rng: np.random.Generator) -> Found:
     """The best pose of the search around ``centre`` (see :class:`Found`)."""
-    P, b = s.population, s.window
+    P, b, ops = s.population, s.window, s.ops
     archive: list[tuple[Array, Array]] = []  # every candidate scored: poses, scores
     c0 = np.asarray(centre, dtype=np.float64)
     p0 = np.asarray(prior, dtype=np.float64)
     pts = np.ascontiguousarray(points, dtype=np.float64)
 
-    def score(genes: Array) -> Array:
+    def score(genes: Array) -> FitnessResult:
         poses, f = score_offsets(fld.values, fld.origin, fld.res, fld.sigma, c0,
                                  np.ascontiguousarray(genes), pts, p0, float(s.w_xy),
                                  float(s.w_th))
-        archive.append((poses, f.copy()))  # rmhc writes into the returned scores
-        return f
+        archive.append((poses, f))
+        return FitnessResult(f)
 
-    pop = rng.uniform(-1.0, 1.0, (P, 3)) * b
-    pop[0] = 0.0  # the prediction itself
-    fit = score(pop)
-    evals = P
-    for g in range(s.generations):
-        shrink = 1.0 - 0.8 * g / max(s.generations - 1, 1)  # spread shrinks per generation
-        best = int(np.argmax(fit))
-        if s.method == "rmhc":
-            kids = pop[best] + rng.normal(size=(P - 1, 3)) * 0.3 * shrink * b
-            kids = np.clip(kids, -b, b)
-            kf = score(kids)
-            evals += len(kids)
-            j = int(np.argmax(kf))
-            if kf[j] >= fit[best]:
-                pop[best], fit[best] = kids[j], kf[j]
-            continue
-        r = ranks(fit)
-        par = tournament(fit, 2 * (P - 1), 2, rng)
-        a, c = pop[par[: P - 1]], pop[par[P - 1:]]
-        kids = np.where(rng.random((P - 1, 3)) < 0.5, a, c)  # uniform crossover
-        kid_rank = r[par[: P - 1]]
-        if s.method == "ga":
-            kids = np.clip(kids + rng.normal(size=kids.shape) * 0.2 * shrink * b, -b, b)
-            kf = score(kids)
-            evals += len(kids)
-        else:  # hom / lbgaom: particle-filter mutation
-            K = s.particles
-            sig = ((0.5 * (1.0 - kid_rank) + 0.05) * shrink)[:, None] * b
-            parts = kids[:, None, :] + rng.normal(size=(P - 1, K, 3)) * sig[:, None, :]
-            parts = np.clip(parts, -b, b).reshape(-1, 3)
-            pf = score(parts).reshape(P - 1, K)
-            evals += parts.shape[0]
-            scale = s.tau * pf.std(axis=1, keepdims=True) + 1e-12
-            logw = (pf - pf.max(axis=1, keepdims=True)) / scale
-            pick = np.argmax(logw + rng.gumbel(size=logw.shape), axis=1)  # weighted draw
-            kids = parts.reshape(P - 1, K, 3)[np.arange(P - 1), pick]
-            kf = pf[np.arange(P - 1), pick]
-        pop = np.concatenate([pop[best][None], kids])
-        fit = np.concatenate([fit[best][None], kf])
-    best = int(np.argmax(fit))
-    return Found(centre + pop[best], float(fit[best]), evals,
-                 np.concatenate([a for a, _ in archive]),
+    genes = initial(P, b, 1.0, rng)  # genome 0: the prediction itself
+    if s.method == "rmhc":
+        fit = score(genes)
+        j = int(np.argmax(fit.values))
+        best, got, evals = hill_climb(genes[j: j + 1], take(fit, np.array([j])), score, b,
+                                      P + s.generations * (P - 1), P - 1, ops.sigma_rmhc, 1.0,
+                                      rng, evaluations=P, anneal=ops.anneal)
+        gene, value = best[0], float(got.values[0])
+    else:
+        mutation: Mutation = (
+            GaussianMutation(1.0, ops.sigma_ga, b) if s.method == "ga"
+            else HOMMutation(ops.epsilon, ops.sigma_min, ops.n_mutation, ops.tau, 1.0, b))
+        out = run(genes, score, Loop(P, s.generations, anneal=ops.anneal), mutation, rng)
+        gene, value, evals = out.genes[out.best], float(out.fit.values[out.best]), out.evaluations
+    return Found(centre + gene, value, evals, np.concatenate([a for a, _ in archive]),
                  np.concatenate([f for _, f in archive]))
 
 

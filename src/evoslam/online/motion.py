@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam import geometry
+from evoslam import beams, geometry
 from evoslam.config import OnlineConfig
 from evoslam.log import Log
 
@@ -29,7 +29,7 @@ def scan_points(log: Log, i: int, cfg: OnlineConfig) -> Array:
     ok = np.isfinite(r) & (r >= cfg.scan_min_range) & (r < min(cfg.scan_max_range, log.max_range))
     lp = log.laser_pose
     a = np.round(log.scan_angles(i), 6)[ok] + lp[2]  # bags store angles as float32 sums
-    pts = np.stack([lp[0] + r[ok] * np.cos(a), lp[1] + r[ok] * np.sin(a)], axis=-1)
+    pts = beams.ends(lp[0], lp[1], a, r[ok])
     return np.ascontiguousarray(pts)
 
 

@@ -26,7 +26,7 @@ import numpy as np
 import psutil
 from numpy.typing import NDArray
 
-from evoslam import geometry
+from evoslam import beams, geometry
 from evoslam.config import OnlineConfig, RunConfig
 from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
@@ -47,20 +47,19 @@ from evoslam.online.submap import Field, Submap
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
-FREE_RANGE = 8.0  # no-returns mark free space this far [m]
 TRACE_EVERY = 250  # processed scans between two rows of the time and memory trace
 
 
-def beam_ends(log: Log, i: int, min_range: float, max_range: float) -> tuple[Array, NDArray]:
+def beam_ends(log: Log, i: int, min_range: float, max_range: float,
+              free_range: float = beams.FREE_RANGE) -> tuple[Array, NDArray]:
     """Ends (K, 2, robot frame) of the valid beams of scan ``i`` and which are returns;
-    no-returns (and returns beyond ``max_range``) end as free space at ``FREE_RANGE``."""
+    no-returns (and returns beyond ``max_range``) end as free space at ``free_range``."""
     r = single(log.ranges[i])
     ok = np.isfinite(r) & (r >= min_range)
     hit = (r < min(max_range, log.max_range))[ok]
-    length = np.where(hit, r[ok], np.minimum(r[ok], FREE_RANGE))
     a = np.round(log.scan_angles(i), 6)[ok] + log.laser_pose[2]
     lp = log.laser_pose
-    ends = np.stack([lp[0] + length * np.cos(a), lp[1] + length * np.sin(a)], -1)
+    ends = beams.ends(lp[0], lp[1], a, beams.lengths(r[ok], hit, free_range))
     return np.ascontiguousarray(ends), hit
 
 
@@ -131,7 +130,8 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
                 submaps.append(Submap.start(k, F, oc.submap_size, oc.field_resolution,
                                             oc.field_sigma, oc.field_refresh, oc.bridge_gap,
                                             oc.bridge_tol))
-            ends, is_hit = beam_ends(log, int(i), oc.scan_min_range, oc.scan_max_range)
+            ends, is_hit = beam_ends(log, int(i), oc.scan_min_range, oc.scan_max_range,
+                                   cfg.grid.free_range)
             ends_hist.append(ends)
             hit_hist.append(is_hit)
             finished = []

@@ -1,0 +1,5 @@
+"""``python -m evoslam.cli``."""
+
+from evoslam.cli import main
+
+main()
