@@ -405,6 +405,13 @@ def test_config_file_settings_the_run_does_not_read_are_refused(cli, tmp_path):
                 f"{bad}: online.search.epsilon", "ga on the path pipeline does not use")
     clean_error(cli("run", src, "--pipeline", "path", "--method", "ga", "--epsilon", "0.3",
                     "--generations", "2", "--out", tmp_path / "R"), "--epsilon")
+    # what a path method does not read: the GA's operators beside RMHC, any search setting
+    # with raw odometry, the grid fitness beside LBGAOM's line fitness
+    for flags, bad in ((["--method", "rmhc", "--q", "2"], "--q"),
+                       (["--method", "odometry", "--generations", "2"], "--generations"),
+                       (["--method", "lbgaom", "--layer", "1"], "--layer")):
+        r = cli("run", src, "--pipeline", "path", *flags, "--out", tmp_path / "R")
+        clean_error(r, bad, "on the path pipeline does not use")
     # a results folder's own config.toml holds every section, and runs again as it is
     good = tmp_path / "good.toml"
     good.write_text("[online]\nmin_travel = 0.3\n")

@@ -9,7 +9,7 @@ from evoslam.config import PoseSearchConfig, RunConfig
 from evoslam.evolve import core
 from evoslam.experiments.spec import canonical_key
 from evoslam.fitness import FitnessResult
-from evoslam.online.matcher import Search, evolve
+from evoslam.online.matcher import TEMPERATURE_FLOOR, Search, evolve
 from evoslam.online.submap import Field
 
 
@@ -24,8 +24,8 @@ def bowl(target: np.ndarray):
     return score, seen
 
 
-@pytest.mark.parametrize(("K", "flat_row"), [(4, False), (4, True), (1, False), (9, False),
-                                             (33, False)])
+@pytest.mark.parametrize(("K", "flat_row"), [(2, False), (2, True), (4, True), (1, False),
+                                             (9, False), (33, False)])
 def test_batched_resampling_draws_what_one_choice_per_row_draws(K, flat_row):
     # the path optimisers' results stay what they were with one rng.choice per child
     values = np.random.default_rng(0).normal(size=(50, K))
@@ -110,7 +110,7 @@ def test_the_pose_matcher_is_the_core_on_a_pose_problem(method):
     else:
         mut = (core.GaussianMutation(1.0, ops.sigma_ga, s.window) if method == "ga" else
                core.HOMMutation(ops.epsilon, ops.sigma_min, ops.n_mutation, ops.tau, 1.0,
-                                s.window))
+                                s.window, floor=TEMPERATURE_FLOOR, every_gene=True))
         out = core.evolve(genes, score, core.Loop(12, 6, anneal=ops.anneal), mut, rng)
         gene, evals = out.genes[out.best], out.evaluations
     np.testing.assert_array_equal(found.pose, centre + gene)
@@ -127,5 +127,26 @@ def test_the_pose_search_settings_change_the_search():
     assert a.shape == b.shape and not np.array_equal(a, b)
     # and the nested key is a setting experiments can vary
     assert canonical_key("online.search.epsilon", "x") == "online.search.epsilon"
+    assert canonical_key("search", "x") == "hom.search"  # the nested section is not a key
     assert RunConfig.model_validate({"online": {"search": {"epsilon": 0.1}}}).online.search \
         .epsilon == 0.1
+
+
+def test_every_gene_moves_every_gene_as_choosing_them_all_would():
+    """The pose search's shortcut (nothing drawn to choose genes) spreads its particles as
+    HOM does with p = 1: same spread per rank, every gene moved."""
+    bounds = np.array([1.0, 1.0, 0.5])
+    seen: dict[bool, list] = {True: [], False: []}
+    for every in (True, False):
+        def score(g, every=every):
+            seen[every].append(g)
+            return FitnessResult(np.zeros(len(g)))
+
+        mut = core.HOMMutation(0.5, 0.05, 400, 0.5, 1.0, bounds, every_gene=every)
+        mut(np.zeros((2, 3)), np.array([0.0, 1.0]), score, np.random.default_rng(1), 0.5)
+    for every in (True, False):
+        batch = seen[every][0]
+        worst, best = batch[:400], batch[400:]
+        np.testing.assert_allclose(worst.std(0), 0.5 * 0.55 * bounds, rtol=0.15)
+        np.testing.assert_allclose(best.std(0), 0.5 * 0.05 * bounds, rtol=0.15)
+        assert np.all(batch != 0)

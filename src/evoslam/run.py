@@ -96,6 +96,7 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
     if cfg.pipeline == "path" and cfg.method != "odometry":
         log.check_time_order("the path pipeline's optimisers")
         PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
+    if cfg.pipeline == "path" and cfg.method not in ("odometry", "lbgaom"):  # grid fitness
         f = cfg.fitness  # one grid per individual scored at once: one per thread
         check_extent(xy, reach, 1.0, f.resolution, f"{log.source}: the fitness grids at "
                      f"fitness.resolution {f.resolution:g} m", COUNTS * parallel.threads())
@@ -191,7 +192,7 @@ def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None,
     info = {
         "fitness": res.best,
         "fitness_odometry": raw,
-        "layer": cfg.fitness.layer,
+        **({"layer": cfg.fitness.layer} if isinstance(fitness, PathFitness) else {}),
         "evaluations": fitness.evaluations,
         "segments": chrom.n_segments,
         "genes": chrom.n_genes,

@@ -15,7 +15,6 @@ from evoslam.cli.common import (
     stage,
 )
 from evoslam.errors import ConfigError, InputError, InputWarning
-from evoslam.simulate import TRUTH_MAP
 
 
 def _load_estimate(result: Path, beams: str | None):
@@ -91,6 +90,8 @@ def eval_(
     m, align = metrics.trajectory_error(times, poses, tr.times, tr.poses)
     data = {"ate_rmse": m["ate_rmse"], "rpe_trans_mean": m["rpe_trans_mean"],
             "rpe_rot_mean": m["rpe_rot_mean"], "map_iou": None}
+    from evoslam.simulate import TRUTH_MAP
+
     beside = truth.parent / TRUTH_MAP
     if map_ is None and image is not None and beside.exists():
         map_ = beside  # the simulator writes the true map beside the true trajectory

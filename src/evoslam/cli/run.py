@@ -79,7 +79,7 @@ def run(
     """Estimate the robot path of a log, map it, and write the results folder.
 
     Settings come from the defaults, then --config FILE (TOML, any subset of the
-    sections log, grid, fitness, ga), then these flags.
+    sections; see docs/usage.md), then these flags.
     """
     from evoslam.config import RunConfig, load_config
     from evoslam.results import results_folder
@@ -98,12 +98,15 @@ def run(
         "log": log_options(beams, laser, max_range, scan_topic, odom_topic),
     })
     _check_used(cfg, config, {
-        "layer": ("fitness", layer), "generations": ("ga", generations),
-        "population": ("ga", population), "p-crossover": ("ga", p_crossover),
-        "p-mutation": ("ga", p_mutation), "q": ("ga", q), "crossover": ("ga", crossover),
-        "segment-length": ("ga", segment_length), "max-evaluations": ("ga", max_evaluations),
-        "epsilon": ("hom", epsilon), "n-mutation": ("hom", n_mutation),
-        "mutation": ("lbgaom", mutation)})
+        "layer": ("fitness.layer", layer), "generations": ("ga.generations", generations),
+        "population": ("ga.population", population),
+        "p-crossover": ("ga.p_crossover", p_crossover),
+        "p-mutation": ("ga.p_mutation", p_mutation), "q": ("ga.q", q),
+        "crossover": ("ga.crossover", crossover),
+        "segment-length": ("ga.segment_length", segment_length),
+        "max-evaluations": ("ga.max_evaluations", max_evaluations),
+        "epsilon": ("hom.epsilon", epsilon), "n-mutation": ("hom.n_mutation", n_mutation),
+        "mutation": ("lbgaom.mutation", mutation)})
     lg = read_input(log, cfg.log.model_dump())
     check_ready(lg, cfg)
     gt = find_truth(log, truth, truth_map)
@@ -121,14 +124,15 @@ def run(
 
 
 def _check_used(cfg: Any, config: Path | None, flags: dict[str, tuple[str, object]]) -> None:
-    """Refuse what the run would ignore: flags given for a section the pipeline and method
-    do not read (exit 2, naming them), and such settings of the ``--config`` file that
-    differ from their defaults (a results folder's own config.toml passes)."""
-    from evoslam.config import read_toml, unused_settings, used_sections
+    """Refuse what the run would ignore: flags (name: setting, value) of settings the
+    pipeline and method do not read (exit 2, naming them), and such settings of the
+    ``--config`` file that differ from their defaults (a results folder's own config.toml
+    passes)."""
+    from evoslam.config import read_toml, reads, unused_settings, used_sections
 
     used = used_sections(cfg)
-    given = [f"--{name}" for name, (sec, value) in flags.items()
-             if value is not None and sec not in used]
+    given = [f"--{name}" for name, (key, value) in flags.items()
+             if value is not None and not reads(cfg, key, used)]
     in_file = unused_settings(cfg, read_toml(config)) if config is not None else []
     if not given and not in_file:
         return

@@ -19,10 +19,11 @@ class PoseSearchConfig(_Model):
     """Every method's mutation spread shrinks linearly over the generations, to 1 − anneal
     of itself at the last one."""
     epsilon: float = Field(default=0.5, ge=0)
-    """hom, lbgaom: HOM's spread of the worst-ranked child's particles, as a fraction of the
-    window (as ``hom.epsilon`` of a path gene's bound) ..."""
+    """hom, lbgaom: HOM's particles around a child of rank r spread by (epsilon · (1 − r) +
+    sigma_min) × the window (as ``hom.epsilon`` and ``hom.sigma_min`` do for a path gene's
+    bound): epsilon is the extra spread of the worst-ranked child ..."""
     sigma_min: float = Field(default=0.05, ge=0)
-    """... and of the best-ranked one's (``hom.sigma_min``)."""
+    """... and sigma_min the best-ranked one's."""
     n_mutation: int = Field(default=2, ge=1, le=1_000)
     """hom, lbgaom: particles per child, one of which replaces it (``hom.n_mutation``)."""
     tau: float = Field(default=0.5, gt=0)

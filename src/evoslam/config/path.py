@@ -30,7 +30,8 @@ class GridConfig(_Model):
     beam_stride: int = Field(default=1, ge=1, le=1_000)
     """Use every k-th beam."""
     free_range: float = Field(default=8.0, gt=0, le=1000)
-    """No-return readings mark free space up to this range only [m]."""
+    """No-return readings mark free space up to this range only [m] (the map and the online
+    submaps alike)."""
     hit_range: float | None = Field(default=None, gt=0, le=1000)
     """Ignore returns farther than this [m] (None: use all)."""
     l_occ: float = 0.85

@@ -113,15 +113,26 @@ class RunConfig(_Model):
             object.__setattr__(self, "ga", self.ga.model_copy(update=update))
 
 
+GA_OPERATORS = ("p_crossover", "p_mutation", "q", "crossover", "elitism", "mutation_step",
+                "init_spread")
+"""``ga`` settings that only the GA's own loop reads (GA, HOM inside the GA, LBGAOM); the
+other path optimisers take only the chromosome and the budget from ``ga``."""
+
+
 def used_sections(cfg: RunConfig) -> set[str]:
     """The sections of ``cfg`` that the run it configures reads: the log, the map's grid and
-    the faults always; ``online`` on the online pipeline; on the path pipeline the
-    chromosome and budget (``ga``), the fitness and the optimiser's own sections."""
+    the faults always; ``online`` on the online pipeline; on the path pipeline, unless the
+    method is odometry, the chromosome and budget (``ga``), the fitness (not LBGAOM's, which
+    is its own section) and the optimiser's own sections."""
     used = {"log", "grid", "faults"}
     if cfg.pipeline == "online":
         return used | {"online"}
-    used |= {"ga", "fitness"}
     m = cfg.method
+    if m == "odometry":
+        return used
+    used.add("ga")
+    if m != "lbgaom":
+        used.add("fitness")
     if m in ("rmhc", "pf", "de", "es", "lbgaom"):
         used.add(m)
     if m == "hom" or (m == "lbgaom" and cfg.lbgaom.mutation == "hom"):
@@ -131,6 +142,17 @@ def used_sections(cfg: RunConfig) -> set[str]:
     return used
 
 
+def reads(cfg: RunConfig, key: str, used: set[str] | None = None) -> bool:
+    """Does the run ``cfg`` read the setting ``key`` (``section.name``)?"""
+    sec, _, name = key.partition(".")
+    if sec not in (used_sections(cfg) if used is None else used):
+        return False
+    if sec == "ga" and name in GA_OPERATORS:
+        return cfg.method in ("ga", "lbgaom") or (cfg.method == "hom"
+                                                  and cfg.hom.search == "ga")
+    return True
+
+
 def unused_settings(cfg: RunConfig, data: dict[str, Any]) -> list[str]:
     """The settings given in ``data`` (a config file's tables) that the run ``cfg`` does not
     read and that differ from their defaults: a results folder's own ``config.toml`` holds
@@ -138,10 +160,11 @@ def unused_settings(cfg: RunConfig, data: dict[str, Any]) -> list[str]:
     used = used_sections(cfg)
     out: list[str] = []
     for sec, table in data.items():
-        if sec in used or not isinstance(table, dict):
+        if not isinstance(table, dict) or not hasattr(cfg, sec):
             continue
-        default = to_toml_dict(type(getattr(cfg, sec))())
-        out += [f"{sec}.{k}" for k, v in _flat(table).items() if _flat(default).get(k) != v]
+        default = _flat(to_toml_dict(type(getattr(cfg, sec))()))
+        out += [f"{sec}.{k}" for k, v in _flat(table).items()
+                if not reads(cfg, f"{sec}.{k}", used) and default.get(k) != v]
     return out
 
 

@@ -1,11 +1,13 @@
 """The evolutionary core: one generation loop, one hill climber and their mutations.
 
-Every evolutionary search in evoslam is a *problem* — genes in [−bounds, bounds] (G,)
-and a batched score of genomes (n, G) → :class:`~evoslam.fitness.FitnessResult`
-(higher is better) — handed to the same code: the path optimisers (a genome is a whole
-path's corrections, :mod:`evoslam.evolve.ga`, :mod:`evoslam.evolve.hom`,
-:mod:`evoslam.evolve.baselines`) and the online pose matcher (a genome is one pose's
-offset from its prediction, :mod:`evoslam.online.matcher`).
+The thesis' searches — the GA, HOM and hill climbing — run here for every *problem*: genes
+in [−bounds, bounds] (G,) and a batched score of genomes (n, G) →
+:class:`~evoslam.fitness.FitnessResult` (higher is better). The path optimisers hand it
+paths (a genome is a whole path's corrections: :mod:`evoslam.evolve.ga`,
+:mod:`evoslam.evolve.hom`, RMHC in :mod:`evoslam.evolve.baselines`), the online matcher
+poses (a genome is one pose's offset from its prediction: :mod:`evoslam.online.matcher`).
+The baselines that are not evolutionary in the thesis' sense (PF, DE, CMA-ES and HOM around
+one mean path) keep their own loops over the same problems.
 
 - :func:`evolve`: the GA of the thesis (chapter 4): elitism, q-tournament selection,
   crossover, a mutation; only new genomes are scored, each counts as an evaluation.
@@ -38,7 +40,7 @@ OnGeneration = Callable[[int, int, Array, FitnessResult], None]  # gen, evaluati
 
 
 class Mutation(Protocol):
-    """Mutates children (in place of nothing: a new array); may score them itself.
+    """Mutates children into a new array (the input is not changed); may score them itself.
 
     ``parent_rank`` (n,): each child's first parent's rank in [0, 1] (1 = best); ``scale``:
     this generation's share of the spread (``anneal``). Returns the new genes, their fitness
@@ -103,24 +105,41 @@ def spread(rank: Array, bounds: Array, epsilon: float, sigma_min: float) -> Arra
     return (epsilon * (1.0 - rank)[:, None] + sigma_min) * bounds[None, :]
 
 
-def resample(values: Array, tau: float, rng: np.random.Generator) -> NDArray[np.intp]:
-    """One index per row of ``values`` (m, K), drawn with weights ∝ exp((F − F_max)/τ), τ in
-    units of the row's std (a uniform draw where the row is flat). The same draws as one
-    ``rng.choice`` per row, in one pass when no row is flat."""
+def resample(values: Array, tau: float, rng: np.random.Generator, floor: float = 0.0
+             ) -> NDArray[np.intp]:
+    """One index per row of ``values`` (m, K), drawn with weights ∝ exp((F − F_max)/T),
+    T = ``tau`` × the row's std + ``floor``; a uniform draw where T is not positive (a flat
+    row, or a NaN). The same draws as one :func:`resample_one` per row, in order: the
+    uniform numbers of consecutive weighted rows are drawn in one call."""
     m, K = values.shape
-    scale = tau * values.std(axis=1)
-    if m and np.all(scale > 0):
+    scale = tau * values.std(axis=1) + floor
+    weighted = scale > 0
+    if weighted.all():  # the common case, in one pass
         w = np.exp((values - values.max(axis=1, keepdims=True)) / scale[:, None])
         cdf = np.cumsum(w / w.sum(axis=1, keepdims=True), axis=1)
         cdf /= cdf[:, -1:]
-        u = rng.random(m)
-        return np.minimum((cdf <= u[:, None]).sum(axis=1), K - 1)
-    return np.array([resample_one(v, tau, rng) for v in values], dtype=np.intp)
+        return np.minimum((cdf <= rng.random(m)[:, None]).sum(axis=1), K - 1)
+    out = np.empty(m, dtype=np.intp)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.exp((values - values.max(axis=1, keepdims=True)) / scale[:, None])
+        cdf = np.cumsum(w / w.sum(axis=1, keepdims=True), axis=1)
+        cdf /= cdf[:, -1:]
+    start = 0
+    for j in [*np.flatnonzero(~weighted), m]:
+        if j > start:  # rows start..j-1: one uniform number each, as rng.choice draws it
+            u = rng.random(j - start)
+            out[start:j] = np.minimum((cdf[start:j] <= u[:, None]).sum(axis=1), K - 1)
+        if j < m:
+            out[j] = int(rng.integers(K))
+        start = j + 1
+    return out
 
 
-def resample_one(values: Array, tau: float, rng: np.random.Generator) -> int:
-    """Index drawn with weights ∝ exp((F − F_max)/τ), τ in units of the values' std."""
-    scale = tau * float(np.std(values))
+def resample_one(values: Array, tau: float, rng: np.random.Generator, floor: float = 0.0
+                 ) -> int:
+    """Index drawn with weights ∝ exp((F − F_max)/T), T = ``tau`` × the values' std +
+    ``floor`` (a uniform draw when T is 0)."""
+    scale = tau * float(np.std(values)) + floor
     if scale <= 0:
         return int(rng.integers(len(values)))
     w = np.exp((values - values.max()) / scale)
@@ -146,12 +165,27 @@ class HOMMutation:
     keep_parent: bool = False  # the unmutated child is particle 0
     p_individual: float = 1.0
     proposal: Proposal | None = None
+    floor: float = 0.0  # added to the resampling temperature: particles equal but for
+    # rounding then draw near-uniformly (the pose search's 1e-12), 0: the thesis' HOM
+    every_gene: bool = False  # every gene of every child moves (p, p_individual unused)
 
     def __call__(self, children: Array, parent_rank: Array, score: Score,
                  rng: np.random.Generator, scale: float = 1.0
                  ) -> tuple[Array, FitnessResult, int]:
         n, G = children.shape
         K = self.n_mutation
+        if self.every_gene:  # the pose search: nothing to choose, so nothing drawn for it
+            assert self.proposal is None, "a proposal chooses genes: not with every_gene"
+            sigma = spread(parent_rank, self.bounds, self.epsilon, self.sigma_min) * scale
+            noise = rng.normal(size=(n, K, G)) * sigma[:, None, :]
+            batch = np.clip(children[:, None, :] + noise, -self.bounds, self.bounds)
+            if self.keep_parent:
+                batch[:, 0] = children
+            batch = batch.reshape(-1, G)
+            fit = score(batch)
+            pick = np.arange(n) * K + resample(fit.values.reshape(n, K), self.tau, rng,
+                                               self.floor)
+            return batch[pick], take(fit, pick), len(batch)
         chosen = rng.random((n, G)) < self.p
         taken = np.zeros(n, dtype=bool)
         size = np.ones(n, dtype=np.intp)
@@ -168,14 +202,15 @@ class HOMMutation:
         particles = np.clip(children[idx][:, None, :] + noise, -self.bounds, self.bounds)
         if self.keep_parent:
             particles[:, 0] = children[idx]
-        rest = np.setdiff1d(np.arange(n), idx)
+        rest = (np.setdiff1d(np.arange(n), idx) if len(idx) < n
+                else np.zeros(0, dtype=np.intp))
         # one batched call: every particle of every mutated child, then the unmutated children
         batch = np.concatenate([particles.reshape(-1, G), children[rest]])
         fit = score(batch)
         vals = fit.values[: len(idx) * K].reshape(len(idx), K)
         pick = np.arange(n)  # row of each child's chosen genome in ``batch``
         pick[rest] = len(idx) * K + np.arange(len(rest))
-        pick[idx] = np.arange(len(idx)) * K + resample(vals, self.tau, rng)
+        pick[idx] = np.arange(len(idx)) * K + resample(vals, self.tau, rng, self.floor)
         return batch[pick], take(fit, pick), len(batch)
 
 
@@ -189,7 +224,7 @@ class Loop:
     q: int = 2  # tournament size
     crossover: str = "uniform"  # uniform, one_point, two_point
     p_crossover: float = 1.0
-    unit: int = 1  # one_point / two_point cut at multiples of this many genes
+    unit: int = 1  # one_point / two_point cut at multiples of this many genes (a path: 2)
     max_evaluations: int | None = None  # stop once this many genomes were scored
     anneal: float = 0.0
 
@@ -245,6 +280,7 @@ def evolve(genes: Array, score: Score, loop: Loop, mutation: Mutation,
     once ``loop.max_evaluations`` genomes were scored. ``on_generation(gen, evaluations,
     genes, fit)`` is called after scoring the initial genes (gen 0) and every generation."""
     P = loop.population
+    assert len(genes) == P, "the initial genes are the population"
     fit = score(genes)
     evaluations = P
     if on_generation:

@@ -44,7 +44,7 @@ from pydantic import BaseModel, ValidationError
 from evoslam.config import RunConfig, deep_update, describe, read_toml
 from evoslam.errors import ConfigError
 
-# the sections of RunConfig (ga, fitness, grid, log, hom, rmhc, pf, de)
+# the sections of RunConfig (log, grid, fitness, ga, hom, ..., online, faults)
 SECTIONS = tuple(k for k, f in RunConfig.model_fields.items()
                  if isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel))
 BASE_EXTRA = {"world": str, "log": str, "sim_seed": int, "truth": str, "truth_map": str}
@@ -55,7 +55,9 @@ def _section_fields() -> dict[str, list[str]]:
     owners: dict[str, list[str]] = {}
     for sec in SECTIONS:
         model = type(getattr(RunConfig(), sec))
-        for f in model.model_fields:
+        for f, info in model.model_fields.items():
+            if isinstance(info.annotation, type) and issubclass(info.annotation, BaseModel):
+                continue  # a nested section (online.search) is named with its dots
             owners.setdefault(f, []).append(sec)
     return owners
 

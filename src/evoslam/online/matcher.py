@@ -40,6 +40,7 @@ from evoslam.online.kernels import gauss_newton, score_offsets, score_poses
 from evoslam.online.submap import Field
 
 Array = NDArray[np.float64]
+TEMPERATURE_FLOOR = 1e-12  # HOM's resampling: near-equal particles draw near-uniformly
 
 
 @dataclass(frozen=True)
@@ -106,7 +107,8 @@ def evolve(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
     else:
         mutation: Mutation = (
             GaussianMutation(1.0, ops.sigma_ga, b) if s.method == "ga"
-            else HOMMutation(ops.epsilon, ops.sigma_min, ops.n_mutation, ops.tau, 1.0, b))
+            else HOMMutation(ops.epsilon, ops.sigma_min, ops.n_mutation, ops.tau, 1.0, b,
+                             floor=TEMPERATURE_FLOOR, every_gene=True))
         out = run(genes, score, Loop(P, s.generations, anneal=ops.anneal), mutation, rng)
         gene, value, evals = out.genes[out.best], float(out.fit.values[out.best]), out.evaluations
     return Found(centre + gene, value, evals, np.concatenate([a for a, _ in archive]),
