@@ -5,7 +5,7 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint format bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -24,18 +24,30 @@ demo: $(VENV)/.run-installed
 
 test: $(VENV)/.test-installed
 	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
 
-# the code is wrapped by hand at 100 columns (pyproject's line-length), not by `ruff format`,
-# whose layout differs in 53 files: lint is the rule check that `make test` also runs
+# the style is ruff's: `make format` lays the code out, `make lint` checks it and the rules
 lint: $(VENV)/.test-installed
 	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks
 
+format: $(VENV)/.test-installed
+	$(BIN)/ruff format src tests benchmarks
+	$(BIN)/ruff check --fix src tests benchmarks
+
+# every benchmark the docs cite, with the arguments whose output they quote (hours on 2 cores;
+# each writes its own page under docs/, see docs/benchmarks.md)
 bench: $(VENV)/.test-installed
 	$(BIN)/python benchmarks/read_logs.py
 	$(BIN)/python benchmarks/path_fitness.py
 	$(BIN)/python benchmarks/lines.py
-	$(BIN)/python benchmarks/speed.py
+	$(BIN)/python benchmarks/representable_optimum.py
+	$(BIN)/python benchmarks/fitness_vs_accuracy.py --seeds 20 --plot docs/results/ch5/fitness_vs_accuracy.png
+	$(BIN)/python benchmarks/real_logs.py --seeds 3 --faults
+	$(BIN)/python benchmarks/stress.py --seeds 3
+	$(BIN)/python benchmarks/speed.py --repeat 1
+	$(BIN)/python benchmarks/fuzz.py --cases 2000 --seed 1
 
 clean:
 	rm -rf $(VENV) results
