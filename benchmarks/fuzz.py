@@ -41,14 +41,44 @@ from evoslam.io.files import is_number
 BEAMS = 61
 SCANS = 60
 TIME_LIMIT = 60  # seconds per case
-ODD_NUMBERS = ["nan", "inf", "-inf", "1e300", "-1e300", "1000000", "-1", "0", "1_80",
-               "\u0661\u0662", "\uff11", "abc", "", "0x10", "1e", "--1", "1.2.3", "+.5"]
+ODD_NUMBERS = [
+    "nan",
+    "inf",
+    "-inf",
+    "1e300",
+    "-1e300",
+    "1000000",
+    "-1",
+    "0",
+    "1_80",
+    "\u0661\u0662",
+    "\uff11",
+    "abc",
+    "",
+    "0x10",
+    "1e",
+    "--1",
+    "1.2.3",
+    "+.5",
+]
 # odd values that no setting may take (TOML literals)
 BAD_TOML = ["nan", "inf", "-inf", '"abc"', "1979-05-27T07:32:00", "[]", "{}", "true"]
 ODD_TOML = ["-1", "0", "1e300", "-1e300", "1e-300", "2", "100000000", '""', "1.5"]
-FLAGS = ["--resolution", "--max-range", "--seed", "--generations", "--population",
-         "--p-mutation", "--p-crossover", "--q", "--segment-length", "--epsilon",
-         "--n-mutation", "--threads", "--max-evaluations"]
+FLAGS = [
+    "--resolution",
+    "--max-range",
+    "--seed",
+    "--generations",
+    "--population",
+    "--p-mutation",
+    "--p-crossover",
+    "--q",
+    "--segment-length",
+    "--epsilon",
+    "--n-mutation",
+    "--threads",
+    "--max-evaluations",
+]
 
 
 @dataclass
@@ -82,19 +112,19 @@ class Report:
     def table(self) -> str:
         kinds = sorted({o.case.kind for o in self.outcomes})
         cols = ["ok", "error", "warned", "silent", "crash", "hang", "bad-exit", "loss"]
-        rows = ["| kind | cases | " + " | ".join(cols) + " |",
-                "|---|---|" + "---|" * len(cols)]
+        rows = ["| kind | cases | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
         for k in kinds:
             c = Counter(o.status for o in self.outcomes if o.case.kind == k)
-            rows.append(f"| {k} | {sum(c.values())} | " + " | ".join(str(c[s]) for s in cols)
-                        + " |")
+            rows.append(
+                f"| {k} | {sum(c.values())} | " + " | ".join(str(c[s]) for s in cols) + " |"
+            )
         c = Counter(o.status for o in self.outcomes)
-        rows.append(f"| all | {len(self.outcomes)} | " + " | ".join(str(c[s]) for s in cols)
-                    + " |")
+        rows.append(f"| all | {len(self.outcomes)} | " + " | ".join(str(c[s]) for s in cols) + " |")
         return "\n".join(rows)
 
 
 # ---------------------------------------------------------------------------- base inputs
+
 
 def _flaser(t: float, x: float) -> str:
     """A scan in a 3 m wide corridor with an end wall at x = 12 m, robot at (x, 0)."""
@@ -120,19 +150,29 @@ def base_inputs(d: Path) -> dict[str, Path]:
         lines.append(f"ODOM {x:.3f} 0.000 0.000 0.5 0 0 {t - 0.05:.3f} host {t:.3f}\n")
         lines.append(_flaser(float(t), float(x)))
     (d / "log.clf").write_text("".join(lines))
-    (d / "truth.tum").write_text("".join(f"{t:.3f} {x:.3f} 0 0 0 0 0 1\n"
-                                         for t, x in zip(times, xs, strict=True)))
-    (d / "rel.relations").write_text("".join(
-        f"{times[i]:.3f} {times[i + 1]:.3f} 0.15 0 0 0 0 0\n" for i in range(SCANS - 1)))
+    (d / "truth.tum").write_text(
+        "".join(f"{t:.3f} {x:.3f} 0 0 0 0 0 1\n" for t, x in zip(times, xs, strict=True))
+    )
+    (d / "rel.relations").write_text(
+        "".join(f"{times[i]:.3f} {times[i + 1]:.3f} 0.15 0 0 0 0 0\n" for i in range(SCANS - 1))
+    )
     grid = np.zeros((80, 240), np.uint8)
     write_map(d / "map.yaml", MapImage(grid, 0.05, np.array([-1.0, -2.0])))
     (d / "config.toml").write_text("[grid]\nresolution = 0.05\n[ga]\ngenerations = 2\n")
-    return {k: d / n for k, n in (("log", "log.clf"), ("tum", "truth.tum"),
-                                  ("rel", "rel.relations"), ("yaml", "map.yaml"),
-                                  ("toml", "config.toml"))}
+    return {
+        k: d / n
+        for k, n in (
+            ("log", "log.clf"),
+            ("tum", "truth.tum"),
+            ("rel", "rel.relations"),
+            ("yaml", "map.yaml"),
+            ("toml", "config.toml"),
+        )
+    }
 
 
 # ----------------------------------------------------------------------------- mutations
+
 
 def _numeric_fields(fields: list[str]) -> list[int]:
     """The fields of a line that its reader parses as numbers."""
@@ -146,8 +186,9 @@ def _numeric_fields(fields: list[str]) -> list[int]:
     return list(range(len(fields)))  # TUM, relations: all
 
 
-def mutate_text(text: str, rng: np.random.Generator, kind: str, fmt: str = "log"
-                ) -> tuple[str | bytes, bool]:
+def mutate_text(
+    text: str, rng: np.random.Generator, kind: str, fmt: str = "log"
+) -> tuple[str | bytes, bool]:
     """A mutation of a line-based file (``fmt``: log, tum or rel): the new content and
     whether it is wrong."""
     lines = text.splitlines(keepends=True)
@@ -164,11 +205,12 @@ def mutate_text(text: str, rng: np.random.Generator, kind: str, fmt: str = "log"
             del fields[j]
         lines[i] = " ".join(fields) + "\n"
         legal = odd in ("0", "-1", "1000000", "+.5") and not (
-            fields[0] == "FLASER" and j == 1)  # a plausible value may be right
+            fields[0] == "FLASER" and j == 1
+        )  # a plausible value may be right
         if fields[0] == "FLASER" and 2 <= j < 2 + BEAMS:
             legal = odd in ("0", "+.5")  # a reading: 0 or a plausible range
         if fmt == "tum":  # t x y z qx qy qz qw
-            legal = (odd in ("0", "-1", "+.5", "1000000") and j < 4)  # a time or a position
+            legal = odd in ("0", "-1", "+.5", "1000000") and j < 4  # a time or a position
             if 4 <= j <= 7 and len(fields) == 8 and is_number(odd):  # a unit quaternion still
                 with contextlib.suppress(ValueError):
                     q = np.array([float(f) for f in fields[4:8]])
@@ -192,8 +234,7 @@ def mutate_text(text: str, rng: np.random.Generator, kind: str, fmt: str = "log"
         lines[i] = lines[i][:cut] + "\n"
         kept = lines[i].split()
         # wrong when a field is lost or a parsed one is cut (not the unparsed tail)
-        wrong = len(kept) != len(fields) or any(kept[j] != fields[j] for j in nums
-                                                if j < len(kept))
+        wrong = len(kept) != len(fields) or any(kept[j] != fields[j] for j in nums if j < len(kept))
         return "".join(lines), wrong
     if kind == "garbage":  # bytes that are not text, inside a field that is parsed
         junk = bytes(rng.integers(128, 256, int(rng.integers(1, 12)), dtype=np.uint8))
@@ -221,13 +262,25 @@ def mutate_text(text: str, rng: np.random.Generator, kind: str, fmt: str = "log"
         if kind == "gzip-cut":  # the lines before the cut are used
             return blob[: int(rng.integers(20, len(blob) - 10))], False
         k = int(rng.integers(12, len(blob) - 8))
-        return blob[:k] + bytes([blob[k] ^ 0xFF]) + blob[k + 1:], True
+        return blob[:k] + bytes([blob[k] ^ 0xFF]) + blob[k + 1 :], True
     raise ValueError(kind)
 
 
-TEXT_KINDS = ["number"] * 6 + ["fields"] * 2 + ["cut-line", "garbage", "shuffle", "empty",
-                                                "only-comments", "truncated-end", "crlf",
-                                                "gzip-cut", "gzip-corrupt"]
+TEXT_KINDS = (
+    ["number"] * 6
+    + ["fields"] * 2
+    + [
+        "cut-line",
+        "garbage",
+        "shuffle",
+        "empty",
+        "only-comments",
+        "truncated-end",
+        "crlf",
+        "gzip-cut",
+        "gzip-corrupt",
+    ]
+)
 
 
 def _config_keys() -> list[tuple[str, str, bool]]:
@@ -240,13 +293,17 @@ def _config_keys() -> list[tuple[str, str, bool]]:
         if sub is None:
             continue
         for k, g in sub.items():
-            numeric = g.annotation in (int, float) or "float" in str(g.annotation) or \
-                "int" in str(g.annotation)
+            numeric = (
+                g.annotation in (int, float)
+                or "float" in str(g.annotation)
+                or "int" in str(g.annotation)
+            )
             out.append((sec, k, numeric))
     return out
 
 
 # --------------------------------------------------------------------------------- cases
+
 
 def make_cases(n: int, seed: int, d: Path) -> list[Case]:
     rng = np.random.default_rng(seed)
@@ -273,12 +330,32 @@ def make_cases(n: int, seed: int, d: Path) -> list[Case]:
                 elif cmd == "eval":
                     argv = ["eval", str(p), "--relations", str(base["rel"])]
                 elif cmd == "path":  # odometry poses keep their stamps: order is no error
-                    argv = ["run", str(p), "--pipeline", "path", "--method", "odometry",
-                            "--out", str(out)]
+                    argv = [
+                        "run",
+                        str(p),
+                        "--pipeline",
+                        "path",
+                        "--method",
+                        "odometry",
+                        "--out",
+                        str(out),
+                    ]
                     wrong = wrong and kind != "shuffle"
                 elif cmd == "ga":  # the chromosome follows the scans' order: shuffled is wrong
-                    argv = ["run", str(p), "--pipeline", "path", "--method", "ga",
-                            "--generations", "2", "--segment-length", "1", "--out", str(out)]
+                    argv = [
+                        "run",
+                        str(p),
+                        "--pipeline",
+                        "path",
+                        "--method",
+                        "ga",
+                        "--generations",
+                        "2",
+                        "--segment-length",
+                        "1",
+                        "--out",
+                        str(out),
+                    ]
                 else:
                     argv = ["run", str(p), "--method", "odometry", "--out", str(out)]
                     wrong = wrong and kind != "shuffle"  # online skips scans back in time
@@ -288,8 +365,7 @@ def make_cases(n: int, seed: int, d: Path) -> list[Case]:
             else:
                 argv = ["eval", str(base["log"]), "--relations", str(p)]
                 wrong = wrong and kind != "shuffle"  # relations are independent rows
-            cases.append(Case(k, f"{which}:{kind}", argv, wrong,
-                              out if "--out" in argv else None))
+            cases.append(Case(k, f"{which}:{kind}", argv, wrong, out if "--out" in argv else None))
         elif roll < 0.75:  # a config with one odd setting
             sec, key, numeric = keys[int(rng.integers(len(keys)))]
             bad = rng.random() < 0.5
@@ -300,8 +376,16 @@ def make_cases(n: int, seed: int, d: Path) -> list[Case]:
             p = c / "config.toml"
             p.write_text(f"[{sec}]\n{key} = {value}\n")
             pipeline = "online" if sec in ("online", "faults") else "path"
-            argv = ["run", str(base["log"]), "--config", str(p), "--pipeline", pipeline,
-                    "--out", str(out)]
+            argv = [
+                "run",
+                str(base["log"]),
+                "--config",
+                str(p),
+                "--pipeline",
+                pipeline,
+                "--out",
+                str(out),
+            ]
             if sec not in ("online", "faults", "log", "grid"):
                 argv += ["--method", str(rng.choice(["ga", "hom", "rmhc", "lbgaom"]))]
             cases.append(Case(k, "config", argv, wrong, out))
@@ -309,8 +393,20 @@ def make_cases(n: int, seed: int, d: Path) -> list[Case]:
             flag = str(rng.choice(FLAGS))
             value = str(rng.choice(ODD_NUMBERS[:12]))
             wrong = value in ("nan", "inf", "-inf", "1_80", "\u0661\u0662", "\uff11", "abc")
-            argv = ["run", str(base["log"]), "--pipeline", "path", "--method", "ga",
-                    "--generations", "2", flag, value, "--out", str(out)]
+            argv = [
+                "run",
+                str(base["log"]),
+                "--pipeline",
+                "path",
+                "--method",
+                "ga",
+                "--generations",
+                "2",
+                flag,
+                value,
+                "--out",
+                str(out),
+            ]
             cases.append(Case(k, "flag", argv, wrong, out))
         else:  # a mutated map YAML
             p = c / "map.yaml"
@@ -318,20 +414,39 @@ def make_cases(n: int, seed: int, d: Path) -> list[Case]:
             text = base["yaml"].read_text().splitlines()
             j = int(rng.integers(len(text)))
             key = text[j].split(":")[0]
-            value = str(rng.choice(["abc", "0", "-0.05", ".nan", ".inf", "zero", "maybe",
-                                    "[1, 2]", "~", "7"]))
+            value = str(
+                rng.choice(
+                    ["abc", "0", "-0.05", ".nan", ".inf", "zero", "maybe", "[1, 2]", "~", "7"]
+                )
+            )
             text[j] = f"{key}: {value}"
             p.write_text("\n".join(text) + "\n")
-            argv = ["run", str(base["log"]), "--pipeline", "path", "--method", "odometry",
-                    "--truth-map", str(p), "--out", str(out)]
-            legal = {"resolution": {"7"}, "free_thresh": {"0"}, "occupied_thresh": {"0"},
-                     "negate": {"0"}, "origin": {"[1, 2]"}}
+            argv = [
+                "run",
+                str(base["log"]),
+                "--pipeline",
+                "path",
+                "--method",
+                "odometry",
+                "--truth-map",
+                str(p),
+                "--out",
+                str(out),
+            ]
+            legal = {
+                "resolution": {"7"},
+                "free_thresh": {"0"},
+                "occupied_thresh": {"0"},
+                "negate": {"0"},
+                "origin": {"[1, 2]"},
+            }
             wrong = key != "mode" and value not in legal.get(key, set())
             cases.append(Case(k, "map-yaml", argv, wrong, out))
     return cases
 
 
 # ------------------------------------------------------------------------------- running
+
 
 class _HangError(BaseException):  # not caught by the code under test
     pass
@@ -360,8 +475,11 @@ def run_case(case: Case, cli_main: Callable[[], None]) -> Outcome:
     signal.alarm(TIME_LIMIT)
     code: int | str | None = 0
     try:
-        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(std), \
-                warnings.catch_warnings():
+        with (
+            contextlib.redirect_stderr(err),
+            contextlib.redirect_stdout(std),
+            warnings.catch_warnings(),
+        ):
             cli_main()
     except SystemExit as exc:
         code = exc.code
@@ -396,12 +514,14 @@ def run_case(case: Case, cli_main: Callable[[], None]) -> Outcome:
     if code == 0 and case.wrong:
         warned = "warning:" in text
         return Outcome(case, "warned" if warned else "silent", text[-300:])
-    return Outcome(case, "ok" if code == 0 else "error", (text.strip().splitlines()[-1:]
-                   and text.strip().splitlines()[-1][:200]) or "")
+    return Outcome(
+        case,
+        "ok" if code == 0 else "error",
+        (text.strip().splitlines()[-1:] and text.strip().splitlines()[-1][:200]) or "",
+    )
 
 
-def campaign(n: int, seed: int, work: Path | None = None,
-             only: set[int] | None = None) -> Report:
+def campaign(n: int, seed: int, work: Path | None = None, only: set[int] | None = None) -> Report:
     """``n`` cases from ``seed``, run one after the other (in a temporary folder unless
     ``work`` is given)."""
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
@@ -431,11 +551,15 @@ def main() -> None:
     rep = campaign(a.cases, a.seed, a.work, set(a.only) if a.only else None)
     print(rep.table())
     for o in rep.failures + [o for o in rep.outcomes if o.status == "silent"]:
-        print(f"\n## case {o.case.number} ({o.case.kind}): {o.status}\n"
-              f"evoslam {' '.join(o.case.argv)}\n{o.detail}")
+        print(
+            f"\n## case {o.case.number} ({o.case.kind}): {o.status}\n"
+            f"evoslam {' '.join(o.case.argv)}\n{o.detail}"
+        )
     bad = len(rep.failures) + rep.count("silent")
-    print(f"\n{len(rep.outcomes)} cases: {bad} crashes, hangs, bad exits or losses; "
-          f"{rep.count('silent')} silent acceptances")
+    print(
+        f"\n{len(rep.outcomes)} cases: {bad} crashes, hangs, bad exits or losses; "
+        f"{rep.count('silent')} silent acceptances"
+    )
     sys.exit(1 if bad else 0)
 
 

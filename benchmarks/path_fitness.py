@@ -39,8 +39,10 @@ def reference_layer2(log, path, cfg: FitnessConfig, ref: PathFitness) -> tuple[f
     hits, free, sensor = beam_points(log, cfg)  # free = beam ends to trace to (free_samples 0)
     res = cfg.resolution
     lo = ref.anchor - res * np.ceil((ref.anchor - path[:, :2].min(0) + 12.0) / res)
-    shape = (int((path[:, 1].max() - lo[1] + 12) / res) + 1,
-             int((path[:, 0].max() - lo[0] + 12) / res) + 1)
+    shape = (
+        int((path[:, 1].max() - lo[1] + 12) / res) + 1,
+        int((path[:, 0].max() - lo[0] + 12) / res) + 1,
+    )
     H = np.zeros(shape, np.int64)
     M = np.zeros(shape, np.int64)
     updates = 0
@@ -52,8 +54,10 @@ def reference_layer2(log, path, cfg: FitnessConfig, ref: PathFitness) -> tuple[f
         for j in range(hits.shape[1]):
             hx, hy = hits[i, j]
             if not np.isnan(hx):
-                H[int((y + s * hx + c * hy - lo[1]) // res),
-                  int((x + c * hx - s * hy - lo[0]) // res)] += 1
+                H[
+                    int((y + s * hx + c * hy - lo[1]) // res),
+                    int((x + c * hx - s * hy - lo[0]) // res),
+                ] += 1
                 updates += 1
             fx, fy = free[i, j]
             if np.isnan(fx):
@@ -81,8 +85,9 @@ def timed(fn, repeat: int) -> float:
 def speed() -> None:
     sim = simulate(load_world("thesis"), SimConfig(), seed=1)
     log, truth = sim.log, sim.truth
-    print(f"thesis world: {len(log)} scans, {log.n_beams} beams, "
-          f"{log.odometry_length:.0f} m odometry")
+    print(
+        f"thesis world: {len(log)} scans, {log.n_beams} beams, {log.odometry_length:.0f} m odometry"
+    )
     print("\n1. one Layer 2 evaluation of a candidate path (every 4th beam, 0.1 m grid)")
     rows = []
     for label, samples in (("evoslam, 4 free samples/beam", 4), ("evoslam, traced beams", 0)):
@@ -96,22 +101,34 @@ def speed() -> None:
     cfg0 = FitnessConfig(layer=2, free_samples=0)
     t_ref = timed(lambda: reference_layer2(log, truth, cfg0, rows[1][4]), 2)
     val_ref, upd_ref = reference_layer2(log, truth, cfg0, rows[1][4])
-    print(f"{'implementation':<34} {'ms':>9} {'cells/eval':>11} {'Mcells/s':>9} "
-          f"{'fitness':>8} {'speed-up':>9}")
-    print(f"{'reference (skimage line, Python)':<34} {1e3 * t_ref:>9.2f} {upd_ref:>11.0f} "
-          f"{upd_ref / t_ref / 1e6:>9.1f} {val_ref:>8.4f} {'1.0x':>9}")
+    print(
+        f"{'implementation':<34} {'ms':>9} {'cells/eval':>11} {'Mcells/s':>9} "
+        f"{'fitness':>8} {'speed-up':>9}"
+    )
+    print(
+        f"{'reference (skimage line, Python)':<34} {1e3 * t_ref:>9.2f} {upd_ref:>11.0f} "
+        f"{upd_ref / t_ref / 1e6:>9.1f} {val_ref:>8.4f} {'1.0x':>9}"
+    )
     for label, t, upd, val, _ in rows:
-        print(f"{label:<34} {1e3 * t:>9.3f} {upd:>11.0f} {upd / t / 1e6:>9.1f} {val:>8.4f} "
-              f"{t_ref / t:>8.0f}x")
-    print(f"ratio reference / evoslam: {t_ref / rows[0][1]:.0f}x (GA default), "
-          f"{t_ref / rows[1][1]:.0f}x (same exact tracing; target >= 20x)")
+        print(
+            f"{label:<34} {1e3 * t:>9.3f} {upd:>11.0f} {upd / t / 1e6:>9.1f} {val:>8.4f} "
+            f"{t_ref / t:>8.0f}x"
+        )
+    print(
+        f"ratio reference / evoslam: {t_ref / rows[0][1]:.0f}x (GA default), "
+        f"{t_ref / rows[1][1]:.0f}x (same exact tracing; target >= 20x)"
+    )
 
 
 def accuracy(seeds: int, generations: int) -> None:
-    print(f"\n2. GA on the thesis world (population 40, {generations} generations, 2 m segments,"
-          " bounds 4 % / 1°, q = 3, uniform crossover 0.8, p_mutation 0.05)")
-    print(f"{'seed':>4} {'ATE odom':>9} {'ATE L2':>8} {'ATE L1':>8} {'L2 s':>6} {'L1 s':>6} "
-          f"{'ms/eval':>8} {'F L2 odo→best':>16}")
+    print(
+        f"\n2. GA on the thesis world (population 40, {generations} generations, 2 m segments,"
+        " bounds 4 % / 1°, q = 3, uniform crossover 0.8, p_mutation 0.05)"
+    )
+    print(
+        f"{'seed':>4} {'ATE odom':>9} {'ATE L2':>8} {'ATE L1':>8} {'L2 s':>6} {'L1 s':>6} "
+        f"{'ms/eval':>8} {'F L2 odo→best':>16}"
+    )
     res = []
     for seed in range(1, seeds + 1):
         sim = simulate(load_world("thesis"), SimConfig(), seed=seed)
@@ -132,15 +149,19 @@ def accuracy(seeds: int, generations: int) -> None:
             dt = time.perf_counter() - t0
             out[layer] = (ate(r.path), dt, 1e3 * dt / f.evaluations, f0, r.best["fitness"])
         res.append(out)
-        print(f"{seed:>4} {out['odom']:>9.3f} {out[2][0]:>8.3f} {out[1][0]:>8.3f} "
-              f"{out[2][1]:>6.2f} {out[1][1]:>6.2f} {out[2][2]:>8.3f} "
-              f"{out[2][3]:>7.3f}→{out[2][4]:.3f}")
+        print(
+            f"{seed:>4} {out['odom']:>9.3f} {out[2][0]:>8.3f} {out[1][0]:>8.3f} "
+            f"{out[2][1]:>6.2f} {out[1][1]:>6.2f} {out[2][2]:>8.3f} "
+            f"{out[2][3]:>7.3f}→{out[2][4]:.3f}"
+        )
     odo = np.array([r["odom"] for r in res])
     l2 = np.array([r[2][0] for r in res])
     l1 = np.array([r[1][0] for r in res])
-    print(f"mean ATE: odometry {odo.mean():.3f} m, GA Layer 2 {l2.mean():.3f} m "
-          f"({l2.mean() / odo.mean():.2f} of odometry; worst seed {np.max(l2 / odo):.2f}), "
-          f"GA Layer 1 {l1.mean():.3f} m")
+    print(
+        f"mean ATE: odometry {odo.mean():.3f} m, GA Layer 2 {l2.mean():.3f} m "
+        f"({l2.mean() / odo.mean():.2f} of odometry; worst seed {np.max(l2 / odo):.2f}), "
+        f"GA Layer 1 {l1.mean():.3f} m"
+    )
     print(f"Layer 2 better than Layer 1 on {int(np.sum(l2 < l1))} of {len(res)} seeds")
 
 

@@ -27,8 +27,10 @@ def main() -> None:
     logs = sorted(data_dir().glob("*.clf*"))
     if not logs:
         sys.exit(f"no CARMEN logs in {data_dir()}")
-    print(f"{'log':<18} {'lines':>7} {'scans':>6} {'read s':>7} {'lines/s':>9} {'scans/s':>8} "
-          f"{'split s':>7} {'ratio':>6}")
+    print(
+        f"{'log':<18} {'lines':>7} {'scans':>6} {'read s':>7} {'lines/s':>9} {'scans/s':>8} "
+        f"{'split s':>7} {'ratio':>6}"
+    )
     for path in logs:
         t0 = time.perf_counter()
         with open_text(path) as fh:
@@ -39,8 +41,10 @@ def main() -> None:
             t0 = time.perf_counter()
             log = read_carmen(path)
             best = min(best, time.perf_counter() - t0)
-        print(f"{path.name:<18} {n_lines:>7} {len(log):>6} {best:>7.2f} {n_lines / best:>9.0f} "
-              f"{len(log) / best:>8.0f} {t_split:>7.2f} {best / t_split:>6.1f}")
+        print(
+            f"{path.name:<18} {n_lines:>7} {len(log):>6} {best:>7.2f} {n_lines / best:>9.0f} "
+            f"{len(log) / best:>8.0f} {t_split:>7.2f} {best / t_split:>6.1f}"
+        )
 
 
 if __name__ == "__main__":

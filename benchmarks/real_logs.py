@@ -31,12 +31,24 @@ OUT = ROOT / "docs" / "results" / "real"
 # translational error [m]: Kümmerle et al. 2009 (scan matching, GMapping, graph mapping) and
 # Hess et al. 2016, Table II (Cartographer)
 PUBLISHED = {
-    "intel": {"scan matching": 0.220, "GMapping": 0.070, "graph mapping": 0.031,
-              "Cartographer": 0.0229},
-    "aces": {"scan matching": 0.173, "GMapping": 0.060, "graph mapping": 0.044,
-             "Cartographer": 0.0375},
-    "mit-csail": {"scan matching": 0.106, "GMapping": 0.049, "graph mapping": 0.004,
-                  "Cartographer": 0.0319},
+    "intel": {
+        "scan matching": 0.220,
+        "GMapping": 0.070,
+        "graph mapping": 0.031,
+        "Cartographer": 0.0229,
+    },
+    "aces": {
+        "scan matching": 0.173,
+        "GMapping": 0.060,
+        "graph mapping": 0.044,
+        "Cartographer": 0.0375,
+    },
+    "mit-csail": {
+        "scan matching": 0.106,
+        "GMapping": 0.049,
+        "graph mapping": 0.004,
+        "Cartographer": 0.0319,
+    },
 }
 FAULTS = {"false_loops": "[faults]\nfalse_loops = 0.2\n", "dropout": "[faults]\ndropout = 0.2\n"}
 
@@ -52,8 +64,9 @@ def evoslam(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([*cmd, *map(str, args)], capture_output=True, text=True, check=False)
 
 
-def run_one(log: Path, relations: Path, method: str, seed: int, work: Path,
-            config: Path | None = None) -> dict[str, object]:
+def run_one(
+    log: Path, relations: Path, method: str, seed: int, work: Path, config: Path | None = None
+) -> dict[str, object]:
     name = log.name.removesuffix(".gz").removesuffix(".clf")
     tag = f"{name}-{method}-{seed}" + (f"-{config.stem}" if config else "")
     out = work / tag
@@ -66,16 +79,26 @@ def run_one(log: Path, relations: Path, method: str, seed: int, work: Path,
     e = evoslam("eval", out, "--relations", relations, "--json")
     ev = json.loads(e.stdout)
     m = json.loads((out / "metrics.json").read_text())
-    return {"dataset": name, "method": method, "seed": seed,
-            "faults": config.stem if config else "",
-            "trans_mean": ev["trans_mean"], "trans_std": ev["trans_std"],
-            "trans_max": ev["trans_max"], "rot_mean": ev["rot_mean"], "relations": ev["n"],
-            "wall_s": wall, "rtf": m["log_duration_s"] / wall, "peak_mb": m["peak_memory_mb"],
-            "scans": m["scans"], "loops": m.get("loops_accepted"),
-            "inconsistent": m.get("loops_inconsistent"),
-            "false_accepted": m.get("faults", {}).get("false_loops_accepted", ""),
-            "false_injected": m.get("faults", {}).get("false_loops_injected", ""),
-            "folder": str(out)}
+    return {
+        "dataset": name,
+        "method": method,
+        "seed": seed,
+        "faults": config.stem if config else "",
+        "trans_mean": ev["trans_mean"],
+        "trans_std": ev["trans_std"],
+        "trans_max": ev["trans_max"],
+        "rot_mean": ev["rot_mean"],
+        "relations": ev["n"],
+        "wall_s": wall,
+        "rtf": m["log_duration_s"] / wall,
+        "peak_mb": m["peak_memory_mb"],
+        "scans": m["scans"],
+        "loops": m.get("loops_accepted"),
+        "inconsistent": m.get("loops_inconsistent"),
+        "false_accepted": m.get("faults", {}).get("false_loops_accepted", ""),
+        "false_injected": m.get("faults", {}).get("false_loops_injected", ""),
+        "folder": str(out),
+    }
 
 
 def let_in(rows: list[dict[str, object]]) -> str:
@@ -86,14 +109,19 @@ def let_in(rows: list[dict[str, object]]) -> str:
 
 
 def spread(values: list[float], fmt: str = ".4f") -> str:
-    return (f"{statistics.mean(values):{fmt}} [{min(values):{fmt}}, {max(values):{fmt}}]"
-            if len(values) > 1 else f"{values[0]:{fmt}}")
+    return (
+        f"{statistics.mean(values):{fmt}} [{min(values):{fmt}}, {max(values):{fmt}}]"
+        if len(values) > 1
+        else f"{values[0]:{fmt}}"
+    )
 
 
 def table(groups: dict[tuple[str, str], list[dict[str, object]]]) -> str:
-    head = ("| dataset | method | trans. error [m], mean [range] over seeds | largest [m] | "
-            "rot. error [deg] | wall [s] (median) | peak memory [MB] | closures in "
-            "(inconsistent) | Cartographer [m] | graph mapping [m] | GMapping [m] |")
+    head = (
+        "| dataset | method | trans. error [m], mean [range] over seeds | largest [m] | "
+        "rot. error [deg] | wall [s] (median) | peak memory [MB] | closures in "
+        "(inconsistent) | Cartographer [m] | graph mapping [m] | GMapping [m] |"
+    )
     lines = [head, "|" + "---|" * 11]
     for (name, method), rows in groups.items():
         pub = PUBLISHED.get(name, {})
@@ -106,23 +134,31 @@ def table(groups: dict[tuple[str, str], list[dict[str, object]]]) -> str:
             f"{round(statistics.mean(r['loops'] for r in rows))} "
             f"({round(statistics.mean(r['inconsistent'] or 0 for r in rows))}) | "
             f"{pub.get('Cartographer', '-')} | {pub.get('graph mapping', '-')} | "
-            f"{pub.get('GMapping', '-')} |")
+            f"{pub.get('GMapping', '-')} |"
+        )
     return "\n".join(lines)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--methods", default="hom",
-                    help="front-end methods run on MIT CSAIL (the first on every log)")
+    ap.add_argument(
+        "--methods",
+        default="hom",
+        help="front-end methods run on MIT CSAIL (the first on every log)",
+    )
     ap.add_argument("--logs", default="", help="comma-separated names (default: all)")
-    ap.add_argument("--faults", action="store_true",
-                    help="also run with false_loops = 0.2 and dropout = 0.2")
+    ap.add_argument(
+        "--faults", action="store_true", help="also run with false_loops = 0.2 and dropout = 0.2"
+    )
     ap.add_argument("--work", type=Path, default=ROOT / "results" / "real")
     args = ap.parse_args()
     methods = args.methods.split(",")
-    logs = sorted(p for p in data_dir().glob("*.clf*")
-                  if p.with_name(p.name.split(".")[0] + ".relations").exists())
+    logs = sorted(
+        p
+        for p in data_dir().glob("*.clf*")
+        if p.with_name(p.name.split(".")[0] + ".relations").exists()
+    )
     if args.logs:
         logs = [p for p in logs if p.name.split(".")[0] in args.logs.split(",")]
     if not logs:
@@ -145,8 +181,9 @@ def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     rows_all = [r for rows in groups.values() for r in rows] + fault_rows
     with (OUT / "results.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=[k for k in rows_all[0] if k != "folder"],
-                           extrasaction="ignore")
+        w = csv.DictWriter(
+            fh, fieldnames=[k for k in rows_all[0] if k != "folder"], extrasaction="ignore"
+        )
         w.writeheader()
         w.writerows(rows_all)
     pics = []
@@ -157,19 +194,23 @@ def main() -> None:
     text = table(groups)
     fault_text = ""
     if fault_rows:
-        lines = ["| dataset | fault | trans. error [m] with it | without | ratio (per seed) | "
-                 "false closures let in / injected, per seed |", "|---|---|---|---|---|---|"]
+        lines = [
+            "| dataset | fault | trans. error [m] with it | without | ratio (per seed) | "
+            "false closures let in / injected, per seed |",
+            "|---|---|---|---|---|---|",
+        ]
         for (name, _method), rows in groups.items():
             for fault in FAULTS:
                 fr = [r for r in fault_rows if r["dataset"] == name and r["faults"] == fault]
                 if not fr:
                     continue
-                ratios = [f["trans_mean"] / b["trans_mean"] for f, b in zip(fr, rows,
-                                                                              strict=True)]
-                lines.append(f"| {name} | {fault} = 0.2 | {spread([r['trans_mean'] for r in fr])}"
-                             f" | {spread([r['trans_mean'] for r in rows])} | "
-                             f"{spread(ratios, '.3f')} | "
-                             f"{let_in(fr)} |")
+                ratios = [f["trans_mean"] / b["trans_mean"] for f, b in zip(fr, rows, strict=True)]
+                lines.append(
+                    f"| {name} | {fault} = 0.2 | {spread([r['trans_mean'] for r in fr])}"
+                    f" | {spread([r['trans_mean'] for r in rows])} | "
+                    f"{spread(ratios, '.3f')} | "
+                    f"{let_in(fr)} |"
+                )
         fault_text = "\n\n## Under faults\n\n" + "\n".join(lines)
         print(fault_text)
     print(text)
@@ -182,7 +223,8 @@ def main() -> None:
         "on a shared 2-core machine; peak memory is the process's maximum resident set. "
         "Published: Cartographer from Hess et al. 2016 (Table II), the others from "
         "Kümmerle et al. 2009. Settings were chosen on MIT CSAIL and ACES; Intel was only "
-        "judged.\n\n" + text + fault_text + "\n\n" + "\n".join(pics) + "\n")
+        "judged.\n\n" + text + fault_text + "\n\n" + "\n".join(pics) + "\n"
+    )
 
 
 if __name__ == "__main__":

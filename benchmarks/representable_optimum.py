@@ -41,14 +41,18 @@ def main() -> None:
     genes = chrom.genes_of(sim.truth)
     outside = np.abs(genes) > chrom.bounds
     fit = PathFitness(sim.log, cfg.fitness)
-    print(f"{a.world} (simulation seed {a.sim_seed}): {chrom.n_segments} segments; "
-          f"{outside.mean():.1%} of the true corrections lie outside the gene bounds "
-          f"(largest {np.max(np.abs(genes) / chrom.bounds):.2f}× its bound)")
+    print(
+        f"{a.world} (simulation seed {a.sim_seed}): {chrom.n_segments} segments; "
+        f"{outside.mean():.1%} of the true corrections lie outside the gene bounds "
+        f"(largest {np.max(np.abs(genes) / chrom.bounds):.2f}× its bound)"
+    )
     print(f"{'path':>22} {'Layer 2 fitness':>16} {'ATE [m]':>8}")
-    for name, path in (("raw odometry", sim.log.odom), ("fitted genes", chrom.decode(genes)[0]),
-                       ("fitted, clipped", chrom.decode(np.clip(genes, -chrom.bounds,
-                                                                chrom.bounds))[0]),
-                       ("truth", sim.truth)):
+    for name, path in (
+        ("raw odometry", sim.log.odom),
+        ("fitted genes", chrom.decode(genes)[0]),
+        ("fitted, clipped", chrom.decode(np.clip(genes, -chrom.bounds, chrom.bounds))[0]),
+        ("truth", sim.truth),
+    ):
         ate = trajectory_error(sim.log.times, path, sim.log.times, sim.truth)[0]["ate_rmse"]
         print(f"{name:>22} {fit(path).values[0]:>16.4f} {ate:>8.3f}")
     clipped = np.clip(genes, -chrom.bounds, chrom.bounds)
@@ -60,24 +64,31 @@ def main() -> None:
 
     print(f"GA and HOM, {a.evaluations} evaluations, from raw odometry and from the clipped path:")
     for method in ("ga", "hom"):
-        run = RunConfig(pipeline="path", method=method,
-                        ga={"generations": 100000, "max_evaluations": a.evaluations})
+        run = RunConfig(
+            pipeline="path",
+            method=method,
+            ga={"generations": 100000, "max_evaluations": a.evaluations},
+        )
         for seed in range(1, a.seeds + 1):
             row = []
             ends = []
             for initial in (None, start_there):
                 res = optimise(run, chrom, fit, np.random.default_rng(seed), initial=initial)
-                ate = trajectory_error(sim.log.times, res.path, sim.log.times,
-                                       sim.truth)[0]["ate_rmse"]
+                ate = trajectory_error(sim.log.times, res.path, sim.log.times, sim.truth)[0][
+                    "ate_rmse"
+                ]
                 row.append(f"fitness {res.best['fitness']:.4f}, ATE {ate:.3f}")
                 ends.append(res.genes)
-            print(f"{method:>4} seed {seed}: from odometry {row[0]}; "
-                  f"from the clipped path {row[1]}")
+            print(
+                f"{method:>4} seed {seed}: from odometry {row[0]}; from the clipped path {row[1]}"
+            )
             # is there a barrier between the two ends? fitness along the straight line
             t = np.linspace(0.0, 1.0, 11)[:, None]
             line = fit(chrom.decode((1 - t) * ends[0] + t * ends[1])).values
-            print(f"{'':>4}   fitness on the straight line from the first to the second: "
-                  + " ".join(f"{v:.3f}" for v in line))
+            print(
+                f"{'':>4}   fitness on the straight line from the first to the second: "
+                + " ".join(f"{v:.3f}" for v in line)
+            )
 
 
 if __name__ == "__main__":

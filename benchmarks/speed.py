@@ -46,25 +46,40 @@ def evoslam_cmd() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "evoslam.cli"]
 
 
-def run(log: Path, tag: str, env: dict[str, str] | None = None,
-        args: list[str] | None = None) -> dict[str, float]:
+def run(
+    log: Path, tag: str, env: dict[str, str] | None = None, args: list[str] | None = None
+) -> dict[str, float]:
     """One whole ``evoslam run``: wall [s], peak memory [MB], and its metrics."""
     out = WORK / tag
     t0 = time.perf_counter()
     base = {k: v for k, v in os.environ.items() if k != "NUMBA_NUM_THREADS"}  # the default
-    r = subprocess.run([*evoslam_cmd(), "run", str(log), "--out", str(out), *(args or [])],
-                       capture_output=True, text=True, env={**base, **(env or {})},
-                       check=False)
+    r = subprocess.run(
+        [*evoslam_cmd(), "run", str(log), "--out", str(out), *(args or [])],
+        capture_output=True,
+        text=True,
+        env={**base, **(env or {})},
+        check=False,
+    )
     wall = time.perf_counter() - t0
     if r.returncode != 0:
         raise SystemExit(f"{log}: evoslam run failed:\n{r.stderr}")
     m = json.loads((out / "metrics.json").read_text())
-    return {"wall": wall, "peak_mb": m["peak_memory_mb"], "threads": m.get("threads", 0),
-            "scans": m["scans"], "metrics": m}
+    return {
+        "wall": wall,
+        "peak_mb": m["peak_memory_mb"],
+        "threads": m.get("threads", 0),
+        "scans": m["scans"],
+        "metrics": m,
+    }
 
 
-def median_run(log: Path, tag: str, repeat: int, env: dict[str, str] | None = None,
-               args: list[str] | None = None) -> dict[str, float]:
+def median_run(
+    log: Path,
+    tag: str,
+    repeat: int,
+    env: dict[str, str] | None = None,
+    args: list[str] | None = None,
+) -> dict[str, float]:
     runs = [run(log, tag, env, args) for _ in range(repeat)]
     best = sorted(runs, key=lambda r: r["wall"])[len(runs) // 2]
     return {**best, "wall": statistics.median(r["wall"] for r in runs)}
@@ -88,31 +103,47 @@ def threads_section(log: Path, repeat: int) -> list[str]:
     default = median_run(log, "threads-default", repeat)
     cores = os.cpu_count() or 1
     every = median_run(log, "threads-all", repeat, args=["--threads", str(cores)])
-    return [f"### Threads: `{log.name}`", "",
-            "| threads | wall [s] | peak memory [MB] |", "|---|---|---|",
-            f"| 1 (`NUMBA_NUM_THREADS=1`) | {one['wall']:.1f} | {one['peak_mb']:.0f} |",
-            f"| default ({default['threads']}) | {default['wall']:.1f} | "
-            f"{default['peak_mb']:.0f} |",
-            f"| `--threads {cores}` (graph process beside the front-end) | {every['wall']:.1f} | "
-            f"{every['peak_mb']:.0f} |", "",
-            f"Default threads are **{one['wall'] / default['wall']:.2f}×** as fast as one, "
-            f"`--threads {cores}` **{one['wall'] / every['wall']:.2f}×** (target ≥ 1.5×).", ""]
+    return [
+        f"### Threads: `{log.name}`",
+        "",
+        "| threads | wall [s] | peak memory [MB] |",
+        "|---|---|---|",
+        f"| 1 (`NUMBA_NUM_THREADS=1`) | {one['wall']:.1f} | {one['peak_mb']:.0f} |",
+        f"| default ({default['threads']}) | {default['wall']:.1f} | {default['peak_mb']:.0f} |",
+        f"| `--threads {cores}` (graph process beside the front-end) | {every['wall']:.1f} | "
+        f"{every['peak_mb']:.0f} |",
+        "",
+        f"Default threads are **{one['wall'] / default['wall']:.2f}×** as fast as one, "
+        f"`--threads {cores}` **{one['wall'] / every['wall']:.2f}×** (target ≥ 1.5×).",
+        "",
+    ]
 
 
 def load_section(log: Path, repeat: int) -> list[str]:
     rows = []
     cores = str(os.cpu_count() or 1)
-    for label, env, args in (("default", None, None),
-                             ("1 thread", {"NUMBA_NUM_THREADS": "1"}, None),
-                             (f"`--threads {cores}`", None, ["--threads", cores])):
+    for label, env, args in (
+        ("default", None, None),
+        ("1 thread", {"NUMBA_NUM_THREADS": "1"}, None),
+        (f"`--threads {cores}`", None, ["--threads", cores]),
+    ):
         quiet = median_run(log, "load-quiet", repeat, env, args)
         with Busy():
             busy = median_run(log, "load-busy", repeat, env, args)
-        rows.append(f"| {label} | {quiet['wall']:.1f} | {busy['wall']:.1f} | "
-                    f"**{busy['wall'] / quiet['wall']:.2f}×** |")
-    return [f"### Beside a busy process: `{log.name}`", "",
-            "| threads | quiet [s] | beside one busy loop [s] | ratio |", "|---|---|---|---|",
-            *rows, "", "Target: at most 1.5× with the default threads.", ""]
+        rows.append(
+            f"| {label} | {quiet['wall']:.1f} | {busy['wall']:.1f} | "
+            f"**{busy['wall'] / quiet['wall']:.2f}×** |"
+        )
+    return [
+        f"### Beside a busy process: `{log.name}`",
+        "",
+        "| threads | quiet [s] | beside one busy loop [s] | ratio |",
+        "|---|---|---|---|",
+        *rows,
+        "",
+        "Target: at most 1.5× with the default threads.",
+        "",
+    ]
 
 
 def long_log(laps: int) -> Path:
@@ -127,10 +158,17 @@ def long_log(laps: int) -> Path:
     long = " ".join(stops + stops[1:] * (laps - 1))
     world = WORK / f"loops-x{laps}.txt"
     WORK.mkdir(parents=True, exist_ok=True)
-    world.write_text(plan.replace(route.group(0), f"route: {long}")
-                     .replace("name: loops", f"name: loops-x{laps}"))
-    r = subprocess.run([*evoslam_cmd(), "simulate", "--world", str(world), "--seed", "1",
-                        "--out", str(folder)], capture_output=True, text=True, check=False)
+    world.write_text(
+        plan.replace(route.group(0), f"route: {long}").replace(
+            "name: loops", f"name: loops-x{laps}"
+        )
+    )
+    r = subprocess.run(
+        [*evoslam_cmd(), "simulate", "--world", str(world), "--seed", "1", "--out", str(folder)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     if r.returncode != 0:
         raise SystemExit(f"simulating {world} failed:\n{r.stderr}")
     return folder / "log.clf"
@@ -152,27 +190,42 @@ def scale_section(laps: int) -> list[str]:
     half = len(per) // 2
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     ax[0].plot(mid, per, ".-")
-    ax[0].set(xlabel="scans of the log", ylabel="s per 1000 scans", ylim=(0, None),
-              title="time per scan along the log")
+    ax[0].set(
+        xlabel="scans of the log",
+        ylabel="s per 1000 scans",
+        ylim=(0, None),
+        title="time per scan along the log",
+    )
     ax[1].plot(tr[:, 0], tr[:, 2], ".-")
-    ax[1].set(xlabel="scans of the log", ylabel="resident memory [MB]", ylim=(0, None),
-              title="resident memory along the log")
-    fig.suptitle(f"loops world x{laps}: {m['scans']} scans, {r['wall']:.0f} s, peak "
-                 f"{r['peak_mb']:.0f} MB (the graph process's "
-                 f"{m.get('worker_memory_mb', 0):.0f} MB included)")
+    ax[1].set(
+        xlabel="scans of the log",
+        ylabel="resident memory [MB]",
+        ylim=(0, None),
+        title="resident memory along the log",
+    )
+    fig.suptitle(
+        f"loops world x{laps}: {m['scans']} scans, {r['wall']:.0f} s, peak "
+        f"{r['peak_mb']:.0f} MB (the graph process's "
+        f"{m.get('worker_memory_mb', 0):.0f} MB included)"
+    )
     fig.tight_layout()
     OUT.mkdir(parents=True, exist_ok=True)
     fig.savefig(OUT / "scale.png", dpi=110)
     plt.close(fig)
-    return [f"### A long log: the `loops` world driven {laps} times", "",
-            "| scans | wall [s] | peak memory [MB] (graph process's) | s per 1000 scans, first / "
-            "second half | memory growth per 1000 scans, second half [MB] |",
-            "|---|---|---|---|---|",
-            f"| {m['scans']} | {r['wall']:.1f} | {r['peak_mb']:.0f} "
-            f"({m.get('worker_memory_mb', 0):.0f}) | "
-            f"{per[:half].mean():.2f} / {per[half:].mean():.2f} | "
-            f"{np.polyfit(tr[half:, 0], tr[half:, 2], 1)[0] * 1000:.1f} |", "",
-            "![time and memory along a long log](scale.png)", ""]
+    return [
+        f"### A long log: the `loops` world driven {laps} times",
+        "",
+        "| scans | wall [s] | peak memory [MB] (graph process's) | s per 1000 scans, first / "
+        "second half | memory growth per 1000 scans, second half [MB] |",
+        "|---|---|---|---|---|",
+        f"| {m['scans']} | {r['wall']:.1f} | {r['peak_mb']:.0f} "
+        f"({m.get('worker_memory_mb', 0):.0f}) | "
+        f"{per[:half].mean():.2f} / {per[half:].mean():.2f} | "
+        f"{np.polyfit(tr[half:, 0], tr[half:, 2], 1)[0] * 1000:.1f} |",
+        "",
+        "![time and memory along a long log](scale.png)",
+        "",
+    ]
 
 
 def main() -> None:
@@ -185,10 +238,14 @@ def main() -> None:
     args = ap.parse_args()
     parts = args.only.split(",")
     WORK.mkdir(parents=True, exist_ok=True)
-    text = ["# Speed: threads, load and scale", "",
-            f"`python benchmarks/speed.py --repeat {args.repeat}` on this machine "
-            f"({os.cpu_count()} cores): wall time of the whole `evoslam run` command "
-            "(median of the repeats) and its peak resident memory.", ""]
+    text = [
+        "# Speed: threads, load and scale",
+        "",
+        f"`python benchmarks/speed.py --repeat {args.repeat}` on this machine "
+        f"({os.cpu_count()} cores): wall time of the whole `evoslam run` command "
+        "(median of the repeats) and its peak resident memory.",
+        "",
+    ]
     if "threads" in parts:
         text += threads_section(data_dir() / args.threads_log, args.repeat)
         print("\n".join(text[-10:]), flush=True)

@@ -50,15 +50,25 @@ class Case:
 CASES = [
     Case("building", "building", "dead-end corridors, turn-arounds 0.8 m from the end walls"),
     Case("corridor", "corridor", "a featureless 32 m corridor, there and back"),
-    Case("loops", "loops", "the reference for the three below: six blocks, loops at seven "
-         "places, no fault"),
-    Case("interlaced", "loops", "a laser interlacing four start angles (181/180 readings)",
-         sim={"interlace": 4}),
+    Case(
+        "loops",
+        "loops",
+        "the reference for the three below: six blocks, loops at seven places, no fault",
+    ),
+    Case(
+        "interlaced",
+        "loops",
+        "a laser interlacing four start angles (181/180 readings)",
+        sim={"interlace": 4},
+    ),
     Case("dropout", "loops", "20 % of the readings removed", faults={"dropout": 0.2}),
-    Case("slip", "loops", "10 odometry slip bursts (0.5 m, 0.2 rad each)",
-         faults={"slip": 10}),
-    Case("false-loops", "building", "false loop closures at 20 % of the accepted ones",
-         faults={"false_loops": 0.2}),
+    Case("slip", "loops", "10 odometry slip bursts (0.5 m, 0.2 rad each)", faults={"slip": 10}),
+    Case(
+        "false-loops",
+        "building",
+        "false loop closures at 20 % of the accepted ones",
+        faults={"false_loops": 0.2},
+    ),
 ]
 
 
@@ -75,14 +85,23 @@ def one(case: Case, seed: int, judged: bool) -> dict[str, Any]:
     step = geometry.relative(est[:-1], est[1:]) - geometry.relative(tru[:-1], tru[1:])
     seen = faults.inject(sim.log, cfg.faults, seed)[0]  # the odometry the run saw
     raw, _ = metrics.trajectory_error(sim.log.times, seen.odom, sim.log.times, sim.truth)
-    return {"case": case.name, "seed": seed, "judged": judged, "ate": m["truth"]["ate_rmse"],
-            "odometry_ate": raw["ate_rmse"],
-            "max_step_error": float(np.hypot(step[:, 0], step[:, 1]).max()),
-            "loops": m["loops_accepted"], "inconsistent": m.get("loops_inconsistent", 0),
-            "degenerate": m.get("front_degenerate", 0), "rescued": m.get("front_rescued", 0),
-            "fallback": m.get("front_fallback", 0),
-            "false_accepted": m.get("faults", {}).get("false_loops_accepted", ""),
-            "wall_s": wall, "_out": out, "_sim": sim}
+    return {
+        "case": case.name,
+        "seed": seed,
+        "judged": judged,
+        "ate": m["truth"]["ate_rmse"],
+        "odometry_ate": raw["ate_rmse"],
+        "max_step_error": float(np.hypot(step[:, 0], step[:, 1]).max()),
+        "loops": m["loops_accepted"],
+        "inconsistent": m.get("loops_inconsistent", 0),
+        "degenerate": m.get("front_degenerate", 0),
+        "rescued": m.get("front_rescued", 0),
+        "fallback": m.get("front_fallback", 0),
+        "false_accepted": m.get("faults", {}).get("false_loops_accepted", ""),
+        "wall_s": wall,
+        "_out": out,
+        "_sim": sim,
+    }
 
 
 def false_in(case: Case, rows: list[dict[str, Any]]) -> str:
@@ -104,8 +123,13 @@ def picture(case: Case, judged: dict[str, Any], unjudged: dict[str, Any]) -> str
         out, sim = r["_out"], r["_sim"]
         _, align = metrics.trajectory_error(sim.log.times, out.poses, sim.log.times, sim.truth)
         truth = geometry.compose(geometry.inverse(align), sim.truth)
-        panels.append((f"{case.name}, {title}: ATE {r['ate']:.3f} m", out.image,
-                       [("truth", truth, "tab:green"), ("estimate", out.poses, "tab:red")]))
+        panels.append(
+            (
+                f"{case.name}, {title}: ATE {r['ate']:.3f} m",
+                out.image,
+                [("truth", truth, "tab:green"), ("estimate", out.poses, "tab:red")],
+            )
+        )
     name = f"{case.name}.png"
     plot_maps(OUT / name, panels)
     return name
@@ -118,10 +142,12 @@ def main() -> None:
     args = ap.parse_args()
     wanted = args.cases.split(",")
     OUT.mkdir(parents=True, exist_ok=True)
-    lines = ["| case | what | raw odometry ATE [m] | ATE without the judgement [m] | ATE "
-             "[m] | largest step error without / with [m] | closures let in (inconsistent) "
-             "| degenerate / rescued / fallback front-end matches | false closures let in |",
-             "|" + "---|" * 9]
+    lines = [
+        "| case | what | raw odometry ATE [m] | ATE without the judgement [m] | ATE "
+        "[m] | largest step error without / with [m] | closures let in (inconsistent) "
+        "| degenerate / rescued / fallback front-end matches | false closures let in |",
+        "|" + "---|" * 9,
+    ]
     rows_csv, pics = [], []
     for case in (c for c in CASES if c.name in wanted):
         runs = {j: [one(case, s, j) for s in range(1, args.seeds + 1)] for j in (False, True)}
@@ -134,7 +160,8 @@ def main() -> None:
             f"{sum(r['loops'] for r in d)} ({sum(r['inconsistent'] for r in d)}) | "
             f"{sum(r['degenerate'] for r in d)} / {sum(r['rescued'] for r in d)} / "
             f"{sum(r['fallback'] for r in d)} | "
-            f"{false_in(case, d)} |")
+            f"{false_in(case, d)} |"
+        )
         print(lines[-1], flush=True)
         pics.append(picture(case, d[0], u[0]))
         rows_csv += [{k: v for k, v in r.items() if not k.startswith("_")} for r in u + d]
@@ -145,13 +172,17 @@ def main() -> None:
     (OUT / "README.md").write_text(
         "# Robustness: the online pipeline on simulated failure shapes and faults\n\n"
         f"`python benchmarks/stress.py --seeds {args.seeds}`: every case over simulation and "
-        "run seeds 1-" f"{args.seeds} (mean [min, max]), with the defaults and with the "
+        "run seeds 1-"
+        f"{args.seeds} (mean [min, max]), with the defaults and with the "
         "match judgement off (`evoslam.config.UNJUDGED`, the pipeline as it was before it). "
         "ATE: RMSE after SE(2) alignment; step error: the largest error of one step between "
         "consecutive poses. Counts are summed over the seeds. How the judgement works: "
         "[docs/decisions.md](../../decisions.md), section *Robustness*.\n\n"
-        + "\n".join(lines) + "\n\n"
-        + "\n".join(f"![{p}]({p})" for p in pics) + "\n")
+        + "\n".join(lines)
+        + "\n\n"
+        + "\n".join(f"![{p}]({p})" for p in pics)
+        + "\n"
+    )
 
 
 if __name__ == "__main__":

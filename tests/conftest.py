@@ -30,8 +30,13 @@ def datasets() -> Path:
 
 def evoslam(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     """Run the CLI in a subprocess, as a user would."""
-    return subprocess.run([sys.executable, "-m", "evoslam.cli", *map(str, args)],
-                          capture_output=True, text=True, cwd=cwd, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "evoslam.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        check=False,
+    )
 
 
 @pytest.fixture

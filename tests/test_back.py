@@ -86,8 +86,12 @@ def test_every_anchor_is_brought_up_to_date_in_turn_while_the_map_grows():
 
 def test_unfinished_and_recent_submaps_are_no_candidates():
     oc = OnlineConfig()
-    subs = [Light(0, np.zeros(2)), None, Light(2, np.zeros(2), finished=False),
-            Light(3, np.zeros(2))]
+    subs = [
+        Light(0, np.zeros(2)),
+        None,
+        Light(2, np.zeros(2), finished=False),
+        Light(3, np.zeros(2)),
+    ]
     est = Estimates(np.zeros((4, 3)))
     assert candidates(subs, est, np.zeros(3), 4, oc, 0)[0] == [0, 3]
     assert candidates(subs, est, np.zeros(3), 3, oc, 0)[0] == [0]  # 3 is too recent

@@ -46,8 +46,10 @@ def test_a_scan_with_no_beams_is_an_error(cli, tmp_path):
     clean_error(cli("info", p), f"{p}:1")
 
 
-@pytest.mark.parametrize("args", [("--seed", "-1"), ("--max-range", "inf"),
-                                  ("--resolution", "inf"), ("--resolution", "nan")])
+@pytest.mark.parametrize(
+    "args",
+    [("--seed", "-1"), ("--max-range", "inf"), ("--resolution", "inf"), ("--resolution", "nan")],
+)
 def test_settings_out_of_range_are_rejected_before_the_run(cli, tmp_path, args):
     out = tmp_path / "R"
     clean_error(cli("run", log(tmp_path), "--out", out, *args))
@@ -77,8 +79,9 @@ def test_devices_and_fifos_are_not_read(cli, tmp_path, special):
 def test_out_is_never_the_current_folder_or_above(cli, tmp_path, where):
     (tmp_path / "sub").mkdir()
     p = log(tmp_path)
-    clean_error(cli("run", p, "--pipeline", "path", "--out", where, cwd=tmp_path / "sub"),
-                "current folder")
+    clean_error(
+        cli("run", p, "--pipeline", "path", "--out", where, cwd=tmp_path / "sub"), "current folder"
+    )
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root reads and writes everything")
@@ -151,8 +154,12 @@ def dead_pid() -> int:
     import subprocess
     import sys
 
-    p = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                       capture_output=True, text=True, check=True)
+    p = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return int(p.stdout)
 
 
@@ -174,13 +181,13 @@ def test_out_never_replaces_what_is_not_evoslams(cli, tmp_path):
     # a simulation's folder is evoslam's, but it holds this run's log
     sim = tmp_path / "S"
     assert cli("simulate", "--out", sim).returncode == 0
-    clean_error(cli("run", sim / "log.clf", "--pipeline", "path", "--out", sim),
-                "holds an input")
+    clean_error(cli("run", sim / "log.clf", "--pipeline", "path", "--out", sim), "holds an input")
     assert (sim / "log.clf").exists()
     # a link to nothing is refused before the run
     (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
-    clean_error(cli("run", p, "--pipeline", "path", "--out", tmp_path / "dangling"),
-                "link to nothing")
+    clean_error(
+        cli("run", p, "--pipeline", "path", "--out", tmp_path / "dangling"), "link to nothing"
+    )
 
 
 def test_errors_of_the_work_are_not_blamed_on_the_results_folder(tmp_path):
@@ -189,11 +196,18 @@ def test_errors_of_the_work_are_not_blamed_on_the_results_folder(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("line, needle", [
-    ("resolution: abc", "resolution is 'abc'"), ("resolution: 0", "resolution is 0"),
-    ("resolution: -0.05", "resolution is -0.05"), ("resolution: .nan", "resolution is nan"),
-    ("origin: zero", "origin is 'zero'"), ("negate: maybe", "negate is 'maybe'"),
-    ("occupied_thresh: 7", "occupied_thresh is 7")])
+@pytest.mark.parametrize(
+    "line, needle",
+    [
+        ("resolution: abc", "resolution is 'abc'"),
+        ("resolution: 0", "resolution is 0"),
+        ("resolution: -0.05", "resolution is -0.05"),
+        ("resolution: .nan", "resolution is nan"),
+        ("origin: zero", "origin is 'zero'"),
+        ("negate: maybe", "negate is 'maybe'"),
+        ("occupied_thresh: 7", "occupied_thresh is 7"),
+    ],
+)
 def test_map_yaml_values_are_checked(tmp_path, line, needle):
     import numpy as np
 
@@ -201,8 +215,7 @@ def test_map_yaml_values_are_checked(tmp_path, line, needle):
 
     y = tmp_path / "m.yaml"
     write_map(y, MapImage(np.zeros((4, 5), np.uint8), 0.05, np.zeros(2)))
-    fields = {"image": "m.pgm", "resolution": "0.05", "origin": "[0.0, 0.0, 0.0]",
-              "negate": "0"}
+    fields = {"image": "m.pgm", "resolution": "0.05", "origin": "[0.0, 0.0, 0.0]", "negate": "0"}
     key, value = line.split(": ")
     fields[key] = value
     y.write_text("".join(f"{k}: {v}\n" for k, v in fields.items()))
@@ -215,12 +228,15 @@ def test_map_yaml_values_are_checked(tmp_path, line, needle):
         read_map(tmp_path)
 
 
-@pytest.mark.parametrize("args, needle", [
-    (("--resolution", "1e-4"), "--resolution"),
-    (("--resolution", "1e-6"), "--resolution"),
-    (("--config", "margin.toml"), "margin 1e+07"),
-    (("--config", "field.toml"), "field_resolution"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (("--resolution", "1e-4"), "--resolution"),
+        (("--resolution", "1e-6"), "--resolution"),
+        (("--config", "margin.toml"), "margin 1e+07"),
+        (("--config", "field.toml"), "field_resolution"),
+    ],
+)
 def test_grids_are_checked_against_memory_before_the_run(cli, tmp_path, args, needle):
     (tmp_path / "margin.toml").write_text("[grid]\nmargin = 1e7\n")
     (tmp_path / "field.toml").write_text("[online]\nfield_resolution = 1e-4\n")
@@ -232,19 +248,24 @@ def test_grids_are_checked_against_memory_before_the_run(cli, tmp_path, args, ne
 
 def test_an_experiment_whose_every_run_fails_is_an_error(cli, tmp_path):
     exp = tmp_path / "e.toml"
-    exp.write_text('name = "e"\nruns = 2\n[base]\nlog = "missing.clf"\npipeline = "path"\n'
-                   'method = "odometry"\n')
+    exp.write_text(
+        'name = "e"\nruns = 2\n[base]\nlog = "missing.clf"\npipeline = "path"\n'
+        'method = "odometry"\n'
+    )
     r = cli("experiment", exp, "--db", tmp_path / "e.db", "--workers", "1", cwd=tmp_path)
     clean_error(r, "every run failed")
     (tmp_path / "file").write_text("x")
-    clean_error(cli("experiment", exp, "--db", tmp_path / "file" / "e.db", cwd=tmp_path),
-                "cannot open the experiment database")
+    clean_error(
+        cli("experiment", exp, "--db", tmp_path / "file" / "e.db", cwd=tmp_path),
+        "cannot open the experiment database",
+    )
 
 
 def test_options_of_the_other_format_are_rejected(cli, tmp_path, datasets):
     clean_error(cli("info", log(tmp_path), "--scan-topic", "/scan"), "--scan-topic")
-    clean_error(cli("info", datasets / "bags" / "mit-csail.orig.bag", "--laser", "FLASER"),
-                "--laser")
+    clean_error(
+        cli("info", datasets / "bags" / "mit-csail.orig.bag", "--laser", "FLASER"), "--laser"
+    )
 
 
 def test_scans_out_of_time_order(cli, tmp_path):
@@ -253,9 +274,21 @@ def test_scans_out_of_time_order(cli, tmp_path):
     r = cli("info", p, "--json")
     assert r.returncode == 0 and '"duration_s": 4.0' in r.stdout
     assert '"time_backwards": 2' in r.stdout
-    clean_error(cli("run", p, "--pipeline", "path", "--method", "ga", "--segment-length",
-                    "0.5", "--out", tmp_path / "R"),
-                "scan 4 (t = 3.000000) is stamped before scan 3")
+    clean_error(
+        cli(
+            "run",
+            p,
+            "--pipeline",
+            "path",
+            "--method",
+            "ga",
+            "--segment-length",
+            "0.5",
+            "--out",
+            tmp_path / "R",
+        ),
+        "scan 4 (t = 3.000000) is stamped before scan 3",
+    )
     rel = tmp_path / "r.relations"
     rel.write_text("1 2 0 0 0 0 0 0\n")
     r = cli("eval", p, "--relations", rel)  # pairs by time: a warning, not a wrong number
@@ -298,11 +331,26 @@ def test_experiment_workers_die_with_a_killed_parent(tmp_path):
     import psutil
 
     exp = tmp_path / "k.toml"
-    exp.write_text('name = "k"\nruns = 4\n[base]\nworld = "thesis"\npipeline = "path"\n'
-                   'method = "ga"\n[base.ga]\ngenerations = 100000\n')
-    proc = subprocess.Popen([sys.executable, "-m", "evoslam.cli", "experiment", exp, "--db",
-                             tmp_path / "k.db", "--workers", "2"], cwd=tmp_path,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    exp.write_text(
+        'name = "k"\nruns = 4\n[base]\nworld = "thesis"\npipeline = "path"\n'
+        'method = "ga"\n[base.ga]\ngenerations = 100000\n'
+    )
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "evoslam.cli",
+            "experiment",
+            exp,
+            "--db",
+            tmp_path / "k.db",
+            "--workers",
+            "2",
+        ],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         parent = psutil.Process(proc.pid)
         deadline = time.monotonic() + 60
@@ -319,28 +367,45 @@ def test_experiment_workers_die_with_a_killed_parent(tmp_path):
             proc.kill()
 
 
-@pytest.mark.parametrize("toml, needle", [
-    ("[grid]\nmargin = 1" + "0" * 400 + "\n", "401 digits"),
-    ('[fitness]\nresolution = "1e-300"\n', "plausible range"),
-    ('[ga]\npopulation = "1_80"\n', "is not a number"),
-    ("[online]\nodom_noise = [true, 0.1, 0.02, 0.1]\n", "true is not a number"),
-    ("[fitness]\nresolution = 1e-5\n", "fitness grids"),
-    ("[ga]\nsegment_length = 1e-8\n", "segment_length"),
-])
+@pytest.mark.parametrize(
+    "toml, needle",
+    [
+        ("[grid]\nmargin = 1" + "0" * 400 + "\n", "401 digits"),
+        ('[fitness]\nresolution = "1e-300"\n', "plausible range"),
+        ('[ga]\npopulation = "1_80"\n', "is not a number"),
+        ("[online]\nodom_noise = [true, 0.1, 0.02, 0.1]\n", "true is not a number"),
+        ("[fitness]\nresolution = 1e-5\n", "fitness grids"),
+        ("[ga]\nsegment_length = 1e-8\n", "segment_length"),
+    ],
+)
 def test_settings_that_would_overflow_or_exhaust_memory(cli, tmp_path, toml, needle):
     p = tmp_path / "c.toml"
     p.write_text(toml)
     sim = tmp_path / "S"
     assert cli("simulate", "--out", sim).returncode == 0
     out = tmp_path / "R"
-    clean_error(cli("run", sim / "log.clf", "--pipeline", "path", "--method", "ga",
-                    "--config", p, "--out", out), needle)
+    clean_error(
+        cli(
+            "run",
+            sim / "log.clf",
+            "--pipeline",
+            "path",
+            "--method",
+            "ga",
+            "--config",
+            p,
+            "--out",
+            out,
+        ),
+        needle,
+    )
     assert not out.exists()
 
 
-@pytest.mark.parametrize("fault, needle", [
-    ("range_max", "range_max is nan"), ("odometry", "message 3 of"),
-    ("one_beam_angle", None)])
+@pytest.mark.parametrize(
+    "fault, needle",
+    [("range_max", "range_max is nan"), ("odometry", "message 3 of"), ("one_beam_angle", None)],
+)
 def test_bags_with_impossible_scans_or_odometry(tmp_path, fault, needle):
     import numpy as np
 
@@ -373,8 +438,9 @@ def test_experiment_names_and_messages(cli, tmp_path):
     p.write_text("FLASER 3 1 2 3 x 0 0 0 0 0 1.0 h 1.0\n")
     clean_error(cli("info", p), f"{p}:1", "field 5 (pose x)")
     clean_error(cli("info", log(tmp_path), "--laser", "ODOM"), "not a laser message type")
-    clean_error(cli("run", log(tmp_path), "--p-mutation", "nan", "--out", tmp_path / "R"),
-                "finite number")
+    clean_error(
+        cli("run", log(tmp_path), "--p-mutation", "nan", "--out", tmp_path / "R"), "finite number"
+    )
     gz = tmp_path / "g.clf.gz"
     gz.write_bytes(b"\x1f\x8b\x08\x00" + bytes(40))
     r = cli("info", gz)
@@ -382,8 +448,15 @@ def test_experiment_names_and_messages(cli, tmp_path):
     assert f"{gz}:0" not in r.stderr
 
 
-@pytest.mark.parametrize("flags", [["--generations", "1"], ["--epsilon", "1", "--q", "3"],
-                                   ["--layer", "1"], ["--mutation", "hom"]])
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--generations", "1"],
+        ["--epsilon", "1", "--q", "3"],
+        ["--layer", "1"],
+        ["--mutation", "hom"],
+    ],
+)
 def test_path_optimiser_flags_on_the_online_pipeline_are_refused(cli, tmp_path, flags):
     # the online pipeline would run exactly as without them: refused, naming each one
     out = tmp_path / "R"
@@ -401,15 +474,35 @@ def test_config_file_settings_the_run_does_not_read_are_refused(cli, tmp_path):
     assert "online.min_travel" not in r.stderr and not (tmp_path / "R").exists()
     # on the path pipeline the online section is the one ignored, and HOM's flags with ga
     bad.write_text("pipeline = 'path'\nmethod = 'ga'\n[online.search]\nepsilon = 0.1\n")
-    clean_error(cli("run", src, "--config", bad, "--out", tmp_path / "R"),
-                f"{bad}: online.search.epsilon", "ga on the path pipeline does not use")
-    clean_error(cli("run", src, "--pipeline", "path", "--method", "ga", "--epsilon", "0.3",
-                    "--generations", "2", "--out", tmp_path / "R"), "--epsilon")
+    clean_error(
+        cli("run", src, "--config", bad, "--out", tmp_path / "R"),
+        f"{bad}: online.search.epsilon",
+        "ga on the path pipeline does not use",
+    )
+    clean_error(
+        cli(
+            "run",
+            src,
+            "--pipeline",
+            "path",
+            "--method",
+            "ga",
+            "--epsilon",
+            "0.3",
+            "--generations",
+            "2",
+            "--out",
+            tmp_path / "R",
+        ),
+        "--epsilon",
+    )
     # what a path method does not read: the GA's operators beside RMHC, any search setting
     # with raw odometry, the grid fitness beside LBGAOM's line fitness
-    for flags, bad in ((["--method", "rmhc", "--q", "2"], "--q"),
-                       (["--method", "odometry", "--generations", "2"], "--generations"),
-                       (["--method", "lbgaom", "--layer", "1"], "--layer")):
+    for flags, bad in (
+        (["--method", "rmhc", "--q", "2"], "--q"),
+        (["--method", "odometry", "--generations", "2"], "--generations"),
+        (["--method", "lbgaom", "--layer", "1"], "--layer"),
+    ):
         r = cli("run", src, "--pipeline", "path", *flags, "--out", tmp_path / "R")
         clean_error(r, bad, "on the path pipeline does not use")
     # a results folder's own config.toml holds every section, and runs again as it is
@@ -418,5 +511,6 @@ def test_config_file_settings_the_run_does_not_read_are_refused(cli, tmp_path):
     assert cli("run", src, "--config", good, "--out", tmp_path / "A").returncode == 0
     r = cli("run", src, "--config", tmp_path / "A" / "config.toml", "--out", tmp_path / "B")
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "A" / "trajectory.tum").read_text() == \
-        (tmp_path / "B" / "trajectory.tum").read_text()
+    assert (tmp_path / "A" / "trajectory.tum").read_text() == (
+        tmp_path / "B" / "trajectory.tum"
+    ).read_text()

@@ -37,9 +37,13 @@ def test_flaser_angle_conventions():
 
 
 def test_reads_flaser_odom_and_skips_known(tmp_path):
-    text = ("# comment\nPARAM robot_use_laser on\nSYNC 1 2\n"
-            "ODOM 0 0 0 0 0 0 0.5 h 0.5\n" + flaser(pose=(1, 2, 0.1), t=1.0)
-            + "TRUEPOS 1 2 3 4 5 6 1 h 1\n" + flaser(pose=(2, 2, 0.2), t=2.0))
+    text = (
+        "# comment\nPARAM robot_use_laser on\nSYNC 1 2\n"
+        "ODOM 0 0 0 0 0 0 0.5 h 0.5\n"
+        + flaser(pose=(1, 2, 0.1), t=1.0)
+        + "TRUEPOS 1 2 3 4 5 6 1 h 1\n"
+        + flaser(pose=(2, 2, 0.2), t=2.0)
+    )
     log = read_carmen(write(tmp_path, text))
     assert len(log) == 2 and log.n_beams == 4
     np.testing.assert_allclose(log.odom[1], [2, 2, 0.2])
@@ -50,26 +54,30 @@ def test_reads_flaser_odom_and_skips_known(tmp_path):
 def test_robotlaser1_angles_and_laser_pose(tmp_path):
     n = 5
     r = " ".join(["2.0"] * n)
-    line = (f"ROBOTLASER1 0 -1.0 2.0 0.5 30.0 0.01 0 {n} {r} 0 "
-            "1.1 2.0 0.5 1.0 2.0 0.5 0 0 0 0 0 3.5 host 3.5\n")
+    line = (
+        f"ROBOTLASER1 0 -1.0 2.0 0.5 30.0 0.01 0 {n} {r} 0 "
+        "1.1 2.0 0.5 1.0 2.0 0.5 0 0 0 0 0 3.5 host 3.5\n"
+    )
     log = read_carmen(write(tmp_path, line))
     np.testing.assert_allclose(log.angles, [-1.0, -0.5, 0.0, 0.5, 1.0])
     assert log.max_range == 30.0 and log.fov == 2.0
-    np.testing.assert_allclose(log.laser_pose[:2], [0.1 * math.cos(0.5), -0.1 * math.sin(0.5)],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        log.laser_pose[:2], [0.1 * math.cos(0.5), -0.1 * math.sin(0.5)], atol=1e-12
+    )
 
 
 def test_rawlaser_pose_from_odom(tmp_path):
     n = 3
-    text = ("ODOM 0 0 0 0 0 0 1.0 h 1.0\nODOM 2 0 0 0 0 0 3.0 h 3.0\n"
-            f"RAWLASER1 0 -1.57 3.14 1.57 8.0 0.01 0 {n} 1 2 3 0 2.0 h 2.0\n")
+    text = (
+        "ODOM 0 0 0 0 0 0 1.0 h 1.0\nODOM 2 0 0 0 0 0 3.0 h 3.0\n"
+        f"RAWLASER1 0 -1.57 3.14 1.57 8.0 0.01 0 {n} 1 2 3 0 2.0 h 2.0\n"
+    )
     log = read_carmen(write(tmp_path, text))
     np.testing.assert_allclose(log.odom[0], [1.0, 0.0, 0.0])
 
 
 def test_prefers_robotlaser_and_laser_flag(tmp_path):
-    rl = ("ROBOTLASER1 0 -1.0 2.0 1.0 30.0 0.01 0 3 2 2 2 0 "
-          "0 0 0 0 0 0 0 0 0 0 0 1.0 host 1.0\n")
+    rl = "ROBOTLASER1 0 -1.0 2.0 1.0 30.0 0.01 0 3 2 2 2 0 0 0 0 0 0 0 0 0 0 0 0 1.0 host 1.0\n"
     text = flaser(n=3, t=1.0) + rl
     p = write(tmp_path, text)
     assert read_carmen(p).max_range == 30.0
@@ -78,17 +86,20 @@ def test_prefers_robotlaser_and_laser_flag(tmp_path):
         read_carmen(p, laser="RAWLASER2")
 
 
-@pytest.mark.parametrize("bad, match", [
-    ("FLASER 4 1 2 3 0 0 0 0 0 0 1 h 1\n", "expected 15"),
-    ("FLASER 4 1 2 x 4 0 0 0 0 0 0 1 h 1\n", "range reading 3 is 'x'"),
-    ("FLASER 4 1 2 nan 4 0 0 0 0 0 0 1 h 1\n", "finite non-negative"),
-    ("FLASER 4 1 2 -3 4 0 0 0 0 0 0 1 h 1\n", "finite non-negative"),
-    ("FLASER 4 1 2 inf 4 0 0 0 0 0 0 1 h 1\n", "finite non-negative"),
-    ("FLASER four 1 2 3 4\n", "whole number"),
-    ("FLASER 4 1 2 3 4 0 0 q 0 0 0 1 h 1\n", "expected a number"),
-    ("this is not a log line\n", "unknown message type 'this'"),
-    ("ODOM 1 2 3\n", "ODOM has 4 fields, expected 10"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ("FLASER 4 1 2 3 0 0 0 0 0 0 1 h 1\n", "expected 15"),
+        ("FLASER 4 1 2 x 4 0 0 0 0 0 0 1 h 1\n", "range reading 3 is 'x'"),
+        ("FLASER 4 1 2 nan 4 0 0 0 0 0 0 1 h 1\n", "finite non-negative"),
+        ("FLASER 4 1 2 -3 4 0 0 0 0 0 0 1 h 1\n", "finite non-negative"),
+        ("FLASER 4 1 2 inf 4 0 0 0 0 0 0 1 h 1\n", "finite non-negative"),
+        ("FLASER four 1 2 3 4\n", "whole number"),
+        ("FLASER 4 1 2 3 4 0 0 q 0 0 0 1 h 1\n", "expected a number"),
+        ("this is not a log line\n", "unknown message type 'this'"),
+        ("ODOM 1 2 3\n", "ODOM has 4 fields, expected 10"),
+    ],
+)
 def test_bad_line_names_file_and_line(tmp_path, bad, match):
     p = write(tmp_path, flaser() + flaser(t=2.0) + bad + flaser(t=3.0))
     with pytest.raises(InputError, match=match) as err:
@@ -122,7 +133,7 @@ def test_gzip_plain_and_truncated(tmp_path):
     assert 100 < len(head) < 2000
     np.testing.assert_array_equal(head.times, np.arange(len(head), dtype=float))
     broken = bytearray(gz.read_bytes())
-    broken[len(broken) // 2: len(broken) // 2 + 64] = bytes(64)  # corrupt in the middle
+    broken[len(broken) // 2 : len(broken) // 2 + 64] = bytes(64)  # corrupt in the middle
     bad = tmp_path / "bad.clf.gz"
     bad.write_bytes(bytes(broken))
     with pytest.raises(InputError, match=r"bad\.clf\.gz:\d+: "):  # garbage is an error
@@ -150,7 +161,8 @@ def test_max_range_inference():
 def test_writer_round_trip(tmp_path):
     text = "ODOM 0 0 0 0 0 0 0.5 h 0.5\n" + "".join(
         flaser(ranges=[1.0, 2.0, 81.83, 3.0], pose=(i, 0.5 * i, 0.01 * i), t=float(i))
-        for i in range(1, 6))
+        for i in range(1, 6)
+    )
     log = read_carmen(write(tmp_path, text))
     est = log.odom + np.array([0.1, -0.2, 0.05])
     out = tmp_path / "corrected.clf"

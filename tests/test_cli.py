@@ -10,8 +10,15 @@ import pytest
 from evoslam.io.carmen import read_carmen
 from evoslam.io.trajectory import read_tum
 
-RESULT_FILES = {"map.pgm", "map.yaml", "map.png", "trajectory.tum", "corrected.clf",
-                "metrics.json", "config.toml"}
+RESULT_FILES = {
+    "map.pgm",
+    "map.yaml",
+    "map.png",
+    "trajectory.tum",
+    "corrected.clf",
+    "metrics.json",
+    "config.toml",
+}
 
 
 def test_info_intel(cli, datasets):
@@ -31,30 +38,54 @@ def test_garbage_line_3_exits_2_naming_file_and_line(cli, tmp_path):
     assert f"{p}:3" in r.stderr and "Traceback" not in r.stderr
 
 
-@pytest.mark.parametrize("args", [("info", "missing.clf"), ("simulate", "--world", "nowhere"),
-                                  ("eval", "missing_dir", "--truth", "x.tum")])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("info", "missing.clf"),
+        ("simulate", "--world", "nowhere"),
+        ("eval", "missing_dir", "--truth", "x.tum"),
+    ],
+)
 def test_bad_input_is_one_clear_error(cli, tmp_path, args):
     r = cli(*args, cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     assert r.stderr.startswith("error:") and "Traceback" not in r.stderr
 
 
-@pytest.mark.parametrize("name, mean, std", [("intel", 7.378, 14.347), ("aces", 0.549, 2.682),
-                                             ("mit-csail", 1.681, 5.294)])
+@pytest.mark.parametrize(
+    "name, mean, std",
+    [("intel", 7.378, 14.347), ("aces", 0.549, 2.682), ("mit-csail", 1.681, 5.294)],
+)
 def test_eval_log_against_relations(cli, datasets, name, mean, std):
-    r = cli("eval", datasets / f"{name}.clf.gz", "--relations", datasets / f"{name}.relations",
-            "--json")
+    r = cli(
+        "eval", datasets / f"{name}.clf.gz", "--relations", datasets / f"{name}.relations", "--json"
+    )
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert round(d["trans_mean"], 3) == mean and round(d["trans_std"], 3) == std
-    assert set(d) == {"trans_mean", "trans_std", "trans_min", "trans_max", "rot_mean",
-                      "rot_std", "n"}
+    assert set(d) == {
+        "trans_mean",
+        "trans_std",
+        "trans_min",
+        "trans_max",
+        "rot_mean",
+        "rot_std",
+        "n",
+    }
 
 
 def test_run_odometry_mit_writes_results_folder(cli, datasets, tmp_path):
     out = tmp_path / "R"
-    r = cli("run", datasets / "mit-csail.clf.gz", "--pipeline", "path", "--method", "odometry",
-            "--out", out)
+    r = cli(
+        "run",
+        datasets / "mit-csail.clf.gz",
+        "--pipeline",
+        "path",
+        "--method",
+        "odometry",
+        "--out",
+        out,
+    )
     assert r.returncode == 0, r.stderr
     assert {p.name for p in out.iterdir()} >= RESULT_FILES
     tr = read_tum(out / "trajectory.tum")
@@ -78,8 +109,9 @@ def test_run_failure_leaves_no_folder(cli, tmp_path):
 
 def test_default_out_and_latest_link(cli, tmp_path):
     p = tmp_path / "ok.clf"
-    p.write_text("".join(f"FLASER 3 1 2 3 {0.1 * i} 0 0 {0.1 * i} 0 0 {i}.0 h {i}.0\n"
-                         for i in range(5)))
+    p.write_text(
+        "".join(f"FLASER 3 1 2 3 {0.1 * i} 0 0 {0.1 * i} 0 0 {i}.0 h {i}.0\n" for i in range(5))
+    )
     r = cli("run", p, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     latest = tmp_path / "results" / "latest"

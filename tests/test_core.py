@@ -24,8 +24,9 @@ def bowl(target: np.ndarray):
     return score, seen
 
 
-@pytest.mark.parametrize(("K", "flat_row"), [(2, False), (2, True), (4, True), (1, False),
-                                             (9, False), (33, False)])
+@pytest.mark.parametrize(
+    ("K", "flat_row"), [(2, False), (2, True), (4, True), (1, False), (9, False), (33, False)]
+)
 def test_batched_resampling_draws_what_one_choice_per_row_draws(K, flat_row):
     # the path optimisers' results stay what they were with one rng.choice per child
     values = np.random.default_rng(0).normal(size=(50, K))
@@ -48,8 +49,13 @@ def test_anneal_shrinks_the_mutation_over_the_generations():
 
     score, _ = bowl(np.zeros(3))
     genes = core.initial(10, bounds, 1.0, np.random.default_rng(1))
-    core.evolve(genes, score, core.Loop(10, 5, anneal=0.8), Recording(1.0, 0.2, bounds),
-                np.random.default_rng(1))
+    core.evolve(
+        genes,
+        score,
+        core.Loop(10, 5, anneal=0.8),
+        Recording(1.0, 0.2, bounds),
+        np.random.default_rng(1),
+    )
     np.testing.assert_allclose(steps, [1.0, 0.8, 0.6, 0.4, 0.2])
 
 
@@ -59,14 +65,16 @@ def test_loop_and_hill_climber_count_every_genome_and_find_the_peak():
     score, seen = bowl(target)
     rng = np.random.default_rng(2)
     hom = core.HOMMutation(0.5, 0.05, 3, 0.5, 1.0, bounds)
-    out = core.evolve(core.initial(16, bounds, 1.0, rng), score, core.Loop(16, 40, anneal=0.8),
-                      hom, rng)
+    out = core.evolve(
+        core.initial(16, bounds, 1.0, rng), score, core.Loop(16, 40, anneal=0.8), hom, rng
+    )
     assert out.evaluations == seen["rows"] == 16 + 40 * 15 * 3
     assert np.abs(out.genes[out.best] - target).max() < 0.05
     score, seen = bowl(target)
     start = np.zeros((1, 4))
-    best, fit, evals = core.hill_climb(start, score(start), score, bounds, 600, 15, 0.3, 1.0,
-                                       rng, anneal=0.8)
+    best, fit, evals = core.hill_climb(
+        start, score(start), score, bounds, 600, 15, 0.3, 1.0, rng, anneal=0.8
+    )
     assert evals == seen["rows"] == 600
     assert fit.values[0] > score(start).values[0] and np.abs(best[0] - target).max() < 0.2
 
@@ -95,22 +103,55 @@ def test_the_pose_matcher_is_the_core_on_a_pose_problem(method):
     from evoslam.online.kernels import score_offsets
 
     def score(g):
-        return FitnessResult(score_offsets(fld.values, fld.origin, fld.res, fld.sigma, centre,
-                                           np.ascontiguousarray(g), pts, centre, 0.0, 0.0)[1])
+        return FitnessResult(
+            score_offsets(
+                fld.values,
+                fld.origin,
+                fld.res,
+                fld.sigma,
+                centre,
+                np.ascontiguousarray(g),
+                pts,
+                centre,
+                0.0,
+                0.0,
+            )[1]
+        )
 
     rng = np.random.default_rng(4)
     genes = core.initial(12, s.window, 1.0, rng)
     if method == "rmhc":
         fit = score(genes)
         j = int(np.argmax(fit.values))
-        best, _, evals = core.hill_climb(genes[j:j + 1], core.take(fit, np.array([j])), score,
-                                         s.window, 12 + 6 * 11, 11, ops.sigma_rmhc, 1.0, rng,
-                                         evaluations=12, anneal=ops.anneal)
+        best, _, evals = core.hill_climb(
+            genes[j : j + 1],
+            core.take(fit, np.array([j])),
+            score,
+            s.window,
+            12 + 6 * 11,
+            11,
+            ops.sigma_rmhc,
+            1.0,
+            rng,
+            evaluations=12,
+            anneal=ops.anneal,
+        )
         gene = best[0]
     else:
-        mut = (core.GaussianMutation(1.0, ops.sigma_ga, s.window) if method == "ga" else
-               core.HOMMutation(ops.epsilon, ops.sigma_min, ops.n_mutation, ops.tau, 1.0,
-                                s.window, floor=TEMPERATURE_FLOOR, every_gene=True))
+        mut = (
+            core.GaussianMutation(1.0, ops.sigma_ga, s.window)
+            if method == "ga"
+            else core.HOMMutation(
+                ops.epsilon,
+                ops.sigma_min,
+                ops.n_mutation,
+                ops.tau,
+                1.0,
+                s.window,
+                floor=TEMPERATURE_FLOOR,
+                every_gene=True,
+            )
+        )
         out = core.evolve(genes, score, core.Loop(12, 6, anneal=ops.anneal), mut, rng)
         gene, evals = out.genes[out.best], out.evaluations
     np.testing.assert_array_equal(found.pose, centre + gene)
@@ -120,16 +161,25 @@ def test_the_pose_matcher_is_the_core_on_a_pose_problem(method):
 def test_the_pose_search_settings_change_the_search():
     fld, pts = pose_problem()
     centre = np.zeros(3)
-    a, b = (evolve(fld, pts, centre, centre,
-                   Search("hom", 12, 6, np.array([0.2, 0.2, 0.1]),
-                          ops=PoseSearchConfig(epsilon=eps)), np.random.default_rng(4)).poses
-            for eps in (0.5, 0.1))
+    a, b = (
+        evolve(
+            fld,
+            pts,
+            centre,
+            centre,
+            Search("hom", 12, 6, np.array([0.2, 0.2, 0.1]), ops=PoseSearchConfig(epsilon=eps)),
+            np.random.default_rng(4),
+        ).poses
+        for eps in (0.5, 0.1)
+    )
     assert a.shape == b.shape and not np.array_equal(a, b)
     # and the nested key is a setting experiments can vary
     assert canonical_key("online.search.epsilon", "x") == "online.search.epsilon"
     assert canonical_key("search", "x") == "hom.search"  # the nested section is not a key
-    assert RunConfig.model_validate({"online": {"search": {"epsilon": 0.1}}}).online.search \
-        .epsilon == 0.1
+    assert (
+        RunConfig.model_validate({"online": {"search": {"epsilon": 0.1}}}).online.search.epsilon
+        == 0.1
+    )
 
 
 def test_every_gene_moves_every_gene_as_choosing_them_all_would():
@@ -138,6 +188,7 @@ def test_every_gene_moves_every_gene_as_choosing_them_all_would():
     bounds = np.array([1.0, 1.0, 0.5])
     seen: dict[bool, list] = {True: [], False: []}
     for every in (True, False):
+
         def score(g, every=every):
             seen[every].append(g)
             return FitnessResult(np.zeros(len(g)))

@@ -45,10 +45,13 @@ def write(tmp_path: Path, text: str, name: str = "exp.toml") -> Path:
 def stored(db: Path) -> dict[tuple[str, int], tuple]:
     con = sqlite3.connect(db)
     try:
-        rows = con.execute("SELECT test, run, seed, status, best_fitness, evaluations, ate, "
-                           "map_iou FROM runs").fetchall()
-        hist = con.execute("SELECT test, run, generation, evaluations, best, mean, worst "
-                           "FROM history ORDER BY test, run, generation").fetchall()
+        rows = con.execute(
+            "SELECT test, run, seed, status, best_fitness, evaluations, ate, map_iou FROM runs"
+        ).fetchall()
+        hist = con.execute(
+            "SELECT test, run, generation, evaluations, best, mean, worst "
+            "FROM history ORDER BY test, run, generation"
+        ).fetchall()
     finally:
         con.close()
     gens: dict[tuple[str, int], list[tuple]] = {}
@@ -64,8 +67,10 @@ def test_spec_keys_overrides_and_seeds(tmp_path):
     assert exp.runs == 3 and exp.base["ga.generations"] == 2
     tests = exp.tests()
     assert len(tests) == 4  # 2 grid values × 2 zipped pairs
-    assert {(t.params["fitness.w1"], t.params["fitness.w2"]) for t in tests} == {(1.0, 0.0),
-                                                                                  (0.0, 1.0)}
+    assert {(t.params["fitness.w1"], t.params["fitness.w2"]) for t in tests} == {
+        (1.0, 0.0),
+        (0.0, 1.0),
+    }
     seeds = {exp.run_seed(t, r) for t in tests for r in range(3)}
     assert len(seeds) == 12
     assert exp.run_seed(tests[0], 1) == load_experiment(p).run_seed(tests[0], 1)
@@ -73,28 +78,36 @@ def test_spec_keys_overrides_and_seeds(tmp_path):
     assert cfg.ga.generations == 2 and cfg.ga.p_mutation == 0.05 and cfg.seed == 7
 
 
-@pytest.mark.parametrize("text, match", [
-    (SMALL.replace("population = 8", "populaton = 8"), "base: unknown setting 'populaton'"),
-    (SMALL.replace("[grid]", "[grid]\nresolution = [0.1]"), "'resolution' is ambiguous"),
-    (SMALL.replace('world = "room"', ""), "exactly one of world"),
-    (SMALL.replace("runs = 2", "runs = 0"), "runs must be"),
-    (SMALL.replace("[0.05, 0.2]", "[0.05, 2.0]"), "p_mutation"),
-    (SMALL + "[zip]\nw1 = [1.0]\nw2 = [0.0, 1.0]\n", "equal lengths"),
-    ("extra = 1\n" + SMALL, "unknown key"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        (SMALL.replace("population = 8", "populaton = 8"), "base: unknown setting 'populaton'"),
+        (SMALL.replace("[grid]", "[grid]\nresolution = [0.1]"), "'resolution' is ambiguous"),
+        (SMALL.replace('world = "room"', ""), "exactly one of world"),
+        (SMALL.replace("runs = 2", "runs = 0"), "runs must be"),
+        (SMALL.replace("[0.05, 0.2]", "[0.05, 2.0]"), "p_mutation"),
+        (SMALL + "[zip]\nw1 = [1.0]\nw2 = [0.0, 1.0]\n", "equal lengths"),
+        ("extra = 1\n" + SMALL, "unknown key"),
+    ],
+)
 def test_spec_errors_name_the_key(tmp_path, text, match):
     with pytest.raises(ConfigError, match=match):
         load_experiment(write(tmp_path, text))
 
 
 def test_store_resumes_without_duplicates_and_records_failures(tmp_path):
-    p = write(tmp_path, SMALL.replace("p_mutation = [0.05, 0.2]",
-                                      "segment_length = [1.0, 1000.0]"))
+    p = write(tmp_path, SMALL.replace("p_mutation = [0.05, 0.2]", "segment_length = [1.0, 1000.0]"))
     exp = load_experiment(p)
     store = Store(tmp_path / "x.db")
     counts = run_experiment(exp, store, workers=1)
-    assert counts == {"total": 4, "skipped": 0, "ok": 2, "error": 2, "stale": 0,
-                      "stale_example": None}
+    assert counts == {
+        "total": 4,
+        "skipped": 0,
+        "ok": 2,
+        "error": 2,
+        "stale": 0,
+        "stale_example": None,
+    }
     again = run_experiment(exp, store, workers=1)  # failed runs are retried, ok ones skipped
     assert again["skipped"] == 2 and again["error"] == 2 and again["stale"] == 0
     store.close()
@@ -105,8 +118,9 @@ def test_store_resumes_without_duplicates_and_records_failures(tmp_path):
     md = (tmp_path / "R" / "small" / "tests.md").read_text()
     assert "Failed runs (2)" in md and "too short for two segments" in md
     csv = (tmp_path / "R" / "small" / "runs.csv").read_text().splitlines()
-    assert csv[0] == ("test,run,seed,ga.segment_length,best_fitness,evaluations,ate,map_iou,"
-                      "wall_s,status")
+    assert csv[0] == (
+        "test,run,seed,ga.segment_length,best_fitness,evaluations,ate,map_iou,wall_s,status"
+    )
     assert sum(line.endswith(",error") for line in csv) == 2
 
 
@@ -123,9 +137,15 @@ def dask_cluster(tmp_path):
     port = _free_port()
     addr = f"tcp://127.0.0.1:{port}"
     env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
-    procs = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port",
-                               str(port), "--no-dashboard"], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, env=env, cwd=tmp_path)]
+    procs = [
+        subprocess.Popen(
+            [str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
+            cwd=tmp_path,
+        )
+    ]
     try:
         from distributed import Client
 
@@ -139,10 +159,26 @@ def dask_cluster(tmp_path):
                     raise
                 time.sleep(0.2)
         for i in range(2):
-            procs.append(subprocess.Popen(
-                [str(dask), "worker", addr, "--nthreads", "1", "--nworkers", "1",
-                 "--no-dashboard", "--name", f"w{i}"], stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL, env=env, cwd=tmp_path))
+            procs.append(
+                subprocess.Popen(
+                    [
+                        str(dask),
+                        "worker",
+                        addr,
+                        "--nthreads",
+                        "1",
+                        "--nworkers",
+                        "1",
+                        "--no-dashboard",
+                        "--name",
+                        f"w{i}",
+                    ],
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                    env=env,
+                    cwd=tmp_path,
+                )
+            )
         with Client(addr, timeout="30s") as c:
             c.wait_for_workers(2, timeout=60)
         yield addr
@@ -187,10 +223,20 @@ q = [2, 3, 4]
 def test_sigkill_then_resume_gives_one_complete_row_per_run(tmp_path):
     p = write(tmp_path, KILL)
     db = tmp_path / "kill.db"
-    cmd = [sys.executable, "-m", "evoslam.cli", "experiment", str(p), "--db", str(db),
-           "--workers", "2"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "evoslam.cli",
+        "experiment",
+        str(p),
+        "--db",
+        str(db),
+        "--workers",
+        "2",
+    ]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     deadline = time.monotonic() + 120
     n = 0
     while n < 2 and time.monotonic() < deadline and proc.poll() is None:

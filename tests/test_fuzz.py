@@ -30,8 +30,11 @@ CASES = 600  # in all, over the shards (different seeds: no case twice)
 def test_fuzz_campaign(tmp_path, shard):
     rep = _fuzz().campaign(CASES // SHARDS, 100 + shard, tmp_path)
     assert len(rep.outcomes) == CASES // SHARDS
-    bad = [f"case {o.case.number} ({o.case.kind}) {o.status}: evoslam {' '.join(o.case.argv)}"
-           f"\n{o.detail}" for o in rep.failures]
+    bad = [
+        f"case {o.case.number} ({o.case.kind}) {o.status}: evoslam {' '.join(o.case.argv)}"
+        f"\n{o.detail}"
+        for o in rep.failures
+    ]
     assert not bad, "\n\n".join(bad)
     silent = [o for o in rep.outcomes if o.status == "silent"]
     assert not silent, "\n".join(f"{o.case.kind}: {' '.join(o.case.argv)}" for o in silent)
@@ -49,8 +52,9 @@ def test_the_campaign_sees_a_crash(tmp_path, monkeypatch):
     monkeypatch.setattr(tr, "read_tum", broken)
     import evoslam.cli as cli
 
-    case = fz.Case(0, "tum", ["eval", str(tmp_path / "x.tum"), "--truth",
-                              str(tmp_path / "x.tum")], wrong=False)
+    case = fz.Case(
+        0, "tum", ["eval", str(tmp_path / "x.tum"), "--truth", str(tmp_path / "x.tum")], wrong=False
+    )
     (tmp_path / "x.tum").write_text("1 0 0 0 0 0 0 1\n")
     out = fz.run_case(case, cli.main)
     assert out.status == "crash" and "ZeroDivisionError" in out.detail

@@ -55,8 +55,11 @@ def test_spread_narrows_for_better_ranked_individuals():
     np.testing.assert_allclose(s[0], 0.55 * bounds)
     # and the particles drawn follow it: worst-ranked spread wider than best-ranked
     rng = np.random.default_rng(0)
-    mut = hom_mutation(HOMConfig(n_mutation=200, keep_parent=False, epsilon=0.5, sigma_min=0.05,
-                                window=0.0), 1.0, bounds)
+    mut = hom_mutation(
+        HOMConfig(n_mutation=200, keep_parent=False, epsilon=0.5, sigma_min=0.05, window=0.0),
+        1.0,
+        bounds,
+    )
     seen = {}
 
     def score(g):
@@ -90,21 +93,25 @@ def test_window_mode_moves_a_contiguous_block_by_one_offset():
     assert min(lengths) >= 1 and max(lengths) <= 10  # up to 25 % of 40 segments
 
 
-@pytest.mark.parametrize(("a", "fine", "small"), [(0.0, 0.5, 0.197), (1.0, 0.5, 0.599),
-                                                   (1.0, 1.0, 1.0), (1.0, 0.0, 0.197)])
+@pytest.mark.parametrize(
+    ("a", "fine", "small"),
+    [(0.0, 0.5, 0.197), (1.0, 0.5, 0.599), (1.0, 1.0, 1.0), (1.0, 0.0, 0.197)],
+)
 def test_a_share_of_the_window_particles_shrink_their_spread_by_window_length(a, fine, small):
     # best-ranked children, all mutated by a drift window; bounds wide enough never to clip
     bounds = np.tile([1.0, 1.0], 64)
-    cfg = HOMConfig(n_mutation=2, window=1.0, window_scale=a, fine_share=fine, epsilon=0.0,
-                    sigma_min=0.01)
+    cfg = HOMConfig(
+        n_mutation=2, window=1.0, window_scale=a, fine_share=fine, epsilon=0.0, sigma_min=0.01
+    )
     seen = []
 
     def score(g):
         seen.append(g)
         return FitnessResult(np.zeros(len(g)))
 
-    hom_mutation(cfg, 0.05, bounds)(np.zeros((4000, 128)), np.ones(4000), score,
-                                   np.random.default_rng(3))
+    hom_mutation(cfg, 0.05, bounds)(
+        np.zeros((4000, 128)), np.ones(4000), score, np.random.default_rng(3)
+    )
     heading = seen[0].reshape(-1, 64, 2)[:, :, 1]
     w = (heading != 0).sum(axis=1)
     offset = np.abs(heading).max(axis=1) / 0.01  # in units of the unshrunk spread
@@ -225,8 +232,14 @@ def test_hom_mean_search_counts_every_path_is_deterministic_and_improves(room):
     runs = []
     for _ in range(2):
         fit = Counting(f)
-        runs.append((run_hom_mean(chrom, fit, cfg, HOMConfig(), ESConfig(offspring=10),
-                                  np.random.default_rng(8)), fit.rows))
+        runs.append(
+            (
+                run_hom_mean(
+                    chrom, fit, cfg, HOMConfig(), ESConfig(offspring=10), np.random.default_rng(8)
+                ),
+                fit.rows,
+            )
+        )
     (res, rows), (res2, _) = runs
     assert res.evaluations == rows == res.history[-1]["evaluations"] <= 600
     np.testing.assert_array_equal(res.genes, res2.genes)
@@ -248,8 +261,13 @@ def test_es_learns_per_gene_scales_on_an_ellipsoid():
     def ellipsoid(paths):
         return FitnessResult(-np.sum((scale * (paths[:, 0] - target)) ** 2, axis=1), {})
 
-    res = run_es(_Identity(bounds), ellipsoid, GAConfig(max_evaluations=6000), ESConfig(),
-                 np.random.default_rng(1))
+    res = run_es(
+        _Identity(bounds),
+        ellipsoid,
+        GAConfig(max_evaluations=6000),
+        ESConfig(),
+        np.random.default_rng(1),
+    )
     start = -ellipsoid(np.zeros((1, 1, n))).values[0]
     assert -res.best["fitness"] < 5e-4 * start
 

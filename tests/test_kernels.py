@@ -26,8 +26,7 @@ def test_splat_is_the_distance_to_the_nearest_point_within_its_radius() -> None:
     rows, cols = np.mgrid[0:30, 0:30]
     centres = np.stack([cols + 0.5, rows + 0.5], -1).reshape(-1, 1, 2)
     d = np.abs(centres - pts[None])  # cells within the splat's square of a point
-    inside = (np.floor(pts)[None] - 4 <= centres - 0.5) & (centres - 0.5 <= np.floor(pts)[None]
-                                                           + 4)
+    inside = (np.floor(pts)[None] - 4 <= centres - 0.5) & (centres - 0.5 <= np.floor(pts)[None] + 4)
     dist = np.where(inside.all(-1), np.hypot(d[..., 0], d[..., 1]) * 0.05, 10.0)
     np.testing.assert_allclose(field.ravel(), dist.min(1), rtol=1e-6)
 
@@ -36,8 +35,7 @@ def test_scores_are_the_mean_likelihood_of_the_nearest_cells() -> None:
     rng = np.random.default_rng(2)
     f = _field(rng)
     pts = rng.uniform(-2, 2, (150, 2))
-    poses = np.column_stack([rng.uniform(2, 4, 60), rng.uniform(0, 2, 60),
-                             rng.uniform(-3, 3, 60)])
+    poses = np.column_stack([rng.uniform(2, 4, 60), rng.uniform(0, 2, 60), rng.uniform(-3, 3, 60)])
     got = score_poses(f.values, f.origin, f.res, f.sigma, poses, pts)
     want = []
     for x, y, t in poses:
@@ -50,16 +48,18 @@ def test_scores_are_the_mean_likelihood_of_the_nearest_cells() -> None:
     np.testing.assert_allclose(got, want, atol=2e-6)  # the tabulated exp
     # with the motion prior, from offsets
     centre, prior = np.array([3.0, 1.0, 0.2]), np.array([3.1, 0.9, 0.1])
-    placed, scored = score_offsets(f.values, f.origin, f.res, f.sigma, centre, poses - centre,
-                                   pts, prior, 2.0, 3.0)
+    placed, scored = score_offsets(
+        f.values, f.origin, f.res, f.sigma, centre, poses - centre, pts, prior, 2.0, 3.0
+    )
     np.testing.assert_allclose(placed, poses)
     dth = np.arctan2(np.sin(poses[:, 2] - 0.1), np.cos(poses[:, 2] - 0.1))
     pen = 2.0 * ((poses[:, 0] - 3.1) ** 2 + (poses[:, 1] - 0.9) ** 2) + 3.0 * dth**2
     np.testing.assert_allclose(scored, got - pen, atol=1e-12)
 
 
-def _densify_reference(points: np.ndarray, step: float, gap: float, max_gap: float,
-                       tol: float) -> np.ndarray:
+def _densify_reference(
+    points: np.ndarray, step: float, gap: float, max_gap: float, tol: float
+) -> np.ndarray:
     """Points every ``step`` on joined segments, written out segment by segment."""
     out = [p for p in points]
     for i in range(len(points) - 1):
@@ -69,8 +69,12 @@ def _densify_reference(points: np.ndarray, step: float, gap: float, max_gap: flo
         if not join and 1 <= i <= len(points) - 3 and length < max_gap and max_gap > gap:
             u = (b - a) / length
             p, q = points[i - 1] - a, points[i + 2] - b
-            join = (abs(u[0] * p[1] - u[1] * p[0]) <= tol and abs(u[0] * q[1] - u[1] * q[0])
-                    <= tol and u @ p < 0 and u @ q > 0)
+            join = (
+                abs(u[0] * p[1] - u[1] * p[0]) <= tol
+                and abs(u[0] * q[1] - u[1] * q[0]) <= tol
+                and u @ p < 0
+                and u @ q > 0
+            )
         if join:
             n = int(np.ceil(length / step))
             out += [a + j / n * (b - a) for j in range(n)]

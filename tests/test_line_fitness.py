@@ -40,8 +40,11 @@ def test_rigid_motion_of_the_whole_path_barely_changes_the_score(route):
 def test_truth_scores_far_above_odometry_and_perturbed_paths(offices):
     sim, fit = offices
     rng = np.random.default_rng(0)
-    noisy = geometry.integrate(sim.truth[0], geometry.increments(sim.truth)
-                               + rng.normal(0, [0.002, 0.002, 0.003], (len(sim.truth) - 1, 3)))
+    noisy = geometry.integrate(
+        sim.truth[0],
+        geometry.increments(sim.truth)
+        + rng.normal(0, [0.002, 0.002, 0.003], (len(sim.truth) - 1, 3)),
+    )
     v = fit(np.stack([sim.truth, noisy, sim.log.odom])).values
     assert v[0] > v[1] > v[2]
     assert v[0] > 2 * v[2]
@@ -60,16 +63,22 @@ def test_a_wall_along_x_is_one_line_whichever_way_its_orientation_wraps(offices)
 
 def test_merging_consecutive_scans_keeps_the_ranking_with_a_sixth_of_the_primitives(offices):
     sim, merged = offices
-    single = line_fitness(sim.log, RunConfig(method="lbgaom",
-                                             lbgaom={"merge_scans": 1}))[0]
+    single = line_fitness(sim.log, RunConfig(method="lbgaom", lbgaom={"merge_scans": 1}))[0]
     assert single.primitives == single.n_segments  # nothing merged: one primitive per segment
     assert merged.primitives < 0.2 * single.primitives  # measured 305 of 1984
     assert merged.seg[:, 6].sum() == pytest.approx(single.total_length)  # no length lost
     rng = np.random.default_rng(1)
-    paths = np.stack([sim.truth, sim.log.odom] + [
-        geometry.integrate(sim.truth[0], geometry.increments(sim.truth)
-                           + rng.normal(0, [0.003, 0.003, 0.004], (len(sim.truth) - 1, 3)))
-        for _ in range(3)])
+    paths = np.stack(
+        [sim.truth, sim.log.odom]
+        + [
+            geometry.integrate(
+                sim.truth[0],
+                geometry.increments(sim.truth)
+                + rng.normal(0, [0.003, 0.003, 0.004], (len(sim.truth) - 1, 3)),
+            )
+            for _ in range(3)
+        ]
+    )
     a, b = merged(paths).values, single(paths).values
     np.testing.assert_allclose(a, b, rtol=0.15)  # measured: within 14 % (the truth's)
     assert np.array_equal(np.argsort(a), np.argsort(b))  # the same ranking of paths

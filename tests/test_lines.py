@@ -26,8 +26,13 @@ def polygon_ranges(vertices: np.ndarray, angles: np.ndarray, max_range: float) -
 
 def scan_log(ranges: np.ndarray, angles: np.ndarray, max_range: float) -> Log:
     n = len(ranges)
-    return Log(times=np.arange(n, dtype=float), ranges=ranges, angles=angles,
-               odom=np.zeros((n, 3)), max_range=max_range)
+    return Log(
+        times=np.arange(n, dtype=float),
+        ranges=ranges,
+        angles=angles,
+        odom=np.zeros((n, 3)),
+        max_range=max_range,
+    )
 
 
 ROOM = np.array([[-2.0, -1.5], [3.0, -1.5], [3.0, 2.5], [-2.0, 2.5]])  # walls of a room
@@ -51,8 +56,15 @@ def test_square_room_gives_its_walls(sigma):
             assert ok.any(), (r, a)
         # endpoints lie near the room's corners or the seam, within 5 cm of the walls
         ends = np.concatenate([segs[:, [X1, Y1]], segs[:, [X2, Y2]]])
-        dist = np.min([np.abs(ends[:, 0] - 3.0), np.abs(ends[:, 0] + 2.0),
-                       np.abs(ends[:, 1] - 2.5), np.abs(ends[:, 1] + 1.5)], axis=0)
+        dist = np.min(
+            [
+                np.abs(ends[:, 0] - 3.0),
+                np.abs(ends[:, 0] + 2.0),
+                np.abs(ends[:, 1] - 2.5),
+                np.abs(ends[:, 1] + 1.5),
+            ],
+            axis=0,
+        )
         assert np.all(dist < 0.05)
         assert segs[:, NPTS].sum() > 0.9 * len(angles)
 
@@ -62,7 +74,8 @@ def test_corner_endpoints_within_tolerance():
     angles = np.radians(np.arange(-90, 90.5, 0.5))
     poly = np.array([[-5.0, -5.0], [2.0, -5.0], [2.0, 1.0], [-5.0, 1.0]])
     ranges = polygon_ranges(poly, angles, 20.0)[None] + np.random.default_rng(1).normal(
-        0, 0.01, (1, len(angles)))
+        0, 0.01, (1, len(angles))
+    )
     segs = extract_lines(scan_log(ranges, angles, 20.0)).of_scan(0)
     ends = np.concatenate([segs[:, [X1, Y1]], segs[:, [X2, Y2]]])
     assert np.min(np.hypot(*(ends - [2.0, 1.0]).T)) < 0.06

@@ -31,9 +31,13 @@ def test_round_trip_and_top_row_is_highest_y(tmp_path):
 def test_grid_sized_from_far_data_marks_wall():
     # robot near x = 555 m facing a wall 2 m ahead; beams straight along x
     n = 20
-    log = Log(times=np.arange(n, dtype=float), ranges=np.full((n, 3), 2.0),
-              angles=np.array([-0.01, 0.0, 0.01]), odom=np.tile([555.0, 0.0, 0.0], (n, 1)),
-              max_range=10.0)
+    log = Log(
+        times=np.arange(n, dtype=float),
+        ranges=np.full((n, 3), 2.0),
+        angles=np.array([-0.01, 0.0, 0.01]),
+        odom=np.tile([555.0, 0.0, 0.0], (n, 1)),
+        max_range=10.0,
+    )
     cfg = GridConfig(resolution=0.05)
     grid = OccupancyGrid.from_log(log, log.odom, cfg)
     assert grid.hits.shape[1] < 200  # not sized from the origin

@@ -53,8 +53,10 @@ def test_relations_file_errors(tmp_path):
         read_relations(p)
 
 
-@pytest.mark.parametrize("name, mean, std", [("intel", 7.378, 14.347), ("aces", 0.549, 2.682),
-                                             ("mit-csail", 1.681, 5.294)])
+@pytest.mark.parametrize(
+    "name, mean, std",
+    [("intel", 7.378, 14.347), ("aces", 0.549, 2.682), ("mit-csail", 1.681, 5.294)],
+)
 def test_raw_odometry_figures_of_datasets_readme(datasets, name, mean, std):
     log = read_carmen(datasets / f"{name}.clf.gz")
     m = relations_error(log.times, log.odom, read_relations(datasets / f"{name}.relations"))

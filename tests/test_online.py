@@ -84,7 +84,7 @@ def test_matcher_recovers_a_known_offset():
 def square(n_side: int = 10) -> np.ndarray:
     """True poses on a 4 m square, counter-clockwise."""
     steps = np.tile([0.4, 0.0, 0.0], (4 * n_side, 1))
-    steps[n_side - 1::n_side, 2] = np.pi / 2
+    steps[n_side - 1 :: n_side, 2] = np.pi / 2
     return geometry.integrate(np.zeros(3), steps[:-1])
 
 
@@ -99,8 +99,9 @@ def test_robust_loop_closure_survives_a_wrong_constraint(robust, k):
     wrong = (5, 25)  # a closure between opposite sides of the square
 
     def solve(kind: str, k: float, with_wrong: bool) -> float:
-        g = PoseGraph(truth[0], np.array([0.02, 0.02, 0.005]), np.array([0.05, 0.05, 0.02]),
-                      kind, k)
+        g = PoseGraph(
+            truth[0], np.array([0.02, 0.02, 0.005]), np.array([0.05, 0.05, 0.02]), kind, k
+        )
         for r in drift:
             g.add_node(r, geometry.compose(g.pose(g.n - 1), r))
         for i, j in right:
@@ -126,8 +127,12 @@ def test_bad_input_is_counted_and_every_scan_gets_a_pose():
     lg.ranges = lg.ranges.copy()
     lg.ranges[150] = 0.0  # no valid reading
     chk = check_input(lg, OnlineConfig())
-    assert chk.counts == {"time_backwards": 1, "odometry_jumps": 1, "empty_scans": 1,
-                          "bad_odometry": 0}
+    assert chk.counts == {
+        "time_backwards": 1,
+        "odometry_jumps": 1,
+        "empty_scans": 1,
+        "bad_odometry": 0,
+    }
     poses, info = run_online(lg, RunConfig())
     assert poses.shape == (300, 3) and np.isfinite(poses).all()
     assert len(info["warnings"]) == 3
@@ -171,8 +176,18 @@ def test_skipped_scans_are_matched_to_the_final_map():
     idx = np.arange(0, 60, 2)  # the processed scans; the odd ones were skipped
     ends, hits = zip(*(beam_ends(log, int(i), 0.1, 30.0) for i in idx), strict=True)
     fields = []
-    done = rematch(truth[idx], list(ends), list(hits), 0.05, 0.05, 0.0, 0.0, 10, 1,
-                   lambda f, o: fields.append((f, o)))
+    done = rematch(
+        truth[idx],
+        list(ends),
+        list(hits),
+        0.05,
+        0.05,
+        0.0,
+        0.0,
+        10,
+        1,
+        lambda f, o: fields.append((f, o)),
+    )
     assert len(fields) == 1
     odd = idx + 1
     guess = truth[odd] + [0.05, -0.04, 0.015]  # interpolation off by 6 cm and 0.9 deg
@@ -224,8 +239,10 @@ def test_same_result_from_carmen_and_a_converted_bag(cli, tmp_path):
             assert r.returncode == 0, r.stderr
             outs.append(read_tum(out / "trajectory.tum"))
         assert len(outs[0]) == len(outs[1]) == n
-        errors[method] = [metrics.trajectory_error(o.times, o.poses, log.times[:n], truth[:n])[0]
-                          ["ate_rmse"] for o in outs]
+        errors[method] = [
+            metrics.trajectory_error(o.times, o.poses, log.times[:n], truth[:n])[0]["ate_rmse"]
+            for o in outs
+        ]
     hom = errors["hom"]
     assert max(hom) < 0.2 * min(errors["odometry"])  # both runs correct the drift ...
     assert abs(hom[0] - hom[1]) < 0.25 * min(hom) + 0.005  # ... equally well

@@ -126,9 +126,9 @@ def test_decode_is_the_integral_of_the_corrected_increments():
     corrected = np.broadcast_to(chrom.steps, (7, *chrom.steps.shape)).copy()
     corrected[..., :2] *= scale[..., None]
     corrected[..., 2] += genes[:, 1::2][:, chrom.segment] * chrom.share
-    np.testing.assert_allclose(chrom.decode(genes), geometry.integrate(chrom.start, corrected),
-                               atol=1e-9)
-
+    np.testing.assert_allclose(
+        chrom.decode(genes), geometry.integrate(chrom.start, corrected), atol=1e-9
+    )
 
 
 def test_genes_of_a_decoded_path_are_its_genes():
@@ -142,6 +142,7 @@ def test_genes_of_a_decoded_path_are_its_genes():
     genes = rng.uniform(-3, 3, chrom.n_genes) * chrom.bounds
     np.testing.assert_allclose(chrom.genes_of(chrom.decode(genes)[0]), genes, atol=1e-9)
     np.testing.assert_allclose(chrom.genes_of(odom), 0.0, atol=1e-9)
+
 
 def test_an_initial_population_hook_replaces_the_random_start():
     chrom, fitness = _toy()

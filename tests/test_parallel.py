@@ -72,9 +72,24 @@ def test_threads_setting_is_clamped_to_what_numba_may_use():
 
 def run_with(cli_dir: Path, log: Path, cores: int, out: Path) -> dict:
     env = {**os.environ, "NUMBA_NUM_THREADS": str(cores)}
-    r = subprocess.run([sys.executable, "-m", "evoslam.cli", "run", str(log), "--out", str(out),
-                        "--threads", str(cores)],
-                       capture_output=True, text=True, env=env, cwd=cli_dir, check=False)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "evoslam.cli",
+            "run",
+            str(log),
+            "--out",
+            str(out),
+            "--threads",
+            str(cores),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=cli_dir,
+        check=False,
+    )
     assert r.returncode == 0, r.stderr
     return json.loads((out / "metrics.json").read_text())
 
@@ -130,8 +145,10 @@ def test_a_finished_submap_packs_small_and_unpacks_to_its_fields():
     full = sm.fine.values.nbytes + sm.coarse.values.nbytes + sm.free.nbytes + sm.known.nbytes
     assert p.nbytes < 0.3 * full
     back = p.unpack()
-    for mine, theirs, step in ((back.fine, sm.fine, p.fine_step),
-                               (back.coarse, sm.coarse, p.coarse_step)):
+    for mine, theirs, step in (
+        (back.fine, sm.fine, p.fine_step),
+        (back.coarse, sm.coarse, p.coarse_step),
+    ):
         assert mine.values.dtype == np.float32 and mine.sigma == theirs.sigma
         assert np.abs(mine.values - theirs.values).max() <= 0.51 * step + 1e-7
         np.testing.assert_array_equal(mine.origin, theirs.origin)
@@ -180,8 +197,13 @@ except parallel.WorkerError as exc:
 def test_a_dead_graph_process_is_an_error_and_the_run_still_exits(tmp_path, when):
     script = tmp_path / "dead.py"
     script.write_text(DEAD_BACK)
-    r = subprocess.run([sys.executable, str(script), when], capture_output=True, text=True,
-                       timeout=120, check=False)
+    r = subprocess.run(
+        [sys.executable, str(script), when],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert r.returncode == 0, r.stderr
     assert "raised: the graph process died" in r.stdout
 
@@ -196,8 +218,10 @@ def test_an_error_in_the_graph_process_reaches_the_main_process(monkeypatch):
             raise ValueError("bad step 40")
 
     monkeypatch.setattr(back.Back, "step", fail)  # the fork inherits it
-    with (pytest.raises(parallel.WorkerError, match="ValueError: bad step 40"),
-          back.Forked(RunConfig()) as b):
+    with (
+        pytest.raises(parallel.WorkerError, match="ValueError: bad step 40"),
+        back.Forked(RunConfig()) as b,
+    ):
         for k in range(2000):
             b.send(back.Step(k, np.zeros(3), None, np.zeros((10, 2))))
         b.end()

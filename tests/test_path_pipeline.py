@@ -22,13 +22,30 @@ def thesis3(tmp_path_factory):
 
 def test_ga_layer2_halves_odometry_ate(cli, thesis3, tmp_path):
     ga, odo = tmp_path / "R", tmp_path / "O"
-    r = cli("run", thesis3 / "log.clf", "--pipeline", "path", "--method", "ga", "--layer", "2",
-            "--seed", "1", "--out", ga)
+    r = cli(
+        "run",
+        thesis3 / "log.clf",
+        "--pipeline",
+        "path",
+        "--method",
+        "ga",
+        "--layer",
+        "2",
+        "--seed",
+        "1",
+        "--out",
+        ga,
+    )
     assert r.returncode == 0, r.stderr
     assert {"history.csv", "convergence.png", "map.png", "trajectory.tum"} <= {
-        p.name for p in ga.iterdir()}
-    assert cli("run", thesis3 / "log.clf", "--pipeline", "path", "--method", "odometry",
-               "--out", odo).returncode == 0
+        p.name for p in ga.iterdir()
+    }
+    assert (
+        cli(
+            "run", thesis3 / "log.clf", "--pipeline", "path", "--method", "odometry", "--out", odo
+        ).returncode
+        == 0
+    )
     ate = {}
     for name, folder in (("ga", ga), ("odometry", odo)):
         e = cli("eval", folder, "--truth", thesis3 / "truth.tum", "--json")
@@ -47,33 +64,51 @@ def test_same_seed_same_history_through_cli(cli, thesis3, tmp_path):
     outs = []
     for i in range(2):
         out = tmp_path / f"R{i}"
-        r = cli("run", thesis3 / "log.clf", "--pipeline", "path", "--method", "ga",
-                "--generations", "4",
-                "--population", "10", "--seed", "9", "--out", out)
+        r = cli(
+            "run",
+            thesis3 / "log.clf",
+            "--pipeline",
+            "path",
+            "--method",
+            "ga",
+            "--generations",
+            "4",
+            "--population",
+            "10",
+            "--seed",
+            "9",
+            "--out",
+            out,
+        )
         assert r.returncode == 0, r.stderr
         outs.append((out / "history.csv").read_text())
     assert outs[0] == outs[1]
 
 
-@pytest.mark.parametrize("flags, match", [
-    (["--p-mutation", "1.5"], "p_mutation"),
-    (["--p-crossover", "-0.1"], "p_crossover"),
-    (["--q", "50", "--population", "10"], "q = 50 is larger than the population"),
-    (["--generations", "0"], "generations"),
-    (["--layer", "3"], "layer"),
-])
+@pytest.mark.parametrize(
+    "flags, match",
+    [
+        (["--p-mutation", "1.5"], "p_mutation"),
+        (["--p-crossover", "-0.1"], "p_crossover"),
+        (["--q", "50", "--population", "10"], "q = 50 is larger than the population"),
+        (["--generations", "0"], "generations"),
+        (["--layer", "3"], "layer"),
+    ],
+)
 def test_invalid_ga_parameters_fail_before_work(cli, thesis3, tmp_path, flags, match):
     out = tmp_path / "R"
-    r = cli("run", thesis3 / "log.clf", "--pipeline", "path", "--method", "ga", *flags,
-            "--out", out)
+    r = cli(
+        "run", thesis3 / "log.clf", "--pipeline", "path", "--method", "ga", *flags, "--out", out
+    )
     assert r.returncode == 2 and match in r.stderr and "Traceback" not in r.stderr
     assert not out.exists()
 
 
 def test_log_too_short_to_segment(cli, tmp_path):
     p = tmp_path / "short.clf"
-    p.write_text("".join(f"FLASER 3 1 2 3 {0.1 * i} 0 0 {0.1 * i} 0 0 {i}.0 h {i}.0\n"
-                         for i in range(5)))
+    p.write_text(
+        "".join(f"FLASER 3 1 2 3 {0.1 * i} 0 0 {0.1 * i} 0 0 {i}.0 h {i}.0\n" for i in range(5))
+    )
     r = cli("run", p, "--pipeline", "path", "--method", "ga", "--out", tmp_path / "R")
     assert r.returncode == 2 and "too short for two segments" in r.stderr
     assert f"{p}" in r.stderr
@@ -81,8 +116,10 @@ def test_log_too_short_to_segment(cli, tmp_path):
 
 def test_config_file_and_flags_precedence(tmp_path):
     f = tmp_path / "c.toml"
-    f.write_text("pipeline = 'path'\nmethod = 'ga'\n[ga]\npopulation = 20\ngenerations = 5\n"
-                 "[fitness]\nlayer = 1\n")
+    f.write_text(
+        "pipeline = 'path'\nmethod = 'ga'\n[ga]\npopulation = 20\ngenerations = 5\n"
+        "[fitness]\nlayer = 1\n"
+    )
     cfg = load_config(RunConfig, f, {"ga": {"generations": 7}})
     assert (cfg.ga.population, cfg.ga.generations, cfg.fitness.layer) == (20, 7, 1)
     f.write_text("[ga]\npopulaton = 20\n")
@@ -95,9 +132,18 @@ def test_config_file_and_flags_precedence(tmp_path):
 @pytest.mark.parametrize("method", ["hom", "rmhc", "pf", "de", "lbgaom"])
 def test_every_path_method_runs_through_the_cli(cli, thesis3, tmp_path, method):
     out = tmp_path / method
-    r = cli("run", thesis3 / "log.clf", "--pipeline", "path", "--method", method,
-            "--max-evaluations", "1000",
-            "--out", out)
+    r = cli(
+        "run",
+        thesis3 / "log.clf",
+        "--pipeline",
+        "path",
+        "--method",
+        method,
+        "--max-evaluations",
+        "1000",
+        "--out",
+        out,
+    )
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "metrics.json").read_text())
     # the PF uses whole rounds of particles × segments that fit the budget
@@ -108,8 +154,20 @@ def test_every_path_method_runs_through_the_cli(cli, thesis3, tmp_path, method):
 
 def test_lbgaom_reports_its_lines(cli, thesis3, tmp_path):
     out = tmp_path / "L"
-    r = cli("run", thesis3 / "log.clf", "--pipeline", "path", "--method", "lbgaom",
-            "--mutation", "hom", "--max-evaluations", "600", "--out", out)
+    r = cli(
+        "run",
+        thesis3 / "log.clf",
+        "--pipeline",
+        "path",
+        "--method",
+        "lbgaom",
+        "--mutation",
+        "hom",
+        "--max-evaluations",
+        "600",
+        "--out",
+        out,
+    )
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "metrics.json").read_text())
     assert m["line_segments"] > 4 * m["scans"] and m["scans_without_lines"] == 0
@@ -123,8 +181,7 @@ def test_lbgaom_gets_a_larger_population_and_budget_unless_they_are_set():
     from evoslam.config import LBGAOM_EVALUATIONS, LBGAOM_POPULATION, RunConfig, to_toml_dict
 
     cfg = RunConfig(pipeline="path", method="lbgaom")
-    assert (cfg.ga.population, cfg.ga.max_evaluations) == (LBGAOM_POPULATION,
-                                                           LBGAOM_EVALUATIONS)
+    assert (cfg.ga.population, cfg.ga.max_evaluations) == (LBGAOM_POPULATION, LBGAOM_EVALUATIONS)
     again = RunConfig.model_validate(to_toml_dict(cfg))  # a saved config.toml reproduces it
     assert again.ga == cfg.ga
     mine = RunConfig(pipeline="path", method="lbgaom", ga={"population": 40, "generations": 80})

@@ -39,8 +39,10 @@ def interlaced_text(n_lines: int = 8, kind: str = "ROBOTLASER1") -> str:
         r = np.where(np.abs(a) < 1.2, 2.0 / np.cos(a), 81.91)
         ranges = " ".join(f"{v:.3f}" for v in r)
         t = 10.0 + 0.2 * j
-        head = (f"{kind} 0 {start:.6f} {math.pi:.6f} {math.radians(1.0):.6f} 81.910000 0.01 0 "
-                f"{n} {ranges} 0")
+        head = (
+            f"{kind} 0 {start:.6f} {math.pi:.6f} {math.radians(1.0):.6f} 81.910000 0.01 0 "
+            f"{n} {ranges} 0"
+        )
         if kind == "ROBOTLASER1":
             pose = f"{0.1 * j:.6f} 0.000000 0.000000"
             out.append(f"{head} {pose} {pose} 0 0 0 0 0 {t:.6f} laptop {t:.6f}")
@@ -52,12 +54,23 @@ def interlaced_text(n_lines: int = 8, kind: str = "ROBOTLASER1") -> str:
 
 def per_scan_log(n: int = 12) -> Log:
     """A per-scan log with a non-zero laser mounting: the interlaced layout, ranges 1..5 m."""
-    rows = [math.radians(INTERLACED_STARTS[j % 4]) + np.arange(INTERLACED_COUNTS[j % 4])
-            * math.radians(1.0) for j in range(n)]
+    rows = [
+        math.radians(INTERLACED_STARTS[j % 4])
+        + np.arange(INTERLACED_COUNTS[j % 4]) * math.radians(1.0)
+        for j in range(n)
+    ]
     rng = np.random.default_rng(3)
-    scans = [Scan(0.5 * j, np.round(rng.uniform(1.0, 5.0, len(a)), 3), a,
-                  np.array([0.2 * j, 0.1 * j, 0.05 * j]), 30.0, np.array([0.1, 0.02, 0.03]))
-             for j, a in enumerate(rows)]
+    scans = [
+        Scan(
+            0.5 * j,
+            np.round(rng.uniform(1.0, 5.0, len(a)), 3),
+            a,
+            np.array([0.2 * j, 0.1 * j, 0.05 * j]),
+            30.0,
+            np.array([0.1, 0.02, 0.03]),
+        )
+        for j, a in enumerate(rows)
+    ]
     return Log.from_scans(scans, source="hand-made")
 
 
@@ -87,6 +100,7 @@ def phase_heading_spread(poses: np.ndarray, truth: np.ndarray) -> float:
 
 
 # --- reading ------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("kind", ["ROBOTLASER1", "RAWLASER1"])
 def test_interlaced_carmen_log_is_read_with_each_lines_angles(tmp_path, cli, kind):
@@ -130,8 +144,11 @@ def test_flaser_lines_of_different_counts_stay_an_error(tmp_path):
     line = "FLASER {n} {r} 0 0 0 0 0 0 {t} h {t}\n"
     p = tmp_path / "f.clf"
     p.write_text(line.format(n=3, r="1 2 3", t=1) + line.format(n=2, r="1 2", t=2))
-    with pytest.raises(InputError, match=r":2: FLASER has 2 readings, expected 3 .*carry no "
-                                         r"beam angles"):
+    with pytest.raises(
+        InputError,
+        match=r":2: FLASER has 2 readings, expected 3 .*carry no "
+        r"beam angles",
+    ):
         read_carmen(p)
 
 
@@ -154,6 +171,7 @@ def test_max_range_inference_ignores_nan():
 
 
 # --- the Log model ------------------------------------------------------------------------------
+
 
 def test_log_model_per_scan_table():
     log = per_scan_log(12)
@@ -218,6 +236,7 @@ def test_lines_follow_each_scans_angles(tmp_path, cli):
 
 # --- writing and converting ---------------------------------------------------------------------
 
+
 def test_carmen_writer_keeps_per_scan_angles(tmp_path):
     log = per_scan_log(12)
     out = tmp_path / "w.clf"
@@ -268,6 +287,7 @@ def test_convert_carmen_bag_carmen_keeps_per_scan_angles(cli, sim_folder, tmp_pa
 
 # --- the simulator ------------------------------------------------------------------------------
 
+
 def test_simulated_interlace_gives_the_sick_layout(interlaced_sim):
     log, _ = interlaced_sim
     assert log.per_scan_geometry
@@ -275,8 +295,9 @@ def test_simulated_interlace_gives_the_sick_layout(interlaced_sim):
     np.testing.assert_allclose(np.degrees(log.angles[:8, 0]), INTERLACED_STARTS * 2, atol=1e-9)
     np.testing.assert_array_equal(log.angles[0], beam_angles(math.pi, 181))
     assert np.nanmax(log.angles) <= math.pi / 2 + 1e-9
-    np.testing.assert_allclose(np.nanmax(log.angles[1:4], axis=1),
-                               np.radians([89.25, 89.5, 89.75]), atol=1e-12)
+    np.testing.assert_allclose(
+        np.nanmax(log.angles[1:4], axis=1), np.radians([89.25, 89.5, 89.75]), atol=1e-12
+    )
     assert np.isnan(log.ranges[1:4, 180]).all() and not np.isnan(log.ranges[:, :180]).any()
     # one generator in a fixed order: the scans of phase 0 equal the non-interlaced log's
     plain = simulate(load_world("thesis"), SimConfig(), 1).log
@@ -309,6 +330,7 @@ def test_simulate_cli_writes_robotlaser1_with_interlace(cli, tmp_path):
 
 # --- mapping ------------------------------------------------------------------------------------
 
+
 def test_online_run_maps_an_interlaced_log(cli, interlaced_sim, sim_folder, tmp_path):
     log, truth = interlaced_sim
     out = tmp_path / "R"
@@ -323,8 +345,17 @@ def test_online_run_maps_an_interlaced_log(cli, interlaced_sim, sim_folder, tmp_
     right = phase_heading_spread(est.poses, truth)
     # the same ranges with the first scan's angles forced on every scan: each phase's scans
     # are matched turned by its start-angle error
-    wrong_log = Log(log.times, log.ranges, log.angles[0], log.odom, log.max_range,
-                    log.laser_pose, log.odometry, log.source, log.fov)
+    wrong_log = Log(
+        log.times,
+        log.ranges,
+        log.angles[0],
+        log.odom,
+        log.max_range,
+        log.laser_pose,
+        log.odometry,
+        log.source,
+        log.fov,
+    )
     poses, _ = run_online(wrong_log, RunConfig(seed=1))
     wrong = phase_heading_spread(poses, truth)
     assert right < 0.15 and wrong > 0.5, (right, wrong)  # measured 0.02° and 0.74°
@@ -332,12 +363,25 @@ def test_online_run_maps_an_interlaced_log(cli, interlaced_sim, sim_folder, tmp_
 
 def test_path_pipeline_runs_on_an_interlaced_log(cli, sim_folder, tmp_path):
     out = tmp_path / "P"
-    r = cli("run", sim_folder / "log.clf", "--pipeline", "path", "--method", "ga",
-            "--generations", "2", "--population", "6", "--seed", "1", "--out", out)
+    r = cli(
+        "run",
+        sim_folder / "log.clf",
+        "--pipeline",
+        "path",
+        "--method",
+        "ga",
+        "--generations",
+        "2",
+        "--population",
+        "6",
+        "--seed",
+        "1",
+        "--out",
+        out,
+    )
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "metrics.json").read_text())
     assert m["evaluations"] > 0 and np.isfinite(m["fitness"]["fitness"])
     corrected = read_carmen(out / "corrected.clf")
     assert corrected.per_scan_geometry
-    np.testing.assert_allclose(corrected.odom, read_tum(out / "trajectory.tum").poses,
-                               atol=1e-5)
+    np.testing.assert_allclose(corrected.odom, read_tum(out / "trajectory.tum").poses, atol=1e-5)

@@ -12,9 +12,16 @@ def test_paths_and_profiles_figure_is_a_png_of_both_panels(tmp_path):
     t = np.linspace(0, 2 * np.pi, 50)
     truth = np.c_[3 + np.cos(t), 2 + np.sin(t), t]
     out = tmp_path / "f.png"
-    plot_paths_and_profiles(out, img, truth, {"a": truth + 0.05, "b": truth - 0.05},
-                            np.arange(0, 50, 5), {"a": np.ones(10), "b": np.arange(10.0)},
-                            "error", "title")
+    plot_paths_and_profiles(
+        out,
+        img,
+        truth,
+        {"a": truth + 0.05, "b": truth - 0.05},
+        np.arange(0, 50, 5),
+        {"a": np.ones(10), "b": np.arange(10.0)},
+        "error",
+        "title",
+    )
     with Image.open(out) as im:
         w, h = im.size
     assert w > 1.5 * h  # two panels side by side

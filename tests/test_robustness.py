@@ -45,8 +45,9 @@ def result(name: str, faults_: tuple = (), online: tuple = (), seed: int = 1) ->
 
 def odometry_ate(name: str) -> float:
     sim = world(name)
-    return metrics.trajectory_error(sim.log.times, sim.log.odom, sim.log.times,
-                                    sim.truth)[0]["ate_rmse"]
+    return metrics.trajectory_error(sim.log.times, sim.log.odom, sim.log.times, sim.truth)[0][
+        "ate_rmse"
+    ]
 
 
 UNJ = tuple(UNJUDGED.items())
@@ -153,8 +154,9 @@ def test_a_corridor_match_is_unconstrained_along_the_corridor_only():
     values = np.minimum(np.abs(np.abs(ys) - 1.27), cap).astype(np.float32)
     fld = Field(np.repeat(values[:, None], 400, axis=1), np.array([-10.0, -1.5]), res, 0.1)
     x = np.linspace(-5, 5, 80)
-    pts = np.concatenate([np.stack([x, np.full(80, 1.27)], 1),
-                          np.stack([x, np.full(80, -1.27)], 1)])
+    pts = np.concatenate(
+        [np.stack([x, np.full(80, 1.27)], 1), np.stack([x, np.full(80, -1.27)], 1)]
+    )
     q = assess(fld, pts, np.zeros(3), 0.02, 10.0, np.full(3, 0.005), (0.3, 0.1), 0.1)
     assert abs(q.weak[0]) > 0.99 and q.sigma_weak > 10  # x: no information
     assert np.sqrt(q.cov[1, 1]) < 0.02 and q.sigma_theta < 0.02  # y and heading: held
@@ -217,12 +219,10 @@ def test_marginals_of_unsolved_nodes_follow_the_edges():
     g = chain(10)
     step = np.array([0.5, 0.0, 0.1])
     for _ in range(5):  # five nodes iSAM2 does not hold yet
-        g.add_node(step, geometry.compose(g.pose(g.n - 1), step),
-                   np.diag([0.02, 0.02, 0.01]) ** 2)
+        g.add_node(step, geometry.compose(g.pose(g.n - 1), step), np.diag([0.02, 0.02, 0.01]) ** 2)
     carried = g.marginal(g.n - 1)
     g.update()
-    np.testing.assert_allclose(carried, g.isam.marginalCovariance(g.n - 1), rtol=1e-6,
-                               atol=1e-12)
+    np.testing.assert_allclose(carried, g.isam.marginalCovariance(g.n - 1), rtol=1e-6, atol=1e-12)
 
 
 def test_point_to_line_icp_recovers_a_known_motion():
@@ -230,14 +230,17 @@ def test_point_to_line_icp_recovers_a_known_motion():
 
     sim = world("room")
     i = 100
-    pts = [np.stack([r * np.cos(a), r * np.sin(a)], 1)
-           for r, a in ((sim.log.ranges[j], sim.log.scan_angles(j)) for j in (i, i + 2))]
+    pts = [
+        np.stack([r * np.cos(a), r * np.sin(a)], 1)
+        for r, a in ((sim.log.ranges[j], sim.log.scan_angles(j)) for j in (i, i + 2))
+    ]
     pts = [p[np.isfinite(p).all(1) & (np.hypot(*p.T) < 9.9)] for p in pts]
     truth = geometry.relative(sim.truth[i], sim.truth[i + 2])
     ref, th = _order(pts[0], np.zeros(3))
     init = truth + np.array([0.05, -0.04, 0.03])
-    pose, _, _, m = pl_icp(ref, th, np.zeros(3), np.ascontiguousarray(pts[1]), init, 15, 0.3,
-                           0.1, 0.5, 6, 0.03)
+    pose, _, _, m = pl_icp(
+        ref, th, np.zeros(3), np.ascontiguousarray(pts[1]), init, 15, 0.3, 0.1, 0.5, 6, 0.03
+    )
     assert m > 50
     assert np.hypot(*(pose - truth)[:2]) < 0.01 and abs(pose[2] - truth[2]) < 0.003
 
@@ -253,7 +256,12 @@ def test_run_reports_faults_and_judgement(cli, tmp_path):
     m = json.loads((tmp_path / "R" / "metrics.json").read_text())
     assert m["faults"]["dropout"] == 0.1 and len(m["faults"]["slip_bursts"]) == 2
     assert m["faults"]["false_loops_injected"] >= 1 and m["faults"]["false_loops_accepted"] == 0
-    assert {"front_ok", "front_degenerate", "front_rescued", "front_fallback",
-            "loops_inconsistent"} <= set(m)
+    assert {
+        "front_ok",
+        "front_degenerate",
+        "front_rescued",
+        "front_fallback",
+        "loops_inconsistent",
+    } <= set(m)
     bad = cli("run", clf, "--out", tmp_path / "P", "--config", cfg, "--pipeline", "path")
     assert bad.returncode == 2 and "false_loops" in bad.stderr and "Traceback" not in bad.stderr

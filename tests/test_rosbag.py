@@ -29,9 +29,15 @@ def make_log(odom_start: int = 0) -> Log:
     stream = OdometryStream(ot[odom_start:], poses[odom_start:])
     ranges = rng.uniform(0.5, 10.0, (N, B))
     ranges[:, ::7] = MAX_RANGE  # no returns
-    return Log(times=times, ranges=ranges, angles=np.linspace(-np.pi / 2, np.pi / 2, B),
-               odom=stream.interpolate(times), max_range=MAX_RANGE,
-               laser_pose=np.array([0.1, -0.02, 0.05]), odometry=stream)
+    return Log(
+        times=times,
+        ranges=ranges,
+        angles=np.linspace(-np.pi / 2, np.pi / 2, B),
+        odom=stream.interpolate(times),
+        max_range=MAX_RANGE,
+        laser_pose=np.array([0.1, -0.02, 0.05]),
+        odometry=stream,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +74,7 @@ def test_round_trip(log: Log, tmp_path: Path, version: int, tf: bool) -> None:
     assert got.fov == pytest.approx(np.pi, abs=1e-6)
     assert any(("/tf" if tf else "/odom") in n for n in got.notes)
     if tf:
-        check_same(read_bag(path, odom_source="tf", odom_frame="odom", base_frame="base_link"),
-                   log)
+        check_same(read_bag(path, odom_source="tf", odom_frame="odom", base_frame="base_link"), log)
     assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left
 
 
@@ -102,19 +107,29 @@ def test_odometry_clamped_outside_its_span(tmp_path: Path) -> None:
     assert any("5 scans outside the odometry time span" in n for n in got.notes)
 
 
-def rewrite(src: Path, dst: Path, copy_scan_as: str | None = None, drop: tuple[str, ...] = (),
-            edit: Callable[[int, Any], None] | None = None) -> Path:
+def rewrite(
+    src: Path,
+    dst: Path,
+    copy_scan_as: str | None = None,
+    drop: tuple[str, ...] = (),
+    edit: Callable[[int, Any], None] | None = None,
+) -> Path:
     """Copy a ROS 1 bag, duplicating /scan, dropping topics or editing scans on the way."""
     from rosbags.rosbag1 import Reader, Writer
     from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS1_NOETIC)
     with Reader(src) as reader, Writer(dst) as writer:
-        conns = {c.id: writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data,
-                                             md5sum=c.digest)
-                 for c in reader.connections if c.topic not in drop}
-        extra = (writer.add_connection(copy_scan_as, LASERSCAN, typestore=store)
-                 if copy_scan_as else None)
+        conns = {
+            c.id: writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest)
+            for c in reader.connections
+            if c.topic not in drop
+        }
+        extra = (
+            writer.add_connection(copy_scan_as, LASERSCAN, typestore=store)
+            if copy_scan_as
+            else None
+        )
         index = 0
         for conn, ns, raw in reader.messages():
             if conn.topic in drop:
@@ -131,8 +146,9 @@ def rewrite(src: Path, dst: Path, copy_scan_as: str | None = None, drop: tuple[s
 
 
 def test_scan_topic_choice(log: Log, tmp_path: Path) -> None:
-    two = rewrite(write_bag(log, tmp_path / "one.bag"), tmp_path / "two.bag",
-                  copy_scan_as="/scan_rear")
+    two = rewrite(
+        write_bag(log, tmp_path / "one.bag"), tmp_path / "two.bag", copy_scan_as="/scan_rear"
+    )
     with pytest.raises(InputError) as err:
         read_bag(two)
     msg = str(err.value)
@@ -194,8 +210,8 @@ def test_per_message_geometry_round_trip(log: Log, tmp_path: Path, version: int)
     angles = np.full((N, B), np.nan)
     ranges = log.ranges.copy()
     for i, a in enumerate(rows):
-        angles[i, :len(a)] = a
-        ranges[i, len(a):] = np.nan
+        angles[i, : len(a)] = a
+        ranges[i, len(a) :] = np.nan
     per = Log(log.times, ranges, angles, log.odom, log.max_range, log.laser_pose, log.odometry)
     got = read_bag(write_bag(per, bag_path(tmp_path, version), version=version))
     assert got.per_scan_geometry
@@ -258,8 +274,10 @@ def test_mcap_storage(log: Log, tmp_path: Path) -> None:
     src = write_bag(log, tmp_path / "db3", version=2)
     dst = tmp_path / "mcap"
     with Reader(src) as reader, Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-        conns = {c.id: w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data,
-                                        rihs01=c.digest) for c in reader.connections}
+        conns = {
+            c.id: w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, rihs01=c.digest)
+            for c in reader.connections
+        }
         for conn, ns, raw in reader.messages():
             w.write(conns[conn.id], ns, raw)
     for path in (dst, next(dst.glob("*.mcap"))):

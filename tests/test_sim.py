@@ -25,8 +25,14 @@ from evoslam.sim import (
     true_ranges,
 )
 
-NO_NOISE = {"alpha1": 0.0, "alpha2": 0.0, "alpha3": 0.0, "alpha4": 0.0,
-            "scale_bias": 0.0, "heading_bias": 0.0}
+NO_NOISE = {
+    "alpha1": 0.0,
+    "alpha2": 0.0,
+    "alpha3": 0.0,
+    "alpha4": 0.0,
+    "scale_bias": 0.0,
+    "heading_bias": 0.0,
+}
 
 
 @pytest.fixture(scope="module")
@@ -41,10 +47,15 @@ def thesis_run(thesis):
 
 # --- determinism -------------------------------------------------------------------------------
 
+
 def test_same_seed_gives_identical_arrays(thesis, thesis_run):
     again = simulate(thesis, SimConfig(), seed=11)
-    for a, b in [(thesis_run.log.ranges, again.log.ranges), (thesis_run.log.odom, again.log.odom),
-                 (thesis_run.truth, again.truth), (thesis_run.log.times, again.log.times)]:
+    for a, b in [
+        (thesis_run.log.ranges, again.log.ranges),
+        (thesis_run.log.odom, again.log.odom),
+        (thesis_run.truth, again.truth),
+        (thesis_run.log.times, again.log.times),
+    ]:
         assert a.dtype == b.dtype and a.shape == b.shape
         assert np.array_equal(a, b)
 
@@ -59,12 +70,13 @@ def test_different_seed_gives_different_noise(thesis, thesis_run):
 
 # --- ray casting -------------------------------------------------------------------------------
 
+
 def _wall_world(origin=(-3.2, 1.7)) -> World:
     """No border; a wall with its face at x = ox + 7 and one with its face at y = oy + 8."""
     w = makegrid(10.0, 10.0, resolution=0.05, origin=origin, border=False)
     ox, oy = origin
-    add_rectangle(w, ox + 7.0, oy + 0.0, ox + 7.5, oy + 6.0)   # vertical wall, face x = ox + 7
-    add_rectangle(w, ox + 0.0, oy + 8.0, ox + 6.0, oy + 8.5)   # horizontal wall, face y = oy + 8
+    add_rectangle(w, ox + 7.0, oy + 0.0, ox + 7.5, oy + 6.0)  # vertical wall, face x = ox + 7
+    add_rectangle(w, ox + 0.0, oy + 8.0, ox + 6.0, oy + 8.5)  # horizontal wall, face y = oy + 8
     return w
 
 
@@ -83,7 +95,7 @@ def test_ray_distance_to_horizontal_wall_is_exact():
     w = _wall_world()
     ox, oy = w.origin
     x, y = ox + 2.71, oy + 5.133
-    ang = np.radians([60.0, 75.0, 90.0, 100.0, 115.0])   # absolute beam directions, upwards
+    ang = np.radians([60.0, 75.0, 90.0, 100.0, 115.0])  # absolute beam directions, upwards
     r = true_ranges(w, [[x, y, 0.0]], ang, max_range=20.0)[0]
     expected = (oy + 8.0 - y) / np.sin(ang)
     assert np.all(np.abs(r - expected) < 1e-9), r - expected
@@ -93,11 +105,13 @@ def test_no_hit_reads_exactly_max_range():
     w = _wall_world()
     ox, oy = w.origin
     # pointing away from both walls, leaving the grid; and towards a wall beyond max range
-    r = true_ranges(w, [[ox + 2.0, oy + 3.0, 0.0]], np.array([math.pi, -math.pi / 2, 0.0]),
-                    max_range=4.0)[0]
+    r = true_ranges(
+        w, [[ox + 2.0, oy + 3.0, 0.0]], np.array([math.pi, -math.pi / 2, 0.0]), max_range=4.0
+    )[0]
     assert np.array_equal(r, [4.0, 4.0, 4.0])
-    assert true_ranges(w, [[ox + 2.0, oy + 3.0, 0.0]], np.array([0.0]), 6.0)[0, 0] == \
-        pytest.approx(5.0, abs=1e-12)
+    assert true_ranges(w, [[ox + 2.0, oy + 3.0, 0.0]], np.array([0.0]), 6.0)[0, 0] == pytest.approx(
+        5.0, abs=1e-12
+    )
 
 
 def test_diagonal_thin_segment_blocks_every_beam():
@@ -158,6 +172,7 @@ def test_beam_angles_follow_carmen_flaser_convention():
 
 # --- laser noise -------------------------------------------------------------------------------
 
+
 def test_laser_noise_and_dropouts_have_the_configured_statistics(thesis, thesis_run):
     poses = thesis_run.truth
     cfg = SimConfig(range_sigma=0.02, dropout=0.05)
@@ -175,6 +190,7 @@ def test_laser_noise_and_dropouts_have_the_configured_statistics(thesis, thesis_
 
 
 # --- odometry ----------------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def true_path(thesis):
@@ -197,8 +213,9 @@ def test_scale_bias_scales_path_length(true_path):
 
 def test_heading_bias_drifts_per_metre(true_path):
     h = math.radians(0.15)
-    odom = odometry(true_path, SimConfig(**{**NO_NOISE, "heading_bias": h}),
-                    np.random.default_rng(0))
+    odom = odometry(
+        true_path, SimConfig(**{**NO_NOISE, "heading_bias": h}), np.random.default_rng(0)
+    )
     drift = np.unwrap(odom[:, 2]) - np.unwrap(true_path[:, 2])
     assert drift[-1] == pytest.approx(h * path_length(true_path), rel=1e-9)
     assert path_length(odom) == pytest.approx(path_length(true_path), rel=1e-9)
@@ -225,6 +242,7 @@ def test_odometry_starts_at_the_true_start_pose(thesis_run):
 
 # --- motion ------------------------------------------------------------------------------------
 
+
 def test_motion_respects_speed_and_turn_limits(true_path):
     cfg = SimConfig()
     st = decompose(true_path)
@@ -240,6 +258,7 @@ def test_motion_passes_every_waypoint(thesis, true_path):
 
 
 # --- simulate ----------------------------------------------------------------------------------
+
 
 def test_simulate_log_fields(thesis, thesis_run):
     log, cfg = thesis_run.log, thesis_run.config

@@ -67,6 +67,7 @@ def _min_wall_distance(world: World, xy: np.ndarray) -> np.ndarray:
 
 # --- grids and obstacles -----------------------------------------------------------------------
 
+
 def test_makegrid_has_border_walls_and_geometry():
     w = makegrid(4.0, 3.0, resolution=0.1, origin=(1.0, -2.0))
     assert w.shape == (30, 40) and w.width_m == pytest.approx(4.0)
@@ -82,26 +83,27 @@ def test_makegrid_has_border_walls_and_geometry():
 def test_obstacles_rasterise_where_expected():
     w = makegrid(5.0, 5.0, resolution=0.1, border=False)
     add_rectangle(w, 1.0, 1.0, 2.0, 3.0, filled=False)
-    assert w.is_occupied([[1.05, 2.0], [1.5, 1.05]]).all()       # outline
-    assert not w.is_occupied([[1.5, 2.0]]).any()                 # hollow inside
+    assert w.is_occupied([[1.05, 2.0], [1.5, 1.05]]).all()  # outline
+    assert not w.is_occupied([[1.5, 2.0]]).any()  # hollow inside
     add_circle(w, 4.0, 4.0, 0.3)
     assert w.is_occupied([[4.0, 4.0], [4.25, 4.0]]).all()
     assert not w.is_occupied([[4.35, 4.0]]).any()
-    add_points(w, [[3.0, 1.0]], radius=0.01)                     # smaller than a cell: kept
+    add_points(w, [[3.0, 1.0]], radius=0.01)  # smaller than a cell: kept
     assert w.is_occupied([[3.0, 1.0]]).all()
     assert [o.kind for o in w.obstacles] == ["rectangle_outline", "circle", "circle"]
 
 
 # --- floor plans -------------------------------------------------------------------------------
 
+
 def test_plan_parses_geometry_labels_and_defaults():
     w = parse_plan(PLAN, "tiny.txt")
     assert w.name == "tiny" and w.resolution == 0.1
-    assert w.shape == (25, 50)                     # 5 rows x 10 chars of 0.5 m at 0.1 m
+    assert w.shape == (25, 50)  # 5 rows x 10 chars of 0.5 m at 0.1 m
     # top text row = highest y: S is in text row 1 of 5, so its centre is y = (5 - 1 - 0.5) * 0.5
     assert np.allclose(w.waypoints, [[0.75, 1.75], [3.75, 1.75], [1.25, 0.75]])
-    assert w.start_heading == pytest.approx(0.0)   # towards waypoint 1, straight +x
-    assert w.is_occupied([[2.25, 1.25]]).all()     # the pillar 'o'
+    assert w.start_heading == pytest.approx(0.0)  # towards waypoint 1, straight +x
+    assert w.is_occupied([[2.25, 1.25]]).all()  # the pillar 'o'
     assert not w.is_occupied([[2.25 + 0.24, 1.25]]).any()
     assert w.is_occupied([[0.1, 1.0], [4.9, 1.0], [2.0, 0.1], [2.0, 2.4]]).all()
     assert w.sim_defaults == {"range_sigma": 0.0}
@@ -116,20 +118,23 @@ def test_plan_path_header_and_route():
     assert w.start_heading == 1.5
 
 
-@pytest.mark.parametrize("edit, line, message", [
-    (lambda t: t.replace("#S.....1.#", "#S.....1#"), 9, "expected 10"),
-    (lambda t: t.replace("#...o....#", "#...o..?.#"), 10, "unexpected character '?'"),
-    (lambda t: t.replace("#.2......#", "#.2....S.#"), 11, "label 'S' appears twice"),
-    (lambda t: t.replace("pillar: 0.2", "pilar: 0.2"), 5, "expected 'key: value'"),
-    (lambda t: t.replace("cell: 0.5", "cell: 0.55"), 4, "whole multiple"),
-    (lambda t: t.replace("cell: 0.5", "cell: half"), 4, "one number for 'cell'"),
-    (lambda t: t.replace("sim.range_sigma: 0.0", "sim.range_sigma: -1"), 6, "sim.range_sigma"),
-    (lambda t: t.replace("sim.range_sigma: 0.0", "sim.rage_sigma: 1"), 6, "sim.rage_sigma"),
-    (lambda t: t.replace("plan:", "route: S 1 Z\nplan:"), 7, "route label 'Z'"),
-    (lambda t: t.replace("plan:", "path: 1,2 3\nplan:"), 7, "path: x,y"),
-    (lambda t: t.replace("name: tiny", "name: tiny\nname: other"), 3, "given twice"),
-    (lambda t: t.replace("#...o....#\n", "#...o....#\n\n"), 11, "blank line inside"),
-])
+@pytest.mark.parametrize(
+    "edit, line, message",
+    [
+        (lambda t: t.replace("#S.....1.#", "#S.....1#"), 9, "expected 10"),
+        (lambda t: t.replace("#...o....#", "#...o..?.#"), 10, "unexpected character '?'"),
+        (lambda t: t.replace("#.2......#", "#.2....S.#"), 11, "label 'S' appears twice"),
+        (lambda t: t.replace("pillar: 0.2", "pilar: 0.2"), 5, "expected 'key: value'"),
+        (lambda t: t.replace("cell: 0.5", "cell: 0.55"), 4, "whole multiple"),
+        (lambda t: t.replace("cell: 0.5", "cell: half"), 4, "one number for 'cell'"),
+        (lambda t: t.replace("sim.range_sigma: 0.0", "sim.range_sigma: -1"), 6, "sim.range_sigma"),
+        (lambda t: t.replace("sim.range_sigma: 0.0", "sim.rage_sigma: 1"), 6, "sim.rage_sigma"),
+        (lambda t: t.replace("plan:", "route: S 1 Z\nplan:"), 7, "route label 'Z'"),
+        (lambda t: t.replace("plan:", "path: 1,2 3\nplan:"), 7, "path: x,y"),
+        (lambda t: t.replace("name: tiny", "name: tiny\nname: other"), 3, "given twice"),
+        (lambda t: t.replace("#...o....#\n", "#...o....#\n\n"), 11, "blank line inside"),
+    ],
+)
 def test_plan_errors_name_file_and_line(edit, line, message):
     with pytest.raises(InputError) as err:
         parse_plan(edit(PLAN), "bad.txt")
@@ -156,6 +161,7 @@ def test_readme_example_and_docstring_agree_with_the_parser(tmp_path):
 
 # --- loading -----------------------------------------------------------------------------------
 
+
 def test_unknown_world_lists_builtin_names():
     with pytest.raises(InputError) as err:
         load_world("atlantis")
@@ -176,6 +182,7 @@ def test_malformed_plan_file_reports_its_path(tmp_path):
 
 
 # --- built-in worlds ---------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def motions():
@@ -205,18 +212,23 @@ def test_thesis_world_size_structure_and_path(motions):
     w, m = motions["thesis"]
     assert 20.0 <= w.width_m <= 30.0 and 15.0 <= w.height_m <= 30.0
     assert 100.0 <= m.length <= 150.0
-    assert np.hypot(*(m.poses[-1, :2] - m.poses[0, :2])) < 1.0      # returns near its start
-    assert sum(o.kind == "circle" for o in w.obstacles) >= 8          # scattered pillars
+    assert np.hypot(*(m.poses[-1, :2] - m.poses[0, :2])) < 1.0  # returns near its start
+    assert sum(o.kind == "circle" for o in w.obstacles) >= 8  # scattered pillars
     # walls in both directions: interior wall runs of >= 3 m along x and along y
     run = round(3.0 / w.resolution)
     inner = w.occupied[5:-5, 5:-5]
     windows = np.lib.stride_tricks.sliding_window_view
-    assert windows(inner, run, axis=1).all(-1).any()     # a horizontal wall
-    assert windows(inner, run, axis=0).all(-1).any()     # a vertical wall
+    assert windows(inner, run, axis=1).all(-1).any()  # a horizontal wall
+    assert windows(inner, run, axis=0).all(-1).any()  # a vertical wall
 
 
-def _loop_closures(poses: np.ndarray, gap: float = 20.0, radius: float = 1.0,
-                   min_area: float = 20.0, separation: float = 5.0) -> list[np.ndarray]:
+def _loop_closures(
+    poses: np.ndarray,
+    gap: float = 20.0,
+    radius: float = 1.0,
+    min_area: float = 20.0,
+    separation: float = 5.0,
+) -> list[np.ndarray]:
     """Places where the path returns within ``radius`` of a point passed more than ``gap``
     metres of path earlier, around a loop enclosing more than ``min_area`` m² (so driving
     back along a corridor is not a loop); closures closer than ``separation`` count once."""
@@ -225,9 +237,11 @@ def _loop_closures(poses: np.ndarray, gap: float = 20.0, radius: float = 1.0,
     places: list[np.ndarray] = []
     for i in range(0, len(xy), 5):
         for j in np.flatnonzero((s < s[i] - gap) & (np.hypot(*(xy - xy[i]).T) < radius)):
-            loop = xy[j: i + 1]
-            area = 0.5 * abs(np.dot(loop[:, 0], np.roll(loop[:, 1], -1))
-                             - np.dot(loop[:, 1], np.roll(loop[:, 0], -1)))
+            loop = xy[j : i + 1]
+            area = 0.5 * abs(
+                np.dot(loop[:, 0], np.roll(loop[:, 1], -1))
+                - np.dot(loop[:, 1], np.roll(loop[:, 0], -1))
+            )
             if area > min_area:
                 if all(np.hypot(*(xy[i] - p)) > separation for p in places):
                     places.append(xy[i])
@@ -249,12 +263,13 @@ def test_loop_detector_ignores_driving_back_along_a_corridor(motions):
 
 # --- image worlds ------------------------------------------------------------------------------
 
+
 def _room_image() -> np.ndarray:
     """240 x 160 px room (12 m x 8 m at 0.05 m): border, an inner wall, a marker block."""
     img = np.full((160, 240), 255, dtype=np.uint8)
     img[:4], img[-4:], img[:, :4], img[:, -4:] = 0, 0, 0, 0
-    img[40:160, 120:124] = 0            # wall from the bottom edge up to 2 m below the top
-    img[10:20, 10:20] = 0               # marker near the image's top-left corner
+    img[40:160, 120:124] = 0  # wall from the bottom edge up to 2 m below the top
+    img[10:20, 10:20] = 0  # marker near the image's top-left corner
     return img
 
 
@@ -268,7 +283,7 @@ def test_png_world_orientation_default_path_and_simulation(tmp_path):
     assert not w.is_occupied([[0.75, 0.75]]).any()
     assert len(w.waypoints) >= 3
     again = load_world(str(path))
-    assert np.array_equal(w.waypoints, again.waypoints)    # deterministic
+    assert np.array_equal(w.waypoints, again.waypoints)  # deterministic
     result = simulate(w, SimConfig(), seed=2)
     xy = result.truth[:, :2]
     assert _min_wall_distance(w, xy).min() >= 0.2
@@ -278,19 +293,20 @@ def test_png_world_orientation_default_path_and_simulation(tmp_path):
 
 def test_pgm_world_with_map_server_yaml(tmp_path):
     img = _room_image()
-    img[60:80, 30:50] = 205                                  # unknown patch
+    img[60:80, 30:50] = 205  # unknown patch
     Image.fromarray(img).save(tmp_path / "map.pgm")
     (tmp_path / "map.yaml").write_text(
         "image: map.pgm\nresolution: 0.1\norigin: [-2.0, 3.0, 0.0]\nnegate: 0\n"
-        "occupied_thresh: 0.65\nfree_thresh: 0.196\n")
+        "occupied_thresh: 0.65\nfree_thresh: 0.196\n"
+    )
     for spec in (tmp_path / "map.pgm", tmp_path / "map.yaml"):
-        w = load_world(str(spec), resolution=0.05)           # the YAML's resolution wins
+        w = load_world(str(spec), resolution=0.05)  # the YAML's resolution wins
         assert w.resolution == 0.1 and np.allclose(w.origin, [-2.0, 3.0])
         assert w.width_m == pytest.approx(24.0)
         assert w.unknown is not None and w.unknown.sum() == 400
         assert not w.occupied[w.unknown].any()
         rows, cols = w.world_to_cell(follow_path(w.waypoints, w.start_heading, SimConfig())[:, :2])
-        assert not w.unknown[rows, cols].any()                # generated paths avoid unknown
+        assert not w.unknown[rows, cols].any()  # generated paths avoid unknown
 
 
 def test_image_without_free_space_is_an_error(tmp_path):
@@ -311,8 +327,9 @@ def test_named_routes_are_listed_loaded_and_checked(tmp_path):
     assert thesis.routes == ["hall", "lab", "offices"]
     lab = load_world("thesis:lab")
     assert lab.name == "thesis:lab" and lab.routes == thesis.routes
-    assert len(lab.waypoints) == 12 and not np.array_equal(lab.waypoints[:12],
-                                                             thesis.waypoints[:12])
+    assert len(lab.waypoints) == 12 and not np.array_equal(
+        lab.waypoints[:12], thesis.waypoints[:12]
+    )
     with pytest.raises(InputError, match=r"no route 'attic'.*hall, lab, offices"):
         load_world("thesis:attic")
     plan = tmp_path / "two.txt"

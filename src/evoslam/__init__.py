@@ -22,16 +22,19 @@ def _numba_cache() -> None:
     cache = os.path.join(here, "__pycache__")
     target = cache if os.path.isdir(cache) else here
     home_cache = os.path.join(os.path.expanduser("~"), ".cache")
-    if os.access(target, os.W_OK) or (os.path.isdir(home_cache)
-                                      and os.access(home_cache, os.W_OK)):
+    if os.access(target, os.W_OK) or (os.path.isdir(home_cache) and os.access(home_cache, os.W_OK)):
         return
     uid = getattr(os, "getuid", lambda: 0)()
     path = os.path.join(tempfile.gettempdir(), f"evoslam-numba-{uid}")
     try:  # a folder of this user's own that no one else may write (numba unpickles from it)
         os.makedirs(path, mode=0o700, exist_ok=True)
         st = os.lstat(path)
-        if not (os.path.isdir(path) and not os.path.islink(path)
-                and getattr(st, "st_uid", uid) == uid and not st.st_mode & 0o022):
+        if not (
+            os.path.isdir(path)
+            and not os.path.islink(path)
+            and getattr(st, "st_uid", uid) == uid
+            and not st.st_mode & 0o022
+        ):
             raise PermissionError(path)
     except OSError:
         path = tempfile.mkdtemp(prefix="evoslam-numba-")  # private, for this process only

@@ -32,8 +32,7 @@ from evoslam.log import Log, OdometryStream
 Array = NDArray[np.float64]
 
 
-def streams(seed: int) -> tuple[np.random.Generator, np.random.Generator,
-                                 np.random.Generator]:
+def streams(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
     """The faults' generators (dropout, slip, false loops), spawned from ``seed``'s: one
     each, so that turning one fault on does not change another."""
     a, b, c = np.random.default_rng(seed).spawn(3)
@@ -58,14 +57,18 @@ def inject(log: Log, cfg: FaultConfig, seed: int) -> tuple[Log, dict[str, Any]]:
         bursts = slip_bursts(log.times, cfg, rng_slip)
         odom = slipped(log.times, log.odom, bursts)
         if stream is not None:
-            stream = OdometryStream(stream.times.copy(),
-                                    slipped(stream.times, stream.poses, bursts))
-        report["slip_bursts"] = [{"time": float(b[0]), "distance": float(b[2]),
-                                  "turn": float(b[3])} for b in bursts]
+            stream = OdometryStream(
+                stream.times.copy(), slipped(stream.times, stream.poses, bursts)
+            )
+        report["slip_bursts"] = [
+            {"time": float(b[0]), "distance": float(b[2]), "turn": float(b[3])} for b in bursts
+        ]
     if not report:
         return log, report
-    return (dataclasses.replace(log, ranges=ranges, odom=odom, odometry=stream,
-                                notes=list(log.notes)), report)
+    return (
+        dataclasses.replace(log, ranges=ranges, odom=odom, odometry=stream, notes=list(log.notes)),
+        report,
+    )
 
 
 def slip_bursts(times: Array, cfg: FaultConfig, rng: np.random.Generator) -> Array:
@@ -73,8 +76,14 @@ def slip_bursts(times: Array, cfg: FaultConfig, rng: np.random.Generator) -> Arr
     t0, t1 = float(times[0]), float(times[-1])
     start = np.sort(rng.uniform(t0, max(t0, t1 - cfg.slip_duration), cfg.slip))
     size = rng.uniform(0.5, 1.0, (cfg.slip, 2)) * rng.choice([-1.0, 1.0], (cfg.slip, 2))
-    return np.column_stack([start, np.full(cfg.slip, cfg.slip_duration),
-                            size[:, 0] * cfg.slip_distance, size[:, 1] * cfg.slip_turn])
+    return np.column_stack(
+        [
+            start,
+            np.full(cfg.slip, cfg.slip_duration),
+            size[:, 0] * cfg.slip_distance,
+            size[:, 1] * cfg.slip_turn,
+        ]
+    )
 
 
 def slipped(times: Array, poses: Array, bursts: Array) -> Array:
@@ -109,26 +118,29 @@ class FalseLoops:
         self.debt -= n
         return n
 
-    def draw(self, k: int, here: Array, anchors: list[tuple[int, Array, Array, float]]
-             ) -> tuple[int, Array] | None:
+    def draw(
+        self, k: int, here: Array, anchors: list[tuple[int, Array, Array, float]]
+    ) -> tuple[int, Array] | None:
         """A false closure for node ``k`` at ``here``: (anchor node, pose of k in the
         anchor's frame) against a random submap whose centre lies at least ``distance``
         away; ``anchors``: (anchor node, its pose, the submap's centre in its frame, its
         radius). None when no submap is that far."""
-        far = [a for a in anchors
-               if np.hypot(*(geometry.transform_points(a[1], a[2][None])[0] - here[:2]))
-               >= self.distance]
+        far = [
+            a
+            for a in anchors
+            if np.hypot(*(geometry.transform_points(a[1], a[2][None])[0] - here[:2]))
+            >= self.distance
+        ]
         if not far:
             return None
         node, _, centre, radius = far[int(self.rng.integers(len(far)))]
         r = radius * np.sqrt(self.rng.random())
         a = self.rng.uniform(-np.pi, np.pi)
-        pose = np.array([centre[0] + r * np.cos(a), centre[1] + r * np.sin(a),
-                         self.rng.uniform(-np.pi, np.pi)])
+        pose = np.array(
+            [centre[0] + r * np.cos(a), centre[1] + r * np.sin(a), self.rng.uniform(-np.pi, np.pi)]
+        )
         self.injected += 1
         return node, pose
 
     def report(self) -> dict[str, int]:
         return {"false_loops_injected": self.injected, "false_loops_accepted": self.accepted}
-
-

@@ -35,8 +35,7 @@ class FitnessResult:
     terms: dict[str, Array] = field(default_factory=dict)
 
     def row(self, i: int) -> dict[str, float]:
-        return {"fitness": float(self.values[i]),
-                **{k: float(v[i]) for k, v in self.terms.items()}}
+        return {"fitness": float(self.values[i]), **{k: float(v[i]) for k, v in self.terms.items()}}
 
 
 def beam_points(log: Log, cfg: FitnessConfig) -> tuple[Array, Array, Array]:
@@ -96,16 +95,25 @@ class PathFitness:
         hi = np.max(paths[..., :2], axis=(0, 1)) + self.reach
         off = np.floor((lo - self.anchor) / res).astype(np.int64)
         size = np.floor((hi - self.anchor) / res).astype(np.int64) - off + 1
-        out = population_stats(np.ascontiguousarray(paths, dtype=np.float64), self.hits[:n],
-                               self.free[:n], self.anchor, res, np.array([off[1], off[0]]),
-                               int(size[1]), int(size[0]), self.cfg.free_samples == 0,
-                               self.sensor)
+        out = population_stats(
+            np.ascontiguousarray(paths, dtype=np.float64),
+            self.hits[:n],
+            self.free[:n],
+            self.anchor,
+            res,
+            np.array([off[1], off[0]]),
+            int(size[1]),
+            int(size[0]),
+            self.cfg.free_samples == 0,
+            self.sensor,
+        )
         self.evaluations += len(paths)
         self.cell_updates += int(out[:, 4].sum())
         return as_stats(out)
 
-    def __call__(self, paths: Array, upto: int | None = None,
-                 reference: float | None = None) -> FitnessResult:
+    def __call__(
+        self, paths: Array, upto: int | None = None, reference: float | None = None
+    ) -> FitnessResult:
         """Score paths (P, N, 3); ``upto`` scores only the first scans (a partial path, for
         sequential filters), with Layer 2's f1 normalised by ``reference`` (default: raw
         odometry's F1 over the whole log)."""
@@ -115,8 +123,12 @@ class PathFitness:
         s = self._stats(paths, upto)
         n_hits = s["n_hits"].astype(np.float64)
         F1 = n_hits / np.maximum(s["n_cells"], 1)
-        terms = {"F1": F1, "n_hits": n_hits, "n_cells": s["n_cells"].astype(np.float64),
-                 "contradictions": s["contra"].astype(np.float64)}
+        terms = {
+            "F1": F1,
+            "n_hits": n_hits,
+            "n_cells": s["n_cells"].astype(np.float64),
+            "contradictions": s["contra"].astype(np.float64),
+        }
         if self.cfg.layer == 1:
             return FitnessResult(F1, terms)
         f1 = F1 / (self.f1_reference if reference is None else reference)
@@ -133,8 +145,14 @@ class ScanFitness:
     that fall in confidently free cells (Layer 2 knowledge).
     """
 
-    def __init__(self, field: Array, free: NDArray[np.bool_], resolution: float, origin: Array,
-                 free_penalty: float = 0.5):
+    def __init__(
+        self,
+        field: Array,
+        free: NDArray[np.bool_],
+        resolution: float,
+        origin: Array,
+        free_penalty: float = 0.5,
+    ):
         self.field, self.free = field, free
         self.resolution, self.origin = resolution, np.asarray(origin, dtype=np.float64)
         self.free_penalty = free_penalty
@@ -146,12 +164,17 @@ class ScanFitness:
         world = geometry.transform_points(poses[:, None, :], points[None])  # (P, B, 2)
         cell = np.floor((world - self.origin) / self.resolution).astype(np.int64)
         rows, cols = self.field.shape
-        inside = (cell[..., 0] >= 0) & (cell[..., 0] < cols) & (cell[..., 1] >= 0) & (
-            cell[..., 1] < rows)
+        inside = (
+            (cell[..., 0] >= 0)
+            & (cell[..., 0] < cols)
+            & (cell[..., 1] >= 0)
+            & (cell[..., 1] < rows)
+        )
         r = np.clip(cell[..., 1], 0, rows - 1)
         c = np.clip(cell[..., 0], 0, cols - 1)
         like = np.where(inside, self.field[r, c], 0.0).mean(axis=1)
         in_free = np.where(inside, self.free[r, c], False).mean(axis=1)
         self.evaluations += len(poses)
-        return FitnessResult(like - self.free_penalty * in_free,
-                             {"likelihood": like, "in_free": in_free})
+        return FitnessResult(
+            like - self.free_penalty * in_free, {"likelihood": like, "in_free": in_free}
+        )

@@ -95,8 +95,9 @@ def align_se2(source: ArrayLike, target: ArrayLike) -> Array:
     src = np.asarray(source, dtype=np.float64)[:, :2]
     dst = np.asarray(target, dtype=np.float64)[:, :2]
     if src.shape != dst.shape or src.shape[0] == 0:
-        raise ValueError(f"align_se2 needs two matched non-empty point sets, got {src.shape}, "
-                         f"{dst.shape}")
+        raise ValueError(
+            f"align_se2 needs two matched non-empty point sets, got {src.shape}, {dst.shape}"
+        )
     mu_s, mu_d = src.mean(0), dst.mean(0)
     a, b = src - mu_s, dst - mu_d
     # 2D closed form: angle maximising Σ b·R(θ)a

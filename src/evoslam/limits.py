@@ -46,13 +46,21 @@ def check_grid(shape: tuple[float, ...], what: str, bytes_per_cell: int = COUNTS
     have = psutil.virtual_memory().available
     if need > SHARE * have:
         dims = " × ".join(f"{s:,.0f}" if s < 1e15 else f"{s:.3g}" for s in map(float, shape))
-        raise GridSizeError(f"{what}: a grid of {dims} cells needs {_gb(need)}, more than "
-                           f"{SHARE:.0%} of the memory available ({_gb(have)}); use a coarser "
-                           "resolution or a smaller margin")
+        raise GridSizeError(
+            f"{what}: a grid of {dims} cells needs {_gb(need)}, more than "
+            f"{SHARE:.0%} of the memory available ({_gb(have)}); use a coarser "
+            "resolution or a smaller margin"
+        )
 
 
-def check_extent(xy: NDArray[np.float64], reach: float, margin: float, resolution: float,
-                 what: str, bytes_per_cell: int = COUNTS) -> None:
+def check_extent(
+    xy: NDArray[np.float64],
+    reach: float,
+    margin: float,
+    resolution: float,
+    what: str,
+    bytes_per_cell: int = COUNTS,
+) -> None:
     """Check the grid around positions ``xy`` (K, 2) grown by ``reach`` + ``margin`` [m]
     at ``resolution`` before it is built (see :func:`check_grid`)."""
     pts = xy[np.all(np.isfinite(xy), axis=1)]

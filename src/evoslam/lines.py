@@ -123,8 +123,7 @@ def _segment(xs, ys, a, b, scan, row):
 
 
 @numba.njit(cache=True)
-def _extract(ranges, angles, max_r, split, gap, gap_ratio, m_ang, m_off, min_pts, min_len,
-             cap):
+def _extract(ranges, angles, max_r, split, gap, gap_ratio, m_ang, m_off, min_pts, min_len, cap):
     """Segments of scans ``ranges`` (N, B) with beam angles ``angles`` (N, B), one row each."""
     n_scans, n_beams = ranges.shape
     out = np.empty((cap, N_COLS))
@@ -217,8 +216,17 @@ def extract_lines(log: Log, cfg: LineConfig | None = None) -> Lines:
     max_r = min(log.max_range, cfg.max_range or np.inf)
     cap = max(16, len(log) * max(4, log.n_beams // 4))
     # (N, B): each scan's own angles (shared ones broadcast), NaN padding never a return
-    table = _extract(np.ascontiguousarray(log.ranges, dtype=np.float64),
-                     np.ascontiguousarray(log.angle_table(), dtype=np.float64), max_r,
-                     cfg.split, cfg.gap, cfg.gap_ratio, cfg.merge_angle, cfg.merge_offset,
-                     cfg.min_points, cfg.min_length, cap)
+    table = _extract(
+        np.ascontiguousarray(log.ranges, dtype=np.float64),
+        np.ascontiguousarray(log.angle_table(), dtype=np.float64),
+        max_r,
+        cfg.split,
+        cfg.gap,
+        cfg.gap_ratio,
+        cfg.merge_angle,
+        cfg.merge_offset,
+        cfg.min_points,
+        cfg.min_length,
+        cap,
+    )
     return Lines(table, len(log))

@@ -64,9 +64,11 @@ class OdometryStream:
         t = np.asarray(t, dtype=np.float64)
         th = np.unwrap(self.poses[:, 2])
         out = np.stack(
-            [np.interp(t, self.times, self.poses[:, 0]),
-             np.interp(t, self.times, self.poses[:, 1]),
-             np.interp(t, self.times, th)],
+            [
+                np.interp(t, self.times, self.poses[:, 0]),
+                np.interp(t, self.times, self.poses[:, 1]),
+                np.interp(t, self.times, th),
+            ],
             axis=-1,
         )
         out[..., 2] = geometry.wrap(out[..., 2])
@@ -125,8 +127,10 @@ class Log:
                 raise ValueError("ranges and angles disagree in beam count")
         elif self.angles.ndim == 2:
             if self.angles.shape != self.ranges.shape:
-                raise ValueError(f"a per-scan angle table must match ranges {self.ranges.shape}, "
-                                 f"not {self.angles.shape}")
+                raise ValueError(
+                    f"a per-scan angle table must match ranges {self.ranges.shape}, "
+                    f"not {self.angles.shape}"
+                )
             pad = np.isnan(self.angles)
             if np.any(pad & ~np.isnan(self.ranges)):
                 raise ValueError("a beam without an angle (NaN) must have a NaN range")
@@ -168,16 +172,23 @@ class Log:
         return np.count_nonzero(~np.isnan(self.angles), axis=1).astype(np.intp)
 
     def scan(self, i: int) -> Scan:
-        return Scan(float(self.times[i]), self.ranges[i], self.scan_angles(i), self.odom[i],
-                    self.max_range, self.laser_pose)
+        return Scan(
+            float(self.times[i]),
+            self.ranges[i],
+            self.scan_angles(i),
+            self.odom[i],
+            self.max_range,
+            self.laser_pose,
+        )
 
     def __iter__(self) -> Iterator[Scan]:
         for i in range(len(self)):
             yield self.scan(i)
 
     @classmethod
-    def from_scans(cls, scans: Iterable[Scan], source: str = "",
-                   odometry: OdometryStream | None = None) -> Log:
+    def from_scans(
+        cls, scans: Iterable[Scan], source: str = "", odometry: OdometryStream | None = None
+    ) -> Log:
         """Collect scans of one laser into a Log: shared angles when every scan has the same,
         else a per-scan table with shorter scans NaN-padded."""
         scans = list(scans)
@@ -203,9 +214,18 @@ class Log:
     def subset(self, index: NDArray[np.intp]) -> Log:
         """The scans at ``index`` (same sensor, same odometry stream)."""
         angles = self.angles[index] if self.per_scan_geometry else self.angles
-        return Log(self.times[index], self.ranges[index], angles, self.odom[index],
-                   self.max_range, self.laser_pose, self.odometry, self.source, self.fov,
-                   list(self.notes))
+        return Log(
+            self.times[index],
+            self.ranges[index],
+            angles,
+            self.odom[index],
+            self.max_range,
+            self.laser_pose,
+            self.odometry,
+            self.source,
+            self.fov,
+            list(self.notes),
+        )
 
     def valid_mask(self) -> NDArray[np.bool_]:
         """Beams with a real return: finite, positive, below the maximum range."""
@@ -229,9 +249,12 @@ class Log:
         back = self.backwards
         if back.size:
             k = int(back[0])
-            raise InputError(f"scan {k + 1} (t = {self.times[k]:.6f}) is stamped before scan "
-                             f"{k} (t = {self.times[k - 1]:.6f}); {back.size} scans go back in "
-                             f"time, and {needs} needs the scans in time order", self.source)
+            raise InputError(
+                f"scan {k + 1} (t = {self.times[k]:.6f}) is stamped before scan "
+                f"{k} (t = {self.times[k - 1]:.6f}); {back.size} scans go back in "
+                f"time, and {needs} needs the scans in time order",
+                self.source,
+            )
 
     @property
     def odometry_length(self) -> float:
@@ -262,7 +285,7 @@ def pad_rows(rows: Iterable[ArrayLike]) -> Array:
     rows = [np.asarray(r, dtype=np.float64) for r in rows]
     out = np.full((len(rows), max((len(r) for r in rows), default=0)), np.nan)
     for i, r in enumerate(rows):
-        out[i, :len(r)] = r
+        out[i, : len(r)] = r
     return out
 
 

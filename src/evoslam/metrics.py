@@ -49,24 +49,35 @@ def read_relations(path: str | Path) -> Relations:
         if not fields:
             continue
         if len(fields) != 8:
-            raise InputError(f"relation has {len(fields)} fields, expected 8 "
-                             "(t1 t2 x y z roll pitch yaw)", path, lineno)
+            raise InputError(
+                f"relation has {len(fields)} fields, expected 8 (t1 t2 x y z roll pitch yaw)",
+                path,
+                lineno,
+            )
         try:
             v = [number(f) for f in fields]
         except ValueError:
-            raise InputError("relation holds a field that is not a number", path,
-                             lineno) from None
+            raise InputError("relation holds a field that is not a number", path, lineno) from None
         if not np.all(np.isfinite(v)):
             raise InputError("relation holds a NaN or infinite value", path, lineno)
         if max(abs(v[0]), abs(v[1])) > MAX_TIME:
-            raise InputError(f"relation times {v[0]:g}, {v[1]:g}: beyond {MAX_TIME:g} s", path,
-                             lineno)
+            raise InputError(
+                f"relation times {v[0]:g}, {v[1]:g}: beyond {MAX_TIME:g} s", path, lineno
+            )
         if max(abs(v[4]), abs(v[5]), abs(v[6])) > PLANAR:
-            raise InputError(f"relation has z, roll, pitch = {v[4]:g}, {v[5]:g}, {v[6]:g}; "
-                             "evoslam scores planar relations (all three 0)", path, lineno)
+            raise InputError(
+                f"relation has z, roll, pitch = {v[4]:g}, {v[5]:g}, {v[6]:g}; "
+                "evoslam scores planar relations (all three 0)",
+                path,
+                lineno,
+            )
         if max(abs(v[2]), abs(v[3])) > MAX_MOTION or abs(v[7]) > 4 * np.pi:
-            raise InputError(f"relation motion x, y, yaw = {v[2]:g}, {v[3]:g}, {v[7]:g} is "
-                             f"beyond {MAX_MOTION:g} m or 4π rad", path, lineno)
+            raise InputError(
+                f"relation motion x, y, yaw = {v[2]:g}, {v[3]:g}, {v[7]:g} is "
+                f"beyond {MAX_MOTION:g} m or 4π rad",
+                path,
+                lineno,
+            )
         rows.append(v)
     if not rows:
         raise InputError("no relations in file", path)
@@ -74,8 +85,7 @@ def read_relations(path: str | Path) -> Relations:
     return Relations(a[:, 0], a[:, 1], a[:, [2, 3, 7]])
 
 
-def poses_at(times: Array, poses: Array, t: Array,
-             odometry: OdometryStream | None = None) -> Array:
+def poses_at(times: Array, poses: Array, t: Array, odometry: OdometryStream | None = None) -> Array:
     """Estimated poses at times ``t``: nearest estimate, carried by odometry if > 0.1 s away."""
     order = np.argsort(times, kind="stable")
     times, poses = times[order], poses[order]
@@ -95,8 +105,9 @@ def _summary(x: Array) -> tuple[float, float, float, float]:
     return float(np.mean(x)), std, float(np.min(x)), float(np.max(x))
 
 
-def relations_error(times: Array, poses: Array, rel: Relations,
-                    odometry: OdometryStream | None = None) -> dict[str, float | int]:
+def relations_error(
+    times: Array, poses: Array, rel: Relations, odometry: OdometryStream | None = None
+) -> dict[str, float | int]:
     """The relations metric: translational [m] and rotational [deg] error statistics.
 
     A relation whose ends lie more than ``MAX_PAIR_GAP`` from every estimate (with
@@ -106,25 +117,36 @@ def relations_error(times: Array, poses: Array, rel: Relations,
     estimate and the relations do not belong together — an error."""
     order = np.argsort(times, kind="stable")
     ts = times[order]
-    gap = np.maximum(np.abs(ts[nearest_index(ts, rel.t1)] - rel.t1),
-                     np.abs(ts[nearest_index(ts, rel.t2)] - rel.t2))
+    gap = np.maximum(
+        np.abs(ts[nearest_index(ts, rel.t1)] - rel.t1),
+        np.abs(ts[nearest_index(ts, rel.t2)] - rel.t2),
+    )
     limit = MAX_PAIR_GAP
     far = gap > limit
     if odometry is not None and len(odometry):  # odometry carries estimates to the ends
         limit = MAX_CARRY_GAP
         ot = odometry.times
-        far = (gap > limit) | (np.minimum(rel.t1, rel.t2) < ot[0] - MAX_PAIR_GAP) | (
-            np.maximum(rel.t1, rel.t2) > ot[-1] + MAX_PAIR_GAP)
+        far = (
+            (gap > limit)
+            | (np.minimum(rel.t1, rel.t2) < ot[0] - MAX_PAIR_GAP)
+            | (np.maximum(rel.t1, rel.t2) > ot[-1] + MAX_PAIR_GAP)
+        )
     if far.mean() > MAX_UNPAIRED:
         raise EvoslamError(
             f"{int(far.sum())} of {len(far)} relations have an end more than "
             f"{limit:g} s from every estimated pose (estimate {ts[0]:.3f}–{ts[-1]:.3f} "
             f"s, relations {min(rel.t1.min(), rel.t2.min()):.3f}–"
-            f"{max(rel.t1.max(), rel.t2.max()):.3f} s): are they of another log?")
+            f"{max(rel.t1.max(), rel.t2.max()):.3f} s): are they of another log?"
+        )
     if far.any():
-        warnings.warn(InputWarning(f"{int(far.sum())} of {len(far)} relations have an end more "
-                                   f"than {limit:g} s from every estimated pose; they "
-                                   "are left out"), stacklevel=2)
+        warnings.warn(
+            InputWarning(
+                f"{int(far.sum())} of {len(far)} relations have an end more "
+                f"than {limit:g} s from every estimated pose; they "
+                "are left out"
+            ),
+            stacklevel=2,
+        )
         rel = Relations(rel.t1[~far], rel.t2[~far], rel.motion[~far])
     p1 = poses_at(times, poses, rel.t1, odometry)
     p2 = poses_at(times, poses, rel.t2, odometry)
@@ -133,8 +155,17 @@ def relations_error(times: Array, poses: Array, rel: Relations,
     rot = np.degrees(np.abs(geometry.wrap(d[:, 2] - rel.motion[:, 2])))
     tm, ts, tmin, tmax = _summary(trans)
     rm, rs, rmin, rmax = _summary(rot)
-    return {"trans_mean": tm, "trans_std": ts, "trans_min": tmin, "trans_max": tmax,
-            "rot_mean": rm, "rot_std": rs, "rot_min": rmin, "rot_max": rmax, "n": len(trans)}
+    return {
+        "trans_mean": tm,
+        "trans_std": ts,
+        "trans_min": tmin,
+        "trans_max": tmax,
+        "rot_mean": rm,
+        "rot_std": rs,
+        "rot_min": rmin,
+        "rot_max": rmax,
+        "n": len(trans),
+    }
 
 
 def associate(t_est: Array, t_ref: Array, max_dt: float = 0.02) -> tuple[NDArray, NDArray]:
@@ -145,8 +176,9 @@ def associate(t_est: Array, t_ref: Array, max_dt: float = 0.02) -> tuple[NDArray
     return np.flatnonzero(ok), j[ok]
 
 
-def trajectory_error(t_est: Array, est: Array, t_ref: Array, ref: Array,
-                     max_dt: float = 0.02) -> tuple[dict[str, float | int], Array]:
+def trajectory_error(
+    t_est: Array, est: Array, t_ref: Array, ref: Array, max_dt: float = 0.02
+) -> tuple[dict[str, float | int], Array]:
     """ATE (RMSE after SE(2) alignment) and RPE between consecutive matched poses.
 
     Returns the metrics and the alignment (a pose: estimate frame → truth frame).
@@ -154,8 +186,10 @@ def trajectory_error(t_est: Array, est: Array, t_ref: Array, ref: Array,
     """
     i, j = associate(t_est, t_ref, max_dt)
     if len(i) < 2:
-        raise InputError(f"only {len(i)} estimated poses have a true pose within {max_dt} s; "
-                         "are the two trajectories from the same log?")
+        raise InputError(
+            f"only {len(i)} estimated poses have a true pose within {max_dt} s; "
+            "are the two trajectories from the same log?"
+        )
     e, r = est[i], ref[j]
     align = geometry.align_se2(e, r)
     e_al = geometry.compose(align, e)
@@ -181,8 +215,9 @@ def surface_cells(truth: MapImage) -> NDArray[np.bool_]:
     return occ & near_free
 
 
-def map_quality(estimate: MapImage, truth: MapImage, align: Array | None = None,
-                tolerance: int = 1) -> dict[str, float]:
+def map_quality(
+    estimate: MapImage, truth: MapImage, align: Array | None = None, tolerance: int = 1
+) -> dict[str, float]:
     """Precision, recall and IoU of occupied cells against a true map.
 
     Estimated occupied cells are carried into the truth grid by ``align``
@@ -196,8 +231,12 @@ def map_quality(estimate: MapImage, truth: MapImage, align: Array | None = None,
         pts = geometry.transform_points(align, pts)
     cells = np.floor((pts - truth.origin) / truth.resolution).astype(np.int64)
     shape = truth.data.shape
-    inside = (cells[:, 0] >= 0) & (cells[:, 0] < shape[1]) & (cells[:, 1] >= 0) & (
-        cells[:, 1] < shape[0])
+    inside = (
+        (cells[:, 0] >= 0)
+        & (cells[:, 0] < shape[1])
+        & (cells[:, 1] >= 0)
+        & (cells[:, 1] < shape[0])
+    )
     est = np.zeros(shape, dtype=bool)
     est[cells[inside, 1], cells[inside, 0]] = True
     true = surface_cells(truth)

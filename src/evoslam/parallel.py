@@ -122,7 +122,7 @@ def _fork(fn: Callable[[int, int], T], lo: int, hi: int) -> tuple[int, int]:
                 code = 1
             view = memoryview(data)
             while view:
-                view = view[os.write(w, view):]
+                view = view[os.write(w, view) :]
             os.close(w)
         finally:
             os._exit(code)

@@ -35,8 +35,17 @@ def _save(fig: plt.Figure, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
-def _finish(fig: plt.Figure, ax: plt.Axes, path: str | Path, xlabel: str, ylabel: str,
-            title: str, loc: str = "best", legend_size: int = 8, title_size: int = 9) -> None:
+def _finish(
+    fig: plt.Figure,
+    ax: plt.Axes,
+    path: str | Path,
+    xlabel: str,
+    ylabel: str,
+    title: str,
+    loc: str = "best",
+    legend_size: int = 8,
+    title_size: int = 9,
+) -> None:
     """Labels, grid, legend and title of a chart, then save it."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
@@ -47,8 +56,9 @@ def _finish(fig: plt.Figure, ax: plt.Axes, path: str | Path, xlabel: str, ylabel
     _save(fig, path)
 
 
-def _view(img: MapImage, paths: Sequence[Array], pad: float = 1.0
-          ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _view(
+    img: MapImage, paths: Sequence[Array], pad: float = 1.0
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Lower-left and upper-right corners of the observed cells and the trajectories."""
     rows, cols = np.nonzero(img.data != UNKNOWN)
     if rows.size == 0:
@@ -61,8 +71,7 @@ def _view(img: MapImage, paths: Sequence[Array], pad: float = 1.0
     return lo - pad, hi + pad
 
 
-def _size(lo: NDArray[np.float64], hi: NDArray[np.float64], panels: int = 1
-          ) -> tuple[float, float]:
+def _size(lo: NDArray[np.float64], hi: NDArray[np.float64], panels: int = 1) -> tuple[float, float]:
     w, h = hi - lo
     width = min(7.0 * panels, 14.0)
     return width, max(3.0, min(0.92 * width / panels * h / max(w, 1e-9) + 0.6, 12.0))
@@ -77,11 +86,19 @@ def plot_maps(path: str | Path, panels: Sequence[Panel]) -> None:
     views = [_view(img, [p for _, p, _ in paths]) for _, img, paths in panels]
     lo = np.min([v[0] for v in views], axis=0)
     hi = np.max([v[1] for v in views], axis=0)
-    fig, axes = plt.subplots(1, len(panels), figsize=_size(lo, hi, len(panels)), dpi=150,
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(panels), figsize=_size(lo, hi, len(panels)), dpi=150, squeeze=False
+    )
     for ax, (sub, img, paths) in zip(axes[0], panels, strict=True):
-        ax.imshow(img.data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=_extent(img),
-                  interpolation="antialiased")
+        ax.imshow(
+            img.data,
+            cmap="gray",
+            vmin=0,
+            vmax=255,
+            origin="lower",
+            extent=_extent(img),
+            interpolation="antialiased",
+        )
         for label, p, colour in paths:
             ax.plot(p[:, 0], p[:, 1], "-", color=colour, lw=1.0, label=label, alpha=0.9)
             ax.plot(p[0, 0], p[0, 1], "o", color=colour, ms=4)
@@ -97,8 +114,9 @@ def plot_maps(path: str | Path, panels: Sequence[Panel]) -> None:
     _save(fig, path)
 
 
-def plot_map(path: str | Path, img: MapImage,
-             paths: Sequence[tuple[str, Array, str]] = (), title: str = "") -> None:
+def plot_map(
+    path: str | Path, img: MapImage, paths: Sequence[tuple[str, Array, str]] = (), title: str = ""
+) -> None:
     """One map with labelled trajectories."""
     plot_maps(path, [(title, img, paths)])
 
@@ -109,27 +127,53 @@ def plot_convergence(path: str | Path, history: Sequence[dict], title: str = "")
     fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=130)
     ax.plot(gen, [h["best"] for h in history], "-", color="tab:red", label="best")
     ax.plot(gen, [h["mean"] for h in history], "-", color="tab:blue", label="mean", alpha=0.8)
-    ax.fill_between(gen, [h["worst"] for h in history], [h["best"] for h in history],
-                    color="tab:blue", alpha=0.12, label="worst … best")
+    ax.fill_between(
+        gen,
+        [h["worst"] for h in history],
+        [h["best"] for h in history],
+        color="tab:blue",
+        alpha=0.12,
+        label="worst … best",
+    )
     _finish(fig, ax, path, "generation", "fitness", title, title_size=10)
 
 
-def plot_world(path: str | Path, occupied: NDArray[np.bool_], resolution: float, origin: Array,
-               truth: Array, odometry: Array | None = None,
-               waypoints: Array | None = None, title: str = "") -> None:
+def plot_world(
+    path: str | Path,
+    occupied: NDArray[np.bool_],
+    resolution: float,
+    origin: Array,
+    truth: Array,
+    odometry: Array | None = None,
+    waypoints: Array | None = None,
+    title: str = "",
+) -> None:
     """A simulated world: walls and obstacles, the true path, the odometry, the waypoints."""
     img = MapImage(np.where(occupied, 0, 254).astype(np.uint8), resolution, origin)
     lo, hi = _view(img, [truth] + ([] if odometry is None else [odometry]))
     fig, ax = plt.subplots(figsize=_size(lo, hi), dpi=150)
-    ax.imshow(img.data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=_extent(img),
-              interpolation="nearest")
+    ax.imshow(
+        img.data,
+        cmap="gray",
+        vmin=0,
+        vmax=255,
+        origin="lower",
+        extent=_extent(img),
+        interpolation="nearest",
+    )
     ax.plot(truth[:, 0], truth[:, 1], "-", color="tab:green", lw=1.2, label="true path")
     if odometry is not None:
-        ax.plot(odometry[:, 0], odometry[:, 1], "-", color="tab:red", lw=0.9, alpha=0.8,
-                label="odometry")
+        ax.plot(
+            odometry[:, 0],
+            odometry[:, 1],
+            "-",
+            color="tab:red",
+            lw=0.9,
+            alpha=0.8,
+            label="odometry",
+        )
     if waypoints is not None and len(waypoints):
-        ax.plot(waypoints[:, 0], waypoints[:, 1], "x", color="tab:blue", ms=5,
-                label="waypoints")
+        ax.plot(waypoints[:, 0], waypoints[:, 1], "x", color="tab:blue", ms=5, label="waypoints")
     ax.plot(truth[0, 0], truth[0, 1], "o", color="tab:green", ms=6)
     ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
     ax.set_xlabel("x [m]")
@@ -140,8 +184,12 @@ def plot_world(path: str | Path, occupied: NDArray[np.bool_], resolution: float,
     _save(fig, path)
 
 
-def plot_best_per_generation(path: str | Path, tests: Sequence[tuple[str, Sequence[Array]]],
-                             title: str = "", ylabel: str = "average best fitness") -> None:
+def plot_best_per_generation(
+    path: str | Path,
+    tests: Sequence[tuple[str, Sequence[Array]]],
+    title: str = "",
+    ylabel: str = "average best fitness",
+) -> None:
     """Average best fitness per generation per test (the thesis' experiment figures).
 
     ``tests``: (label, [best fitness per generation of each run]). With one
@@ -155,13 +203,15 @@ def plot_best_per_generation(path: str | Path, tests: Sequence[tuple[str, Sequen
         if len(tests) == 1:
             for r in stack:
                 ax.plot(np.arange(n), r, "-", color="0.6", lw=0.7, alpha=0.6)
-        ax.plot(np.arange(n), stack.mean(0), "-", color=colour, lw=1.6,
-                label=f"{label} (n={len(runs)})")
+        ax.plot(
+            np.arange(n), stack.mean(0), "-", color=colour, lw=1.6, label=f"{label} (n={len(runs)})"
+        )
     _finish(fig, ax, path, "generation", ylabel, title, loc="lower right", legend_size=7)
 
 
-def plot_fitness_vs_evaluations(path: str | Path, curves: dict[str, Sequence[Sequence[dict]]],
-                                title: str = "") -> None:
+def plot_fitness_vs_evaluations(
+    path: str | Path, curves: dict[str, Sequence[Sequence[dict]]], title: str = ""
+) -> None:
     """Best fitness against evaluations per method: median over runs and IQR band.
 
     ``curves``: method → per run its history rows (``evaluations``, ``best``). The
@@ -176,13 +226,27 @@ def plot_fitness_vs_evaluations(path: str | Path, curves: dict[str, Sequence[Seq
         if method == "pf":
             ev = np.median([r[-1]["evaluations"] for r in runs])
             q = np.percentile([r[-1]["best"] for r in runs], [25, 50, 75])
-            ax.errorbar([ev], [q[1]], yerr=[[q[1] - q[0]], [q[2] - q[1]]], fmt="o",
-                        color=colours[method], label=f"{method} (final, n={len(runs)})")
+            ax.errorbar(
+                [ev],
+                [q[1]],
+                yerr=[[q[1] - q[0]], [q[2] - q[1]]],
+                fmt="o",
+                color=colours[method],
+                label=f"{method} (final, n={len(runs)})",
+            )
             continue
         top = min(r[-1]["evaluations"] for r in runs)
         grid = np.linspace(min(r[0]["evaluations"] for r in runs), top, 200)
-        ys = np.stack([np.interp(grid, [h["evaluations"] for h in r],
-                                 np.maximum.accumulate([h["best"] for h in r])) for r in runs])
+        ys = np.stack(
+            [
+                np.interp(
+                    grid,
+                    [h["evaluations"] for h in r],
+                    np.maximum.accumulate([h["best"] for h in r]),
+                )
+                for r in runs
+            ]
+        )
         q = np.percentile(ys, [25, 50, 75], axis=0)
         ax.plot(grid, q[1], "-", color=colours[method], lw=1.5, label=f"{method} (n={len(runs)})")
         ax.fill_between(grid, q[0], q[2], color=colours[method], alpha=0.18)
@@ -203,25 +267,47 @@ def plot_scan_lines(path: str | Path, points: Array, segments: Array, title: str
     _finish(fig, ax, path, "x [m] (forward)", "y [m] (left)", title, loc="upper right")
 
 
-def plot_paths_and_profiles(path: str | Path, img: MapImage, truth: Array,
-                            paths: dict[str, Array], marks: Array,
-                            profiles: dict[str, Array], ylabel: str, title: str = "") -> None:
+def plot_paths_and_profiles(
+    path: str | Path,
+    img: MapImage,
+    truth: Array,
+    paths: dict[str, Array],
+    marks: Array,
+    profiles: dict[str, Array],
+    ylabel: str,
+    title: str = "",
+) -> None:
     """Left: the world with the true path (numbered at ``marks``, indices into it) and one
     path per label. Right: a profile per label against the mark number (its x axis)."""
     lo, hi = _view(img, [truth, *paths.values()])
     width, height = _size(lo, hi, panels=2)
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(width, height), dpi=130,
-                                 gridspec_kw={"width_ratios": [1.2, 1.0]})
-    ax.imshow(img.data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=_extent(img),
-              interpolation="nearest", alpha=0.5)
+    fig, (ax, bx) = plt.subplots(
+        1, 2, figsize=(width, height), dpi=130, gridspec_kw={"width_ratios": [1.2, 1.0]}
+    )
+    ax.imshow(
+        img.data,
+        cmap="gray",
+        vmin=0,
+        vmax=255,
+        origin="lower",
+        extent=_extent(img),
+        interpolation="nearest",
+        alpha=0.5,
+    )
     ax.plot(truth[:, 0], truth[:, 1], "-", color="black", lw=1.4, label="true path")
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for (label, p), c in zip(paths.items(), colours, strict=False):
         ax.plot(p[:, 0], p[:, 1], "-", color=c, lw=0.9, label=label)
     for k, i in enumerate(marks):
         if k % 5 == 0:
-            ax.annotate(str(k), truth[i, :2], fontsize=7, color="black",
-                        xytext=(2, 2), textcoords="offset points")
+            ax.annotate(
+                str(k),
+                truth[i, :2],
+                fontsize=7,
+                color="black",
+                xytext=(2, 2),
+                textcoords="offset points",
+            )
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")

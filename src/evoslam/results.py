@@ -54,8 +54,11 @@ def check_out(final: Path, inputs: Sequence[str | Path] = ()) -> None:
     folder evoslam did not write, a folder holding one of the run's ``inputs``."""
     here = Path.cwd()
     if final.name in ("", ".", "..") or _resolve(final) in (here, *here.parents):
-        raise InputError("is the current folder or one above it; give a new folder to "
-                         "write the results into (e.g. --out results/run1)", final)
+        raise InputError(
+            "is the current folder or one above it; give a new folder to "
+            "write the results into (e.g. --out results/run1)",
+            final,
+        )
     if final.is_symlink() and not final.exists():
         raise InputError("is a symbolic link to nothing; give a folder", final)
     if final.exists() and not final.is_dir():
@@ -63,13 +66,19 @@ def check_out(final: Path, inputs: Sequence[str | Path] = ()) -> None:
     if final.is_dir() and not final.is_symlink():
         names = {e.name for e in final.iterdir()}
         if names and MARK not in names and not names & set(KNOWN):
-            raise InputError("exists and is not an evoslam results folder (it would be "
-                             "replaced); give a new folder or remove it first", final)
+            raise InputError(
+                "exists and is not an evoslam results folder (it would be "
+                "replaced); give a new folder or remove it first",
+                final,
+            )
         target = _resolve(final)
         for src in inputs:
             if target in _resolve(Path(src)).parents:
-                raise InputError(f"holds an input of this run ({src}), which replacing it "
-                                 "would delete; give another folder", final)
+                raise InputError(
+                    f"holds an input of this run ({src}), which replacing it "
+                    "would delete; give another folder",
+                    final,
+                )
     parent = final.parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -99,8 +108,7 @@ def _ours_and_dead(entry: Path, name_pid: str) -> bool:
         n = int(name_pid)
     except (OSError, ValueError, IndexError):
         return False  # not made by evoslam (or not readable): never touched
-    return host == socket.gethostname() and 0 < n < MAX_PID and n != os.getpid() and not \
-        _alive(n)
+    return host == socket.gethostname() and 0 < n < MAX_PID and n != os.getpid() and not _alive(n)
 
 
 def recover(final: Path) -> None:
@@ -113,7 +121,7 @@ def recover(final: Path) -> None:
     for entry in final.parent.iterdir():
         if not entry.name.startswith(prefix) or entry.is_symlink():
             continue
-        kind, _, rest = entry.name[len(prefix):].partition("-")
+        kind, _, rest = entry.name[len(prefix) :].partition("-")
         if kind not in (PART, OLD) or not _ours_and_dead(entry, rest.split("-")[0]):
             continue
         if kind == OLD and not final.exists() and not final.is_symlink():
@@ -162,8 +170,9 @@ def _swap_in(tmp: Path, final: Path) -> None:
 
 
 @contextmanager
-def results_folder(out: str | Path | None, root: str | Path = "results",
-                   inputs: Sequence[str | Path] = ()) -> Iterator[Path]:
+def results_folder(
+    out: str | Path | None, root: str | Path = "results", inputs: Sequence[str | Path] = ()
+) -> Iterator[Path]:
     """Yield a temporary folder; on success it becomes ``out``, replacing an old one in one
     atomic step where the system allows (else in two renames, undone at once if the second
     fails and by :func:`recover` if the process dies between them). A run killed mid-way
@@ -183,8 +192,9 @@ def results_folder(out: str | Path | None, root: str | Path = "results",
         try:
             _swap_in(tmp, final)
         except OSError as exc:
-            raise InputError(f"cannot put the results in place ({exc.strerror or exc})",
-                             final) from None
+            raise InputError(
+                f"cannot put the results in place ({exc.strerror or exc})", final
+            ) from None
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -53,8 +53,9 @@ class Truth:
         return self.trajectory is not None or self.map is not None
 
 
-def find_truth(log_path: str | Path, truth: str | Path | None = None,
-               truth_map: str | Path | None = None) -> Truth:
+def find_truth(
+    log_path: str | Path, truth: str | Path | None = None, truth_map: str | Path | None = None
+) -> Truth:
     """Truth files given by flag, else the simulator's ``truth.tum``/``truth_map.yaml`` beside
     the log."""
     here = Path(log_path).parent
@@ -91,28 +92,54 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
     reach = min(float(finite.max()) if finite.size else 0.0, log.max_range) + 1.0
     xy = log.odom[:, :2]
     g = cfg.grid
-    check_extent(xy, reach, g.margin, g.resolution, f"{log.source}: the map at --resolution "
-                 f"{g.resolution:g} m with margin {g.margin:g} m")
+    check_extent(
+        xy,
+        reach,
+        g.margin,
+        g.resolution,
+        f"{log.source}: the map at --resolution {g.resolution:g} m with margin {g.margin:g} m",
+    )
     if cfg.pipeline == "path" and cfg.method != "odometry":
         log.check_time_order("the path pipeline's optimisers")
         PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
     if cfg.pipeline == "path" and cfg.method not in ("odometry", "lbgaom"):  # grid fitness
         f = cfg.fitness  # one grid per individual scored at once: one per thread
-        check_extent(xy, reach, 1.0, f.resolution, f"{log.source}: the fitness grids at "
-                     f"fitness.resolution {f.resolution:g} m", COUNTS * parallel.threads())
+        check_extent(
+            xy,
+            reach,
+            1.0,
+            f.resolution,
+            f"{log.source}: the fitness grids at fitness.resolution {f.resolution:g} m",
+            COUNTS * parallel.threads(),
+        )
     if cfg.pipeline == "online" and cfg.method != "odometry":
         oc = cfg.online
         n = oc.submap_size / oc.field_resolution
-        check_grid((n, n), f"a submap of {oc.submap_size:g} m at online.field_resolution "
-                   f"{oc.field_resolution:g} m", 3 * 12)  # up to 3 active: field, counts
-        check_extent(xy, min(reach, oc.scan_max_range + 1.0), 1.0, oc.field_resolution,
-                     f"{log.source}: the final field at online.field_resolution "
-                     f"{oc.field_resolution:g} m", FIELD if oc.final_centroids else FIELD_PLAIN)
+        check_grid(
+            (n, n),
+            f"a submap of {oc.submap_size:g} m at online.field_resolution "
+            f"{oc.field_resolution:g} m",
+            3 * 12,
+        )  # up to 3 active: field, counts
+        check_extent(
+            xy,
+            min(reach, oc.scan_max_range + 1.0),
+            1.0,
+            oc.field_resolution,
+            f"{log.source}: the final field at online.field_resolution {oc.field_resolution:g} m",
+            FIELD if oc.final_centroids else FIELD_PLAIN,
+        )
 
 
-def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
-             rng: np.random.Generator, progress: Progress | None = None,
-             track: Track | None = None, initial: Initial | None = None) -> GAResult:
+def optimise(
+    cfg: RunConfig,
+    chrom: PathChromosome,
+    fitness: PathFitness,
+    rng: np.random.Generator,
+    progress: Progress | None = None,
+    track: Track | None = None,
+    initial: Initial | None = None,
+) -> GAResult:
     """Run the configured path optimiser on one fitness (``track`` and ``initial``: GA, HOM
     and LBGAOM)."""
     if cfg.method == "ga":
@@ -134,8 +161,11 @@ def optimise(cfg: RunConfig, chrom: PathChromosome, fitness: PathFitness,
         return run_es(chrom, fitness, cfg.ga, cfg.es, rng, progress)
     if cfg.method == "lbgaom":
         lb = cfg.lbgaom
-        mutation = (hom_mutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds) if lb.mutation == "hom"
-                    else GaussianMutation(cfg.ga.p_mutation, lb.sigma, chrom.bounds))
+        mutation = (
+            hom_mutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds)
+            if lb.mutation == "hom"
+            else GaussianMutation(cfg.ga.p_mutation, lb.sigma, chrom.bounds)
+        )
         return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial)
     raise ValueError(f"no path optimiser {cfg.method!r}")
 
@@ -144,16 +174,20 @@ def line_fitness(log: Log, cfg: RunConfig) -> tuple[LineFitness, dict[str, Any]]
     """LBGAOM's fitness on the log's lines, and what the extraction found."""
     lb = cfg.lbgaom
     lines = extract_lines(log, lb.lines)
-    fit = LineFitness(lines, log.laser_pose, log.odom, lb.angle_res, lb.offset_res,
-                      lb.penalty, lb.merge_scans)
-    info = {"line_segments": len(lines), "scans_without_lines": lines.scans_without_lines,
-            "primitives_per_evaluation": fit.primitives}
+    fit = LineFitness(
+        lines, log.laser_pose, log.odom, lb.angle_res, lb.offset_res, lb.penalty, lb.merge_scans
+    )
+    info = {
+        "line_segments": len(lines),
+        "scans_without_lines": lines.scans_without_lines,
+        "primitives_per_evaluation": fit.primitives,
+    }
     return fit, info
 
 
-def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None,
-             truth: Trajectory | None = None
-             ) -> tuple[Array, dict[str, Any], list[dict[str, Any]]]:
+def estimate(
+    log: Log, cfg: RunConfig, progress: Progress | None = None, truth: Trajectory | None = None
+) -> tuple[Array, dict[str, Any], list[dict[str, Any]]]:
     """The path of the chosen method (raw odometry is the baseline every optimiser must beat).
 
     Returns the path, method-specific metrics and the per-generation history (with the
@@ -187,6 +221,7 @@ def estimate(log: Log, cfg: RunConfig, progress: Progress | None = None,
             err = metrics.trajectory_error(log.times, path, truth.times, truth.poses)[0]
             spent[0] += time.perf_counter() - t
             return {"ate": err["ate_rmse"], "wall_s": wall}
+
     res = optimise(cfg, chrom, fitness, np.random.default_rng(cfg.seed), progress, track)
     dt = time.perf_counter() - t0 - spent[0]
     info = {
@@ -208,8 +243,9 @@ def truth_metrics(times: Array, poses: Array, image: MapImage, truth: Truth) -> 
     out: dict[str, Any] = {}
     align = None
     if truth.trajectory is not None:
-        m, align = metrics.trajectory_error(times, poses, truth.trajectory.times,
-                                            truth.trajectory.poses)
+        m, align = metrics.trajectory_error(
+            times, poses, truth.trajectory.times, truth.trajectory.poses
+        )
         out.update(m)
     if truth.map is not None:
         out.update(metrics.map_quality(image, truth.map, align))
@@ -223,8 +259,9 @@ def peak_memory_mb(worker_mb: float = 0.0) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 + worker_mb
 
 
-def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
-        progress: Progress | None = None) -> RunOutput:
+def run(
+    log: Log, cfg: RunConfig, truth: Truth | None = None, progress: Progress | None = None
+) -> RunOutput:
     """Estimate, map and measure one log (with the ``[faults]`` it is given, if any: the
     faulty log is what the run sees, maps and writes)."""
     t0 = time.perf_counter()
@@ -240,8 +277,11 @@ def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
     raw_image = None
     if cfg.method != "odometry":
         # the raw-odometry map is a picture only, unless a true map is there to score it
-        raw_grid = cfg.grid if truth else cfg.grid.model_copy(
-            update={"beam_stride": max(2, cfg.grid.beam_stride)})
+        raw_grid = (
+            cfg.grid
+            if truth
+            else cfg.grid.model_copy(update={"beam_stride": max(2, cfg.grid.beam_stride)})
+        )
         raw_image = OccupancyGrid.from_log(log, log.odom, raw_grid).to_image(raw_grid)
     m: dict[str, Any] = {
         "method": cfg.method,
@@ -267,47 +307,61 @@ def run(log: Log, cfg: RunConfig, truth: Truth | None = None,
     return RunOutput(poses, image, m, raw_image, history)
 
 
-def write_results(folder: Path, log: Log, out: RunOutput, cfg: RunConfig,
-                  truth: Truth | None = None) -> None:
+def write_results(
+    folder: Path, log: Log, out: RunOutput, cfg: RunConfig, truth: Truth | None = None
+) -> None:
     """Write every file of the results folder into ``folder``."""
     from evoslam.plots import plot_convergence, plot_maps  # drawing stays out of the maths
 
     write_map(folder / "map.yaml", out.image)
     write_tum(folder / "trajectory.tum", log.times, out.poses)
-    write_carmen(folder / "corrected.clf", log, out.poses,
-                 header=f"corrected by evoslam --method {cfg.method} from {log.source}")
+    write_carmen(
+        folder / "corrected.clf",
+        log,
+        out.poses,
+        header=f"corrected by evoslam --method {cfg.method} from {log.source}",
+    )
     name = Path(log.source).name
-    panels = [(f"{name}: {cfg.method}", out.image,
-               _paths(log, out.poses, cfg.method, truth))]
+    panels = [(f"{name}: {cfg.method}", out.image, _paths(log, out.poses, cfg.method, truth))]
     if out.raw_image is not None:
-        panels.insert(0, (f"{name}: raw odometry", out.raw_image,
-                          _paths(log, log.odom, "odometry", truth)))
+        panels.insert(
+            0, (f"{name}: raw odometry", out.raw_image, _paths(log, log.odom, "odometry", truth))
+        )
     plot_maps(folder / "map.png", panels)
     if out.history:
         write_history(folder / "history.csv", out.history)
-        plot_convergence(folder / "convergence.png", out.history,
-                         title=f"{name} — {cfg.method}, Layer {cfg.fitness.layer}")
+        plot_convergence(
+            folder / "convergence.png",
+            out.history,
+            title=f"{name} — {cfg.method}, Layer {cfg.fitness.layer}",
+        )
     write_json(folder / "metrics.json", out.metrics)
     write_toml(folder / "config.toml", to_toml_dict(cfg))
 
 
-def _paths(log: Log, poses: Array, label: str, truth: Truth | None
-           ) -> list[tuple[str, Array, str]]:
+def _paths(log: Log, poses: Array, label: str, truth: Truth | None) -> list[tuple[str, Array, str]]:
     """The estimate and, when known, the truth carried into the estimate's frame."""
     paths = [(f"estimate ({label})", poses, "tab:red")]
     if truth is not None and truth.trajectory is not None:
         align = truth_alignment(log.times, poses, truth.trajectory)
-        paths.insert(0, ("ground truth",
-                         geometry.compose(geometry.inverse(align), truth.trajectory.poses),
-                         "tab:green"))
+        paths.insert(
+            0,
+            (
+                "ground truth",
+                geometry.compose(geometry.inverse(align), truth.trajectory.poses),
+                "tab:green",
+            ),
+        )
     return paths
 
 
 def write_history(path: Path, history: list[dict[str, Any]]) -> None:
     """Per-generation history as CSV (columns from the first row)."""
     cols = list(history[0])
-    lines = [",".join(cols)] + [",".join(f"{h[c]:.10g}" if isinstance(h[c], float)
-                                         else str(h[c]) for c in cols) for h in history]
+    lines = [",".join(cols)] + [
+        ",".join(f"{h[c]:.10g}" if isinstance(h[c], float) else str(h[c]) for c in cols)
+        for h in history
+    ]
     path.write_text("\n".join(lines) + "\n")
 
 

@@ -29,8 +29,9 @@ def truth_map(world) -> MapImage:
     return MapImage(occ, world.resolution, np.asarray(world.origin))
 
 
-def write_simulation(folder: Path, world: str, seed: int, config: Path | None = None,
-                     make_dir: bool = False):
+def write_simulation(
+    folder: Path, world: str, seed: int, config: Path | None = None, make_dir: bool = False
+):
     """Simulate ``world`` (built-in name or file) with ``seed`` and write its files."""
     from evoslam.plots import plot_world
     from evoslam.sim import SimConfig, load_world, simulate
@@ -40,11 +41,22 @@ def write_simulation(folder: Path, world: str, seed: int, config: Path | None = 
     res = simulate(w, cfg, seed)
     if make_dir:
         folder.mkdir(parents=True, exist_ok=False)
-    write_carmen(folder / "log.clf", res.log, odometry=True,
-                 header=f"simulated by evoslam: world {w.name}, seed {seed}")
+    write_carmen(
+        folder / "log.clf",
+        res.log,
+        odometry=True,
+        header=f"simulated by evoslam: world {w.name}, seed {seed}",
+    )
     write_tum(folder / TRUTH_TRAJECTORY, res.log.times, res.truth)
     write_map(folder / TRUTH_MAP, truth_map(w))
-    plot_world(folder / "world.png", w.occupied, w.resolution, np.asarray(w.origin), res.truth,
-               res.log.odom, np.asarray(w.waypoints),
-               title=f"world {w.name}: true path (green), odometry (red)")
+    plot_world(
+        folder / "world.png",
+        w.occupied,
+        w.resolution,
+        np.asarray(w.origin),
+        res.truth,
+        res.log.odom,
+        np.asarray(w.waypoints),
+        title=f"world {w.name}: true path (green), odometry (red)",
+    )
     return res

@@ -39,9 +39,11 @@ def _version(value: bool) -> None:
 
 
 @app.callback()
-def _main(version: Annotated[bool, typer.Option("--version", callback=_version,
-                                                is_eager=True, help="Show the version")] = False
-          ) -> None:
+def _main(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Show the version")
+    ] = False,
+) -> None:
     """2D laser SLAM by evolutionary optimisation."""
 
 
@@ -76,8 +78,9 @@ def _check_numbers(argv: list[str]) -> None:
             if j + 1 >= len(argv):
                 continue
             value = argv[j + 1]
-        ok = is_number(value) and (not numeric[name].startswith("integer")
-                                    or value.lstrip("+-").isdigit())
+        ok = is_number(value) and (
+            not numeric[name].startswith("integer") or value.lstrip("+-").isdigit()
+        )
         if not ok:
             what = "a whole number" if numeric[name].startswith("integer") else "a number"
             raise ConfigError(f"{name}: {value!r} is not {what} (plain digits, e.g. 180)")
@@ -100,8 +103,10 @@ def main() -> None:
     except (MemoryError, SystemError) as exc:  # numba wraps a MemoryError in a SystemError
         if not isinstance(exc, MemoryError) and not isinstance(exc.__cause__, MemoryError):
             raise
-        sys.stderr.write("error: out of memory (a grid or a log larger than this machine "
-                         "holds; try a coarser resolution)\n")
+        sys.stderr.write(
+            "error: out of memory (a grid or a log larger than this machine "
+            "holds; try a coarser resolution)\n"
+        )
         sys.exit(2)
 
 

@@ -13,19 +13,29 @@ from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
 from evoslam.errors import ConfigError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  rich_markup_mode=None,
-                  help="2D laser SLAM by evolutionary optimisation.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+    help="2D laser SLAM by evolutionary optimisation.",
+)
 out_console = Console()
 err_console = Console(stderr=True)
 
-LogOpt = Annotated[Path, typer.Argument(help="CARMEN log (.clf, .gz) or ROS bag (.bag, ROS 2 "
-                                             "folder)", show_default=False)]
-BeamsOpt = Annotated[str | None, typer.Option(help="FLASER beam angles: carmen (start at -90°) "
-                                                   "or centered")]
+LogOpt = Annotated[
+    Path,
+    typer.Argument(
+        help="CARMEN log (.clf, .gz) or ROS bag (.bag, ROS 2 folder)", show_default=False
+    ),
+]
+BeamsOpt = Annotated[
+    str | None, typer.Option(help="FLASER beam angles: carmen (start at -90°) or centered")
+]
 LaserOpt = Annotated[str | None, typer.Option(help="CARMEN laser message to use, e.g. FLASER")]
-MaxRangeOpt = Annotated[float | None, typer.Option(help="Maximum range [m] (no-return "
-                                                        "readings); default from the log")]
+MaxRangeOpt = Annotated[
+    float | None, typer.Option(help="Maximum range [m] (no-return readings); default from the log")
+]
 ScanTopicOpt = Annotated[str | None, typer.Option(help="ROS bag LaserScan topic")]
 OdomTopicOpt = Annotated[str | None, typer.Option(help="ROS bag Odometry topic")]
 
@@ -36,20 +46,35 @@ def stage(text: str) -> Iterator[None]:
     if not err_console.is_terminal:
         yield
         return
-    with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
-                  console=err_console, transient=True) as prog:
+    with Progress(
+        SpinnerColumn(),
+        TextColumn("{task.description}"),
+        TimeElapsedColumn(),
+        console=err_console,
+        transient=True,
+    ) as prog:
         prog.add_task(text, total=None)
         yield
 
 
-def log_options(beams: str | None, laser: str | None, max_range: float | None,
-                 scan_topic: str | None, odom_topic: str | None) -> dict[str, Any]:
+def log_options(
+    beams: str | None,
+    laser: str | None,
+    max_range: float | None,
+    scan_topic: str | None,
+    odom_topic: str | None,
+) -> dict[str, Any]:
     if beams is not None and beams not in ("carmen", "centered"):
         raise ConfigError(f"--beams must be 'carmen' or 'centered', not {beams!r}")
     if max_range is not None and not max_range > 0:
         raise ConfigError(f"--max-range must be positive, not {max_range}")
-    return {"beams": beams, "laser": laser, "max_range": max_range, "scan_topic": scan_topic,
-            "odom_topic": odom_topic}
+    return {
+        "beams": beams,
+        "laser": laser,
+        "max_range": max_range,
+        "scan_topic": scan_topic,
+        "odom_topic": odom_topic,
+    }
 
 
 def read_input(path: Path, opts: dict[str, Any]):

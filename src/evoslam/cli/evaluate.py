@@ -37,24 +37,37 @@ def _load_estimate(result: Path, beams: str | None):
     if result.suffix == ".tum" or result.name.endswith(".txt"):
         tr = read_tum(result)
         return tr.times, tr.poses, image
-    lg = read_log(result, beams=beams, pose_field="estimate") if not is_rosbag(result) else \
-        read_log(result)
+    lg = (
+        read_log(result, beams=beams, pose_field="estimate")
+        if not is_rosbag(result)
+        else read_log(result)
+    )
     if lg.backwards.size:  # the metrics pair poses by time: order does not matter to them
-        warnings.warn(InputWarning(f"{result}: {lg.backwards.size} scans are stamped before "
-                                   "an earlier one; poses are paired with the truth by time"),
-                      stacklevel=2)
+        warnings.warn(
+            InputWarning(
+                f"{result}: {lg.backwards.size} scans are stamped before "
+                "an earlier one; poses are paired with the truth by time"
+            ),
+            stacklevel=2,
+        )
     return lg.times, lg.odom, image
 
 
 def eval_(
-    result: Annotated[Path, typer.Argument(help="Results folder, CARMEN log or TUM file",
-                                           show_default=False)],
+    result: Annotated[
+        Path, typer.Argument(help="Results folder, CARMEN log or TUM file", show_default=False)
+    ],
     relations: Annotated[Path | None, typer.Option(help="Ground-truth relations file")] = None,
-    odom: Annotated[Path | None, typer.Option(help="Log whose odometry carries estimates to "
-                                                   "relation times")] = None,
+    odom: Annotated[
+        Path | None, typer.Option(help="Log whose odometry carries estimates to relation times")
+    ] = None,
     truth: Annotated[Path | None, typer.Option(help="True trajectory (TUM)")] = None,
-    map_: Annotated[Path | None, typer.Option("--map", help="True map (map_server YAML) "
-                                                "[default: truth_map.yaml beside --truth]")] = None,
+    map_: Annotated[
+        Path | None,
+        typer.Option(
+            "--map", help="True map (map_server YAML) [default: truth_map.yaml beside --truth]"
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object")] = False,
 ) -> None:
     """Evaluate a result against relations (Kümmerle et al.) or a true trajectory and map."""
@@ -79,17 +92,23 @@ def eval_(
         t = Table(title=f"{result} vs {relations.name}")
         for c in ("", "mean", "std", "min", "max"):
             t.add_column(c)
-        t.add_row("translation \\[m]", *(f"{m['trans_' + s]:.3f}" for s in
-                                       ("mean", "std", "min", "max")))
-        t.add_row("rotation \\[deg]", *(f"{m['rot_' + s]:.3f}" for s in
-                                      ("mean", "std", "min", "max")))
+        t.add_row(
+            "translation \\[m]", *(f"{m['trans_' + s]:.3f}" for s in ("mean", "std", "min", "max"))
+        )
+        t.add_row(
+            "rotation \\[deg]", *(f"{m['rot_' + s]:.3f}" for s in ("mean", "std", "min", "max"))
+        )
         out_console.print(t)
         out_console.print(f"{m['n']} relations")
         return
     tr = read_tum(truth)
     m, align = metrics.trajectory_error(times, poses, tr.times, tr.poses)
-    data = {"ate_rmse": m["ate_rmse"], "rpe_trans_mean": m["rpe_trans_mean"],
-            "rpe_rot_mean": m["rpe_rot_mean"], "map_iou": None}
+    data = {
+        "ate_rmse": m["ate_rmse"],
+        "rpe_trans_mean": m["rpe_trans_mean"],
+        "rpe_rot_mean": m["rpe_rot_mean"],
+        "map_iou": None,
+    }
     from evoslam.simulate import TRUTH_MAP
 
     beside = truth.parent / TRUTH_MAP
@@ -99,8 +118,9 @@ def eval_(
         if image is None:
             raise InputError("--map needs a results folder with map.yaml to compare", result)
         q = metrics.map_quality(image, read_map(map_), align)
-        data.update(map_iou=q["map_iou"], map_precision=q["map_precision"],
-                    map_recall=q["map_recall"])
+        data.update(
+            map_iou=q["map_iou"], map_precision=q["map_precision"], map_recall=q["map_recall"]
+        )
     data["matched"] = m["matched"]
     if as_json:
         out_console.print_json(json.dumps(data))
@@ -110,7 +130,9 @@ def eval_(
     t.add_row("RPE translation mean \\[m]", f"{data['rpe_trans_mean']:.4f}")
     t.add_row("RPE rotation mean \\[deg]", f"{data['rpe_rot_mean']:.4f}")
     if data["map_iou"] is not None:
-        t.add_row("map precision / recall / IoU", f"{data['map_precision']:.3f} / "
-                  f"{data['map_recall']:.3f} / {data['map_iou']:.3f}")
+        t.add_row(
+            "map precision / recall / IoU",
+            f"{data['map_precision']:.3f} / {data['map_recall']:.3f} / {data['map_iou']:.3f}",
+        )
     t.add_row("matched poses", str(data["matched"]))
     out_console.print(t)

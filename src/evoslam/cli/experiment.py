@@ -27,14 +27,19 @@ from evoslam.errors import ConfigError, EvoslamError, InputError
 
 def experiment(
     file: Annotated[Path, typer.Argument(help="Experiment file (TOML)", show_default=False)],
-    set_: Annotated[list[str] | None, typer.Option("--set", help="Override a key of the file, "
-                                                   "KEY=VALUE (repeatable)")] = None,
-    db: Annotated[Path | None, typer.Option(help="SQLite store [default: "
-                                                 "results/experiments/<name>.db]")] = None,
-    workers: Annotated[int | None, typer.Option(help="Local worker processes [default: all "
-                                                     "cores]")] = None,
-    scheduler: Annotated[str | None, typer.Option(help="Dask scheduler, e.g. "
-                                                       "tcp://127.0.0.1:8786")] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override a key of the file, KEY=VALUE (repeatable)"),
+    ] = None,
+    db: Annotated[
+        Path | None, typer.Option(help="SQLite store [default: results/experiments/<name>.db]")
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option(help="Local worker processes [default: all cores]")
+    ] = None,
+    scheduler: Annotated[
+        str | None, typer.Option(help="Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    ] = None,
 ) -> None:
     """Run an experiment sweep; every run is stored as it finishes, re-running resumes."""
     from evoslam.experiments.runner import run_experiment
@@ -49,10 +54,16 @@ def experiment(
     n_tests = len(exp.tests())
     err_console.print(f"{exp.name}: {n_tests} tests × {exp.runs} runs → {path}")
     try:
-        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                      TextColumn("{task.fields[failed]} failed"), TimeElapsedColumn(),
-                      TimeRemainingColumn(), console=err_console,
-                      disable=not err_console.is_terminal) as prog:
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[failed]} failed"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=err_console,
+            disable=not err_console.is_terminal,
+        ) as prog:
             bar = prog.add_task("runs", total=n_tests * exp.runs, failed=0)
             done = len(store.finished(exp.name))
             prog.update(bar, completed=done)
@@ -66,15 +77,21 @@ def experiment(
             counts = run_experiment(exp, store, workers, scheduler, tick)
     finally:
         store.close()
-    out_console.print(f"{exp.name}: {counts['ok']} runs done, {counts['error']} failed, "
-                      f"{counts['skipped']} already stored (of {counts['total']}); store: {path}")
+    out_console.print(
+        f"{exp.name}: {counts['ok']} runs done, {counts['error']} failed, "
+        f"{counts['skipped']} already stored (of {counts['total']}); store: {path}"
+    )
     if counts["stale"]:
-        sys.stderr.write(f"warning: {counts['stale']} stored runs were made with other settings "
-                         f"than these (e.g. {counts['stale_example']}); they are kept — delete "
-                         "them or use a new --db to re-run them\n")
+        sys.stderr.write(
+            f"warning: {counts['stale']} stored runs were made with other settings "
+            f"than these (e.g. {counts['stale_example']}); they are kept — delete "
+            "them or use a new --db to re-run them\n"
+        )
     if counts["error"] and not counts["ok"] and not counts["skipped"]:
-        raise EvoslamError(f"{exp.source}: every run failed ({counts['error']}); see "
-                           f"`evoslam report {path}` for their errors")
+        raise EvoslamError(
+            f"{exp.source}: every run failed ({counts['error']}); see "
+            f"`evoslam report {path}` for their errors"
+        )
 
 
 def report(
@@ -92,7 +109,12 @@ def report(
         t.add_column(c)
     for s in summaries:
         b = s["best"]
-        t.add_row(s["name"], str(s["tests"]), str(s["runs"]), str(s["failed"]),
-                  escape(f"{b['label']} ({b['mean']:.4f})") if b else "—")
+        t.add_row(
+            s["name"],
+            str(s["tests"]),
+            str(s["runs"]),
+            str(s["failed"]),
+            escape(f"{b['label']} ({b['mean']:.4f})") if b else "—",
+        )
     out_console.print(t)
     out_console.print(f"report: {out}/summary.md")

@@ -24,11 +24,15 @@ from evoslam.cli.common import (
 )
 
 
-def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
-         max_range: MaxRangeOpt = None, scan_topic: ScanTopicOpt = None,
-         odom_topic: OdomTopicOpt = None,
-         as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object")] = False
-         ) -> None:
+def info(
+    log: LogOpt,
+    beams: BeamsOpt = None,
+    laser: LaserOpt = None,
+    max_range: MaxRangeOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object")] = False,
+) -> None:
     """Summarise a log: scans, beams, field of view, max range, duration, odometry path."""
     lg = read_input(log, log_options(beams, laser, max_range, scan_topic, odom_topic))
     valid = lg.valid_mask()
@@ -58,19 +62,22 @@ def info(log: LogOpt, beams: BeamsOpt = None, laser: LaserOpt = None,
     t.add_row("scans", f"{data['scans']}")
     t.add_row("beams", f"{data['beams']}")
     fov = data["fov_deg"]
-    span = (f" ({data['angle_min_deg']:.1f}° … {data['angle_max_deg']:.1f}°)" if has_angles
-            else "")
+    span = f" ({data['angle_min_deg']:.1f}° … {data['angle_max_deg']:.1f}°)" if has_angles else ""
     t.add_row("field of view", f"{fov:.1f}°{span}")
     mr = data["max_range_m"]
     t.add_row("max range", "none (no pile of no-returns)" if mr is None else f"{mr:g} m")
     t.add_row("valid readings", f"{100 * data['valid_readings']:.1f} %")
     t.add_row("duration", f"{data['duration_s']:.1f} s")
-    t.add_row("odometry", f"{data['odometry_samples']} samples, "
-                          f"{data['odometry_length_m']:.1f} m path")
+    t.add_row(
+        "odometry", f"{data['odometry_samples']} samples, {data['odometry_length_m']:.1f} m path"
+    )
     if data["time_backwards"]:
-        t.add_row("time order", f"[red]{data['time_backwards']} scans stamped before an "
-                                "earlier one[/red] (the online pipeline skips them, the path "
-                                "pipeline's optimisers refuse the log, eval pairs by time)")
+        t.add_row(
+            "time order",
+            f"[red]{data['time_backwards']} scans stamped before an "
+            "earlier one[/red] (the online pipeline skips them, the path "
+            "pipeline's optimisers refuse the log, eval pairs by time)",
+        )
     for n in lg.notes:
         t.add_row("note", escape(n))
     out_console.print(t)

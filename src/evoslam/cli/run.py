@@ -37,44 +37,63 @@ from evoslam.errors import ConfigError
 
 def run(
     log: LogOpt,
-    method: Annotated[str | None, typer.Option(
-        help="Optimiser: hom (online default), ga, lbgaom, rmhc, odometry (path default); "
-             "pf, de, es on the path pipeline")] = None,
-    pipeline: Annotated[str | None, typer.Option(
-        help="online (default: scan matching, submaps, loop closure, pose graph) or path "
-             "(the thesis' whole-path optimisation)")] = None,
-    out: Annotated[Path | None, typer.Option(help="Results folder [default: "
-                                                  "results/<UTC time>/, results/latest]")] = None,
+    method: Annotated[
+        str | None,
+        typer.Option(
+            help="Optimiser: hom (online default), ga, lbgaom, rmhc, odometry (path default); "
+            "pf, de, es on the path pipeline"
+        ),
+    ] = None,
+    pipeline: Annotated[
+        str | None,
+        typer.Option(
+            help="online (default: scan matching, submaps, loop closure, pose graph) or path "
+            "(the thesis' whole-path optimisation)"
+        ),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="Results folder [default: results/<UTC time>/, results/latest]"),
+    ] = None,
     config: Annotated[Path | None, typer.Option(help="TOML settings file")] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed", min=0)] = None,
-    threads: Annotated[int | None, typer.Option(
-        help="Cores to use [default: 0, all (NUMBA_NUM_THREADS); worker processes from "
-             "3 cores up, or when given]")] = None,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            help="Cores to use [default: 0, all (NUMBA_NUM_THREADS); worker processes from "
+            "3 cores up, or when given]"
+        ),
+    ] = None,
     resolution: Annotated[float | None, typer.Option(help="Map resolution [m]")] = None,
-    truth: Annotated[Path | None, typer.Option(help="True trajectory (TUM) [default: "
-                                                    "truth.tum beside the log]")] = None,
-    truth_map: Annotated[Path | None, typer.Option(help="True map (YAML) [default: "
-                                                        "truth_map.yaml beside the log]")] = None,
+    truth: Annotated[
+        Path | None, typer.Option(help="True trajectory (TUM) [default: truth.tum beside the log]")
+    ] = None,
+    truth_map: Annotated[
+        Path | None, typer.Option(help="True map (YAML) [default: truth_map.yaml beside the log]")
+    ] = None,
     layer: Annotated[int | None, typer.Option(help="Map fitness: Layer 1 or 2")] = None,
     generations: Annotated[int | None, typer.Option(help="GA generations")] = None,
     population: Annotated[int | None, typer.Option(help="GA population size")] = None,
     p_crossover: Annotated[float | None, typer.Option(help="Crossover probability")] = None,
-    p_mutation: Annotated[float | None, typer.Option(help="Mutation probability per gene")
-                          ] = None,
+    p_mutation: Annotated[float | None, typer.Option(help="Mutation probability per gene")] = None,
     q: Annotated[int | None, typer.Option("--q", help="Tournament size")] = None,
-    crossover: Annotated[str | None, typer.Option(help="uniform, one_point or two_point")
-                         ] = None,
-    segment_length: Annotated[float | None, typer.Option(help="Path segment length [m]")
-                              ] = None,
-    max_evaluations: Annotated[int | None, typer.Option(
-        help="Evaluation budget of the path optimiser (equal-budget comparisons)")] = None,
-    epsilon: Annotated[float | None, typer.Option(help="HOM: spread of the worst-ranked "
-                                                       "individual [fraction of bound]")] = None,
+    crossover: Annotated[str | None, typer.Option(help="uniform, one_point or two_point")] = None,
+    segment_length: Annotated[float | None, typer.Option(help="Path segment length [m]")] = None,
+    max_evaluations: Annotated[
+        int | None,
+        typer.Option(help="Evaluation budget of the path optimiser (equal-budget comparisons)"),
+    ] = None,
+    epsilon: Annotated[
+        float | None,
+        typer.Option(help="HOM: spread of the worst-ranked individual [fraction of bound]"),
+    ] = None,
     n_mutation: Annotated[int | None, typer.Option(help="HOM: particles per mutation")] = None,
-    mutation: Annotated[str | None, typer.Option(help="LBGAOM mutation: gaussian or hom")
-                        ] = None,
-    beams: BeamsOpt = None, laser: LaserOpt = None, max_range: MaxRangeOpt = None,
-    scan_topic: ScanTopicOpt = None, odom_topic: OdomTopicOpt = None,
+    mutation: Annotated[str | None, typer.Option(help="LBGAOM mutation: gaussian or hom")] = None,
+    beams: BeamsOpt = None,
+    laser: LaserOpt = None,
+    max_range: MaxRangeOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
 ) -> None:
     """Estimate the robot path of a log, map it, and write the results folder.
 
@@ -86,27 +105,49 @@ def run(
     from evoslam.run import check_ready, find_truth, write_results
     from evoslam.run import run as run_log
 
-    cfg = load_config(RunConfig, config, {
-        "method": method, "pipeline": pipeline, "seed": seed, "threads": threads,
-        "grid": {"resolution": resolution},
-        "fitness": {"layer": layer},
-        "ga": {"generations": generations, "population": population, "p_crossover": p_crossover,
-               "p_mutation": p_mutation, "q": q, "crossover": crossover,
-               "segment_length": segment_length, "max_evaluations": max_evaluations},
-        "hom": {"epsilon": epsilon, "n_mutation": n_mutation},
-        "lbgaom": {"mutation": mutation},
-        "log": log_options(beams, laser, max_range, scan_topic, odom_topic),
-    })
-    _check_used(cfg, config, {
-        "layer": ("fitness.layer", layer), "generations": ("ga.generations", generations),
-        "population": ("ga.population", population),
-        "p-crossover": ("ga.p_crossover", p_crossover),
-        "p-mutation": ("ga.p_mutation", p_mutation), "q": ("ga.q", q),
-        "crossover": ("ga.crossover", crossover),
-        "segment-length": ("ga.segment_length", segment_length),
-        "max-evaluations": ("ga.max_evaluations", max_evaluations),
-        "epsilon": ("hom.epsilon", epsilon), "n-mutation": ("hom.n_mutation", n_mutation),
-        "mutation": ("lbgaom.mutation", mutation)})
+    cfg = load_config(
+        RunConfig,
+        config,
+        {
+            "method": method,
+            "pipeline": pipeline,
+            "seed": seed,
+            "threads": threads,
+            "grid": {"resolution": resolution},
+            "fitness": {"layer": layer},
+            "ga": {
+                "generations": generations,
+                "population": population,
+                "p_crossover": p_crossover,
+                "p_mutation": p_mutation,
+                "q": q,
+                "crossover": crossover,
+                "segment_length": segment_length,
+                "max_evaluations": max_evaluations,
+            },
+            "hom": {"epsilon": epsilon, "n_mutation": n_mutation},
+            "lbgaom": {"mutation": mutation},
+            "log": log_options(beams, laser, max_range, scan_topic, odom_topic),
+        },
+    )
+    _check_used(
+        cfg,
+        config,
+        {
+            "layer": ("fitness.layer", layer),
+            "generations": ("ga.generations", generations),
+            "population": ("ga.population", population),
+            "p-crossover": ("ga.p_crossover", p_crossover),
+            "p-mutation": ("ga.p_mutation", p_mutation),
+            "q": ("ga.q", q),
+            "crossover": ("ga.crossover", crossover),
+            "segment-length": ("ga.segment_length", segment_length),
+            "max-evaluations": ("ga.max_evaluations", max_evaluations),
+            "epsilon": ("hom.epsilon", epsilon),
+            "n-mutation": ("hom.n_mutation", n_mutation),
+            "mutation": ("lbgaom.mutation", mutation),
+        },
+    )
     lg = read_input(log, cfg.log.model_dump())
     check_ready(lg, cfg)
     gt = find_truth(log, truth, truth_map)
@@ -131,21 +172,32 @@ def _check_used(cfg: Any, config: Path | None, flags: dict[str, tuple[str, objec
     from evoslam.config import read_toml, reads, unused_settings, used_sections
 
     used = used_sections(cfg)
-    given = [f"--{name}" for name, (key, value) in flags.items()
-             if value is not None and not reads(cfg, key, used)]
+    given = [
+        f"--{name}"
+        for name, (key, value) in flags.items()
+        if value is not None and not reads(cfg, key, used)
+    ]
     in_file = unused_settings(cfg, read_toml(config)) if config is not None else []
     if not given and not in_file:
         return
-    what = (f"{cfg.method} on the {cfg.pipeline} pipeline" if cfg.pipeline == "path"
-            else "the online pipeline")
-    where = ("; the online search is set in --config FILE ([online] front_population, "
-             "front_generations, loop_population, loop_generations, [online.search])"
-             if cfg.pipeline == "online" else "")
+    what = (
+        f"{cfg.method} on the {cfg.pipeline} pipeline"
+        if cfg.pipeline == "path"
+        else "the online pipeline"
+    )
+    where = (
+        "; the online search is set in --config FILE ([online] front_population, "
+        "front_generations, loop_population, loop_generations, [online.search])"
+        if cfg.pipeline == "online"
+        else ""
+    )
     names = [*given, *(f"{config}: {k}" for k in in_file)]
-    raise ConfigError(f"{', '.join(names)}: {'a setting' if len(names) == 1 else 'settings'} "
-                      f"that {what} does not use (it reads {', '.join(sorted(used))}); remove "
-                      f"{'it' if len(names) == 1 else 'them'}, or choose the pipeline or "
-                      f"method that uses {'it' if len(names) == 1 else 'them'}{where}")
+    raise ConfigError(
+        f"{', '.join(names)}: {'a setting' if len(names) == 1 else 'settings'} "
+        f"that {what} does not use (it reads {', '.join(sorted(used))}); remove "
+        f"{'it' if len(names) == 1 else 'them'}, or choose the pipeline or "
+        f"method that uses {'it' if len(names) == 1 else 'them'}{where}"
+    )
 
 
 @contextmanager
@@ -161,16 +213,23 @@ def generation_progress(cfg: Any) -> Iterator[Any]:
         return
     from evoslam.evolve.baselines import budget_of
 
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("best {task.fields[best]}"), TimeElapsedColumn(),
-                  TimeRemainingColumn(), console=err_console, transient=True) as prog:
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("best {task.fields[best]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=err_console,
+        transient=True,
+    ) as prog:
         budget = budget_of(cfg.ga)
-        task = prog.add_task(f"{cfg.method} (Layer {cfg.fitness.layer}), evaluations",
-                             total=budget, best="-")
+        task = prog.add_task(
+            f"{cfg.method} (Layer {cfg.fitness.layer}), evaluations", total=budget, best="-"
+        )
 
         def update(gen: int, row: dict[str, Any]) -> None:
-            prog.update(task, completed=min(row["evaluations"], budget),
-                        best=f"{row['best']:.4f}")
+            prog.update(task, completed=min(row["evaluations"], budget), best=f"{row['best']:.4f}")
 
         yield update
 
@@ -178,15 +237,26 @@ def generation_progress(cfg: Any) -> Iterator[Any]:
 @contextmanager
 def online_progress() -> Iterator[Any]:
     """Scans done of the log, scans per second, loop closures accepted."""
-    with Progress(TextColumn("online SLAM"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[rate]} scans/s, {task.fields[loops]} loops"),
-                  TimeElapsedColumn(), TimeRemainingColumn(), console=err_console,
-                  transient=True) as prog:
+    with Progress(
+        TextColumn("online SLAM"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]} scans/s, {task.fields[loops]} loops"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=err_console,
+        transient=True,
+    ) as prog:
         task = prog.add_task("scans", total=None, rate="-", loops=0)
 
         def update(done: int, row: dict[str, Any]) -> None:
-            prog.update(task, completed=done, total=row["total"],
-                        rate=f"{row['scans_per_s']:.0f}", loops=row["loops"])
+            prog.update(
+                task,
+                completed=done,
+                total=row["total"],
+                rate=f"{row['scans_per_s']:.0f}",
+                loops=row["loops"],
+            )
 
         yield update
 
@@ -201,15 +271,23 @@ def _print_run_summary(m: dict[str, Any]) -> None:
     t.add_row("scans", f"{m['scans']} ({m['beams']} beams)", *([""] if has_raw else []))
     if "fitness" in m:
         kind = "lines" if m["method"] == "lbgaom" else f"Layer {m['layer']}"
-        t.add_row(f"fitness ({kind})", f"{m['fitness']['fitness']:.4f}",
-                  f"{m['fitness_odometry']['fitness']:.4f}")
-        t.add_row("evaluations", f"{m['evaluations']} ({m['ms_per_evaluation']:.2f} ms each)",
-                  "")
+        t.add_row(
+            f"fitness ({kind})",
+            f"{m['fitness']['fitness']:.4f}",
+            f"{m['fitness_odometry']['fitness']:.4f}",
+        )
+        t.add_row("evaluations", f"{m['evaluations']} ({m['ms_per_evaluation']:.2f} ms each)", "")
     if "processed_scans" in m:
-        t.add_row("processed scans", f"{m['processed_scans']} ({m['submaps']} submaps)",
-                  *([""] if has_raw else []))
-        t.add_row("loop closures", f"{m['loops_accepted']} accepted, "
-                  f"{m['loops_rejected']} rejected", *([""] if has_raw else []))
+        t.add_row(
+            "processed scans",
+            f"{m['processed_scans']} ({m['submaps']} submaps)",
+            *([""] if has_raw else []),
+        )
+        t.add_row(
+            "loop closures",
+            f"{m['loops_accepted']} accepted, {m['loops_rejected']} rejected",
+            *([""] if has_raw else []),
+        )
         t.add_row("peak memory", f"{m['peak_memory_mb']:.0f} MB", *([""] if has_raw else []))
     t.add_row("wall time", f"{m['wall_s']:.2f} s", *([""] if has_raw else []))
     for k, v in m.get("truth", {}).items():

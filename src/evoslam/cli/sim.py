@@ -17,8 +17,9 @@ from evoslam.cli.run import generation_progress
 
 
 def simulate(
-    world: Annotated[str, typer.Option(help="Built-in world name or a floor plan / PGM / PNG "
-                                            "file")] = "thesis",
+    world: Annotated[
+        str, typer.Option(help="Built-in world name or a floor plan / PGM / PNG file")
+    ] = "thesis",
     seed: Annotated[int, typer.Option(help="Random seed", min=0)] = 1,
     out: Annotated[Path | None, typer.Option(help="Output folder")] = None,
     config: Annotated[Path | None, typer.Option(help="TOML simulator settings")] = None,
@@ -31,15 +32,19 @@ def simulate(
     with results_folder(out, inputs=inputs) as folder, stage(f"simulating {world}"):
         res = write_simulation(folder, world, seed, config)
     final = out if out is not None else Path("results/latest").resolve()
-    out_console.print(f"simulated {res.log.source}: {len(res.log)} scans, "
-                      f"{res.log.odometry_length:.1f} m odometry path")
-    out_console.print(f"written: {final}/ (log.clf, truth.tum, truth_map.pgm, truth_map.yaml, "
-                      "world.png)")
+    out_console.print(
+        f"simulated {res.log.source}: {len(res.log)} scans, "
+        f"{res.log.odometry_length:.1f} m odometry path"
+    )
+    out_console.print(
+        f"written: {final}/ (log.clf, truth.tum, truth_map.pgm, truth_map.yaml, world.png)"
+    )
 
 
 def demo(
-    out: Annotated[Path | None, typer.Option(help="Output folder [default: results/<UTC "
-                                                  "time>/]")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Output folder [default: results/<UTC time>/]")
+    ] = None,
     seed: Annotated[int, typer.Option(help="Random seed", min=0)] = 1,
 ) -> None:
     """Simulate the thesis world, run the best available method, evaluate it against the truth."""
@@ -71,9 +76,16 @@ def demo(
         t.add_column(c)
     for method, m in rows:
         tm = m["truth"]
-        t.add_row(method, f"{tm['ate_rmse']:.3f}", f"{tm['rpe_trans_mean']:.4f}",
-                  f"{tm['map_iou']:.3f}", f"{m['wall_s']:.2f}")
+        t.add_row(
+            method,
+            f"{tm['ate_rmse']:.3f}",
+            f"{tm['rpe_trans_mean']:.4f}",
+            f"{tm['map_iou']:.3f}",
+            f"{m['wall_s']:.2f}",
+        )
     out_console.print(t)
     folders = ", ".join(f"{r[0]}/" for r in rows)
-    out_console.print(f"results: {final}/ (world/: simulated log and truth; {folders}: "
-                      f"results folders) in {time.perf_counter() - t0:.1f} s")
+    out_console.print(
+        f"results: {final}/ (world/: simulated log and truth; {folders}: "
+        f"results folders) in {time.perf_counter() - t0:.1f} s"
+    )

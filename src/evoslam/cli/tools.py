@@ -26,12 +26,20 @@ from evoslam.errors import ConfigError
 
 def convert(
     log: LogOpt,
-    out: Annotated[Path, typer.Argument(help="Output: .clf (CARMEN), .bag (ROS 1) or a folder "
-                                             "name ending in _ros2 / with --ros2 (ROS 2)",
-                                        show_default=False)],
+    out: Annotated[
+        Path,
+        typer.Argument(
+            help="Output: .clf (CARMEN), .bag (ROS 1) or a folder "
+            "name ending in _ros2 / with --ros2 (ROS 2)",
+            show_default=False,
+        ),
+    ],
     ros2: Annotated[bool, typer.Option("--ros2", help="Write a ROS 2 bag folder")] = False,
-    beams: BeamsOpt = None, laser: LaserOpt = None, max_range: MaxRangeOpt = None,
-    scan_topic: ScanTopicOpt = None, odom_topic: OdomTopicOpt = None,
+    beams: BeamsOpt = None,
+    laser: LaserOpt = None,
+    max_range: MaxRangeOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
 ) -> None:
     """Convert a log between CARMEN and ROS 1/2 bags (LaserScan + Odometry)."""
     from evoslam.io.carmen_writer import write_carmen
@@ -54,8 +62,11 @@ def lines(
     log: LogOpt,
     scan: Annotated[int, typer.Option(help="Scan index (0-based)")] = 0,
     out: Annotated[Path, typer.Option(help="Output picture (PNG)")] = Path("lines.png"),
-    beams: BeamsOpt = None, laser: LaserOpt = None, max_range: MaxRangeOpt = None,
-    scan_topic: ScanTopicOpt = None, odom_topic: OdomTopicOpt = None,
+    beams: BeamsOpt = None,
+    laser: LaserOpt = None,
+    max_range: MaxRangeOpt = None,
+    scan_topic: ScanTopicOpt = None,
+    odom_topic: OdomTopicOpt = None,
 ) -> None:
     """Draw one scan with the lines split-and-merge extracts from it (thesis figure 6.4)."""
 
@@ -77,7 +88,14 @@ def lines(
         t.add_column(c)
     for i, s in enumerate(segs):
         length = float(np.hypot(s[3] - s[1], s[4] - s[2]))
-        t.add_row(str(i), *(f"{v:.3f}" for v in s[1:5]), f"{length:.3f}", f"{s[5]:.3f}",
-                  f"{np.degrees(s[6]):.1f}", f"{int(s[7])}", f"{s[8]:.4f}")
+        t.add_row(
+            str(i),
+            *(f"{v:.3f}" for v in s[1:5]),
+            f"{length:.3f}",
+            f"{s[5]:.3f}",
+            f"{np.degrees(s[6]):.1f}",
+            f"{int(s[7])}",
+            f"{s[8]:.4f}",
+        )
     out_console.print(t)
     out_console.print(f"picture: {out}")

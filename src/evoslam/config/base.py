@@ -63,20 +63,27 @@ class _Model(BaseModel):
                 try:
                     fv = float(v)
                 except OverflowError:
-                    raise ValueError(f"{key}: a number of {len(str(v))} digits is out of "
-                                     "range") from None
-                if float in kinds and math.isfinite(fv) and (
-                        abs(fv) > FLOAT_LIMIT or 0 < abs(fv) < 1 / FLOAT_LIMIT):
-                    raise ValueError(f"{key}: {fv:g} is outside the plausible range "
-                                     f"[{1 / FLOAT_LIMIT:g}, {FLOAT_LIMIT:g}] in magnitude")
+                    raise ValueError(
+                        f"{key}: a number of {len(str(v))} digits is out of range"
+                    ) from None
+                if (
+                    float in kinds
+                    and math.isfinite(fv)
+                    and (abs(fv) > FLOAT_LIMIT or 0 < abs(fv) < 1 / FLOAT_LIMIT)
+                ):
+                    raise ValueError(
+                        f"{key}: {fv:g} is outside the plausible range "
+                        f"[{1 / FLOAT_LIMIT:g}, {FLOAT_LIMIT:g}] in magnitude"
+                    )
         return data
 
 
 def deep_update(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in over.items():
-        out[k] = deep_update(out[k], v) if isinstance(v, dict) and isinstance(out.get(k),
-                                                                              dict) else v
+        out[k] = (
+            deep_update(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        )
     return out
 
 
@@ -95,12 +102,16 @@ def read_toml(path: str | Path) -> dict[str, Any]:
 
 def describe(exc: ValidationError) -> str:
     """A pydantic error as ``key: message; ...`` with dotted keys."""
-    return "; ".join(f"{'.'.join(str(x) for x in e['loc']) or 'settings'}: "
-                     f"{e['msg'].removeprefix('Value error, ')}" for e in exc.errors())
+    return "; ".join(
+        f"{'.'.join(str(x) for x in e['loc']) or 'settings'}: "
+        f"{e['msg'].removeprefix('Value error, ')}"
+        for e in exc.errors()
+    )
 
 
-def load_config(model: type[_Model], path: str | Path | None = None,
-                overrides: dict[str, Any] | None = None) -> Any:
+def load_config(
+    model: type[_Model], path: str | Path | None = None, overrides: dict[str, Any] | None = None
+) -> Any:
     """Build ``model`` from defaults, a TOML file and a dict of overrides (None values dropped)."""
     data = read_toml(path) if path is not None else {}
     data = deep_update(data, _drop_none(overrides or {}))
@@ -112,8 +123,7 @@ def load_config(model: type[_Model], path: str | Path | None = None,
 
 
 def _drop_none(d: dict[str, Any]) -> dict[str, Any]:
-    return {k: _drop_none(v) if isinstance(v, dict) else v for k, v in d.items()
-            if v is not None}
+    return {k: _drop_none(v) if isinstance(v, dict) else v for k, v in d.items() if v is not None}
 
 
 def to_toml_dict(cfg: BaseModel) -> dict[str, Any]:

@@ -194,9 +194,16 @@ class OnlineConfig(_Model):
 
 
 UNJUDGED: dict[str, Any] = {
-    "front_observed": False, "bridge_gap": 0.0, "edge_covariance": "constant",
-    "loop_covariance": "constant", "loop_check": False, "front_check": False,
-    "final_check": False, "smooth": False, "match_probe_xy": 0.0, "match_probe_theta": 0.0,
+    "front_observed": False,
+    "bridge_gap": 0.0,
+    "edge_covariance": "constant",
+    "loop_covariance": "constant",
+    "loop_check": False,
+    "front_check": False,
+    "final_check": False,
+    "smooth": False,
+    "match_probe_xy": 0.0,
+    "match_probe_theta": 0.0,
 }
 """``[online]`` settings that turn off every judgement of a match (covariances, checks,
 gates) and the fixes of the corridor failures: the online pipeline without them (with

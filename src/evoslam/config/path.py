@@ -99,8 +99,9 @@ class GAConfig(_Model):
         if self.q > self.population:
             raise ValueError(f"q = {self.q} is larger than the population ({self.population})")
         if self.elitism >= self.population:
-            raise ValueError(f"elitism = {self.elitism} must be below the population "
-                             f"({self.population})")
+            raise ValueError(
+                f"elitism = {self.elitism} must be below the population ({self.population})"
+            )
         return self
 
 

@@ -85,15 +85,22 @@ class RunConfig(_Model):
     @model_validator(mode="after")
     def _check_method(self) -> RunConfig:
         if self.pipeline == "online" and self.method in ("pf", "de", "es"):
-            raise ValueError(f"method {self.method!r} works on the path pipeline only; the "
-                             "online pipeline takes hom, ga, lbgaom, rmhc or odometry")
-        if self.faults.false_loops and (self.pipeline != "online" or self.method == "odometry"
-                                        or not self.online.loops):
-            raise ValueError("faults.false_loops needs loop closure: the online pipeline with "
-                             "a matching method (not odometry) and online.loops = true")
+            raise ValueError(
+                f"method {self.method!r} works on the path pipeline only; the "
+                "online pipeline takes hom, ga, lbgaom, rmhc or odometry"
+            )
+        if self.faults.false_loops and (
+            self.pipeline != "online" or self.method == "odometry" or not self.online.loops
+        ):
+            raise ValueError(
+                "faults.false_loops needs loop closure: the online pipeline with "
+                "a matching method (not odometry) and online.loops = true"
+            )
         if self.hom.search == "mean" and (self.pipeline != "path" or self.method != "hom"):
-            raise ValueError("hom.search = 'mean' applies to --method hom on the path pipeline "
-                             "only; elsewhere HOM's mutation runs inside the GA (search 'ga')")
+            raise ValueError(
+                "hom.search = 'mean' applies to --method hom on the path pipeline "
+                "only; elsewhere HOM's mutation runs inside the GA (search 'ga')"
+            )
         if self.pipeline == "path" and self.method == "lbgaom":
             self._lbgaom_budget()
         return self
@@ -113,8 +120,15 @@ class RunConfig(_Model):
             object.__setattr__(self, "ga", self.ga.model_copy(update=update))
 
 
-GA_OPERATORS = ("p_crossover", "p_mutation", "q", "crossover", "elitism", "mutation_step",
-                "init_spread")
+GA_OPERATORS = (
+    "p_crossover",
+    "p_mutation",
+    "q",
+    "crossover",
+    "elitism",
+    "mutation_step",
+    "init_spread",
+)
 """``ga`` settings that only the GA's own loop reads (GA, HOM inside the GA, LBGAOM); the
 other path optimisers take only the chromosome and the budget from ``ga``."""
 
@@ -148,8 +162,7 @@ def reads(cfg: RunConfig, key: str, used: set[str] | None = None) -> bool:
     if sec not in (used_sections(cfg) if used is None else used):
         return False
     if sec == "ga" and name in GA_OPERATORS:
-        return cfg.method in ("ga", "lbgaom") or (cfg.method == "hom"
-                                                  and cfg.hom.search == "ga")
+        return cfg.method in ("ga", "lbgaom") or (cfg.method == "hom" and cfg.hom.search == "ga")
     return True
 
 
@@ -163,8 +176,11 @@ def unused_settings(cfg: RunConfig, data: dict[str, Any]) -> list[str]:
         if not isinstance(table, dict) or not hasattr(cfg, sec):
             continue
         default = _flat(to_toml_dict(type(getattr(cfg, sec))()))
-        out += [f"{sec}.{k}" for k, v in _flat(table).items()
-                if not reads(cfg, f"{sec}.{k}", used) and default.get(k) != v]
+        out += [
+            f"{sec}.{k}"
+            for k, v in _flat(table).items()
+            if not reads(cfg, f"{sec}.{k}", used) and default.get(k) != v
+        ]
     return out
 
 

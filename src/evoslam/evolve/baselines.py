@@ -37,21 +37,29 @@ def budget_of(cfg: GAConfig) -> int:
     return cfg.population + cfg.generations * (cfg.population - cfg.elitism)
 
 
-def _result(chrom: PathChromosome, genes: Array, fit: FitnessResult,
-            history: list[dict], evaluations: int) -> GAResult:
+def _result(
+    chrom: PathChromosome, genes: Array, fit: FitnessResult, history: list[dict], evaluations: int
+) -> GAResult:
     b = int(np.argmax(fit.values))
     return GAResult(genes[b].copy(), chrom.decode(genes[b])[0], fit.row(b), history, evaluations)
 
 
-def _log(history: list[dict], progress: Progress | None, it: int, evals: int,
-         fit: FitnessResult) -> None:
+def _log(
+    history: list[dict], progress: Progress | None, it: int, evals: int, fit: FitnessResult
+) -> None:
     history.append(history_row(it, evals, fit))
     if progress:
         progress(it, history[-1])
 
 
-def run_rmhc(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: RMHCConfig,
-             rng: np.random.Generator, progress: Progress | None = None) -> GAResult:
+def run_rmhc(
+    chrom: PathChromosome,
+    fitness: Fitness,
+    ga: GAConfig,
+    cfg: RMHCConfig,
+    rng: np.random.Generator,
+    progress: Progress | None = None,
+) -> GAResult:
     """The core's hill climber (:func:`evoslam.evolve.core.hill_climb`) from raw odometry."""
     budget = budget_of(ga)
     current = np.zeros((1, chrom.n_genes))  # raw odometry
@@ -62,9 +70,18 @@ def run_rmhc(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: RMHCCon
     def log(it: int, evals: int, genes: Array, fit: FitnessResult) -> None:
         _log(history, progress, it, evals, fit)
 
-    current, cur_fit, evals = hill_climb(current, cur_fit, lambda g: fitness(chrom.decode(g)),
-                                         chrom.bounds, budget, cfg.batch, cfg.sigma, cfg.p_gene,
-                                         rng, on_step=log)
+    current, cur_fit, evals = hill_climb(
+        current,
+        cur_fit,
+        lambda g: fitness(chrom.decode(g)),
+        chrom.bounds,
+        budget,
+        cfg.batch,
+        cfg.sigma,
+        cfg.p_gene,
+        rng,
+        on_step=log,
+    )
     return _result(chrom, current, cur_fit, history, evals)
 
 
@@ -77,8 +94,14 @@ def systematic_resample(weights: Array, rng: np.random.Generator) -> NDArray[np.
     return np.searchsorted(cum, positions)
 
 
-def run_pf(chrom: PathChromosome, fitness: PathFitness, ga: GAConfig, cfg: PFConfig,
-           rng: np.random.Generator, progress: Progress | None = None) -> GAResult:
+def run_pf(
+    chrom: PathChromosome,
+    fitness: PathFitness,
+    ga: GAConfig,
+    cfg: PFConfig,
+    rng: np.random.Generator,
+    progress: Progress | None = None,
+) -> GAResult:
     """Sequential importance resampling over the path's segments.
 
     Each step costs ``particles`` evaluations of the partial path plus one of
@@ -96,8 +119,9 @@ def run_pf(chrom: PathChromosome, fitness: PathFitness, ga: GAConfig, cfg: PFCon
     odom = chrom.decode(np.zeros(chrom.n_genes))
     for s in range(S):
         sl = slice(2 * s, 2 * s + 2)
-        genes[:, sl] = np.clip(rng.normal(size=(N, 2)) * sigma[sl], -chrom.bounds[sl],
-                               chrom.bounds[sl])
+        genes[:, sl] = np.clip(
+            rng.normal(size=(N, 2)) * sigma[sl], -chrom.bounds[sl], chrom.bounds[sl]
+        )
         upto = int(last_scan[s]) + 1
         ref = fitness(odom, upto=upto).terms["F1"][0]
         fit = fitness(chrom.decode(genes), upto=upto, reference=ref)
@@ -105,14 +129,19 @@ def run_pf(chrom: PathChromosome, fitness: PathFitness, ga: GAConfig, cfg: PFCon
         _log(history, progress, s + 1, evals, fit)
         if s < S - 1:
             scale = cfg.tau * float(np.std(fit.values))
-            w = (np.exp((fit.values - fit.values.max()) / scale) if scale > 0
-                 else np.ones(N))
+            w = np.exp((fit.values - fit.values.max()) / scale) if scale > 0 else np.ones(N)
             genes = genes[systematic_resample(w, rng)]
     return _result(chrom, genes, fit, history, evals)
 
 
-def run_de(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: DEConfig,
-           rng: np.random.Generator, progress: Progress | None = None) -> GAResult:
+def run_de(
+    chrom: PathChromosome,
+    fitness: Fitness,
+    ga: GAConfig,
+    cfg: DEConfig,
+    rng: np.random.Generator,
+    progress: Progress | None = None,
+) -> GAResult:
     P = ga.population
     budget = budget_of(ga)
     pop = initial_population(chrom, P, ga.init_spread, rng)
@@ -125,8 +154,9 @@ def run_de(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: DEConfig,
         it += 1
         # three distinct partners per target, none equal to it
         r = np.argsort(rng.random((P, P)) + np.eye(P) * 2.0, axis=1)[:, :3]
-        mutant = np.clip(pop[r[:, 0]] + cfg.F * (pop[r[:, 1]] - pop[r[:, 2]]), -chrom.bounds,
-                         chrom.bounds)
+        mutant = np.clip(
+            pop[r[:, 0]] + cfg.F * (pop[r[:, 1]] - pop[r[:, 2]]), -chrom.bounds, chrom.bounds
+        )
         cross = rng.random((P, G)) < cfg.CR
         cross[np.arange(P), rng.integers(0, G, P)] = True
         trial = np.where(cross, mutant, pop)
@@ -134,14 +164,22 @@ def run_de(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: DEConfig,
         evals += P
         better = tf.values >= fit.values
         pop[better] = trial[better]
-        fit = FitnessResult(np.where(better, tf.values, fit.values),
-                            {k: np.where(better, tf.terms[k], v) for k, v in fit.terms.items()})
+        fit = FitnessResult(
+            np.where(better, tf.values, fit.values),
+            {k: np.where(better, tf.terms[k], v) for k, v in fit.terms.items()},
+        )
         _log(history, progress, it, evals, fit)
     return _result(chrom, pop, fit, history, evals)
 
 
-def run_es(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: ESConfig,
-           rng: np.random.Generator, progress: Progress | None = None) -> GAResult:
+def run_es(
+    chrom: PathChromosome,
+    fitness: Fitness,
+    ga: GAConfig,
+    cfg: ESConfig,
+    rng: np.random.Generator,
+    progress: Progress | None = None,
+) -> GAResult:
     """sep-CMA-ES (:class:`~evoslam.evolve.es.SepCMA`) from raw odometry, in genes divided by
     their bounds; the best path ever scored is the result (the ES has no elitism)."""
     es = SepCMA(chrom.n_genes, cfg.offspring, cfg.step)
@@ -165,11 +203,13 @@ def run_es(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: ESConfig,
     return _result(chrom, best_x * chrom.bounds, best, history, evals)
 
 
-def keep_best(best_x: Array, best: FitnessResult, x: Array, fit: FitnessResult
-              ) -> tuple[Array, FitnessResult]:
+def keep_best(
+    best_x: Array, best: FitnessResult, x: Array, fit: FitnessResult
+) -> tuple[Array, FitnessResult]:
     """The better of the best so far (one row) and the best row of a new batch."""
     b = int(np.argmax(fit.values))
     if fit.values[b] > best.values[0]:
-        return x[b: b + 1].copy(), FitnessResult(fit.values[b: b + 1],
-                                                 {k: v[b: b + 1] for k, v in fit.terms.items()})
+        return x[b : b + 1].copy(), FitnessResult(
+            fit.values[b : b + 1], {k: v[b : b + 1] for k, v in fit.terms.items()}
+        )
     return best_x, best

@@ -44,28 +44,37 @@ class PathChromosome:
         """Segment an odometry path; a path too short for two segments is an error."""
         odom = np.asarray(odom, dtype=np.float64)
         if len(odom) < 3:
-            raise InputError(f"{len(odom)} scans are too few to optimise a path (need ≥ 3)",
-                             source or None)
+            raise InputError(
+                f"{len(odom)} scans are too few to optimise a path (need ≥ 3)", source or None
+            )
         steps = geometry.increments(odom)
         travel = np.hypot(steps[:, 0], steps[:, 1])
         total = float(travel.sum())
         n_seg = int(total // cfg.segment_length)
         if n_seg < 2:
-            raise InputError(f"the odometry path is {total:.2f} m long: too short for two "
-                             f"segments of {cfg.segment_length} m (set ga.segment_length lower)",
-                             source or None)
+            raise InputError(
+                f"the odometry path is {total:.2f} m long: too short for two "
+                f"segments of {cfg.segment_length} m (set ga.segment_length lower)",
+                source or None,
+            )
         if n_seg > len(steps):
-            raise InputError(f"ga.segment_length {cfg.segment_length:g} m cuts the "
-                             f"{total:.2f} m path into {n_seg} segments, more than its "
-                             f"{len(steps)} odometry steps (set it to at least "
-                             f"{total / len(steps):.3g} m)", source or None)
+            raise InputError(
+                f"ga.segment_length {cfg.segment_length:g} m cuts the "
+                f"{total:.2f} m path into {n_seg} segments, more than its "
+                f"{len(steps)} odometry steps (set it to at least "
+                f"{total / len(steps):.3g} m)",
+                source or None,
+            )
         before = np.concatenate([[0.0], np.cumsum(travel)[:-1]])
         # the remainder after the last whole segment joins the last segment
         segment = np.minimum((before // cfg.segment_length).astype(np.intp), n_seg - 1)
         seg_travel = np.bincount(segment, weights=travel, minlength=n_seg)
         seg_count = np.bincount(segment, minlength=n_seg)
-        share = np.where(seg_travel[segment] > 0, travel / np.maximum(seg_travel[segment], 1e-12),
-                         1.0 / seg_count[segment])
+        share = np.where(
+            seg_travel[segment] > 0,
+            travel / np.maximum(seg_travel[segment], 1e-12),
+            1.0 / seg_count[segment],
+        )
         turn = np.bincount(segment, weights=np.abs(steps[:, 2]), minlength=n_seg)
         bounds = np.empty(2 * n_seg)
         bounds[0::2] = cfg.bound_distance
@@ -87,8 +96,9 @@ class PathChromosome:
         odo = np.bincount(self.segment, np.hypot(self.steps[:, 0], self.steps[:, 1]), S)
         genes = np.empty(2 * S)
         genes[0::2] = travel / odo - 1.0
-        genes[1::2] = (np.bincount(self.segment, steps[:, 2], S)
-                       - np.bincount(self.segment, self.steps[:, 2], S))
+        genes[1::2] = np.bincount(self.segment, steps[:, 2], S) - np.bincount(
+            self.segment, self.steps[:, 2], S
+        )
         return genes
 
 

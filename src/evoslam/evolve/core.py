@@ -47,9 +47,14 @@ class Mutation(Protocol):
     (or None: the loop scores them) and the number of genomes it scored.
     """
 
-    def __call__(self, children: Array, parent_rank: Array, score: Score,
-                 rng: np.random.Generator, scale: float = 1.0
-                 ) -> tuple[Array, FitnessResult | None, int]: ...
+    def __call__(
+        self,
+        children: Array,
+        parent_rank: Array,
+        score: Score,
+        rng: np.random.Generator,
+        scale: float = 1.0,
+    ) -> tuple[Array, FitnessResult | None, int]: ...
 
 
 @dataclass
@@ -60,9 +65,14 @@ class FixedMutation:
     step: Array
     bounds: Array
 
-    def __call__(self, children: Array, parent_rank: Array, score: Score,
-                 rng: np.random.Generator, scale: float = 1.0
-                 ) -> tuple[Array, FitnessResult | None, int]:
+    def __call__(
+        self,
+        children: Array,
+        parent_rank: Array,
+        score: Score,
+        rng: np.random.Generator,
+        scale: float = 1.0,
+    ) -> tuple[Array, FitnessResult | None, int]:
         out, _ = fixed_mutation(children, self.p, self.step * scale, self.bounds, rng)
         return out, None, 0
 
@@ -75,9 +85,14 @@ class GaussianMutation:
     sigma: float
     bounds: Array
 
-    def __call__(self, children: Array, parent_rank: Array, score: Score,
-                 rng: np.random.Generator, scale: float = 1.0
-                 ) -> tuple[Array, FitnessResult | None, int]:
+    def __call__(
+        self,
+        children: Array,
+        parent_rank: Array,
+        score: Score,
+        rng: np.random.Generator,
+        scale: float = 1.0,
+    ) -> tuple[Array, FitnessResult | None, int]:
         mask = rng.random(children.shape) < self.p
         step = rng.normal(size=children.shape) * (self.sigma * scale) * self.bounds
         return np.clip(children + mask * step, -self.bounds, self.bounds), None, 0
@@ -86,14 +101,16 @@ class GaussianMutation:
 class Proposal(Protocol):
     """A problem's own moves inside HOM's mutation (the path's drift windows)."""
 
-    def choose(self, chosen: NDArray[np.bool_], rng: np.random.Generator
-               ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.intp]]:
+    def choose(
+        self, chosen: NDArray[np.bool_], rng: np.random.Generator
+    ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.intp]]:
         """From the genes picked at random (n, G): the genes each child's particles move,
         which children take this proposal (n,), and a size per child (n,)."""
         ...
 
-    def particles(self, raw: Array, taken: NDArray[np.bool_], size: NDArray[np.intp],
-                  rng: np.random.Generator) -> tuple[Array, Array]:
+    def particles(
+        self, raw: Array, taken: NDArray[np.bool_], size: NDArray[np.intp], rng: np.random.Generator
+    ) -> tuple[Array, Array]:
         """The particles' unit noise (m, K, G) of the mutated children (``taken``, ``size``:
         theirs) and a spread factor per particle (m, K)."""
         ...
@@ -105,8 +122,9 @@ def spread(rank: Array, bounds: Array, epsilon: float, sigma_min: float) -> Arra
     return (epsilon * (1.0 - rank)[:, None] + sigma_min) * bounds[None, :]
 
 
-def resample(values: Array, tau: float, rng: np.random.Generator, floor: float = 0.0
-             ) -> NDArray[np.intp]:
+def resample(
+    values: Array, tau: float, rng: np.random.Generator, floor: float = 0.0
+) -> NDArray[np.intp]:
     """One index per row of ``values`` (m, K), drawn with weights ∝ exp((F − F_max)/T),
     T = ``tau`` × the row's std + ``floor``; a uniform draw where T is not positive (a flat
     row, or a NaN). The same draws as one :func:`resample_one` per row, in order: the
@@ -135,8 +153,7 @@ def resample(values: Array, tau: float, rng: np.random.Generator, floor: float =
     return out
 
 
-def resample_one(values: Array, tau: float, rng: np.random.Generator, floor: float = 0.0
-                 ) -> int:
+def resample_one(values: Array, tau: float, rng: np.random.Generator, floor: float = 0.0) -> int:
     """Index drawn with weights ∝ exp((F − F_max)/T), T = ``tau`` × the values' std +
     ``floor`` (a uniform draw when T is 0)."""
     scale = tau * float(np.std(values)) + floor
@@ -169,9 +186,14 @@ class HOMMutation:
     # rounding then draw near-uniformly (the pose search's 1e-12), 0: the thesis' HOM
     every_gene: bool = False  # every gene of every child moves (p, p_individual unused)
 
-    def __call__(self, children: Array, parent_rank: Array, score: Score,
-                 rng: np.random.Generator, scale: float = 1.0
-                 ) -> tuple[Array, FitnessResult, int]:
+    def __call__(
+        self,
+        children: Array,
+        parent_rank: Array,
+        score: Score,
+        rng: np.random.Generator,
+        scale: float = 1.0,
+    ) -> tuple[Array, FitnessResult, int]:
         n, G = children.shape
         K = self.n_mutation
         if self.every_gene:  # the pose search: nothing to choose, so nothing drawn for it
@@ -183,8 +205,7 @@ class HOMMutation:
                 batch[:, 0] = children
             batch = batch.reshape(-1, G)
             fit = score(batch)
-            pick = np.arange(n) * K + resample(fit.values.reshape(n, K), self.tau, rng,
-                                               self.floor)
+            pick = np.arange(n) * K + resample(fit.values.reshape(n, K), self.tau, rng, self.floor)
             return batch[pick], take(fit, pick), len(batch)
         chosen = rng.random((n, G)) < self.p
         taken = np.zeros(n, dtype=bool)
@@ -202,8 +223,7 @@ class HOMMutation:
         particles = np.clip(children[idx][:, None, :] + noise, -self.bounds, self.bounds)
         if self.keep_parent:
             particles[:, 0] = children[idx]
-        rest = (np.setdiff1d(np.arange(n), idx) if len(idx) < n
-                else np.zeros(0, dtype=np.intp))
+        rest = np.setdiff1d(np.arange(n), idx) if len(idx) < n else np.zeros(0, dtype=np.intp)
         # one batched call: every particle of every mutated child, then the unmutated children
         batch = np.concatenate([particles.reshape(-1, G), children[rest]])
         fit = score(batch)
@@ -250,8 +270,10 @@ def take(fit: FitnessResult, idx: NDArray[np.intp]) -> FitnessResult:
 
 
 def join(a: FitnessResult, b: FitnessResult) -> FitnessResult:
-    return FitnessResult(np.concatenate([a.values, b.values]),
-                         {k: np.concatenate([a.terms[k], b.terms[k]]) for k in a.terms})
+    return FitnessResult(
+        np.concatenate([a.values, b.values]),
+        {k: np.concatenate([a.terms[k], b.terms[k]]) for k in a.terms},
+    )
 
 
 def _scale(anneal: float, step: int, steps: int) -> float:
@@ -272,8 +294,14 @@ class Evolved:
         return int(np.argmax(self.fit.values))
 
 
-def evolve(genes: Array, score: Score, loop: Loop, mutation: Mutation,
-           rng: np.random.Generator, on_generation: OnGeneration | None = None) -> Evolved:
+def evolve(
+    genes: Array,
+    score: Score,
+    loop: Loop,
+    mutation: Mutation,
+    rng: np.random.Generator,
+    on_generation: OnGeneration | None = None,
+) -> Evolved:
     """The GA from the initial ``genes`` (P, G): each generation keeps the ``elitism`` best,
     fills the rest by q-tournament selection, crossover (pairs give two children) and the
     ``mutation``, and scores only the new genomes; it stops after ``loop.generations`` or
@@ -294,13 +322,13 @@ def evolve(genes: Array, score: Score, loop: Loop, mutation: Mutation,
         elite = np.argsort(-fit.values, kind="stable")[: loop.elitism]
         pa = tournament(fit.values, n_pairs, loop.q, rng)
         pb = tournament(fit.values, n_pairs, loop.q, rng)
-        c1, c2 = crossover(genes[pa], genes[pb], loop.crossover, loop.p_crossover, rng,
-                           loop.unit)
+        c1, c2 = crossover(genes[pa], genes[pb], loop.crossover, loop.p_crossover, rng, loop.unit)
         children = np.concatenate([c1, c2])[:n_child]
         rank = ranks(fit.values)
         parent_rank = np.concatenate([rank[pa], rank[pb]])[:n_child]
-        children, child_fit, used = mutation(children, parent_rank, score, rng,
-                                             _scale(loop.anneal, gen, loop.generations))
+        children, child_fit, used = mutation(
+            children, parent_rank, score, rng, _scale(loop.anneal, gen, loop.generations)
+        )
         if child_fit is None:
             child_fit = score(children)
             used += len(children)
@@ -312,10 +340,20 @@ def evolve(genes: Array, score: Score, loop: Loop, mutation: Mutation,
     return Evolved(genes, fit, evaluations)
 
 
-def hill_climb(current: Array, fit: FitnessResult, score: Score, bounds: Array, budget: int,
-               batch: int, sigma: float, p_gene: float, rng: np.random.Generator,
-               evaluations: int = 1, anneal: float = 0.0,
-               on_step: OnGeneration | None = None) -> tuple[Array, FitnessResult, int]:
+def hill_climb(
+    current: Array,
+    fit: FitnessResult,
+    score: Score,
+    bounds: Array,
+    budget: int,
+    batch: int,
+    sigma: float,
+    p_gene: float,
+    rng: np.random.Generator,
+    evaluations: int = 1,
+    anneal: float = 0.0,
+    on_step: OnGeneration | None = None,
+) -> tuple[Array, FitnessResult, int]:
     """Random-mutation hill climbing from ``current`` (1, G) of fitness ``fit``: ``batch``
     mutants at a time (each gene with probability ``p_gene``, at least one, moves by
     N(0, (sigma · bound)²)), the best replacing the current genome when at least as fit,
@@ -335,7 +373,7 @@ def hill_climb(current: Array, fit: FitnessResult, score: Score, bounds: Array, 
         evaluations += n
         b = int(np.argmax(got.values))
         if got.values[b] >= fit.values[0]:
-            current, fit = cand[b: b + 1], take(got, np.array([b]))
+            current, fit = cand[b : b + 1], take(got, np.array([b]))
         if on_step:
             on_step(it, evaluations, current, fit)
     return current, fit, evaluations

@@ -36,14 +36,14 @@ class SepCMA:
         n, mu = self.n, self.lam // 2
         w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
         self.w = w / w.sum()
-        me = self.mu_eff = 1.0 / float(np.sum(self.w ** 2))
+        me = self.mu_eff = 1.0 / float(np.sum(self.w**2))
         self.c_s = (me + 2) / (n + me + 5)
         self.d_s = 1 + 2 * max(0.0, np.sqrt((me - 1) / (n + 1)) - 1) + self.c_s
         self.c_c = (4 + me / n) / (n + 4 + 2 * me / n)
         sep = (n + 2) / 3  # the diagonal model may learn faster than a full covariance
         self.c_1 = min(1.0, sep * 2 / ((n + 1.3) ** 2 + me))
         self.c_mu = min(1 - self.c_1, sep * 2 * (me - 2 + 1 / me) / ((n + 2) ** 2 + me))
-        self.chi_n = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n ** 2))
+        self.chi_n = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n**2))
         self.mean, self.diag = np.zeros(n), np.ones(n)
         self.p_s, self.p_c = np.zeros(n), np.zeros(n)
 
@@ -63,15 +63,20 @@ class SepCMA:
         y = y[np.argsort(-values, kind="stable")[: len(self.w)]]
         y_w = self.w @ y
         self.mean = self.mean + self.sigma * y_w
-        self.p_s = ((1 - self.c_s) * self.p_s
-                    + np.sqrt(self.c_s * (2 - self.c_s) * self.mu_eff) * y_w / np.sqrt(self.diag))
+        self.p_s = (1 - self.c_s) * self.p_s + np.sqrt(
+            self.c_s * (2 - self.c_s) * self.mu_eff
+        ) * y_w / np.sqrt(self.diag)
         norm = float(np.linalg.norm(self.p_s))
-        h_s = (norm / np.sqrt(1 - (1 - self.c_s) ** (2 * self.it))
-               < (1.4 + 2 / (self.n + 1)) * self.chi_n)
+        h_s = (
+            norm / np.sqrt(1 - (1 - self.c_s) ** (2 * self.it))
+            < (1.4 + 2 / (self.n + 1)) * self.chi_n
+        )
         self.p_c = (1 - self.c_c) * self.p_c + h_s * np.sqrt(
-            self.c_c * (2 - self.c_c) * self.mu_eff) * y_w
-        self.diag = ((1 - self.c_1 - self.c_mu) * self.diag
-                     + self.c_1 * (self.p_c ** 2 + (not h_s) * self.c_c * (2 - self.c_c)
-                                   * self.diag)
-                     + self.c_mu * (self.w @ y ** 2))
+            self.c_c * (2 - self.c_c) * self.mu_eff
+        ) * y_w
+        self.diag = (
+            (1 - self.c_1 - self.c_mu) * self.diag
+            + self.c_1 * (self.p_c**2 + (not h_s) * self.c_c * (2 - self.c_c) * self.diag)
+            + self.c_mu * (self.w @ y**2)
+        )
         self.sigma *= float(np.exp(self.c_s / self.d_s * (norm / self.chi_n - 1)))

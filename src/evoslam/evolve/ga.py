@@ -43,14 +43,20 @@ class GAResult:
 def history_row(gen: int, evaluations: int, fit: FitnessResult) -> dict[str, Any]:
     v = fit.values
     b = int(np.argmax(v))
-    row = {"generation": gen, "evaluations": evaluations, "best": float(v[b]),
-           "mean": float(v.mean()), "worst": float(v.min())}
+    row = {
+        "generation": gen,
+        "evaluations": evaluations,
+        "best": float(v[b]),
+        "mean": float(v.mean()),
+        "worst": float(v.min()),
+    }
     row.update({f"best_{k}": float(t[b]) for k, t in fit.terms.items()})
     return row
 
 
-def initial_population(chrom: PathChromosome, size: int, spread: float,
-                       rng: np.random.Generator) -> Array:
+def initial_population(
+    chrom: PathChromosome, size: int, spread: float, rng: np.random.Generator
+) -> Array:
     """Individual 0 is raw odometry (all genes 0); the rest uniform in ±spread × bound."""
     return initial_genes(size, chrom.bounds, spread, rng)
 
@@ -58,9 +64,16 @@ def initial_population(chrom: PathChromosome, size: int, spread: float,
 Initial = Callable[[PathChromosome, int, float, np.random.Generator], Array]
 
 
-def run_ga(chrom: PathChromosome, fitness: Fitness, cfg: GAConfig, rng: np.random.Generator,
-           progress: Progress | None = None, mutation: Mutation | None = None,
-           track: Track | None = None, initial: Initial | None = None) -> GAResult:
+def run_ga(
+    chrom: PathChromosome,
+    fitness: Fitness,
+    cfg: GAConfig,
+    rng: np.random.Generator,
+    progress: Progress | None = None,
+    mutation: Mutation | None = None,
+    track: Track | None = None,
+    initial: Initial | None = None,
+) -> GAResult:
     """Run the GA over paths; ``progress(generation, history_row)`` is called after every
     generation.
 
@@ -69,8 +82,9 @@ def run_ga(chrom: PathChromosome, fitness: Fitness, cfg: GAConfig, rng: np.rando
     ``track(best path)`` adds its columns to every history row; ``initial`` replaces
     :func:`initial_population` (e.g. to start from a given path).
     """
-    mutation = mutation or FixedMutation(cfg.p_mutation, cfg.mutation_step * chrom.bounds,
-                                         chrom.bounds)
+    mutation = mutation or FixedMutation(
+        cfg.p_mutation, cfg.mutation_step * chrom.bounds, chrom.bounds
+    )
     genes = (initial or initial_population)(chrom, cfg.population, cfg.init_spread, rng)
     history: list[dict[str, Any]] = []
 
@@ -83,9 +97,18 @@ def run_ga(chrom: PathChromosome, fitness: Fitness, cfg: GAConfig, rng: np.rando
             progress(gen, row)
 
     # cuts at whole segments: a segment's two genes (distance, heading) stay together
-    loop = Loop(cfg.population, cfg.generations, cfg.elitism, cfg.q, cfg.crossover,
-                cfg.p_crossover, 2, cfg.max_evaluations)
+    loop = Loop(
+        cfg.population,
+        cfg.generations,
+        cfg.elitism,
+        cfg.q,
+        cfg.crossover,
+        cfg.p_crossover,
+        2,
+        cfg.max_evaluations,
+    )
     out = evolve(genes, lambda g: fitness(chrom.decode(g)), loop, mutation, rng, log)
     b = out.best
-    return GAResult(out.genes[b].copy(), chrom.decode(out.genes[b])[0], out.fit.row(b),
-                    history, out.evaluations)
+    return GAResult(
+        out.genes[b].copy(), chrom.decode(out.genes[b])[0], out.fit.row(b), history, out.evaluations
+    )

@@ -40,8 +40,9 @@ from evoslam.evolve.ga import Fitness, GAResult, Progress, Track, history_row
 Array = NDArray[np.float64]
 
 
-def drift_windows(n: int, S: int, window: float, rng: np.random.Generator
-                  ) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
+def drift_windows(
+    n: int, S: int, window: float, rng: np.random.Generator
+) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
     """``n`` runs of consecutive segments out of ``S``: lengths w (n,), log-uniform from 1 to
     ``window`` × S (drifts at every scale), from uniform start points; and their masks (n, S)."""
     top = max(1.0, window * S)
@@ -62,22 +63,23 @@ class DriftWindows:
     cfg: HOMConfig
     segments: int
 
-    def choose(self, chosen: NDArray[np.bool_], rng: np.random.Generator
-               ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.intp]]:
+    def choose(
+        self, chosen: NDArray[np.bool_], rng: np.random.Generator
+    ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.intp]]:
         n = len(chosen)
         w, in_win = drift_windows(n, self.segments, self.cfg.window, rng)
         drift = rng.random(n) < self.cfg.p_window
         return np.where(drift[:, None], np.repeat(in_win, 2, axis=1), chosen), drift, w
 
-    def fine(self, w: NDArray[np.intp], shape: tuple[int, ...], rng: np.random.Generator
-             ) -> Array:
+    def fine(self, w: NDArray[np.intp], shape: tuple[int, ...], rng: np.random.Generator) -> Array:
         """Spread factors (``shape``, broadcast against ``w``): w^−window_scale for the fine
         particles (by coin), 1 for the others (large drifts stay reachable)."""
         coin = rng.random(shape) < self.cfg.fine_share
         return np.where(coin, w.astype(float) ** -self.cfg.window_scale, 1.0)
 
-    def particles(self, raw: Array, taken: NDArray[np.bool_], size: NDArray[np.intp],
-                  rng: np.random.Generator) -> tuple[Array, Array]:
+    def particles(
+        self, raw: Array, taken: NDArray[np.bool_], size: NDArray[np.intp], rng: np.random.Generator
+    ) -> tuple[Array, Array]:
         m, K, _ = raw.shape
         shrink = np.where(taken[:, None], self.fine(size[:, None], (m, K), rng), 1.0)
         common = over_segments(rng.normal(size=(m, K, 1, 2)), self.segments)
@@ -94,12 +96,22 @@ def hom_mutation(cfg: HOMConfig, p: float, bounds: Array) -> HOMMutation:
     """HOM's mutation over path genes (2 per segment), with the drift windows when
     ``cfg.window`` > 0."""
     drift = DriftWindows(cfg, len(bounds) // 2) if cfg.window > 0 else None
-    return HOMMutation(cfg.epsilon, cfg.sigma_min, cfg.n_mutation, cfg.tau, p, bounds,
-                       cfg.keep_parent, cfg.p_individual, drift)
+    return HOMMutation(
+        cfg.epsilon,
+        cfg.sigma_min,
+        cfg.n_mutation,
+        cfg.tau,
+        p,
+        bounds,
+        cfg.keep_parent,
+        cfg.p_individual,
+        drift,
+    )
 
 
-def drift_particles(n: int, S: int, spread: Array, cfg: HOMConfig, rng: np.random.Generator
-                    ) -> Array:
+def drift_particles(
+    n: int, S: int, spread: Array, cfg: HOMConfig, rng: np.random.Generator
+) -> Array:
     """Offsets (n, 2S) in units of the gene bounds: each moves one drift window by one
     common offset per gene kind, N(0, spread²) (``spread`` (n,)); fine ones (by coin,
     ``fine_share``) divide it by w^``window_scale``."""
@@ -110,9 +122,16 @@ def drift_particles(n: int, S: int, spread: Array, cfg: HOMConfig, rng: np.rando
     return over_segments(common, S) * np.repeat(in_win, 2, axis=1)
 
 
-def run_hom_mean(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: HOMConfig,
-                 es_cfg: ESConfig, rng: np.random.Generator, progress: Progress | None = None,
-                 track: Track | None = None) -> GAResult:
+def run_hom_mean(
+    chrom: PathChromosome,
+    fitness: Fitness,
+    ga: GAConfig,
+    cfg: HOMConfig,
+    es_cfg: ESConfig,
+    rng: np.random.Generator,
+    progress: Progress | None = None,
+    track: Track | None = None,
+) -> GAResult:
     """HOM around one recombined mean path instead of a GA population (``hom.search = "mean"``).
 
     Each iteration draws λ = ``es.offspring`` particles around the mean path: a share
@@ -153,5 +172,10 @@ def run_hom_mean(chrom: PathChromosome, fitness: Fitness, ga: GAConfig, cfg: HOM
         rank = float(np.mean(fit.values[:-1] < fit.values[-1]))
         es.tell(x, fit.values[:-1], injected)
         log()
-    return GAResult(best_x[0] * chrom.bounds, chrom.decode(best_x * chrom.bounds)[0],
-                    best.row(0), history, evals)
+    return GAResult(
+        best_x[0] * chrom.bounds,
+        chrom.decode(best_x * chrom.bounds)[0],
+        best.row(0),
+        history,
+        evals,
+    )

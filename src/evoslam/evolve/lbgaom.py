@@ -118,7 +118,7 @@ def _one_path(path, seg, n_a, n_d, origin, grid, touched):
                     grid[b] = old + la * wd[td]
                     if old == 0.0:
                         touched[n_touched] = b
-                        n_touched += (grid[b] != 0.0)
+                        n_touched += grid[b] != 0.0
             continue
         for ta in range(_TAPS):
             a = ia + ta
@@ -136,7 +136,7 @@ def _one_path(path, seg, n_a, n_d, origin, grid, touched):
                 grid[b] = old + la * wd[td]
                 if old == 0.0:
                     touched[n_touched] = b
-                    n_touched += (grid[b] != 0.0)
+                    n_touched += grid[b] != 0.0
     sq = 0.0
     for j in range(n_touched):
         v = grid[touched[j]]
@@ -155,8 +155,7 @@ def line_stats(paths, seg, n_a, n_d, origin, threads):
     touched = np.empty((chunks, _TAPS * _TAPS * seg.shape[0]), np.int64)
     for t in numba.prange(chunks):
         for p in range(t, P, chunks):
-            out[p, 0], out[p, 1] = _one_path(paths[p], seg, n_a, n_d, origin, grids[t],
-                                             touched[t])
+            out[p, 0], out[p, 1] = _one_path(paths[p], seg, n_a, n_d, origin, grids[t], touched[t])
     return out
 
 
@@ -198,8 +197,16 @@ def _cluster(block, phi, offset, length, tol_a, tol_d):
     return out
 
 
-def merge_blocks(scan: NDArray[np.intp], mid: Array, phi: Array, length: Array, odom: Array,
-                 block: int, tol_a: float, tol_d: float) -> Array:
+def merge_blocks(
+    scan: NDArray[np.intp],
+    mid: Array,
+    phi: Array,
+    length: Array,
+    odom: Array,
+    block: int,
+    tol_a: float,
+    tol_d: float,
+) -> Array:
     """The fitness's primitives: segments of ``block`` consecutive scans that lie on one line
     (within ``tol_a`` and ``tol_d`` of its longest segment) merged into one (summed length,
     length-weighted midpoint and direction), expressed in the robot frame of the block's
@@ -224,8 +231,13 @@ def merge_blocks(scan: NDArray[np.intp], mid: Array, phi: Array, length: Array, 
     phi = np.mod(phi + rel[:, 2], np.pi)  # a line's orientation, direction-free
     offset = -np.sin(phi) * mid[:, 0] + np.cos(phi) * mid[:, 1]
     order = np.argsort(anchor, kind="stable")
-    anchor, mid, phi, offset, length = (anchor[order], mid[order], phi[order], offset[order],
-                                        length[order])
+    anchor, mid, phi, offset, length = (
+        anchor[order],
+        mid[order],
+        phi[order],
+        offset[order],
+        length[order],
+    )
     group = _cluster(anchor, phi, offset, length, tol_a, tol_d)
     n = int(group.max()) + 1
     w = np.bincount(group, weights=length, minlength=n)
@@ -262,9 +274,16 @@ class LineFitness:
         phi = np.arctan2(d[:, 1], d[:, 0])
         mid = 0.5 * (p1 + p2)
         self.n_segments = len(t)
-        self.seg = merge_blocks(t[:, SCAN].astype(np.intp), mid, phi, length,
-                                np.asarray(self.reference_path, dtype=np.float64),
-                                self.merge_scans, 0.5 * self.angle_res, 0.5 * self.offset_res)
+        self.seg = merge_blocks(
+            t[:, SCAN].astype(np.intp),
+            mid,
+            phi,
+            length,
+            np.asarray(self.reference_path, dtype=np.float64),
+            self.merge_scans,
+            0.5 * self.angle_res,
+            0.5 * self.offset_res,
+        )
         self.total_length = float(length.sum())
         # lattice: orientation bins dividing π exactly; offsets from the reference path's start,
         # symmetric about 0 and wide enough for every segment the reference path places
@@ -277,8 +296,11 @@ class LineFitness:
             reach += float(np.hypot(self.seg[:, 1], self.seg[:, 2]).max())
         c_d = int(np.ceil((reach + 2.0) / self.offset_res))
         self.n_d = 2 * c_d + 1
-        self.origin = np.array([ref[0, 0], ref[0, 1], self.offset_res]) if len(ref) else \
-            np.array([0.0, 0.0, self.offset_res])
+        self.origin = (
+            np.array([ref[0, 0], ref[0, 1], self.offset_res])
+            if len(ref)
+            else np.array([0.0, 0.0, self.offset_res])
+        )
         self.evaluations = 0
         self.f_reference = 1.0
         self.f_reference = float(self(self.reference_path).terms["stacking"][0])
@@ -294,17 +316,31 @@ class LineFitness:
         if paths.ndim == 2:
             paths = paths[None]
         if paths.shape[1:] != (len(self.reference_path), 3):
-            raise ValueError(f"paths of shape {paths.shape[1:]}: expected one pose per scan, "
-                             f"({len(self.reference_path)}, 3)")
+            raise ValueError(
+                f"paths of shape {paths.shape[1:]}: expected one pose per scan, "
+                f"({len(self.reference_path)}, 3)"
+            )
         if len(self.seg) == 0:
             z = np.zeros(len(paths))
             self.evaluations += len(paths)
             return FitnessResult(z, {"stacking": z, "clusters": z, "segments": z})
-        st = line_stats(np.ascontiguousarray(paths), self.seg, self.n_a, self.n_d, self.origin,
-                        numba.get_num_threads())
+        st = line_stats(
+            np.ascontiguousarray(paths),
+            self.seg,
+            self.n_a,
+            self.n_d,
+            self.origin,
+            numba.get_num_threads(),
+        )
         self.evaluations += len(paths)
         stacking = st[:, 0] / max(self.total_length, 1e-12)
         clusters = st[:, 1]
         values = stacking / self.f_reference - self.penalty * clusters / self.n_segments
-        return FitnessResult(values, {"stacking": stacking, "clusters": clusters,
-                                      "segments": np.full(len(paths), float(len(self.seg)))})
+        return FitnessResult(
+            values,
+            {
+                "stacking": stacking,
+                "clusters": clusters,
+                "segments": np.full(len(paths), float(len(self.seg))),
+            },
+        )

@@ -17,8 +17,9 @@ def tournament(fitness: Array, n: int, q: int, rng: np.random.Generator) -> NDAr
     return entrants[np.arange(n), np.argmax(fitness[entrants], axis=1)]
 
 
-def crossover(a: Array, b: Array, kind: str, p: float, rng: np.random.Generator,
-              unit: int = 2) -> tuple[Array, Array]:
+def crossover(
+    a: Array, b: Array, kind: str, p: float, rng: np.random.Generator, unit: int = 2
+) -> tuple[Array, Array]:
     """Recombine parent pairs (n, G) into two children each, with probability ``p`` per pair.
 
     ``one_point``/``two_point`` cut at multiples of ``unit`` genes (whole
@@ -44,8 +45,9 @@ def crossover(a: Array, b: Array, kind: str, p: float, rng: np.random.Generator,
     return np.where(swap, b, a), np.where(swap, a, b)
 
 
-def fixed_mutation(genes: Array, p: float, step: Array, bounds: Array,
-                   rng: np.random.Generator) -> tuple[Array, NDArray[np.bool_]]:
+def fixed_mutation(
+    genes: Array, p: float, step: Array, bounds: Array, rng: np.random.Generator
+) -> tuple[Array, NDArray[np.bool_]]:
     """Each gene with probability ``p`` gets ±``step`` (the thesis' common mutation), clipped.
 
     Returns the mutated genes and the mask of genes that were chosen.

@@ -42,6 +42,7 @@ def _filled(stored: dict[str, Any], defaults: dict[str, Any] | None = None) -> d
     ``defaults`` (``RunConfig()``'s; pass them when filling many runs): a new option whose
     default keeps the old behaviour is no difference, while a stored key that no longer
     exists still shows (``key: value → None``)."""
+
     def merge(default: Any, old: Any) -> Any:
         if isinstance(default, dict) and isinstance(old, dict):
             return {**default, **{k: merge(default.get(k), v) for k, v in old.items()}}
@@ -50,8 +51,9 @@ def _filled(stored: dict[str, Any], defaults: dict[str, Any] | None = None) -> d
     return merge(defaults or RunConfig().model_dump(mode="json"), stored)
 
 
-def pending_tasks(exp: Experiment, store: Store
-                  ) -> tuple[list[RunTask], dict[str, dict], list[str]]:
+def pending_tasks(
+    exp: Experiment, store: Store
+) -> tuple[list[RunTask], dict[str, dict], list[str]]:
     """Tasks of the runs not yet stored, each test's parameters by test key, and how the
     stored runs' settings differ from the current ones (one entry per stale run)."""
     done = store.finished(exp.name)
@@ -67,8 +69,9 @@ def pending_tasks(exp: Experiment, store: Store
                 if diff:
                     stale.append(diff)
                 continue
-            tasks.append(RunTask(exp.name, test.key, test.index, run, seed, cfg,
-                                 exp.data_source(test)))
+            tasks.append(
+                RunTask(exp.name, test.key, test.index, run, seed, cfg, exp.data_source(test))
+            )
     return tasks, params, stale
 
 
@@ -82,9 +85,12 @@ def _local(tasks: list[RunTask], workers: int) -> Iterator[dict[str, Any]]:
     ctx = mp.get_context("fork")
     threads = max(1, (os.cpu_count() or 1) // workers)
     # the workers end with this process, even when it is killed (kill -9)
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                initializer=parallel.die_with_parent,
-                                initargs=(os.getpid(),)) as pool:
+    with cf.ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=ctx,
+        initializer=parallel.die_with_parent,
+        initargs=(os.getpid(),),
+    ) as pool:
         futures = [pool.submit(execute, t, threads) for t in tasks]
         try:
             for f in cf.as_completed(futures):
@@ -112,9 +118,13 @@ def _dask(tasks: list[RunTask], scheduler: str) -> Iterator[dict[str, Any]]:
         client.close()
 
 
-def run_experiment(exp: Experiment, store: Store, workers: int | None = None,
-                   scheduler: str | None = None, progress: Progress | None = None
-                   ) -> dict[str, Any]:
+def run_experiment(
+    exp: Experiment,
+    store: Store,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
     """Execute the pending runs of ``exp``, storing each as it finishes.
 
     Stored runs are kept even when their settings differ from the current ones (a default
@@ -122,17 +132,20 @@ def run_experiment(exp: Experiment, store: Store, workers: int | None = None,
     store.register(exp.name, exp.source, exp.to_dict(), exp.varied)
     tasks, params, stale = pending_tasks(exp, store)
     total = len(exp.tests()) * exp.runs
-    counts: dict[str, Any] = {"total": total, "skipped": total - len(tasks), "ok": 0,
-                              "error": 0, "stale": len(stale),
-                              "stale_example": stale[0] if stale else None}
+    counts: dict[str, Any] = {
+        "total": total,
+        "skipped": total - len(tasks),
+        "ok": 0,
+        "error": 0,
+        "stale": len(stale),
+        "stale_example": stale[0] if stale else None,
+    }
     if not tasks:
         return counts
-    stream = _dask(tasks, scheduler) if scheduler else _local(
-        tasks, workers or os.cpu_count() or 1)
+    stream = _dask(tasks, scheduler) if scheduler else _local(tasks, workers or os.cpu_count() or 1)
     for result in stream:
         store.save(exp.name, params[result["task"].test_key], result)
         counts[result["status"]] += 1
         if progress:
             progress(result)
     return counts
-

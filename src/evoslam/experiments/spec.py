@@ -45,8 +45,11 @@ from evoslam.config import RunConfig, deep_update, describe, read_toml
 from evoslam.errors import ConfigError
 
 # the sections of RunConfig (log, grid, fitness, ga, hom, ..., online, faults)
-SECTIONS = tuple(k for k, f in RunConfig.model_fields.items()
-                 if isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel))
+SECTIONS = tuple(
+    k
+    for k, f in RunConfig.model_fields.items()
+    if isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel)
+)
 BASE_EXTRA = {"world": str, "log": str, "sim_seed": int, "truth": str, "truth_map": str}
 TOP_KEYS = {"name", "description", "runs", "seed", "base", "grid", "zip"}
 
@@ -77,15 +80,17 @@ def canonical_key(key: str, where: str) -> str:
         if len(owners) == 1:
             return f"{owners[0]}.{key}"
         if len(owners) > 1:
-            raise ConfigError(f"{where}: {key!r} is ambiguous: say "
-                              + " or ".join(f"{o}.{key}" for o in owners))
+            raise ConfigError(
+                f"{where}: {key!r} is ambiguous: say " + " or ".join(f"{o}.{key}" for o in owners)
+            )
         raise ConfigError(f"{where}: unknown setting {key!r}")
     if parts[0] in SECTIONS:
         model: type[BaseModel] = type(getattr(RunConfig(), parts[0]))
         for part in parts[1:-1]:  # nested sections (online.search.epsilon)
             f = model.model_fields.get(part)
-            if f is None or not (isinstance(f.annotation, type)
-                                 and issubclass(f.annotation, BaseModel)):
+            if f is None or not (
+                isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel)
+            ):
                 raise ConfigError(f"{where}: unknown setting {key!r}")
             model = f.annotation
         if parts[-1] in model.model_fields:
@@ -156,8 +161,15 @@ class Experiment:
         out = []
         for combo in combos:
             for zrow in zrows:
-                out.append(Test(len(out), {**dict(zip(keys, combo, strict=True)),
-                                           **dict(zip(zkeys, zrow, strict=True))}))
+                out.append(
+                    Test(
+                        len(out),
+                        {
+                            **dict(zip(keys, combo, strict=True)),
+                            **dict(zip(zkeys, zrow, strict=True)),
+                        },
+                    )
+                )
         return out
 
     def run_seed(self, test: Test, run: int) -> int:
@@ -181,8 +193,15 @@ class Experiment:
         return {k: src[k] for k in BASE_EXTRA if k in src}
 
     def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "description": self.description, "runs": self.runs,
-                "seed": self.seed, "base": self.base, "grid": self.grid, "zip": self.zipped}
+        return {
+            "name": self.name,
+            "description": self.description,
+            "runs": self.runs,
+            "seed": self.seed,
+            "base": self.base,
+            "grid": self.grid,
+            "zip": self.zipped,
+        }
 
 
 def parse_set(items: list[str]) -> dict[str, Any]:
@@ -211,8 +230,7 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
     src = str(p)
     unknown = set(data) - TOP_KEYS
     if unknown:
-        raise ConfigError(f"{src}: unknown key(s) {sorted(unknown)}; expected "
-                          f"{sorted(TOP_KEYS)}")
+        raise ConfigError(f"{src}: unknown key(s) {sorted(unknown)}; expected {sorted(TOP_KEYS)}")
     runs, seed = data.get("runs", 5), data.get("seed", 1)
     if not isinstance(runs, int) or isinstance(runs, bool) or runs < 1:
         raise ConfigError(f"{src}: runs must be a whole number ≥ 1, not {runs!r}")
@@ -230,7 +248,8 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
         else:
             base[canonical_key(k, f"{src}: base")] = v
     varies_world = "world" in _flatten(data.get("grid", {})) or "world" in _flatten(
-        data.get("zip", {}))
+        data.get("zip", {})
+    )
     if ("world" in base or varies_world) == ("log" in base):
         raise ConfigError(f"{src}: base needs exactly one of world = NAME or log = FILE")
     if "log" in base and not Path(base["log"]).is_absolute():
@@ -246,15 +265,23 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
         grids[section] = g
     lengths = {len(v) for v in grids["zip"].values()}
     if len(lengths) > 1:
-        raise ConfigError(f"{src}: the lists in [zip] must have equal lengths, found "
-                          f"{sorted(lengths)}")
+        raise ConfigError(
+            f"{src}: the lists in [zip] must have equal lengths, found {sorted(lengths)}"
+        )
     both = set(grids["grid"]) & set(grids["zip"])
     if both:
         raise ConfigError(f"{src}: {sorted(both)} in both [grid] and [zip]")
-    exp = Experiment(name=data.get("name", p.stem), description=data.get("description", ""),
-                     runs=runs, seed=seed, base=base, grid=grids["grid"],
-                     zipped=grids["zip"], source=src,
-                     varied=list(grids["grid"]) + list(grids["zip"]))
+    exp = Experiment(
+        name=data.get("name", p.stem),
+        description=data.get("description", ""),
+        runs=runs,
+        seed=seed,
+        base=base,
+        grid=grids["grid"],
+        zipped=grids["zip"],
+        source=src,
+        varied=list(grids["grid"]) + list(grids["zip"]),
+    )
     for t in exp.tests():  # validate every test's configuration before any work
         exp.config(t, 0)
     return exp

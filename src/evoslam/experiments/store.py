@@ -93,13 +93,15 @@ class Store:
                 "INSERT INTO experiments(name, source, spec, varied, created) VALUES (?,?,?,?,?)"
                 " ON CONFLICT(name) DO UPDATE SET source=excluded.source, spec=excluded.spec,"
                 " varied=excluded.varied",
-                (name, source, json.dumps(spec, sort_keys=True), json.dumps(varied), time.time()))
+                (name, source, json.dumps(spec, sort_keys=True), json.dumps(varied), time.time()),
+            )
 
     def finished(self, experiment: str) -> dict[tuple[str, int], dict[str, Any]]:
         """(test, run) → stored configuration of the runs with status ok (failed runs are
         retried on resume)."""
-        rows = self.db.execute("SELECT test, run, config FROM runs WHERE experiment=? AND "
-                               "status='ok'", (experiment,))
+        rows = self.db.execute(
+            "SELECT test, run, config FROM runs WHERE experiment=? AND status='ok'", (experiment,)
+        )
         return {(t, r): json.loads(c) for t, r, c in rows}
 
     def save(self, experiment: str, params: dict[str, Any], result: dict[str, Any]) -> None:
@@ -109,31 +111,63 @@ class Store:
         truth = m.get("truth", {})
         fit = m.get("fitness", {})
         with self.db:
-            self.db.execute("DELETE FROM history WHERE experiment=? AND test=? AND run=?",
-                            (experiment, task.test_key, task.run))
+            self.db.execute(
+                "DELETE FROM history WHERE experiment=? AND test=? AND run=?",
+                (experiment, task.test_key, task.run),
+            )
             self.db.execute(
                 "INSERT OR REPLACE INTO runs VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                (experiment, task.test_key, task.test_index, task.run, task.seed,
-                 json.dumps(params, sort_keys=True), json.dumps(task.config, sort_keys=True),
-                 result["status"], result["error"], fit.get("fitness"), m.get("evaluations"),
-                 truth.get("ate_rmse"), truth.get("map_iou"), json.dumps(jsonable(m)),
-                 result["wall_s"], result["host"], time.time()))
+                (
+                    experiment,
+                    task.test_key,
+                    task.test_index,
+                    task.run,
+                    task.seed,
+                    json.dumps(params, sort_keys=True),
+                    json.dumps(task.config, sort_keys=True),
+                    result["status"],
+                    result["error"],
+                    fit.get("fitness"),
+                    m.get("evaluations"),
+                    truth.get("ate_rmse"),
+                    truth.get("map_iou"),
+                    json.dumps(jsonable(m)),
+                    result["wall_s"],
+                    result["host"],
+                    time.time(),
+                ),
+            )
             self.db.executemany(
                 "INSERT INTO history VALUES (?,?,?,?,?,?,?,?,?)",
-                [(experiment, task.test_key, task.run, h["generation"], h["evaluations"],
-                  h["best"], h["mean"], h["worst"],
-                  json.dumps(_terms(h)))
-                 for h in result["history"]])
+                [
+                    (
+                        experiment,
+                        task.test_key,
+                        task.run,
+                        h["generation"],
+                        h["evaluations"],
+                        h["best"],
+                        h["mean"],
+                        h["worst"],
+                        json.dumps(_terms(h)),
+                    )
+                    for h in result["history"]
+                ],
+            )
 
     def experiments(self) -> list[dict[str, Any]]:
-        rows = self.db.execute("SELECT name, source, spec, varied FROM experiments ORDER BY "
-                               "created, name").fetchall()
-        return [{"name": n, "source": s, "spec": json.loads(sp), "varied": json.loads(v)}
-                for n, s, sp, v in rows]
+        rows = self.db.execute(
+            "SELECT name, source, spec, varied FROM experiments ORDER BY created, name"
+        ).fetchall()
+        return [
+            {"name": n, "source": s, "spec": json.loads(sp), "varied": json.loads(v)}
+            for n, s, sp, v in rows
+        ]
 
     def runs(self, experiment: str) -> list[dict[str, Any]]:
-        cur = self.db.execute("SELECT * FROM runs WHERE experiment=? ORDER BY test_index, run",
-                              (experiment,))
+        cur = self.db.execute(
+            "SELECT * FROM runs WHERE experiment=? ORDER BY test_index, run", (experiment,)
+        )
         cols = [c[0] for c in cur.description]
         out = []
         for row in cur.fetchall():
@@ -147,9 +181,18 @@ class Store:
         """(test, run) → per generation {generation, evaluations, best, mean, worst, terms}."""
         out: dict[tuple[str, int], list[dict[str, Any]]] = {}
         for t, r, g, e, b, m, w, terms in self.db.execute(
-                "SELECT test, run, generation, evaluations, best, mean, worst, terms FROM "
-                "history WHERE experiment=? ORDER BY test, run, generation", (experiment,)):
-            out.setdefault((t, r), []).append({"generation": g, "evaluations": e, "best": b,
-                                               "mean": m, "worst": w,
-                                               "terms": json.loads(terms)})
+            "SELECT test, run, generation, evaluations, best, mean, worst, terms FROM "
+            "history WHERE experiment=? ORDER BY test, run, generation",
+            (experiment,),
+        ):
+            out.setdefault((t, r), []).append(
+                {
+                    "generation": g,
+                    "evaluations": e,
+                    "best": b,
+                    "mean": m,
+                    "worst": w,
+                    "terms": json.loads(terms),
+                }
+            )
         return out

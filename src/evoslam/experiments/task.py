@@ -71,7 +71,11 @@ def execute(task: RunTask, threads: int | None = None) -> dict[str, Any]:
             metrics["truth"] = truth_metrics(log.times, poses, image, truth)
         out.update(status="ok", metrics=metrics, history=history, error=None)
     except Exception as exc:  # recorded for this run; the sweep goes on
-        out.update(status="error", metrics={}, history=[],
-                   error=f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}")
+        out.update(
+            status="error",
+            metrics={},
+            history=[],
+            error=f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}",
+        )
     out["wall_s"] = time.perf_counter() - t0
     return out

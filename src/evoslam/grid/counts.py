@@ -57,8 +57,17 @@ def _one(path, hit_local, free_local, anchor, res, offset, rows, cols, traverse,
         for j in range(n_beams):
             lx, ly = hit_local[i, j, 0], hit_local[i, j, 1]
             if not np.isnan(lx):
-                k = _cell(px + c * lx - s * ly, py + s * lx + c * ly, ax, ay, inv, r_off, c_off,
-                          rows, cols)
+                k = _cell(
+                    px + c * lx - s * ly,
+                    py + s * lx + c * ly,
+                    ax,
+                    ay,
+                    inv,
+                    r_off,
+                    c_off,
+                    rows,
+                    cols,
+                )
                 if k >= 0:
                     if H[k] == 0:
                         touched[n_touched] = k
@@ -84,8 +93,17 @@ def _one(path, hit_local, free_local, anchor, res, offset, rows, cols, traverse,
                 lx, ly = free_local[i, j, 0], free_local[i, j, 1]
                 if np.isnan(lx):
                     continue
-                k = _cell(px + c * lx - s * ly, py + s * lx + c * ly, ax, ay, inv, r_off, c_off,
-                          rows, cols)
+                k = _cell(
+                    px + c * lx - s * ly,
+                    py + s * lx + c * ly,
+                    ax,
+                    ay,
+                    inv,
+                    r_off,
+                    c_off,
+                    rows,
+                    cols,
+                )
                 if k >= 0:
                     M[k] += 1
                     updates += 1
@@ -97,8 +115,9 @@ def _one(path, hit_local, free_local, anchor, res, offset, rows, cols, traverse,
 
 
 @numba.njit(cache=True, parallel=True)
-def population_stats(paths, hit_local, free_local, anchor, res, offset, rows, cols, traverse,
-                     sensor_local):
+def population_stats(
+    paths, hit_local, free_local, anchor, res, offset, rows, cols, traverse, sensor_local
+):
     """Statistics (P, 5) of the grids of ``paths`` (P, N, 3); see the module docstring.
 
     ``hit_local`` (N, B, 2) are beam endpoints in the robot frame (NaN: no hit);
@@ -109,8 +128,9 @@ def population_stats(paths, hit_local, free_local, anchor, res, offset, rows, co
     P = paths.shape[0]
     out = np.zeros((P, 5), dtype=np.int64)
     for p in numba.prange(P):
-        a, b, c, d, e = _one(paths[p], hit_local, free_local, anchor, res, offset, rows, cols,
-                             traverse, sensor_local)
+        a, b, c, d, e = _one(
+            paths[p], hit_local, free_local, anchor, res, offset, rows, cols, traverse, sensor_local
+        )
         out[p, 0] = a
         out[p, 1] = b
         out[p, 2] = c
@@ -120,5 +140,10 @@ def population_stats(paths, hit_local, free_local, anchor, res, offset, rows, co
 
 
 def as_stats(out: NDArray[np.int64]) -> dict[str, NDArray[np.int64]]:
-    return {"n_hits": out[:, 0], "n_cells": out[:, 1], "contra": out[:, 2],
-            "n_misses": out[:, 3], "updates": out[:, 4]}
+    return {
+        "n_hits": out[:, 0],
+        "n_cells": out[:, 1],
+        "contra": out[:, 2],
+        "n_misses": out[:, 3],
+        "updates": out[:, 4],
+    }

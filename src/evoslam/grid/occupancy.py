@@ -68,8 +68,9 @@ class OccupancyGrid:
 
     def add(self, sensors: Array, ends: Array, hit: NDArray) -> int:
         """Cast beams into the grid; returns the number of cell updates."""
-        return int(cast_scans(self.hits, self.misses, self.to_cells(sensors),
-                              self.to_cells(ends), hit))
+        return int(
+            cast_scans(self.hits, self.misses, self.to_cells(sensors), self.to_cells(ends), hit)
+        )
 
     @property
     def known(self) -> NDArray[np.bool_]:
@@ -82,5 +83,6 @@ class OccupancyGrid:
         return 1.0 / (1.0 + np.exp(-np.clip(self.log_odds(cfg), -50, 50)))
 
     def to_image(self, cfg: GridConfig) -> MapImage:
-        return MapImage.from_probability(self.probability(cfg), self.known, self.resolution,
-                                         self.origin)
+        return MapImage.from_probability(
+            self.probability(cfg), self.known, self.resolution, self.origin
+        )

@@ -65,13 +65,21 @@ def cast_scans(hits, misses, sensors, endpoints, is_hit):
             y = endpoints[i, j, 1]
             if np.isnan(x) or np.isnan(y):
                 continue
-            total += _trace(hits, misses, r0, c0, int(np.floor(y)), int(np.floor(x)),
-                            END_HIT if is_hit[i, j] else END_MISS)
+            total += _trace(
+                hits,
+                misses,
+                r0,
+                c0,
+                int(np.floor(y)),
+                int(np.floor(x)),
+                END_HIT if is_hit[i, j] else END_MISS,
+            )
     return total
 
 
-def empty_counts(shape: tuple[int, int], what: str = "map"
-                 ) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+def empty_counts(
+    shape: tuple[int, int], what: str = "map"
+) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
     """Hit and miss counts of a grid of ``shape``, once it is known to fit in memory."""
     check_grid(shape, what)
     return np.zeros(shape, dtype=np.int32), np.zeros(shape, dtype=np.int32)

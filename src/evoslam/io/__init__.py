@@ -37,11 +37,17 @@ def read_log(path: str | Path, **options: Any) -> Log:
     if is_rosbag(p):
         from evoslam.io.rosbag import read_bag
 
-        opts = {k: options[k] for k in ("scan_topic", "odom_topic", "odom_source")
-                if options.get(k) is not None}
+        opts = {
+            k: options[k]
+            for k in ("scan_topic", "odom_topic", "odom_source")
+            if options.get(k) is not None
+        }
         if options.get("laser") is not None:
-            raise InputError("is a ROS bag: --laser (log.laser) names a CARMEN message type; "
-                             "choose the bag's LaserScan topic with --scan-topic", p)
+            raise InputError(
+                "is a ROS bag: --laser (log.laser) names a CARMEN message type; "
+                "choose the bag's LaserScan topic with --scan-topic",
+                p,
+            )
         log = read_bag(p, **opts)
         if options.get("max_range") is not None:
             log.max_range = float(options["max_range"])
@@ -51,8 +57,14 @@ def read_log(path: str | Path, **options: Any) -> Log:
     for key in ("scan_topic", "odom_topic"):
         if options.get(key) is not None:
             flag = "--" + key.replace("_", "-")
-            raise InputError(f"is a CARMEN log, which has no topics: {flag} (log.{key}) "
-                             "applies to ROS bags only", p)
-    opts = {k: options[k] for k in ("laser", "beams", "max_range", "pose_field")
-            if options.get(k) is not None}
+            raise InputError(
+                f"is a CARMEN log, which has no topics: {flag} (log.{key}) "
+                "applies to ROS bags only",
+                p,
+            )
+    opts = {
+        k: options[k]
+        for k in ("laser", "beams", "max_range", "pose_field")
+        if options.get(k) is not None
+    }
     return read_carmen(p, **opts)

@@ -27,9 +27,14 @@ def _fmt(values: Array, spec: str) -> str:
     return " ".join([f"%{spec}"] * len(vals)) % tuple(vals)
 
 
-def write_carmen(path: str | Path, log: Log, poses: Array | None = None,
-                 odometry: bool = False, hostname: str = "evoslam",
-                 header: str = "") -> None:
+def write_carmen(
+    path: str | Path,
+    log: Log,
+    poses: Array | None = None,
+    odometry: bool = False,
+    hostname: str = "evoslam",
+    header: str = "",
+) -> None:
     """Write ``log`` with every scan's robot pose set to ``poses`` (default the odometry).
 
     Shared angles in CARMEN's FLASER convention (what the reader assumes for
@@ -48,31 +53,45 @@ def write_carmen(path: str | Path, log: Log, poses: Array | None = None,
     ranges = np.minimum(log.ranges, log.max_range) if math.isfinite(log.max_range) else log.ranges
     ranges = np.where(np.isnan(ranges), 0.0, ranges)
     as_flaser = not log.per_scan_geometry and np.allclose(
-        log.angles, flaser_angles(log.n_beams), rtol=0.0, atol=1e-6)
+        log.angles, flaser_angles(log.n_beams), rtol=0.0, atol=1e-6
+    )
     lines: list[tuple[float, int, str]] = []
     if as_flaser:
         for i in range(len(log)):
             t = float(log.times[i])
             p = _fmt(poses[i], ".6f")
-            lines.append((t, 1, f"FLASER {log.n_beams} {_fmt(ranges[i], '.3f')} {p} {p} "
-                                f"{t:.6f} {hostname} {t:.6f}"))
+            lines.append(
+                (
+                    t,
+                    1,
+                    f"FLASER {log.n_beams} {_fmt(ranges[i], '.3f')} {p} {p} "
+                    f"{t:.6f} {hostname} {t:.6f}",
+                )
+            )
     else:
         lines += _robotlaser_lines(path, log, poses, ranges, hostname)
     if odometry and log.odometry is not None:
         for t, pose in zip(log.odometry.times, log.odometry.poses, strict=True):
-            lines.append((float(t), 0, f"ODOM {_fmt(pose, '.6f')} 0 0 0 {t:.6f} {hostname} "
-                                       f"{t:.6f}"))
+            lines.append(
+                (float(t), 0, f"ODOM {_fmt(pose, '.6f')} 0 0 0 {t:.6f} {hostname} {t:.6f}")
+            )
     lines.sort(key=lambda x: (x[0], x[1]))
     if as_flaser:
-        head = ["# written by evoslam", "# FLASER num_readings [range_readings] x y theta "
-                "odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp"]
+        head = [
+            "# written by evoslam",
+            "# FLASER num_readings [range_readings] x y theta "
+            "odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp",
+        ]
     else:
-        head = ["# written by evoslam", "# ROBOTLASER1 laser_type start_angle field_of_view "
-                "angular_resolution maximum_range accuracy remission_mode num_readings "
-                "[range_readings] num_remissions [remissions] laser_pose_x laser_pose_y "
-                "laser_pose_theta robot_pose_x robot_pose_y robot_pose_theta laser_tv laser_rv "
-                "forward_safety_dist side_safty_dist turn_axis ipc_timestamp ipc_hostname "
-                "logger_timestamp"]
+        head = [
+            "# written by evoslam",
+            "# ROBOTLASER1 laser_type start_angle field_of_view "
+            "angular_resolution maximum_range accuracy remission_mode num_readings "
+            "[range_readings] num_remissions [remissions] laser_pose_x laser_pose_y "
+            "laser_pose_theta robot_pose_x robot_pose_y robot_pose_theta laser_tv laser_rv "
+            "forward_safety_dist side_safty_dist turn_axis ipc_timestamp ipc_hostname "
+            "logger_timestamp",
+        ]
     if odometry:
         head.append("# ODOM x y theta tv rv accel ipc_timestamp ipc_hostname logger_timestamp")
     head += [f"# {h}" for h in header.splitlines() if h]
@@ -80,8 +99,9 @@ def write_carmen(path: str | Path, log: Log, poses: Array | None = None,
     atomic_write_text(path, text)
 
 
-def _robotlaser_lines(path: Path, log: Log, poses: Array, ranges: Array,
-                      hostname: str) -> list[tuple[float, int, str]]:
+def _robotlaser_lines(
+    path: Path, log: Log, poses: Array, ranges: Array, hostname: str
+) -> list[tuple[float, int, str]]:
     """ROBOTLASER1 lines of every scan: its own start angle, resolution and count (the
     angles exactly, as ``repr`` digits), the laser's world pose = robot pose ∘ laser pose."""
     counts = log.beam_counts()
@@ -98,11 +118,20 @@ def _robotlaser_lines(path: Path, log: Log, poses: Array, ranges: Array,
         start = float(a[0]) if n else 0.0
         res = float(a[-1] - a[0]) / (n - 1) if n > 1 else 0.0
         if n > 2 and np.max(np.abs(a - (start + res * np.arange(n)))) > 1e-6:
-            raise InputError(f"the beam angles of scan {i} are not evenly spaced: a ROBOTLASER1 "
-                             "line cannot hold them", path)
+            raise InputError(
+                f"the beam angles of scan {i} are not evenly spaced: a ROBOTLASER1 "
+                "line cannot hold them",
+                path,
+            )
         t = float(log.times[i])
         rng = _fmt(ranges[i, :n], ".3f")
-        out.append((t, 1, f"ROBOTLASER1 0 {start!r} {fov!r} {res!r} {max_range!r} 0.01 0 {n}"
-                          f"{' ' if n else ''}{rng} 0 {_fmt(laser_world[i], '.6f')} "
-                          f"{_fmt(poses[i], '.6f')} 0 0 0 0 0 {t:.6f} {hostname} {t:.6f}"))
+        out.append(
+            (
+                t,
+                1,
+                f"ROBOTLASER1 0 {start!r} {fov!r} {res!r} {max_range!r} 0.01 0 {n}"
+                f"{' ' if n else ''}{rng} 0 {_fmt(laser_world[i], '.6f')} "
+                f"{_fmt(poses[i], '.6f')} 0 0 0 0 0 {t:.6f} {hostname} {t:.6f}",
+            )
+        )
     return out

@@ -24,8 +24,9 @@ from evoslam.errors import InputError, InputWarning
 
 # a number as the formats write it: ASCII digits, no digit-group underscores (Python's float()
 # also takes "1_80" and non-ASCII digits, which no log means as numbers)
-_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:inf|infinity|nan)",
-                     re.ASCII | re.IGNORECASE)
+_NUMBER = re.compile(
+    r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:inf|infinity|nan)", re.ASCII | re.IGNORECASE
+)
 
 
 MAX_LINE = 64 * 2**20  # bytes in one line at most (a scan of a million readings is 10 MB)
@@ -65,8 +66,7 @@ def regular_file(path: str | Path, what: str = "file") -> Path:
     if stat.S_ISDIR(st.st_mode):
         raise InputError(f"is a directory, expected a {what}", p)
     if not stat.S_ISREG(st.st_mode):
-        raise InputError(f"is not a regular file (a device, FIFO or socket), expected a "
-                         f"{what}", p)
+        raise InputError(f"is not a regular file (a device, FIFO or socket), expected a {what}", p)
     if not os.access(p, os.R_OK):
         raise InputError("permission denied (not readable)", p)
     return p
@@ -80,8 +80,9 @@ def open_binary(path: str | Path, what: str = "file") -> io.BufferedReader:
         raise InputError(f"cannot be opened ({exc.strerror})", p) from None
 
 
-def text_lines(path: str | Path, what: str = "file", strict: bool = False
-               ) -> Iterator[tuple[int, str]]:
+def text_lines(
+    path: str | Path, what: str = "file", strict: bool = False
+) -> Iterator[tuple[int, str]]:
     """(line number, text) of a plain or gzip-compressed text file (by magic bytes, not by
     name); ``strict``: a byte that is not UTF-8 is an error naming its line (else it reads
     as U+FFFD). A gzip stream cut short ends the lines with an InputWarning."""
@@ -99,20 +100,28 @@ def text_lines(path: str | Path, what: str = "file", strict: bool = False
                     break
                 lineno += 1
                 if len(line.rstrip(b"\r\n")) > MAX_LINE:
-                    raise InputError(f"line longer than {MAX_LINE // 2**20} MiB; expected a "
-                                     "text file of lines", p, lineno)
+                    raise InputError(
+                        f"line longer than {MAX_LINE // 2**20} MiB; expected a text file of lines",
+                        p,
+                        lineno,
+                    )
                 try:
                     yield lineno, line.decode("utf-8", errors="strict" if strict else "replace")
                 except UnicodeDecodeError as exc:
-                    raise InputError(f"byte {exc.start + 1} is not UTF-8 text", p,
-                                     lineno) from None
+                    raise InputError(f"byte {exc.start + 1} is not UTF-8 text", p, lineno) from None
     except EOFError:
-        warnings.warn(InputWarning(f"{p}:{lineno}: the compressed data ends here (truncated "
-                                   ".gz); the lines before are used"), stacklevel=2)
+        warnings.warn(
+            InputWarning(
+                f"{p}:{lineno}: the compressed data ends here (truncated "
+                ".gz); the lines before are used"
+            ),
+            stacklevel=2,
+        )
     except (gzip.BadGzipFile, zlib.error) as exc:
         where = f"after line {lineno}" if lineno else "before its first line"
-        raise InputError(f"compressed data breaks {where} ({exc}); the .gz file is corrupt",
-                         p) from None
+        raise InputError(
+            f"compressed data breaks {where} ({exc}); the .gz file is corrupt", p
+        ) from None
     except OSError as exc:
         raise InputError(f"read failed ({exc.strerror or exc})", p, lineno or None) from None
 

@@ -33,8 +33,13 @@ class MapImage:
     origin: NDArray[np.float64]  # world (x, y) of the lower-left corner of cell (0, 0)
 
     @classmethod
-    def from_probability(cls, prob: NDArray[np.float64], known: NDArray[np.bool_],
-                         resolution: float, origin: NDArray[np.float64]) -> MapImage:
+    def from_probability(
+        cls,
+        prob: NDArray[np.float64],
+        known: NDArray[np.bool_],
+        resolution: float,
+        origin: NDArray[np.float64],
+    ) -> MapImage:
         data = np.full(prob.shape, UNKNOWN, dtype=np.uint8)
         data[known & (prob > OCCUPIED_THRESH)] = OCCUPIED
         data[known & (prob < FREE_THRESH)] = FREE
@@ -76,17 +81,24 @@ def read_map(path_yaml: str | Path) -> MapImage:
         meta = yaml.safe_load(read_text(path_yaml, "map YAML"))
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
-        raise InputError(f"not valid YAML ({exc})", path_yaml,
-                         None if mark is None else mark.line + 1) from None
+        raise InputError(
+            f"not valid YAML ({exc})", path_yaml, None if mark is None else mark.line + 1
+        ) from None
     if not isinstance(meta, dict):
         raise InputError("expected a map_server YAML mapping", path_yaml)
     for key in ("image", "resolution", "origin"):
         if key not in meta:
-            raise InputError(f"missing key {key!r} (map_server YAML needs image, resolution, "
-                             "origin)", path_yaml)
+            raise InputError(
+                f"missing key {key!r} (map_server YAML needs image, resolution, origin)", path_yaml
+            )
 
-    def real(key: str, default: float | None = None, lo: float = -math.inf,
-             hi: float = math.inf, open_lo: bool = False) -> float:
+    def real(
+        key: str,
+        default: float | None = None,
+        lo: float = -math.inf,
+        hi: float = math.inf,
+        open_lo: bool = False,
+    ) -> float:
         v = meta.get(key, default)
         ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
         if ok:
@@ -98,11 +110,15 @@ def read_map(path_yaml: str | Path) -> MapImage:
 
     res = real("resolution", lo=0.0, hi=1e3, open_lo=True)
     origin = meta["origin"]
-    if (not isinstance(origin, list) or len(origin) not in (2, 3) or not all(
+    if (
+        not isinstance(origin, list)
+        or len(origin) not in (2, 3)
+        or not all(
             isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-            for v in origin)):
-        raise InputError(f"origin is {origin!r}, expected [x, y, yaw] (finite numbers)",
-                         path_yaml)
+            for v in origin
+        )
+    ):
+        raise InputError(f"origin is {origin!r}, expected [x, y, yaw] (finite numbers)", path_yaml)
     negate = meta.get("negate", 0)
     if negate not in (0, 1) or isinstance(negate, float):
         raise InputError(f"negate is {negate!r}, expected 0 or 1", path_yaml)

@@ -39,6 +39,8 @@ TFMESSAGE = "tf2_msgs/msg/TFMessage"
 TF_TYPES = (TFMESSAGE, "tf/msg/tfMessage")  # old ROS 1 bags use tf/tfMessage, same layout
 BASE_FRAMES = ("base_link", "base_footprint")
 NS = 10**9
+
+
 def rosbags_api(path: str | Path, verb: str) -> Any:
     try:
         import rosbags.highlevel
@@ -46,8 +48,9 @@ def rosbags_api(path: str | Path, verb: str) -> Any:
         import rosbags.rosbag2
         import rosbags.typesys
     except ImportError as err:
-        raise InputError(f"{verb} ROS bags needs the 'rosbags' package: pip install rosbags",
-                         path) from err
+        raise InputError(
+            f"{verb} ROS bags needs the 'rosbags' package: pip install rosbags", path
+        ) from err
     return rosbags
 
 
@@ -68,8 +71,11 @@ def bag_path(p: Path) -> Path:
             if f.read(13) != b"#ROSBAG V2.0\n":
                 raise InputError("not a ROS 1 bag: the file does not start with '#ROSBAG V2.0'", p)
         return p
-    raise InputError("not a ROS bag: expected a .bag file, a ROS 2 bag directory "
-                     "(metadata.yaml with .db3 or .mcap) or a .db3/.mcap file", p)
+    raise InputError(
+        "not a ROS bag: expected a .bag file, a ROS 2 bag directory "
+        "(metadata.yaml with .db3 or .mcap) or a .db3/.mcap file",
+        p,
+    )
 
 
 def _seconds(ns: list[int]) -> np.ndarray:
@@ -81,18 +87,19 @@ def _pose2d(position: Any, q: Any) -> tuple[float, float, float]:
     """x, y, yaw of a pose; the yaw is NaN for a quaternion far from unit length (e.g. all
     zeros, which has no heading), so that the checks of finite poses catch it."""
     norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
-    yaw = float(geometry.quaternion_to_yaw([q.x, q.y, q.z, q.w])) if 0.9 < norm < 1.1 else \
-        math.nan
+    yaw = float(geometry.quaternion_to_yaw([q.x, q.y, q.z, q.w])) if 0.9 < norm < 1.1 else math.nan
     return (position.x, position.y, yaw)
 
 
 def _check_pose(pose: Any, where: str, source: str) -> None:
     """A pose (x, y, yaw) from a bag must be finite, within ``MAX_COORD``, and have had a
     unit quaternion (:func:`_pose2d`'s NaN yaw otherwise); else an InputError naming it."""
-    if not (all(math.isfinite(v) for v in pose) and max(abs(pose[0]), abs(pose[1]))
-            <= MAX_COORD):
-        raise InputError(f"{where} holds a NaN or infinite value, a coordinate beyond "
-                         f"{MAX_COORD:g} m or a quaternion that is not of unit length", source)
+    if not (all(math.isfinite(v) for v in pose) and max(abs(pose[0]), abs(pose[1])) <= MAX_COORD):
+        raise InputError(
+            f"{where} holds a NaN or infinite value, a coordinate beyond "
+            f"{MAX_COORD:g} m or a quaternion that is not of unit length",
+            source,
+        )
 
 
 def _listing(types: dict[str, str]) -> str:
@@ -139,21 +146,30 @@ def _check_scan(msg: Any, k: int, topic: str, source: str) -> None:
     if len(msg.ranges) == 0:
         raise bad("a scan with no ranges, expected at least one beam")
     if not (math.isfinite(msg.range_max) and 0 < msg.range_max <= MAX_READING):
-        raise bad(f"range_max is {msg.range_max}, expected a finite range in "
-                  f"(0, {MAX_READING:g}] m")
+        raise bad(
+            f"range_max is {msg.range_max}, expected a finite range in (0, {MAX_READING:g}] m"
+        )
     if not (math.isfinite(msg.range_min) and 0 <= msg.range_min < msg.range_max):
-        raise bad(f"range_min is {msg.range_min}, expected a finite range in "
-                  f"[0, range_max = {msg.range_max})")
+        raise bad(
+            f"range_min is {msg.range_min}, expected a finite range in "
+            f"[0, range_max = {msg.range_max})"
+        )
     if not (math.isfinite(msg.angle_increment) and msg.angle_increment != 0):
         raise bad(f"angle_increment is {msg.angle_increment}, expected a finite non-zero angle")
     if not (math.isfinite(msg.angle_min) and math.isfinite(msg.angle_max)):
-        raise bad(f"angle_min / angle_max are {msg.angle_min} / {msg.angle_max}, expected "
-                  "finite angles")
+        raise bad(
+            f"angle_min / angle_max are {msg.angle_min} / {msg.angle_max}, expected finite angles"
+        )
 
 
-def read_bag(path: str | Path, scan_topic: str | None = None, odom_topic: str | None = None,
-             odom_source: str = "auto", odom_frame: str | None = None,
-             base_frame: str | None = None) -> Log:
+def read_bag(
+    path: str | Path,
+    scan_topic: str | None = None,
+    odom_topic: str | None = None,
+    odom_source: str = "auto",
+    odom_frame: str | None = None,
+    base_frame: str | None = None,
+) -> Log:
     """Read a ROS 1 ``.bag`` or ROS 2 bag (directory, metadata.yaml, .db3, .mcap) as a Log.
 
     ``odom_source``: "topic" (nav_msgs/Odometry), "tf" (/tf, ``odom_frame`` ->
@@ -167,8 +183,9 @@ def read_bag(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
         bag = bag_path(Path(path))
         store = rb.typesys.get_typestore(rb.typesys.Stores.ROS2_HUMBLE)
         with rb.highlevel.AnyReader([bag], default_typestore=store) as reader:
-            return _read(reader, str(path), scan_topic, odom_topic, odom_source, odom_frame,
-                         base_frame)
+            return _read(
+                reader, str(path), scan_topic, odom_topic, odom_source, odom_frame, base_frame
+            )
     except InputError as err:
         if err.path is None:
             raise InputError(err.message, path) from None
@@ -177,16 +194,25 @@ def read_bag(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
         raise InputError(f"cannot read ROS bag: {' '.join(str(err).split())}", path) from err
 
 
-def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | None,
-          odom_source: str, odom_frame: str | None, base_frame: str | None) -> Log:
+def _read(
+    reader: Any,
+    source: str,
+    scan_topic: str | None,
+    odom_topic: str | None,
+    odom_source: str,
+    odom_frame: str | None,
+    base_frame: str | None,
+) -> Log:
     types = {name: info.msgtype for name, info in reader.topics.items()}
     scan = _pick(types, LASERSCAN, scan_topic, "--scan-topic")
     has_tf = types.get("/tf") in TF_TYPES
     odoms = [n for n, t in types.items() if t == ODOMETRY]
     use_tf = odom_source == "tf" or (odom_source == "auto" and odom_topic is None and not odoms)
     if use_tf and not has_tf:
-        raise InputError(f"no odometry: no {ODOMETRY} topic and no /tf ({TFMESSAGE}); "
-                         f"topics in the bag: {_listing(types)}")
+        raise InputError(
+            f"no odometry: no {ODOMETRY} topic and no /tf ({TFMESSAGE}); "
+            f"topics in the bag: {_listing(types)}"
+        )
     odom = None if use_tf else _pick(types, ODOMETRY, odom_topic, "--odom-topic")
     wanted = {scan, odom} | {t for t in ("/tf", "/tf_static") if types.get(t) in TF_TYPES}
 
@@ -228,17 +254,17 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
             first = msg
         scan_ns.append(ns)
         ranges.append(np.asarray(msg.ranges, dtype=np.float64))
-        geometry_of.append((float(msg.angle_min), float(msg.angle_increment),
-                            float(msg.angle_max)))
+        geometry_of.append((float(msg.angle_min), float(msg.angle_increment), float(msg.angle_max)))
     if first is None:
         raise InputError(f"topic {scan} has no messages")
 
     # each message states its own angles; the log is per-scan only when they differ
-    per_scan = any(len(r) != len(ranges[0]) or g[:2] != geometry_of[0][:2]
-                   for r, g in zip(ranges, geometry_of, strict=True))
+    per_scan = any(
+        len(r) != len(ranges[0]) or g[:2] != geometry_of[0][:2]
+        for r, g in zip(ranges, geometry_of, strict=True)
+    )
     counts = [len(r) for r in ranges]
-    beams = (f"{min(counts)}–{max(counts)}" if min(counts) != max(counts)
-             else f"{len(first.ranges)}")
+    beams = f"{min(counts)}–{max(counts)}" if min(counts) != max(counts) else f"{len(first.ranges)}"
     notes = [f"scans from {scan}: {len(ranges)} scans of {beams} beams"]
     odom_frame = (odom_frame or "odom").lstrip("/")
     base_frame = base_frame.lstrip("/") if base_frame else None
@@ -247,9 +273,11 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
         key = next(((odom_frame, b) for b in base_choices if (odom_frame, b) in tf_series), None)
         if key is None:
             pairs = ", ".join(f"{p}->{c}" for p, c in sorted(tf_series)) or "none"
-            raise InputError(f"no odometry on /tf: no transform {odom_frame} -> "
-                             f"{' or '.join(base_choices)} (set odom_frame/base_frame); "
-                             f"transforms on /tf: {pairs}")
+            raise InputError(
+                f"no odometry on /tf: no transform {odom_frame} -> "
+                f"{' or '.join(base_choices)} (set odom_frame/base_frame); "
+                f"transforms on /tf: {pairs}"
+            )
         odo_ns = [ns for ns, _ in tf_series[key]]
         odo = [p for _, p in tf_series[key]]
         for j, pose in enumerate(odo):
@@ -270,8 +298,9 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
     times = _seconds(scan_ns)[order]
     if per_scan:
         r = pad_rows(ranges)[order]
-        angles = pad_rows([g[0] + np.arange(len(x)) * g[1]
-                           for x, g in zip(ranges, geometry_of, strict=True)])[order]
+        angles = pad_rows(
+            [g[0] + np.arange(len(x)) * g[1] for x, g in zip(ranges, geometry_of, strict=True)]
+        )[order]
         fov = max(abs(g[2] - g[0]) for g in geometry_of)
     else:
         r = np.stack(ranges)[order]
@@ -283,12 +312,16 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
         bad &= ~np.isnan(angles)  # the padding of short scans stays NaN
     r[bad] = max_range
     if bad.any():
-        notes.append(f"{int(bad.sum())} readings inf, NaN or outside [range_min, range_max]: "
-                     f"no return (max_range)")
+        notes.append(
+            f"{int(bad.sum())} readings inf, NaN or outside [range_min, range_max]: "
+            f"no return (max_range)"
+        )
     outside = int(np.sum((times < stream.times[0]) | (times > stream.times[-1])))
     if outside:
-        notes.append(f"{outside} scans outside the odometry time span: odometry clamped to "
-                     f"the nearest sample")
+        notes.append(
+            f"{outside} scans outside the odometry time span: odometry clamped to "
+            f"the nearest sample"
+        )
 
     # /tf_static wins over /tf; old ROS 1 bags publish mountings on /tf only
     mounts = {c: (p, series[0][1]) for (p, c), series in tf_series.items()} | static
@@ -299,9 +332,18 @@ def _read(reader: Any, source: str, scan_topic: str | None, odom_topic: str | No
     if laser_pose is None:
         notes.append(f"no transform {base} -> {laser} in /tf_static or /tf: laser pose zero")
         laser_pose = np.zeros(3)
-    log = Log(times=times, ranges=r, angles=angles, odom=stream.interpolate(times),
-              max_range=max_range, laser_pose=laser_pose, odometry=stream, source=source,
-              fov=fov, notes=notes)
+    log = Log(
+        times=times,
+        ranges=r,
+        angles=angles,
+        odom=stream.interpolate(times),
+        max_range=max_range,
+        laser_pose=laser_pose,
+        odometry=stream,
+        source=source,
+        fov=fov,
+        notes=notes,
+    )
     if per_scan:
         log.notes.append(geometry_note(log))
     return log

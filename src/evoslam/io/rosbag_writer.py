@@ -17,12 +17,22 @@ from evoslam.errors import InputError
 from evoslam.io.rosbag import LASERSCAN, NS, ODOMETRY, TFMESSAGE, rosbags_api
 from evoslam.log import Log
 
-WRITE_TYPES = ("builtin_interfaces/msg/Time", "std_msgs/msg/Header", "geometry_msgs/msg/Point",
-               "geometry_msgs/msg/Quaternion", "geometry_msgs/msg/Pose",
-               "geometry_msgs/msg/PoseWithCovariance", "geometry_msgs/msg/Vector3",
-               "geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistWithCovariance",
-               "geometry_msgs/msg/Transform", "geometry_msgs/msg/TransformStamped",
-               LASERSCAN, ODOMETRY, TFMESSAGE)
+WRITE_TYPES = (
+    "builtin_interfaces/msg/Time",
+    "std_msgs/msg/Header",
+    "geometry_msgs/msg/Point",
+    "geometry_msgs/msg/Quaternion",
+    "geometry_msgs/msg/Pose",
+    "geometry_msgs/msg/PoseWithCovariance",
+    "geometry_msgs/msg/Vector3",
+    "geometry_msgs/msg/Twist",
+    "geometry_msgs/msg/TwistWithCovariance",
+    "geometry_msgs/msg/Transform",
+    "geometry_msgs/msg/TransformStamped",
+    LASERSCAN,
+    ODOMETRY,
+    TFMESSAGE,
+)
 
 
 def _to_ns(t: float) -> int:
@@ -36,8 +46,9 @@ def _scan_geometry(log: Log, path: Path) -> list[tuple[float, float, int]]:
         b, a = log.n_beams, log.angles
         inc = float(a[-1] - a[0]) / (b - 1) if b > 1 else 0.0
         if np.max(np.abs(a - (a[0] + inc * np.arange(b)))) > 1e-6:
-            raise InputError("beam angles are not evenly spaced: a LaserScan cannot hold them",
-                             path)
+            raise InputError(
+                "beam angles are not evenly spaced: a LaserScan cannot hold them", path
+            )
         return [(float(a[0]), inc, b)] * len(log)
     out = []
     for i, b in enumerate(log.beam_counts()):
@@ -45,15 +56,25 @@ def _scan_geometry(log: Log, path: Path) -> list[tuple[float, float, int]]:
         inc = float(a[-1] - a[0]) / (b - 1) if b > 1 else 0.0
         a0 = float(a[0]) if b else 0.0
         if b > 2 and np.max(np.abs(a - (a0 + inc * np.arange(b)))) > 1e-6:
-            raise InputError(f"the beam angles of scan {i} are not evenly spaced: a LaserScan "
-                             "cannot hold them", path)
+            raise InputError(
+                f"the beam angles of scan {i} are not evenly spaced: a LaserScan cannot hold them",
+                path,
+            )
         out.append((a0, inc, int(b)))
     return out
 
 
-def write_bag(log: Log, path: str | Path, version: int = 1, scan_topic: str = "/scan",
-              odom_topic: str | None = "/odom", laser_frame: str = "laser", tf: bool = False,
-              odom_frame: str = "odom", base_frame: str = "base_link") -> Path:
+def write_bag(
+    log: Log,
+    path: str | Path,
+    version: int = 1,
+    scan_topic: str = "/scan",
+    odom_topic: str | None = "/odom",
+    laser_frame: str = "laser",
+    tf: bool = False,
+    odom_frame: str = "odom",
+    base_frame: str = "base_link",
+) -> Path:
     """Write ``log`` as a ROS 1 .bag (``version=1``) or ROS 2 sqlite3 bag directory (2).
 
     LaserScan on ``scan_topic`` at every scan; the odometry stream as
@@ -77,8 +98,9 @@ def write_bag(log: Log, path: str | Path, version: int = 1, scan_topic: str = "/
     ros1 = version == 1
     ts = ts_mod.get_typestore(ts_mod.Stores.ROS1_NOETIC if ros1 else ts_mod.Stores.ROS2_HUMBLE)
     if ros1:  # the Noetic store lacks tf2_msgs
-        ts.register(ts_mod.get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
-                                              TFMESSAGE))
+        ts.register(
+            ts_mod.get_types_from_msg("geometry_msgs/TransformStamped[] transforms", TFMESSAGE)
+        )
     T = {name.rsplit("/", 1)[-1]: ts.types[name] for name in WRITE_TYPES}
 
     def header(ns: int, frame: str) -> Any:
@@ -88,19 +110,35 @@ def write_bag(log: Log, path: str | Path, version: int = 1, scan_topic: str = "/
     def transform(ns: int, parent: str, child: str, p: np.ndarray) -> Any:
         q = T["Quaternion"](*geometry.yaw_to_quaternion(p[2]))
         tr = T["Transform"](translation=T["Vector3"](p[0], p[1], 0.0), rotation=q)
-        return T["TFMessage"](transforms=[T["TransformStamped"](
-            header=header(ns, parent), child_frame_id=child, transform=tr)])
+        return T["TFMessage"](
+            transforms=[
+                T["TransformStamped"](header=header(ns, parent), child_frame_id=child, transform=tr)
+            ]
+        )
 
     msgs: list[tuple[int, str, str, Any]] = []
     valid = log.valid_mask()
     for t, r, ok, (a0, inc, b) in zip(log.times, log.ranges, valid, geometry_of, strict=True):
         ns = _to_ns(float(t))
-        msgs.append((ns, scan_topic, LASERSCAN, T["LaserScan"](
-            header=header(ns, laser_frame), angle_min=a0,
-            angle_max=a0 + inc * (b - 1), angle_increment=inc, time_increment=0.0,
-            scan_time=0.0, range_min=0.0, range_max=float(log.max_range),
-            ranges=np.where(ok, r, np.inf)[:b].astype(np.float32),
-            intensities=np.zeros(0, np.float32))))
+        msgs.append(
+            (
+                ns,
+                scan_topic,
+                LASERSCAN,
+                T["LaserScan"](
+                    header=header(ns, laser_frame),
+                    angle_min=a0,
+                    angle_max=a0 + inc * (b - 1),
+                    angle_increment=inc,
+                    time_increment=0.0,
+                    scan_time=0.0,
+                    range_min=0.0,
+                    range_max=float(log.max_range),
+                    ranges=np.where(ok, r, np.inf)[:b].astype(np.float32),
+                    intensities=np.zeros(0, np.float32),
+                ),
+            )
+        )
     assert log.odometry is not None
     for t, p in zip(log.odometry.times, log.odometry.poses, strict=True):
         ns = _to_ns(float(t))
@@ -110,14 +148,30 @@ def write_bag(log: Log, path: str | Path, version: int = 1, scan_topic: str = "/
             q = T["Quaternion"](*geometry.yaw_to_quaternion(p[2]))
             pose = T["Pose"](position=T["Point"](p[0], p[1], 0.0), orientation=q)
             zero = T["Vector3"](0.0, 0.0, 0.0)
-            msgs.append((ns, odom_topic, ODOMETRY, T["Odometry"](
-                header=header(ns, odom_frame), child_frame_id=base_frame,
-                pose=T["PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
-                twist=T["TwistWithCovariance"](twist=T["Twist"](linear=zero, angular=zero),
-                                               covariance=np.zeros(36)))))
+            msgs.append(
+                (
+                    ns,
+                    odom_topic,
+                    ODOMETRY,
+                    T["Odometry"](
+                        header=header(ns, odom_frame),
+                        child_frame_id=base_frame,
+                        pose=T["PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+                        twist=T["TwistWithCovariance"](
+                            twist=T["Twist"](linear=zero, angular=zero), covariance=np.zeros(36)
+                        ),
+                    ),
+                )
+            )
     t0 = min(m[0] for m in msgs)
-    msgs.append((t0, "/tf_static", TFMESSAGE,
-                 transform(t0, base_frame, laser_frame, np.asarray(log.laser_pose))))
+    msgs.append(
+        (
+            t0,
+            "/tf_static",
+            TFMESSAGE,
+            transform(t0, base_frame, laser_frame, np.asarray(log.laser_pose)),
+        )
+    )
 
     tmpdir = path.parent / f".{path.name}.{os.getpid()}.tmp"
     shutil.rmtree(tmpdir, ignore_errors=True)

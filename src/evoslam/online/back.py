@@ -50,8 +50,14 @@ from evoslam.online.verify import Gate, LoopEdge
 Array = NDArray[np.float64]
 LOOP_STREAM = 3  # spawned child of the seed for loop searches (0-2: the faults')
 BATCH = 16  # steps sent to the forked graph side at once
-LOOP_STATS = ("loop_searches", "wide_searches", "loops_accepted", "loops_rejected",
-              "loops_inconsistent", "loops_by_consensus")
+LOOP_STATS = (
+    "loop_searches",
+    "wide_searches",
+    "loops_accepted",
+    "loops_rejected",
+    "loops_inconsistent",
+    "loops_by_consensus",
+)
 
 
 @dataclass
@@ -96,8 +102,11 @@ class Back:
         self.stats = dict.fromkeys(LOOP_STATS, 0)
         self.gate = Gate(oc.loop_gate) if oc.loop_check else None
         fc = cfg.faults
-        self.false_loops = (FalseLoops(fc.false_loops, fc.false_loop_distance,
-                                       streams(cfg.seed)[2]) if fc.false_loops else None)
+        self.false_loops = (
+            FalseLoops(fc.false_loops, fc.false_loop_distance, streams(cfg.seed)[2])
+            if fc.false_loops
+            else None
+        )
         # the loop searches' generators: one each, from a stream of the seed's own (the
         # faults have theirs)
         self.loop_seeds = np.random.SeedSequence(cfg.seed).spawn(LOOP_STREAM + 1)[LOOP_STREAM]
@@ -111,9 +120,13 @@ class Back:
         self.front = [*self.front[keep:], s.pose]
         self.pts = [*self.pts[keep:], s.pts]
         if self.graph is None:
-            self.graph = PoseGraph(s.pose, np.array([oc.odom_sigma_xy] * 2 + [oc.odom_sigma_theta]),
-                                   np.array([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]),
-                                   oc.robust, oc.robust_k)
+            self.graph = PoseGraph(
+                s.pose,
+                np.array([oc.odom_sigma_xy] * 2 + [oc.odom_sigma_theta]),
+                np.array([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]),
+                oc.robust,
+                oc.robust_k,
+            )
         else:
             rel = geometry.relative(self.front[-2], s.pose)
             self.graph.add_node(rel, geometry.compose(self.graph.pose(k - 1), rel), s.cov)
@@ -145,8 +158,14 @@ class Back:
         self.loop_s += tb - ta
         nodes = self.graph.optimise_batch()
         fl = self.false_loops
-        return Outcome(nodes, time.perf_counter() - tb, self.stats, self.loop_s, self.search_s,
-                       None if fl is None else fl.report())
+        return Outcome(
+            nodes,
+            time.perf_counter() - tb,
+            self.stats,
+            self.loop_s,
+            self.search_s,
+            None if fl is None else fl.report(),
+        )
 
     @property
     def loops(self) -> int:
@@ -168,17 +187,21 @@ class Back:
         assert graph is not None
         # submaps that share scans with the current ones are not loops
         recent = max(0, len(self.submaps) - 3)
-        ids, self.cursor = candidates(self.submaps, graph.poses_of, graph.pose(k), recent, oc,
-                                      self.cursor)
+        ids, self.cursor = candidates(
+            self.submaps, graph.poses_of, graph.pose(k), recent, oc, self.cursor
+        )
         query = np.zeros((0, 2))
         if ids:
             # the query: this scan and the previous few, in this scan's frame
-            parts = [geometry.transform_points(geometry.relative(self.front[-1], f), p)
-                     for f, p in zip(self.front, self.pts, strict=True)]
+            parts = [
+                geometry.transform_points(geometry.relative(self.front[-1], f), p)
+                for f, p in zip(self.front, self.pts, strict=True)
+            ]
             query = thin(np.concatenate(parts), 2 * oc.max_points)
         here = graph.pose(k)
-        guesses = [geometry.relative(graph.pose(finished(self.submaps, j).anchor), here)
-                   for j in ids]
+        guesses = [
+            geometry.relative(graph.pose(finished(self.submaps, j).anchor), here) for j in ids
+        ]
         # a wide search that failed here a moment ago would fail again: the cheap test only
         wide = [k - finished(self.submaps, j).failed_at >= oc.loop_retry for j in ids]
         rng = np.random.default_rng(self.loop_seeds.spawn(1)[0])
@@ -235,8 +258,11 @@ class Back:
         into the graph; returns how many entries that made."""
         graph, fl, oc = self.graph, self.false_loops, self.oc
         assert graph is not None and fl is not None
-        anchors = [(sm.anchor, graph.pose(sm.anchor), sm.centre, 0.5 * oc.loop_radius)
-                   for sm in self.submaps[:recent] if sm is not None]
+        anchors = [
+            (sm.anchor, graph.pose(sm.anchor), sm.centre, 0.5 * oc.loop_radius)
+            for sm in self.submaps[:recent]
+            if sm is not None
+        ]
         owed = fl.owed(accepted)
         n = 0
         for j in range(owed):
@@ -287,8 +313,7 @@ def _own_mb(me: psutil.Process) -> float:
         return 0.0
 
 
-def _serve(conn: Any, theirs: Any, cfg: RunConfig, loops: Any, memory: Any,
-           parent: int) -> None:
+def _serve(conn: Any, theirs: Any, cfg: RunConfig, loops: Any, memory: Any, parent: int) -> None:
     """The forked graph side: take batches of steps until None, then send the outcome
     (or the error that stopped it). ``theirs``: the main process's end of the pipe, closed
     here so that the main process closing it reads here as the end."""
@@ -328,16 +353,19 @@ class Forked:
         self.conn, theirs = ctx.Pipe()
         self.loops_v = ctx.Value("l", 0, lock=False)
         self.memory_v = ctx.Value("d", 0.0, lock=False)
-        self.proc = ctx.Process(target=_serve, daemon=True,
-                                args=(theirs, self.conn, cfg, self.loops_v, self.memory_v,
-                                      os.getpid()))
+        self.proc = ctx.Process(
+            target=_serve,
+            daemon=True,
+            args=(theirs, self.conn, cfg, self.loops_v, self.memory_v, os.getpid()),
+        )
         try:
             self.proc.start()
         except OSError as exc:  # no memory or no process left for a fork
             self.conn.close()
             theirs.close()
-            raise parallel.WorkerError(f"could not start the graph process ({exc}); "
-                                       "--threads 1 runs without it") from None
+            raise parallel.WorkerError(
+                f"could not start the graph process ({exc}); --threads 1 runs without it"
+            ) from None
         theirs.close()  # so that its death reads here as a broken pipe
         self.batch: list[Step] = []
         self.wait_s = 0.0
@@ -412,7 +440,10 @@ def open_back(cfg: RunConfig) -> Here | Forked:
     """The graph side: forked when it searches loops (else it is a few updates of the
     graph) and a worker process may run beside this one (and this process may start one:
     a Dask worker's may not), else here."""
-    if (searches_loops(cfg) and parallel.workers() > 0
-            and not multiprocessing.current_process().daemon):
+    if (
+        searches_loops(cfg)
+        and parallel.workers() > 0
+        and not multiprocessing.current_process().daemon
+    ):
         return Forked(cfg)
     return Here(cfg)

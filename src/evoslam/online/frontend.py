@@ -54,20 +54,35 @@ class FrontMatch:
     evaluations: int
 
 
-def front_search(method: str, step: Array, oc: OnlineConfig, scale: float = 1.0,
-                 prior: bool = True) -> Search:
+def front_search(
+    method: str, step: Array, oc: OnlineConfig, scale: float = 1.0, prior: bool = True
+) -> Search:
     """The search of one step: window (``scale`` × ``front_window`` σ) and prior from the
     odometry error model."""
     odo = odometry_cov(step, oc.odom_noise)
     s_xy, s_th = float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2]))
     window = scale * oc.front_window * np.array([s_xy, s_xy, s_th])
     w = oc.motion_prior if prior else 0.0
-    return Search(method, oc.front_population, oc.front_generations * (2 if scale > 1 else 1),
-                  window, w / (2 * s_xy**2), w / (2 * s_th**2), oc.search)
+    return Search(
+        method,
+        oc.front_population,
+        oc.front_generations * (2 if scale > 1 else 1),
+        window,
+        w / (2 * s_xy**2),
+        w / (2 * s_th**2),
+        oc.search,
+    )
 
 
-def match_scan(sm: Submap, pts: Array, pred: Array, step: Array, method: str,
-               oc: OnlineConfig, rng: np.random.Generator) -> FrontMatch:
+def match_scan(
+    sm: Submap,
+    pts: Array,
+    pred: Array,
+    step: Array,
+    method: str,
+    oc: OnlineConfig,
+    rng: np.random.Generator,
+) -> FrontMatch:
     """Match ``pts`` (robot frame) against active submap ``sm`` from the prediction ``pred``
     (submap frame) of an odometry ``step``; see the module docstring."""
     odo = odometry_cov(step, oc.odom_noise)
@@ -85,16 +100,21 @@ def match_scan(sm: Submap, pts: Array, pred: Array, step: Array, method: str,
     local2, used2, found2 = _match(sm, pts, pred, wide, oc, rng)
     evals += found2.evaluations
     q2 = judge(sm.fine, used2, local2, oc)
-    if (q2.points >= MIN_POINTS and _score(sm, used2, local2) >= oc.front_min_score
-            and found2.margin(q2.cov, oc.match_distinct, _basin(oc)) >= oc.front_min_margin):
+    if (
+        q2.points >= MIN_POINTS
+        and _score(sm, used2, local2) >= oc.front_min_score
+        and found2.margin(q2.cov, oc.match_distinct, _basin(oc)) >= oc.front_min_margin
+    ):
         # the scan, where it constrains the pose; odometry along what it does not
-        return FrontMatch(keep_constrained(local2, pred, q2, odo), fuse(q2.cov, odo),
-                          "rescued", evals)
+        return FrontMatch(
+            keep_constrained(local2, pred, q2, odo), fuse(q2.cov, odo), "rescued", evals
+        )
     return FrontMatch(np.asarray(pred, dtype=np.float64).copy(), odo, "fallback", evals)
 
 
-def _match(sm: Submap, pts: Array, pred: Array, s: Search, oc: OnlineConfig,
-           rng: np.random.Generator) -> tuple[Array, Array, Found]:
+def _match(
+    sm: Submap, pts: Array, pred: Array, s: Search, oc: OnlineConfig, rng: np.random.Generator
+) -> tuple[Array, Array, Found]:
     """Search and refine; then refine again on the points in the submap's known area.
     Returns the pose, the points it rests on, and the search's result."""
     local, _, found = match(sm.fine, pts, pred, pred, s, rng, oc.refine_iterations)
@@ -121,6 +141,13 @@ def _basin(oc: OnlineConfig) -> tuple[float, float]:
 
 def judge(fld: Field, pts: Array, pose: Array, oc: OnlineConfig) -> Quality:
     """:func:`~evoslam.online.quality.assess` with the settings of ``oc``."""
-    return assess(fld, pts, pose, oc.match_sigma, oc.match_kappa,
-                  np.array([oc.match_floor_xy, oc.match_floor_xy, oc.match_floor_theta]),
-                  (oc.match_probe_xy, oc.match_probe_theta), oc.match_min_drop)
+    return assess(
+        fld,
+        pts,
+        pose,
+        oc.match_sigma,
+        oc.match_kappa,
+        np.array([oc.match_floor_xy, oc.match_floor_xy, oc.match_floor_theta]),
+        (oc.match_probe_xy, oc.match_probe_theta),
+        oc.match_min_drop,
+    )

@@ -24,20 +24,33 @@ def gaussian(cov: Array) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=np.float64))
 
 
-def robust_noise(sigmas: Array, kind: str, k: float,
-                 cov: Array | None = None) -> gtsam.noiseModel.Base:
-    base = (gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))
-            if cov is None else gaussian(cov))
-    est = (gtsam.noiseModel.mEstimator.Cauchy.Create(k) if kind == "cauchy"
-           else gtsam.noiseModel.mEstimator.Huber.Create(k))
+def robust_noise(
+    sigmas: Array, kind: str, k: float, cov: Array | None = None
+) -> gtsam.noiseModel.Base:
+    base = (
+        gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))
+        if cov is None
+        else gaussian(cov)
+    )
+    est = (
+        gtsam.noiseModel.mEstimator.Cauchy.Create(k)
+        if kind == "cauchy"
+        else gtsam.noiseModel.mEstimator.Huber.Create(k)
+    )
     return gtsam.noiseModel.Robust.Create(est, base)
 
 
 class PoseGraph:
     """Nodes 0..n-1 (processed scans); ``add_node`` with its front-end edge, ``add_loop``."""
 
-    def __init__(self, first: Array, odom_sigmas: Array, loop_sigmas: Array,
-                 robust: str = "huber", robust_k: float = 1.0):
+    def __init__(
+        self,
+        first: Array,
+        odom_sigmas: Array,
+        loop_sigmas: Array,
+        robust: str = "huber",
+        robust_k: float = 1.0,
+    ):
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
         params.relinearizeSkip = 10  # GTSAM's default: checking every update grew with the log
@@ -50,8 +63,9 @@ class PoseGraph:
         self.loops = 0
         self._pending = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
-        prior = gtsam.PriorFactorPose2(0, _pose(first),
-                                       gtsam.noiseModel.Diagonal.Sigmas(np.full(3, 1e-6)))
+        prior = gtsam.PriorFactorPose2(
+            0, _pose(first), gtsam.noiseModel.Diagonal.Sigmas(np.full(3, 1e-6))
+        )
         self._add(prior)
         self._values.insert(0, _pose(first))
         self._estimate = np.zeros((256, 3))  # rows 0..n-1: the current estimate (grows)
@@ -73,8 +87,12 @@ class PoseGraph:
         k = self.n
         noise = self.odom_noise if cov is None else gaussian(cov)
         self._add(gtsam.BetweenFactorPose2(k - 1, k, _pose(relative), noise))
-        self._edges.append((np.asarray(relative, dtype=np.float64).copy(),
-                            np.asarray(noise.covariance(), dtype=np.float64)))
+        self._edges.append(
+            (
+                np.asarray(relative, dtype=np.float64).copy(),
+                np.asarray(noise.covariance(), dtype=np.float64),
+            )
+        )
         self._values.insert(k, _pose(guess))
         if k == len(self._estimate):
             self._estimate = np.concatenate([self._estimate, np.zeros_like(self._estimate)])
@@ -87,8 +105,11 @@ class PoseGraph:
     def add_loop(self, i: int, j: int, relative: Array, cov: Array | None = None) -> None:
         """A loop edge: pose of node j in the frame of node i (``cov``: its covariance in
         node j's frame, else the constant loop noise), with the robust kernel."""
-        noise = self.loop_noise if cov is None else robust_noise(np.zeros(3), self.robust,
-                                                                 self.robust_k, cov)
+        noise = (
+            self.loop_noise
+            if cov is None
+            else robust_noise(np.zeros(3), self.robust, self.robust_k, cov)
+        )
         self._add(gtsam.BetweenFactorPose2(i, j, _pose(relative), noise))
         self.loops += 1
 
@@ -111,8 +132,7 @@ class PoseGraph:
         """Node k's marginal covariance (in its own frame)."""
         last = min(k, self.solved - 1)
         if last not in self._marginals:
-            self._marginals[last] = np.asarray(self.isam.marginalCovariance(last),
-                                               dtype=np.float64)
+            self._marginals[last] = np.asarray(self.isam.marginalCovariance(last), dtype=np.float64)
         cov = self._marginals[last]
         for j in range(last + 1, k + 1):  # x_j = x_j-1 ∘ rel: δ_j = Ad(rel⁻¹) δ_j-1 + δ_rel
             rel, edge = self._edges[j]

@@ -150,8 +150,7 @@ def normal_equations(field, origin, res, sigma, pose, points, prior, w_xy, w_th)
         f10 = field[j, i + 1]
         f01 = field[j + 1, i]
         f11 = field[j + 1, i + 1]
-        f = (f00 * (1 - fu) * (1 - fv) + f10 * fu * (1 - fv) + f01 * (1 - fu) * fv
-             + f11 * fu * fv)
+        f = f00 * (1 - fu) * (1 - fv) + f10 * fu * (1 - fv) + f01 * (1 - fu) * fv + f11 * fu * fv
         dfx = ((f10 - f00) * (1 - fv) + (f11 - f01) * fv) / res
         dfy = ((f01 - f00) * (1 - fu) + (f11 - f10) * fu) / res
         e = f
@@ -190,8 +189,7 @@ def _lm(field, origin, res, sigma, pose, points, prior, w_xy, w_th, iterations):
             break
         step = np.linalg.solve(A, -g)
         cand = pose + step
-        c2, g2, H2 = normal_equations(field, origin, res, sigma, cand, points, prior, w_xy,
-                                      w_th)
+        c2, g2, H2 = normal_equations(field, origin, res, sigma, cand, points, prior, w_xy, w_th)
         if c2 < cost:
             pose, cost, g, H = cand, c2, g2, H2
             lam *= 0.3
@@ -202,14 +200,31 @@ def _lm(field, origin, res, sigma, pose, points, prior, w_xy, w_th, iterations):
     return pose, cost
 
 
-def gauss_newton(field: NDArray[np.float32], origin: Array, res: float, sigma: float,
-                 pose: Array, points: Array, prior: Array, w_xy: float, w_th: float,
-                 iterations: int) -> tuple[Array, float]:
+def gauss_newton(
+    field: NDArray[np.float32],
+    origin: Array,
+    res: float,
+    sigma: float,
+    pose: Array,
+    points: Array,
+    prior: Array,
+    w_xy: float,
+    w_th: float,
+    iterations: int,
+) -> tuple[Array, float]:
     """Levenberg–Marquardt-damped Gauss–Newton on the cost of :func:`normal_equations`."""
-    out, cost = _lm(field, np.asarray(origin, dtype=np.float64), float(res), float(sigma),
-                    np.asarray(pose, dtype=np.float64), np.ascontiguousarray(points, np.float64),
-                    np.asarray(prior, dtype=np.float64), float(w_xy), float(w_th),
-                    int(iterations))
+    out, cost = _lm(
+        field,
+        np.asarray(origin, dtype=np.float64),
+        float(res),
+        float(sigma),
+        np.asarray(pose, dtype=np.float64),
+        np.ascontiguousarray(points, np.float64),
+        np.asarray(prior, dtype=np.float64),
+        float(w_xy),
+        float(w_th),
+        int(iterations),
+    )
     return out, float(cost)
 
 
@@ -244,8 +259,7 @@ def jacobians(field, origin, res, sigma, pose, points):
         f10 = field[j, i + 1]
         f01 = field[j + 1, i]
         f11 = field[j + 1, i + 1]
-        d = (f00 * (1 - fu) * (1 - fv) + f10 * fu * (1 - fv) + f01 * (1 - fu) * fv
-             + f11 * fu * fv)
+        d = f00 * (1 - fu) * (1 - fv) + f10 * fu * (1 - fv) + f01 * (1 - fu) * fv + f11 * fu * fv
         dfx = ((f10 - f00) * (1 - fv) + (f11 - f01) * fv) / res
         dfy = ((f01 - f00) * (1 - fu) + (f11 - f10) * fu) / res
         if dfx == 0.0 and dfy == 0.0:

@@ -64,8 +64,7 @@ def loop_cov(oc: OnlineConfig) -> Array:
     return np.diag([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]) ** 2
 
 
-def search_loops(job: LoopJob, submaps: SubmapStore, method: str,
-                 oc: OnlineConfig) -> Found:
+def search_loops(job: LoopJob, submaps: SubmapStore, method: str, oc: OnlineConfig) -> Found:
     """Each candidate's closure and, when accepted, its covariance (node k's frame)."""
     out: Found = []
     for j, guess, wide in zip(job.cands, job.guesses, job.wide, strict=True):
@@ -81,10 +80,14 @@ def search_loops(job: LoopJob, submaps: SubmapStore, method: str,
     return out
 
 
-def candidates(submaps: Sequence[Submap | None],
-               poses_of: Callable[[NDArray[np.intp], NDArray[np.bool_]], Array],
-               current: Array, exclude_from: int, cfg: OnlineConfig, cursor: int
-               ) -> tuple[list[int], int]:
+def candidates(
+    submaps: Sequence[Submap | None],
+    poses_of: Callable[[NDArray[np.intp], NDArray[np.bool_]], Array],
+    current: Array,
+    exclude_from: int,
+    cfg: OnlineConfig,
+    cursor: int,
+) -> tuple[list[int], int]:
     """The finished submaps older than ``exclude_from`` (None: not finished) whose centre is
     near ``current``, nearest first: their numbers, and the next ``cursor``.
     ``poses_of(keys, pull)``: the graph's estimate of some nodes, brought up to date only
@@ -98,8 +101,9 @@ def candidates(submaps: Sequence[Submap | None],
         return [], cursor
     keys = np.array([finished(submaps, j).anchor for j in fin], dtype=np.intp)
     local = np.array([finished(submaps, j).centre for j in fin])
-    pull = _distance(poses_of(keys, np.zeros(len(keys), bool)), local, current) \
-        <= 2 * cfg.loop_radius
+    pull = (
+        _distance(poses_of(keys, np.zeros(len(keys), bool)), local, current) <= 2 * cfg.loop_radius
+    )
     n = len(keys)
     start = cursor % n
     pull[(start + np.arange(min(SWEEP, n))) % n] = True
@@ -124,8 +128,15 @@ def _distance(anchors: Array, local: Array, current: Array) -> Array:
     return np.hypot(cx - current[0], cy - current[1])
 
 
-def search_loop(sm: Submap, query: Array, guess: Array, method: str, cfg: OnlineConfig,
-                rng: np.random.Generator, wide: bool = True) -> Closure:
+def search_loop(
+    sm: Submap,
+    query: Array,
+    guess: Array,
+    method: str,
+    cfg: OnlineConfig,
+    rng: np.random.Generator,
+    wide: bool = True,
+) -> Closure:
     """Match ``query`` (robot-frame points) against ``sm`` near ``guess`` (submap frame).
 
     First the cheap test: Gauss–Newton from the graph's guess (right whenever the
@@ -141,17 +152,22 @@ def search_loop(sm: Submap, query: Array, guess: Array, method: str, cfg: Online
     cl = verify(sm, query, pose, like, cfg, used)
     if cl.accepted or not wide:
         return cl
-    s = Search(method, cfg.loop_population, cfg.loop_generations,
-               np.array([cfg.loop_window_xy, cfg.loop_window_xy, cfg.loop_window_theta]),
-               ops=cfg.search)
+    s = Search(
+        method,
+        cfg.loop_population,
+        cfg.loop_generations,
+        np.array([cfg.loop_window_xy, cfg.loop_window_xy, cfg.loop_window_theta]),
+        ops=cfg.search,
+    )
     found = evolve(sm.coarse, thin(query, cfg.loop_points), guess, guess, s, rng)
     pose, like = refine(stages, query, found.pose, guess, 0.0, 0.0, cfg.refine_iterations)
     pose, like, used = _on_known(sm, query, pose, guess, cfg)
     return verify(sm, query, pose, like, cfg, used)
 
 
-def _on_known(sm: Submap, query: Array, pose: Array, guess: Array, cfg: OnlineConfig
-              ) -> tuple[Array, float, Array]:
+def _on_known(
+    sm: Submap, query: Array, pose: Array, guess: Array, cfg: OnlineConfig
+) -> tuple[Array, float, Array]:
     """Gauss–Newton once more on the query's points that fall where the submap saw
     anything (as the front-end's; points beyond it say nothing about the pose); returns
     the pose, the mean likelihood of the whole query there (what acceptance judges) and
@@ -169,8 +185,9 @@ def _on_known(sm: Submap, query: Array, pose: Array, guess: Array, cfg: OnlineCo
     return pose, like, query
 
 
-def verify(sm: Submap, query: Array, pose: Array, like: float, cfg: OnlineConfig,
-           used: Array | None = None) -> Closure:
+def verify(
+    sm: Submap, query: Array, pose: Array, like: float, cfg: OnlineConfig, used: Array | None = None
+) -> Closure:
     """The closure of ``query`` at ``pose``, accepted if its score and free-space test pass;
     ``used``: the points the pose rests on (for its covariance)."""
     assert sm.free is not None

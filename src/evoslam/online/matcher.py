@@ -80,8 +80,9 @@ class Found:
         return float(self.score - self.scores[far].max()) if far.any() else np.inf
 
 
-def evolve(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
-           rng: np.random.Generator) -> Found:
+def evolve(
+    fld: Field, points: Array, centre: Array, prior: Array, s: Search, rng: np.random.Generator
+) -> Found:
     """The best pose of the search around ``centre`` (see :class:`Found`)."""
     P, b, ops = s.population, s.window, s.ops
     archive: list[tuple[Array, Array]] = []  # every candidate scored: poses, scores
@@ -90,9 +91,18 @@ def evolve(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
     pts = np.ascontiguousarray(points, dtype=np.float64)
 
     def score(genes: Array) -> FitnessResult:
-        poses, f = score_offsets(fld.values, fld.origin, fld.res, fld.sigma, c0,
-                                 np.ascontiguousarray(genes), pts, p0, float(s.w_xy),
-                                 float(s.w_th))
+        poses, f = score_offsets(
+            fld.values,
+            fld.origin,
+            fld.res,
+            fld.sigma,
+            c0,
+            np.ascontiguousarray(genes),
+            pts,
+            p0,
+            float(s.w_xy),
+            float(s.w_th),
+        )
         archive.append((poses, f))
         return FitnessResult(f)
 
@@ -100,24 +110,56 @@ def evolve(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
     if s.method == "rmhc":
         fit = score(genes)
         j = int(np.argmax(fit.values))
-        best, got, evals = hill_climb(genes[j: j + 1], take(fit, np.array([j])), score, b,
-                                      P + s.generations * (P - 1), P - 1, ops.sigma_rmhc, 1.0,
-                                      rng, evaluations=P, anneal=ops.anneal)
+        best, got, evals = hill_climb(
+            genes[j : j + 1],
+            take(fit, np.array([j])),
+            score,
+            b,
+            P + s.generations * (P - 1),
+            P - 1,
+            ops.sigma_rmhc,
+            1.0,
+            rng,
+            evaluations=P,
+            anneal=ops.anneal,
+        )
         gene, value = best[0], float(got.values[0])
     else:
         mutation: Mutation = (
-            GaussianMutation(1.0, ops.sigma_ga, b) if s.method == "ga"
-            else HOMMutation(ops.epsilon, ops.sigma_min, ops.n_mutation, ops.tau, 1.0, b,
-                             floor=TEMPERATURE_FLOOR, every_gene=True))
+            GaussianMutation(1.0, ops.sigma_ga, b)
+            if s.method == "ga"
+            else HOMMutation(
+                ops.epsilon,
+                ops.sigma_min,
+                ops.n_mutation,
+                ops.tau,
+                1.0,
+                b,
+                floor=TEMPERATURE_FLOOR,
+                every_gene=True,
+            )
+        )
         out = run(genes, score, Loop(P, s.generations, anneal=ops.anneal), mutation, rng)
         gene, value, evals = out.genes[out.best], float(out.fit.values[out.best]), out.evaluations
-    return Found(centre + gene, value, evals, np.concatenate([a for a, _ in archive]),
-                 np.concatenate([f for _, f in archive]))
+    return Found(
+        centre + gene,
+        value,
+        evals,
+        np.concatenate([a for a, _ in archive]),
+        np.concatenate([f for _, f in archive]),
+    )
 
 
-def match(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
-          rng: np.random.Generator, iterations: int,
-          refine_field: Field | None = None) -> tuple[Array, float, Found]:
+def match(
+    fld: Field,
+    points: Array,
+    centre: Array,
+    prior: Array,
+    s: Search,
+    rng: np.random.Generator,
+    iterations: int,
+    refine_field: Field | None = None,
+) -> tuple[Array, float, Found]:
     """Evolutionary search around ``centre`` then local refinement; (pose, mean f, search)."""
     found = evolve(fld, points, centre, prior, s, rng)
     stages = [fld] if refine_field is None else [fld, refine_field]  # coarse to fine
@@ -125,12 +167,20 @@ def match(fld: Field, points: Array, centre: Array, prior: Array, s: Search,
     return pose, like, found
 
 
-def refine(stages: list[Field], points: Array, pose: Array, prior: Array, w_xy: float,
-           w_th: float, iterations: int) -> tuple[Array, float]:
+def refine(
+    stages: list[Field],
+    points: Array,
+    pose: Array,
+    prior: Array,
+    w_xy: float,
+    w_th: float,
+    iterations: int,
+) -> tuple[Array, float]:
     """Gauss–Newton on each field in turn (coarse to fine); (pose, mean f on the last)."""
     for f in stages if iterations > 0 else []:
-        pose, _ = gauss_newton(f.values, f.origin, f.res, f.sigma, pose, points, prior,
-                               w_xy, w_th, iterations)
+        pose, _ = gauss_newton(
+            f.values, f.origin, f.res, f.sigma, pose, points, prior, w_xy, w_th, iterations
+        )
     rf = stages[-1]
     like = float(score_poses(rf.values, rf.origin, rf.res, rf.sigma, pose[None], points)[0])
     return pose, like

@@ -55,10 +55,12 @@ class InputCheck:
     counts: dict[str, int] = field(default_factory=dict)
 
     def warnings(self) -> list[str]:
-        text = {"time_backwards": "scans with a time stamp going backwards (not processed)",
-                "odometry_jumps": "odometry jumps (replaced by no motion)",
-                "empty_scans": "scans without a valid reading (not processed)",
-                "bad_odometry": "scans with non-finite odometry (not processed)"}
+        text = {
+            "time_backwards": "scans with a time stamp going backwards (not processed)",
+            "odometry_jumps": "odometry jumps (replaced by no motion)",
+            "empty_scans": "scans without a valid reading (not processed)",
+            "bad_odometry": "scans with non-finite odometry (not processed)",
+        }
         return [f"{n} {text[k]}" for k, n in self.counts.items() if n]
 
 
@@ -82,16 +84,24 @@ def check_input(log: Log, cfg: OnlineConfig) -> InputCheck:
     back = np.zeros(n, dtype=bool)
     if n > 1:
         back[1:] = log.times[1:] < np.maximum.accumulate(log.times)[:-1]
-    valid = (np.isfinite(log.ranges) & (log.ranges >= cfg.scan_min_range)
-             & (log.ranges < min(cfg.scan_max_range, log.max_range))).sum(axis=1)
+    valid = (
+        np.isfinite(log.ranges)
+        & (log.ranges >= cfg.scan_min_range)
+        & (log.ranges < min(cfg.scan_max_range, log.max_range))
+    ).sum(axis=1)
     empty = valid < 3
-    counts = {"time_backwards": int(back.sum()), "odometry_jumps": int(jump.sum()),
-              "empty_scans": int(empty.sum()), "bad_odometry": int((~finite).sum())}
+    counts = {
+        "time_backwards": int(back.sum()),
+        "odometry_jumps": int(jump.sum()),
+        "empty_scans": int(empty.sum()),
+        "bad_odometry": int((~finite).sum()),
+    }
     return InputCheck(odom, ~back & ~empty & finite, counts)
 
 
-def motion_filter(odom: Array, times: Array, usable: NDArray[np.bool_],
-                  cfg: OnlineConfig) -> NDArray[np.intp]:
+def motion_filter(
+    odom: Array, times: Array, usable: NDArray[np.bool_], cfg: OnlineConfig
+) -> NDArray[np.intp]:
     """Indices of the scans to process: the first usable one, then each after enough motion."""
     keep: list[int] = []
     last = -1
@@ -101,8 +111,11 @@ def motion_filter(odom: Array, times: Array, usable: NDArray[np.bool_],
             last = int(i)
             continue
         d = geometry.relative(odom[last], odom[i])
-        if (np.hypot(d[0], d[1]) >= cfg.min_travel or abs(d[2]) >= cfg.min_turn
-                or times[i] - times[last] >= cfg.max_interval):
+        if (
+            np.hypot(d[0], d[1]) >= cfg.min_travel
+            or abs(d[2]) >= cfg.min_turn
+            or times[i] - times[last] >= cfg.max_interval
+        ):
             keep.append(int(i))
             last = int(i)
     return np.asarray(keep, dtype=np.intp)

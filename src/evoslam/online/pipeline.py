@@ -50,8 +50,9 @@ Progress = Callable[[int, dict[str, Any]], None]
 TRACE_EVERY = 250  # processed scans between two rows of the time and memory trace
 
 
-def beam_ends(log: Log, i: int, min_range: float, max_range: float,
-              free_range: float = beams.FREE_RANGE) -> tuple[Array, NDArray]:
+def beam_ends(
+    log: Log, i: int, min_range: float, max_range: float, free_range: float = beams.FREE_RANGE
+) -> tuple[Array, NDArray]:
     """Ends (K, 2, robot frame) of the valid beams of scan ``i`` and which are returns;
     no-returns (and returns beyond ``max_range``) end as free space at ``free_range``."""
     r = single(log.ranges[i])
@@ -72,12 +73,14 @@ def line_points(log: Log, index: NDArray[np.intp], step: float) -> list[Array]:
         n = max(2, int(np.hypot(*(b - a)) / step) + 1)
         out[int(row[SCAN])].append(a + np.linspace(0, 1, n)[:, None] * (b - a))
     lp = log.laser_pose
-    return [geometry.transform_points(lp, np.concatenate(p)) if p else np.zeros((0, 2))
-            for p in out]
+    return [
+        geometry.transform_points(lp, np.concatenate(p)) if p else np.zeros((0, 2)) for p in out
+    ]
 
 
-def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
-               ) -> tuple[Array, dict[str, Any]]:
+def run_online(
+    log: Log, cfg: RunConfig, progress: Progress | None = None
+) -> tuple[Array, dict[str, Any]]:
     """Poses for every scan of ``log`` and what the run did (counts, timings)."""
     oc = cfg.online
     t0 = time.perf_counter()
@@ -85,10 +88,17 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     chk = check_input(log, oc)
     index = motion_filter(chk.odom, log.times, chk.usable, oc)
     if len(index) == 0:
-        return chk.odom.copy(), {"processed_scans": 0, "submaps": 0, **new_stats(),
-                                 "loop_search_s": 0.0, "loop_wait_s": 0.0,
-                                 "worker_memory_mb": 0.0, "trace": [],
-                                 "input": chk.counts, "warnings": chk.warnings()}
+        return chk.odom.copy(), {
+            "processed_scans": 0,
+            "submaps": 0,
+            **new_stats(),
+            "loop_search_s": 0.0,
+            "loop_wait_s": 0.0,
+            "worker_memory_mb": 0.0,
+            "trace": [],
+            "input": chk.counts,
+            "warnings": chk.warnings(),
+        }
     method = cfg.method
     prims = line_points(log, index, 2 * oc.field_resolution) if method == "lbgaom" else None
     N = oc.submap_scans
@@ -127,11 +137,21 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
             front.append(F)
             started = k % N == 0
             if started:
-                submaps.append(Submap.start(k, F, oc.submap_size, oc.field_resolution,
-                                            oc.field_sigma, oc.field_refresh, oc.bridge_gap,
-                                            oc.bridge_tol))
-            ends, is_hit = beam_ends(log, int(i), oc.scan_min_range, oc.scan_max_range,
-                                   cfg.grid.free_range)
+                submaps.append(
+                    Submap.start(
+                        k,
+                        F,
+                        oc.submap_size,
+                        oc.field_resolution,
+                        oc.field_sigma,
+                        oc.field_refresh,
+                        oc.bridge_gap,
+                        oc.bridge_tol,
+                    )
+                )
+            ends, is_hit = beam_ends(
+                log, int(i), oc.scan_min_range, oc.scan_max_range, cfg.grid.free_range
+            )
             ends_hist.append(ends)
             hit_hist.append(is_hit)
             finished = []
@@ -145,16 +165,30 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
             for _, sm in finished:  # the graph side has what it needs of their fields
                 sm.release()
             if k % TRACE_EVERY == 0:
-                trace.append([int(i) + 1, round(time.perf_counter() - t0, 3),
-                              round(rss_mb() + back.memory_mb, 1)])
+                trace.append(
+                    [
+                        int(i) + 1,
+                        round(time.perf_counter() - t0, 3),
+                        round(rss_mb() + back.memory_mb, 1),
+                    ]
+                )
             if progress is not None:
-                progress(int(i) + 1, {"total": len(log), "processed": k + 1,
-                                      "loops": back.loops,
-                                      "scans_per_s": (int(i) + 1) / (time.perf_counter() - t0)})
+                progress(
+                    int(i) + 1,
+                    {
+                        "total": len(log),
+                        "processed": k + 1,
+                        "loops": back.loops,
+                        "scans_per_s": (int(i) + 1) / (time.perf_counter() - t0),
+                    },
+                )
         tb = time.perf_counter()
         out = back.end()
-    stats_s = {"loop_search_s": out.search_s, "loop_wait_s": out.wait_s,
-               "worker_memory_mb": round(out.memory_mb, 1)}
+    stats_s = {
+        "loop_search_s": out.search_s,
+        "loop_wait_s": out.wait_s,
+        "worker_memory_mb": round(out.memory_mb, 1),
+    }
     stats.update(out.stats)
     stats["smooth_edges"] = 0
     t_loop = out.loop_s
@@ -164,30 +198,65 @@ def run_online(log: Log, cfg: RunConfig, progress: Progress | None = None
     w_xy, w_th = w / (2 * oc.odom_sigma_xy**2), w / (2 * oc.odom_sigma_theta**2)
     check = final_check(oc) if oc.final_check else None
     if oc.final_rounds and method != "odometry":
-        nodes = rematch(nodes, ends_hist, hit_hist, oc.field_resolution, oc.final_sigma,
-                        w_xy, w_th, oc.refine_iterations, oc.final_rounds,
-                        (lambda f, o: final.append((f, o))) if oc.final_all else None,
-                        oc.final_centroids, check)
+        nodes = rematch(
+            nodes,
+            ends_hist,
+            hit_hist,
+            oc.field_resolution,
+            oc.final_sigma,
+            w_xy,
+            w_th,
+            oc.refine_iterations,
+            oc.final_rounds,
+            (lambda f, o: final.append((f, o))) if oc.final_all else None,
+            oc.final_centroids,
+            check,
+        )
     before = interpolate_poses(chk.odom, log.times, index, out.nodes)
     poses = interpolate_poses(chk.odom, log.times, index, nodes)
     if final:
         rest = np.setdiff1d(np.flatnonzero(chk.usable), index)
         pts = [scan_points(log, int(i), oc) for i in rest]
-        poses[rest] = match_all(*final[0], oc.field_resolution, oc.final_sigma, poses[rest],
-                                pts, w_xy, w_th, oc.refine_iterations, check)
+        poses[rest] = match_all(
+            *final[0],
+            oc.field_resolution,
+            oc.final_sigma,
+            poses[rest],
+            pts,
+            w_xy,
+            w_th,
+            oc.refine_iterations,
+            check,
+        )
     if oc.smooth and method != "odometry":
         use = np.flatnonzero(chk.usable)
-        pts = [scan_points(log, int(i), oc) if chk.usable[i] else np.zeros((0, 2))
-               for i in range(len(log))]
+        pts = [
+            scan_points(log, int(i), oc) if chk.usable[i] else np.zeros((0, 2))
+            for i in range(len(log))
+        ]
         poses, stats["smooth_edges"] = smooth(
-            poses, before, pts, log.laser_pose, use, np.array([oc.smooth_sigma_xy] * 2
-                                                      + [oc.smooth_sigma_theta]),
-            kappa=oc.match_kappa)
-    info = {"processed_scans": len(index), "submaps": len(submaps), **stats,
-            "match_s": t_match, "loop_s": t_loop, **stats_s,
-            "backend_s": time.perf_counter() - tb, "batch_s": out.batch_s,
-            "online_s": time.perf_counter() - t0, "input": chk.counts,
-            "warnings": chk.warnings(), "trace": trace}
+            poses,
+            before,
+            pts,
+            log.laser_pose,
+            use,
+            np.array([oc.smooth_sigma_xy] * 2 + [oc.smooth_sigma_theta]),
+            kappa=oc.match_kappa,
+        )
+    info = {
+        "processed_scans": len(index),
+        "submaps": len(submaps),
+        **stats,
+        "match_s": t_match,
+        "loop_s": t_loop,
+        **stats_s,
+        "backend_s": time.perf_counter() - tb,
+        "batch_s": out.batch_s,
+        "online_s": time.perf_counter() - t0,
+        "input": chk.counts,
+        "warnings": chk.warnings(),
+        "trace": trace,
+    }
     if out.faults is not None:
         info["faults"] = out.faults
     return poses, info
@@ -200,9 +269,17 @@ def rss_mb() -> float:
 
 def new_stats() -> dict[str, int]:
     """The counts a run reports in metrics.json, at zero."""
-    return {"evaluations": 0, "loop_searches": 0, "wide_searches": 0, "loops_accepted": 0,
-            "loops_rejected": 0, "loops_inconsistent": 0, "loops_by_consensus": 0,
-            "smooth_edges": 0, **{f"front_{v}": 0 for v in VERDICTS}}
+    return {
+        "evaluations": 0,
+        "loop_searches": 0,
+        "wide_searches": 0,
+        "loops_accepted": 0,
+        "loops_rejected": 0,
+        "loops_inconsistent": 0,
+        "loops_by_consensus": 0,
+        "smooth_edges": 0,
+        **{f"front_{v}": 0 for v in VERDICTS},
+    }
 
 
 def final_check(oc: OnlineConfig) -> Check:

@@ -58,9 +58,16 @@ class Quality:
         return self.sigma_weak > limit_xy or self.sigma_theta > limit_theta
 
 
-def assess(fld: Field, points: Array, pose: Array, sigma: float, kappa: float,
-           floor: Array, probe: tuple[float, float] = (0.0, 0.0),
-           min_drop: float = 0.0) -> Quality:
+def assess(
+    fld: Field,
+    points: Array,
+    pose: Array,
+    sigma: float,
+    kappa: float,
+    floor: Array,
+    probe: tuple[float, float] = (0.0, 0.0),
+    min_drop: float = 0.0,
+) -> Quality:
     """The quality of ``points`` (robot frame) matched at ``pose`` on ``fld``; ``floor``
     (3,) the smallest standard deviations a match can claim (m, m, rad).
 
@@ -74,11 +81,20 @@ def assess(fld: Field, points: Array, pose: Array, sigma: float, kappa: float,
     none below ``min_drop`` (a profile that flat is the ripple of the fields, not a
     feature), all of it for a fall to zero. Compiled in one piece (:func:`_assess`): it
     runs for every match and, in the final pass, for every scan."""
-    cov, n = _assess(fld.values, np.asarray(fld.origin, dtype=np.float64), float(fld.res),
-                     float(fld.sigma), np.ascontiguousarray(points, dtype=np.float64),
-                     np.asarray(pose, dtype=np.float64), float(sigma), float(kappa),
-                     np.asarray(floor, dtype=np.float64), float(probe[0]), float(probe[1]),
-                     float(min_drop))
+    cov, n = _assess(
+        fld.values,
+        np.asarray(fld.origin, dtype=np.float64),
+        float(fld.res),
+        float(fld.sigma),
+        np.ascontiguousarray(points, dtype=np.float64),
+        np.asarray(pose, dtype=np.float64),
+        float(sigma),
+        float(kappa),
+        np.asarray(floor, dtype=np.float64),
+        float(probe[0]),
+        float(probe[1]),
+        float(min_drop),
+    )
     return describe(cov, int(n))
 
 
@@ -91,8 +107,9 @@ def _invert(m):
 
 
 @numba.njit(cache=True, nogil=True)
-def _assess(values, origin, res, fsigma, points, pose, sigma, kappa, floor, probe_xy,
-            probe_th, min_drop):
+def _assess(
+    values, origin, res, fsigma, points, pose, sigma, kappa, floor, probe_xy, probe_th, min_drop
+):
     """The covariance of :func:`assess` and the number of informative points. The profile
     widens the covariance along its flattest translation direction, the one across it, and
     the heading, to at least the inverse of the profile's information. Where the directions
@@ -125,7 +142,7 @@ def _assess(values, origin, res, fsigma, points, pose, sigma, kappa, floor, prob
     m = DIRS.shape[0]
     probes = np.empty((2 * m + 1, 3))
     probes[:m] = pose + step
-    probes[m:2 * m] = pose - step
+    probes[m : 2 * m] = pose - step
     probes[2 * m] = pose
     s = score_poses(values, origin, res, fsigma, probes, points)
     base = max(s[2 * m], 1e-9)
@@ -146,8 +163,9 @@ def _assess(values, origin, res, fsigma, points, pose, sigma, kappa, floor, prob
     return cov, n
 
 
-def covariance(H: Array, r2: float, n: int, sigma: float, kappa: float, floor: Array
-               ) -> tuple[Array, float]:
+def covariance(
+    H: Array, r2: float, n: int, sigma: float, kappa: float, floor: Array
+) -> tuple[Array, float]:
     """κ·σ̂²·H⁻¹ + floor² for the information ``H`` = Σ w·JJᵀ of ``n`` residuals whose
     weighted squares sum to ``r2`` (σ̂² = r2 / (n − 3), at least ``sigma``²); and σ̂²."""
     s2 = max(r2 / max(n - 3, 1), sigma * sigma)
@@ -166,8 +184,13 @@ def keep_constrained(moved: Array, start: Array, match: Quality, start_cov: Arra
 def describe(cov: Array, points: int = 0) -> Quality:
     """A :class:`Quality` of a given covariance."""
     vals, vecs = np.linalg.eigh(cov[:2, :2])
-    return Quality(cov, points, float(np.sqrt(max(vals[-1], 0.0))), vecs[:, -1],
-                   float(np.sqrt(max(cov[2, 2], 0.0))))
+    return Quality(
+        cov,
+        points,
+        float(np.sqrt(max(vals[-1], 0.0))),
+        vecs[:, -1],
+        float(np.sqrt(max(cov[2, 2], 0.0))),
+    )
 
 
 def invert(m: Array) -> Array:

@@ -34,9 +34,14 @@ Check = Callable[[Array, Array, Field, Array], Array]
 MIN_CHUNK = 200  # scans a thread takes at least (a chunk's work must pay for its thread)
 
 
-def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
-                 res: float, min_hits: int = 2, centroids: bool = False
-                 ) -> tuple[NDArray[np.float32], Array]:
+def global_field(
+    poses: Array,
+    ends: list[Array],
+    hits: list[NDArray[np.bool_]],
+    res: float,
+    min_hits: int = 2,
+    centroids: bool = False,
+) -> tuple[NDArray[np.float32], Array]:
     """Distance field [m] to the occupied cells of the grid cast from all scans at ``poses``
     that at least ``min_hits`` returns fell in (one scan's own stray imprint does not hold
     it in place), and the field's lower-left corner. ``centroids``: distances to the mean
@@ -48,8 +53,9 @@ def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
     check_grid(shape, "the final field", FIELD if centroids else FIELD_PLAIN)
     hit_grid, miss_grid = empty_counts(shape)
     for p, w, h in zip(poses, world, hits, strict=True):
-        cast_scans(hit_grid, miss_grid, ((p[:2] - origin) / res)[None], ((w - origin) / res)[None],
-                   h[None])
+        cast_scans(
+            hit_grid, miss_grid, ((p[:2] - origin) / res)[None], ((w - origin) / res)[None], h[None]
+        )
     occ = occupied(hit_grid, miss_grid) & (hit_grid >= min_hits)
     if not occ.any():
         return np.full(shape, 1e3, dtype=np.float32), origin
@@ -67,8 +73,7 @@ def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
     rr, cc = np.divmod(np.arange(occ.size), shape[1])
     cx[empty] = (cc[empty] + 0.5) * res
     cy[empty] = (rr[empty] + 0.5) * res
-    ir, ic = ndimage.distance_transform_edt(~occ, return_distances=False,
-                                            return_indices=True)
+    ir, ic = ndimage.distance_transform_edt(~occ, return_distances=False, return_indices=True)
     near = (ir * shape[1] + ic).ravel()
     del ir, ic
     gx = (np.arange(shape[1]) + 0.5) * res
@@ -78,10 +83,20 @@ def global_field(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]],
     return np.hypot(dx, dy).astype(np.float32), origin
 
 
-def rematch(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]], res: float,
-            sigma: float, w_xy: float, w_th: float, iterations: int, rounds: int,
-            extra: Callable[[NDArray[np.float32], Array], None] | None = None,
-            centroids: bool = False, check: Check | None = None) -> Array:
+def rematch(
+    poses: Array,
+    ends: list[Array],
+    hits: list[NDArray[np.bool_]],
+    res: float,
+    sigma: float,
+    w_xy: float,
+    w_th: float,
+    iterations: int,
+    rounds: int,
+    extra: Callable[[NDArray[np.float32], Array], None] | None = None,
+    centroids: bool = False,
+    check: Check | None = None,
+) -> Array:
     """Poses of the processed scans after ``rounds`` of map-from-poses, poses-from-map;
     ``extra(field, origin)`` is then called with the map built from the final poses (to
     match other scans against it). ``check``: what of each match to keep (e.g. only its
@@ -96,9 +111,18 @@ def rematch(poses: Array, ends: list[Array], hits: list[NDArray[np.bool_]], res:
     return poses
 
 
-def match_all(fld: NDArray[np.float32], origin: Array, res: float, sigma: float,
-              guesses: Array, points: list[Array], w_xy: float, w_th: float,
-              iterations: int, check: Check | None = None) -> Array:
+def match_all(
+    fld: NDArray[np.float32],
+    origin: Array,
+    res: float,
+    sigma: float,
+    guesses: Array,
+    points: list[Array],
+    w_xy: float,
+    w_th: float,
+    iterations: int,
+    check: Check | None = None,
+) -> Array:
     """Gauss–Newton of each scan (points (K, 2), robot frame) to ``fld`` from its guess,
     held near it by the prior; scans with fewer than 3 points keep their guess.
     ``check``: as :func:`rematch`'s. Chunks of scans run in parallel (each scan on its
@@ -111,8 +135,9 @@ def match_all(fld: NDArray[np.float32], origin: Array, res: float, sigma: float,
         for k in range(lo, hi):
             if len(points[k]) >= 3:
                 p = start[k]
-                moved, _ = gauss_newton(fld, origin, res, sigma, p, points[k], p, w_xy, w_th,
-                                        iterations)
+                moved, _ = gauss_newton(
+                    fld, origin, res, sigma, p, points[k], p, w_xy, w_th, iterations
+                )
                 out[k - lo] = moved if check is None else check(moved, p, whole, points[k])
         return out
 

@@ -126,9 +126,16 @@ def _order(points: Array, lp: Array) -> tuple[Array, Array]:
     return np.ascontiguousarray(points[o]), np.ascontiguousarray(th[o])
 
 
-def icp_edges(poses: Array, points: list[Array], lp: Array, pairs: list[tuple[int, int]],
-              kappa: float, sigma: float, floor: Array, max_jump: tuple[float, float]
-              ) -> list[tuple[int, int, Array, Array]]:
+def icp_edges(
+    poses: Array,
+    points: list[Array],
+    lp: Array,
+    pairs: list[tuple[int, int]],
+    kappa: float,
+    sigma: float,
+    floor: Array,
+    max_jump: tuple[float, float],
+) -> list[tuple[int, int, Array, Array]]:
     """ICP edges (i, j, pose of j in i's frame, its covariance in j's frame) of the scan
     ``pairs`` (those of one reference scan one after another), from and checked against
     their current ``poses``."""
@@ -140,9 +147,16 @@ def icp_edges(poses: Array, points: list[Array], lp: Array, pairs: list[tuple[in
     return [e for chunk in parallel.chunks(part, len(pairs), MIN_CHUNK) for e in chunk]
 
 
-def _icp_edges(poses: Array, points: list[Array], lp: Array, pairs: list[tuple[int, int]],
-               kappa: float, sigma: float, floor: Array, max_jump: tuple[float, float]
-               ) -> list[tuple[int, int, Array, Array]]:
+def _icp_edges(
+    poses: Array,
+    points: list[Array],
+    lp: Array,
+    pairs: list[tuple[int, int]],
+    kappa: float,
+    sigma: float,
+    floor: Array,
+    max_jump: tuple[float, float],
+) -> list[tuple[int, int, Array, Array]]:
     edges = []
     last, ref = -1, (np.zeros((0, 2)), np.zeros(0))
     for a, b in pairs:
@@ -151,8 +165,9 @@ def _icp_edges(poses: Array, points: list[Array], lp: Array, pairs: list[tuple[i
         if len(points[b]) < 6 or len(ref[0]) < 6:
             continue
         init = geometry.relative(poses[a], poses[b])
-        pose, H, r2, m = pl_icp(ref[0], ref[1], lp, np.ascontiguousarray(points[b]), init,
-                                15, 0.3, 0.1, 0.5, 6, 0.03)
+        pose, H, r2, m = pl_icp(
+            ref[0], ref[1], lp, np.ascontiguousarray(points[b]), init, 15, 0.3, 0.1, 0.5, 6, 0.03
+        )
         if m < 20:
             continue
         d = pose - init
@@ -164,10 +179,19 @@ def _icp_edges(poses: Array, points: list[Array], lp: Array, pairs: list[tuple[i
     return edges
 
 
-def smooth(poses: Array, start: Array, points: list[Array], lp: Array,
-           index: NDArray[np.intp], prior_sigmas: Array, gaps: tuple[int, ...] = (1, 2),
-           kappa: float = 30.0, sigma: float = 0.01, floor: Array | None = None,
-           max_jump: tuple[float, float] = (0.1, 0.05)) -> tuple[Array, int]:
+def smooth(
+    poses: Array,
+    start: Array,
+    points: list[Array],
+    lp: Array,
+    index: NDArray[np.intp],
+    prior_sigmas: Array,
+    gaps: tuple[int, ...] = (1, 2),
+    kappa: float = 30.0,
+    sigma: float = 0.01,
+    floor: Array | None = None,
+    max_jump: tuple[float, float] = (0.1, 0.05),
+) -> tuple[Array, int]:
     """``poses`` (N, 3) of every scan with the scans ``index`` smoothed (see the module
     docstring); ``points``: each scan's returns in the robot frame. The ICP runs from, and
     is checked against, the relative poses of ``start`` (the poses before the map-matching,
@@ -175,8 +199,12 @@ def smooth(poses: Array, start: Array, points: list[Array], lp: Array,
     robust priors at ``poses``, so that such a scan's prior would give way, were tried and
     cost more than they gained). Returns the poses and the number of ICP edges used."""
     floor = np.array([0.002, 0.002, 0.001]) if floor is None else floor
-    seq = [(int(index[p]), int(index[p + g])) for p in range(len(index)) for g in gaps
-           if p + g < len(index)]
+    seq = [
+        (int(index[p]), int(index[p + g]))
+        for p in range(len(index))
+        for g in gaps
+        if p + g < len(index)
+    ]
     edges = icp_edges(start, points, lp, seq, kappa, sigma, floor, max_jump)
     if not edges:
         return poses, 0
@@ -188,8 +216,11 @@ def smooth(poses: Array, start: Array, points: list[Array], lp: Array,
         values.insert(int(i), p)
         graph.add(gtsam.PriorFactorPose2(int(i), p, prior))
     for a, b, rel, cov in edges:
-        graph.add(gtsam.BetweenFactorPose2(a, b, gtsam.Pose2(*map(float, rel)),
-                                           gtsam.noiseModel.Gaussian.Covariance(cov)))
+        graph.add(
+            gtsam.BetweenFactorPose2(
+                a, b, gtsam.Pose2(*map(float, rel)), gtsam.noiseModel.Gaussian.Covariance(cov)
+            )
+        )
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(20)
     res = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()

@@ -59,8 +59,9 @@ class Packed:
         light = copy.copy(sm)
         light.release()
         shape = (int(sm.fine.values.shape[0]), int(sm.fine.values.shape[1]))
-        return cls(light, shape, fine, fs, coarse, cs, sm.coarse.sigma, _bits(sm.free),
-                   _bits(sm.known))
+        return cls(
+            light, shape, fine, fs, coarse, cs, sm.coarse.sigma, _bits(sm.free), _bits(sm.known)
+        )
 
     @property
     def nbytes(self) -> int:
@@ -80,8 +81,7 @@ class Packed:
             return np.unpackbits(bits, count=n).reshape(self.shape)
 
         sm.fine = Field(field(self.fine, self.fine_step), f.origin, f.res, f.sigma)
-        sm.coarse = Field(field(self.coarse, self.coarse_step), f.origin, f.res,
-                          self.coarse_sigma)
+        sm.coarse = Field(field(self.coarse, self.coarse_step), f.origin, f.res, self.coarse_sigma)
         sm.free = mask(self.free).astype(bool)
         sm.known = mask(self.known)
         return sm

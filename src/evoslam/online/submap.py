@@ -37,8 +37,9 @@ class Field:
 
 
 @numba.njit(cache=True, nogil=True)
-def densify(points: Array, step: float, gap: float, max_gap: float = 0.0,
-            tol: float = 1.0) -> Array:
+def densify(
+    points: Array, step: float, gap: float, max_gap: float = 0.0, tol: float = 1.0
+) -> Array:
     """The points (K, 2) of a scan plus points every ``step`` on the segments joining
     neighbours closer than ``gap`` (a wall seen as a polyline, not a row of dots), and on
     the longer ones, up to ``max_gap``, whose neighbours on both sides continue their line
@@ -81,13 +82,32 @@ def collinear(points: Array, i: int, tol: float) -> bool:
     ux, uy = ux / norm, uy / norm
     px, py = points[i - 1, 0] - ax, points[i - 1, 1] - ay
     qx, qy = points[i + 2, 0] - bx, points[i + 2, 1] - by
-    return (abs(ux * py - uy * px) <= tol and abs(ux * qy - uy * qx) <= tol
-            and ux * px + uy * py < 0 and ux * qx + uy * qy > 0)
+    return (
+        abs(ux * py - uy * px) <= tol
+        and abs(ux * qy - uy * qx) <= tol
+        and ux * px + uy * py < 0
+        and ux * qx + uy * qy > 0
+    )
 
 
 @numba.njit(cache=True, nogil=True)
-def _insert(hits, misses, values, box, ends, is_hit, local, origin, res, radius, gap,
-            max_gap, tol, bridge, splat_now):
+def _insert(
+    hits,
+    misses,
+    values,
+    box,
+    ends,
+    is_hit,
+    local,
+    origin,
+    res,
+    radius,
+    gap,
+    max_gap,
+    tol,
+    bridge,
+    splat_now,
+):
     """:meth:`Submap.insert` compiled: cast the beams, grow the box of touched cells, join
     the returns (:func:`densify`; with ``bridge`` the joins count as hits, one per cell),
     and splat them into the field unless it is about to be rebuilt."""
@@ -158,16 +178,35 @@ class Submap:
     done: bool = False  # finished
 
     @classmethod
-    def start(cls, anchor: int, pose: Array, size: float, res: float, sigma: float,
-              refresh: int = 5, bridge: float = 0.0, bridge_tol: float = 0.05) -> Submap:
+    def start(
+        cls,
+        anchor: int,
+        pose: Array,
+        size: float,
+        res: float,
+        sigma: float,
+        refresh: int = 5,
+        bridge: float = 0.0,
+        bridge_tol: float = 0.05,
+    ) -> Submap:
         n = int(np.ceil(size / res))
         check_grid((n, n), f"a submap of {size:g} m at {res:g} m", 12)
         cap = np.ceil(3 * sigma / res) * res
-        f = Field(np.full((n, n), cap, dtype=np.float32), np.array([-size / 2, -size / 2]), res,
-                  sigma)
+        f = Field(
+            np.full((n, n), cap, dtype=np.float32), np.array([-size / 2, -size / 2]), res, sigma
+        )
         hits, misses = empty_counts((n, n))
-        return cls(anchor, np.asarray(pose, dtype=np.float64).copy(), f, sigma, hits, misses,
-                   refresh, bridge=bridge, bridge_tol=bridge_tol)
+        return cls(
+            anchor,
+            np.asarray(pose, dtype=np.float64).copy(),
+            f,
+            sigma,
+            hits,
+            misses,
+            refresh,
+            bridge=bridge,
+            bridge_tol=bridge_tol,
+        )
 
     @property
     def finished(self) -> bool:
@@ -178,8 +217,9 @@ class Submap:
         packed): what stays is what the graph side reads of it to choose and place loop
         candidates (anchor, centre) and its list of scans."""
         assert self.done
-        self.fine = self.coarse = Field(np.zeros((0, 0), np.float32), self.fine.origin,
-                                        self.fine.res, self.fine.sigma)
+        self.fine = self.coarse = Field(
+            np.zeros((0, 0), np.float32), self.fine.origin, self.fine.res, self.fine.sigma
+        )
         self.free = self.known = None
 
     @property
@@ -200,10 +240,23 @@ class Submap:
         local = self.to_local(pose)
         f = self.fine
         rebuild = (len(self.nodes) + 1) % self.refresh == 0
-        _insert(self.hits, self.misses, f.values, self.box, np.ascontiguousarray(ends),
-                np.ascontiguousarray(is_hit), local, f.origin, f.res, self.radius,
-                self.gap / f.res, self.bridge / f.res, self.bridge_tol / f.res,
-                self.bridge > 0, not rebuild)
+        _insert(
+            self.hits,
+            self.misses,
+            f.values,
+            self.box,
+            np.ascontiguousarray(ends),
+            np.ascontiguousarray(is_hit),
+            local,
+            f.origin,
+            f.res,
+            self.radius,
+            self.gap / f.res,
+            self.bridge / f.res,
+            self.bridge_tol / f.res,
+            self.bridge > 0,
+            not rebuild,
+        )
         self.nodes.append(node)
         self.local_poses.append(local)
         if rebuild:
@@ -233,8 +286,12 @@ class Submap:
         if r1 <= r0 or c1 <= c0:
             r0, c0, r1, c1 = 0, 0, 1, 1
         crop = (slice(r0, r1), slice(c0, c1))
-        self.fine = Field(np.ascontiguousarray(f.values[crop]),
-                          f.origin + np.array([c0, r0]) * f.res, f.res, f.sigma)
+        self.fine = Field(
+            np.ascontiguousarray(f.values[crop]),
+            f.origin + np.array([c0, r0]) * f.res,
+            f.res,
+            f.sigma,
+        )
         hits, misses = self.hits[crop], self.misses[crop]
         occ = occupied(hits, misses)
         if occ.any():

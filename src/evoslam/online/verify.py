@@ -54,8 +54,7 @@ class LoopEdge:
 class Gate:
     """The two tests of the module docstring; :meth:`admit` applies them."""
 
-    def __init__(self, gate: float, group: int = 3, window: int = 30,
-                 recent: int = 50) -> None:
+    def __init__(self, gate: float, group: int = 3, window: int = 30, recent: int = 50) -> None:
         self.gate, self.group, self.window, self.n_recent = gate, group, window, recent
         self.recent: list[float] = []
         self.held: list[LoopEdge] = []
@@ -73,7 +72,7 @@ class Gate:
         with the held-back closures that agree with it once there are ``group`` of them."""
         d2 = graph.consistency(e.i, e.k, e.z, e.cov)
         scale = self.scale()
-        self.recent = [*self.recent[-(self.n_recent - 1):], d2]
+        self.recent = [*self.recent[-(self.n_recent - 1) :], d2]
         if d2 <= self.gate * scale:
             return [e]
         self.held = [h for h in self.held if e.k - h.k <= self.window]

@@ -47,13 +47,19 @@ class SimConfig(BaseModel):
     speed: float = Field(0.5, gt=0, description="maximum forward speed [m/s]")
     turn_rate: float = Field(1.0, gt=0, description="maximum turn rate [rad/s]")
     heading_gain: float = Field(2.0, gt=0, description="steering gain on heading error [1/s]")
-    turn_in_place: float = Field(0.35, gt=0, description="turn in place above this heading "
-                                 "error [rad]")
-    approach_distance: float = Field(0.6, ge=0, description="slow down within this distance of "
-                                     "a waypoint where the robot must stop or turn sharply [m]")
+    turn_in_place: float = Field(
+        0.35, gt=0, description="turn in place above this heading error [rad]"
+    )
+    approach_distance: float = Field(
+        0.6,
+        ge=0,
+        description="slow down within this distance of "
+        "a waypoint where the robot must stop or turn sharply [m]",
+    )
     min_speed: float = Field(0.1, gt=0, description="slowest approach speed [m/s]")
-    reach_tolerance: float = Field(0.03, gt=0, description="a waypoint is reached within this "
-                                   "distance [m]")
+    reach_tolerance: float = Field(
+        0.03, gt=0, description="a waypoint is reached within this distance [m]"
+    )
     robot_radius: float = Field(0.2, ge=0, description="the path must keep this clearance [m]")
     # odometry (Probabilistic Robotics table 5.6) and systematic bias
     alpha1: float = Field(0.005, ge=0)
@@ -61,19 +67,24 @@ class SimConfig(BaseModel):
     alpha3: float = Field(0.01, ge=0)
     alpha4: float = Field(0.0005, ge=0)
     scale_bias: float = Field(0.015, gt=-1, description="odometry distance = true × (1 + b)")
-    heading_bias: float = Field(math.radians(0.15), description="heading drift per metre "
-                                "travelled [rad/m], counter-clockwise positive")
+    heading_bias: float = Field(
+        math.radians(0.15),
+        description="heading drift per metre travelled [rad/m], counter-clockwise positive",
+    )
     # laser (lasserDirection)
     scan_every: int = Field(1, ge=1, description="motion steps between scans")
     fov: float = Field(math.pi, gt=0, le=2 * math.pi, description="field of view [rad]")
     n_beams: int = Field(181, ge=1)
     max_range: float = Field(10.0, gt=0, description="no-hit readings return exactly this [m]")
     range_sigma: float = Field(0.01, ge=0, description="Gaussian range noise std [m]")
-    dropout: float = Field(0.005, ge=0, le=1, description="probability a beam returns "
-                           "max_range")
-    interlace: int = Field(1, ge=1, description="k > 1: scan j starts (j mod k)/k of a beam "
-                           "step later, keeping the beams up to +fov/2 (a SICK laser in "
-                           "interlaced mode); 1: every scan has the same beams")
+    dropout: float = Field(0.005, ge=0, le=1, description="probability a beam returns max_range")
+    interlace: int = Field(
+        1,
+        ge=1,
+        description="k > 1: scan j starts (j mod k)/k of a beam "
+        "step later, keeping the beams up to +fov/2 (a SICK laser in "
+        "interlaced mode); 1: every scan has the same beams",
+    )
 
     @model_validator(mode="after")
     def _interlace_needs_a_step(self) -> SimConfig:

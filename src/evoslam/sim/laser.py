@@ -98,13 +98,22 @@ def cast_rays(occ, origin, resolution, poses, angles, max_range):
 def true_ranges(world: World, poses: ArrayLike, angles: ArrayLike, max_range: float) -> Array:
     """Noise-free ranges (N, B) in ``world`` from poses (N, 3)."""
     p = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 3))
-    return cast_rays(np.ascontiguousarray(world.occupied), world.origin.astype(np.float64),
-                     float(world.resolution), p, np.asarray(angles, dtype=np.float64),
-                     float(max_range))
+    return cast_rays(
+        np.ascontiguousarray(world.occupied),
+        world.origin.astype(np.float64),
+        float(world.resolution),
+        p,
+        np.asarray(angles, dtype=np.float64),
+        float(max_range),
+    )
 
 
-def lasserDirection(world: World, poses: ArrayLike, cfg: SimConfig,  # noqa: N802 (thesis name)
-                    rng: np.random.Generator) -> tuple[Array, Array]:
+def lasserDirection(  # noqa: N802 (the thesis' name)
+    world: World,
+    poses: ArrayLike,
+    cfg: SimConfig,
+    rng: np.random.Generator,
+) -> tuple[Array, Array]:
     """Simulated scans from poses (N, 3): ranges (N, B) at full precision, angles (B,), or
     with ``cfg.interlace`` > 1 angles (N, B), a row per scan, short scans NaN-padded.
 
@@ -117,13 +126,14 @@ def lasserDirection(world: World, poses: ArrayLike, cfg: SimConfig,  # noqa: N80
     else:
         p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
         phase = np.arange(len(p)) % cfg.interlace
-        rows = [interlaced_angles(cfg.fov, cfg.n_beams, k, cfg.interlace)
-                for k in range(cfg.interlace)]
+        rows = [
+            interlaced_angles(cfg.fov, cfg.n_beams, k, cfg.interlace) for k in range(cfg.interlace)
+        ]
         angles = np.full((len(p), cfg.n_beams), np.nan)
         r = np.full((len(p), cfg.n_beams), np.nan)
         for k, a in enumerate(rows):
-            angles[phase == k, :len(a)] = a
-            r[phase == k, :len(a)] = true_ranges(world, p[phase == k], a, cfg.max_range)
+            angles[phase == k, : len(a)] = a
+            r[phase == k, : len(a)] = true_ranges(world, p[phase == k], a, cfg.max_range)
     noise = rng.standard_normal(r.shape) * cfg.range_sigma
     drop = rng.random(r.shape) < cfg.dropout
     hit = r < cfg.max_range

@@ -59,15 +59,16 @@ def load_world(spec: str | Path, resolution: float | None = None) -> World:
     p = Path(s)
     suffix = p.suffix.lower()
     if suffix in _IMAGE_SUFFIXES | {".txt", ".yaml", ".yml"} and not p.is_file():
-        raise InputError(f"no such world file (built-in worlds: {', '.join(builtin_worlds())})",
-                         p)
+        raise InputError(f"no such world file (built-in worlds: {', '.join(builtin_worlds())})", p)
     if suffix == ".txt":
         return load_plan(p, route)
     if suffix in _IMAGE_SUFFIXES | {".yaml", ".yml"}:
         return load_image(p, resolution)
-    raise InputError(f"unknown world '{s}': expected a built-in world "
-                     f"({', '.join(builtin_worlds())}) or an existing .txt floor plan, "
-                     ".pgm/.png image or map_server .yaml file")
+    raise InputError(
+        f"unknown world '{s}': expected a built-in world "
+        f"({', '.join(builtin_worlds())}) or an existing .txt floor plan, "
+        ".pgm/.png image or map_server .yaml file"
+    )
 
 
 def read_map_yaml(path: Path) -> dict[str, str]:
@@ -126,11 +127,13 @@ def load_image(path: str | Path, resolution: float | None = None) -> World:
         try:
             ox, oy, yaw = (float(v) for v in vals)
         except ValueError:
-            raise InputError(f"expected 'origin: [x, y, yaw]', got '{meta['origin']}'",
-                             yaml_path) from None
+            raise InputError(
+                f"expected 'origin: [x, y, yaw]', got '{meta['origin']}'", yaml_path
+            ) from None
         if abs(yaw) > 1e-9:
-            raise InputError(f"rotated maps are not supported: expected origin yaw 0, got {yaw}",
-                             yaml_path)
+            raise InputError(
+                f"rotated maps are not supported: expected origin yaw 0, got {yaw}", yaml_path
+            )
         origin = np.array([ox, oy])
         occ_t = _yaml_float(meta, "occupied_thresh", 0.65, yaml_path)
         free_t = _yaml_float(meta, "free_thresh", 0.196, yaml_path)

@@ -83,8 +83,13 @@ def _line_of_sight(ok: NDArray[np.bool_], world: World, a: Array, b: Array) -> b
     return bool(inside.all() and ok[rows, cols].all())
 
 
-def default_path(world: World, clearance: float = 0.45, spacing: float = 3.0,
-                 max_length: float = 200.0, plan_cell: float = 0.2) -> Array:
+def default_path(
+    world: World,
+    clearance: float = 0.45,
+    spacing: float = 3.0,
+    max_length: float = 200.0,
+    plan_cell: float = 0.2,
+) -> Array:
     """Waypoints (K, 2) of a tour through the free space of ``world``; see the module docstring.
 
     Raises :class:`InputError` when no free space has the required clearance.
@@ -92,8 +97,10 @@ def default_path(world: World, clearance: float = 0.45, spacing: float = 3.0,
     safe, f, clear, ok = _safe_grid(world, clearance, plan_cell)
     lab, n = ndimage.label(safe, structure=np.ones((3, 3)))
     if n == 0:
-        raise InputError(f"world '{world.name}' has no free space {clearance} m from walls for "
-                         "a default path; give the path in a floor plan instead")
+        raise InputError(
+            f"world '{world.name}' has no free space {clearance} m from walls for "
+            "a default path; give the path in a floor plan instead"
+        )
     sizes = ndimage.sum(safe, lab, index=np.arange(1, n + 1))
     comp = lab == (1 + int(np.argmax(sizes)))
     score = np.where(comp, clear, -1.0)
@@ -102,7 +109,7 @@ def default_path(world: World, clearance: float = 0.45, spacing: float = 3.0,
     goals = []
     for r0 in range(0, comp.shape[0], b):
         for c0 in range(0, comp.shape[1], b):
-            blk = score[r0: r0 + b, c0: c0 + b]
+            blk = score[r0 : r0 + b, c0 : c0 + b]
             k = int(np.argmax(blk))
             if blk.flat[k] >= 0:
                 goals.append((r0 + k // blk.shape[1]) * comp.shape[1] + c0 + k % blk.shape[1])

@@ -74,14 +74,18 @@ def _header(lines: list[str], src: str) -> tuple[dict[str, tuple[str, int]], int
         key, sep, value = text.partition(":")
         key = key.strip()
         if not sep or not (key in _KEYS or key.startswith(("sim.", "route."))):
-            raise InputError(f"expected 'key: value' with key one of {sorted(_KEYS)}, "
-                             f"route.<name> or sim.<field>, or 'plan:', got '{text}'", src,
-                             i + 1)
+            raise InputError(
+                f"expected 'key: value' with key one of {sorted(_KEYS)}, "
+                f"route.<name> or sim.<field>, or 'plan:', got '{text}'",
+                src,
+                i + 1,
+            )
         if key in head:
             raise InputError(f"'{key}' given twice (first on line {head[key][1]})", src, i + 1)
         head[key] = (value.strip(), i + 1)
-    raise InputError("no 'plan:' line: expected the plan after a line 'plan:'", src,
-                     len(lines) or None)
+    raise InputError(
+        "no 'plan:' line: expected the plan after a line 'plan:'", src, len(lines) or None
+    )
 
 
 def _sim_defaults(head: dict[str, tuple[str, int]], src: str) -> dict[str, Any]:
@@ -112,8 +116,11 @@ def parse_plan(text: str, source: str = "<plan>", route: str | None = None) -> W
     head, start = _header(lines, source)
     if route is not None:
         if f"route.{route}" not in head:
-            raise InputError(f"no route '{route}' in this plan (named routes: "
-                             f"{', '.join(routes(head)) or 'none'})", source)
+            raise InputError(
+                f"no route '{route}' in this plan (named routes: "
+                f"{', '.join(routes(head)) or 'none'})",
+                source,
+            )
         head["route"] = head[f"route.{route}"]
         head.pop("path", None)
 
@@ -128,10 +135,16 @@ def parse_plan(text: str, source: str = "<plan>", route: str | None = None) -> W
     res, cell, pillar = num("resolution", 0.05), num("cell", 0.5), num("pillar", 0.15)
     k = round(cell / res)
     if k < 1 or abs(k * res - cell) > 1e-9 * cell:
-        raise InputError(f"expected 'cell' to be a whole multiple of resolution {res}, got "
-                         f"{cell}", source, head["cell"][1] if "cell" in head else None)
-    origin = (_floats(head["origin"][0], 2, "'origin: x,y'", source, head["origin"][1])
-              if "origin" in head else [0.0, 0.0])
+        raise InputError(
+            f"expected 'cell' to be a whole multiple of resolution {res}, got {cell}",
+            source,
+            head["cell"][1] if "cell" in head else None,
+        )
+    origin = (
+        _floats(head["origin"][0], 2, "'origin: x,y'", source, head["origin"][1])
+        if "origin" in head
+        else [0.0, 0.0]
+    )
 
     rows = [(i + 1, ln.rstrip()) for i, ln in enumerate(lines[start:], start)]
     # blank lines around the plan are ignored, inside it they are an error
@@ -140,8 +153,9 @@ def parse_plan(text: str, source: str = "<plan>", route: str | None = None) -> W
     while rows and not rows[0][1]:
         rows.pop(0)
     if not rows:
-        raise InputError("the plan is empty: expected rows of '#', '.', 'o', 'x' and labels",
-                         source, start)
+        raise InputError(
+            "the plan is empty: expected rows of '#', '.', 'o', 'x' and labels", source, start
+        )
     width = len(rows[0][1])
     nr = len(rows)
     walls = np.zeros((nr, width), dtype=bool)
@@ -151,8 +165,11 @@ def parse_plan(text: str, source: str = "<plan>", route: str | None = None) -> W
         if not row:
             raise InputError("blank line inside the plan: expected a plan row", source, ln)
         if len(row) != width:
-            raise InputError(f"plan row has {len(row)} characters, expected {width} like the "
-                             "first row", source, ln)
+            raise InputError(
+                f"plan row has {len(row)} characters, expected {width} like the first row",
+                source,
+                ln,
+            )
         y = origin[1] + (nr - 1 - r + 0.5) * cell  # top text row = highest y
         for c, ch in enumerate(row):
             x = origin[0] + (c + 0.5) * cell
@@ -165,16 +182,26 @@ def parse_plan(text: str, source: str = "<plan>", route: str | None = None) -> W
                     raise InputError(f"label '{ch}' appears twice in the plan", source, ln)
                 labels[ch] = (x, y)
             elif ch != ".":
-                raise InputError(f"unexpected character '{ch}' in column {c + 1}: expected "
-                                 "'#', '.', 'o', 'x' or a letter/digit label", source, ln)
+                raise InputError(
+                    f"unexpected character '{ch}' in column {c + 1}: expected "
+                    "'#', '.', 'o', 'x' or a letter/digit label",
+                    source,
+                    ln,
+                )
 
     # each plan character becomes a k × k block of grid cells
     occ = np.kron(walls, np.ones((k, k), dtype=bool))
     name = head["name"][0] if "name" in head else Path(source).stem
     if route is not None:
         name = f"{name}:{route}"
-    world = World(occupied=occ, resolution=res, origin=np.array(origin), name=name,
-                  sim_defaults=_sim_defaults(head, source), routes=routes(head))
+    world = World(
+        occupied=occ,
+        resolution=res,
+        origin=np.array(origin),
+        name=name,
+        sim_defaults=_sim_defaults(head, source),
+        routes=routes(head),
+    )
     for ch, x, y in items:
         if ch == "o":
             add_circle(world, x, y, pillar)
@@ -189,8 +216,9 @@ def parse_plan(text: str, source: str = "<plan>", route: str | None = None) -> W
     return world
 
 
-def _waypoints(head: dict[str, tuple[str, int]], labels: dict[str, tuple[float, float]],
-               src: str) -> np.ndarray:
+def _waypoints(
+    head: dict[str, tuple[str, int]], labels: dict[str, tuple[float, float]], src: str
+) -> np.ndarray:
     if "path" in head and "route" in head:
         raise InputError("give either 'path' or 'route', not both", src, head["route"][1])
     if "path" in head:
@@ -204,8 +232,11 @@ def _waypoints(head: dict[str, tuple[str, int]], labels: dict[str, tuple[float, 
         route = value.split()
         for lab in route:
             if lab not in labels:
-                raise InputError(f"route label '{lab}' is not in the plan (labels: "
-                                 f"{''.join(sorted(labels))})", src, line)
+                raise InputError(
+                    f"route label '{lab}' is not in the plan (labels: {''.join(sorted(labels))})",
+                    src,
+                    line,
+                )
     else:
         if labels and "S" not in labels:
             raise InputError("the plan has labels but no start 'S'", src, None)

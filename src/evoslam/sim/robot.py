@@ -76,8 +76,9 @@ def _turn_angle(wps: Array, i: int) -> float:
     return abs(float(geometry.wrap(np.arctan2(b[1], b[0]) - np.arctan2(a[1], a[0]))))
 
 
-def follow_path(waypoints: ArrayLike, start_heading: float, cfg: SimConfig,
-                max_steps: int | None = None) -> Array:
+def follow_path(
+    waypoints: ArrayLike, start_heading: float, cfg: SimConfig, max_steps: int | None = None
+) -> Array:
     """True poses (N, 3) of the robot driving through ``waypoints`` (K, 2), one per ``dt``."""
     wps = np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)
     if len(wps) == 0:
@@ -85,8 +86,9 @@ def follow_path(waypoints: ArrayLike, start_heading: float, cfg: SimConfig,
     dt, w_max = cfg.dt, cfg.turn_rate * cfg.dt
     if max_steps is None:
         # generous bound: every segment driven at min speed plus a full turn per waypoint
-        max_steps = int(10 + path_length(wps) / (cfg.min_speed * dt)
-                        + len(wps) * (2 * np.pi / w_max + 10))
+        max_steps = int(
+            10 + path_length(wps) / (cfg.min_speed * dt) + len(wps) * (2 * np.pi / w_max + 10)
+        )
     x, y, th = float(wps[0, 0]), float(wps[0, 1]), float(start_heading)
     out = [(x, y, th)]
     i = 1
@@ -152,11 +154,16 @@ def odometry(poses: ArrayLike, cfg: SimConfig, rng: np.random.Generator) -> Arra
         return p.copy()
     st = decompose(p)
     r1, t, r2 = st[:, 0], st[:, 1], st[:, 2]
-    sd = np.sqrt(np.stack([
-        cfg.alpha1 * r1**2 + cfg.alpha2 * t**2,
-        cfg.alpha3 * t**2 + cfg.alpha4 * (r1**2 + r2**2),
-        cfg.alpha1 * r2**2 + cfg.alpha2 * t**2,
-    ], axis=-1))
+    sd = np.sqrt(
+        np.stack(
+            [
+                cfg.alpha1 * r1**2 + cfg.alpha2 * t**2,
+                cfg.alpha3 * t**2 + cfg.alpha4 * (r1**2 + r2**2),
+                cfg.alpha1 * r2**2 + cfg.alpha2 * t**2,
+            ],
+            axis=-1,
+        )
+    )
     noisy = st - sd * rng.standard_normal(st.shape)
     drift = 0.5 * cfg.heading_bias * t
     noisy[:, 0] += drift
@@ -172,13 +179,16 @@ def check_clearance(world: World, poses: ArrayLike, radius: float) -> None:
     bad = np.flatnonzero(c < radius)
     if bad.size:
         x, y = p[bad[0]]
-        raise InputError(f"the path of world '{world.name}' passes within {c[bad[0]]:.2f} m of "
-                         f"a wall at ({x:.2f}, {y:.2f}); expected a clearance of at least "
-                         f"{radius} m (robot_radius)")
+        raise InputError(
+            f"the path of world '{world.name}' passes within {c[bad[0]]:.2f} m of "
+            f"a wall at ({x:.2f}, {y:.2f}); expected a clearance of at least "
+            f"{radius} m (robot_radius)"
+        )
 
 
-def robotmove(world: World, waypoints: ArrayLike, cfg: SimConfig,
-              rng: np.random.Generator) -> Motion:
+def robotmove(
+    world: World, waypoints: ArrayLike, cfg: SimConfig, rng: np.random.Generator
+) -> Motion:
     """Drive through ``waypoints`` in ``world``: times, true poses and odometry.
 
     The start pose is (waypoints[0], world.start_heading); times start at 0.

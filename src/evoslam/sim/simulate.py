@@ -42,15 +42,25 @@ def simulate(world: World, cfg: SimConfig | None = None, seed: int = 0) -> SimRe
     """
     cfg = resolve(cfg, world.sim_defaults)
     if len(world.waypoints) == 0:
-        raise InputError(f"world '{world.name}' has no path: expected waypoints (a 'path:' or "
-                         "labels in its floor plan)")
+        raise InputError(
+            f"world '{world.name}' has no path: expected waypoints (a 'path:' or "
+            "labels in its floor plan)"
+        )
     rng = np.random.default_rng(seed)
     motion = robotmove(world, world.waypoints, cfg, rng)
     idx = np.arange(0, len(motion.times), cfg.scan_every)
     truth = motion.poses[idx]
     ranges, angles = lasserDirection(world, truth, cfg, rng)
     times, odom = motion.times[idx], motion.odom[idx]
-    log = Log(times=times, ranges=ranges, angles=angles, odom=odom, max_range=cfg.max_range,
-              odometry=OdometryStream(times.copy(), odom.copy()), source=f"sim:{world.name}",
-              fov=cfg.fov, notes=[f"seed={seed}"])
+    log = Log(
+        times=times,
+        ranges=ranges,
+        angles=angles,
+        odom=odom,
+        max_range=cfg.max_range,
+        odometry=OdometryStream(times.copy(), odom.copy()),
+        source=f"sim:{world.name}",
+        fov=cfg.fov,
+        notes=[f"seed={seed}"],
+    )
     return SimResult(log=log, truth=truth, world=world, config=cfg)

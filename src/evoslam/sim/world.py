@@ -100,8 +100,13 @@ class World:
         """World coordinates (..., 2) of the centres of cells (rows, cols)."""
         r = np.asarray(rows, dtype=np.float64)
         c = np.asarray(cols, dtype=np.float64)
-        return np.stack([self.origin[0] + (c + 0.5) * self.resolution,
-                         self.origin[1] + (r + 0.5) * self.resolution], axis=-1)
+        return np.stack(
+            [
+                self.origin[0] + (c + 0.5) * self.resolution,
+                self.origin[1] + (r + 0.5) * self.resolution,
+            ],
+            axis=-1,
+        )
 
     def in_bounds(self, xy: ArrayLike) -> Mask:
         rows, cols = self.world_to_cell(xy)
@@ -138,8 +143,14 @@ class World:
         return np.where(self.is_occupied(p), 0.0, np.maximum(d, 0.0))
 
 
-def makegrid(width_m: float, height_m: float, resolution: float = 0.05,
-             origin: ArrayLike = (0.0, 0.0), border: bool = True, name: str = "grid") -> World:
+def makegrid(
+    width_m: float,
+    height_m: float,
+    resolution: float = 0.05,
+    origin: ArrayLike = (0.0, 0.0),
+    border: bool = True,
+    name: str = "grid",
+) -> World:
     """An empty world of ``width_m`` × ``height_m`` metres with a one-cell border wall."""
     if width_m <= 0 or height_m <= 0 or resolution <= 0:
         raise ValueError("width, height and resolution must be positive")
@@ -174,8 +185,15 @@ def _mark(world: World, rs: slice, cs: slice, mask: Mask, x: float, y: float) ->
         world.occupied[r, c] = True
 
 
-def add_rectangle(world: World, x0: float, y0: float, x1: float, y1: float,
-                  filled: bool = True, thickness: float | None = None) -> None:
+def add_rectangle(
+    world: World,
+    x0: float,
+    y0: float,
+    x1: float,
+    y1: float,
+    filled: bool = True,
+    thickness: float | None = None,
+) -> None:
     """Draw an axis-aligned rectangle; ``filled=False`` draws its outline only.
 
     The outline lies inside the rectangle and is ``thickness`` thick (default
@@ -190,8 +208,9 @@ def add_rectangle(world: World, x0: float, y0: float, x1: float, y1: float,
         core = (xs > xa + t) & (xs < xb - t) & (ys > ya + t) & (ys < yb - t)
         inside &= ~core
     _mark(world, rs, cs, inside, 0.5 * (xa + xb), 0.5 * (ya + yb))
-    world.obstacles.append(Obstacle("rectangle" if filled else "rectangle_outline",
-                                    (xa, ya, xb, yb)))
+    world.obstacles.append(
+        Obstacle("rectangle" if filled else "rectangle_outline", (xa, ya, xb, yb))
+    )
 
 
 def add_circle(world: World, cx: float, cy: float, r: float) -> None:
@@ -201,8 +220,9 @@ def add_circle(world: World, cx: float, cy: float, r: float) -> None:
     world.obstacles.append(Obstacle("circle", (cx, cy, r)))
 
 
-def add_segment(world: World, x0: float, y0: float, x1: float, y1: float,
-                thickness: float | None = None) -> None:
+def add_segment(
+    world: World, x0: float, y0: float, x1: float, y1: float, thickness: float | None = None
+) -> None:
     """Draw a wall from (x0, y0) to (x1, y1), ``thickness`` thick (default one cell).
 
     Cells within max(thickness, resolution)/2 of the segment are drawn: at
@@ -211,12 +231,16 @@ def add_segment(world: World, x0: float, y0: float, x1: float, y1: float,
     """
     t = world.resolution if thickness is None else max(thickness, world.resolution)
     h = 0.5 * t
-    rs, cs, xs, ys = _window(world, min(x0, x1) - h, min(y0, y1) - h,
-                             max(x0, x1) + h, max(y0, y1) + h)
+    rs, cs, xs, ys = _window(
+        world, min(x0, x1) - h, min(y0, y1) - h, max(x0, x1) + h, max(y0, y1) + h
+    )
     dx, dy = x1 - x0, y1 - y0
     L2 = dx * dx + dy * dy
-    u = np.zeros_like(xs * ys) if L2 == 0 else np.clip(((xs - x0) * dx + (ys - y0) * dy) / L2,
-                                                       0.0, 1.0)
+    u = (
+        np.zeros_like(xs * ys)
+        if L2 == 0
+        else np.clip(((xs - x0) * dx + (ys - y0) * dy) / L2, 0.0, 1.0)
+    )
     d2 = (xs - x0 - u * dx) ** 2 + (ys - y0 - u * dy) ** 2
     _mark(world, rs, cs, d2 <= h * h + 1e-12, x0, y0)
     world.obstacles.append(Obstacle("segment", (x0, y0, x1, y1, t)))
