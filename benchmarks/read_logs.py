@@ -13,7 +13,8 @@ import sys
 import time
 from pathlib import Path
 
-from evoslam.io.carmen import open_text, read_carmen
+from evoslam.io.carmen import read_carmen
+from evoslam.io.files import text_lines
 
 
 def data_dir() -> Path:
@@ -33,8 +34,7 @@ def main() -> None:
     )
     for path in logs:
         t0 = time.perf_counter()
-        with open_text(path) as fh:
-            n_lines = sum(1 for line in fh if line.split())
+        n_lines = sum(1 for _, line in text_lines(path) if line.split())
         t_split = time.perf_counter() - t0
         best = float("inf")
         for _ in range(3):

@@ -169,6 +169,7 @@ import numpy as np
 from evoslam import parallel
 from evoslam.config import RunConfig
 from evoslam.online import back as bk
+from evoslam.online import forked
 from evoslam.online.submap import Submap
 sm = Submap.start(0, np.zeros(3), 40.0, 0.05, 0.1)
 a = np.linspace(-1.5, 1.5, 181)
@@ -178,7 +179,7 @@ when = sys.argv[1]
 if when == "end":  # killed while the main process waits for the outcome
     bk.Back.end = lambda self: time.sleep(60)
 try:
-    with bk.Forked(RunConfig()) as back:
+    with forked.Forked(RunConfig()) as back:
         if when == "start":
             os.kill(back.proc.pid, signal.SIGKILL)
             back.proc.join()
@@ -211,7 +212,7 @@ def test_a_dead_graph_process_is_an_error_and_the_run_still_exits(tmp_path, when
 @needs_fork
 def test_an_error_in_the_graph_process_reaches_the_main_process(monkeypatch):
     from evoslam.config import RunConfig
-    from evoslam.online import back
+    from evoslam.online import back, forked
 
     def fail(self, s):
         if s.k == 40:
@@ -220,7 +221,7 @@ def test_an_error_in_the_graph_process_reaches_the_main_process(monkeypatch):
     monkeypatch.setattr(back.Back, "step", fail)  # the fork inherits it
     with (
         pytest.raises(parallel.WorkerError, match="ValueError: bad step 40"),
-        back.Forked(RunConfig()) as b,
+        forked.Forked(RunConfig()) as b,
     ):
         for k in range(2000):
             b.send(back.Step(k, np.zeros(3), None, np.zeros((10, 2))))
@@ -231,9 +232,9 @@ def test_an_error_in_the_graph_process_reaches_the_main_process(monkeypatch):
 @needs_fork
 def test_an_error_in_the_front_end_leaves_no_graph_process():
     from evoslam.config import RunConfig
-    from evoslam.online import back
+    from evoslam.online import back, forked
 
-    with pytest.raises(RuntimeError, match="front-end"), back.Forked(RunConfig()) as b:
+    with pytest.raises(RuntimeError, match="front-end"), forked.Forked(RunConfig()) as b:
         b.send(back.Step(0, np.zeros(3), None, np.zeros((10, 2))))
         raise RuntimeError("front-end")
     assert b.exitcode == 0  # it read the end and left

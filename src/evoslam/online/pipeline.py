@@ -30,7 +30,8 @@ from evoslam import beams, geometry
 from evoslam.config import OnlineConfig, RunConfig
 from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
-from evoslam.online.back import Step, open_back
+from evoslam.online.back import Step
+from evoslam.online.forked import open_back
 from evoslam.online.frontend import VERDICTS, judge, match_scan
 from evoslam.online.motion import (
     check_input,

@@ -1,0 +1,159 @@
+"""The graph side (:class:`~evoslam.online.back.Back`) in a process of its own, forked at the
+start of a run: steps go to it in batches over a pipe, its outcome comes back at the end;
+its death, its error or the front-end's ends the run cleanly. :func:`open_back` chooses
+between it and running the graph side here."""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+import signal
+import time
+from typing import Any
+
+import psutil
+
+from evoslam import parallel
+from evoslam.config import RunConfig
+from evoslam.online.back import BATCH, Back, Here, Outcome, Step, searches_loops
+
+
+def _own_mb(me: psutil.Process) -> float:
+    """The pages of this process's own [MB] (its resident set would count the ones it
+    shares with its parent twice); 0 where that cannot be read."""
+    try:
+        return float(me.memory_full_info().uss) / 2**20
+    except (psutil.Error, OSError):
+        return 0.0
+
+
+def _serve(conn: Any, theirs: Any, cfg: RunConfig, loops: Any, memory: Any, parent: int) -> None:
+    """The forked graph side: take batches of steps until None, then send the outcome
+    (or the error that stopped it). ``theirs``: the main process's end of the pipe, closed
+    here so that the main process closing it reads here as the end."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    parallel.die_with_parent(parent)  # and a kill of it ends this process too
+    theirs.close()
+    me = psutil.Process()
+    try:
+        back = Back(cfg)
+        n = 0
+        while (batch := conn.recv()) is not None:
+            for s in batch:
+                back.step(s)
+            loops.value = back.loops
+            if n % 16 == 0:
+                memory.value = _own_mb(me)
+            n += 1
+        out = back.end()
+        out.memory_mb = _own_mb(me)
+        conn.send((True, out))  # a closed pipe here (Ctrl-C while it waited): OSError above
+    except (EOFError, OSError):  # the main process stopped (Ctrl-C, an error of its own)
+        pass  # mid-message or not: nobody to report to
+    except Exception as exc:  # reported to the main process, which raises it
+        with contextlib.suppress(OSError):  # unless it is gone too
+            conn.send((False, f"{type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
+
+
+class Forked:
+    """The graph side in a process of its own (a context manager: the process ends with
+    it). Steps go in batches of ``BATCH``; a finished submap travels with its fields,
+    which this process then drops."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        ctx = multiprocessing.get_context("fork")
+        self.conn, theirs = ctx.Pipe()
+        self.loops_v = ctx.Value("l", 0, lock=False)
+        self.memory_v = ctx.Value("d", 0.0, lock=False)
+        self.proc = ctx.Process(
+            target=_serve,
+            daemon=True,
+            args=(theirs, self.conn, cfg, self.loops_v, self.memory_v, os.getpid()),
+        )
+        try:
+            self.proc.start()
+        except OSError as exc:  # no memory or no process left for a fork
+            self.conn.close()
+            theirs.close()
+            raise parallel.WorkerError(
+                f"could not start the graph process ({exc}); --threads 1 runs without it"
+            ) from None
+        theirs.close()  # so that its death reads here as a broken pipe
+        self.batch: list[Step] = []
+        self.wait_s = 0.0
+        self.exitcode: int | None = None  # the process's, once it is joined
+
+    def __enter__(self) -> Forked:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.conn.close()  # it ends when it reads that (it has sent all it had by now)
+        self.proc.join(timeout=5.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join()
+        self.exitcode = self.proc.exitcode
+        self.proc.close()  # its sentinel's file descriptor
+
+    def send(self, s: Step) -> None:
+        self.batch.append(s)
+        if len(self.batch) >= BATCH or s.finished:
+            self._flush()
+
+    def _flush(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            self.conn.send(self.batch)
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            self._failed()
+        self.batch = []
+        self.wait_s += time.perf_counter() - t0
+
+    def _failed(self) -> None:
+        """The graph side stopped: its error if it sent one, else that it died."""
+        try:
+            ok, value = self.conn.recv()
+        except (EOFError, OSError):
+            raise parallel.WorkerError("the graph process died") from None
+        raise parallel.WorkerError(value if not ok else "the graph process stopped early")
+
+    @property
+    def loops(self) -> int:
+        return int(self.loops_v.value)
+
+    @property
+    def memory_mb(self) -> float:
+        """The memory the graph process added to the run, lately [MB]."""
+        return float(self.memory_v.value)
+
+    def end(self) -> Outcome:
+        if self.batch:
+            self._flush()
+        t0 = time.perf_counter()
+        try:
+            self.conn.send(None)
+            ok, value = self.conn.recv()
+        except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
+            self._failed()
+        self.wait_s += time.perf_counter() - t0
+        if not ok:
+            raise parallel.WorkerError(value)
+        out: Outcome = value
+        out.wait_s = self.wait_s
+        return out
+
+
+def open_back(cfg: RunConfig) -> Here | Forked:
+    """The graph side: forked when it searches loops (else it is a few updates of the
+    graph) and a worker process may run beside this one (and this process may start one:
+    a Dask worker's may not), else here."""
+    if (
+        searches_loops(cfg)
+        and parallel.workers() > 0
+        and not multiprocessing.current_process().daemon
+    ):
+        return Forked(cfg)
+    return Here(cfg)
