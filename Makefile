@@ -33,11 +33,11 @@ lint: $(VENV)/.test-installed
 	$(BIN)/ruff format --check src tests benchmarks
 
 format: $(VENV)/.test-installed
-	$(BIN)/ruff format src tests benchmarks
 	$(BIN)/ruff check --fix src tests benchmarks
+	$(BIN)/ruff format src tests benchmarks
 
 # every benchmark the docs cite, with the arguments whose output they quote (hours on 2 cores;
-# each writes its own page under docs/, see docs/benchmarks.md)
+# some print their figures, others also write their page under docs/: docs/benchmarks.md)
 bench: $(VENV)/.test-installed
 	$(BIN)/python benchmarks/read_logs.py
 	$(BIN)/python benchmarks/path_fitness.py

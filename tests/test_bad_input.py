@@ -505,6 +505,42 @@ def test_config_file_settings_the_run_does_not_read_are_refused(cli, tmp_path):
     ):
         r = cli("run", src, "--pipeline", "path", *flags, "--out", tmp_path / "R")
         clean_error(r, bad, "on the path pipeline does not use")
+    # ... HOM's particle settings with HOM around one mean path
+    r = cli(
+        "run",
+        src,
+        "--pipeline",
+        "path",
+        "--method",
+        "hom",
+        "--n-mutation",
+        "3",
+        "--config",
+        _toml(tmp_path, "[hom]\nsearch = 'mean'\n"),
+        "--out",
+        tmp_path / "R",
+    )
+    clean_error(r, "--n-mutation")
+    # and what they do read is not refused: DE's start spread, every method's elitism
+    # (the budget counts it)
+    de = _toml(
+        tmp_path,
+        "[ga]\ninit_spread = 0.3\nelitism = 2\ngenerations = 2\n"
+        "segment_length = 0.5\npopulation = 6\n",
+    )
+    r = cli(
+        "run",
+        moving(tmp_path, "1 2 3"),
+        "--pipeline",
+        "path",
+        "--method",
+        "de",
+        "--config",
+        de,
+        "--out",
+        tmp_path / "D",
+    )
+    assert r.returncode == 0, r.stderr
     # a results folder's own config.toml holds every section, and runs again as it is
     good = tmp_path / "good.toml"
     good.write_text("[online]\nmin_travel = 0.3\n")
@@ -514,3 +550,29 @@ def test_config_file_settings_the_run_does_not_read_are_refused(cli, tmp_path):
     assert (tmp_path / "A" / "trajectory.tum").read_text() == (
         tmp_path / "B" / "trajectory.tum"
     ).read_text()
+
+
+def _toml(tmp_path, text: str):
+    p = tmp_path / f"s{abs(hash(text))}.toml"
+    p.write_text(text)
+    return p
+
+
+def test_a_log_without_returns_is_refused_by_the_path_fitness(cli, tmp_path):
+    # every reading a no-return: raw odometry's map is empty and every fitness 0/0
+    p = moving(tmp_path, "81.9 81.9 81.9")
+    args = ["--pipeline", "path", "--method", "hom", "--generations", "2"]
+    r = cli("run", p, *args, "--segment-length", "0.5", "--out", tmp_path / "R")
+    clean_error(r, str(p), "no laser returns")
+    assert not (tmp_path / "R").exists()
+
+
+def moving(tmp_path, ranges: str) -> os.PathLike:
+    """Ten scans of three beams, 0.3 m apart along x."""
+    p = tmp_path / "moving.clf"
+    p.write_text(
+        "".join(
+            f"FLASER 3 {ranges} {0.3 * i:.1f} 0 0 {0.3 * i:.1f} 0 0 {i} h {i}\n" for i in range(10)
+        )
+    )
+    return p

@@ -32,6 +32,7 @@ def test_batched_resampling_draws_what_one_choice_per_row_draws(K, flat_row):
     values = np.random.default_rng(0).normal(size=(50, K))
     if flat_row:
         values[7] = 1.0  # a flat row: a uniform draw, as resample_one makes it
+        values[9, 0] = -np.inf  # no weights either: a uniform draw, and no warning
     got = core.resample(values, 0.5, np.random.default_rng(9))
     rng = np.random.default_rng(9)
     want = [core.resample_one(v, 0.5, rng) for v in values]

@@ -239,6 +239,8 @@ def test_same_result_from_carmen_and_a_converted_bag(cli, tmp_path):
             assert r.returncode == 0, r.stderr
             outs.append(read_tum(out / "trajectory.tum"))
         assert len(outs[0]) == len(outs[1]) == n
+        if method == "odometry":  # nothing searched: the same poses to the fields' precision
+            np.testing.assert_allclose(outs[0].poses, outs[1].poses, atol=1e-5)
         errors[method] = [
             metrics.trajectory_error(o.times, o.poses, log.times[:n], truth[:n])[0]["ate_rmse"]
             for o in outs

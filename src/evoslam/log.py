@@ -2,7 +2,7 @@
 
 A :class:`Log` holds one laser stream as arrays (fast, vectorised); iterating
 it yields :class:`Scan` records. Readers stream records line by line
-(:func:`evoslam.io.carmen.iter_records`), so a consumer can also process a
+(:func:`evoslam.io.carmen_lines.iter_records`), so a consumer can also process a
 log without holding it.
 
 Beam geometry is either shared, ``angles`` (B,) for every scan, or per scan,

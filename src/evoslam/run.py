@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from evoslam import faults, geometry, metrics, parallel
 from evoslam.config import RunConfig, to_toml_dict
+from evoslam.errors import InputError
 from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.core import GaussianMutation
@@ -104,6 +105,12 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
         PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
     if cfg.pipeline == "path" and cfg.method not in ("odometry", "lbgaom"):  # grid fitness
         f = cfg.fitness  # one grid per individual scored at once: one per thread
+        if not np.any((r > 0) & (r < log.max_range)):  # raw odometry's map would score 0/0
+            raise InputError(
+                "no laser returns (every reading is a no-return or invalid): the path "
+                "fitness has no map to score",
+                log.source,
+            )
         check_extent(
             xy,
             reach,
@@ -333,7 +340,8 @@ def write_results(
         plot_convergence(
             folder / "convergence.png",
             out.history,
-            title=f"{name} — {cfg.method}, Layer {cfg.fitness.layer}",
+            title=f"{name} — {cfg.method}, "
+            + ("lines" if cfg.method == "lbgaom" else f"Layer {cfg.fitness.layer}"),
         )
     write_json(folder / "metrics.json", out.metrics)
     write_toml(folder / "config.toml", to_toml_dict(cfg))

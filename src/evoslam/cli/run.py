@@ -225,7 +225,10 @@ def generation_progress(cfg: Any) -> Iterator[Any]:
     ) as prog:
         budget = budget_of(cfg.ga)
         task = prog.add_task(
-            f"{cfg.method} (Layer {cfg.fitness.layer}), evaluations", total=budget, best="-"
+            f"{cfg.method} ({'lines' if cfg.method == 'lbgaom' else f'Layer {cfg.fitness.layer}'}),"
+            " evaluations",
+            total=budget,
+            best="-",
         )
 
         def update(gen: int, row: dict[str, Any]) -> None:

@@ -120,17 +120,20 @@ class RunConfig(_Model):
             object.__setattr__(self, "ga", self.ga.model_copy(update=update))
 
 
-GA_OPERATORS = (
-    "p_crossover",
-    "p_mutation",
-    "q",
-    "crossover",
-    "elitism",
-    "mutation_step",
-    "init_spread",
-)
-"""``ga`` settings that only the GA's own loop reads (GA, HOM inside the GA, LBGAOM); the
-other path optimisers take only the chromosome and the budget from ``ga``."""
+# ``ga`` settings only some path methods read; every other ``ga`` setting (the chromosome,
+# the budget) every path method but raw odometry reads
+GA_READERS: dict[str, tuple[str, ...]] = {
+    "p_crossover": ("ga", "hom", "lbgaom"),
+    "p_mutation": ("ga", "hom", "lbgaom"),
+    "q": ("ga", "hom", "lbgaom"),
+    "crossover": ("ga", "hom", "lbgaom"),
+    "mutation_step": ("ga",),  # the fixed mutation's: HOM and LBGAOM bring their own
+    "init_spread": ("ga", "hom", "lbgaom", "de"),
+    "track_truth": ("ga", "hom", "lbgaom"),
+}
+# HOM's settings that its particle-filter mutation inside the GA reads, which HOM around a
+# mean path (``search = "mean"``) does not
+HOM_IN_GA = ("n_mutation", "tau", "keep_parent", "p_individual", "p_window")
 
 
 def used_sections(cfg: RunConfig) -> set[str]:
@@ -161,8 +164,11 @@ def reads(cfg: RunConfig, key: str, used: set[str] | None = None) -> bool:
     sec, _, name = key.partition(".")
     if sec not in (used_sections(cfg) if used is None else used):
         return False
-    if sec == "ga" and name in GA_OPERATORS:
-        return cfg.method in ("ga", "lbgaom") or (cfg.method == "hom" and cfg.hom.search == "ga")
+    in_ga = cfg.method != "hom" or cfg.hom.search == "ga"  # the GA's own loop runs
+    if sec == "ga" and name in GA_READERS:
+        return cfg.method in GA_READERS[name] and (in_ga or name == "track_truth")
+    if sec == "hom" and name in HOM_IN_GA:
+        return cfg.method == "lbgaom" or in_ga
     return True
 
 

@@ -130,7 +130,8 @@ def resample(
     row, or a NaN). The same draws as one :func:`resample_one` per row, in order: the
     uniform numbers of consecutive weighted rows are drawn in one call."""
     m, K = values.shape
-    scale = tau * values.std(axis=1) + floor
+    with np.errstate(invalid="ignore"):  # a row with -inf or NaN: no weights, a uniform draw
+        scale = tau * values.std(axis=1) + floor
     weighted = scale > 0
     if weighted.all():  # the common case, in one pass
         w = np.exp((values - values.max(axis=1, keepdims=True)) / scale[:, None])
@@ -156,8 +157,9 @@ def resample(
 def resample_one(values: Array, tau: float, rng: np.random.Generator, floor: float = 0.0) -> int:
     """Index drawn with weights ∝ exp((F − F_max)/T), T = ``tau`` × the values' std +
     ``floor`` (a uniform draw when T is 0)."""
-    scale = tau * float(np.std(values)) + floor
-    if scale <= 0:
+    with np.errstate(invalid="ignore"):
+        scale = tau * float(np.std(values)) + floor
+    if not scale > 0:  # flat, or a NaN / infinite score: no weights
         return int(rng.integers(len(values)))
     w = np.exp((values - values.max()) / scale)
     return int(rng.choice(len(values), p=w / w.sum()))
