@@ -8,7 +8,7 @@ import pytest
 from evoslam import geometry
 from evoslam.config import RunConfig
 from evoslam.evolve.lbgaom import merge_blocks
-from evoslam.run import line_fitness
+from evoslam.evolve.pipeline import line_fitness
 from evoslam.sim import load_world, simulate
 
 

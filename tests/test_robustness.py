@@ -22,8 +22,9 @@ from evoslam.online.graph import PoseGraph
 from evoslam.online.quality import assess
 from evoslam.online.submap import Field
 from evoslam.online.verify import Gate, LoopEdge
-from evoslam.run import Truth, run
+from evoslam.run import run
 from evoslam.sim import load_world, simulate
+from evoslam.truth import Truth
 
 
 @cache

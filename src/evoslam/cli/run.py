@@ -102,8 +102,10 @@ def run(
     """
     from evoslam.config import RunConfig, load_config
     from evoslam.results import results_folder
-    from evoslam.run import check_ready, find_truth, write_results
+    from evoslam.run import check_ready
     from evoslam.run import run as run_log
+    from evoslam.truth import find_truth
+    from evoslam.write import write_results
 
     cfg = load_config(
         RunConfig,
