@@ -64,10 +64,13 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
         PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
     if cfg.pipeline == "path" and cfg.method not in ("odometry", "lbgaom"):  # grid fitness
         f = cfg.fitness  # one grid per individual scored at once: one per thread
-        if not np.any((r > 0) & (r < log.max_range)):  # raw odometry's map would score 0/0
+        rs = r[:, :: f.beam_stride]  # the beams the fitness uses, as it tells a return
+        hit = (rs > 0) & (rs < log.max_range) & (rs <= (f.hit_range or np.inf))
+        if not np.any(hit):  # raw odometry's map would score 0/0
             raise InputError(
-                "no laser returns (every reading is a no-return or invalid): the path "
-                "fitness has no map to score",
+                "no laser returns among the beams the fitness uses (every reading a "
+                "no-return, invalid, or beyond fitness.hit_range): the path fitness has no "
+                "map to score",
                 log.source,
             )
         check_extent(
