@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
-from evoslam.config.base import _Model, to_toml_dict
+from evoslam.config.base import _Model, flatten, to_toml_dict
 from evoslam.config.online import OnlineConfig
 from evoslam.config.path import (
     DEConfig,
@@ -181,20 +181,10 @@ def unused_settings(cfg: RunConfig, data: dict[str, Any]) -> list[str]:
     for sec, table in data.items():
         if not isinstance(table, dict) or not hasattr(cfg, sec):
             continue
-        default = _flat(to_toml_dict(type(getattr(cfg, sec))()))
+        default = flatten(to_toml_dict(type(getattr(cfg, sec))()))
         out += [
             f"{sec}.{k}"
-            for k, v in _flat(table).items()
+            for k, v in flatten(table).items()
             if not reads(cfg, f"{sec}.{k}", used) and default.get(k) != v
         ]
-    return out
-
-
-def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
     return out

@@ -130,21 +130,14 @@ def resample(
     row, or a NaN). The same draws as one :func:`resample_one` per row, in order: the
     uniform numbers of consecutive weighted rows are drawn in one call."""
     m, K = values.shape
-    with np.errstate(invalid="ignore"):  # a row with -inf or NaN: no weights, a uniform draw
+    with np.errstate(invalid="ignore", divide="ignore"):  # -inf or NaN: no weights
         scale = tau * values.std(axis=1) + floor
-    weighted = scale > 0
-    if weighted.all():  # the common case, in one pass
         w = np.exp((values - values.max(axis=1, keepdims=True)) / scale[:, None])
         cdf = np.cumsum(w / w.sum(axis=1, keepdims=True), axis=1)
         cdf /= cdf[:, -1:]
-        return np.minimum((cdf <= rng.random(m)[:, None]).sum(axis=1), K - 1)
     out = np.empty(m, dtype=np.intp)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.exp((values - values.max(axis=1, keepdims=True)) / scale[:, None])
-        cdf = np.cumsum(w / w.sum(axis=1, keepdims=True), axis=1)
-        cdf /= cdf[:, -1:]
     start = 0
-    for j in [*np.flatnonzero(~weighted), m]:
+    for j in [*np.flatnonzero(~(scale > 0)), m]:
         if j > start:  # rows start..j-1: one uniform number each, as rng.choice draws it
             u = rng.random(j - start)
             out[start:j] = np.minimum((cdf[start:j] <= u[:, None]).sum(axis=1), K - 1)
@@ -198,7 +191,9 @@ class HOMMutation:
     ) -> tuple[Array, FitnessResult, int]:
         n, G = children.shape
         K = self.n_mutation
-        if self.every_gene:  # the pose search: nothing to choose, so nothing drawn for it
+        # the pose search: nothing to choose, so nothing drawn for it, and none of the general
+        # path's indexing (measured 15 % of a pose search when it went through it)
+        if self.every_gene:
             assert self.proposal is None, "a proposal chooses genes: not with every_gene"
             sigma = spread(parent_rank, self.bounds, self.epsilon, self.sigma_min) * scale
             noise = rng.normal(size=(n, K, G)) * sigma[:, None, :]

@@ -42,6 +42,7 @@ import numpy as np
 from pydantic import BaseModel, ValidationError
 
 from evoslam.config import RunConfig, deep_update, describe, read_toml
+from evoslam.config.base import flatten
 from evoslam.errors import ConfigError
 
 # the sections of RunConfig (log, grid, fitness, ga, hom, ..., online, faults)
@@ -96,17 +97,6 @@ def canonical_key(key: str, where: str) -> str:
         if parts[-1] in model.model_fields:
             return key
     raise ConfigError(f"{where}: unknown setting {key!r}")
-
-
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
 
 
 def _nest(flat: dict[str, Any]) -> dict[str, Any]:
@@ -240,14 +230,14 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
         if key in data and not isinstance(data[key], str):
             raise ConfigError(f"{src}: {key} must be a string, not {data[key]!r}")
     base: dict[str, Any] = {}
-    for k, v in _flatten(data.get("base", {})).items():
+    for k, v in flatten(data.get("base", {})).items():
         if k in BASE_EXTRA:
             if not isinstance(v, BASE_EXTRA[k]):
                 raise ConfigError(f"{src}: base.{k} must be a {BASE_EXTRA[k].__name__}")
             base[k] = v
         else:
             base[canonical_key(k, f"{src}: base")] = v
-    varies_world = "world" in _flatten(data.get("grid", {})) or "world" in _flatten(
+    varies_world = "world" in flatten(data.get("grid", {})) or "world" in flatten(
         data.get("zip", {})
     )
     if ("world" in base or varies_world) == ("log" in base):
@@ -257,7 +247,7 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
     grids = {}
     for section in ("grid", "zip"):
         g: dict[str, list[Any]] = {}
-        for k, v in _flatten(data.get(section, {})).items():
+        for k, v in flatten(data.get(section, {})).items():
             ck = canonical_key(k, f"{src}: {section}")
             if not isinstance(v, list) or not v:
                 raise ConfigError(f"{src}: {section}.{k} must be a non-empty list of values")
