@@ -62,7 +62,7 @@ def main() -> None:
     a = ap.parse_args()
     sim = simulate(load_world(a.world), None, a.sim_seed)
     base = RunConfig(pipeline="path")
-    chrom = PathChromosome.from_odometry(sim.log.odom, base.ga)
+    chrom = PathChromosome.from_odometry(sim.log.odom, base.chromosome)
     fit = PathFitness(sim.log, base.fitness)
 
     def ate(path: np.ndarray) -> float:
@@ -74,7 +74,8 @@ def main() -> None:
         run = RunConfig(
             pipeline="path",
             method=method,
-            ga={"generations": 100000, "max_evaluations": a.evaluations},
+            ga={"generations": 100000},
+            budget={"max_evaluations": a.evaluations},
         )
         for seed in range(a.first_seed, a.first_seed + a.seeds):
             res = optimise(run, chrom, fit, np.random.default_rng(seed))

@@ -114,12 +114,8 @@ def equal_time(seeds: int, evaluations: int) -> None:
                     pipeline="path",
                     method=method,
                     seed=seed,
-                    ga={
-                        "generations": 100000,
-                        "max_evaluations": n,
-                        "population": pop,
-                        "track_truth": True,
-                    },
+                    ga={"generations": 100000, "population": pop, "track_truth": True},
+                    budget={"max_evaluations": n},
                 )
                 out[method] = estimate(sim.log, cfg, truth=truth)[2]
             t = out["ga"][-1]["wall_s"]

@@ -23,7 +23,7 @@ import time
 import numpy as np
 from skimage.draw import line
 
-from evoslam.config import FitnessConfig, GAConfig
+from evoslam.config import ChromosomeConfig, FitnessConfig, GAConfig
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.ga import run_ga
 from evoslam.fitness import PathFitness, beam_points
@@ -138,7 +138,7 @@ def accuracy(seeds: int, generations: int) -> None:
             return trajectory_error(log.times, path, log.times, truth)[0]["ate_rmse"]
 
         cfg = GAConfig(generations=generations)
-        chrom = PathChromosome.from_odometry(log.odom, cfg)
+        chrom = PathChromosome.from_odometry(log.odom, ChromosomeConfig())
         out = {"odom": ate(log.odom)}
         for layer in (2, 1):
             f = PathFitness(log, FitnessConfig(layer=layer))

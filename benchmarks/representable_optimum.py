@@ -37,7 +37,7 @@ def main() -> None:
     a = ap.parse_args()
     sim = simulate(load_world(a.world), None, a.sim_seed)
     cfg = RunConfig(pipeline="path", method="ga")
-    chrom = PathChromosome.from_odometry(sim.log.odom, cfg.ga)
+    chrom = PathChromosome.from_odometry(sim.log.odom, cfg.chromosome)
     genes = chrom.genes_of(sim.truth)
     outside = np.abs(genes) > chrom.bounds
     fit = PathFitness(sim.log, cfg.fitness)
@@ -67,7 +67,8 @@ def main() -> None:
         run = RunConfig(
             pipeline="path",
             method=method,
-            ga={"generations": 100000, "max_evaluations": a.evaluations},
+            ga={"generations": 100000},
+            budget={"max_evaluations": a.evaluations},
         )
         for seed in range(1, a.seeds + 1):
             row = []

@@ -81,7 +81,7 @@ def one(case: Case, seed: int, judged: bool) -> dict[str, Any]:
     t0 = time.perf_counter()
     out = run(sim.log, cfg, truth)
     wall = time.perf_counter() - t0
-    m = out.metrics
+    m = out.metrics.to_dict()
     est, tru = out.poses, sim.truth
     step = geometry.relative(est[:-1], est[1:]) - geometry.relative(tru[:-1], tru[1:])
     seen = faults.inject(sim.log, cfg.faults, seed)[0]  # the odometry the run saw

@@ -50,7 +50,7 @@ def test_near_anchors_are_brought_up_to_date_and_far_ones_in_turn():
         ids, cursor = candidates(subs, est, here, n, oc, cursor)
         pulls = est.pulled[-1]
         # every anchor whose known estimate lies within twice the radius is pulled
-        near = {j for j in range(n) if abs(est.known[j, 0] - 0.5) <= 2 * oc.loop_radius}
+        near = {j for j in range(n) if abs(est.known[j, 0] - 0.5) <= 2 * oc.loop.radius}
         assert near <= pulls | {100}
         assert len(pulls - near) <= SWEEP  # and at most SWEEP others
         if 100 in ids and found_at is None:

@@ -62,7 +62,7 @@ def test_config_files_that_are_folders_or_not_text(cli, tmp_path):
     bad.write_bytes(b"[grid]\nresolution = 0.05 # \xff\n")
     clean_error(cli("run", log(tmp_path), "--config", bad), f"{bad}:2", "UTF-8")
     inf = tmp_path / "inf.toml"
-    inf.write_text("[online]\nmax_interval = inf\n")
+    inf.write_text("[online.motion]\nmax_interval = inf\n")
     clean_error(cli("run", log(tmp_path), "--config", inf), "max_interval")
 
 
@@ -234,12 +234,12 @@ def test_map_yaml_values_are_checked(tmp_path, line, needle):
         (("--resolution", "1e-4"), "--resolution"),
         (("--resolution", "1e-6"), "--resolution"),
         (("--config", "margin.toml"), "margin 1e+07"),
-        (("--config", "field.toml"), "field_resolution"),
+        (("--config", "field.toml"), "online.submap.resolution"),
     ],
 )
 def test_grids_are_checked_against_memory_before_the_run(cli, tmp_path, args, needle):
     (tmp_path / "margin.toml").write_text("[grid]\nmargin = 1e7\n")
-    (tmp_path / "field.toml").write_text("[online]\nfield_resolution = 1e-4\n")
+    (tmp_path / "field.toml").write_text("[online.submap]\nresolution = 1e-4\n")
     out = tmp_path / "R"
     r = cli("run", log(tmp_path), "--out", out, *args, cwd=tmp_path)
     clean_error(r, needle, "memory available")
@@ -373,9 +373,9 @@ def test_experiment_workers_die_with_a_killed_parent(tmp_path):
         ("[grid]\nmargin = 1" + "0" * 400 + "\n", "401 digits"),
         ('[fitness]\nresolution = "1e-300"\n', "plausible range"),
         ('[ga]\npopulation = "1_80"\n', "is not a number"),
-        ("[online]\nodom_noise = [true, 0.1, 0.02, 0.1]\n", "true is not a number"),
+        ("[online.motion]\nodom_noise = [true, 0.1, 0.02, 0.1]\n", "true is not a number"),
         ("[fitness]\nresolution = 1e-5\n", "fitness grids"),
-        ("[ga]\nsegment_length = 1e-8\n", "segment_length"),
+        ("[chromosome]\nsegment_length = 1e-8\n", "segment_length"),
     ],
 )
 def test_settings_that_would_overflow_or_exhaust_memory(cli, tmp_path, toml, needle):
@@ -468,10 +468,10 @@ def test_path_optimiser_flags_on_the_online_pipeline_are_refused(cli, tmp_path, 
 def test_config_file_settings_the_run_does_not_read_are_refused(cli, tmp_path):
     src = log(tmp_path)
     bad = tmp_path / "bad.toml"
-    bad.write_text("[ga]\ngenerations = 5\n[online]\nmin_travel = 0.3\n")
+    bad.write_text("[ga]\ngenerations = 5\n[online.motion]\nmin_travel = 0.3\n")
     r = cli("run", src, "--config", bad, "--out", tmp_path / "R")
     clean_error(r, f"{bad}: ga.generations", "the online pipeline does not use")
-    assert "online.min_travel" not in r.stderr and not (tmp_path / "R").exists()
+    assert "online.motion.min_travel" not in r.stderr and not (tmp_path / "R").exists()
     # on the path pipeline the online section is the one ignored, and HOM's flags with ga
     bad.write_text("pipeline = 'path'\nmethod = 'ga'\n[online.search]\nepsilon = 0.1\n")
     clean_error(
@@ -525,8 +525,8 @@ def test_config_file_settings_the_run_does_not_read_are_refused(cli, tmp_path):
     # (the budget counts it)
     de = _toml(
         tmp_path,
-        "[ga]\ninit_spread = 0.3\nelitism = 2\ngenerations = 2\n"
-        "segment_length = 0.5\npopulation = 6\n",
+        "[ga]\ninit_spread = 0.3\nelitism = 2\ngenerations = 2\npopulation = 6\n"
+        "[chromosome]\nsegment_length = 0.5\n",
     )
     r = cli(
         "run",
@@ -543,7 +543,7 @@ def test_config_file_settings_the_run_does_not_read_are_refused(cli, tmp_path):
     assert r.returncode == 0, r.stderr
     # a results folder's own config.toml holds every section, and runs again as it is
     good = tmp_path / "good.toml"
-    good.write_text("[online]\nmin_travel = 0.3\n")
+    good.write_text("[online.motion]\nmin_travel = 0.3\n")
     assert cli("run", src, "--config", good, "--out", tmp_path / "A").returncode == 0
     r = cli("run", src, "--config", tmp_path / "A" / "config.toml", "--out", tmp_path / "B")
     assert r.returncode == 0, r.stderr

@@ -119,7 +119,7 @@ def test_store_resumes_without_duplicates_and_records_failures(tmp_path):
     assert "Failed runs (2)" in md and "too short for two segments" in md
     csv = (tmp_path / "R" / "small" / "runs.csv").read_text().splitlines()
     assert csv[0] == (
-        "test,run,seed,ga.segment_length,best_fitness,evaluations,ate,map_iou,wall_s,status"
+        "test,run,seed,chromosome.segment_length,best_fitness,evaluations,ate,map_iou,wall_s,status"
     )
     assert sum(line.endswith(",error") for line in csv) == 2
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from evoslam.config import (
+    ChromosomeConfig,
     DEConfig,
     ESConfig,
     FitnessConfig,
@@ -40,8 +41,8 @@ class Counting:
 @pytest.fixture(scope="module")
 def room():
     sim = simulate(load_world("room"), None, 1)
-    cfg = GAConfig(segment_length=1.0, population=12, generations=6)
-    chrom = PathChromosome.from_odometry(sim.log.odom, cfg)
+    cfg = GAConfig(population=12, generations=6)
+    chrom = PathChromosome.from_odometry(sim.log.odom, ChromosomeConfig(segment_length=1.0))
     return cfg, chrom, PathFitness(sim.log, FitnessConfig(layer=2))
 
 
@@ -160,17 +161,16 @@ def test_hom_mutation_with_parent_never_worsens_a_child(room):
 @pytest.mark.parametrize("method", ["rmhc", "pf", "de", "es"])
 def test_baselines_respect_budget_count_honestly_and_improve(room, method):
     _, chrom, f = room
-    cfg = GAConfig(segment_length=1.0, population=10, max_evaluations=300)
     fit = Counting(f)
     rng = np.random.default_rng(4)
     if method == "rmhc":
-        res = run_rmhc(chrom, fit, cfg, RMHCConfig(), rng)
+        res = run_rmhc(chrom, fit, 300, RMHCConfig(), rng)
     elif method == "pf":
-        res = run_pf(chrom, fit, cfg, PFConfig(), rng)
+        res = run_pf(chrom, fit, 300, PFConfig(), rng)
     elif method == "de":
-        res = run_de(chrom, fit, cfg, DEConfig(), rng)
+        res = run_de(chrom, fit, 300, GAConfig(population=10), DEConfig(), rng)
     else:
-        res = run_es(chrom, fit, cfg, ESConfig(offspring=10), rng)
+        res = run_es(chrom, fit, 300, ESConfig(offspring=10), rng)
     assert res.evaluations == fit.rows == res.history[-1]["evaluations"]
     assert res.evaluations <= 300 + 10
     raw = f(chrom.decode(np.zeros(chrom.n_genes))).values[0]
@@ -199,8 +199,7 @@ def test_es_converges_on_a_sphere_and_is_deterministic():
     def sphere(paths):
         return FitnessResult(-np.sum(((paths[:, 0] - target) / bounds) ** 2, axis=1), {})
 
-    cfg = GAConfig(max_evaluations=8000)
-    runs = [run_es(chrom, sphere, cfg, ESConfig(), np.random.default_rng(3)) for _ in range(2)]
+    runs = [run_es(chrom, sphere, 8000, ESConfig(), np.random.default_rng(3)) for _ in range(2)]
     np.testing.assert_array_equal(runs[0].genes, runs[1].genes)
     start = -sphere(np.zeros((1, 1, 120))).values[0]
     assert -runs[0].best["fitness"] < 1e-5 * start
@@ -228,14 +227,13 @@ def test_drift_particles_move_one_window_by_one_offset_per_gene_kind():
 
 def test_hom_mean_search_counts_every_path_is_deterministic_and_improves(room):
     _, chrom, f = room
-    cfg = GAConfig(segment_length=1.0, max_evaluations=600)
     runs = []
     for _ in range(2):
         fit = Counting(f)
         runs.append(
             (
                 run_hom_mean(
-                    chrom, fit, cfg, HOMConfig(), ESConfig(offspring=10), np.random.default_rng(8)
+                    chrom, fit, 600, HOMConfig(), ESConfig(offspring=10), np.random.default_rng(8)
                 ),
                 fit.rows,
             )
@@ -264,7 +262,7 @@ def test_es_learns_per_gene_scales_on_an_ellipsoid():
     res = run_es(
         _Identity(bounds),
         ellipsoid,
-        GAConfig(max_evaluations=6000),
+        6000,
         ESConfig(),
         np.random.default_rng(1),
     )

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from evoslam import geometry, metrics
-from evoslam.config import OnlineConfig, RunConfig
+from evoslam.config import OnlineConfig, RunConfig, SubmapConfig
 from evoslam.io import read_log
 from evoslam.io.carmen_writer import write_carmen
 from evoslam.io.trajectory import read_tum
@@ -37,7 +37,7 @@ def straight_log(n: int, step: float, turn: float = 0.0, dt: float = 0.1) -> Log
 
 
 def test_motion_filter_travel_turn_and_time():
-    cfg = OnlineConfig(min_travel=0.2, min_turn=0.1, max_interval=10.0)
+    cfg = OnlineConfig(motion={"min_travel": 0.2, "min_turn": 0.1, "max_interval": 10.0})
     lg = straight_log(41, 0.0501)
     idx = motion_filter(lg.odom, lg.times, np.ones(41, bool), cfg)
     assert list(idx) == list(range(0, 41, 4))  # every 0.2 m
@@ -67,7 +67,7 @@ def test_interpolation_gives_a_pose_per_scan():
 def test_matcher_recovers_a_known_offset():
     log, truth = loops_world()
     oc = OnlineConfig()
-    sm = Submap.start(0, truth[0], 40.0, 0.05, 0.1)
+    sm = Submap.start(0, truth[0], SubmapConfig(size=40.0, resolution=0.05, field_sigma=0.1))
     for i in range(0, 10):  # a few scans at their true poses
         ends, hit = beam_ends(log, i, 0.1, 30.0)
         sm.insert(i, truth[i], ends, hit)
@@ -135,7 +135,7 @@ def test_bad_input_is_counted_and_every_scan_gets_a_pose():
     }
     poses, info = run_online(lg, RunConfig())
     assert poses.shape == (300, 3) and np.isfinite(poses).all()
-    assert len(info["warnings"]) == 3
+    assert len(info.warnings) == 3
     step = np.hypot(*np.diff(poses[:, :2], axis=0).T)
     assert step.max() < 1.0  # the jump is not in the result
 
@@ -208,7 +208,7 @@ def test_online_end_to_end_on_the_loops_world():
     poses, info = run_online(log, RunConfig(seed=1))
     m, _ = metrics.trajectory_error(log.times, poses, log.times, truth)
     raw, _ = metrics.trajectory_error(log.times, log.odom, log.times, truth)
-    assert info["loops_accepted"] >= 1
+    assert info.loops_accepted >= 1
     assert m["ate_rmse"] < 0.1 * raw["ate_rmse"]
     assert m["ate_rmse"] < 0.25  # measured 0.08 (raw odometry 5.5)
 
@@ -229,7 +229,7 @@ def test_same_result_from_carmen_and_a_converted_bag(cli, tmp_path):
     # ... and the runs are equally good: a last-bit difference may flip one decision of the
     # search early (the run is chaotic in that sense), never the quality of the map
     settings = tmp_path / "settings.toml"
-    settings.write_text("[online]\nfinal_rounds = 0\nsmooth = false\n")
+    settings.write_text("[online.final]\nrounds = 0\n[online.smooth]\nenabled = false\n")
     errors = {}
     for method in ("odometry", "hom"):
         outs = []
@@ -251,4 +251,4 @@ def test_same_result_from_carmen_and_a_converted_bag(cli, tmp_path):
     m = json.loads((tmp_path / "A-hom" / "metrics.json").read_text())
     assert m["pipeline"] == "online" and m["method"] == "hom" and m["processed_scans"] > 0
     used = tomllib.loads((tmp_path / "A-hom" / "config.toml").read_text())
-    assert used["online"]["final_rounds"] == 0  # the settings file took effect
+    assert used["online"]["final"]["rounds"] == 0  # the settings file took effect

@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from evoslam.config import GAConfig
+from evoslam.config import ChromosomeConfig, GAConfig
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.ga import run_ga
 from evoslam.evolve.operators import crossover, fixed_mutation, tournament
@@ -57,7 +57,7 @@ def test_mutation_respects_bounds_and_rate():
 def _toy(seed_target=0):
     """A chromosome over a straight path and a fitness peaked at known genes."""
     odom = np.stack([np.linspace(0, 20, 101), np.zeros(101), np.zeros(101)], -1)
-    chrom = PathChromosome.from_odometry(odom, GAConfig(segment_length=2.0))
+    chrom = PathChromosome.from_odometry(odom, ChromosomeConfig(segment_length=2.0))
     target = np.random.default_rng(seed_target).uniform(-1, 1, chrom.n_genes) * chrom.bounds
 
     def fitness(paths):
@@ -71,7 +71,7 @@ def _toy(seed_target=0):
 
 def test_elitism_never_loses_the_best_and_history_counts():
     chrom, fitness = _toy()
-    cfg = GAConfig(population=12, generations=15, elitism=1, segment_length=2.0)
+    cfg = GAConfig(population=12, generations=15, elitism=1)
     res = run_ga(chrom, fitness, cfg, np.random.default_rng(5))
     best = [h["best"] for h in res.history]
     assert all(b >= a for a, b in itertools.pairwise(best))
@@ -97,7 +97,7 @@ def test_decode_zero_genes_is_odometry_and_genes_act():
     from evoslam import geometry
 
     odom = geometry.integrate(np.array([555.0, -3.0, 0.4]), steps)
-    chrom = PathChromosome.from_odometry(odom, GAConfig(segment_length=1.0))
+    chrom = PathChromosome.from_odometry(odom, ChromosomeConfig(segment_length=1.0))
     np.testing.assert_allclose(chrom.decode(np.zeros(chrom.n_genes))[0], odom, atol=1e-9)
     genes = np.zeros(chrom.n_genes)
     genes[0::2] = 0.03  # every segment 3 % longer
@@ -119,7 +119,7 @@ def test_decode_is_the_integral_of_the_corrected_increments():
     rng = np.random.default_rng(5)
     steps = np.c_[rng.uniform(0.05, 0.2, 300), rng.normal(0, 0.01, 300), rng.normal(0, 0.1, 300)]
     odom = geometry.integrate(np.array([2.0, 1.0, 3.0]), steps)
-    chrom = PathChromosome.from_odometry(odom, GAConfig(segment_length=1.5))
+    chrom = PathChromosome.from_odometry(odom, ChromosomeConfig(segment_length=1.5))
     chrom.start = np.array([2.0, 1.0, 3.0 + 4 * np.pi])  # an unwrapped start heading
     genes = rng.uniform(-1, 1, (7, chrom.n_genes)) * chrom.bounds
     scale = 1.0 + genes[:, 0::2][:, chrom.segment]
@@ -138,7 +138,7 @@ def test_genes_of_a_decoded_path_are_its_genes():
     rng = np.random.default_rng(6)
     steps = np.c_[rng.uniform(0.05, 0.2, 300), rng.normal(0, 0.01, 300), rng.normal(0, 0.1, 300)]
     odom = geometry.integrate(np.array([-4.0, 7.0, 2.5]), steps)
-    chrom = PathChromosome.from_odometry(odom, GAConfig(segment_length=1.5))
+    chrom = PathChromosome.from_odometry(odom, ChromosomeConfig(segment_length=1.5))
     genes = rng.uniform(-3, 3, chrom.n_genes) * chrom.bounds
     np.testing.assert_allclose(chrom.genes_of(chrom.decode(genes)[0]), genes, atol=1e-9)
     np.testing.assert_allclose(chrom.genes_of(odom), 0.0, atol=1e-9)
@@ -146,7 +146,7 @@ def test_genes_of_a_decoded_path_are_its_genes():
 
 def test_an_initial_population_hook_replaces_the_random_start():
     chrom, fitness = _toy()
-    cfg = GAConfig(population=8, generations=1, segment_length=2.0)
+    cfg = GAConfig(population=8, generations=1)
     start = np.tile(chrom.bounds * 0.3, (8, 1))
 
     def initial(ch, size, spread, rng):

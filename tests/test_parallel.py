@@ -130,11 +130,12 @@ def test_threads_flag(cli, tmp_path):
 
 
 def test_a_finished_submap_packs_small_and_unpacks_to_its_fields():
+    from evoslam.config import SubmapConfig
     from evoslam.online.store import Packed, SubmapStore
     from evoslam.online.submap import Submap
 
     rng = np.random.default_rng(3)
-    sm = Submap.start(0, np.zeros(3), 20.0, 0.05, 0.1)
+    sm = Submap.start(0, np.zeros(3), SubmapConfig(size=20.0, resolution=0.05, field_sigma=0.1))
     a = np.linspace(-np.pi / 2, np.pi / 2, 181)
     for k in range(6):
         r = 3.0 + 0.02 * rng.standard_normal(181)
@@ -167,11 +168,11 @@ DEAD_BACK = """
 import os, signal, sys, threading, time
 import numpy as np
 from evoslam import parallel
-from evoslam.config import RunConfig
+from evoslam.config import RunConfig, SubmapConfig
 from evoslam.online import back as bk
 from evoslam.online import forked
 from evoslam.online.submap import Submap
-sm = Submap.start(0, np.zeros(3), 40.0, 0.05, 0.1)
+sm = Submap.start(0, np.zeros(3), SubmapConfig(size=40.0, resolution=0.05, field_sigma=0.1))
 a = np.linspace(-1.5, 1.5, 181)
 sm.insert(0, np.zeros(3), np.stack([3 * np.cos(a), 3 * np.sin(a)], -1), np.ones(181, bool))
 sm.finish(0.3)

@@ -181,11 +181,14 @@ def test_lbgaom_gets_a_larger_population_and_budget_unless_they_are_set():
     from evoslam.config import LBGAOM_EVALUATIONS, LBGAOM_POPULATION, RunConfig, to_toml_dict
 
     cfg = RunConfig(pipeline="path", method="lbgaom")
-    assert (cfg.ga.population, cfg.ga.max_evaluations) == (LBGAOM_POPULATION, LBGAOM_EVALUATIONS)
+    assert (cfg.ga.population, cfg.budget.max_evaluations) == (
+        LBGAOM_POPULATION,
+        LBGAOM_EVALUATIONS,
+    )
     again = RunConfig.model_validate(to_toml_dict(cfg))  # a saved config.toml reproduces it
-    assert again.ga == cfg.ga
+    assert again.ga == cfg.ga and again.budget == cfg.budget
     mine = RunConfig(pipeline="path", method="lbgaom", ga={"population": 40, "generations": 80})
-    assert (mine.ga.population, mine.ga.generations, mine.ga.max_evaluations) == (40, 80, None)
+    assert (mine.ga.population, mine.ga.generations, mine.budget.max_evaluations) == (40, 80, None)
     assert RunConfig(pipeline="path", method="ga").ga.population == 40  # other methods: as set
     assert RunConfig(method="lbgaom").ga.population == 40  # the online front-end: untouched
 

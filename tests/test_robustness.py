@@ -16,6 +16,7 @@ import pytest
 
 from evoslam import faults, geometry, metrics
 from evoslam.config import UNJUDGED, FaultConfig, RunConfig
+from evoslam.config.base import flatten
 from evoslam.io.carmen_writer import write_carmen
 from evoslam.io.trajectory import Trajectory
 from evoslam.online.graph import PoseGraph
@@ -34,14 +35,21 @@ def world(name: str, seed: int = 1):
 
 @cache
 def result(name: str, faults_: tuple = (), online: tuple = (), seed: int = 1) -> dict:
-    """metrics.json of a run (defaults, run seed ``seed``) on a simulated world (simulation
-    seed 1), with its truth."""
+    """metrics.json of a run (defaults but ``online``'s (``section.key``, value) pairs, run
+    seed ``seed``) on a simulated world (simulation seed 1), with its truth."""
     sim = world(name)
-    cfg = RunConfig(seed=seed, faults=dict(faults_), online=dict(online))
+    sections: dict = {}  # the dotted online keys as tables (a tuple, to be cached)
+    for key, value in online:
+        sec, name = key.split(".")
+        sections.setdefault(sec, {})[name] = value
+    cfg = RunConfig(seed=seed, faults=dict(faults_), online=sections)
     out = run(sim.log, cfg, Truth(Trajectory(sim.log.times, sim.truth)))
     est, tru = out.poses, sim.truth
     step = geometry.relative(est[:-1], est[1:]) - geometry.relative(tru[:-1], tru[1:])
-    return {**out.metrics, "max_step_error": float(np.hypot(step[:, 0], step[:, 1]).max())}
+    return {
+        **out.metrics.to_dict(),
+        "max_step_error": float(np.hypot(step[:, 0], step[:, 1]).max()),
+    }
 
 
 def odometry_ate(name: str) -> float:
@@ -51,7 +59,7 @@ def odometry_ate(name: str) -> float:
     ]
 
 
-UNJ = tuple(UNJUDGED.items())
+UNJ = tuple(flatten(UNJUDGED).items())
 # the tests on the building world share its runs: one test worker for all of them
 BUILDING = pytest.mark.xdist_group("building")
 
@@ -88,7 +96,7 @@ def test_false_loop_closures_are_kept_out():
     assert f["false_loops_injected"] >= 20 and f["false_loops_accepted"] == 0  # 0 of 34
     assert m["truth"]["ate_rmse"] <= 1.1 * base
     # the same false closures without verification bend the map
-    open_gate = result("building", (("false_loops", 0.2),), (("loop_check", False),))
+    open_gate = result("building", (("false_loops", 0.2),), (("loop.check", False),))
     assert open_gate["faults"]["false_loops_accepted"] > 10
     assert open_gate["truth"]["ate_rmse"] > 1.0  # measured 10.3 m
 
@@ -143,7 +151,8 @@ def test_faults_do_not_change_the_methods_random_choices():
     sim = world("room")
     plain = run(sim.log, RunConfig(seed=3))
     armed = run(sim.log, RunConfig(seed=3, faults={"false_loops": 0.5}))
-    assert armed.metrics["faults"]["false_loops_injected"] == 0
+    assert armed.metrics.faults is not None
+    assert armed.metrics.faults["false_loops_injected"] == 0
     np.testing.assert_array_equal(plain.poses, armed.poses)
     assert faults.streams(5)[2].random() != np.random.default_rng(5).random()
 

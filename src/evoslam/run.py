@@ -26,6 +26,7 @@ from evoslam.io.mapfile import MapImage
 from evoslam.io.trajectory import Trajectory
 from evoslam.limits import COUNTS, FIELD, FIELD_PLAIN, check_extent, check_grid
 from evoslam.log import Log
+from evoslam.outcome import OnlineRun, PathSearch, RunMetrics
 from evoslam.truth import Truth, truth_metrics
 
 Array = NDArray[np.float64]
@@ -33,9 +34,12 @@ Array = NDArray[np.float64]
 
 @dataclass
 class RunOutput:
+    """A run's result: every scan's pose, the map, the metrics, raw odometry's map (a
+    picture, or scored against a true map) and the path search's history per generation."""
+
     poses: Array
     image: MapImage
-    metrics: dict[str, Any]
+    metrics: RunMetrics
     raw_image: MapImage | None = None
     history: list[dict[str, Any]] = field(default_factory=list)
 
@@ -61,7 +65,7 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
     )
     if cfg.pipeline == "path" and cfg.method != "odometry":
         log.check_time_order("the path pipeline's optimisers")
-        PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
+        PathChromosome.from_odometry(log.odom, cfg.chromosome, log.source)
     if cfg.pipeline == "path" and cfg.method not in ("odometry", "lbgaom"):  # grid fitness
         f = cfg.fitness  # one grid per individual scored at once: one per thread
         rs = r[:, :: f.beam_stride]  # the beams the fitness uses, as it tells a return
@@ -83,30 +87,31 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
         )
     if cfg.pipeline == "online" and cfg.method != "odometry":
         oc = cfg.online
-        n = oc.submap_size / oc.field_resolution
+        n = oc.submap.size / oc.submap.resolution
         check_grid(
             (n, n),
-            f"a submap of {oc.submap_size:g} m at online.field_resolution "
-            f"{oc.field_resolution:g} m",
+            f"a submap of {oc.submap.size:g} m at online.submap.resolution "
+            f"{oc.submap.resolution:g} m",
             3 * 12,
         )  # up to 3 active: field, counts
         check_extent(
             xy,
-            min(reach, oc.scan_max_range + 1.0),
+            min(reach, oc.scan.max_range + 1.0),
             1.0,
-            oc.field_resolution,
-            f"{log.source}: the final field at online.field_resolution {oc.field_resolution:g} m",
-            FIELD if oc.final_centroids else FIELD_PLAIN,
+            oc.submap.resolution,
+            f"{log.source}: the final field at online.submap.resolution {oc.submap.resolution:g} m",
+            FIELD if oc.final.centroids else FIELD_PLAIN,
         )
 
 
 def estimate(
     log: Log, cfg: RunConfig, progress: Progress | None = None, truth: Trajectory | None = None
-) -> tuple[Array, dict[str, Any], list[dict[str, Any]]]:
+) -> tuple[Array, OnlineRun | PathSearch | None, list[dict[str, Any]]]:
     """The path of the chosen method (raw odometry is the baseline every optimiser must beat).
 
-    Returns the path, method-specific metrics and the per-generation history (with the
-    best path's ATE and the wall time when ``cfg.ga.track_truth`` and ``truth`` are given).
+    Returns the path, what the pipeline did (None: raw odometry on the path pipeline) and the
+    per-generation history (with the best path's ATE and the wall time when
+    ``cfg.ga.track_truth`` and ``truth`` are given).
     """
     if cfg.pipeline == "online":
         from evoslam.online.pipeline import run_online
@@ -134,8 +139,12 @@ def run(
     if faults.active(cfg.faults):
         log, injected = faults.inject(log, cfg.faults, cfg.seed)
     poses, info, history = estimate(log, cfg, progress, truth.trajectory if truth else None)
-    if injected or "faults" in info:
-        info["faults"] = {**to_toml_dict(cfg.faults), **injected, **info.get("faults", {})}
+    met = info.faults if isinstance(info, OnlineRun) else None  # what false loops met
+    fault_report = (
+        {**to_toml_dict(cfg.faults), **injected, **(met or {})}
+        if injected or met is not None
+        else None
+    )
     t_est = time.perf_counter() - t0
     image = OccupancyGrid.from_log(log, poses, cfg.grid).to_image(cfg.grid)
     raw_image = None
@@ -147,25 +156,27 @@ def run(
             else cfg.grid.model_copy(update={"beam_stride": max(2, cfg.grid.beam_stride)})
         )
         raw_image = OccupancyGrid.from_log(log, log.odom, raw_grid).to_image(raw_grid)
-    m: dict[str, Any] = {
-        "method": cfg.method,
-        "pipeline": cfg.pipeline,
-        "log": log.source,
-        "scans": len(log),
-        "beams": log.n_beams,
-        "poses": len(poses),
-        "log_duration_s": log.duration,
-        "estimate_s": t_est,
-        "threads": used,
-        "wall_s": time.perf_counter() - t0,
-        "map_cells": list(image.data.shape),
-        "map_occupied_cells": int(np.count_nonzero(image.occupied)),
-        **info,
-    }
+    m = RunMetrics(
+        method=cfg.method,
+        pipeline=cfg.pipeline,
+        log=log.source,
+        scans=len(log),
+        beams=log.n_beams,
+        poses=len(poses),
+        log_duration_s=log.duration,
+        estimate_s=t_est,
+        threads=used,
+        wall_s=time.perf_counter() - t0,
+        map_cells=list(image.data.shape),
+        map_occupied_cells=int(np.count_nonzero(image.occupied)),
+        peak_memory_mb=0.0,
+        search=info,
+        faults=fault_report,
+    )
     if truth:
-        m["truth"] = truth_metrics(log.times, poses, image, truth)
+        m.truth = truth_metrics(log.times, poses, image, truth, files=True)
         if raw_image is not None:
-            m["truth_odometry"] = truth_metrics(log.times, log.odom, raw_image, truth)
-        m["truth"]["files"] = truth.files
-    m["peak_memory_mb"] = peak_memory_mb(float(info.get("worker_memory_mb", 0.0)))
+            m.truth_odometry = truth_metrics(log.times, log.odom, raw_image, truth)
+    worker = info.worker_memory_mb if isinstance(info, OnlineRun) else 0.0
+    m.peak_memory_mb = peak_memory_mb(worker)
     return RunOutput(poses, image, m, raw_image, history)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -13,6 +12,7 @@ from numpy.typing import NDArray
 from evoslam import metrics
 from evoslam.io.mapfile import MapImage, read_map
 from evoslam.io.trajectory import Trajectory, read_tum
+from evoslam.outcome import MapQuality, TrajectoryError, TruthMetrics
 from evoslam.simulate import TRUTH_MAP, TRUTH_TRAJECTORY
 
 Array = NDArray[np.float64]
@@ -48,17 +48,20 @@ def find_truth(
     return out
 
 
-def truth_metrics(times: Array, poses: Array, image: MapImage, truth: Truth) -> dict[str, Any]:
-    """ATE/RPE against the true trajectory and map quality against the true map."""
-    out: dict[str, Any] = {}
+def truth_metrics(
+    times: Array, poses: Array, image: MapImage, truth: Truth, files: bool = False
+) -> TruthMetrics:
+    """ATE/RPE against the true trajectory and map quality against the true map (and the
+    truth's files, with ``files``)."""
+    out = TruthMetrics(files=dict(truth.files) if files else None)
     align = None
     if truth.trajectory is not None:
         m, align = metrics.trajectory_error(
             times, poses, truth.trajectory.times, truth.trajectory.poses
         )
-        out.update(m)
+        out.trajectory = TrajectoryError(**m)
     if truth.map is not None:
-        out.update(metrics.map_quality(image, truth.map, align))
+        out.map = MapQuality(**metrics.map_quality(image, truth.map, align))
     return out
 
 

@@ -52,7 +52,7 @@ def write_results(
             title=f"{name} — {cfg.method}, "
             + ("lines" if cfg.method == "lbgaom" else f"Layer {cfg.fitness.layer}"),
         )
-    write_json(folder / "metrics.json", out.metrics)
+    write_json(folder / "metrics.json", out.metrics.to_dict())
     write_toml(folder / "config.toml", to_toml_dict(cfg))
 
 

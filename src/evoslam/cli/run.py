@@ -33,6 +33,7 @@ from evoslam.cli.common import (
     stage,
 )
 from evoslam.errors import ConfigError
+from evoslam.outcome import RunMetrics
 
 
 def run(
@@ -124,9 +125,9 @@ def run(
                 "p_mutation": p_mutation,
                 "q": q,
                 "crossover": crossover,
-                "segment_length": segment_length,
-                "max_evaluations": max_evaluations,
             },
+            "chromosome": {"segment_length": segment_length},
+            "budget": {"max_evaluations": max_evaluations},
             "hom": {"epsilon": epsilon, "n_mutation": n_mutation},
             "lbgaom": {"mutation": mutation},
             "log": log_options(beams, laser, max_range, scan_topic, odom_topic),
@@ -143,8 +144,8 @@ def run(
             "p-mutation": ("ga.p_mutation", p_mutation),
             "q": ("ga.q", q),
             "crossover": ("ga.crossover", crossover),
-            "segment-length": ("ga.segment_length", segment_length),
-            "max-evaluations": ("ga.max_evaluations", max_evaluations),
+            "segment-length": ("chromosome.segment_length", segment_length),
+            "max-evaluations": ("budget.max_evaluations", max_evaluations),
             "epsilon": ("hom.epsilon", epsilon),
             "n-mutation": ("hom.n_mutation", n_mutation),
             "mutation": ("lbgaom.mutation", mutation),
@@ -160,7 +161,7 @@ def run(
         with stage("writing results"):
             write_results(folder, lg, res, cfg, gt)
     final = out if out is not None else Path("results/latest").resolve()
-    for w in res.metrics.get("warnings", []):
+    for w in res.metrics.warnings:
         err_console.print(f"warning: {escape(w)}")
     _print_run_summary(res.metrics)
     out_console.print(f"results: {final}")
@@ -188,8 +189,8 @@ def _check_used(cfg: Any, config: Path | None, flags: dict[str, tuple[str, objec
         else "the online pipeline"
     )
     where = (
-        "; the online search is set in --config FILE ([online] front_population, "
-        "front_generations, loop_population, loop_generations, [online.search])"
+        "; the online search is set in --config FILE ([online.front] population, "
+        "generations, [online.loop] population, generations, [online.search])"
         if cfg.pipeline == "online"
         else ""
     )
@@ -213,8 +214,6 @@ def generation_progress(cfg: Any) -> Iterator[Any]:
         with online_progress() as update:
             yield update
         return
-    from evoslam.evolve.baselines import budget_of
-
     with Progress(
         TextColumn("{task.description}"),
         BarColumn(),
@@ -225,7 +224,7 @@ def generation_progress(cfg: Any) -> Iterator[Any]:
         console=err_console,
         transient=True,
     ) as prog:
-        budget = budget_of(cfg.ga)
+        budget = cfg.evaluations()
         task = prog.add_task(
             f"{cfg.method} ({'lines' if cfg.method == 'lbgaom' else f'Layer {cfg.fitness.layer}'}),"
             " evaluations",
@@ -266,37 +265,34 @@ def online_progress() -> Iterator[Any]:
         yield update
 
 
-def _print_run_summary(m: dict[str, Any]) -> None:
+def _print_run_summary(m: RunMetrics) -> None:
     t = Table(show_header=True)
     t.add_column("")
-    t.add_column(m["method"])
-    has_raw = "truth_odometry" in m or "fitness_odometry" in m
+    t.add_column(m.method)
+    has_raw = m.truth_odometry is not None or m.path is not None
     if has_raw:
         t.add_column("raw odometry")
-    t.add_row("scans", f"{m['scans']} ({m['beams']} beams)", *([""] if has_raw else []))
-    if "fitness" in m:
-        kind = "lines" if m["method"] == "lbgaom" else f"Layer {m['layer']}"
+    blank = [""] if has_raw else []
+    t.add_row("scans", f"{m.scans} ({m.beams} beams)", *blank)
+    if (p := m.path) is not None:
+        kind = "lines" if p.layer is None else f"Layer {p.layer}"
         t.add_row(
             f"fitness ({kind})",
-            f"{m['fitness']['fitness']:.4f}",
-            f"{m['fitness_odometry']['fitness']:.4f}",
+            f"{p.fitness['fitness']:.4f}",
+            f"{p.fitness_odometry['fitness']:.4f}",
         )
-        t.add_row("evaluations", f"{m['evaluations']} ({m['ms_per_evaluation']:.2f} ms each)", "")
-    if "processed_scans" in m:
-        t.add_row(
-            "processed scans",
-            f"{m['processed_scans']} ({m['submaps']} submaps)",
-            *([""] if has_raw else []),
-        )
+        t.add_row("evaluations", f"{p.evaluations} ({p.ms_per_evaluation:.2f} ms each)", "")
+    if (o := m.online) is not None:
+        t.add_row("processed scans", f"{o.processed_scans} ({o.submaps} submaps)", *blank)
         t.add_row(
             "loop closures",
-            f"{m['loops_accepted']} accepted, {m['loops_rejected']} rejected",
-            *([""] if has_raw else []),
+            f"{o.counts['loops_accepted']} accepted, {o.counts['loops_rejected']} rejected",
+            *blank,
         )
-        t.add_row("peak memory", f"{m['peak_memory_mb']:.0f} MB", *([""] if has_raw else []))
-    t.add_row("wall time", f"{m['wall_s']:.2f} s", *([""] if has_raw else []))
-    for k, v in m.get("truth", {}).items():
+        t.add_row("peak memory", f"{m.peak_memory_mb:.0f} MB", *blank)
+    t.add_row("wall time", f"{m.wall_s:.2f} s", *blank)
+    raw = m.truth_odometry.to_dict() if m.truth_odometry is not None else {}
+    for k, v in (m.truth.to_dict() if m.truth is not None else {}).items():
         if isinstance(v, float):
-            raw = [f"{m['truth_odometry'][k]:.4f}"] if "truth_odometry" in m else []
-            t.add_row(k, f"{v:.4f}", *raw)
+            t.add_row(k, f"{v:.4f}", *([f"{raw[k]:.4f}"] if k in raw else []))
     out_console.print(t)

@@ -76,13 +76,13 @@ def demo(
     for c in ("method", "ATE RMSE \\[m]", "RPE \\[m]", "map IoU", "wall \\[s]"):
         t.add_column(c)
     for method, m in rows:
-        tm = m["truth"]
+        assert m.truth is not None and m.truth.trajectory and m.truth.map  # simulated: known
         t.add_row(
             method,
-            f"{tm['ate_rmse']:.3f}",
-            f"{tm['rpe_trans_mean']:.4f}",
-            f"{tm['map_iou']:.3f}",
-            f"{m['wall_s']:.2f}",
+            f"{m.truth.trajectory.ate_rmse:.3f}",
+            f"{m.truth.trajectory.rpe_trans_mean:.4f}",
+            f"{m.truth.map.map_iou:.3f}",
+            f"{m.wall_s:.2f}",
         )
     out_console.print(t)
     folders = ", ".join(f"{r[0]}/" for r in rows)

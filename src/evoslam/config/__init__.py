@@ -3,10 +3,11 @@
 Precedence: defaults < ``--config FILE`` < command-line flags. The settings
 actually used are written as ``config.toml`` next to every result.
 
-One model per section, in four modules: ``base`` (the checked base model and the TOML
-files), ``path`` (log, grid, fitness and the path optimisers), ``online`` (the online
-pipeline and its pose search), ``run`` (:class:`RunConfig`, which holds them all, and the
-faults).
+One model per section, in five modules: ``base`` (the checked base model and the TOML
+files), ``path`` (log, grid, fitness, chromosome, budget and the path optimisers),
+``online`` (the online pipeline's sections and its pose search), ``run``
+(:class:`RunConfig`, which holds them all, and the faults), ``legacy`` (settings that moved,
+still read).
 """
 
 from evoslam.config.base import (
@@ -17,8 +18,24 @@ from evoslam.config.base import (
     read_toml,
     to_toml_dict,
 )
-from evoslam.config.online import UNJUDGED, OnlineConfig, PoseSearchConfig
+from evoslam.config.legacy import RENAMED, migrate
+from evoslam.config.online import (
+    UNJUDGED,
+    BackendConfig,
+    FinalConfig,
+    FrontConfig,
+    LoopConfig,
+    MatchConfig,
+    MotionConfig,
+    OnlineConfig,
+    PoseSearchConfig,
+    ScanConfig,
+    SmoothConfig,
+    SubmapConfig,
+)
 from evoslam.config.path import (
+    BudgetConfig,
+    ChromosomeConfig,
     DEConfig,
     ESConfig,
     FitnessConfig,
@@ -45,25 +62,38 @@ __all__ = [
     "FLOAT_LIMIT",
     "LBGAOM_EVALUATIONS",
     "LBGAOM_POPULATION",
+    "RENAMED",
     "UNJUDGED",
+    "BackendConfig",
+    "BudgetConfig",
+    "ChromosomeConfig",
     "DEConfig",
     "ESConfig",
     "FaultConfig",
+    "FinalConfig",
     "FitnessConfig",
+    "FrontConfig",
     "GAConfig",
     "GridConfig",
     "HOMConfig",
     "LBGAOMConfig",
     "LineConfig",
     "LogConfig",
+    "LoopConfig",
+    "MatchConfig",
+    "MotionConfig",
     "OnlineConfig",
     "PFConfig",
     "PoseSearchConfig",
     "RMHCConfig",
     "RunConfig",
+    "ScanConfig",
+    "SmoothConfig",
+    "SubmapConfig",
     "deep_update",
     "describe",
     "load_config",
+    "migrate",
     "read_toml",
     "reads",
     "to_toml_dict",

@@ -6,12 +6,14 @@ from __future__ import annotations
 import math
 import tomllib
 import typing
+import warnings
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 
-from evoslam.errors import ConfigError, InputError
+from evoslam.config.legacy import RENAMED, migrate
+from evoslam.errors import ConfigError, InputError, InputWarning
 from evoslam.io.files import is_number, read_text
 
 FLOAT_LIMIT = 1e9
@@ -126,6 +128,14 @@ def load_config(
 ) -> Any:
     """Build ``model`` from defaults, a TOML file and a dict of overrides (None values dropped)."""
     data = read_toml(path) if path is not None else {}
+    data, old = migrate(data, f"{path}: ")
+    if old:  # still read: a results folder of an earlier version re-runs
+        warnings.warn(
+            InputWarning(
+                f"{path}: renamed settings: " + ", ".join(f"{k} is now {RENAMED[k]}" for k in old)
+            ),
+            stacklevel=2,
+        )
     data = deep_update(data, _drop_none(overrides or {}))
     try:
         return model.model_validate(data)

@@ -1,4 +1,5 @@
-"""The online pipeline's settings, and its pose search's."""
+"""The online pipeline's settings: one section per step (``[online.motion]``,
+``[online.front]``, ...) and the pose search's."""
 
 from __future__ import annotations
 
@@ -34,11 +35,8 @@ class PoseSearchConfig(_Model):
     """rmhc: the same for the hill climber's mutants (population − 1 per step)."""
 
 
-class OnlineConfig(_Model):
-    """The online pipeline: motion filter, submaps, front-end, loops, back-end."""
-
-    search: PoseSearchConfig = PoseSearchConfig()
-    """The pose search's operators (its population and generations: front_* and loop_*)."""
+class MotionConfig(_Model):
+    """The motion filter (which scans are processed) and the odometry's error model."""
 
     min_travel: float = Field(default=0.2, gt=0)
     """Motion filter: process a scan after this much travel [m] ..."""
@@ -46,164 +44,230 @@ class OnlineConfig(_Model):
     """... or this much turning [rad] ..."""
     max_interval: float = Field(default=10.0, gt=0)
     """... or this much time [s] since the last processed scan."""
-    scan_min_range: float = Field(default=0.1, ge=0)
+    odom_noise: tuple[float, float, float, float] = (0.02, 0.1, 0.02, 0.1)
+    """Odometry error model of one step: σ_xy = a + b·travel [m], σ_θ = c + d·|turn| [rad]."""
+    max_jump: float = Field(default=2.0, gt=0)
+    """An odometry step between two scans longer than this [m] is a jump."""
+
+
+class ScanConfig(_Model):
+    """Which readings of a scan are used."""
+
+    min_range: float = Field(default=0.1, ge=0)
     """Readings below this are invalid [m]."""
-    scan_max_range: float = Field(default=30.0, gt=0, le=1000)
+    max_range: float = Field(default=30.0, gt=0, le=1000)
     """Returns beyond this are not used for matching and mapping [m]."""
     max_points: int = Field(default=180, ge=8, le=100_000)
     """Matching uses at most this many endpoints per scan (evenly thinned)."""
-    field_resolution: float = Field(default=0.05, gt=0)
+
+
+class SubmapConfig(_Model):
+    """The submaps the front-end matches against: occupancy counts and a likelihood field."""
+
+    scans: int = Field(default=20, ge=2, le=100_000)
+    """A new submap starts every this many processed scans; each holds twice as many."""
+    size: float = Field(default=80.0, gt=0, le=1000)
+    """Side of an active submap's grid [m] (cropped when the submap is finished)."""
+    resolution: float = Field(default=0.05, gt=0)
     """Cell size of the submaps' likelihood fields [m]."""
     field_sigma: float = Field(default=0.1, gt=0, le=2)
     """Likelihood field exp(−d²/2σ²) of the front-end [m]."""
-    submap_scans: int = Field(default=20, ge=2, le=100_000)
-    """A new submap starts every this many processed scans; each holds twice as many."""
-    field_refresh: int = Field(default=5, ge=1, le=100_000)
+    refresh: int = Field(default=5, ge=1, le=100_000)
     """Rebuild an active submap's field from its occupied cells every this many scans."""
-    submap_size: float = Field(default=80.0, gt=0, le=1000)
-    """Side of an active submap's grid [m] (cropped when the submap is finished)."""
-    front_population: int = Field(default=32, ge=2, le=100_000)
-    front_generations: int = Field(default=8, ge=1, le=10_000)
-    odom_noise: tuple[float, float, float, float] = (0.02, 0.1, 0.02, 0.1)
-    """Odometry error model of one step: σ_xy = a + b·travel [m], σ_θ = c + d·|turn| [rad]."""
-    front_window: float = Field(default=3.0, gt=0)
-    """Front-end search window around the odometry prediction, in σ of the error model."""
-    motion_prior: float = Field(default=0.01, ge=0)
-    """Weight of the odometry motion prior (×|Δ|²/2σ² of the error model) against the scan's
-    mean d²/2σ_field² (0: no prior; the search then slides along corridors)."""
-    refine_iterations: int = Field(default=10, ge=0, le=10_000)
-    """Gauss–Newton iterations of the local refinement (0: none)."""
-    front_observed: bool = True
-    """Refine the front-end match once more on the points that fall where the submap has
-    seen anything (points beyond its known area otherwise pull every step short)."""
     bridge_gap: float = Field(default=3.0, ge=0)
     """Submaps join neighbouring returns up to this far apart [m] when the returns on both
     sides continue their line (a wall seen at a grazing angle, not a row of dots)."""
     bridge_tol: float = Field(default=0.05, gt=0)
     """... within this distance of the line [m]."""
-    match_kappa: float = Field(default=10.0, gt=0)
-    """A match's covariance: κ·σ̂²·(Σ w·JJᵀ)⁻¹ (κ: returns on one wall do not err
-    independently)."""
-    match_sigma: float = Field(default=0.02, gt=0)
-    """Smallest residual standard deviation σ̂ a match's covariance assumes [m]."""
-    match_floor_xy: float = Field(default=0.01, ge=0)
-    """Smallest standard deviation a match can claim [m] ..."""
-    match_floor_theta: float = Field(default=0.005, ge=0)
-    """... and [rad]."""
-    match_probe_xy: float = Field(default=0.3, ge=0)
-    """Information verified at the scale of the search: the scan is moved this far [m] ...
-    """
-    match_probe_theta: float = Field(default=0.1, ge=0)
-    """... and turned this far [rad] both ways; where its mean likelihood falls by a share f,
-    the match holds at most the information of (f − match_min_drop) / (1 − match_min_drop)
-    of its returns with full slopes along that direction (the end of what a submap saw of a
-    corridor's wall has a slope but no information). 0: the Hessian alone."""
-    match_min_drop: float = Field(default=0.1, ge=0, lt=1)
-    """A profile that falls by less than this share holds no information."""
-    edge_covariance: Literal["match", "constant"] = "match"
+
+
+class FrontConfig(_Model):
+    """The front-end: each processed scan matched against the active submap."""
+
+    population: int = Field(default=32, ge=2, le=100_000)
+    """The pose search's population ..."""
+    generations: int = Field(default=8, ge=1, le=10_000)
+    """... and generations (its operators: ``online.search``)."""
+    window: float = Field(default=3.0, gt=0)
+    """Front-end search window around the odometry prediction, in σ of the error model."""
+    motion_prior: float = Field(default=0.01, ge=0)
+    """Weight of the odometry motion prior (×|Δ|²/2σ² of the error model) against the scan's
+    mean d²/2σ_field² (0: no prior; the search then slides along corridors)."""
+    observed: bool = True
+    """Refine the front-end match once more on the points that fall where the submap has
+    seen anything (points beyond its known area otherwise pull every step short)."""
+    covariance: Literal["match", "constant"] = "match"
     """Front-end edges: the match's covariance fused with odometry's, or the constant
-    odom_sigma_xy / odom_sigma_theta."""
-    front_check: bool = True
-    """Judge every front-end match against odometry (see front_gate)."""
-    front_gate: float = Field(default=16.27, gt=0)
+    backend.odom_sigma_xy / odom_sigma_theta."""
+    check: bool = True
+    """Judge every front-end match against odometry (see gate)."""
+    gate: float = Field(default=16.27, gt=0)
     """A match whose squared Mahalanobis distance from the odometry prediction exceeds this
     (χ², 3 dof, 0.999) is doubtful: a wider search without the prior decides."""
-    front_retry_window: float = Field(default=3.0, gt=1)
-    """That search's window, in multiples of front_window."""
-    front_min_margin: float = Field(default=0.05, ge=0)
+    retry_window: float = Field(default=3.0, gt=1)
+    """That search's window, in multiples of window."""
+    min_margin: float = Field(default=0.05, ge=0)
     """It overrules odometry (in the directions the scan constrains) only if its score beats
     its runner-up's by this much ..."""
-    front_min_score: float = Field(default=0.3, ge=0, le=1)
+    min_score: float = Field(default=0.3, ge=0, le=1)
     """... and its mean likelihood is at least this; else the odometry prediction is kept."""
-    match_distinct: float = Field(default=11.34, gt=0)
+
+
+class MatchConfig(_Model):
+    """What a match claims: its local refinement, its covariance and how much of it is
+    verified (front-end, loop closures and final passes alike)."""
+
+    refine_iterations: int = Field(default=10, ge=0, le=10_000)
+    """Gauss–Newton iterations of the local refinement (0: none)."""
+    kappa: float = Field(default=10.0, gt=0)
+    """A match's covariance: κ·σ̂²·(Σ w·JJᵀ)⁻¹ (κ: returns on one wall do not err
+    independently)."""
+    sigma: float = Field(default=0.02, gt=0)
+    """Smallest residual standard deviation σ̂ a match's covariance assumes [m]."""
+    floor_xy: float = Field(default=0.01, ge=0)
+    """Smallest standard deviation a match can claim [m] ..."""
+    floor_theta: float = Field(default=0.005, ge=0)
+    """... and [rad]."""
+    probe_xy: float = Field(default=0.3, ge=0)
+    """Information verified at the scale of the search: the scan is moved this far [m] ...
+    """
+    probe_theta: float = Field(default=0.1, ge=0)
+    """... and turned this far [rad] both ways; where its mean likelihood falls by a share f,
+    the match holds at most the information of (f − min_drop) / (1 − min_drop)
+    of its returns with full slopes along that direction (the end of what a submap saw of a
+    corridor's wall has a slope but no information). 0: the Hessian alone."""
+    min_drop: float = Field(default=0.1, ge=0, lt=1)
+    """A profile that falls by less than this share holds no information."""
+    distinct: float = Field(default=11.34, gt=0)
     """A candidate is another explanation of a scan (a runner-up) when its squared
     Mahalanobis distance from the match under the match's covariance exceeds this (χ², 3
     dof, 0.99)."""
-    loops: bool = True
-    loop_every: int = Field(default=3, ge=1, le=100_000)
+
+
+class LoopConfig(_Model):
+    """Loop closures: the wide search against finished submaps, their verification and
+    their edges."""
+
+    enabled: bool = True
+    """Search loop closures at all."""
+    every: int = Field(default=3, ge=1, le=100_000)
     """Search loop closures at every k-th processed scan."""
-    loop_radius: float = Field(default=6.0, gt=0)
+    radius: float = Field(default=6.0, gt=0)
     """Candidate submaps: centre within this distance of the current estimate [m]."""
-    loop_candidates: int = Field(default=3, ge=1, le=1_000)
+    candidates: int = Field(default=3, ge=1, le=1_000)
     """At most this many (nearest) candidate submaps per search."""
-    loop_window_xy: float = Field(default=2.0, gt=0)
-    loop_window_theta: float = Field(default=0.4, gt=0)
-    loop_population: int = Field(default=96, ge=2, le=100_000)
-    loop_generations: int = Field(default=16, ge=1, le=10_000)
-    loop_retry: int = Field(default=10, ge=1, le=100_000)
+    window_xy: float = Field(default=2.0, gt=0)
+    """The wide search's window around the graph's estimate [m] ..."""
+    window_theta: float = Field(default=0.4, gt=0)
+    """... and [rad]."""
+    population: int = Field(default=96, ge=2, le=100_000)
+    """Its population ..."""
+    generations: int = Field(default=16, ge=1, le=10_000)
+    """... and generations."""
+    retry: int = Field(default=10, ge=1, le=100_000)
     """After a failed wide search against a submap, only the cheap test (Gauss–Newton from
     the graph's guess) for this many processed scans."""
-    loop_points: int = Field(default=120, ge=8, le=100_000)
+    points: int = Field(default=120, ge=8, le=100_000)
     """The wide loop search scores at most this many of the query's points."""
-    loop_sigma: float = Field(default=0.3, gt=0)
+    field_sigma: float = Field(default=0.3, gt=0)
     """Coarse likelihood field of the wide loop search [m]."""
-    loop_min_score: float = Field(default=0.55, ge=0, le=1)
+    min_score: float = Field(default=0.55, ge=0, le=1)
     """Accept a closure only if its mean likelihood is at least this ..."""
-    loop_max_free: float = Field(default=0.05, ge=0, le=1)
+    max_free: float = Field(default=0.05, ge=0, le=1)
     """... and at most this share of its endpoints falls in the submap's free space."""
-    loop_history: int = Field(default=3, ge=1, le=1_000)
+    history: int = Field(default=3, ge=1, le=1_000)
     """Loop query: the current scan and this many previous processed scans (a local map)."""
+    sigma_xy: float = Field(default=0.05, gt=0)
+    """Loop edges' constant noise [m] ..."""
+    sigma_theta: float = Field(default=0.02, gt=0)
+    """... and [rad]."""
+    covariance: Literal["match", "constant"] = "match"
+    """Loop edges: the match's covariance, or the constant sigma_xy / sigma_theta."""
+    check: bool = True
+    """Verify every matched closure against the graph before adding it (gate)."""
+    gate: float = Field(default=16.27, gt=0)
+    """A closure whose squared Mahalanobis distance from the graph's estimate (under both
+    covariances, the graph's from iSAM2's marginals) exceeds this (χ², 3 dof, 0.999) is
+    inconsistent and left out."""
+
+
+class BackendConfig(_Model):
+    """The pose graph (iSAM2): the front-end edges' constant noise and the loop edges'
+    robust kernel."""
+
     odom_sigma_xy: float = Field(default=0.02, gt=0)
     """Front-end edges' noise [m] ..."""
     odom_sigma_theta: float = Field(default=0.01, gt=0)
     """... and [rad]."""
-    loop_sigma_xy: float = Field(default=0.05, gt=0)
-    loop_sigma_theta: float = Field(default=0.02, gt=0)
-    loop_covariance: Literal["match", "constant"] = "match"
-    """Loop edges: the match's covariance, or the constant loop_sigma_xy / _theta."""
-    loop_check: bool = True
-    """Verify every matched closure against the graph before adding it (loop_gate)."""
-    loop_gate: float = Field(default=16.27, gt=0)
-    """A closure whose squared Mahalanobis distance from the graph's estimate (under both
-    covariances, the graph's from iSAM2's marginals) exceeds this (χ², 3 dof, 0.999) is
-    inconsistent and left out."""
     robust: Literal["huber", "cauchy"] = "huber"
     robust_k: float = Field(default=1.0, gt=0)
     """Robust kernel width, in units of the loop edge's sigma."""
-    final_rounds: int = Field(default=2, ge=0, le=100)
-    """After the batch optimisation: rounds of re-matching every processed scan against one
-    global map built from the optimised poses (0: none)."""
-    final_sigma: float = Field(default=0.03, gt=0)
+
+
+class FinalConfig(_Model):
+    """After the batch optimisation: the scans re-matched against one global map."""
+
+    rounds: int = Field(default=2, ge=0, le=100)
+    """Rounds of re-matching every processed scan against one global map built from the
+    optimised poses (0: none)."""
+    sigma: float = Field(default=0.03, gt=0)
     """Huber knee [m] of that re-match (its field is an exact distance transform)."""
-    final_all: bool = True
+    skipped: bool = True
     """Also match the scans the motion filter skipped against the final global map
     (Gauss–Newton from their odometry-interpolated pose), so every pose comes from the laser."""
-    final_centroids: bool = True
+    centroids: bool = True
     """The final map's distances are to the mean of the returns in the nearest occupied cell
     (walls between cell centres) instead of to the cell's centre."""
-    final_check: bool = True
+    check: bool = True
     """In the final re-matches a scan's motion is fused with its pose from the graph by their
     covariances (the match's as front-end matches'): along a corridor's axis it keeps the
     graph's pose instead of sliding to wherever its few features fit."""
-    final_guess_sigma_xy: float = Field(default=0.1, gt=0)
+    guess_sigma_xy: float = Field(default=0.1, gt=0)
     """The graph pose's standard deviation in that fusion [m] ..."""
-    final_guess_sigma_theta: float = Field(default=0.05, gt=0)
+    guess_sigma_theta: float = Field(default=0.05, gt=0)
     """... and [rad]."""
-    final_prior: float = Field(default=0.01, ge=0)
+    prior: float = Field(default=0.01, ge=0)
     """Weight of the pull towards the optimised pose in that re-match (×|Δ|²/2σ² of the
     front-end edges' noise)."""
-    smooth: bool = True
-    """Last: smooth every scan's pose with point-to-line ICP against its neighbours in time
-    (one pose graph: ICP edges and a prior at each map-matched pose)."""
-    smooth_sigma_xy: float = Field(default=0.03, gt=0)
+
+
+class SmoothConfig(_Model):
+    """Last: every scan's pose smoothed with point-to-line ICP against its neighbours in
+    time."""
+
+    enabled: bool = True
+    """One pose graph: ICP edges and a prior at each map-matched pose."""
+    sigma_xy: float = Field(default=0.03, gt=0)
     """That prior's standard deviation [m] ..."""
-    smooth_sigma_theta: float = Field(default=0.01, gt=0)
+    sigma_theta: float = Field(default=0.01, gt=0)
     """... and [rad]."""
-    max_jump: float = Field(default=2.0, gt=0)
-    """An odometry step between two scans longer than this [m] is a jump."""
+
+
+class OnlineConfig(_Model):
+    """The online pipeline, a section per step: motion filter and scans, submaps, front-end,
+    matches, loop closures, back-end, final passes, smoothing; and the pose search all
+    matches share."""
+
+    motion: MotionConfig = MotionConfig()
+    scan: ScanConfig = ScanConfig()
+    submap: SubmapConfig = SubmapConfig()
+    front: FrontConfig = FrontConfig()
+    match: MatchConfig = MatchConfig()
+    loop: LoopConfig = LoopConfig()
+    backend: BackendConfig = BackendConfig()
+    final: FinalConfig = FinalConfig()
+    smooth: SmoothConfig = SmoothConfig()
+    search: PoseSearchConfig = PoseSearchConfig()
+    """The pose search's operators (its population and generations: front and loop)."""
 
 
 UNJUDGED: dict[str, Any] = {
-    "front_observed": False,
-    "bridge_gap": 0.0,
-    "edge_covariance": "constant",
-    "loop_covariance": "constant",
-    "loop_check": False,
-    "front_check": False,
-    "final_check": False,
-    "smooth": False,
-    "match_probe_xy": 0.0,
-    "match_probe_theta": 0.0,
+    "front": {"observed": False, "covariance": "constant", "check": False},
+    "submap": {"bridge_gap": 0.0},
+    "loop": {"covariance": "constant", "check": False},
+    "final": {"check": False},
+    "smooth": {"enabled": False},
+    "match": {"probe_xy": 0.0, "probe_theta": 0.0},
 }
 """``[online]`` settings that turn off every judgement of a match (covariances, checks,
 gates) and the fixes of the corridor failures: the online pipeline without them (with

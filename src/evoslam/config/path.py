@@ -1,5 +1,5 @@
 """The settings of reading a log, drawing its map, and the path pipeline: fitness,
-chromosome and budget (``ga``), and each path optimiser's own section."""
+chromosome, budget, and each path optimiser's own section."""
 
 from __future__ import annotations
 
@@ -62,6 +62,29 @@ class FitnessConfig(_Model):
     """Ignore returns farther than this [m]."""
 
 
+class ChromosomeConfig(_Model):
+    """A path as genes (every path optimiser's): the odometry cut into segments, each with a
+    distance and a heading gene within its bounds."""
+
+    segment_length: float = Field(default=2.0, gt=0)
+    """Odometry trace is cut into segments of this travelled distance [m]."""
+    bound_distance: float = Field(default=0.04, gt=0, lt=1)
+    """Bound of the distance gene: a fraction of the segment's travelled distance."""
+    bound_heading: float = Field(default=0.0174533, gt=0)
+    """Bound of the heading gene per segment [rad] (default 1°)."""
+    bound_heading_turn: float = Field(default=0.03, ge=0)
+    """Extra heading bound per radian the segment turns (rotation noise grows with turning)."""
+
+
+class BudgetConfig(_Model):
+    """The evaluation budget every path optimiser shares."""
+
+    max_evaluations: int | None = Field(default=None, ge=1, le=10**10)
+    """Stop once this many paths were scored: the equal budget of every path optimiser (GA,
+    HOM, LBGAOM, RMHC, PF, DE, ES). None: the GA's nominal population + generations × (population −
+    elitism)."""
+
+
 class GAConfig(_Model):
     """The original path GA, under the thesis' parameter names."""
 
@@ -74,14 +97,6 @@ class GAConfig(_Model):
     crossover: Literal["uniform", "one_point", "two_point"] = "uniform"
     elitism: int = Field(default=1, ge=0, le=100_000)
     """Best individuals copied unchanged into the next generation."""
-    segment_length: float = Field(default=2.0, gt=0)
-    """Odometry trace is cut into segments of this travelled distance [m]."""
-    bound_distance: float = Field(default=0.04, gt=0, lt=1)
-    """Bound of the distance gene: a fraction of the segment's travelled distance."""
-    bound_heading: float = Field(default=0.0174533, gt=0)
-    """Bound of the heading gene per segment [rad] (default 1°)."""
-    bound_heading_turn: float = Field(default=0.03, ge=0)
-    """Extra heading bound per radian the segment turns (rotation noise grows with turning)."""
     track_truth: bool = False
     """With a known true path: record the best path's ATE and the wall time at every
     generation (GA, HOM, LBGAOM), to measure the time to reach an accuracy."""
@@ -89,10 +104,6 @@ class GAConfig(_Model):
     """Fixed mutation value δ as a fraction of the gene's bound."""
     init_spread: float = Field(default=0.5, ge=0, le=1)
     """Initial genes uniform in ±init_spread × bound (individual 0 is raw odometry)."""
-    max_evaluations: int | None = Field(default=None, ge=1, le=10**10)
-    """Stop once this many paths were scored: the equal budget of every path optimiser (GA,
-    HOM, RMHC, PF, DE). None: the GA's nominal population + generations × (population −
-    elitism)."""
 
     @model_validator(mode="after")
     def _check(self) -> GAConfig:

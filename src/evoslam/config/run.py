@@ -8,8 +8,11 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 
 from evoslam.config.base import _Model, flatten, to_toml_dict
+from evoslam.config.legacy import migrate
 from evoslam.config.online import OnlineConfig
 from evoslam.config.path import (
+    BudgetConfig,
+    ChromosomeConfig,
     DEConfig,
     ESConfig,
     FitnessConfig,
@@ -65,6 +68,8 @@ class RunConfig(_Model):
     log: LogConfig = LogConfig()
     grid: GridConfig = GridConfig()
     fitness: FitnessConfig = FitnessConfig()
+    chromosome: ChromosomeConfig = ChromosomeConfig()
+    budget: BudgetConfig = BudgetConfig()
     ga: GAConfig = GAConfig()
     hom: HOMConfig = HOMConfig()
     rmhc: RMHCConfig = RMHCConfig()
@@ -78,6 +83,8 @@ class RunConfig(_Model):
     @model_validator(mode="before")
     @classmethod
     def _default_method(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            data = migrate(data)[0]  # settings of earlier versions (config.legacy)
         if isinstance(data, dict) and data.get("method") is None:
             data = {**data, "method": "odometry" if data.get("pipeline") == "path" else "hom"}
         return data
@@ -90,11 +97,11 @@ class RunConfig(_Model):
                 "online pipeline takes hom, ga, lbgaom, rmhc or odometry"
             )
         if self.faults.false_loops and (
-            self.pipeline != "online" or self.method == "odometry" or not self.online.loops
+            self.pipeline != "online" or self.method == "odometry" or not self.online.loop.enabled
         ):
             raise ValueError(
                 "faults.false_loops needs loop closure: the online pipeline with "
-                "a matching method (not odometry) and online.loops = true"
+                "a matching method (not odometry) and online.loop.enabled = true"
             )
         if self.hom.search == "mean" and (self.pipeline != "path" or self.method != "hom"):
             raise ValueError(
@@ -107,21 +114,34 @@ class RunConfig(_Model):
 
     def _lbgaom_budget(self) -> None:
         """LBGAOM's evaluations are ~15x cheaper than Layer 2's, so unless the GA's population
-        or budget was set, it gets population 80 and 30 000 evaluations (about a second on
-        the chapter 6 paths; with the GA's 40 × 80 some runs stall, docs/decisions.md). The
-        values are written into the settings, so a saved config.toml reproduces the run."""
-        given = self.ga.model_fields_set
-        update: dict[str, Any] = {}
-        if "population" not in given:
-            update["population"] = LBGAOM_POPULATION
-        if not given & {"generations", "max_evaluations"}:
-            update.update(generations=100_000, max_evaluations=LBGAOM_EVALUATIONS)
-        if update:
-            object.__setattr__(self, "ga", self.ga.model_copy(update=update))
+        or the budget was set, it gets population 80 and 30 000 evaluations (about a second
+        on the chapter 6 paths; with the GA's 40 × 80 some runs stall, docs/decisions.md).
+        The values are written into the settings, so a saved config.toml reproduces the run."""
+        if "population" not in self.ga.model_fields_set:
+            object.__setattr__(
+                self, "ga", self.ga.model_copy(update={"population": LBGAOM_POPULATION})
+            )
+        if "generations" not in self.ga.model_fields_set and (
+            "max_evaluations" not in self.budget.model_fields_set
+        ):
+            object.__setattr__(self, "ga", self.ga.model_copy(update={"generations": 100_000}))
+            object.__setattr__(
+                self,
+                "budget",
+                self.budget.model_copy(update={"max_evaluations": LBGAOM_EVALUATIONS}),
+            )
+
+    def evaluations(self) -> int:
+        """The path optimisers' evaluation budget: ``budget.max_evaluations``, else the GA's
+        nominal population + generations × (population − elitism)."""
+        if self.budget.max_evaluations is not None:
+            return self.budget.max_evaluations
+        ga = self.ga
+        return ga.population + ga.generations * (ga.population - ga.elitism)
 
 
-# ``ga`` settings only some path methods read; every other ``ga`` setting (the chromosome,
-# the budget) every path method but raw odometry reads
+# ``ga`` settings only some path methods read; every other ``ga`` setting (population,
+# generations, elitism) every path method but raw odometry reads (the budget's default)
 GA_READERS: dict[str, tuple[str, ...]] = {
     "p_crossover": ("ga", "hom", "lbgaom"),
     "p_mutation": ("ga", "hom", "lbgaom"),
@@ -139,7 +159,8 @@ HOM_IN_GA = ("n_mutation", "tau", "keep_parent", "p_individual", "p_window")
 def used_sections(cfg: RunConfig) -> set[str]:
     """The sections of ``cfg`` that the run it configures reads: the log, the map's grid and
     the faults always; ``online`` on the online pipeline; on the path pipeline, unless the
-    method is odometry, the chromosome and budget (``ga``), the fitness (not LBGAOM's, which
+    method is odometry, the chromosome, the budget and the GA's population (``ga``), the
+    fitness (not LBGAOM's, which
     is its own section) and the optimiser's own sections."""
     used = {"log", "grid", "faults"}
     if cfg.pipeline == "online":
@@ -147,7 +168,7 @@ def used_sections(cfg: RunConfig) -> set[str]:
     m = cfg.method
     if m == "odometry":
         return used
-    used.add("ga")
+    used |= {"chromosome", "budget", "ga"}
     if m != "lbgaom":
         used.add("fitness")
     if m in ("rmhc", "pf", "de", "es", "lbgaom"):
@@ -178,7 +199,7 @@ def unused_settings(cfg: RunConfig, data: dict[str, Any]) -> list[str]:
     every section, at its defaults where the run did not use it, and passes."""
     used = used_sections(cfg)
     out: list[str] = []
-    for sec, table in data.items():
+    for sec, table in migrate(data)[0].items():
         if not isinstance(table, dict) or not hasattr(cfg, sec):
             continue
         default = flatten(to_toml_dict(type(getattr(cfg, sec))()))

@@ -30,13 +30,6 @@ from evoslam.fitness import FitnessResult, PathFitness
 Array = NDArray[np.float64]
 
 
-def budget_of(cfg: GAConfig) -> int:
-    """The evaluation budget: ``max_evaluations``, else the GA's nominal number."""
-    if cfg.max_evaluations is not None:
-        return cfg.max_evaluations
-    return cfg.population + cfg.generations * (cfg.population - cfg.elitism)
-
-
 def _result(
     chrom: PathChromosome, genes: Array, fit: FitnessResult, history: list[dict], evaluations: int
 ) -> GAResult:
@@ -55,13 +48,12 @@ def _log(
 def run_rmhc(
     chrom: PathChromosome,
     fitness: Fitness,
-    ga: GAConfig,
+    budget: int,
     cfg: RMHCConfig,
     rng: np.random.Generator,
     progress: Progress | None = None,
 ) -> GAResult:
     """The core's hill climber (:func:`evoslam.evolve.core.hill_climb`) from raw odometry."""
-    budget = budget_of(ga)
     current = np.zeros((1, chrom.n_genes))  # raw odometry
     cur_fit = fitness(chrom.decode(current))
     history: list[dict] = []
@@ -97,7 +89,7 @@ def systematic_resample(weights: Array, rng: np.random.Generator) -> NDArray[np.
 def run_pf(
     chrom: PathChromosome,
     fitness: PathFitness,
-    ga: GAConfig,
+    budget: int,
     cfg: PFConfig,
     rng: np.random.Generator,
     progress: Progress | None = None,
@@ -108,7 +100,6 @@ def run_pf(
     raw odometry's partial path (Layer 2's f1 reference for that prefix).
     """
     S = chrom.n_segments
-    budget = budget_of(ga)
     N = cfg.particles or max(2, budget // S - 1)
     # scans covered once segment s is placed: its last step's end
     last_scan = np.searchsorted(chrom.segment, np.arange(S), side="right")
@@ -137,13 +128,13 @@ def run_pf(
 def run_de(
     chrom: PathChromosome,
     fitness: Fitness,
+    budget: int,
     ga: GAConfig,
     cfg: DEConfig,
     rng: np.random.Generator,
     progress: Progress | None = None,
 ) -> GAResult:
     P = ga.population
-    budget = budget_of(ga)
     pop = initial_population(chrom, P, ga.init_spread, rng)
     fit = fitness(chrom.decode(pop))
     evals, it = P, 0
@@ -175,7 +166,7 @@ def run_de(
 def run_es(
     chrom: PathChromosome,
     fitness: Fitness,
-    ga: GAConfig,
+    budget: int,
     cfg: ESConfig,
     rng: np.random.Generator,
     progress: Progress | None = None,
@@ -183,7 +174,6 @@ def run_es(
     """sep-CMA-ES (:class:`~evoslam.evolve.es.SepCMA`) from raw odometry, in genes divided by
     their bounds; the best path ever scored is the result (the ES has no elitism)."""
     es = SepCMA(chrom.n_genes, cfg.offspring, cfg.step)
-    budget = budget_of(ga)
     best_x = es.mean[None].copy()
     best = fitness(chrom.decode(best_x * chrom.bounds))
     evals, it = 1, 0

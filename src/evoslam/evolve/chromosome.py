@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam import geometry
-from evoslam.config import GAConfig
+from evoslam.config import ChromosomeConfig
 from evoslam.errors import InputError
 
 Array = NDArray[np.float64]
@@ -40,7 +40,7 @@ class PathChromosome:
         return len(self.bounds)
 
     @classmethod
-    def from_odometry(cls, odom: Array, cfg: GAConfig, source: str = "") -> PathChromosome:
+    def from_odometry(cls, odom: Array, cfg: ChromosomeConfig, source: str = "") -> PathChromosome:
         """Segment an odometry path; a path too short for two segments is an error."""
         odom = np.asarray(odom, dtype=np.float64)
         if len(odom) < 3:
@@ -54,12 +54,12 @@ class PathChromosome:
         if n_seg < 2:
             raise InputError(
                 f"the odometry path is {total:.2f} m long: too short for two "
-                f"segments of {cfg.segment_length} m (set ga.segment_length lower)",
+                f"segments of {cfg.segment_length} m (set chromosome.segment_length lower)",
                 source or None,
             )
         if n_seg > len(steps):
             raise InputError(
-                f"ga.segment_length {cfg.segment_length:g} m cuts the "
+                f"chromosome.segment_length {cfg.segment_length:g} m cuts the "
                 f"{total:.2f} m path into {n_seg} segments, more than its "
                 f"{len(steps)} odometry steps (set it to at least "
                 f"{total / len(steps):.3g} m)",

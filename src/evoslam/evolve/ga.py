@@ -73,11 +73,12 @@ def run_ga(
     mutation: Mutation | None = None,
     track: Track | None = None,
     initial: Initial | None = None,
+    max_evaluations: int | None = None,
 ) -> GAResult:
     """Run the GA over paths; ``progress(generation, history_row)`` is called after every
     generation.
 
-    It stops after ``cfg.generations`` or once ``cfg.max_evaluations`` paths were scored.
+    It stops after ``cfg.generations`` or once ``max_evaluations`` paths were scored.
     ``mutation`` replaces the fixed mutation (HOM passes its particle-filter mutation);
     ``track(best path)`` adds its columns to every history row; ``initial`` replaces
     :func:`initial_population` (e.g. to start from a given path).
@@ -105,7 +106,7 @@ def run_ga(
         cfg.crossover,
         cfg.p_crossover,
         2,
-        cfg.max_evaluations,
+        max_evaluations,
     )
     out = evolve(genes, lambda g: fitness(chrom.decode(g)), loop, mutation, rng, log)
     b = out.best

@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam.config import ESConfig, GAConfig, HOMConfig
-from evoslam.evolve.baselines import budget_of, keep_best
+from evoslam.config import ESConfig, HOMConfig
+from evoslam.evolve.baselines import keep_best
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.core import HOMMutation
 from evoslam.evolve.es import SepCMA
@@ -125,7 +125,7 @@ def drift_particles(
 def run_hom_mean(
     chrom: PathChromosome,
     fitness: Fitness,
-    ga: GAConfig,
+    budget: int,
     cfg: HOMConfig,
     es_cfg: ESConfig,
     rng: np.random.Generator,
@@ -145,7 +145,6 @@ def run_hom_mean(
     S = chrom.n_segments
     es = SepCMA(chrom.n_genes, es_cfg.offspring, es_cfg.step)
     k = round(cfg.inject * es.lam)
-    budget = budget_of(ga)
     best_x = es.mean[None].copy()
     best = fitness(chrom.decode(best_x * chrom.bounds))
     evals, it, rank = 1, 0, 0.0

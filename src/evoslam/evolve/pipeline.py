@@ -22,6 +22,7 @@ from evoslam.fitness import PathFitness
 from evoslam.io.trajectory import Trajectory
 from evoslam.lines import extract_lines
 from evoslam.log import Log
+from evoslam.outcome import PathSearch
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
@@ -37,24 +38,26 @@ def optimise(
     initial: Initial | None = None,
 ) -> GAResult:
     """Run the configured path optimiser on one fitness (``track`` and ``initial``: GA, HOM
-    and LBGAOM)."""
+    and LBGAOM). Every optimiser stops at the budget (``cfg.evaluations()``); the GA's
+    family also after ``ga.generations``."""
+    budget, n = cfg.budget.max_evaluations, cfg.evaluations()
     if cfg.method == "ga":
-        return run_ga(chrom, fitness, cfg.ga, rng, progress, track=track, initial=initial)
+        return run_ga(chrom, fitness, cfg.ga, rng, progress, None, track, initial, budget)
     if cfg.method == "hom" and cfg.hom.search == "mean":
         if initial is not None:
             raise ValueError("hom.search = 'mean' starts from raw odometry: no initial hook")
-        return run_hom_mean(chrom, fitness, cfg.ga, cfg.hom, cfg.es, rng, progress, track)
+        return run_hom_mean(chrom, fitness, n, cfg.hom, cfg.es, rng, progress, track)
     if cfg.method == "hom":
         mutation = hom_mutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds)
-        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial)
+        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial, budget)
     if cfg.method == "rmhc":
-        return run_rmhc(chrom, fitness, cfg.ga, cfg.rmhc, rng, progress)
+        return run_rmhc(chrom, fitness, n, cfg.rmhc, rng, progress)
     if cfg.method == "pf":
-        return run_pf(chrom, fitness, cfg.ga, cfg.pf, rng, progress)
+        return run_pf(chrom, fitness, n, cfg.pf, rng, progress)
     if cfg.method == "de":
-        return run_de(chrom, fitness, cfg.ga, cfg.de, rng, progress)
+        return run_de(chrom, fitness, n, cfg.ga, cfg.de, rng, progress)
     if cfg.method == "es":
-        return run_es(chrom, fitness, cfg.ga, cfg.es, rng, progress)
+        return run_es(chrom, fitness, n, cfg.es, rng, progress)
     if cfg.method == "lbgaom":
         lb = cfg.lbgaom
         mutation = (
@@ -62,42 +65,38 @@ def optimise(
             if lb.mutation == "hom"
             else GaussianMutation(cfg.ga.p_mutation, lb.sigma, chrom.bounds)
         )
-        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial)
+        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial, budget)
     raise ValueError(f"no path optimiser {cfg.method!r}")
 
 
-def line_fitness(log: Log, cfg: RunConfig) -> tuple[LineFitness, dict[str, Any]]:
+def line_fitness(log: Log, cfg: RunConfig) -> tuple[LineFitness, dict[str, int]]:
     """LBGAOM's fitness on the log's lines, and what the extraction found."""
     lb = cfg.lbgaom
     lines = extract_lines(log, lb.lines)
     fit = LineFitness(
         lines, log.laser_pose, log.odom, lb.angle_res, lb.offset_res, lb.penalty, lb.merge_scans
     )
-    info = {
-        "line_segments": len(lines),
-        "scans_without_lines": lines.scans_without_lines,
-        "primitives_per_evaluation": fit.primitives,
-    }
-    return fit, info
+    found = {"line_segments": len(lines), "scans_without_lines": lines.scans_without_lines}
+    return fit, found
 
 
 def run_path(
     log: Log, cfg: RunConfig, progress: Progress | None = None, truth: Trajectory | None = None
-) -> tuple[Array, dict[str, Any], list[dict[str, Any]]]:
-    """The path pipeline's estimate of ``log``: the path, its metrics, the history of the
-    search (see :func:`evoslam.run.estimate`)."""
+) -> tuple[Array, PathSearch | None, list[dict[str, Any]]]:
+    """The path pipeline's estimate of ``log``: the path, what the search did (None for raw
+    odometry), the history of the search (see :func:`evoslam.run.estimate`)."""
     if cfg.method == "odometry":
-        return log.odom.copy(), {}, []
-    chrom = PathChromosome.from_odometry(log.odom, cfg.ga, log.source)
-    extra: dict[str, Any] = {}
+        return log.odom.copy(), None, []
+    chrom = PathChromosome.from_odometry(log.odom, cfg.chromosome, log.source)
+    found: dict[str, int] = {}
     if cfg.method == "lbgaom":
-        fitness, extra = line_fitness(log, cfg)
+        fitness, found = line_fitness(log, cfg)
+        primitives = fitness.primitives
     else:
         fitness = PathFitness(log, cfg.fitness)
+        primitives = fitness.cells_per_path
     raw = fitness(log.odom).row(0)
     fitness.evaluations = 0  # count only the optimiser's own evaluations
-    if isinstance(fitness, PathFitness):
-        extra["primitives_per_evaluation"] = fitness.cells_per_path
     track = None
     spent = [0.0]  # time taken by tracked ATEs so far: not the search's, so not in its time
     t0 = time.perf_counter()
@@ -112,15 +111,16 @@ def run_path(
 
     res = optimise(cfg, chrom, fitness, np.random.default_rng(cfg.seed), progress, track)
     dt = time.perf_counter() - t0 - spent[0]
-    info = {
-        "fitness": res.best,
-        "fitness_odometry": raw,
-        **({"layer": cfg.fitness.layer} if isinstance(fitness, PathFitness) else {}),
-        "evaluations": fitness.evaluations,
-        "segments": chrom.n_segments,
-        "genes": chrom.n_genes,
-        "optimise_s": dt,
-        "ms_per_evaluation": 1e3 * dt / max(fitness.evaluations, 1),
-        **extra,
-    }
+    info = PathSearch(
+        res.best,
+        raw,
+        cfg.fitness.layer if isinstance(fitness, PathFitness) else None,
+        fitness.evaluations,
+        chrom.n_segments,
+        chrom.n_genes,
+        dt,
+        1e3 * dt / max(fitness.evaluations, 1),
+        primitives,
+        **found,
+    )
     return res.path, info, res.history

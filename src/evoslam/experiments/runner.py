@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from evoslam import parallel
-from evoslam.config import RunConfig
+from evoslam.config import RunConfig, migrate
 from evoslam.errors import ConfigError
 from evoslam.experiments.spec import Experiment
 from evoslam.experiments.store import Store
@@ -41,14 +41,15 @@ def _filled(stored: dict[str, Any], defaults: dict[str, Any] | None = None) -> d
     """A stored run's settings with the keys added to evoslam since filled in with their
     ``defaults`` (``RunConfig()``'s; pass them when filling many runs): a new option whose
     default keeps the old behaviour is no difference, while a stored key that no longer
-    exists still shows (``key: value → None``)."""
+    exists still shows (``key: value → None``). Settings that moved since are read at their
+    new place (:func:`evoslam.config.migrate`)."""
 
     def merge(default: Any, old: Any) -> Any:
         if isinstance(default, dict) and isinstance(old, dict):
             return {**default, **{k: merge(default.get(k), v) for k, v in old.items()}}
         return old
 
-    return merge(defaults or RunConfig().model_dump(mode="json"), stored)
+    return merge(defaults or RunConfig().model_dump(mode="json"), migrate(stored)[0])
 
 
 def pending_tasks(

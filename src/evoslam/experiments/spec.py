@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from evoslam.config import RunConfig, deep_update, describe, read_toml
+from evoslam.config import RENAMED, RunConfig, deep_update, describe, read_toml
 from evoslam.config.base import flatten
 from evoslam.errors import ConfigError
 
@@ -72,6 +72,7 @@ def canonical_key(key: str, where: str) -> str:
     The data keys ``world`` and ``sim_seed`` may be varied too."""
     if key in ("world", "sim_seed"):
         return key
+    key = RENAMED.get(key, key)  # a setting that moved (config.legacy)
     parts = key.split(".")
     top = RunConfig.model_fields
     if len(parts) == 1:

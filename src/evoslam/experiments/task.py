@@ -66,10 +66,12 @@ def execute(task: RunTask, threads: int | None = None) -> dict[str, Any]:
         cfg = RunConfig.model_validate(task.config)
         log, truth = _load(task.source)
         poses, info, history = estimate(log, cfg, truth=truth.trajectory if truth else None)
-        metrics: dict[str, Any] = {k: v for k, v in info.items()}
+        metrics: dict[str, Any] = info.to_dict() if info is not None else {}
+        if getattr(info, "faults", None) is not None:  # what injected false loops met
+            metrics["faults"] = info.faults  # type: ignore[union-attr]
         if truth:
             image = OccupancyGrid.from_log(log, poses, cfg.grid).to_image(cfg.grid)
-            metrics["truth"] = truth_metrics(log.times, poses, image, truth)
+            metrics["truth"] = truth_metrics(log.times, poses, image, truth).to_dict()
         out.update(status="ok", metrics=metrics, history=history, error=None)
     except Exception as exc:  # recorded for this run; the sweep goes on
         out.update(

@@ -95,7 +95,7 @@ class Back:
         self.front: list[Array] = []
         self.pts: list[Array] = []
         self.stats = dict.fromkeys(LOOP_STATS, 0)
-        self.gate = Gate(oc.loop_gate) if oc.loop_check else None
+        self.gate = Gate(oc.loop.gate) if oc.loop.check else None
         fc = cfg.faults
         self.false_loops = (
             FalseLoops(fc.false_loops, fc.false_loop_distance, streams(cfg.seed)[2])
@@ -111,16 +111,16 @@ class Back:
 
     def step(self, s: Step) -> None:
         oc, k = self.oc, s.k
-        keep = max(0, len(self.pts) - oc.loop_history)
+        keep = max(0, len(self.pts) - oc.loop.history)
         self.front = [*self.front[keep:], s.pose]
         self.pts = [*self.pts[keep:], s.pts]
         if self.graph is None:
             self.graph = PoseGraph(
                 s.pose,
-                np.array([oc.odom_sigma_xy] * 2 + [oc.odom_sigma_theta]),
-                np.array([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]),
-                oc.robust,
-                oc.robust_k,
+                np.array([oc.backend.odom_sigma_xy] * 2 + [oc.backend.odom_sigma_theta]),
+                np.array([oc.loop.sigma_xy] * 2 + [oc.loop.sigma_theta]),
+                oc.backend.robust,
+                oc.backend.robust_k,
             )
         else:
             rel = geometry.relative(self.front[-2], s.pose)
@@ -133,7 +133,7 @@ class Back:
             light = copy.copy(sm)
             light.release()
             self.submaps[j] = light
-        if self.searching and k % oc.loop_every == 0 and len(s.pts) >= 3:
+        if self.searching and k % oc.loop.every == 0 and len(s.pts) >= 3:
             ta = time.perf_counter()
             self._enter_pending()
             job = self._prepare(k)
@@ -192,13 +192,13 @@ class Back:
                 geometry.transform_points(geometry.relative(self.front[-1], f), p)
                 for f, p in zip(self.front, self.pts, strict=True)
             ]
-            query = thin(np.concatenate(parts), 2 * oc.max_points)
+            query = thin(np.concatenate(parts), 2 * oc.scan.max_points)
         here = graph.pose(k)
         guesses = [
             geometry.relative(graph.pose(finished(self.submaps, j).anchor), here) for j in ids
         ]
         # a wide search that failed here a moment ago would fail again: the cheap test only
-        wide = [k - finished(self.submaps, j).failed_at >= oc.loop_retry for j in ids]
+        wide = [k - finished(self.submaps, j).failed_at >= oc.loop.retry for j in ids]
         rng = np.random.default_rng(self.loop_seeds.spawn(1)[0])
         return LoopJob(k, recent, ids, guesses, wide, query, rng)
 
@@ -254,7 +254,7 @@ class Back:
         graph, fl, oc = self.graph, self.false_loops, self.oc
         assert graph is not None and fl is not None
         anchors = [
-            (sm.anchor, graph.pose(sm.anchor), sm.centre, 0.5 * oc.loop_radius)
+            (sm.anchor, graph.pose(sm.anchor), sm.centre, 0.5 * oc.loop.radius)
             for sm in self.submaps[:recent]
             if sm is not None
         ]
@@ -301,4 +301,4 @@ class Here:
 
 def searches_loops(cfg: RunConfig) -> bool:
     """Whether a run searches loop closures (odometry alone does not)."""
-    return cfg.online.loops and cfg.method != "odometry"
+    return cfg.online.loop.enabled and cfg.method != "odometry"

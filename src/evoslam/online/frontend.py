@@ -57,16 +57,16 @@ class FrontMatch:
 def front_search(
     method: str, step: Array, oc: OnlineConfig, scale: float = 1.0, prior: bool = True
 ) -> Search:
-    """The search of one step: window (``scale`` × ``front_window`` σ) and prior from the
+    """The search of one step: window (``scale`` × ``front.window`` σ) and prior from the
     odometry error model."""
-    odo = odometry_cov(step, oc.odom_noise)
+    odo = odometry_cov(step, oc.motion.odom_noise)
     s_xy, s_th = float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2]))
-    window = scale * oc.front_window * np.array([s_xy, s_xy, s_th])
-    w = oc.motion_prior if prior else 0.0
+    window = scale * oc.front.window * np.array([s_xy, s_xy, s_th])
+    w = oc.front.motion_prior if prior else 0.0
     return Search(
         method,
-        oc.front_population,
-        oc.front_generations * (2 if scale > 1 else 1),
+        oc.front.population,
+        oc.front.generations * (2 if scale > 1 else 1),
         window,
         w / (2 * s_xy**2),
         w / (2 * s_th**2),
@@ -85,25 +85,25 @@ def match_scan(
 ) -> FrontMatch:
     """Match ``pts`` (robot frame) against active submap ``sm`` from the prediction ``pred``
     (submap frame) of an odometry ``step``; see the module docstring."""
-    odo = odometry_cov(step, oc.odom_noise)
+    odo = odometry_cov(step, oc.motion.odom_noise)
     s = front_search(method, step, oc)
     local, used, found = _match(sm, pts, pred, s, oc, rng)
     evals = found.evaluations
-    if not oc.front_check and oc.edge_covariance == "constant":
+    if not oc.front.check and oc.front.covariance == "constant":
         return FrontMatch(local, odo, "ok", evals)  # nothing would use the judgement
     q = judge(sm.fine, used, local, oc)
-    if not oc.front_check or mahalanobis2(local - pred, odo + q.cov) <= oc.front_gate:
+    if not oc.front.check or mahalanobis2(local - pred, odo + q.cov) <= oc.front.gate:
         weak = q.degenerate(float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2])))
         return FrontMatch(local, fuse(q.cov, odo), "degenerate" if weak else "ok", evals)
     # odometry and the scan disagree: which one is wrong?
-    wide = front_search(method, step, oc, oc.front_retry_window, prior=False)
+    wide = front_search(method, step, oc, oc.front.retry_window, prior=False)
     local2, used2, found2 = _match(sm, pts, pred, wide, oc, rng)
     evals += found2.evaluations
     q2 = judge(sm.fine, used2, local2, oc)
     if (
         q2.points >= MIN_POINTS
-        and _score(sm, used2, local2) >= oc.front_min_score
-        and found2.margin(q2.cov, oc.match_distinct, _basin(oc)) >= oc.front_min_margin
+        and _score(sm, used2, local2) >= oc.front.min_score
+        and found2.margin(q2.cov, oc.match.distinct, _basin(oc)) >= oc.front.min_margin
     ):
         # the scan, where it constrains the pose; odometry along what it does not
         return FrontMatch(
@@ -117,14 +117,14 @@ def _match(
 ) -> tuple[Array, Array, Found]:
     """Search and refine; then refine again on the points in the submap's known area.
     Returns the pose, the points it rests on, and the search's result."""
-    local, _, found = match(sm.fine, pts, pred, pred, s, rng, oc.refine_iterations)
+    local, _, found = match(sm.fine, pts, pred, pred, s, rng, oc.match.refine_iterations)
     used = pts
-    if oc.front_observed:
+    if oc.front.observed:
         f = sm.fine
         keep = observed(sm.hits, sm.misses, f.origin, f.res, local, pts, 1)
         if 8 <= int(keep.sum()) < len(pts):
             used = np.ascontiguousarray(pts[keep])
-            local, _ = refine([f], used, local, pred, s.w_xy, s.w_th, oc.refine_iterations)
+            local, _ = refine([f], used, local, pred, s.w_xy, s.w_th, oc.match.refine_iterations)
     return local, used, found
 
 
@@ -136,7 +136,7 @@ def _score(sm: Submap, pts: Array, pose: Array) -> float:
 def _basin(oc: OnlineConfig) -> tuple[float, float]:
     """The likelihood's basin around a match: 2 σ of the field, and the heading that moves
     a return at 4 m by as much."""
-    return 2 * oc.field_sigma, 2 * oc.field_sigma / 4.0
+    return 2 * oc.submap.field_sigma, 2 * oc.submap.field_sigma / 4.0
 
 
 def judge(fld: Field, pts: Array, pose: Array, oc: OnlineConfig) -> Quality:
@@ -145,9 +145,9 @@ def judge(fld: Field, pts: Array, pose: Array, oc: OnlineConfig) -> Quality:
         fld,
         pts,
         pose,
-        oc.match_sigma,
-        oc.match_kappa,
-        np.array([oc.match_floor_xy, oc.match_floor_xy, oc.match_floor_theta]),
-        (oc.match_probe_xy, oc.match_probe_theta),
-        oc.match_min_drop,
+        oc.match.sigma,
+        oc.match.kappa,
+        np.array([oc.match.floor_xy, oc.match.floor_xy, oc.match.floor_theta]),
+        (oc.match.probe_xy, oc.match.probe_theta),
+        oc.match.min_drop,
     )

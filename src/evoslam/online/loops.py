@@ -6,8 +6,8 @@ centre lies near the current estimate, nearest first) the chosen optimiser
 searches a wide window on the submap's coarse field, Gauss–Newton refines on
 the fine field, and the match is accepted only when
 
-1. its mean fine likelihood is at least ``loop_min_score``, and
-2. (a second, independent criterion) at most ``loop_max_free`` of the query's
+1. its mean fine likelihood is at least ``loop.min_score``, and
+2. (a second, independent criterion) at most ``loop.max_free`` of the query's
    endpoints fall in cells that the submap's own rays saw as free.
 """
 
@@ -60,8 +60,8 @@ Found = list[tuple[Closure, Array | None]]  # each candidate's closure, its cova
 
 
 def loop_cov(oc: OnlineConfig) -> Array:
-    """The constant covariance of a loop closure (loop_sigma_xy, loop_sigma_theta)."""
-    return np.diag([oc.loop_sigma_xy] * 2 + [oc.loop_sigma_theta]) ** 2
+    """The constant covariance of a loop closure (loop.sigma_xy, loop.sigma_theta)."""
+    return np.diag([oc.loop.sigma_xy] * 2 + [oc.loop.sigma_theta]) ** 2
 
 
 def search_loops(job: LoopJob, submaps: SubmapStore, method: str, oc: OnlineConfig) -> Found:
@@ -73,7 +73,7 @@ def search_loops(job: LoopJob, submaps: SubmapStore, method: str, oc: OnlineConf
         cov = None
         if cl.accepted:
             cov = loop_cov(oc)
-            if oc.loop_covariance == "match":
+            if oc.loop.covariance == "match":
                 q = judge(sm.fine, cl.used, cl.local, oc)
                 cov = to_local(q.cov, float(cl.local[2]))
         out.append((cl, cov))
@@ -102,15 +102,15 @@ def candidates(
     keys = np.array([finished(submaps, j).anchor for j in fin], dtype=np.intp)
     local = np.array([finished(submaps, j).centre for j in fin])
     pull = (
-        _distance(poses_of(keys, np.zeros(len(keys), bool)), local, current) <= 2 * cfg.loop_radius
+        _distance(poses_of(keys, np.zeros(len(keys), bool)), local, current) <= 2 * cfg.loop.radius
     )
     n = len(keys)
     start = cursor % n
     pull[(start + np.arange(min(SWEEP, n))) % n] = True
     d = _distance(poses_of(keys, pull), local, current)
-    near = np.flatnonzero(d <= cfg.loop_radius)
+    near = np.flatnonzero(d <= cfg.loop.radius)
     order = near[np.argsort(d[near], kind="stable")]
-    return [fin[j] for j in order[: cfg.loop_candidates]], (start + SWEEP) % n
+    return [fin[j] for j in order[: cfg.loop.candidates]], (start + SWEEP) % n
 
 
 def finished(submaps: Sequence[Submap | None], j: int) -> Submap:
@@ -142,25 +142,25 @@ def search_loop(
     First the cheap test: Gauss–Newton from the graph's guess (right whenever the
     graph already holds this place, e.g. after an earlier closure nearby); only
     if that match fails verification, the wide evolutionary search (on at most
-    ``loop_points`` of the query) and Gauss–Newton with the whole query — unless
+    ``loop.points`` of the query) and Gauss–Newton with the whole query — unless
     ``wide`` is False.
     """
     assert sm.coarse is not None and sm.free is not None
     stages = [sm.coarse, sm.fine]
-    pose, like = refine(stages, query, guess, guess, 0.0, 0.0, cfg.refine_iterations)
+    pose, like = refine(stages, query, guess, guess, 0.0, 0.0, cfg.match.refine_iterations)
     pose, like, used = _on_known(sm, query, pose, guess, cfg)
     cl = verify(sm, query, pose, like, cfg, used)
     if cl.accepted or not wide:
         return cl
     s = Search(
         method,
-        cfg.loop_population,
-        cfg.loop_generations,
-        np.array([cfg.loop_window_xy, cfg.loop_window_xy, cfg.loop_window_theta]),
+        cfg.loop.population,
+        cfg.loop.generations,
+        np.array([cfg.loop.window_xy, cfg.loop.window_xy, cfg.loop.window_theta]),
         ops=cfg.search,
     )
-    found = evolve(sm.coarse, thin(query, cfg.loop_points), guess, guess, s, rng)
-    pose, like = refine(stages, query, found.pose, guess, 0.0, 0.0, cfg.refine_iterations)
+    found = evolve(sm.coarse, thin(query, cfg.loop.points), guess, guess, s, rng)
+    pose, like = refine(stages, query, found.pose, guess, 0.0, 0.0, cfg.match.refine_iterations)
     pose, like, used = _on_known(sm, query, pose, guess, cfg)
     return verify(sm, query, pose, like, cfg, used)
 
@@ -174,11 +174,11 @@ def _on_known(
     the points the pose rests on."""
     assert sm.known is not None
     f = sm.fine
-    if cfg.front_observed:
+    if cfg.front.observed:
         keep = observed(sm.known, NO_MASK, f.origin, f.res, pose, query, 1)
         if int(keep.sum()) >= 8:
             used = np.ascontiguousarray(query[keep])
-            pose, _ = refine([f], used, pose, guess, 0.0, 0.0, cfg.refine_iterations)
+            pose, _ = refine([f], used, pose, guess, 0.0, 0.0, cfg.match.refine_iterations)
             _, like = refine([f], query, pose, guess, 0.0, 0.0, 0)  # acceptance: all points
             return pose, like, used
     _, like = refine([f], query, pose, guess, 0.0, 0.0, 0)
@@ -193,5 +193,5 @@ def verify(
     assert sm.free is not None
     f = sm.fine
     free = count_in(sm.free, f.origin, f.res, pose, query) / max(len(query), 1)
-    ok = like >= cfg.loop_min_score and free <= cfg.loop_max_free
+    ok = like >= cfg.loop.min_score and free <= cfg.loop.max_free
     return Closure(sm.anchor, pose, like, free, ok, query if used is None else used)

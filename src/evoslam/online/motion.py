@@ -26,7 +26,7 @@ Array = NDArray[np.float64]
 def scan_points(log: Log, i: int, cfg: OnlineConfig) -> Array:
     """Valid endpoints (K, 2) of scan ``i`` in the robot frame."""
     r = single(log.ranges[i])
-    ok = np.isfinite(r) & (r >= cfg.scan_min_range) & (r < min(cfg.scan_max_range, log.max_range))
+    ok = np.isfinite(r) & (r >= cfg.scan.min_range) & (r < min(cfg.scan.max_range, log.max_range))
     lp = log.laser_pose
     a = np.round(log.scan_angles(i), 6)[ok] + lp[2]  # bags store angles as float32 sums
     pts = beams.ends(lp[0], lp[1], a, r[ok])
@@ -75,7 +75,7 @@ def check_input(log: Log, cfg: OnlineConfig) -> InputCheck:
         steps[1:] = geometry.relative(raw[:-1], raw[1:])
     bad_step = np.zeros(n, dtype=bool)
     bad_step[1:] = ~finite[1:] | ~finite[:-1]
-    jump = np.hypot(steps[:, 0], steps[:, 1]) > cfg.max_jump  # a turn in a gap is plausible
+    jump = np.hypot(steps[:, 0], steps[:, 1]) > cfg.motion.max_jump  # a turn in a gap is plausible
     jump &= ~bad_step
     steps[jump | bad_step] = 0.0
     steps[0] = 0.0
@@ -86,8 +86,8 @@ def check_input(log: Log, cfg: OnlineConfig) -> InputCheck:
         back[1:] = log.times[1:] < np.maximum.accumulate(log.times)[:-1]
     valid = (
         np.isfinite(log.ranges)
-        & (log.ranges >= cfg.scan_min_range)
-        & (log.ranges < min(cfg.scan_max_range, log.max_range))
+        & (log.ranges >= cfg.scan.min_range)
+        & (log.ranges < min(cfg.scan.max_range, log.max_range))
     ).sum(axis=1)
     empty = valid < 3
     counts = {
@@ -112,9 +112,9 @@ def motion_filter(
             continue
         d = geometry.relative(odom[last], odom[i])
         if (
-            np.hypot(d[0], d[1]) >= cfg.min_travel
-            or abs(d[2]) >= cfg.min_turn
-            or times[i] - times[last] >= cfg.max_interval
+            np.hypot(d[0], d[1]) >= cfg.motion.min_travel
+            or abs(d[2]) >= cfg.motion.min_turn
+            or times[i] - times[last] >= cfg.motion.max_interval
         ):
             keep.append(int(i))
             last = int(i)

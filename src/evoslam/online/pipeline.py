@@ -45,6 +45,7 @@ from evoslam.online.quality import keep_constrained, odometry_cov, to_local
 from evoslam.online.refine import Check, match_all, rematch
 from evoslam.online.smooth import smooth
 from evoslam.online.submap import Field, Submap
+from evoslam.outcome import OnlineRun
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
@@ -81,7 +82,7 @@ def line_points(log: Log, index: NDArray[np.intp], step: float) -> list[Array]:
 
 def run_online(
     log: Log, cfg: RunConfig, progress: Progress | None = None
-) -> tuple[Array, dict[str, Any]]:
+) -> tuple[Array, OnlineRun]:
     """Poses for every scan of ``log`` and what the run did (counts, timings)."""
     oc = cfg.online
     t0 = time.perf_counter()
@@ -89,20 +90,12 @@ def run_online(
     chk = check_input(log, oc)
     index = motion_filter(chk.odom, log.times, chk.usable, oc)
     if len(index) == 0:
-        return chk.odom.copy(), {
-            "processed_scans": 0,
-            "submaps": 0,
-            **new_stats(),
-            "loop_search_s": 0.0,
-            "loop_wait_s": 0.0,
-            "worker_memory_mb": 0.0,
-            "trace": [],
-            "input": chk.counts,
-            "warnings": chk.warnings(),
-        }
+        return chk.odom.copy(), OnlineRun(
+            0, 0, new_stats(), input=chk.counts, warnings=chk.warnings()
+        )
     method = cfg.method
-    prims = line_points(log, index, 2 * oc.field_resolution) if method == "lbgaom" else None
-    N = oc.submap_scans
+    prims = line_points(log, index, 2 * oc.submap.resolution) if method == "lbgaom" else None
+    N = oc.submap.scans
     submaps: list[Submap] = []
     front: list[Array] = []
     ends_hist: list[Array] = []
@@ -113,24 +106,24 @@ def run_online(
     with open_back(cfg) as back:
         for k, i in enumerate(index):
             full = scan_points(log, int(i), oc)
-            pts = thin(full, oc.max_points)
+            pts = thin(full, oc.scan.max_points)
             if prims is not None and len(prims[k]) >= 8:
-                pts = thin(prims[k], oc.max_points)
+                pts = thin(prims[k], oc.scan.max_points)
             cov = None  # the front-end edge's covariance (None: the constant odometry noise)
             if k == 0:
                 F = chk.odom[i].copy()
             else:
                 step = geometry.relative(chk.odom[index[k - 1]], chk.odom[i])
                 F = geometry.compose(front[-1], step)
-                if oc.edge_covariance == "match":
-                    cov = odometry_cov(step, oc.odom_noise)  # unless a match says more
+                if oc.front.covariance == "match":
+                    cov = odometry_cov(step, oc.motion.odom_noise)  # unless a match says more
                 active = [s for s in submaps if not s.finished]
                 if method != "odometry" and active and len(pts) >= 3:
                     ta = time.perf_counter()
                     sm = active[0]
                     fm = match_scan(sm, pts, sm.to_local(F), step, method, oc, rng)
                     F = geometry.compose(sm.anchor_pose, fm.local)
-                    if oc.edge_covariance == "match":
+                    if oc.front.covariance == "match":
                         cov = to_local(fm.cov, float(fm.local[2]))
                     stats["evaluations"] += fm.evaluations
                     stats[f"front_{fm.verdict}"] += 1
@@ -138,20 +131,9 @@ def run_online(
             front.append(F)
             started = k % N == 0
             if started:
-                submaps.append(
-                    Submap.start(
-                        k,
-                        F,
-                        oc.submap_size,
-                        oc.field_resolution,
-                        oc.field_sigma,
-                        oc.field_refresh,
-                        oc.bridge_gap,
-                        oc.bridge_tol,
-                    )
-                )
+                submaps.append(Submap.start(k, F, oc.submap))
             ends, is_hit = beam_ends(
-                log, int(i), oc.scan_min_range, oc.scan_max_range, cfg.grid.free_range
+                log, int(i), oc.scan.min_range, oc.scan.max_range, cfg.grid.free_range
             )
             ends_hist.append(ends)
             hit_hist.append(is_hit)
@@ -160,7 +142,7 @@ def run_online(
                 if not sm.finished:
                     sm.insert(k, F, ends, is_hit)
                     if len(sm.nodes) >= 2 * N:
-                        sm.finish(oc.loop_sigma)
+                        sm.finish(oc.loop.field_sigma)
                         finished.append((j, sm))
             back.send(Step(k, F, cov, pts, started, finished))
             for _, sm in finished:  # the graph side has what it needs of their fields
@@ -185,32 +167,27 @@ def run_online(
                 )
         tb = time.perf_counter()
         out = back.end()
-    stats_s = {
-        "loop_search_s": out.search_s,
-        "loop_wait_s": out.wait_s,
-        "worker_memory_mb": round(out.memory_mb, 1),
-    }
     stats.update(out.stats)
     stats["smooth_edges"] = 0
     t_loop = out.loop_s
     nodes = out.nodes
     final: list[tuple[NDArray[np.float32], Array]] = []
-    w = oc.final_prior
-    w_xy, w_th = w / (2 * oc.odom_sigma_xy**2), w / (2 * oc.odom_sigma_theta**2)
-    check = final_check(oc) if oc.final_check else None
-    if oc.final_rounds and method != "odometry":
+    w = oc.final.prior
+    w_xy, w_th = w / (2 * oc.backend.odom_sigma_xy**2), w / (2 * oc.backend.odom_sigma_theta**2)
+    check = final_check(oc) if oc.final.check else None
+    if oc.final.rounds and method != "odometry":
         nodes = rematch(
             nodes,
             ends_hist,
             hit_hist,
-            oc.field_resolution,
-            oc.final_sigma,
+            oc.submap.resolution,
+            oc.final.sigma,
             w_xy,
             w_th,
-            oc.refine_iterations,
-            oc.final_rounds,
-            (lambda f, o: final.append((f, o))) if oc.final_all else None,
-            oc.final_centroids,
+            oc.match.refine_iterations,
+            oc.final.rounds,
+            (lambda f, o: final.append((f, o))) if oc.final.skipped else None,
+            oc.final.centroids,
             check,
         )
     before = interpolate_poses(chk.odom, log.times, index, out.nodes)
@@ -220,16 +197,16 @@ def run_online(
         pts = [scan_points(log, int(i), oc) for i in rest]
         poses[rest] = match_all(
             *final[0],
-            oc.field_resolution,
-            oc.final_sigma,
+            oc.submap.resolution,
+            oc.final.sigma,
             poses[rest],
             pts,
             w_xy,
             w_th,
-            oc.refine_iterations,
+            oc.match.refine_iterations,
             check,
         )
-    if oc.smooth and method != "odometry":
+    if oc.smooth.enabled and method != "odometry":
         use = np.flatnonzero(chk.usable)
         pts = [
             scan_points(log, int(i), oc) if chk.usable[i] else np.zeros((0, 2))
@@ -241,26 +218,26 @@ def run_online(
             pts,
             log.laser_pose,
             use,
-            np.array([oc.smooth_sigma_xy] * 2 + [oc.smooth_sigma_theta]),
-            kappa=oc.match_kappa,
+            np.array([oc.smooth.sigma_xy] * 2 + [oc.smooth.sigma_theta]),
+            kappa=oc.match.kappa,
         )
-    info = {
-        "processed_scans": len(index),
-        "submaps": len(submaps),
-        **stats,
-        "match_s": t_match,
-        "loop_s": t_loop,
-        **stats_s,
-        "backend_s": time.perf_counter() - tb,
-        "batch_s": out.batch_s,
-        "online_s": time.perf_counter() - t0,
-        "input": chk.counts,
-        "warnings": chk.warnings(),
-        "trace": trace,
-    }
-    if out.faults is not None:
-        info["faults"] = out.faults
-    return poses, info
+    return poses, OnlineRun(
+        len(index),
+        len(submaps),
+        stats,
+        match_s=t_match,
+        loop_s=t_loop,
+        loop_search_s=out.search_s,
+        loop_wait_s=out.wait_s,
+        worker_memory_mb=round(out.memory_mb, 1),
+        backend_s=time.perf_counter() - tb,
+        batch_s=out.batch_s,
+        online_s=time.perf_counter() - t0,
+        input=chk.counts,
+        warnings=chk.warnings(),
+        trace=trace,
+        faults=out.faults,
+    )
 
 
 def rss_mb() -> float:
@@ -286,7 +263,7 @@ def new_stats() -> dict[str, int]:
 def final_check(oc: OnlineConfig) -> Check:
     """The final re-match keeps a scan's motion only along what the scan constrains: along
     a corridor's axis the scan stays at its pose from the graph."""
-    start_cov = np.diag([oc.final_guess_sigma_xy] * 2 + [oc.final_guess_sigma_theta]) ** 2
+    start_cov = np.diag([oc.final.guess_sigma_xy] * 2 + [oc.final.guess_sigma_theta]) ** 2
 
     def check(moved: Array, start: Array, fld: Field, pts: Array) -> Array:
         return keep_constrained(moved, start, judge(fld, pts, moved, oc), start_cov)

@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from evoslam import geometry
+from evoslam.config import SubmapConfig
 from evoslam.grid.raycast import cast_scans, empty_counts
 from evoslam.limits import check_grid
 from evoslam.online.kernels import splat
@@ -178,17 +179,9 @@ class Submap:
     done: bool = False  # finished
 
     @classmethod
-    def start(
-        cls,
-        anchor: int,
-        pose: Array,
-        size: float,
-        res: float,
-        sigma: float,
-        refresh: int = 5,
-        bridge: float = 0.0,
-        bridge_tol: float = 0.05,
-    ) -> Submap:
+    def start(cls, anchor: int, pose: Array, cfg: SubmapConfig) -> Submap:
+        """An empty submap anchored at ``pose`` (the scan ``anchor``'s), ``cfg.size`` square."""
+        size, res, sigma = cfg.size, cfg.resolution, cfg.field_sigma
         n = int(np.ceil(size / res))
         check_grid((n, n), f"a submap of {size:g} m at {res:g} m", 12)
         cap = np.ceil(3 * sigma / res) * res
@@ -203,9 +196,9 @@ class Submap:
             sigma,
             hits,
             misses,
-            refresh,
-            bridge=bridge,
-            bridge_tol=bridge_tol,
+            cfg.refresh,
+            bridge=cfg.bridge_gap,
+            bridge_tol=cfg.bridge_tol,
         )
 
     @property

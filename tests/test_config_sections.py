@@ -1,0 +1,95 @@
+"""The settings' sections: the online pipeline's (motion, scan, submap, front, match, loop,
+backend, final, smooth, search), the chromosome and the budget; and the settings of earlier
+versions, which still load at their new places."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+import tomli_w
+
+from evoslam.config import RENAMED, RunConfig, migrate, to_toml_dict
+from evoslam.config.base import flatten
+from evoslam.errors import ConfigError
+from evoslam.experiments.runner import _filled, _first_difference
+from evoslam.experiments.spec import canonical_key
+
+OLD = Path(__file__).parent / "data" / "config_flat_online.toml"
+
+
+def test_every_moved_setting_lands_on_a_setting_and_every_online_setting_has_its_old_name():
+    new = flatten(to_toml_dict(RunConfig()))
+    assert all(v in new or v == "budget.max_evaluations" for v in RENAMED.values())  # None
+    assert len(set(RENAMED.values())) == len(RENAMED)  # one old name each
+    online = {k for k in new if k.startswith("online.") and not k.startswith("online.search.")}
+    assert online == {v for v in RENAMED.values() if v.startswith("online.")}
+
+
+def test_a_flat_online_config_of_an_earlier_version_reads_as_its_sections():
+    old = tomllib.loads(OLD.read_text())
+    cfg = RunConfig.model_validate(old)
+    oc = cfg.online
+    assert (oc.loop.every, oc.final.rounds, oc.smooth.enabled) == (4, 1, False)
+    assert (oc.submap.resolution, oc.front.population, oc.loop.field_sigma) == (0.04, 24, 0.25)
+    assert oc.loop.enabled and cfg.chromosome.segment_length == 2.0
+    # the same run as the settings written in sections today
+    now = RunConfig.model_validate(tomllib.loads(_toml(cfg)))
+    assert now == cfg
+    # an experiment's stored run with the old settings is the same run, not a stale one
+    assert _first_difference(_filled(old), cfg.model_dump(mode="json")) is None
+    assert canonical_key("online.loop_every", "x") == "online.loop.every"
+    assert canonical_key("max_evaluations", "x") == "budget.max_evaluations"
+
+
+def _toml(cfg: RunConfig) -> str:
+    return tomli_w.dumps(to_toml_dict(cfg))
+
+
+def test_an_old_config_file_runs_warns_and_is_saved_in_sections(cli, tmp_path):
+    log = tmp_path / "moving.clf"
+    log.write_text(
+        "".join(
+            f"FLASER 3 1 2 3 {0.3 * i:.1f} 0 0 {0.3 * i:.1f} 0 0 {i} h {i}\n" for i in range(10)
+        )
+    )
+    r = cli("run", log, "--config", OLD, "--out", tmp_path / "R")
+    assert r.returncode == 0, r.stderr
+    assert "renamed settings" in r.stderr and "online.loop_every is now online.loop.every" in (
+        r.stderr
+    )
+    saved = tomllib.loads((tmp_path / "R" / "config.toml").read_text())
+    assert saved["online"]["loop"]["every"] == 4 and "loop_every" not in saved["online"]
+    assert json.loads((tmp_path / "R" / "metrics.json").read_text())["pipeline"] == "online"
+    # the saved file runs again, silently, to the same poses
+    r2 = cli("run", log, "--config", tmp_path / "R" / "config.toml", "--out", tmp_path / "S")
+    assert r2.returncode == 0 and "renamed" not in r2.stderr, r2.stderr
+    assert (tmp_path / "R" / "trajectory.tum").read_text() == (
+        tmp_path / "S" / "trajectory.tum"
+    ).read_text()
+
+
+def test_a_setting_given_under_its_old_and_new_name_must_agree():
+    same = {"online": {"loop_every": 4, "loop": {"every": 4}}}
+    assert migrate(same)[0] == {"online": {"loop": {"every": 4}}}
+    with pytest.raises(ConfigError, match=r"online\.loop_every .*online\.loop\.every"):
+        migrate({"online": {"loop_every": 4, "loop": {"every": 5}}})
+    # an old flag named like a new section moves before the section's other keys arrive
+    out, moved = migrate({"online": {"smooth_sigma_xy": 0.05, "smooth": False}})
+    assert out == {"online": {"smooth": {"enabled": False, "sigma_xy": 0.05}}}
+    assert set(moved) == {"online.smooth", "online.smooth_sigma_xy"}
+    # and a new file is left as it is
+    new = {"online": {"smooth": {"enabled": False}}, "budget": {"max_evaluations": 5}}
+    assert migrate(new) == (new, [])
+
+
+def test_the_path_methods_share_the_chromosome_and_the_budget():
+    cfg = RunConfig(
+        pipeline="path",
+        method="rmhc",
+        ga={"segment_length": 1.0, "max_evaluations": 300},  # the old places
+    )
+    assert cfg.chromosome.segment_length == 1.0 and cfg.evaluations() == 300
+    assert RunConfig(pipeline="path", method="ga").evaluations() == 40 + 80 * 39  # nominal
