@@ -1,11 +1,27 @@
 """evoslam: 2D laser SLAM by evolutionary optimisation.
 
-Public entry points: :func:`evoslam.io.read_log` (CARMEN or ROS bag into a
-:class:`evoslam.log.Log`), :mod:`evoslam.geometry` (SE(2) pose arrays),
-:mod:`evoslam.sim` (thesis simulator), :mod:`evoslam.metrics`.
+The Python API (:mod:`evoslam.api`): :func:`load_log`, :func:`slam` (a :class:`Result`:
+poses, map, typed metrics, ``save``), :func:`settings` and :class:`RunConfig`. Beside it:
+:mod:`evoslam.geometry` (SE(2) pose arrays), :mod:`evoslam.sim` (the thesis' simulator),
+:mod:`evoslam.metrics`. ``import evoslam`` stays light: these load when first used.
 """
 
+from typing import Any
+
 __version__ = "0.1.0"
+__all__ = ["Result", "RunConfig", "load_log", "settings", "slam"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in ("Result", "load_log", "settings", "slam"):
+        from evoslam import api
+
+        return getattr(api, name)
+    if name == "RunConfig":
+        from evoslam.config import RunConfig
+
+        return RunConfig
+    raise AttributeError(f"module 'evoslam' has no attribute {name!r}")
 
 
 def _numba_cache() -> None:

@@ -101,12 +101,11 @@ def run(
     Settings come from the defaults, then --config FILE (TOML, any subset of the
     sections; see docs/usage.md), then these flags.
     """
+    from evoslam.api import slam
     from evoslam.config import RunConfig, load_config
     from evoslam.results import results_folder
     from evoslam.run import check_ready
-    from evoslam.run import run as run_log
     from evoslam.truth import find_truth
-    from evoslam.write import write_results
 
     cfg = load_config(
         RunConfig,
@@ -157,9 +156,9 @@ def run(
     inputs = [p for p in (log, truth, truth_map, config) if p is not None]
     with results_folder(out, inputs=inputs) as folder:
         with generation_progress(cfg) as progress:
-            res = run_log(lg, cfg, gt, progress)
+            res = slam(lg, cfg, gt, progress)  # the Python API's run (evoslam.api)
         with stage("writing results"):
-            write_results(folder, lg, res, cfg, gt)
+            res.write(folder)
     final = out if out is not None else Path("results/latest").resolve()
     for w in res.metrics.warnings:
         err_console.print(f"warning: {escape(w)}")

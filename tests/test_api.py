@@ -1,0 +1,59 @@
+"""The Python API (README, "Python API"): load a log, run SLAM with settings, read poses,
+map and typed metrics, save the results folder; the same run as ``evoslam run``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import evoslam
+from evoslam.errors import ConfigError
+from evoslam.outcome import OnlineRun, PathSearch
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    from evoslam.simulate import write_simulation
+
+    folder = tmp_path_factory.mktemp("room")
+    write_simulation(folder, "room", 1, None)
+    return folder / "log.clf"
+
+
+def test_the_readme_example_runs_and_saves_what_the_cli_writes(cli, room, tmp_path):
+    log = evoslam.load_log(room)
+    result = evoslam.slam(log, {"seed": 2, "online": {"loop": {"every": 2}}})
+    assert result.poses.shape == (len(log), 3) and np.isfinite(result.poses).all()
+    assert result.map.data.shape == tuple(result.metrics.map_cells)
+    assert isinstance(result.metrics.search, OnlineRun)
+    assert result.metrics.online.counts["loop_searches"] > 0
+    folder = result.save(tmp_path / "api")
+    assert folder == tmp_path / "api"
+    assert {"map.yaml", "map.pgm", "trajectory.tum", "metrics.json", "config.toml"} <= {
+        p.name for p in folder.iterdir()
+    }
+    # the command line with the same settings writes the same trajectory
+    settings = tmp_path / "s.toml"
+    settings.write_text("seed = 2\n[online.loop]\nevery = 2\n")
+    r = cli("run", room, "--config", settings, "--out", tmp_path / "cli")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "cli" / "trajectory.tum").read_text() == (
+        folder / "trajectory.tum"
+    ).read_text()
+
+
+def test_a_log_given_by_path_is_measured_against_the_truth_beside_it(room, tmp_path):
+    result = evoslam.slam(
+        room, evoslam.RunConfig(pipeline="path", method="ga", ga={"generations": 2})
+    )
+    assert isinstance(result.metrics.search, PathSearch)
+    assert result.metrics.truth is not None and result.metrics.truth.ate_rmse is not None
+    assert len(result.history) == 3  # generation 0 and two more
+    saved = json.loads((result.save(tmp_path / "R") / "metrics.json").read_text())
+    assert saved["truth"]["ate_rmse"] == result.metrics.truth.ate_rmse
+    with pytest.raises(ConfigError, match=r"online\.loop\.every"):
+        evoslam.slam(room, {"online": {"loop": {"every": 0}}})  # checked before any work
+    with pytest.raises(ConfigError, match="must be a RunConfig"):
+        evoslam.settings(3)  # type: ignore[arg-type]
