@@ -71,7 +71,7 @@ def evaluation_speed() -> None:
     sim = simulate(load_world("thesis"), None, 1)
     log = sim.log
     cfg = RunConfig(pipeline="path", method="lbgaom")
-    lf, info = line_fitness(log, cfg)
+    lf, _ = line_fitness(log, cfg)
     pf = PathFitness(log, cfg.fitness)
     rng = np.random.default_rng(0)
     paths = np.stack([sim.truth + rng.normal(0, 0.01, sim.truth.shape) for _ in range(40)])
@@ -82,10 +82,7 @@ def evaluation_speed() -> None:
         f"   Layer 2 (pixels): {1e3 * t_l2:.3f} ms, {pf.cell_updates // max(pf.evaluations, 1)}"
         " cell updates per path"
     )
-    print(
-        f"   LBGAOM (lines):   {1e3 * t_line:.3f} ms, {info['primitives_per_evaluation']} "
-        "segments per path"
-    )
+    print(f"   LBGAOM (lines):   {1e3 * t_line:.3f} ms, {lf.primitives} segments per path")
     print(f"   ratio Layer 2 / lines: {t_l2 / t_line:.1f}x (target >= 10x)")
 
 

@@ -57,9 +57,8 @@ def test_an_old_config_file_runs_warns_and_is_saved_in_sections(cli, tmp_path):
     )
     r = cli("run", log, "--config", OLD, "--out", tmp_path / "R")
     assert r.returncode == 0, r.stderr
-    assert "renamed settings" in r.stderr and "online.loop_every is now online.loop.every" in (
-        r.stderr
-    )
+    assert "renamed settings read at their new place" in r.stderr and "more" in r.stderr
+    assert "online.smooth is now online.smooth.enabled" in r.stderr
     saved = tomllib.loads((tmp_path / "R" / "config.toml").read_text())
     assert saved["online"]["loop"]["every"] == 4 and "loop_every" not in saved["online"]
     assert json.loads((tmp_path / "R" / "metrics.json").read_text())["pipeline"] == "online"
@@ -71,11 +70,66 @@ def test_an_old_config_file_runs_warns_and_is_saved_in_sections(cli, tmp_path):
     ).read_text()
 
 
+def test_every_old_setting_lands_where_its_value_and_default_were():
+    """The old file holds every setting of the earlier version: each lands at its new place
+    with its value, and the new place's default is the old one (a swapped pair of targets
+    would move a value or a default)."""
+    old = flatten(tomllib.loads(OLD.read_text()))
+    changed = {  # the file's settings that are not at their defaults
+        "online.loop_every",
+        "online.final_rounds",
+        "online.smooth",
+        "online.field_resolution",
+        "online.front_population",
+        "online.loop_sigma",
+    }
+    new = flatten(RunConfig.model_validate(tomllib.loads(OLD.read_text())).model_dump())
+    defaults = flatten(RunConfig().model_dump())
+    moved = [k for k in old if k in RENAMED]
+    assert len(moved) == len(RENAMED) - 1  # all but the budget, which was unset (None)
+    for k in moved:
+        value = old[k]
+        assert new[RENAMED[k]] == (tuple(value) if isinstance(value, list) else value), k
+        if k not in changed:
+            assert defaults[RENAMED[k]] == new[RENAMED[k]], k
+
+
+def test_experiments_keep_their_tests_seeds_and_old_names():
+    """A test that varies a moved setting keeps its identity and so its seeds (ch5-compare's
+    stored HOM run 0 on the loops world had seed 130346830), and an experiment file's old
+    flat online names still resolve."""
+    from evoslam.experiments.spec import load_experiment
+
+    exp = load_experiment(Path(__file__).parents[1] / "experiments" / "ch5" / "compare.toml")
+    test = next(
+        t for t in exp.tests() if t.params["method"] == "hom" and t.params["world"] == "loops"
+    )
+    assert test.params["budget.max_evaluations"] == 5000
+    assert '"ga.max_evaluations": 5000' in test.key
+    assert exp.run_seed(test, 0) == 130346830
+    assert canonical_key("loop_every", "x") == "online.loop.every"
+    with pytest.raises(ConfigError, match=r"online\.loop\.every"):
+        canonical_key("every", "x")  # a section's own name needs its dots: says which
+
+
+def test_stored_runs_read_moved_settings_at_their_new_names(tmp_path):
+    from evoslam.experiments.store import Store
+
+    store = Store(tmp_path / "s.db")
+    store.register("e", "e.toml", {}, ["ga.max_evaluations"])
+    assert store.experiments()[0]["varied"] == ["budget.max_evaluations"]
+    store.close()
+
+
 def test_a_setting_given_under_its_old_and_new_name_must_agree():
     same = {"online": {"loop_every": 4, "loop": {"every": 4}}}
     assert migrate(same)[0] == {"online": {"loop": {"every": 4}}}
     with pytest.raises(ConfigError, match=r"online\.loop_every .*online\.loop\.every"):
         migrate({"online": {"loop_every": 4, "loop": {"every": 5}}})
+    with pytest.raises(ConfigError, match="different values"):  # True == 1, but not here
+        migrate({"online": {"loop_every": 1, "loop": {"every": True}}})
+    with pytest.raises(ConfigError, match=r"^f\.toml: online\.loop must be a table"):
+        migrate({"online": {"loop": "x", "loop_every": 2}}, "f.toml: ")
     # an old flag named like a new section moves before the section's other keys arrive
     out, moved = migrate({"online": {"smooth_sigma_xy": 0.05, "smooth": False}})
     assert out == {"online": {"smooth": {"enabled": False, "sigma_xy": 0.05}}}

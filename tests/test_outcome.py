@@ -4,6 +4,7 @@ metrics.json layout users and the experiment store read."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -68,3 +69,26 @@ def test_a_run_reports_typed_metrics_and_writes_them_as_metrics_json(room, tmp_p
     assert RUN_KEYS | own <= set(d)  # the run's figures and its pipeline's, in one table
     assert set(d["truth"]) >= TRUTH_KEYS and d["truth"]["ate_rmse"] == m.truth.ate_rmse
     assert d == json.loads(json.dumps(m.to_dict()))
+
+
+GOLDEN = json.loads((Path(__file__).parent / "data" / "metrics_keys.json").read_text())
+CASES = {
+    "path-ga": {"pipeline": "path", "method": "ga", "ga": {"generations": 3, "population": 8}},
+    "path-lbgaom": {
+        "pipeline": "path",
+        "method": "lbgaom",
+        "ga": {"generations": 3, "population": 8},
+    },
+    "path-odometry": {"pipeline": "path", "method": "odometry"},
+    "online-hom": {"method": "hom"},
+    "online-faults": {"method": "hom", "faults": {"dropout": 0.1, "false_loops": 0.5}},
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_metrics_json_keeps_the_layout_its_readers_know(room, case):
+    log, truth = room
+    d = run(log, RunConfig.model_validate(CASES[case]), truth).metrics.to_dict()
+    assert sorted(d) == GOLDEN[case]
+    if f"{case}:faults" in GOLDEN:
+        assert sorted(d["faults"]) == GOLDEN[f"{case}:faults"]

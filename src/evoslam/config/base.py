@@ -127,21 +127,30 @@ def load_config(
     model: type[_Model], path: str | Path | None = None, overrides: dict[str, Any] | None = None
 ) -> Any:
     """Build ``model`` from defaults, a TOML file and a dict of overrides (None values dropped)."""
-    data = read_toml(path) if path is not None else {}
-    data, old = migrate(data, f"{path}: ")
-    if old:  # still read: a results folder of an earlier version re-runs
-        warnings.warn(
-            InputWarning(
-                f"{path}: renamed settings: " + ", ".join(f"{k} is now {RENAMED[k]}" for k in old)
-            ),
-            stacklevel=2,
-        )
-    data = deep_update(data, _drop_none(overrides or {}))
+    data = _migrated(read_toml(path) if path is not None else {}, f"{path}: ")
+    # the flags win over the file; a dict of an earlier version's keys (the API) is read too
+    data = _migrated(deep_update(data, _drop_none(overrides or {})), "settings: ")
     try:
         return model.model_validate(data)
     except ValidationError as exc:
         where = f"{path}: " if path else ""
         raise ConfigError(f"{where}invalid setting: {describe(exc)}") from None
+
+
+def _migrated(data: dict[str, Any], where: str) -> dict[str, Any]:
+    """``data`` with the settings of an earlier version read at their new place, saying so
+    (a results folder of an earlier version re-runs)."""
+    data, old = migrate(data, where)
+    if old:
+        shown = ", ".join(f"{k} is now {RENAMED[k]}" for k in old[:3])
+        more = f" and {len(old) - 3} more (docs/usage.md)" if len(old) > 3 else ""
+        warnings.warn(
+            InputWarning(
+                f"{where}{len(old)} renamed settings read at their new place: {shown}{more}"
+            ),
+            stacklevel=3,
+        )
+    return data
 
 
 def _drop_none(d: dict[str, Any]) -> dict[str, Any]:

@@ -136,6 +136,9 @@ RENAMED: dict[str, str] = {
     "ga.max_evaluations": "budget.max_evaluations",
 }
 """Every setting that moved: old dotted key → new dotted key."""
+LEGACY_NAME: dict[str, str] = {new: old for old, new in RENAMED.items()}
+"""A moved setting's old name (an experiment's tests keep the identity, and so the seeds,
+they had under it)."""
 
 
 def migrate(data: dict[str, Any], where: str = "") -> tuple[dict[str, Any], list[str]]:
@@ -149,13 +152,18 @@ def migrate(data: dict[str, Any], where: str = "") -> tuple[dict[str, Any], list
     for old in found:
         value = _pop(out, old)
         new = RENAMED[old]
-        if _has(out, new) and _get(out, new) != value:
+        if _has(out, new) and not _same(_get(out, new), value):
             raise ConfigError(
                 f"{where}{old} (the old name of {new}) and {new} are both given, with "
                 f"different values"
             )
-        _set(out, new, value)
+        _set(out, new, value, where)
     return out, found
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Equal, and a flag only equals a flag (``True == 1`` in Python)."""
+    return a == b and isinstance(a, bool) == isinstance(b, bool)
 
 
 def _copy(d: dict[str, Any]) -> dict[str, Any]:
@@ -185,12 +193,12 @@ def _pop(d: dict[str, Any], key: str) -> Any:
     return d.pop(last)
 
 
-def _set(d: dict[str, Any], key: str, value: Any) -> None:
+def _set(d: dict[str, Any], key: str, value: Any, where: str = "") -> None:
     *path, last = key.split(".")
     for p in path:
         nxt = d.setdefault(p, {})
         if not isinstance(nxt, dict):  # e.g. an old flag under a new section's name
-            raise ConfigError(f"{'.'.join(path)} must be a table of settings, not {nxt!r}")
+            raise ConfigError(f"{where}{'.'.join(path)} must be a table of settings, not {nxt!r}")
         d = nxt
     d[last] = value
 

@@ -41,8 +41,9 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from evoslam.config import RENAMED, RunConfig, deep_update, describe, read_toml
+from evoslam.config import RENAMED, OnlineConfig, RunConfig, deep_update, describe, read_toml
 from evoslam.config.base import flatten
+from evoslam.config.legacy import LEGACY_NAME
 from evoslam.errors import ConfigError
 
 # the sections of RunConfig (log, grid, fitness, ga, hom, ..., online, faults)
@@ -78,6 +79,8 @@ def canonical_key(key: str, where: str) -> str:
     if len(parts) == 1:
         if key in top and key not in SECTIONS:
             return key
+        if f"online.{key}" in RENAMED:  # an old flat [online] name (loop_every)
+            return RENAMED[f"online.{key}"]
         owners = _section_fields().get(key, [])
         if len(owners) == 1:
             return f"{owners[0]}.{key}"
@@ -85,7 +88,15 @@ def canonical_key(key: str, where: str) -> str:
             raise ConfigError(
                 f"{where}: {key!r} is ambiguous: say " + " or ".join(f"{o}.{key}" for o in owners)
             )
-        raise ConfigError(f"{where}: unknown setting {key!r}")
+        nested = [
+            f"online.{s}.{key}"
+            for s, f in OnlineConfig.model_fields.items()
+            if key in f.annotation.model_fields  # type: ignore[union-attr]
+        ]
+        hint = (
+            f" (a section's setting is named with its dots: {', '.join(nested)})" if nested else ""
+        )
+        raise ConfigError(f"{where}: unknown setting {key!r}{hint}")
     if parts[0] in SECTIONS:
         model: type[BaseModel] = type(getattr(RunConfig(), parts[0]))
         for part in parts[1:-1]:  # nested sections (online.search.epsilon)
@@ -124,8 +135,12 @@ class Test:
 
     @property
     def key(self) -> str:
-        """A stable identity (canonical JSON of the parameters)."""
-        return json.dumps(self.params, sort_keys=True)
+        """A stable identity (canonical JSON of the parameters): a setting that moved is
+        named as it was (``ga.max_evaluations``), so a test keeps its stored runs and its
+        seeds (:meth:`Experiment.run_seed`) across the move."""
+        return json.dumps(
+            {LEGACY_NAME.get(k, k): v for k, v in self.params.items()}, sort_keys=True
+        )
 
 
 def _fmt(v: Any) -> str:

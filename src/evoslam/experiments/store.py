@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from evoslam.config.legacy import RENAMED
 from evoslam.errors import InputError
 from evoslam.results import jsonable
 
@@ -160,7 +161,12 @@ class Store:
             "SELECT name, source, spec, varied FROM experiments ORDER BY created, name"
         ).fetchall()
         return [
-            {"name": n, "source": s, "spec": json.loads(sp), "varied": json.loads(v)}
+            {
+                "name": n,
+                "source": s,
+                "spec": json.loads(sp),
+                "varied": [RENAMED.get(k, k) for k in json.loads(v)],
+            }
             for n, s, sp, v in rows
         ]
 
@@ -172,7 +178,8 @@ class Store:
         out = []
         for row in cur.fetchall():
             d = dict(zip(cols, row, strict=True))
-            d["params"] = json.loads(d["params"])
+            # settings that moved since the run was stored, at their new names
+            d["params"] = {RENAMED.get(k, k): v for k, v in json.loads(d["params"]).items()}
             d["metrics"] = json.loads(d["metrics"])
             out.append(d)
         return out

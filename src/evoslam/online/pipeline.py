@@ -91,7 +91,12 @@ def run_online(
     index = motion_filter(chk.odom, log.times, chk.usable, oc)
     if len(index) == 0:
         return chk.odom.copy(), OnlineRun(
-            0, 0, new_stats(), input=chk.counts, warnings=chk.warnings()
+            0,
+            0,
+            new_stats(),
+            online_s=time.perf_counter() - t0,
+            input=chk.counts,
+            warnings=chk.warnings(),
         )
     method = cfg.method
     prims = line_points(log, index, 2 * oc.submap.resolution) if method == "lbgaom" else None
