@@ -1,5 +1,5 @@
 """The ``evoslam`` command line: a module per command (info, run, eval, simulate, demo,
-convert, lines, experiment, report) on one typer app.
+convert, lines, experiment, report, data) on one typer app.
 
 Thin: it parses flags, calls the library, prints tables. Every
 :class:`~evoslam.errors.EvoslamError` becomes one ``error:`` line on stderr
@@ -16,7 +16,7 @@ import numpy as np
 import typer
 
 from evoslam import __version__
-from evoslam.cli import evaluate, experiment, info, run, sim, tools
+from evoslam.cli import data, evaluate, experiment, info, run, sim, tools
 from evoslam.cli.common import app, err_console, out_console
 from evoslam.errors import ConfigError, EvoslamError, InputWarning
 
@@ -30,6 +30,7 @@ app.command()(tools.convert)
 app.command()(tools.lines)
 app.command()(experiment.experiment)
 app.command()(experiment.report)
+app.add_typer(data.data_app, name="data")
 
 
 def _version(value: bool) -> None:

@@ -23,10 +23,21 @@ app = typer.Typer(
 out_console = Console()
 err_console = Console(stderr=True)
 
+
+def _log_path(path: Path) -> Path:
+    """A standard log's name (``evoslam data list``) as its cached file; paths unchanged."""
+    from evoslam.datasets import resolve_log
+
+    return resolve_log(path)
+
+
 LogOpt = Annotated[
     Path,
     typer.Argument(
-        help="CARMEN log (.clf, .gz) or ROS bag (.bag, ROS 2 folder)", show_default=False
+        help="CARMEN log (.clf, .gz), ROS bag (.bag, ROS 2 folder) or a standard log's name "
+        "(evoslam data list)",
+        show_default=False,
+        callback=_log_path,
     ),
 ]
 BeamsOpt = Annotated[

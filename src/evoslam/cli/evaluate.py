@@ -72,12 +72,14 @@ def eval_(
 ) -> None:
     """Evaluate a result against relations (Kümmerle et al.) or a true trajectory and map."""
     from evoslam import metrics
+    from evoslam.datasets import resolve_log, resolve_relations
     from evoslam.io import read_log
     from evoslam.io.mapfile import read_map
     from evoslam.io.trajectory import read_tum
 
     if (relations is None) == (truth is None):
         raise ConfigError("give exactly one of --relations FILE or --truth TRUTH.tum")
+    relations, odom = resolve_relations(relations), resolve_log(odom)  # or standard log names
     with stage(f"reading {result}"):
         times, poses, image = _load_estimate(result, None)
     if relations is not None:

@@ -1,0 +1,111 @@
+"""``evoslam data list`` and ``evoslam data get``: the standard logs by name
+(registry, cache and download: :mod:`evoslam.datasets`)."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from evoslam.cli.common import err_console, out_console, stage
+from evoslam.errors import ConfigError
+
+data_app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    help="The standard benchmark logs by name: list them, download them.",
+)
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.2f} MB"
+
+
+@data_app.command("list")
+def list_(
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object")] = False,
+) -> None:
+    """The standard logs: scans, duration, download size, and whether they are cached."""
+    from evoslam import datasets as ds
+
+    cache = ds.cache_dir()
+    rows = []
+    for d in ds.DATASETS.values():
+        have = [ds.is_cached(r) for r in d.files]
+        rows.append(
+            {
+                "name": d.name,
+                "place": d.place,
+                "scans": d.scans,
+                "duration_s": d.duration_s,
+                "bytes": d.size,
+                "cached": "yes" if all(have) else "part" if any(have) else "no",
+                "log": str(ds.local_path(d.log)),
+                "relations": str(ds.local_path(d.relations)),
+                "note": d.note,
+            }
+        )
+    if as_json:
+        out_console.print_json(json.dumps({"cache": str(cache), "logs": rows}))
+        return
+    t = Table(title="standard logs")
+    for c in ("name", "place", "scans", "duration", "size", "cached"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(
+            r["name"],
+            r["place"],
+            "?" if r["scans"] is None else str(r["scans"]),
+            "?" if r["duration_s"] is None else f"{r['duration_s']:.0f} s",
+            _mb(r["bytes"]),
+            r["cached"],
+        )
+    out_console.print(t)
+    for r in rows:
+        if r["note"]:
+            out_console.print(f"{r['name']}: {escape(r['note'])}")
+    out_console.print(
+        f"cache: {escape(str(cache))} (set {ds.CACHE_ENV} to move it)", soft_wrap=True
+    )
+    out_console.print(f"credit: {escape(ds.CREDIT)}")
+
+
+@data_app.command()
+def get(
+    names: Annotated[
+        list[str] | None,
+        typer.Argument(help="Standard log names (evoslam data list)", show_default=False),
+    ] = None,
+    all_: Annotated[bool, typer.Option("--all", help="Every standard log")] = False,
+) -> None:
+    """Download standard logs and their relations into the cache, checking every sha256.
+
+    A file already cached and intact is not fetched again.
+    """
+    from evoslam import datasets as ds
+
+    if all_ and names:
+        raise ConfigError("give names or --all, not both")
+    if not all_ and not names:
+        raise ConfigError(f"give one or more names ({ds.known()}) or --all")
+    chosen = list(ds.DATASETS.values()) if all_ else [ds.dataset(n) for n in dict.fromkeys(names)]
+    url = ds.source_url()  # checked before anything is fetched
+    for d in chosen:
+        with stage(f"{d.name}: fetching from {url}"):
+            got = ds.fetch(
+                d,
+                lambda r, u: err_console.print(
+                    f"downloading {escape(u)} ({_mb(r.size)})", soft_wrap=True
+                ),
+            )
+        new = [f for f in got if f.downloaded]
+        what = "downloaded" if len(new) == len(got) else "partly downloaded" if new else "cached"
+        out_console.print(
+            f"{d.name}: {what}, sha256 verified: {escape(str(got[0].path))}, "
+            f"{escape(str(got[1].path))}",
+            soft_wrap=True,
+        )
