@@ -101,18 +101,27 @@ def _local(tasks: list[RunTask], workers: int) -> Iterator[dict[str, Any]]:
             raise
 
 
+def _distributed() -> Any:
+    """The ``distributed`` package, an optional extra (``evoslam[dask]``)."""
+    try:
+        import distributed
+    except ImportError:
+        raise ConfigError(
+            "--scheduler needs the 'distributed' package, which a plain install leaves out: "
+            "pip install 'evoslam[dask]'"
+        ) from None
+    return distributed
+
+
 def _dask(tasks: list[RunTask], scheduler: str) -> Iterator[dict[str, Any]]:
+    dist = _distributed()
     try:
-        from distributed import Client, as_completed
-    except ImportError:  # pragma: no cover - distributed is a pinned dependency
-        raise ConfigError("--scheduler needs the 'distributed' package") from None
-    try:
-        client = Client(scheduler, timeout="10s")
+        client = dist.Client(scheduler, timeout="10s")
     except (OSError, TimeoutError) as exc:
         raise ConfigError(f"cannot reach the Dask scheduler at {scheduler} ({exc})") from None
     try:
         futures = [client.submit(execute, t, 1, pure=False) for t in tasks]
-        for f in as_completed(futures):
+        for f in dist.as_completed(futures):
             yield f.result()
     finally:
         client.close()
@@ -129,6 +138,8 @@ def run_experiment(
 
     Stored runs are kept even when their settings differ from the current ones (a default
     changed since): ``counts["stale"]`` says how many, ``stale_example`` how."""
+    if scheduler:
+        _distributed()  # before anything is stored
     store.register(exp.name, exp.source, exp.to_dict(), exp.varied)
     tasks, params, stale = pending_tasks(exp, store)
     total = len(exp.tests()) * exp.runs
