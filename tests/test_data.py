@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import http.server
 import json
+import re
 import socket
 import threading
 from collections import Counter
@@ -148,9 +149,10 @@ def test_get_verifies_caches_and_does_not_fetch_twice(cli, mirror, cache, monkey
 @pytest.mark.parametrize(
     ("top", "says"),
     [
-        ("flipped", f"775841 bytes arrived, expected 775841 bytes with sha256 {MIT.log.sha256}"),
-        ("short", f"258613 bytes arrived, expected 775841 bytes with sha256 {MIT.log.sha256}"),
-        ("broken", "the connection broke off after 38"),  # half of 775841, in whole chunks
+        ("flipped", "the download does not match: 775841 bytes arrived with another sha256"),
+        ("short", "the download is incomplete: 258613 of 775841 bytes arrived"),
+        # cut off mid-body: urllib3 2 notices the short body, urllib3 1 leaves it to the hash
+        ("broken", r"(the connection broke off after|the download is incomplete:) 38\d+ of 775841"),
     ],
 )
 def test_damaged_download_is_an_error_and_leaves_nothing(
@@ -160,7 +162,8 @@ def test_damaged_download_is_an_error_and_leaves_nothing(
     r = cli("data", "get", "mit-csail")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.splitlines()[-1].startswith(f"error: {url}/{MIT.log.path}: ")
-    assert says in r.stderr and f"expected 775841 bytes with sha256 {MIT.log.sha256}" in r.stderr
+    assert re.search(says, r.stderr), r.stderr
+    assert f"(expected 775841 bytes with sha256 {MIT.log.sha256}); nothing was kept" in r.stderr
     assert _files(cache) == []  # not the damaged bag, not a temporary file
     assert _listing(cli)["mit-csail"]["cached"] == "no"
 

@@ -304,6 +304,7 @@ def _fetch_file(remote: Remote, on_file: Callable[[Remote, str], Any] | None) ->
             got["bytes"] = os.path.getsize(output) if os.path.exists(output) else 0
 
     expected = f"expected {remote.size} bytes with sha256 {remote.sha256}"
+    kept = f"nothing was kept in {target.parent}"
     try:
         path = pooch.retrieve(
             url,
@@ -314,19 +315,21 @@ def _fetch_file(remote: Remote, on_file: Callable[[Remote, str], Any] | None) ->
             progressbar=False,
         )
     except ValueError:  # pooch's hash check: it has deleted the download
-        raise InputError(
-            f"the download does not match ({got.get('bytes', 0)} bytes arrived, "
-            f"{expected}): a damaged or changed file, nothing was kept in {target.parent}",
-            url,
-        ) from None
+        n = got.get("bytes", 0)
+        what = (
+            f"the download is incomplete: {n} of {remote.size} bytes arrived"
+            if n < remote.size
+            else f"the download does not match: {n} bytes arrived with another sha256"
+        )
+        raise InputError(f"{what} ({expected}); {kept}", url) from None
     except requests.exceptions.HTTPError as exc:
         code = exc.response.status_code if exc.response is not None else "?"
         reason = exc.response.reason if exc.response is not None else ""
         raise InputError(f"HTTP {code} {reason}".rstrip() + f" ({expected})", url) from None
     except requests.exceptions.RequestException as exc:
         raise InputError(
-            f"{_network_reason(exc)} after {got.get('bytes', 0)} bytes ({expected}); "
-            f"nothing was kept in {target.parent}",
+            f"{_network_reason(exc)} after {got.get('bytes', 0)} of {remote.size} bytes "
+            f"({expected}); {kept}",
             url,
         ) from None
     except OSError as exc:
