@@ -20,6 +20,7 @@ import pytest
 from evoslam.datasets import DATASETS
 
 MIT = DATASETS["mit-csail"]
+ACES = DATASETS["aces"]
 
 
 class Mirror:
@@ -250,3 +251,35 @@ def test_run_and_eval_by_name_equal_the_carmen_copy(cli, mirror, cache, monkeypa
 
     a, b = (read_tum(work / o / "trajectory.tum") for o in ("R", "C"))
     np.testing.assert_allclose(a.poses, b.poses, atol=1e-5)
+
+
+def test_aces_is_read_with_carmen_beam_angles(cli, mirror, cache, monkeypatch, datasets):
+    """The ACES bag spreads 180 beams over 180°: get converts it once to the CARMEN log it came
+    from (1° apart from -90°), which equals the shared CARMEN copy; the bag stays as it is."""
+    from evoslam.io import read_log
+
+    _use(monkeypatch, mirror, "good")
+    r = cli("data", "get", "aces")
+    assert r.returncode == 0, r.stderr
+    copy = cache / "clf" / "aces.clf.gz"
+    assert _files(cache) == sorted(
+        [ACES.log.path, ACES.relations.path, "clf/aces.clf.gz", "clf/aces.clf.gz.sha256"]
+    )
+    r = cli("info", "aces", "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["file"] == str(copy) and d["scans"] == ACES.scans
+    assert (d["angle_min_deg"], d["angle_max_deg"]) == (pytest.approx(-90), pytest.approx(89))
+    bag = json.loads(cli("info", cache / ACES.log.path, "--json").stdout)
+    assert bag["angle_max_deg"] == pytest.approx(90)  # the bag as published
+    got, shared = read_log(copy), read_log(datasets / "aces.clf.gz")
+    for field in ("times", "angles", "odom", "ranges"):
+        np.testing.assert_array_equal(getattr(got, field), getattr(shared, field), field)
+    # a damaged copy is noticed, and made again without downloading
+    copy.write_bytes(copy.read_bytes()[:1000])
+    r = cli("run", "aces", "--out", cache.parent / "R")
+    assert r.returncode == 2 and "CARMEN copy" in r.stderr and "data get aces" in r.stderr
+    hits = sum(mirror.hits.values())
+    assert cli("data", "get", "aces").returncode == 0
+    assert sum(mirror.hits.values()) == hits
+    np.testing.assert_array_equal(read_log(copy).ranges, shared.ranges)

@@ -5,11 +5,13 @@ algorithms", Autonomous Robots 27(4), 2009, as published with their relations fi
 repository INESCTEC/ricoslam (folder ``inesctec_mrdt_slam_2d_datasets``, a pinned commit):
 credit both when publishing numbers on them.
 
-``evoslam data get NAME`` fetches a log's ROS bag and its relations through ``pooch`` (a
-temporary file in the cache folder, renamed into place only when its sha256 matches, so a
-damaged download leaves nothing behind) into :func:`cache_dir`. The bag is kept as it is
-published and read directly: a converted CARMEN copy would read at most 1 s faster, on the
-largest log (docs/decisions.md, *Standard logs by name*). ``evoslam run intel`` and
+``evoslam data get NAME`` (:mod:`evoslam.download`) fetches a log's ROS bag and its
+relations through ``pooch`` (a temporary file in the cache folder, renamed into place only
+when its sha256 matches, so a damaged download leaves nothing behind) into
+:func:`cache_dir`. Bags are read as published, except those whose 180 beams the bag's
+converter spread over the full 180° (Intel, ACES): they are converted once to a CARMEN log
+with CARMEN's FLASER beam angles, the geometry of the logs the relations and the published
+results were made on (docs/decisions.md, *Standard logs by name*). ``evoslam run intel`` and
 ``evoslam eval R --relations intel`` find the cached files through :func:`resolve_log` and
 :func:`resolve_relations`; nothing is downloaded implicitly.
 
@@ -23,10 +25,8 @@ from __future__ import annotations
 import hashlib
 import os
 import re
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from evoslam.errors import InputError
 
@@ -40,7 +40,6 @@ CREDIT = (
 )
 CACHE_ENV = "EVOSLAM_CACHE"
 URL_ENV = "EVOSLAM_DATA_URL"
-TIMEOUT_S = 60.0  # per connection attempt and between bytes, not for the whole file
 
 
 @dataclass(frozen=True)
@@ -64,6 +63,7 @@ class Dataset:
     scans: int | None = None
     duration_s: float | None = None
     note: str = ""
+    carmen_beams: bool = False  # read as a CARMEN log with FLASER's beam angles (see above)
 
     @property
     def files(self) -> tuple[Remote, Remote]:
@@ -92,6 +92,8 @@ DATASETS: dict[str, Dataset] = {
             ),
             13631,
             2691.3,
+            note="the bag spreads its 180 beams over 180°; read as a CARMEN copy, 1° apart",
+            carmen_beams=True,
         ),
         Dataset(
             "aces",
@@ -108,6 +110,8 @@ DATASETS: dict[str, Dataset] = {
             ),
             7374,
             1365.5,
+            note="the bag spreads its 180 beams over 180°; read as a CARMEN copy, 1° apart",
+            carmen_beams=True,
         ),
         Dataset(
             "mit-csail",
@@ -209,6 +213,17 @@ def local_path(remote: Remote) -> Path:
     return cache_dir() / remote.path
 
 
+def converted_path(ds: Dataset) -> Path | None:
+    """Where the CARMEN copy of a ``carmen_beams`` log goes (None for the others); its
+    sha256 is kept beside it, so that a damaged copy is noticed."""
+    return cache_dir() / "clf" / f"{ds.name}.clf.gz" if ds.carmen_beams else None
+
+
+def converted_ok(path: Path) -> bool:
+    mark = path.with_name(path.name + ".sha256")
+    return path.is_file() and mark.is_file() and mark.read_text().split()[:1] == [sha256_of(path)]
+
+
 def is_cached(remote: Remote) -> bool:
     """Present in the cache with the published byte count (``get`` checks the sha256)."""
     p = local_path(remote)
@@ -255,7 +270,17 @@ def resolve_log(path: Path | None) -> Path | None:
     if name not in DATASETS:
         raise InputError(f"file not found, nor a standard log ({known()})", path)
     ds = DATASETS[name]
-    return cached_file(ds, ds.log)
+    converted = converted_path(ds)
+    if converted is None:
+        return cached_file(ds, ds.log)
+    if not converted_ok(converted):
+        cached_file(ds, ds.log)  # not downloaded, or damaged: that error first
+        raise InputError(
+            f"its CARMEN copy {converted} is missing or damaged: run `evoslam data get "
+            f"{ds.name}` again",
+            ds.name,
+        )
+    return converted
 
 
 def resolve_relations(path: Path | None) -> Path | None:
@@ -267,89 +292,3 @@ def resolve_relations(path: Path | None) -> Path | None:
         raise InputError(f"file not found, nor a standard log ({known()})", path)
     ds = DATASETS[name]
     return cached_file(ds, ds.relations)
-
-
-@dataclass
-class Fetched:
-    remote: Remote
-    path: Path
-    downloaded: bool
-
-
-def fetch(ds: Dataset, on_file: Callable[[Remote, str], Any] | None = None) -> list[Fetched]:
-    """Download (or find verified in the cache) every file of ``ds``; ``on_file(remote, url)``
-    is called before each download."""
-    return [_fetch_file(r, on_file) for r in ds.files]
-
-
-def _fetch_file(remote: Remote, on_file: Callable[[Remote, str], Any] | None) -> Fetched:
-    import pooch
-    import requests
-
-    pooch.get_logger().setLevel("WARNING")  # evoslam says what it fetches
-    url = f"{source_url()}/{remote.path}"
-    target = local_path(remote)
-    if target.is_file() and sha256_of(target) == remote.sha256:
-        return Fetched(remote, target, False)
-    if on_file is not None:
-        on_file(remote, url)
-    got: dict[str, int] = {}
-    http = pooch.HTTPDownloader(timeout=TIMEOUT_S)
-
-    def download(u: str, output: str, pup: Any) -> None:
-        """pooch's HTTP download, noting how many bytes arrived (for the error message)."""
-        try:
-            http(u, output, pup)
-        finally:
-            got["bytes"] = os.path.getsize(output) if os.path.exists(output) else 0
-
-    expected = f"expected {remote.size} bytes with sha256 {remote.sha256}"
-    kept = f"nothing was kept in {target.parent}"
-    try:
-        path = pooch.retrieve(
-            url,
-            known_hash=f"sha256:{remote.sha256}",
-            fname=target.name,
-            path=target.parent,
-            downloader=download,
-            progressbar=False,
-        )
-    except ValueError:  # pooch's hash check: it has deleted the download
-        n = got.get("bytes", 0)
-        what = (
-            f"the download is incomplete: {n} of {remote.size} bytes arrived"
-            if n < remote.size
-            else f"the download does not match: {n} bytes arrived with another sha256"
-        )
-        raise InputError(f"{what} ({expected}); {kept}", url) from None
-    except requests.exceptions.HTTPError as exc:
-        code = exc.response.status_code if exc.response is not None else "?"
-        reason = exc.response.reason if exc.response is not None else ""
-        raise InputError(f"HTTP {code} {reason}".rstrip() + f" ({expected})", url) from None
-    except requests.exceptions.RequestException as exc:
-        raise InputError(
-            f"{_network_reason(exc)} after {got.get('bytes', 0)} of {remote.size} bytes "
-            f"({expected}); {kept}",
-            url,
-        ) from None
-    except OSError as exc:
-        raise InputError(
-            f"cannot write the cache ({exc.strerror or exc}); set {CACHE_ENV} to a writable folder",
-            target.parent,
-        ) from None
-    return Fetched(remote, Path(path), True)
-
-
-def _network_reason(exc: Exception) -> str:
-    """requests' long messages reduced to their cause: 'connection refused', 'timed out'."""
-    import requests
-
-    text = str(exc)
-    errno = re.search(r"\[Errno -?\d+\] ([^'\")]+)", text)
-    if isinstance(exc, requests.exceptions.Timeout):
-        return f"no answer within {TIMEOUT_S:g} s"
-    if isinstance(exc, requests.exceptions.ChunkedEncodingError):
-        return "the connection broke off"
-    if isinstance(exc, requests.exceptions.ConnectionError):
-        return f"cannot connect ({errno.group(1).strip().lower()})" if errno else "cannot connect"
-    return f"{type(exc).__name__}: {text}"

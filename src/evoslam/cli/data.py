@@ -36,6 +36,9 @@ def list_(
     rows = []
     for d in ds.DATASETS.values():
         have = [ds.is_cached(r) for r in d.files]
+        converted = ds.converted_path(d)
+        if converted is not None:
+            have.append(converted.is_file())
         rows.append(
             {
                 "name": d.name,
@@ -44,7 +47,8 @@ def list_(
                 "duration_s": d.duration_s,
                 "bytes": d.size,
                 "cached": "yes" if all(have) else "part" if any(have) else "no",
-                "log": str(ds.local_path(d.log)),
+                "log": str(converted or ds.local_path(d.log)),
+                "bag": str(ds.local_path(d.log)),
                 "relations": str(ds.local_path(d.relations)),
                 "note": d.note,
             }
@@ -87,6 +91,7 @@ def get(
     A file already cached and intact is not fetched again.
     """
     from evoslam import datasets as ds
+    from evoslam.download import fetch
 
     if all_ and names:
         raise ConfigError("give names or --all, not both")
@@ -96,7 +101,7 @@ def get(
     url = ds.source_url()  # checked before anything is fetched
     for d in chosen:
         with stage(f"{d.name}: fetching from {url}"):
-            got = ds.fetch(
+            got = fetch(
                 d,
                 lambda r, u: err_console.print(
                     f"downloading {escape(u)} ({_mb(r.size)})", soft_wrap=True
@@ -104,8 +109,11 @@ def get(
             )
         new = [f for f in got if f.downloaded]
         what = "downloaded" if len(new) == len(got) else "partly downloaded" if new else "cached"
+        converted = ds.converted_path(d)
+        read = f"; read as {converted} (CARMEN beam angles)" if converted is not None else ""
         out_console.print(
-            f"{d.name}: {what}, sha256 verified: {escape(str(got[0].path))}, "
-            f"{escape(str(got[1].path))}",
+            escape(
+                f"{d.name}: {what}, sha256 verified: {got[0].path}, {got[1].path}{read}",
+            ),
             soft_wrap=True,
         )
