@@ -51,11 +51,13 @@ def settings(config: Settings = None) -> RunConfig:
 
 
 def load_log(path: str | Path, config: Settings = None) -> Log:
-    """A log file (CARMEN, plain or gzipped, or a ROS 1/2 bag) with the ``[log]`` settings of
-    ``config`` (which laser, topics, beam convention, maximum range)."""
+    """A log file (CARMEN, plain or gzipped, or a ROS 1/2 bag), or a standard log's name
+    once ``evoslam data get NAME`` cached it, with the ``[log]`` settings of ``config``
+    (which laser, topics, beam convention, maximum range)."""
+    from evoslam.datasets import resolve_log
     from evoslam.io import read_log
 
-    return read_log(Path(path), **settings(config).log.model_dump())
+    return read_log(resolve_log(Path(path)), **settings(config).log.model_dump())
 
 
 @dataclass
@@ -116,7 +118,9 @@ def slam(
     cfg = settings(config)
     inputs: list[Path] = []
     if not isinstance(log, Log):
-        path = Path(log)
+        from evoslam.datasets import resolve_log
+
+        path = resolve_log(Path(log))
         inputs.append(path)
         if truth is None:
             truth = find_truth(path)
