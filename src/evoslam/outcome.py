@@ -92,6 +92,9 @@ class OnlineRun:
     warnings: list[str] = field(default_factory=list)  # about the input, for the user
     trace: list[list[float]] = field(default_factory=list)  # [scans done, s, resident MB]
     faults: dict[str, Any] | None = None  # what the injected false loops met
+    # the closures the graph took: (scan i, scan k, the scan being processed when it entered,
+    # injected by the faults); for a replay (evoslam.io.mcap_writer), not in metrics.json
+    closures: list[tuple[int, int, int, bool]] = field(default_factory=list)
 
     @property
     def loops_accepted(self) -> int:
@@ -99,7 +102,7 @@ class OnlineRun:
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        counts, _ = d.pop("counts"), d.pop("faults")
+        counts, _, _ = d.pop("counts"), d.pop("faults"), d.pop("closures")
         head = {k: d.pop(k) for k in ("processed_scans", "submaps")}
         return {**head, **counts, **d}
 

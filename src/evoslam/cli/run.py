@@ -57,6 +57,13 @@ def run(
         typer.Option(help="Results folder [default: results/<UTC time>/, results/latest]"),
     ] = None,
     config: Annotated[Path | None, typer.Option(help="TOML settings file")] = None,
+    record: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also write the run as MCAP (Foxglove schemas: scans in their estimated "
+            "frames, trajectory, loop closures, map) to scrub through in Foxglove"
+        ),
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed", min=0)] = None,
     threads: Annotated[
         int | None,
@@ -150,6 +157,10 @@ def run(
             "mutation": ("lbgaom.mutation", mutation),
         },
     )
+    if record is not None:
+        from evoslam.io.mcap_writer import check_record
+
+        check_record(record)
     lg = read_input(log, cfg.log.model_dump())
     check_ready(lg, cfg)
     gt = find_truth(log, truth, truth_map)
@@ -159,6 +170,12 @@ def run(
             res = slam(lg, cfg, gt, progress)  # the Python API's run (evoslam.api)
         with stage("writing results"):
             res.write(folder)
+    if record is not None:
+        from evoslam.io.mcap_writer import write_mcap
+
+        with stage(f"recording {record}"):
+            closures = res.metrics.online.closures if res.metrics.online else []
+            write_mcap(record, lg, res.poses, res.map, closures)
     final = out if out is not None else Path("results/latest").resolve()
     for w in res.metrics.warnings:
         err_console.print(f"warning: {escape(w)}")

@@ -79,6 +79,9 @@ class Outcome:
     faults: dict[str, Any] | None  # the false-loop faults' report
     memory_mb: float = 0.0  # what a forked graph side added to the run's memory [MB]
     wait_s: float = 0.0  # time the front-end waited for it [s]
+    # every closure entered into the graph: (node i, node k, the node being processed when
+    # it entered, injected by the faults)
+    closures: list[tuple[int, int, int, bool]] = field(default_factory=list)
 
 
 class Back:
@@ -95,6 +98,8 @@ class Back:
         self.front: list[Array] = []
         self.pts: list[Array] = []
         self.stats = dict.fromkeys(LOOP_STATS, 0)
+        self.closures: list[tuple[int, int, int, bool]] = []  # see Outcome.closures
+        self.now = 0  # the node being processed
         self.gate = Gate(oc.loop.gate) if oc.loop.check else None
         fc = cfg.faults
         self.false_loops = (
@@ -111,6 +116,7 @@ class Back:
 
     def step(self, s: Step) -> None:
         oc, k = self.oc, s.k
+        self.now = k
         keep = max(0, len(self.pts) - oc.loop.history)
         self.front = [*self.front[keep:], s.pose]
         self.pts = [*self.pts[keep:], s.pts]
@@ -160,6 +166,7 @@ class Back:
             self.loop_s,
             self.search_s,
             None if fl is None else fl.report(),
+            closures=self.closures,
         )
 
     @property
@@ -239,6 +246,7 @@ class Back:
         grouped = len(out) > 1
         for e in out:
             graph.add_loop(e.i, e.k, e.z, e.cov)
+            self.closures.append((e.i, e.k, self.now, e.false))
             if e.false:
                 assert fl is not None
                 fl.accepted += 1

@@ -242,6 +242,7 @@ def run_online(
         warnings=chk.warnings(),
         trace=trace,
         faults=out.faults,
+        closures=[(int(index[i]), int(index[k]), int(index[n]), f) for i, k, n, f in out.closures],
     )
 
 
