@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import evoslam
-from evoslam.errors import ConfigError
+from evoslam.errors import ConfigError, InputError
 from evoslam.outcome import OnlineRun, PathSearch
 
 
@@ -57,3 +57,19 @@ def test_a_log_given_by_path_is_measured_against_the_truth_beside_it(room, tmp_p
         evoslam.slam(room, {"online": {"loop": {"every": 0}}})  # checked before any work
     with pytest.raises(ConfigError, match="must be a RunConfig"):
         evoslam.settings(3)  # type: ignore[arg-type]
+
+
+def test_the_api_refuses_what_the_command_refuses(room, tmp_path):
+    import shutil
+
+    here = tmp_path / "room"
+    shutil.copytree(room.parent, here)
+    log = evoslam.load_log(here / "log.clf")
+    result = evoslam.slam(log, {"pipeline": "path", "method": "odometry"})
+    with pytest.raises(InputError, match="holds an input"):
+        result.save(here)  # would replace the folder the log is in
+    assert (here / "log.clf").exists()
+    with pytest.raises(ConfigError, match=r"ga\.generations: not used by the online pipeline"):
+        evoslam.slam(log, {"ga": {"generations": 5}})  # evoslam run exits 2 on it too
+    with pytest.raises(ConfigError, match="log must be a Log"):
+        evoslam.slam(3)  # type: ignore[arg-type]

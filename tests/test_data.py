@@ -212,6 +212,7 @@ def test_damaged_cache_is_refused_and_fetched_again(cli, mirror, cache, monkeypa
     data = bytearray(bag.read_bytes())
     data[5000] ^= 0xFF
     bag.write_bytes(bytes(data))
+    assert _listing(cli)["mit-csail"]["cached"] == "part"  # the sha256 is checked
     r = cli("info", "mit-csail")
     assert r.returncode == 2 and "is damaged" in r.stderr and "data get mit-csail" in r.stderr
     hits = mirror.hits[f"/good/{MIT.log.path}"]
@@ -283,3 +284,32 @@ def test_aces_is_read_with_carmen_beam_angles(cli, mirror, cache, monkeypatch, d
     assert cli("data", "get", "aces").returncode == 0
     assert sum(mirror.hits.values()) == hits
     np.testing.assert_array_equal(read_log(copy).ranges, shared.ranges)
+
+
+def test_get_goes_on_after_a_failure_and_clears_what_killed_fetches_left(
+    cli, mirror, cache, monkeypatch
+):
+    import os
+    import time
+
+    _use(monkeypatch, mirror, "good")  # fr079 is not on this mirror: HTTP 404
+    (cache / "bag").mkdir(parents=True)
+    old = cache / "bag" / "tmp1234abcd"  # a download killed an hour ago ...
+    old.write_bytes(b"x" * 100)
+    os.utime(old, (time.time() - 7200, time.time() - 7200))
+    fresh = cache / "bag" / "tmp5678efgh"  # ... and one that may still be running
+    fresh.write_bytes(b"y")
+    dead = cache / "bag" / f".intel.clf.gz.{2**22 + 7}.clf"  # a conversion of no process
+    dead.write_bytes(b"z")
+    r = cli("data", "get", "fr079", "mit-csail")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "HTTP 404" in r.stderr and "1 of 2 logs could not be fetched: fr079" in r.stderr
+    assert "mit-csail: downloaded" in r.stdout  # the second was still fetched
+    assert not old.exists() and not dead.exists() and fresh.exists()
+
+
+def test_a_malformed_mirror_url_says_so(cli, cache, monkeypatch):
+    monkeypatch.setenv("EVOSLAM_DATA_URL", "http://127.0.0.1:99999/x")
+    r = cli("data", "get", "mit-csail")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "not a valid URL" in r.stderr and "incomplete" not in r.stderr

@@ -11,6 +11,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from evoslam.io import read_log
+from evoslam.io.mapfile import read_map
 from evoslam.io.trajectory import read_tum
 
 SCHEMAS = {
@@ -53,19 +54,39 @@ def test_a_recorded_run_holds_every_scan_where_the_run_put_it(cli, room, tmp_pat
         assert counts["/scan"] == counts["/tf"] == n
         assert counts["/loop_closures"] == metrics["loops_accepted"] > 0
         assert counts["/trajectory"] == counts["/odometry"] == counts["/map"] == 1
-        scan_t, tf_xy, first_scan = [], [], None
-        for _, channel, message, msg in reader.iter_decoded_messages(topics=["/scan", "/tf"]):
+        scan_t, tf, first_scan, grid = [], [], None, None
+        topics = ["/scan", "/tf", "/map"]
+        for _, channel, message, msg in reader.iter_decoded_messages(topics=topics):
             if channel.topic == "/scan":
                 scan_t.append(message.log_time)
                 first_scan = first_scan or msg
+            elif channel.topic == "/tf":
+                q = msg.rotation
+                yaw = 2 * np.arctan2(q.z, q.w)
+                tf.append((msg.translation.x, msg.translation.y, yaw))
             else:
-                tf_xy.append((msg.translation.x, msg.translation.y))
-    # one scan per log scan, at the log's own times, with its readings
+                grid = msg
+    # one scan per log scan, at the log's own times, with its readings and beam angles, from
+    # the laser's mount on the robot
     np.testing.assert_array_equal(scan_t, np.round(log.times * 1e9).astype(np.int64))
     assert len(first_scan.ranges) == log.n_beams
     np.testing.assert_allclose(first_scan.ranges, log.ranges[0], rtol=1e-6)
-    # ... in the frame of the estimated pose of that scan (trajectory.tum's)
-    np.testing.assert_allclose(tf_xy, est.poses[:, :2], atol=1e-4)
+    assert first_scan.start_angle == pytest.approx(log.angles[0])
+    assert first_scan.end_angle == pytest.approx(log.angles[-1])
+    q = first_scan.pose.orientation
+    mount = (first_scan.pose.position.x, first_scan.pose.position.y, 2 * np.arctan2(q.z, q.w))
+    np.testing.assert_allclose(mount, log.laser_pose, atol=1e-9)
+    # ... in the frame of the estimated pose of that scan (trajectory.tum's), heading too
+    tf = np.array(tf)
+    np.testing.assert_allclose(tf[:, :2], est.poses[:, :2], atol=1e-4)
+    turn = np.angle(np.exp(1j * (tf[:, 2] - est.poses[:, 2])))
+    np.testing.assert_allclose(turn, 0.0, atol=1e-4)
+    # the map as map.pgm holds it: rows from the bottom up, from the map's origin
+    image = read_map(tmp_path / "R" / "map.yaml")
+    assert (grid.column_count, grid.cell_size.x) == (image.data.shape[1], image.resolution)
+    assert (grid.pose.position.x, grid.pose.position.y) == pytest.approx(tuple(image.origin))
+    cells = np.frombuffer(grid.data, np.uint8).reshape(-1, grid.column_count)
+    np.testing.assert_array_equal(cells, image.data)
 
 
 @pytest.mark.parametrize("where", ["folder", "missing"])
@@ -75,3 +96,14 @@ def test_a_recording_that_cannot_be_written_is_refused_before_the_run(cli, room,
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "error:" in r.stderr and str(target) in r.stderr
     assert not (tmp_path / "R").exists()
+
+
+def test_a_recording_never_overwrites_an_input(cli, room, tmp_path):
+    import shutil
+
+    log = tmp_path / "log.clf"
+    shutil.copy(room, log)
+    before = log.read_bytes()
+    r = cli("run", log, "--out", tmp_path / "R", "--record", log)
+    assert r.returncode == 2 and "is an input of this run" in r.stderr
+    assert log.read_bytes() == before

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam.config import RunConfig, load_config
+from evoslam.config import RunConfig, load_config, read_toml, unused_settings, used_sections
 from evoslam.errors import ConfigError
 from evoslam.io.mapfile import MapImage
 from evoslam.log import Log
@@ -39,15 +39,30 @@ def settings(config: Settings = None) -> RunConfig:
     (defaults for whatever it leaves out), or the defaults (None)."""
     if isinstance(config, RunConfig):
         return config
-    if isinstance(config, dict):
-        return load_config(RunConfig, None, config)
-    if isinstance(config, str | Path):
-        return load_config(RunConfig, config)
     if config is None:
         return RunConfig()
-    raise ConfigError(
-        f"settings must be a RunConfig, a dict or a TOML file's path, not {type(config).__name__}"
-    )
+    if isinstance(config, dict):
+        cfg, data, where = load_config(RunConfig, None, config), config, "settings"
+    elif isinstance(config, str | Path):
+        cfg, data, where = load_config(RunConfig, config), read_toml(config), str(config)
+    else:
+        raise ConfigError(
+            f"settings must be a RunConfig, a dict or a TOML file's path, not "
+            f"{type(config).__name__}"
+        )
+    unused = unused_settings(cfg, data)  # as evoslam run refuses them
+    if unused:
+        raise ConfigError(
+            f"{where}: {', '.join(unused)}: not used by "
+            + (
+                f"{cfg.method} on the path pipeline"
+                if cfg.pipeline == "path"
+                else "the online pipeline"
+            )
+            + f" (it reads {', '.join(sorted(used_sections(cfg)))}); remove them or choose "
+            "the pipeline or method that uses them"
+        )
+    return cfg
 
 
 def load_log(path: str | Path, config: Settings = None) -> Log:
@@ -117,7 +132,10 @@ def slam(
     line finds them). The log and the settings are checked before any work."""
     cfg = settings(config)
     inputs: list[Path] = []
-    if not isinstance(log, Log):
+    if isinstance(log, Log):
+        if log.source and Path(log.source).exists():  # save() must not replace its folder
+            inputs.append(Path(log.source))
+    elif isinstance(log, str | Path):
         from evoslam.datasets import resolve_log
 
         path = resolve_log(Path(log))
@@ -125,6 +143,8 @@ def slam(
         if truth is None:
             truth = find_truth(path)
         log = load_log(path, cfg)
+    else:
+        raise ConfigError(f"log must be a Log or a log file's path, not {type(log).__name__}")
     check_ready(log, cfg)
     out = run(log, cfg, truth if truth else None, progress)
     return Result(log, cfg, out, truth if truth else None, inputs)

@@ -230,6 +230,11 @@ def is_cached(remote: Remote) -> bool:
     return p.is_file() and p.stat().st_size == remote.size
 
 
+def is_intact(remote: Remote) -> bool:
+    """Present in the cache with the published byte count and sha256."""
+    return is_cached(remote) and sha256_of(local_path(remote)) == remote.sha256
+
+
 def sha256_of(path: Path) -> str:
     h = hashlib.sha256()
     with path.open("rb") as fh:

@@ -16,6 +16,7 @@ import numpy as np
 
 from evoslam.datasets import (
     CACHE_ENV,
+    URL_ENV,
     Dataset,
     Remote,
     converted_ok,
@@ -25,6 +26,7 @@ from evoslam.datasets import (
     source_url,
 )
 from evoslam.errors import InputError
+from evoslam.results import alive
 
 TIMEOUT_S = 60.0  # per connection attempt and between bytes, not for the whole file
 
@@ -40,11 +42,42 @@ def fetch(ds: Dataset, on_file: Callable[[Remote, str], Any] | None = None) -> l
     """Download (or find verified in the cache) every file of ``ds``, and make the CARMEN
     copy of a ``carmen_beams`` log; ``on_file(remote, url)`` is called before each
     download."""
+    for folder in {local_path(r).parent for r in ds.files}:
+        remove_leftovers(folder)
     got = [_fetch_file(r, on_file) for r in ds.files]
     converted = converted_path(ds)
     if converted is not None and (got[0].downloaded or not converted_ok(converted)):
         to_carmen(got[0].path, converted)
     return got
+
+
+STALE_S = 3600.0  # a temporary download file untouched this long belongs to no live fetch
+
+
+def remove_leftovers(folder: Path) -> list[Path]:
+    """Remove what killed fetches left in a cache folder: pooch's temporary downloads
+    (``tmp*``, untouched for :data:`STALE_S`) and conversions of processes that no longer
+    run (``.NAME.PID.clf`` / ``.gz``); returns what was removed."""
+    import time
+
+    gone: list[Path] = []
+    if not folder.is_dir():
+        return gone
+    now = time.time()
+    for p in folder.iterdir():
+        parts = p.name.split(".")
+        stale_tmp = p.name.startswith("tmp") and now - p.stat().st_mtime > STALE_S
+        dead_copy = (
+            p.name.startswith(".")
+            and len(parts) >= 4
+            and parts[-1] in ("clf", "gz")
+            and parts[-2].isdigit()
+            and not alive(int(parts[-2]))
+        )
+        if p.is_file() and (stale_tmp or dead_copy):
+            p.unlink(missing_ok=True)
+            gone.append(p)
+    return gone
 
 
 def to_carmen(bag: Path, out: Path) -> None:
@@ -122,6 +155,8 @@ def _fetch_file(remote: Remote, on_file: Callable[[Remote, str], Any] | None) ->
             downloader=download,
             progressbar=False,
         )
+    except requests.exceptions.InvalidURL as exc:  # a ValueError too: before pooch's
+        raise InputError(f"not a valid URL ({exc}); check {URL_ENV}", url) from None
     except ValueError:  # pooch's hash check: it has deleted the download
         n = got.get("bytes", 0)
         what = (

@@ -90,7 +90,8 @@ def check_out(final: Path, inputs: Sequence[str | Path] = ()) -> None:
         raise InputError("permission denied: cannot write the results folder here", parent)
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
+    """Is process ``pid`` running (on this host)?"""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -108,7 +109,7 @@ def _ours_and_dead(entry: Path, name_pid: str) -> bool:
         n = int(name_pid)
     except (OSError, ValueError, IndexError):
         return False  # not made by evoslam (or not readable): never touched
-    return host == socket.gethostname() and 0 < n < MAX_PID and n != os.getpid() and not _alive(n)
+    return host == socket.gethostname() and 0 < n < MAX_PID and n != os.getpid() and not alive(n)
 
 
 def recover(final: Path) -> None:

@@ -11,7 +11,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from evoslam.cli.common import err_console, out_console, stage
-from evoslam.errors import ConfigError
+from evoslam.errors import ConfigError, EvoslamError, InputError
 
 data_app = typer.Typer(
     add_completion=False,
@@ -35,10 +35,10 @@ def list_(
     cache = ds.cache_dir()
     rows = []
     for d in ds.DATASETS.values():
-        have = [ds.is_cached(r) for r in d.files]
+        have = [ds.is_intact(r) for r in d.files]  # sha256 checked: a few MB each
         converted = ds.converted_path(d)
         if converted is not None:
-            have.append(converted.is_file())
+            have.append(ds.converted_ok(converted))
         rows.append(
             {
                 "name": d.name,
@@ -99,14 +99,22 @@ def get(
         raise ConfigError(f"give one or more names ({ds.known()}) or --all")
     chosen = list(ds.DATASETS.values()) if all_ else [ds.dataset(n) for n in dict.fromkeys(names)]
     url = ds.source_url()  # checked before anything is fetched
+    failed: list[str] = []
     for d in chosen:
-        with stage(f"{d.name}: fetching from {url}"):
-            got = fetch(
-                d,
-                lambda r, u: err_console.print(
-                    f"downloading {escape(u)} ({_mb(r.size)})", soft_wrap=True
-                ),
-            )
+        try:
+            with stage(f"{d.name}: fetching from {url}"):
+                got = fetch(
+                    d,
+                    lambda r, u: err_console.print(
+                        f"downloading {escape(u)} ({_mb(r.size)})", soft_wrap=True
+                    ),
+                )
+        except EvoslamError as exc:  # the others are still fetched; the exit says it
+            if len(chosen) == 1:
+                raise
+            err_console.print(f"error: {escape(str(exc))}", soft_wrap=True)
+            failed.append(d.name)
+            continue
         new = [f for f in got if f.downloaded]
         what = "downloaded" if len(new) == len(got) else "partly downloaded" if new else "cached"
         converted = ds.converted_path(d)
@@ -116,4 +124,9 @@ def get(
                 f"{d.name}: {what}, sha256 verified: {got[0].path}, {got[1].path}{read}",
             ),
             soft_wrap=True,
+        )
+    if failed:
+        raise InputError(
+            f"{len(failed)} of {len(chosen)} logs could not be fetched: {', '.join(failed)} "
+            "(the others are cached)"
         )

@@ -160,7 +160,7 @@ def run(
     if record is not None:
         from evoslam.io.mcap_writer import check_record
 
-        check_record(record)
+        check_record(record, [p for p in (log, truth, truth_map, config) if p is not None])
     lg = read_input(log, cfg.log.model_dump())
     check_ready(lg, cfg)
     gt = find_truth(log, truth, truth_map)

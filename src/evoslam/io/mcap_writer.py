@@ -49,10 +49,12 @@ def _sdk() -> tuple[Any, Any, Any]:
     return foxglove, channels, messages
 
 
-def check_record(path: Path) -> None:
+def check_record(path: Path, inputs: list[Path] = ()) -> None:  # type: ignore[assignment]
     """Refuse, before any work, a recording that cannot be written: no SDK, a folder, a
-    missing parent folder."""
+    missing parent folder, one of the run's ``inputs`` (it would be overwritten)."""
     _sdk()
+    if any(p.exists() and path.exists() and path.samefile(p) for p in inputs):
+        raise InputError("is an input of this run; --record writes a new file", path)
     if path.is_dir():
         raise InputError("is a folder; --record takes a file to write (e.g. run.mcap)", path)
     if not path.parent.is_dir():
@@ -189,6 +191,8 @@ def write_mcap(
         os.replace(tmp, path)
     except OSError as exc:
         raise InputError(f"cannot write the recording ({exc.strerror or exc})", path) from None
+    except RuntimeError as exc:  # the SDK's own I/O errors (FoxgloveError), e.g. a full disk
+        raise InputError(f"cannot write the recording ({exc})", path) from None
     finally:
         if tmp.exists():
             tmp.unlink()
