@@ -284,6 +284,15 @@ def test_aces_is_read_with_carmen_beam_angles(cli, mirror, cache, monkeypatch, d
     assert cli("data", "get", "aces").returncode == 0
     assert sum(mirror.hits.values()) == hits
     np.testing.assert_array_equal(read_log(copy).ranges, shared.ranges)
+    # a copy of another text (as another version's writer would make) is not trusted either
+    mark = cache / "clf" / "aces.clf.gz.sha256"
+    gz_sha, text_sha, name = mark.read_text().split()
+    assert text_sha == ACES.carmen_sha256  # the text this version writes, pinned
+    mark.write_text(f"{gz_sha}  {'0' * 64}  {name}\n")
+    r = cli("info", "aces")
+    assert r.returncode == 2 and "CARMEN copy" in r.stderr
+    assert cli("data", "get", "aces").returncode == 0
+    assert mark.read_text().split()[1] == ACES.carmen_sha256
 
 
 def test_get_goes_on_after_a_failure_and_clears_what_killed_fetches_left(

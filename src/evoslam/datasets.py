@@ -64,6 +64,9 @@ class Dataset:
     duration_s: float | None = None
     note: str = ""
     carmen_beams: bool = False  # read as a CARMEN log with FLASER's beam angles (see above)
+    # the sha256 of that CARMEN copy's text, as this version of evoslam writes it: a copy
+    # made otherwise (damaged, or by another version's writer) is made again
+    carmen_sha256: str = ""
 
     @property
     def files(self) -> tuple[Remote, Remote]:
@@ -94,6 +97,7 @@ DATASETS: dict[str, Dataset] = {
             2691.3,
             note="the bag spreads its 180 beams over 180°; read as a CARMEN copy, 1° apart",
             carmen_beams=True,
+            carmen_sha256="8e2a719846607ce368798175a80f303e6e7a05e06a893b5afb04614bc5c28521",
         ),
         Dataset(
             "aces",
@@ -112,6 +116,7 @@ DATASETS: dict[str, Dataset] = {
             1365.5,
             note="the bag spreads its 180 beams over 180°; read as a CARMEN copy, 1° apart",
             carmen_beams=True,
+            carmen_sha256="9a3537e5df206f41ab17970abcd7ec33ac4e5922655a8885266356203890c47f",
         ),
         Dataset(
             "mit-csail",
@@ -219,9 +224,16 @@ def converted_path(ds: Dataset) -> Path | None:
     return cache_dir() / "clf" / f"{ds.name}.clf.gz" if ds.carmen_beams else None
 
 
-def converted_ok(path: Path) -> bool:
+def converted_ok(path: Path, text_sha256: str = "") -> bool:
+    """The CARMEN copy is there, undamaged (the sha256 its mark records for the file), and
+    its text is the one expected (the mark's second sha256, when ``text_sha256`` is given)."""
     mark = path.with_name(path.name + ".sha256")
-    return path.is_file() and mark.is_file() and mark.read_text().split()[:1] == [sha256_of(path)]
+    if not (path.is_file() and mark.is_file()):
+        return False
+    fields = mark.read_text().split()
+    if text_sha256 and fields[1:2] != [text_sha256]:
+        return False
+    return fields[:1] == [sha256_of(path)]
 
 
 def is_cached(remote: Remote) -> bool:
@@ -278,7 +290,7 @@ def resolve_log(path: Path | None) -> Path | None:
     converted = converted_path(ds)
     if converted is None:
         return cached_file(ds, ds.log)
-    if not converted_ok(converted):
+    if not converted_ok(converted, ds.carmen_sha256):
         cached_file(ds, ds.log)  # not downloaded, or damaged: that error first
         raise InputError(
             f"its CARMEN copy {converted} is missing or damaged: run `evoslam data get "

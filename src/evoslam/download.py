@@ -46,8 +46,10 @@ def fetch(ds: Dataset, on_file: Callable[[Remote, str], Any] | None = None) -> l
         remove_leftovers(folder)
     got = [_fetch_file(r, on_file) for r in ds.files]
     converted = converted_path(ds)
-    if converted is not None and (got[0].downloaded or not converted_ok(converted)):
-        to_carmen(got[0].path, converted)
+    if converted is not None and (
+        got[0].downloaded or not converted_ok(converted, ds.carmen_sha256)
+    ):
+        to_carmen(got[0].path, converted, ds.carmen_sha256)
     return got
 
 
@@ -80,10 +82,12 @@ def remove_leftovers(folder: Path) -> list[Path]:
     return gone
 
 
-def to_carmen(bag: Path, out: Path) -> None:
+def to_carmen(bag: Path, out: Path, expect: str = "") -> None:
     """The bag's scans and odometry as a gzip CARMEN log whose 180 beams have FLASER's angles
     (1° apart from −90°) instead of the bag's (180° / 179 apart from −90° to +90°); the
-    file and its ``.sha256`` appear only when complete."""
+    file and its ``.sha256`` (of the file, then of its text) appear only when complete; with
+    ``expect``, a text of another sha256 is an error (the bag or the writer is not the one
+    the registry was made with)."""
     from evoslam.io import read_log
     from evoslam.io.carmen import flaser_angles
     from evoslam.io.carmen_writer import write_carmen
@@ -112,10 +116,17 @@ def to_carmen(bag: Path, out: Path) -> None:
     mark = out.with_name(out.name + ".sha256")
     try:
         write_carmen(plain, flaser, odometry=True, header=f"converted by evoslam from {bag.name}")
+        text = sha256_of(plain)
+        if expect and text != expect:
+            raise InputError(
+                f"its CARMEN copy has sha256 {text}, expected {expect} (evoslam's CARMEN "
+                "writer or this bag differs from the ones the registry was made with)",
+                bag,
+            )
         packed.write_bytes(gzip.compress(plain.read_bytes(), compresslevel=6, mtime=0))
         mark.unlink(missing_ok=True)  # no stale mark beside a new file
         os.replace(packed, out)
-        mark.write_text(f"{sha256_of(out)}  {out.name}\n")
+        mark.write_text(f"{sha256_of(out)}  {text}  {out.name}\n")
     except OSError as exc:
         raise InputError(f"cannot write the CARMEN copy ({exc.strerror or exc})", out) from None
     finally:

@@ -38,7 +38,7 @@ def list_(
         have = [ds.is_intact(r) for r in d.files]  # sha256 checked: a few MB each
         converted = ds.converted_path(d)
         if converted is not None:
-            have.append(ds.converted_ok(converted))
+            have.append(ds.converted_ok(converted, d.carmen_sha256))
         rows.append(
             {
                 "name": d.name,
