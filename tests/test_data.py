@@ -322,3 +322,16 @@ def test_a_malformed_mirror_url_says_so(cli, cache, monkeypatch):
     r = cli("data", "get", "mit-csail")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "not a valid URL" in r.stderr and "incomplete" not in r.stderr
+
+
+def test_an_experiment_names_a_standard_log(cli, mirror, cache, monkeypatch, tmp_path):
+    _use(monkeypatch, mirror, "good")
+    assert cli("data", "get", "mit-csail").returncode == 0
+    exp = tmp_path / "e.toml"
+    exp.write_text(
+        'name = "by-name"\nruns = 1\n[base]\nlog = "mit-csail"\npipeline = "path"\n'
+        '[grid]\nmethod = ["odometry"]\n'
+    )
+    db = tmp_path / "e.db"
+    r = cli("experiment", exp, "--db", db, "--workers", "1")
+    assert r.returncode == 0 and "1 runs done, 0 failed" in r.stdout, r.stdout + r.stderr

@@ -44,6 +44,7 @@ from pydantic import BaseModel, ValidationError
 from evoslam.config import RENAMED, OnlineConfig, RunConfig, deep_update, describe, read_toml
 from evoslam.config.base import flatten
 from evoslam.config.legacy import LEGACY_NAME
+from evoslam.datasets import DATASETS
 from evoslam.errors import ConfigError
 
 # the sections of RunConfig (log, grid, fitness, ga, hom, ..., online, faults)
@@ -259,7 +260,9 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
     if ("world" in base or varies_world) == ("log" in base):
         raise ConfigError(f"{src}: base needs exactly one of world = NAME or log = FILE")
     if "log" in base and not Path(base["log"]).is_absolute():
-        base["log"] = str((p.parent / base["log"]).resolve())
+        beside = (p.parent / base["log"]).resolve()  # relative to the experiment file ...
+        if beside.exists() or base["log"] not in DATASETS:  # ... unless a standard log's name
+            base["log"] = str(beside)
     grids = {}
     for section in ("grid", "zip"):
         g: dict[str, list[Any]] = {}

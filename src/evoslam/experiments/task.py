@@ -11,6 +11,7 @@ import socket
 import time
 import traceback
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from evoslam.config import RunConfig
@@ -44,10 +45,11 @@ def _load(source: dict[str, Any]):
     if "world" in source:
         log, truth, world = _simulated(source["world"], int(source.get("sim_seed", 1)))
         return log, Truth(Trajectory(log.times, truth), truth_map(world))
+    from evoslam.datasets import resolve_log
     from evoslam.io import read_log
 
-    log = read_log(source["log"])
-    return log, find_truth(source["log"], source.get("truth"), source.get("truth_map"))
+    path = resolve_log(Path(source["log"]))  # a path, or a standard log's name in this cache
+    return read_log(path), find_truth(path, source.get("truth"), source.get("truth_map"))
 
 
 def execute(task: RunTask, threads: int | None = None) -> dict[str, Any]:
