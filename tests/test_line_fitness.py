@@ -22,10 +22,12 @@ def moved(path: np.ndarray, dx: float, dy: float, dphi: float) -> np.ndarray:
     return geometry.compose(np.broadcast_to(np.array([dx, dy, dphi]), path.shape), path)
 
 
+@pytest.mark.parametrize("directed", [False, True])
 @pytest.mark.parametrize("route", ["offices", "lab", "hall"])
-def test_rigid_motion_of_the_whole_path_barely_changes_the_score(route):
+def test_rigid_motion_of_the_whole_path_barely_changes_the_score(route, directed):
     sim = simulate(load_world(f"thesis:{route}"), None, 1)
-    fit = line_fitness(sim.log, RunConfig(method="lbgaom"))[0]
+    cfg = RunConfig(method="lbgaom", lbgaom={"directed": directed})
+    fit = line_fitness(sim.log, cfg)[0]
     start = sim.truth[0]
     local = geometry.relative(np.broadcast_to(start, sim.truth.shape), sim.truth)
     paths = []
@@ -98,3 +100,28 @@ def test_segments_of_one_wall_merge_across_the_orientation_wrap():
     shifted = mid + np.array([[0.0, 0.0], [0.0, 0.2]])
     apart = merge_blocks(scan, shifted, phi, np.array([1.0, 1.0]), odom, 4, 0.03, 0.04)
     assert len(apart) == 2  # 20 cm apart: two lines
+
+
+def test_directed_lines_keep_a_thin_walls_two_faces_apart():
+    """Stacking Σ L² rewards moving two nearby parallel lines onto one: undirected, the two
+    faces of a thin wall (seen from its two sides) are such a pair, and the search bends the
+    path to merge them. With lines that have the side they were seen from, the best path the
+    chromosome can represent (the true corrections, fitted per segment) outscores the path
+    the undirected search finds, as Layer 2 does; undirected it does not."""
+    from evoslam.evolve.chromosome import PathChromosome
+    from evoslam.evolve.pipeline import optimise
+
+    sim = simulate(load_world("thesis"), None, 4)
+    undirected = RunConfig(pipeline="path", method="lbgaom", seed=2)
+    chrom = PathChromosome.from_odometry(sim.log.odom, undirected.chromosome)
+    best = chrom.decode(np.clip(chrom.genes_of(sim.truth), -chrom.bounds, chrom.bounds))[0]
+    lines = line_fitness(sim.log, undirected)[0]
+    found = optimise(undirected, chrom, lines, np.random.default_rng(2)).path
+    assert lines(best).values[0] < lines(found).values[0]  # measured 2.47 against 2.59
+    directed = line_fitness(
+        sim.log,
+        undirected.model_copy(
+            update={"lbgaom": undirected.lbgaom.model_copy(update={"directed": True})}
+        ),
+    )[0]
+    assert directed(best).values[0] > directed(found).values[0]

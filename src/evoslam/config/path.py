@@ -226,5 +226,10 @@ class LBGAOMConfig(_Model):
     merge_scans: int = Field(default=12, ge=1, le=100_000)
     """Consecutive scans whose collinear segments become one primitive, placed by the
     block's middle scan (1: every scan's segments on their own)."""
+    directed: bool = True
+    """Lines have a side, the one their wall was seen from (orientations over 360°): the two
+    faces of a thin wall stay two lines instead of scoring for being moved onto one. False:
+    lines without a side, as first implemented (docs/results/ch6/: on the whole thesis
+    route, median ATE 0.184 m undirected, 0.116 m directed)."""
     lines: LineConfig = LineConfig()
     """Split-and-merge thresholds of the line extraction."""

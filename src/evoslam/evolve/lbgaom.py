@@ -7,8 +7,11 @@ beams and thousands of cells. Collinear segments of 12 consecutive scans are
 merged into one primitive placed by the middle scan's pose (see
 :func:`merge_blocks`), which leaves about a sixth of the segments to place.
 
-Line fitness. A placed segment has an orientation φ ∈ [0, π) and an offset d
-of its (infinite) line from the start of the path. Each segment's length is
+Line fitness. A placed segment has an orientation φ and an offset d of its
+(infinite) line from the start of the path. By default lines are directed: φ ∈ [0, 2π)
+with the laser on the segment's left, so the two faces of a thin wall, seen from its two
+sides, are two lines (undirected, φ ∈ [0, π), stacking rewarded moving them onto one,
+which bent the path by the wall's thickness: docs/results/ch6/). Each segment's length is
 spread over the 5 × 5 nearest (φ, d) bins (3°, 8 cm) with a Gaussian kernel
 (σ = 0.85 bin), so collinear segments from different scans pile up in the same
 bins and the score is continuous in the poses. With L_b the length in bin b and
@@ -72,15 +75,18 @@ def _taps(f):
 
 
 @numba.njit(cache=True)
-def _one_path(path, seg, n_a, n_d, origin, grid, touched):
+def _one_path(path, seg, n_a, n_d, origin, grid, touched, directed):
     """(Σ L_b², occupied bins / taps²) of one path; ``grid`` (n_a × n_d, flat) is zero on
     entry and on return.
 
     ``seg`` rows: scan, midpoint x, y (robot frame), cos φ, sin φ, φ, length. Orientation
     bins span [0, π) exactly; offsets are measured from ``origin`` on a lattice symmetric
     about 0, so a line whose orientation wraps past π lands at the mirrored offset (it is the
-    same line with its direction reversed).
+    same line with its direction reversed). ``directed``: orientations span [0, 2π) with the
+    laser on each segment's left, so the two faces of a thin wall are two lines, and the
+    orientation is periodic without mirroring.
     """
+    turn = 2.0 * np.pi if directed else np.pi
     c_d = (n_d - 1) // 2
     inv_d = 1.0 / origin[2]
     n_touched = 0
@@ -96,12 +102,12 @@ def _one_path(path, seg, n_a, n_d, origin, grid, touched):
         my = py + s * seg[i, 1] + c * seg[i, 2]
         ux = c * seg[i, 3] - s * seg[i, 4]  # world direction, by angle addition
         uy = s * seg[i, 3] + c * seg[i, 4]
-        # orientation in [0, π): the direction's angle less whole turns of π; an odd number
-        # of them reverses the direction, so orientation and offset always agree
-        theta = (seg[i, 5] + pt) / np.pi
+        # orientation in [0, turn): the direction's angle less whole turns; undirected, an
+        # odd number of half turns reverses the direction, so orientation and offset agree
+        theta = (seg[i, 5] + pt) / turn
         half = np.floor(theta)
-        phi = theta - half  # in units of π
-        if half % 2 != 0:
+        phi = theta - half  # in units of the turn
+        if not directed and half % 2 != 0:
             ux, uy = -ux, -uy
         ia, ra = _taps(phi * n_a)
         idd, rd = _taps((-uy * mx + ux * my) * inv_d + c_d)
@@ -122,7 +128,7 @@ def _one_path(path, seg, n_a, n_d, origin, grid, touched):
             continue
         for ta in range(_TAPS):
             a = ia + ta
-            mirror = a < 0 or a >= n_a
+            mirror = (a < 0 or a >= n_a) and not directed
             a = a % n_a
             la = wa[ta] * length
             for td in range(_TAPS):
@@ -146,7 +152,7 @@ def _one_path(path, seg, n_a, n_d, origin, grid, touched):
 
 
 @numba.njit(cache=True, parallel=True)
-def line_stats(paths, seg, n_a, n_d, origin, threads):
+def line_stats(paths, seg, n_a, n_d, origin, threads, directed=False):
     """Per path (P, N, 3): (Σ L_b², occupied bins in segment footprints)."""
     P = paths.shape[0]
     out = np.zeros((P, 2))
@@ -155,12 +161,14 @@ def line_stats(paths, seg, n_a, n_d, origin, threads):
     touched = np.empty((chunks, _TAPS * _TAPS * seg.shape[0]), np.int64)
     for t in numba.prange(chunks):
         for p in range(t, P, chunks):
-            out[p, 0], out[p, 1] = _one_path(paths[p], seg, n_a, n_d, origin, grids[t], touched[t])
+            out[p, 0], out[p, 1] = _one_path(
+                paths[p], seg, n_a, n_d, origin, grids[t], touched[t], directed
+            )
     return out
 
 
 @numba.njit(cache=True)
-def _cluster(block, phi, offset, length, tol_a, tol_d):
+def _cluster(block, phi, offset, length, tol_a, tol_d, directed=False):
     """Cluster id of each segment: within a block, segments are taken longest first and join
     the first cluster whose line (that of its longest segment) is within ``tol_a`` in
     orientation and ``tol_d`` in offset, else start one. Orientations are in [0, π): a line
@@ -181,7 +189,9 @@ def _cluster(block, phi, offset, length, tol_a, tol_d):
             for c in range(first, n_clusters):
                 da = phi[k] - rep_a[c]
                 off = offset[k]
-                if abs(da) > 0.5 * np.pi:  # across the wrap: the same line, direction reversed
+                if directed:
+                    da = (da + np.pi) % (2.0 * np.pi) - np.pi
+                elif abs(da) > 0.5 * np.pi:  # across the wrap: the same line, reversed
                     da -= np.copysign(np.pi, da)
                     off = -off
                 if abs(da) <= tol_a and abs(off - rep_d[c]) <= tol_d:
@@ -206,6 +216,7 @@ def merge_blocks(
     block: int,
     tol_a: float,
     tol_d: float,
+    directed: bool = False,
 ) -> Array:
     """The fitness's primitives: segments of ``block`` consecutive scans that lie on one line
     (within ``tol_a`` and ``tol_d`` of its longest segment) merged into one (summed length,
@@ -228,7 +239,8 @@ def merge_blocks(
     anchor = np.minimum((scan // block) * block + block // 2, len(odom) - 1)
     rel = geometry.relative(odom[anchor], odom[scan])  # each scan in its anchor's frame
     mid = geometry.transform_points(rel, mid[:, None, :])[:, 0]
-    phi = np.mod(phi + rel[:, 2], np.pi)  # a line's orientation, direction-free
+    turn = 2 * np.pi if directed else np.pi
+    phi = np.mod(phi + rel[:, 2], turn)  # a line's orientation (direction-free unless directed)
     offset = -np.sin(phi) * mid[:, 0] + np.cos(phi) * mid[:, 1]
     order = np.argsort(anchor, kind="stable")
     anchor, mid, phi, offset, length = (
@@ -238,15 +250,16 @@ def merge_blocks(
         offset[order],
         length[order],
     )
-    group = _cluster(anchor, phi, offset, length, tol_a, tol_d)
+    group = _cluster(anchor, phi, offset, length, tol_a, tol_d, directed)
     n = int(group.max()) + 1
     w = np.bincount(group, weights=length, minlength=n)
     mx = np.bincount(group, weights=length * mid[:, 0], minlength=n) / w
     my = np.bincount(group, weights=length * mid[:, 1], minlength=n) / w
-    # mean direction of the doubled angle: orientations near 0 and near π agree
-    c2 = np.bincount(group, weights=length * np.cos(2 * phi), minlength=n)
-    s2 = np.bincount(group, weights=length * np.sin(2 * phi), minlength=n)
-    ang = 0.5 * np.arctan2(s2, c2)
+    # mean direction (undirected: of the doubled angle, so orientations near 0 and π agree)
+    k = 1 if directed else 2
+    c2 = np.bincount(group, weights=length * np.cos(k * phi), minlength=n)
+    s2 = np.bincount(group, weights=length * np.sin(k * phi), minlength=n)
+    ang = np.arctan2(s2, c2) / k
     block_of = np.empty(n, np.int64)
     block_of[group] = anchor  # every member of a cluster has its block's anchor
     return np.ascontiguousarray(np.c_[block_of, mx, my, np.cos(ang), np.sin(ang), ang, w])
@@ -263,6 +276,7 @@ class LineFitness:
     offset_res: float = 0.08
     penalty: float = 0.5
     merge_scans: int = 12
+    directed: bool = False
 
     def __post_init__(self) -> None:
         t = self.lines.table
@@ -270,6 +284,10 @@ class LineFitness:
         p1 = geometry.transform_points(self.laser_pose, t[:, [X1, Y1]])
         p2 = geometry.transform_points(self.laser_pose, t[:, [X2, Y2]])
         d = p2 - p1
+        if self.directed:  # the laser on each segment's left: the side the wall was seen from
+            lp = np.asarray(self.laser_pose, dtype=np.float64)[:2]
+            left = d[:, 0] * (lp[1] - p1[:, 1]) - d[:, 1] * (lp[0] - p1[:, 0]) >= 0
+            d = np.where(left[:, None], d, -d)
         length = np.hypot(d[:, 0], d[:, 1])
         phi = np.arctan2(d[:, 1], d[:, 0])
         mid = 0.5 * (p1 + p2)
@@ -283,11 +301,12 @@ class LineFitness:
             self.merge_scans,
             0.5 * self.angle_res,
             0.5 * self.offset_res,
+            self.directed,
         )
         self.total_length = float(length.sum())
         # lattice: orientation bins dividing π exactly; offsets from the reference path's start,
         # symmetric about 0 and wide enough for every segment the reference path places
-        self.n_a = max(1, round(np.pi / self.angle_res))
+        self.n_a = max(1, round((2 if self.directed else 1) * np.pi / self.angle_res))
         ref = np.asarray(self.reference_path, dtype=np.float64)
         # a decoded path stays within its arc length (stretched by at most the distance bound,
         # < 10 %) of its start, so no candidate places a line off the lattice
@@ -331,6 +350,7 @@ class LineFitness:
             self.n_d,
             self.origin,
             numba.get_num_threads(),
+            self.directed,
         )
         self.evaluations += len(paths)
         stacking = st[:, 0] / max(self.total_length, 1e-12)

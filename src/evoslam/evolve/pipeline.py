@@ -74,7 +74,14 @@ def line_fitness(log: Log, cfg: RunConfig) -> tuple[LineFitness, dict[str, int]]
     lb = cfg.lbgaom
     lines = extract_lines(log, lb.lines)
     fit = LineFitness(
-        lines, log.laser_pose, log.odom, lb.angle_res, lb.offset_res, lb.penalty, lb.merge_scans
+        lines,
+        log.laser_pose,
+        log.odom,
+        lb.angle_res,
+        lb.offset_res,
+        lb.penalty,
+        lb.merge_scans,
+        lb.directed,
     )
     found = {"line_segments": len(lines), "scans_without_lines": lines.scans_without_lines}
     return fit, found
