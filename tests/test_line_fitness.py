@@ -112,16 +112,11 @@ def test_directed_lines_keep_a_thin_walls_two_faces_apart():
     from evoslam.evolve.pipeline import optimise
 
     sim = simulate(load_world("thesis"), None, 4)
-    undirected = RunConfig(pipeline="path", method="lbgaom", seed=2)
+    undirected = RunConfig(pipeline="path", method="lbgaom", seed=2, lbgaom={"directed": False})
     chrom = PathChromosome.from_odometry(sim.log.odom, undirected.chromosome)
     best = chrom.decode(np.clip(chrom.genes_of(sim.truth), -chrom.bounds, chrom.bounds))[0]
     lines = line_fitness(sim.log, undirected)[0]
     found = optimise(undirected, chrom, lines, np.random.default_rng(2)).path
     assert lines(best).values[0] < lines(found).values[0]  # measured 2.47 against 2.59
-    directed = line_fitness(
-        sim.log,
-        undirected.model_copy(
-            update={"lbgaom": undirected.lbgaom.model_copy(update={"directed": True})}
-        ),
-    )[0]
-    assert directed(best).values[0] > directed(found).values[0]
+    directed = line_fitness(sim.log, RunConfig(pipeline="path", method="lbgaom"))[0]  # default
+    assert directed(best).values[0] > directed(found).values[0]  # measured 2.58 against 2.17
