@@ -120,3 +120,24 @@ def test_directed_lines_keep_a_thin_walls_two_faces_apart():
     assert lines(best).values[0] < lines(found).values[0]  # measured 2.47 against 2.59
     directed = line_fitness(sim.log, RunConfig(pipeline="path", method="lbgaom"))[0]  # default
     assert directed(best).values[0] > directed(found).values[0]  # measured 2.58 against 2.17
+
+
+def test_a_segment_listed_either_way_is_the_same_directed_line(offices):
+    """Directed lines take their side from where the laser is, not from the order of a
+    segment's endpoints: reversing the endpoints of every other scan's segments leaves the
+    score unchanged (reversing every segment would not tell, the lattice being symmetric)."""
+    from evoslam.evolve.lbgaom import LineFitness
+    from evoslam.lines import SCAN, X1, X2, Y1, Y2, Lines
+
+    sim, _ = offices
+    lines = line_fitness(sim.log, RunConfig(method="lbgaom"))[0].lines
+    t = lines.table.copy()
+    odd = t[:, SCAN] % 2 == 1
+    t[np.ix_(odd, [X1, Y1, X2, Y2])] = t[np.ix_(odd, [X2, Y2, X1, Y1])]
+    args = (sim.log.laser_pose, sim.log.odom)
+    a = LineFitness(lines, *args)
+    b = LineFitness(Lines(t, lines.n_scans), *args)
+    paths = np.stack([sim.log.odom, sim.truth])
+    np.testing.assert_allclose(b(paths).values, a(paths).values, rtol=1e-12)
+    undirected = LineFitness(Lines(t, lines.n_scans), *args, directed=False)
+    assert undirected.directed is False  # (the undirected fitness ignores the order anyway)

@@ -24,7 +24,8 @@ the second penalises a map that needs many distinct lines. Two properties keep
 the optimum at the true path: moving the whole map rigidly changes the score by
 about 1 % (a bilinear splat over 2 × 2 bins changed it by up to 60 %: the GA
 bent paths to put walls on bin centres), and a line whose orientation wraps
-past π meets itself at the mirrored offset (walls along x are not split in two).
+meets itself (directed lines: periodic over 2π; undirected: at π, at the mirrored
+offset), so walls along x are not split in two.
 Bins do not split a line along its length: binning the position along the line
 as well let the search gain fitness by sliding segments along walls into the
 same bin, which made the path worse (see docs/decisions.md).
@@ -171,8 +172,9 @@ def line_stats(paths, seg, n_a, n_d, origin, threads, directed=False):
 def _cluster(block, phi, offset, length, tol_a, tol_d, directed=False):
     """Cluster id of each segment: within a block, segments are taken longest first and join
     the first cluster whose line (that of its longest segment) is within ``tol_a`` in
-    orientation and ``tol_d`` in offset, else start one. Orientations are in [0, π): a line
-    near π is compared with the one near 0 at the mirrored offset. ``block`` is sorted."""
+    orientation and ``tol_d`` in offset, else start one. Undirected orientations are in
+    [0, π), and a line near π is compared with the one near 0 at the mirrored offset;
+    directed ones in [0, 2π), compared across the wrap as they are. ``block`` is sorted."""
     n = len(block)
     out = np.empty(n, np.int64)
     rep_a = np.empty(n)
@@ -276,7 +278,7 @@ class LineFitness:
     offset_res: float = 0.08
     penalty: float = 0.5
     merge_scans: int = 12
-    directed: bool = False
+    directed: bool = True  # as LBGAOMConfig's default
 
     def __post_init__(self) -> None:
         t = self.lines.table
@@ -304,8 +306,9 @@ class LineFitness:
             self.directed,
         )
         self.total_length = float(length.sum())
-        # lattice: orientation bins dividing π exactly; offsets from the reference path's start,
-        # symmetric about 0 and wide enough for every segment the reference path places
+        # lattice: orientation bins dividing the turn (2π directed, π undirected) exactly;
+        # offsets from the reference path's start, symmetric about 0 and wide enough for
+        # every segment the reference path places
         self.n_a = max(1, round((2 if self.directed else 1) * np.pi / self.angle_res))
         ref = np.asarray(self.reference_path, dtype=np.float64)
         # a decoded path stays within its arc length (stretched by at most the distance bound,
