@@ -5,7 +5,7 @@ holds it (one flat table of the run, the pipeline's figures among it; see docs/u
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 
@@ -144,9 +144,11 @@ class RunMetrics:
 
     def to_dict(self) -> dict[str, Any]:
         """The ``metrics.json`` layout."""
-        d = asdict(self)
-        for k in ("search", "faults", "truth", "truth_odometry", "peak_memory_mb"):
-            d.pop(k)
+        # the run's own figures as they are (asdict would deep-copy the search's trace and
+        # the truths only for them to be dropped); the parts write their own
+        parts = ("search", "faults", "truth", "truth_odometry", "peak_memory_mb")
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in parts}
+        d["map_cells"] = list(self.map_cells)
         if self.search is not None:
             d.update(self.search.to_dict())
         if self.faults is not None:
