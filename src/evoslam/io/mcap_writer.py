@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +50,7 @@ def _sdk() -> tuple[Any, Any, Any]:
     return foxglove, channels, messages
 
 
-def check_record(path: Path, inputs: list[Path] = ()) -> None:  # type: ignore[assignment]
+def check_record(path: Path, inputs: Sequence[Path] = ()) -> None:
     """Refuse, before any work, a recording that cannot be written: no SDK, a folder, a
     missing parent folder, one of the run's ``inputs`` (it would be overwritten)."""
     _sdk()
@@ -70,7 +71,7 @@ def write_mcap(
     log: Log,
     poses: Array,
     image: MapImage,
-    closures: list[tuple[int, int, int, bool]] = (),  # type: ignore[assignment]
+    closures: Sequence[tuple[int, int, int, bool]] = (),
 ) -> dict[str, int]:
     """Write the run (``poses`` of every scan of ``log``, its map, the closures by scan
     index: see :class:`evoslam.outcome.OnlineRun`) to ``path``; returns the messages per
