@@ -22,6 +22,7 @@ import contextlib
 import gzip
 import io
 import os
+import re
 import shutil
 import signal
 import sys
@@ -465,6 +466,14 @@ def _seed_old_results(out: Path) -> None:
     (out / "metrics.json").write_text('{"old": true}\n')
 
 
+def _crash_detail(text: str) -> str:
+    """The error line and the traceback file it names (the CLI writes one for a bug)."""
+    m = re.search(r"\(traceback: (.+)\)", text)
+    if m and Path(m.group(1)).exists():
+        return text[-500:] + Path(m.group(1)).read_text()[-1500:]
+    return text[-1500:]
+
+
 def run_case(case: Case, cli_main: Callable[[], None]) -> Outcome:
     if case.out is not None:
         _seed_old_results(case.out)
@@ -493,6 +502,8 @@ def run_case(case: Case, cli_main: Callable[[], None]) -> Outcome:
         sys.argv = argv
     text = err.getvalue()
     code = 0 if code is None else code
+    if code == 3 and "internal error" in text:  # the CLI caught a bug: a crash all the same
+        return Outcome(case, "crash", _crash_detail(text))
     if code not in (0, 2):
         return Outcome(case, "bad-exit", f"exit {code}: {text[-500:]}")
     if "Traceback" in text:

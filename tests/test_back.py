@@ -1,12 +1,15 @@
-"""The graph side's bookkeeping: which anchors a loop search brings up to date."""
+"""The graph side's bookkeeping (which anchors a loop search brings up to date) and the pose
+graph's recovery from what GTSAM cannot solve."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 
 from evoslam.config import OnlineConfig
+from evoslam.online.graph import MAX_VAR, MIN_VAR, PoseGraph, _Factor, checked_cov
 from evoslam.online.loops import SWEEP, candidates
 
 
@@ -15,6 +18,10 @@ class Light:
     anchor: int
     centre: np.ndarray
     finished: bool = True
+
+    @property
+    def local_poses(self) -> list[np.ndarray]:  # one scan, at the centre
+        return [np.array([*self.centre, 0.0])]
 
 
 class Estimates:
@@ -47,7 +54,7 @@ def test_near_anchors_are_brought_up_to_date_and_far_ones_in_turn():
     found_at = None
     cursor = 0
     for turn in range((n + SWEEP - 1) // SWEEP):
-        ids, cursor = candidates(subs, est, here, n, oc, cursor)
+        ids, _, cursor = candidates(subs, est, here, n, oc, cursor)
         pulls = est.pulled[-1]
         # every anchor whose known estimate lies within twice the radius is pulled
         near = {j for j in range(n) if abs(est.known[j, 0] - 0.5) <= 2 * oc.loop.radius}
@@ -75,7 +82,7 @@ def test_every_anchor_is_brought_up_to_date_in_turn_while_the_map_grows():
         if call % 7 == 0 and len(subs) < total:  # a submap finished every few searches
             last[len(subs)] = call
             subs.append(Light(len(subs), np.zeros(2)))
-        _, cursor = candidates(subs, est, far, len(subs), oc, cursor)
+        _, _, cursor = candidates(subs, est, far, len(subs), oc, cursor)
         for j in est.pulled[-1]:
             worst = max(worst, call - last[j])
             last[j] = call
@@ -95,3 +102,68 @@ def test_unfinished_and_recent_submaps_are_no_candidates():
     est = Estimates(np.zeros((4, 3)))
     assert candidates(subs, est, np.zeros(3), 4, oc, 0)[0] == [0, 3]
     assert candidates(subs, est, np.zeros(3), 3, oc, 0)[0] == [0]  # 3 is too recent
+
+
+def _chain(n: int = 12) -> tuple[PoseGraph, np.ndarray]:
+    """A pose graph of ``n`` nodes 1 m apart along x (the front-end's chain)."""
+    g = PoseGraph(np.zeros(3), np.array([0.02, 0.02, 0.01]), np.array([0.05, 0.05, 0.02]))
+    truth = np.zeros((n, 3))
+    truth[:, 0] = np.arange(n, dtype=float)
+    for k in range(1, n):
+        g.add_node(np.array([1.0, 0.0, 0.0]), truth[k])
+    g.update()
+    return g, truth
+
+
+def test_an_indeterminate_system_is_recovered_from_and_recorded():
+    g, truth = _chain()
+    # a factor GTSAM cannot eliminate (NaN measurement), entered past the checks of
+    # add_loop: iSAM2 raises "Indeterminate linear system" on this update
+    bad = gtsam.BetweenFactorPose2(2, 9, gtsam.Pose2(np.nan, 0.0, 0.0), g.loop_noise)
+    g._add(_Factor("loop", bad, 2, 9))
+    g.add_loop(3, 8, np.array([5.0, 0.0, 0.0]))  # a good closure in the same update
+    g.update()
+    assert len(g.recoveries) == 1 and "Indeterminate" in g.recoveries[0]
+    assert "new loop closures left out" in g.recoveries[0]
+    assert np.allclose(g.poses(), truth, atol=1e-6)
+    g.add_node(np.array([1.0, 0.0, 0.0]), np.array([12.0, 0.0, 0.0]))  # it goes on
+    g.update()
+    assert np.allclose(g.optimise_batch()[-1], [12.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_a_front_end_edge_gtsam_cannot_solve_falls_back_to_the_odometry_noise():
+    g, _truth = _chain()
+    # a covariance so certain that elimination fails, entered past gaussian()'s clamp
+    noise = gtsam.noiseModel.Gaussian.Covariance(np.diag([1e-24, 1e-24, 1e-4]))
+    bad = gtsam.BetweenFactorPose2(11, 12, gtsam.Pose2(1.0, 0.0, 0.0), noise)
+    g._add(_Factor("edge", bad, 11, 12, np.array([1.0, 0.0, 0.0])))
+    g._values.insert(12, gtsam.Pose2(12.0, 0.0, 0.0))
+    g._estimate[12] = [12.0, 0.0, 0.0]
+    g.n += 1
+    g.update()
+    assert any("odometry noise" in r for r in g.recoveries)
+    assert np.allclose(g.poses()[-1], [12.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_measurements_that_are_not_measurements_are_left_out_or_made_safe():
+    g, truth = _chain()
+    g.add_loop(2, 9, np.array([np.inf, 0.0, 0.0]))  # not finite
+    g.add_loop(4, 4, np.array([0.0, 0.0, 0.0]))  # a node with itself
+    g.add_loop(2, 40, np.array([1.0, 0.0, 0.0]))  # a node the graph does not hold
+    # a covariance far too certain for GTSAM's elimination is clamped, not fatal
+    g.add_loop(3, 8, np.array([5.0, 0.0, 0.0]), np.diag([1e-30, 1e-30, 1e-30]))
+    g.add_node(np.array([np.nan, 0.0, 0.0]), np.array([np.nan, 0.0, 0.0]))
+    g.update()
+    assert len(g.recoveries) == 4  # three closures left out, one edge entered as unknown
+    assert g.loops == 1
+    est = g.optimise_batch()
+    assert np.all(np.isfinite(est)) and np.allclose(est[:12], truth, atol=1e-6)
+    assert np.allclose(checked_cov(np.diag([1e-30, 1.0, 1e30])), np.diag([MIN_VAR, 1.0, MAX_VAR]))
+    assert checked_cov(np.full((3, 3), np.nan)) is None
+
+
+def test_a_batch_optimisation_with_a_factor_it_cannot_use_gives_a_finite_estimate():
+    g, truth = _chain()
+    g.graph.add(gtsam.BetweenFactorPose2(1, 6, gtsam.Pose2(np.nan, 0.0, 0.0), g.loop_noise))
+    est = g.optimise_batch()  # LM itself gives up on the step, or the graph keeps iSAM2's
+    assert np.all(np.isfinite(est)) and np.allclose(est, truth, atol=1e-6)

@@ -20,12 +20,47 @@ from evoslam.experiments.spec import canonical_key
 OLD = Path(__file__).parent / "data" / "config_flat_online.toml"
 
 
+# online settings that came after the flat layout (they have no old name to migrate from)
+NEW_SINCE_SECTIONS = {
+    "online.motion.max_speed",
+    "online.motion.calibrate",
+    "online.motion.calibrate_length",
+    "online.front.submap",
+    "online.loop.drift",
+    "online.loop.drift_theta",
+    "online.loop.max_window_xy",
+    "online.loop.max_window_theta",
+    "online.loop.nearest",
+    "online.loop.alias_margin",
+    "online.loop.alias_reject",
+    "online.loop.alias_step",
+    *(
+        f"online.health.{k}"
+        for k in (
+            "enabled",
+            "region",
+            "coverage",
+            "contradiction",
+            "contradicted_share",
+            "min_pairs",
+            "poor_fit",
+            "better_fit",
+            "offset_xy",
+            "offset_theta",
+            "window_xy",
+            "window_theta",
+        )
+    ),
+}
+
+
 def test_every_moved_setting_lands_on_a_setting_and_every_online_setting_has_its_old_name():
     new = flatten(to_toml_dict(RunConfig()))
     assert all(v in new or v == "budget.max_evaluations" for v in RENAMED.values())  # None
     assert len(set(RENAMED.values())) == len(RENAMED)  # one old name each
     online = {k for k in new if k.startswith("online.") and not k.startswith("online.search.")}
-    assert online == {v for v in RENAMED.values() if v.startswith("online.")}
+    old = {v for v in RENAMED.values() if v.startswith("online.")}
+    assert online == old | NEW_SINCE_SECTIONS and not old & NEW_SINCE_SECTIONS
 
 
 def test_a_flat_online_config_of_an_earlier_version_reads_as_its_sections():

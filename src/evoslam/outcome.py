@@ -92,6 +92,10 @@ class OnlineRun:
     warnings: list[str] = field(default_factory=list)  # about the input, for the user
     trace: list[list[float]] = field(default_factory=list)  # [scans done, s, resident MB]
     faults: dict[str, Any] | None = None  # what the injected false loops met
+    backend_recoveries: list[str] = field(default_factory=list)  # what the graph recovered from
+    health: dict[str, Any] | None = None  # the run's own verdict on its map (online.health)
+    # odometry's systematic errors as the matches measured them (None: not calibrated)
+    odometry_calibration: dict[str, float] | None = None
     # the closures the graph took: (scan i, scan k, the scan being processed when it entered,
     # injected by the faults); for a replay (evoslam.io.mcap_writer), not in metrics.json
     closures: list[tuple[int, int, int, bool]] = field(default_factory=list)
@@ -103,6 +107,9 @@ class OnlineRun:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         counts, _, _ = d.pop("counts"), d.pop("faults"), d.pop("closures")
+        for k in ("odometry_calibration", "health"):
+            if d[k] is None:
+                del d[k]
         head = {k: d.pop(k) for k in ("processed_scans", "submaps")}
         return {**head, **counts, **d}
 

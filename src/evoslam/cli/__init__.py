@@ -3,11 +3,13 @@ convert, lines, experiment, report, data) on one typer app.
 
 Thin: it parses flags, calls the library, prints tables. Every
 :class:`~evoslam.errors.EvoslamError` becomes one ``error:`` line on stderr
-and exit status 2 — never a traceback.
+and exit status 2 — never a traceback; anything else (a bug) one ``error:
+internal error`` line naming a file that holds the traceback, and exit status 3.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import warnings
 from typing import Annotated
@@ -89,6 +91,31 @@ def _check_numbers(argv: list[str]) -> None:
 
 def main() -> None:
     warnings.showwarning = _show_warning
+    try:
+        _run()
+    except Exception as exc:  # a bug: one line, the traceback in a file, never on screen
+        path = _crash_report(exc)
+        first = (str(exc).strip().splitlines() or [""])[0]
+        sys.stderr.write(
+            f"error: internal error (a bug in evoslam; please report it with the file "
+            f"named here): {type(exc).__name__}: {first} (traceback: {path})\n"
+        )
+        sys.exit(3)
+
+
+def _crash_report(exc: BaseException) -> str:
+    """The traceback of ``exc`` in a file of the temporary folder; its path."""
+    import tempfile
+    import traceback
+
+    fd, path = tempfile.mkstemp(prefix="evoslam-crash-", suffix=".txt")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(f"evoslam {__version__}: {' '.join(sys.argv)}\n")
+        fh.write("".join(traceback.format_exception(exc)))
+    return path
+
+
+def _run() -> None:
     try:
         _check_numbers(sys.argv[1:])
         app()

@@ -46,8 +46,19 @@ class MotionConfig(_Model):
     """... or this much time [s] since the last processed scan."""
     odom_noise: tuple[float, float, float, float] = (0.02, 0.1, 0.02, 0.1)
     """Odometry error model of one step: σ_xy = a + b·travel [m], σ_θ = c + d·|turn| [rad]."""
+    calibrate: bool = True
+    """Estimate odometry's systematic errors (heading drift per metre, turn and travel
+    scale) from the matches that constrain them, and take them out of each step before the
+    front-end predicts from it (:mod:`evoslam.online.calibrate`)."""
+    calibrate_length: float = Field(default=30.0, gt=0)
+    """That estimate forgets its evidence over this much travel [m] (turning counts half a
+    metre per radian)."""
     max_jump: float = Field(default=2.0, gt=0)
-    """An odometry step between two scans longer than this [m] is a jump."""
+    """An odometry step between two scans longer than this [m] ..."""
+    max_speed: float = Field(default=3.0, gt=0)
+    """... and faster than this [m/s] over the time between them is a jump (a reset or a
+    glitch, replaced by no motion); a long step over a long time is travel (logs that keep
+    one scan per metre or more)."""
 
 
 class ScanConfig(_Model):
@@ -93,6 +104,9 @@ class FrontConfig(_Model):
     motion_prior: float = Field(default=0.01, ge=0)
     """Weight of the odometry motion prior (×|Δ|²/2σ² of the error model) against the scan's
     mean d²/2σ_field² (0: no prior; the search then slides along corridors)."""
+    submap: Literal["oldest", "best"] = "oldest"
+    """Match against the oldest active submap, or the active submap that explains the scan
+    best at its prediction."""
     observed: bool = True
     """Refine the front-end match once more on the points that fall where the submap has
     seen anything (points beyond its known area otherwise pull every step short)."""
@@ -159,7 +173,28 @@ class LoopConfig(_Model):
     window_xy: float = Field(default=2.0, gt=0)
     """The wide search's window around the graph's estimate [m] ..."""
     window_theta: float = Field(default=0.4, gt=0)
-    """... and [rad]."""
+    """... and [rad], at least."""
+    drift: float = Field(default=0.01, ge=0)
+    """The front-end's drift, one σ of position per metre travelled: towards a submap
+    that is D metres away through the map's links (the least travel since the robot was
+    last tied to it), the candidates' radius and the wide window grow to 3·drift·D ..."""
+    drift_theta: float = Field(default=0.0005, ge=0)
+    """... and the heading window to 3·drift_theta·D [rad per metre] ..."""
+    max_window_xy: float = Field(default=10.0, gt=0)
+    """... up to this [m] ..."""
+    max_window_theta: float = Field(default=1.0, gt=0, le=3.1416)
+    """... and this [rad]."""
+    nearest: bool = True
+    """A closure ties the query to the submap's scan nearest where it matched (else to
+    the submap's anchor, through the submap held rigid)."""
+    alias_margin: float = Field(default=0.05, ge=0)
+    """A closure that fits within this score of its own elsewhere along its weakest
+    direction (doors along a corridor) says nothing along it: its covariance along that
+    direction is "no information" (0: not tested) ..."""
+    alias_reject: float = Field(default=0.02, ge=0)
+    """... and one that fits there within this of its own, or better, is rejected ..."""
+    alias_step: float = Field(default=0.5, gt=0)
+    """... tested by shifts of this [m] up to the window."""
     population: int = Field(default=96, ge=2, le=100_000)
     """Its population ..."""
     generations: int = Field(default=16, ge=1, le=10_000)
@@ -243,6 +278,41 @@ class SmoothConfig(_Model):
     """... and [rad]."""
 
 
+class HealthConfig(_Model):
+    """The run's own verdict on its map, without any truth (:mod:`evoslam.online.health`)."""
+
+    enabled: bool = True
+    """Check the final map against itself and report a verdict."""
+    region: int = Field(default=20, ge=2, le=100_000)
+    """Regions of this many consecutive processed scans are checked against each other."""
+    coverage: float = Field(default=0.3, gt=0, le=1)
+    """Two regions overlap when at least this share of one's returns fall where the other
+    looked ..."""
+    contradiction: float = Field(default=0.25, gt=0, le=1)
+    """... and contradict each other when more than this share of those returns lie in
+    the other's free space."""
+    contradicted_share: float = Field(default=0.35, gt=0, le=1)
+    """The map is broken when more than this share of its overlapping pairs contradict
+    each other ..."""
+    min_pairs: int = Field(default=5, ge=1, le=100_000)
+    """... of at least this many pairs."""
+    poor_fit: float = Field(default=0.25, ge=0, le=1)
+    """A contradicted region is re-localised when its mean likelihood where the map has it
+    is below this ..."""
+    better_fit: float = Field(default=0.25, ge=0, le=1)
+    """... and misplaced when it fits at least this much better (and passes the loop
+    closures' score and free-space tests) ..."""
+    offset_xy: float = Field(default=0.3, gt=0)
+    """... at least this far away [m] ..."""
+    offset_theta: float = Field(default=0.05, gt=0)
+    """... or turned this much [rad]; two such corrections from two other regions agree
+    within these."""
+    window_xy: float = Field(default=2.0, gt=0)
+    """The re-localisation's window [m] ..."""
+    window_theta: float = Field(default=0.6, gt=0, le=3.1416)
+    """... and [rad]."""
+
+
 class OnlineConfig(_Model):
     """The online pipeline, a section per step: motion filter and scans, submaps, front-end,
     matches, loop closures, back-end, final passes, smoothing; and the pose search all
@@ -257,11 +327,13 @@ class OnlineConfig(_Model):
     backend: BackendConfig = BackendConfig()
     final: FinalConfig = FinalConfig()
     smooth: SmoothConfig = SmoothConfig()
+    health: HealthConfig = HealthConfig()
     search: PoseSearchConfig = PoseSearchConfig()
     """The pose search's operators (its population and generations: front and loop)."""
 
 
 UNJUDGED: dict[str, Any] = {
+    "motion": {"calibrate": False},
     "front": {"observed": False, "covariance": "constant", "check": False},
     "submap": {"bridge_gap": 0.0},
     "loop": {"covariance": "constant", "check": False},

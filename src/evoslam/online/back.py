@@ -38,6 +38,7 @@ from evoslam.online.loops import (
     search_loops,
 )
 from evoslam.online.motion import thin
+from evoslam.online.reach import Reach
 from evoslam.online.store import SubmapStore
 from evoslam.online.submap import Submap
 from evoslam.online.verify import Gate, LoopEdge
@@ -52,6 +53,7 @@ LOOP_STATS = (
     "loops_rejected",
     "loops_inconsistent",
     "loops_by_consensus",
+    "loops_ambiguous",
 )
 
 
@@ -82,6 +84,7 @@ class Outcome:
     # every closure entered into the graph: (node i, node k, the node being processed when
     # it entered, injected by the faults)
     closures: list[tuple[int, int, int, bool]] = field(default_factory=list)
+    recoveries: list[str] = field(default_factory=list)  # the graph's (PoseGraph.recoveries)
 
 
 class Back:
@@ -110,6 +113,7 @@ class Back:
         # the loop searches' generators: one each, from a stream of the seed's own (the
         # faults have theirs)
         self.loop_seeds = np.random.SeedSequence(cfg.seed).spawn(LOOP_STREAM + 1)[LOOP_STREAM]
+        self.reach = Reach()  # the submaps' links: how far a search must reach
         self.pending: tuple[LoopJob, Found] | None = None
         self.cursor = 0  # where the next search's far anchors, brought up to date in turn, start
         self.loop_s = self.search_s = 0.0
@@ -118,6 +122,9 @@ class Back:
         oc, k = self.oc, s.k
         self.now = k
         keep = max(0, len(self.pts) - oc.loop.history)
+        self.reach.add_node(
+            geometry.relative(self.front[-1], s.pose) if self.front else np.zeros(3)
+        )
         self.front = [*self.front[keep:], s.pose]
         self.pts = [*self.pts[keep:], s.pts]
         if self.graph is None:
@@ -133,6 +140,7 @@ class Back:
             self.graph.add_node(rel, geometry.compose(self.graph.pose(k - 1), rel), s.cov)
         if s.started:
             self.submaps.append(None)
+            self.reach.add_submap(k)
         for j, sm in s.finished:
             if self.searching:
                 self.store.add(j, sm)
@@ -167,6 +175,7 @@ class Back:
             self.search_s,
             None if fl is None else fl.report(),
             closures=self.closures,
+            recoveries=self.graph.recoveries,
         )
 
     @property
@@ -189,8 +198,14 @@ class Back:
         assert graph is not None
         # submaps that share scans with the current ones are not loops
         recent = max(0, len(self.submaps) - 3)
-        ids, self.cursor = candidates(
-            self.submaps, graph.poses_of, graph.pose(k), recent, oc, self.cursor
+        ids, windows, self.cursor = candidates(
+            self.submaps,
+            graph.poses_of,
+            graph.pose(k),
+            recent,
+            oc,
+            self.cursor,
+            self.reach.distances(k),
         )
         query = np.zeros((0, 2))
         if ids:
@@ -207,7 +222,7 @@ class Back:
         # a wide search that failed here a moment ago would fail again: the cheap test only
         wide = [k - finished(self.submaps, j).failed_at >= oc.loop.retry for j in ids]
         rng = np.random.default_rng(self.loop_seeds.spawn(1)[0])
-        return LoopJob(k, recent, ids, guesses, wide, query, rng)
+        return LoopJob(k, recent, ids, guesses, wide, windows, query, rng)
 
     def _apply(self, job: LoopJob, found: Found) -> bool:
         """Count the searches of ``job``; enter the closures that pass verification (and
@@ -224,9 +239,14 @@ class Back:
                 if wide:
                     sm.failed_at = job.k
                 stats["loops_rejected"] += 1
+                stats["loops_ambiguous"] += int(cl.ambiguous)
                 continue
             assert cov is not None
-            entered += self._enter(LoopEdge(sm.anchor, job.k, cl.local, cov))
+            if self.oc.loop.nearest:
+                m, z = nearest_node(sm, cl.local)
+            else:
+                m, z = sm.anchor, cl.local
+            entered += self._enter(LoopEdge(m, job.k, z, cov))
         if self.false_loops is not None:
             entered += self._false_loops(job.k, job.recent, stats["loops_accepted"] - before)
         return entered > 0
@@ -246,6 +266,8 @@ class Back:
         grouped = len(out) > 1
         for e in out:
             graph.add_loop(e.i, e.k, e.z, e.cov)
+            if not e.false:
+                self.reach.add_closure(e.i, e.k)
             self.closures.append((e.i, e.k, self.now, e.false))
             if e.false:
                 assert fl is not None
@@ -275,6 +297,18 @@ class Back:
                 break
             n += self._enter(LoopEdge(made[0], k, made[1], loop_cov(oc), false=True))
         return n
+
+
+def nearest_node(sm: Submap, local: Array) -> tuple[int, Array]:
+    """The scan of submap ``sm`` nearest a closure's pose ``local`` (in the submap's frame)
+    and the closure as the pose relative to it: a closure then ties the query to the part
+    of the submap it saw, not to the anchor tens of metres away (a submap of a sparse log
+    spans 40 m, and its front-end bends it along the way; a rigid submap carried that bend
+    into every closure). The closure's covariance is in the query's own frame, which
+    re-expressing it from another node of the submap does not change."""
+    poses = np.asarray(sm.local_poses, dtype=np.float64)
+    j = int(np.argmin(np.hypot(*(poses[:, :2] - local[:2]).T)))
+    return sm.nodes[j], geometry.relative(poses[j], local)
 
 
 class Here:

@@ -46,12 +46,14 @@ VERDICTS = ("ok", "degenerate", "rescued", "fallback")
 @dataclass(frozen=True)
 class FrontMatch:
     """A processed scan's pose in its submap's frame, that pose's covariance (same frame),
-    the verdict (one of :data:`VERDICTS`) and the candidates scored."""
+    the verdict (one of :data:`VERDICTS`), the candidates scored and, when the scan agreed
+    with odometry, the scan's own covariance (what it says of odometry's errors)."""
 
     local: Array
     cov: Array
     verdict: str
     evaluations: int
+    scan_cov: Array | None = None  # the scan's own covariance (before fusion), if it agreed
 
 
 def front_search(
@@ -94,7 +96,8 @@ def match_scan(
     q = judge(sm.fine, used, local, oc)
     if not oc.front.check or mahalanobis2(local - pred, odo + q.cov) <= oc.front.gate:
         weak = q.degenerate(float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2])))
-        return FrontMatch(local, fuse(q.cov, odo), "degenerate" if weak else "ok", evals)
+        verdict = "degenerate" if weak else "ok"
+        return FrontMatch(local, fuse(q.cov, odo), verdict, evals, q.cov)
     # odometry and the scan disagree: which one is wrong?
     wide = front_search(method, step, oc, oc.front.retry_window, prior=False)
     local2, used2, found2 = _match(sm, pts, pred, wide, oc, rng)

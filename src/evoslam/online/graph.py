@@ -4,24 +4,68 @@ Front-end edges are Gaussian; loop edges carry a robust noise model (Cauchy or
 Huber) so that a wrong closure that slipped past verification is
 down-weighted instead of bending the map. A final batch Levenberg–Marquardt
 pass polishes the incremental solution.
+
+**It never fails a run.** Every measurement and covariance is checked as it enters
+(finite; a covariance symmetric with its variances clamped to what a float can hold
+against the others: a near-singular one makes GTSAM's elimination fail), and when
+GTSAM still finds the system indeterminate (``RuntimeError`` out of iSAM2 or the
+batch optimiser) the graph recovers in steps, each a fresh iSAM2 over the whole
+graph: without the loop closures that came with the failing update; then with
+every front-end edge at the constant odometry noise; last, the front-end's chain
+alone. The batch optimiser's failure keeps iSAM2's estimate. Each recovery is
+recorded (:attr:`PoseGraph.recoveries`; ``backend_recoveries`` in metrics.json).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
+MIN_VAR = 1e-8  # the smallest variance an edge may claim (σ 0.1 mm, 0.1 mrad) ...
+MAX_VAR = 1e8  # ... and the largest (no information)
+MAX_COORD = 1e7  # m: a relative motion beyond this is not a measurement
 
 
 def _pose(p: Array) -> gtsam.Pose2:
     return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
 
 
+def checked_cov(cov: Array) -> Array | None:
+    """``cov`` made safe for GTSAM's elimination: symmetric, its eigenvalues clamped to
+    [MIN_VAR, MAX_VAR]; None when it is not a finite (3, 3) matrix."""
+    c = np.asarray(cov, dtype=np.float64)
+    if c.shape != (3, 3) or not np.all(np.isfinite(c)):
+        return None
+    vals, vecs = np.linalg.eigh(0.5 * (c + c.T))
+    return (vecs * np.clip(vals, MIN_VAR, MAX_VAR)) @ vecs.T
+
+
+def checked_motion(rel: Array) -> bool:
+    """Whether a relative motion is a measurement at all (finite, within MAX_COORD)."""
+    r = np.asarray(rel, dtype=np.float64)
+    return bool(r.shape == (3,) and np.all(np.isfinite(r)) and np.all(np.abs(r[:2]) < MAX_COORD))
+
+
 def gaussian(cov: Array) -> gtsam.noiseModel.Base:
-    """A Gaussian noise model of a full covariance (3, 3) of a between-factor's error."""
-    return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=np.float64))
+    """A Gaussian noise model of a full covariance (3, 3) of a between-factor's error
+    (checked: :func:`checked_cov`; an unusable one becomes "no information")."""
+    c = checked_cov(cov)
+    return gtsam.noiseModel.Gaussian.Covariance(np.eye(3) * MAX_VAR if c is None else c)
+
+
+@dataclass
+class _Factor:
+    """One factor of the graph as entered, so that the graph can be rebuilt without it."""
+
+    kind: str  # "prior", "edge" (front-end) or "loop"
+    factor: gtsam.NonlinearFactor
+    i: int = 0
+    j: int = 0
+    relative: Array | None = None  # edges: the measurement, for the constant-noise rebuild
 
 
 def robust_noise(
@@ -51,11 +95,11 @@ class PoseGraph:
         robust: str = "huber",
         robust_k: float = 1.0,
     ):
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(0.01)
-        params.relinearizeSkip = 10  # GTSAM's default: checking every update grew with the log
-        self.isam = gtsam.ISAM2(params)
+        self.isam = _isam()
         self.graph = gtsam.NonlinearFactorGraph()  # everything, for the final batch pass
+        self.factors: list[_Factor] = []  # the same, as entered (a rebuild starts from them)
+        self.fresh_from = 0  # factors from here on have not been through iSAM2 yet
+        self.recoveries: list[str] = []  # what the graph did to recover, in order
         self.odom_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(odom_sigmas, float))
         self.loop_noise = robust_noise(loop_sigmas, robust, robust_k)
         self.robust, self.robust_k = robust, robust_k
@@ -66,7 +110,7 @@ class PoseGraph:
         prior = gtsam.PriorFactorPose2(
             0, _pose(first), gtsam.noiseModel.Diagonal.Sigmas(np.full(3, 1e-6))
         )
-        self._add(prior)
+        self._add(_Factor("prior", prior))
         self._values.insert(0, _pose(first))
         self._estimate = np.zeros((256, 3))  # rows 0..n-1: the current estimate (grows)
         self._estimate[0] = first
@@ -77,16 +121,23 @@ class PoseGraph:
         self.solved = 0  # nodes iSAM2 holds
         self.update()
 
-    def _add(self, factor: gtsam.NonlinearFactor) -> None:
-        self._pending.add(factor)
-        self.graph.add(factor)
+    def _add(self, f: _Factor) -> None:
+        self.factors.append(f)
+        self._pending.add(f.factor)
+        self.graph.add(f.factor)
 
     def add_node(self, relative: Array, guess: Array, cov: Array | None = None) -> int:
         """Node n with a front-end edge from node n−1 (``cov``: its covariance in node n's
-        frame, else the constant odometry noise); returns its key."""
+        frame, else the constant odometry noise); returns its key. A motion that is not
+        a measurement (NaN, absurd) enters as no motion with no information, recorded."""
         k = self.n
+        if not checked_motion(relative) or not checked_motion(guess):
+            self.recoveries.append(f"node {k}: front-end edge not finite, entered as unknown")
+            relative, cov = np.zeros(3), np.eye(3) * MAX_VAR
+            guess = self._estimate[k - 1].copy()
         noise = self.odom_noise if cov is None else gaussian(cov)
-        self._add(gtsam.BetweenFactorPose2(k - 1, k, _pose(relative), noise))
+        factor = gtsam.BetweenFactorPose2(k - 1, k, _pose(relative), noise)
+        self._add(_Factor("edge", factor, k - 1, k, np.asarray(relative, dtype=np.float64)))
         self._edges.append(
             (
                 np.asarray(relative, dtype=np.float64).copy(),
@@ -105,12 +156,15 @@ class PoseGraph:
     def add_loop(self, i: int, j: int, relative: Array, cov: Array | None = None) -> None:
         """A loop edge: pose of node j in the frame of node i (``cov``: its covariance in
         node j's frame, else the constant loop noise), with the robust kernel."""
+        if not checked_motion(relative) or not (0 <= i < self.n and 0 <= j < self.n) or i == j:
+            self.recoveries.append(f"loop {i}-{j}: not a measurement, left out")
+            return
         noise = (
             self.loop_noise
             if cov is None
-            else robust_noise(np.zeros(3), self.robust, self.robust_k, cov)
+            else robust_noise(np.zeros(3), self.robust, self.robust_k, checked_cov(cov))
         )
-        self._add(gtsam.BetweenFactorPose2(i, j, _pose(relative), noise))
+        self._add(_Factor("loop", gtsam.BetweenFactorPose2(i, j, _pose(relative), noise), i, j))
         self.loops += 1
 
     def consistency(self, i: int, j: int, relative: Array, cov: Array) -> float:
@@ -132,7 +186,12 @@ class PoseGraph:
         """Node k's marginal covariance (in its own frame)."""
         last = min(k, self.solved - 1)
         if last not in self._marginals:
-            self._marginals[last] = np.asarray(self.isam.marginalCovariance(last), dtype=np.float64)
+            try:
+                m = np.asarray(self.isam.marginalCovariance(last), dtype=np.float64)
+            except RuntimeError as exc:  # taken as certain: the gate errs towards keeping out
+                self.recoveries.append(f"marginal of node {last}: {_first_line(exc)}")
+                m = np.zeros((3, 3))
+            self._marginals[last] = m
         cov = self._marginals[last]
         for j in range(last + 1, k + 1):  # x_j = x_j-1 ∘ rel: δ_j = Ad(rel⁻¹) δ_j-1 + δ_rel
             rel, edge = self._edges[j]
@@ -140,15 +199,68 @@ class PoseGraph:
             cov = ad @ cov @ ad.T + edge
         return cov
 
-    def update(self, extra: int = 0) -> None:
-        """Feed pending factors to iSAM2 (plus ``extra`` relinearisation steps)."""
-        self.isam.update(self._pending, self._values)
+    def update(self) -> None:
+        """Feed pending factors to iSAM2; recover when it finds the system indeterminate."""
+        try:
+            self.isam.update(self._pending, self._values)
+        except RuntimeError as exc:
+            self._recover(_first_line(exc))
         self.solved = self.n
-        for _ in range(extra):
-            self.isam.update()
+        self.fresh_from = len(self.factors)
         self._pending = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._marginals.clear()
+
+    def _recover(self, why: str) -> None:
+        """A fresh iSAM2 over the whole graph, in steps until one solves: without the new
+        loop closures, then every front-end edge at the constant odometry noise, then the
+        front-end's chain alone (always solvable: a prior and one edge per node)."""
+        new_loops = [
+            n for n, f in enumerate(self.factors) if n >= self.fresh_from and f.kind == "loop"
+        ]
+        steps = [
+            (f"{len(new_loops)} new loop closures left out", set(new_loops), False),
+            ("front-end edges at the odometry noise", set(new_loops), True),
+            (
+                "loop closures left out, the front-end's chain alone",
+                {n for n, f in enumerate(self.factors) if f.kind == "loop"},
+                True,
+            ),
+        ]
+        for what, drop, constant in steps:
+            if not drop and not constant:
+                continue
+            kept = [
+                self._constant(f) if constant else f
+                for n, f in enumerate(self.factors)
+                if n not in drop
+            ]
+            graph = gtsam.NonlinearFactorGraph()
+            for f in kept:
+                graph.add(f.factor)
+            values = gtsam.Values()
+            for k in range(self.n):
+                values.insert(k, _pose(self._estimate[k]))
+            isam = _isam()
+            try:
+                isam.update(graph, values)
+            except RuntimeError:
+                continue
+            self.recoveries.append(f"iSAM2 update at node {self.n - 1} failed ({why}): {what}")
+            self.isam, self.graph, self.factors = isam, graph, kept
+            self.loops = sum(f.kind == "loop" for f in kept)
+            self._fresh[: self.n] = False
+            return
+        raise AssertionError("the front-end chain alone did not solve")  # a prior and edges
+
+    def _constant(self, f: _Factor) -> _Factor:
+        if f.kind != "edge":
+            return f
+        assert f.relative is not None
+        rel = _pose(f.relative)
+        return _Factor(
+            "edge", gtsam.BetweenFactorPose2(f.i, f.j, rel, self.odom_noise), f.i, f.j, f.relative
+        )
 
     def refresh(self) -> None:
         """From now on, a node's estimate is iSAM2's current one, pulled when it is asked for
@@ -185,10 +297,31 @@ class PoseGraph:
         init = self.isam.calculateEstimate()
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(50)
-        res = gtsam.LevenbergMarquardtOptimizer(self.graph, init, params).optimize()
-        self._estimate[: self.n] = _poses(res, self.n)
+        try:
+            res = gtsam.LevenbergMarquardtOptimizer(self.graph, init, params).optimize()
+            out = _poses(res, self.n)
+            if not np.all(np.isfinite(out)):
+                raise RuntimeError("the batch solution is not finite")
+        except RuntimeError as exc:
+            self.recoveries.append(
+                f"batch optimisation failed, iSAM2's estimate kept: {_first_line(exc)}"
+            )
+            out = _poses(init, self.n)
+        self._estimate[: self.n] = out
         self._fresh[: self.n] = True
         return self.poses()
+
+
+def _isam() -> gtsam.ISAM2:
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(0.01)
+    params.relinearizeSkip = 10  # GTSAM's default: checking every update grew with the log
+    return gtsam.ISAM2(params)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _poses(values: gtsam.Values, n: int) -> Array:

@@ -14,7 +14,7 @@ the fine field, and the match is accepted only when
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,7 +24,7 @@ from evoslam.online.frontend import judge
 from evoslam.online.kernels import count_in, observed
 from evoslam.online.matcher import Search, evolve, refine
 from evoslam.online.motion import thin
-from evoslam.online.quality import to_local
+from evoslam.online.quality import UNKNOWN, to_local
 from evoslam.online.store import SubmapStore
 from evoslam.online.submap import Submap
 
@@ -41,6 +41,8 @@ class Closure:
     free: float
     accepted: bool
     used: Array | None = None  # the points the pose rests on (for its covariance)
+    aliased: bool = False  # it fits as well elsewhere along the corridor (no information there)
+    ambiguous: bool = False  # it fits better elsewhere along the corridor: rejected
 
 
 @dataclass
@@ -52,6 +54,7 @@ class LoopJob:
     cands: list[int]  # candidate submaps (their numbers)
     guesses: list[Array]  # node k's pose in each candidate's frame, from the graph
     wide: list[bool]  # whether each may run the wide search
+    windows: list[Array]  # each one's wide search window (m, m, rad)
     query: Array
     rng: np.random.Generator
 
@@ -67,17 +70,50 @@ def loop_cov(oc: OnlineConfig) -> Array:
 def search_loops(job: LoopJob, submaps: SubmapStore, method: str, oc: OnlineConfig) -> Found:
     """Each candidate's closure and, when accepted, its covariance (node k's frame)."""
     out: Found = []
-    for j, guess, wide in zip(job.cands, job.guesses, job.wide, strict=True):
+    for j, guess, wide, window in zip(job.cands, job.guesses, job.wide, job.windows, strict=True):
         sm = submaps[j]
-        cl = search_loop(sm, job.query, guess, method, oc, job.rng, wide)
+        cl = search_loop(sm, job.query, guess, method, oc, job.rng, wide, window)
         cov = None
         if cl.accepted:
             cov = loop_cov(oc)
             if oc.loop.covariance == "match":
                 q = judge(sm.fine, cl.used, cl.local, oc)
-                cov = to_local(q.cov, float(cl.local[2]))
+                c = q.cov
+                if oc.loop.alias_margin > 0:
+                    gap = alias_gap(sm, job.query, cl, q.weak, window[0], oc)
+                    if gap < oc.loop.alias_reject:  # it is not even the best fit there
+                        cl.accepted, cl.ambiguous = False, True
+                        out.append((cl, None))
+                        continue
+                    cl.aliased = gap < oc.loop.alias_margin
+                    if cl.aliased:  # along the corridor it says nothing
+                        u = np.array([q.weak[0], q.weak[1], 0.0])
+                        c = c + UNKNOWN[0, 0] * np.outer(u, u)
+                cov = to_local(c, float(cl.local[2]))
         out.append((cl, cov))
     return out
+
+
+def alias_gap(
+    sm: Submap, query: Array, cl: Closure, weak: Array, reach: float, cfg: OnlineConfig
+) -> float:
+    """How much better the query fits the submap at the match than anywhere else along the
+    match's weakest direction (``weak``, a unit vector in the submap frame): shifted along
+    it by every ``loop.alias_step`` up to ``reach`` each way and refined there, the match's
+    score minus the best score reached at a place of its own (farther than
+    ``loop.alias_step`` from the match; inf if none). Doors along a corridor repeat: a
+    closure there may have slid by one door's spacing, and its score cannot tell; a
+    closure that a shift along the corridor improves was not the best fit there at all
+    (on the infinite corridor such closures were metres wrong)."""
+    f, lc = sm.fine, cfg.loop
+    steps = np.arange(lc.alias_step, reach + 1e-9, lc.alias_step)
+    best = -np.inf
+    for shift in np.concatenate([steps, -steps]):
+        start = cl.local + shift * np.array([weak[0], weak[1], 0.0])
+        pose, like = refine([f], query, start, start, 0.0, 0.0, cfg.match.refine_iterations)
+        if np.hypot(*(pose[:2] - cl.local[:2])) > lc.alias_step:
+            best = max(best, like)
+    return float(cl.score - best)
 
 
 def candidates(
@@ -87,30 +123,55 @@ def candidates(
     exclude_from: int,
     cfg: OnlineConfig,
     cursor: int,
-) -> tuple[list[int], int]:
-    """The finished submaps older than ``exclude_from`` (None: not finished) whose centre is
-    near ``current``, nearest first: their numbers, and the next ``cursor``.
+    travel: Array | None = None,
+) -> tuple[list[int], list[Array], int]:
+    """The finished submaps older than ``exclude_from`` (None: not finished) that the robot
+    at ``current`` may see again, nearest first: their numbers, each one's search window
+    (m, m, rad) and the next ``cursor``.
+
+    A submap is near when one of its scans lies within its reach of ``current`` — not its
+    centre: a submap of a sparse log spans tens of metres — and its reach is
+    ``loop.radius`` widened by the drift its ``travel`` (m, the least travel to it through
+    the map's links: :class:`~evoslam.online.reach.Reach`; None: none) allows, as is its
+    window (:func:`reach_window`).
+
     ``poses_of(keys, pull)``: the graph's estimate of some nodes, brought up to date only
     where ``pull`` says — bringing every anchor up to date after each closure cost time in
     proportion to the map. So only the anchors whose last-known estimate lies within twice
-    the radius are, and ``SWEEP`` others in turn from ``cursor`` (a position in the list of
+    their reach are, and ``SWEEP`` others in turn from ``cursor`` (a position in the list of
     finished anchors, wrapped at its current length, so that the list growing does not set
     it back): every anchor is brought up to date at least every ⌈n / SWEEP⌉ searches."""
     fin = [j for j, sm in enumerate(submaps[:exclude_from]) if sm is not None and sm.finished]
     if not fin:
-        return [], cursor
+        return [], [], cursor
     keys = np.array([finished(submaps, j).anchor for j in fin], dtype=np.intp)
-    local = np.array([finished(submaps, j).centre for j in fin])
-    pull = (
-        _distance(poses_of(keys, np.zeros(len(keys), bool)), local, current) <= 2 * cfg.loop.radius
-    )
+    windows = np.array([reach_window(cfg, 0.0 if travel is None else travel[j]) for j in fin])
+    reach = cfg.loop.radius + (windows[:, 0] - cfg.loop.window_xy)
+    local = [np.asarray(finished(submaps, j).local_poses, dtype=np.float64)[:, :2] for j in fin]
+    owner = np.repeat(np.arange(len(fin)), [len(p) for p in local])
+    pts = np.concatenate(local)
+    pull = _distance(poses_of(keys, np.zeros(len(keys), bool)), pts, owner, current) <= 2 * reach
     n = len(keys)
     start = cursor % n
     pull[(start + np.arange(min(SWEEP, n))) % n] = True
-    d = _distance(poses_of(keys, pull), local, current)
-    near = np.flatnonzero(d <= cfg.loop.radius)
-    order = near[np.argsort(d[near], kind="stable")]
-    return [fin[j] for j in order[: cfg.loop.candidates]], (start + SWEEP) % n
+    d = _distance(poses_of(keys, pull), pts, owner, current)
+    near = np.flatnonzero(d <= reach)
+    order = near[np.argsort(d[near] / reach[near], kind="stable")][: cfg.loop.candidates]
+    return [fin[j] for j in order], [windows[j] for j in order], (start + SWEEP) % n
+
+
+def reach_window(cfg: OnlineConfig, travel: float) -> Array:
+    """The loop search's window (m, m, rad) towards a submap ``travel`` metres away through
+    the map's links: 3σ of the front-end's drift over that travel (``loop.drift``,
+    ``loop.drift_theta`` per metre), at least ``loop.window_xy`` / ``window_theta``, at
+    most ``loop.max_window_xy`` / ``max_window_theta``."""
+    lc = cfg.loop
+    xy = min(max(3 * lc.drift * travel, lc.window_xy), max(lc.max_window_xy, lc.window_xy))
+    th = min(
+        max(3 * lc.drift_theta * travel, lc.window_theta),
+        max(lc.max_window_theta, lc.window_theta),
+    )
+    return np.array([xy, xy, th])
 
 
 def finished(submaps: Sequence[Submap | None], j: int) -> Submap:
@@ -120,12 +181,16 @@ def finished(submaps: Sequence[Submap | None], j: int) -> Submap:
     return sm
 
 
-def _distance(anchors: Array, local: Array, current: Array) -> Array:
-    """Distances from ``current`` to centres ``local`` (in their anchors' frames)."""
-    c, s = np.cos(anchors[:, 2]), np.sin(anchors[:, 2])
-    cx = anchors[:, 0] + c * local[:, 0] - s * local[:, 1]
-    cy = anchors[:, 1] + s * local[:, 0] + c * local[:, 1]
-    return np.hypot(cx - current[0], cy - current[1])
+def _distance(anchors: Array, local: Array, owner: NDArray[np.intp], current: Array) -> Array:
+    """Per submap, the least distance from ``current`` to its scans ``local`` (in their
+    anchors' frames; ``owner``: each scan's submap, in order)."""
+    a = anchors[owner]
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    cx = a[:, 0] + c * local[:, 0] - s * local[:, 1]
+    cy = a[:, 1] + s * local[:, 0] + c * local[:, 1]
+    d = np.hypot(cx - current[0], cy - current[1])
+    starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+    return np.minimum.reduceat(d, starts)
 
 
 def search_loop(
@@ -136,6 +201,7 @@ def search_loop(
     cfg: OnlineConfig,
     rng: np.random.Generator,
     wide: bool = True,
+    window: Array | None = None,
 ) -> Closure:
     """Match ``query`` (robot-frame points) against ``sm`` near ``guess`` (submap frame).
 
@@ -143,7 +209,10 @@ def search_loop(
     graph already holds this place, e.g. after an earlier closure nearby); only
     if that match fails verification, the wide evolutionary search (on at most
     ``loop.points`` of the query) and Gauss–Newton with the whole query — unless
-    ``wide`` is False.
+    ``wide`` is False. The wide search's ``window`` (m, m, rad; default ``loop.window_xy``,
+    ``window_theta``) sets the scale it starts at: on a window wider than the default, the
+    coarse field's σ grows with it (a basin the search can find among that many poses) and
+    Gauss–Newton descends from there through σ / 3, σ / 9, ... to the coarse field's own.
     """
     assert sm.coarse is not None and sm.free is not None
     stages = [sm.coarse, sm.fine]
@@ -152,14 +221,17 @@ def search_loop(
     cl = verify(sm, query, pose, like, cfg, used)
     if cl.accepted or not wide:
         return cl
-    s = Search(
-        method,
-        cfg.loop.population,
-        cfg.loop.generations,
-        np.array([cfg.loop.window_xy, cfg.loop.window_xy, cfg.loop.window_theta]),
-        ops=cfg.search,
-    )
-    found = evolve(sm.coarse, thin(query, cfg.loop.points), guess, guess, s, rng)
+    lc = cfg.loop
+    if window is None:
+        window = np.array([lc.window_xy, lc.window_xy, lc.window_theta])
+    s = Search(method, lc.population, lc.generations, window, ops=cfg.search)
+    pyramid = [sm.coarse]
+    sigma = sm.coarse.sigma * max(1.0, float(window[0]) / lc.window_xy)
+    while sigma > sm.coarse.sigma * 1.5:
+        pyramid.insert(-1, replace(sm.coarse, sigma=sigma))
+        sigma /= 3.0
+    found = evolve(pyramid[0], thin(query, lc.points), guess, guess, s, rng)
+    stages = [*pyramid, sm.fine]
     pose, like = refine(stages, query, found.pose, guess, 0.0, 0.0, cfg.match.refine_iterations)
     pose, like, used = _on_known(sm, query, pose, guess, cfg)
     return verify(sm, query, pose, like, cfg, used)

@@ -75,7 +75,12 @@ def check_input(log: Log, cfg: OnlineConfig) -> InputCheck:
         steps[1:] = geometry.relative(raw[:-1], raw[1:])
     bad_step = np.zeros(n, dtype=bool)
     bad_step[1:] = ~finite[1:] | ~finite[:-1]
-    jump = np.hypot(steps[:, 0], steps[:, 1]) > cfg.motion.max_jump  # a turn in a gap is plausible
+    # a turn in a gap is plausible; so is a long step over a long time
+    dist = np.hypot(steps[:, 0], steps[:, 1])
+    dt = np.zeros(n)
+    if n > 1:
+        dt[1:] = np.diff(log.times)
+    jump = (dist > cfg.motion.max_jump) & (dist > cfg.motion.max_speed * np.maximum(dt, 0.0))
     jump &= ~bad_step
     steps[jump | bad_step] = 0.0
     steps[0] = 0.0

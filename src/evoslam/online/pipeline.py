@@ -31,8 +31,11 @@ from evoslam.config import OnlineConfig, RunConfig
 from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
 from evoslam.online.back import Step
+from evoslam.online.calibrate import OdometryCalibration
 from evoslam.online.forked import open_back
 from evoslam.online.frontend import VERDICTS, judge, match_scan
+from evoslam.online.health import assess
+from evoslam.online.kernels import score_poses
 from evoslam.online.motion import (
     check_input,
     interpolate_poses,
@@ -41,7 +44,7 @@ from evoslam.online.motion import (
     single,
     thin,
 )
-from evoslam.online.quality import keep_constrained, odometry_cov, to_local
+from evoslam.online.quality import keep_constrained, odometry_cov, to_local, turned
 from evoslam.online.refine import Check, match_all, rematch
 from evoslam.online.smooth import smooth
 from evoslam.online.submap import Field, Submap
@@ -50,6 +53,7 @@ from evoslam.outcome import OnlineRun
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
 TRACE_EVERY = 250  # processed scans between two rows of the time and memory trace
+HEALTH_STREAM = 4  # spawned child of the seed for the health check's searches (3: loops')
 
 
 def beam_ends(
@@ -107,6 +111,11 @@ def run_online(
     hit_hist: list[NDArray[np.bool_]] = []
     stats = {"evaluations": 0, **{f"front_{v}": 0 for v in VERDICTS}}
     t_match = 0.0
+    calib = (
+        OdometryCalibration(oc.motion.calibrate_length, oc.motion.odom_noise)
+        if oc.motion.calibrate and method != "odometry"
+        else None
+    )
     trace: list[list[float]] = []  # [scans of the log done, seconds, resident MB]
     with open_back(cfg) as back:
         for k, i in enumerate(index):
@@ -118,16 +127,23 @@ def run_online(
             if k == 0:
                 F = chk.odom[i].copy()
             else:
-                step = geometry.relative(chk.odom[index[k - 1]], chk.odom[i])
+                raw = geometry.relative(chk.odom[index[k - 1]], chk.odom[i])
+                step = raw if calib is None else calib.correct(raw)
                 F = geometry.compose(front[-1], step)
                 if oc.front.covariance == "match":
                     cov = odometry_cov(step, oc.motion.odom_noise)  # unless a match says more
                 active = [s for s in submaps if not s.finished]
                 if method != "odometry" and active and len(pts) >= 3:
                     ta = time.perf_counter()
-                    sm = active[0]
+                    sm = choose_submap(active, pts, F, oc)
                     fm = match_scan(sm, pts, sm.to_local(F), step, method, oc, rng)
                     F = geometry.compose(sm.anchor_pose, fm.local)
+                    if calib is not None and fm.scan_cov is not None:
+                        calib.observe(
+                            raw,
+                            geometry.relative(front[-1], F),
+                            turned(fm.scan_cov, sm.anchor_pose[2] - front[-1][2]),
+                        )
                     if oc.front.covariance == "match":
                         cov = to_local(fm.cov, float(fm.local[2]))
                     stats["evaluations"] += fm.evaluations
@@ -226,6 +242,20 @@ def run_online(
             np.array([oc.smooth.sigma_xy] * 2 + [oc.smooth.sigma_theta]),
             kappa=oc.match.kappa,
         )
+    health = None
+    if oc.health.enabled and method != "odometry":
+        th = time.perf_counter()
+        got = assess(
+            poses[index],
+            ends_hist,
+            hit_hist,
+            [scan_points(log, int(i), oc) for i in index],
+            index,
+            oc,
+            method,
+            np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(HEALTH_STREAM + 1)[-1]),
+        )
+        health = {**got.to_dict(), "seconds": round(time.perf_counter() - th, 3)}
     return poses, OnlineRun(
         len(index),
         len(submaps),
@@ -239,11 +269,34 @@ def run_online(
         batch_s=out.batch_s,
         online_s=time.perf_counter() - t0,
         input=chk.counts,
-        warnings=chk.warnings(),
+        warnings=chk.warnings()
+        + [f"pose graph: {r}" for r in out.recoveries]
+        + (
+            [f"the map is likely broken: {'; '.join(health['reasons'])}"]
+            if health is not None and health["verdict"] == "broken"
+            else []
+        ),
+        health=health,
         trace=trace,
         faults=out.faults,
+        odometry_calibration=None if calib is None else calib.report(),
+        backend_recoveries=out.recoveries,
         closures=[(int(index[i]), int(index[k]), int(index[n]), f) for i, k, n, f in out.closures],
     )
+
+
+def choose_submap(active: list[Submap], pts: Array, pred: Array, oc: OnlineConfig) -> Submap:
+    """The active submap a scan is matched against: the oldest (it holds the most), unless
+    ``front.submap = "best"`` and a newer one explains the scan better at its predicted
+    pose (after a turn or a long step the scan may see little of what the oldest saw)."""
+    if oc.front.submap == "oldest" or len(active) == 1:
+        return active[0]
+    scores = []
+    for sm in active:
+        f = sm.fine
+        local = sm.to_local(pred)
+        scores.append(score_poses(f.values, f.origin, f.res, f.sigma, local[None], pts)[0])
+    return active[int(np.argmax(scores))]
 
 
 def rss_mb() -> float:
@@ -261,6 +314,7 @@ def new_stats() -> dict[str, int]:
         "loops_rejected": 0,
         "loops_inconsistent": 0,
         "loops_by_consensus": 0,
+        "loops_ambiguous": 0,
         "smooth_edges": 0,
         **{f"front_{v}": 0 for v in VERDICTS},
     }

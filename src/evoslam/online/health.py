@@ -1,0 +1,249 @@
+"""Whether to trust a run: the final map checked against itself, without any truth.
+
+A map that went wrong is rarely wrong everywhere: a region attached at a wrong angle, a
+corridor whose second pass lies beside its first, a stretch carried by odometry into the
+wrong place. Where such a region overlaps another part of the map seen at another time,
+the two disagree — one's walls stand where the other saw free space — and the region fits
+the other better somewhere else. So, at the run's final poses:
+
+1. The processed scans are cut into regions of ``health.region`` consecutive scans. For
+   every pair of regions apart in time (not neighbours) where one's returns fall where the
+   other looked (at least ``health.coverage`` of them), the *contradiction* is the share
+   of those returns in cells the other saw as free (two rays or more, no return within
+   two cells). Doors that opened, glass and people contradict a little; a misplaced
+   region contradicts most of its overlap.
+2. Each pair contradicting more than ``health.contradiction`` is *re-localised*: the
+   region's scans as one local map, matched against the other region (a submap of its
+   scans) from where the map has it, with the loop search (Gauss–Newton, then the wide
+   evolutionary search). The region is *misplaced* there when it fits poorly where it is
+   (mean likelihood below ``health.poor_fit``) and clearly better at a place of its own
+   (``health.better_fit`` more, at least loop.min_score, free-space test passed) at least
+   ``health.offset_xy`` or ``health.offset_theta`` away.
+3. The verdict is ``broken`` when regions are misplaced by two other regions that agree on
+   the correction (a repeated door along a corridor makes one pair look misplaced, not
+   two that agree), or when most overlapping pairs contradict each other
+   (``health.contradicted_share``, a map torn everywhere); else ``sound``, with the
+   figures either way. A region that overlaps nothing cannot be checked: how much of the
+   run could be is reported (``checked_regions``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from evoslam import geometry
+from evoslam.config import OnlineConfig
+from evoslam.grid.raycast import cast_scans
+from evoslam.online.kernels import score_poses
+from evoslam.online.loops import search_loop
+from evoslam.online.motion import thin
+from evoslam.online.submap import Submap
+
+Array = NDArray[np.float64]
+RES = 0.1  # m: cells of the contradiction test (finer than the residual error of a sound map)
+QUERY_POINTS = 600  # a region's local map is matched with at most this many points
+NEAR_HIT = 2  # cells: a free cell this near a return of its region is a wall's edge
+
+
+@dataclass
+class Health:
+    """The verdict and what it rests on (``to_dict`` is metrics.json's ``health``)."""
+
+    verdict: str  # "sound" or "broken"
+    reasons: list[str]
+    regions: int
+    checked_regions: int  # regions that overlap another one apart in time
+    pairs: int  # overlapping pairs of regions
+    contradicted: int  # pairs above the contradiction threshold
+    misplaced: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "verdict": self.verdict,
+            "reasons": list(self.reasons),
+            "regions": self.regions,
+            "checked_regions": self.checked_regions,
+            "overlapping_pairs": self.pairs,
+            "contradicted_pairs": self.contradicted,
+            "misplaced": list(self.misplaced),
+        }
+
+
+@numba.njit(cache=True, nogil=True)
+def _count(free, seen, lo, pts):
+    """How many of ``pts`` (cell units) land in ``seen`` cells of the grid whose corner is
+    ``lo``, and how many of those in ``free`` ones."""
+    n_seen = 0
+    n_free = 0
+    rows, cols = free.shape
+    for b in range(pts.shape[0]):
+        c = int(np.floor(pts[b, 0] - lo[0]))
+        r = int(np.floor(pts[b, 1] - lo[1]))
+        if 0 <= r < rows and 0 <= c < cols and seen[r, c]:
+            n_seen += 1
+            if free[r, c]:
+                n_free += 1
+    return n_seen, n_free
+
+
+def assess(
+    poses: Array,
+    ends: list[Array],
+    hits: list[NDArray[np.bool_]],
+    points: list[Array],
+    scans: NDArray[np.intp],
+    oc: OnlineConfig,
+    method: str,
+    rng: np.random.Generator,
+) -> Health:
+    """The health of a run from its processed scans: final ``poses`` (N, 3), beam ends and
+    which are returns (robot frame, as the submaps took them), the matching points, and
+    each one's scan number in the log (for the report)."""
+    hc = oc.health
+    n = len(poses)
+    regs = [np.arange(a, min(a + hc.region, n)) for a in range(0, n, hc.region)]
+    world = [geometry.transform_points(p, e) / RES for p, e in zip(poses, ends, strict=True)]
+    sensor = poses[:, :2] / RES
+    ret = [np.concatenate([world[j][hits[j]] for j in r]) for r in regs]
+    boxes = [
+        (
+            np.floor(np.minimum(np.concatenate([world[j] for j in r]).min(0), sensor[r].min(0)))
+            - NEAR_HIT,
+            np.ceil(np.maximum(np.concatenate([world[j] for j in r]).max(0), sensor[r].max(0)))
+            + NEAR_HIT,
+        )
+        for r in regs
+    ]
+    pairs: list[tuple[int, int, float]] = []  # (region, other region, contradiction)
+    for b, rb in enumerate(regs):
+        lo, hi = boxes[b]
+        shape = (int(hi[1] - lo[1]), int(hi[0] - lo[0]))
+        h = np.zeros(shape, np.int32)
+        m = np.zeros(shape, np.int32)
+        for j in rb:
+            cast_scans(h, m, (sensor[j] - lo)[None], (world[j] - lo)[None], hits[j][None])
+        free = (m >= 2) & ~ndimage.binary_dilation(h > 0, iterations=NEAR_HIT)
+        seen = (h + m) > 0
+        for a in range(len(regs)):
+            p = ret[a]
+            if abs(a - b) <= 2 or len(p) == 0:
+                continue
+            if (p.max(0) < lo).any() or (p.min(0) > hi).any():
+                continue
+            n_seen, n_free = _count(free, seen, lo, p)
+            if n_seen >= hc.coverage * len(p):
+                pairs.append((a, b, n_free / n_seen))
+    checked = {a for a, _, _ in pairs} | {b for _, b, _ in pairs}
+    flagged = [(a, b) for a, b, c in pairs if c > hc.contradiction]
+    moved = _relocalise(flagged, regs, poses, ends, hits, points, oc, method, rng)
+    misplaced = _agreeing(moved, hc)
+    for r in misplaced:
+        reg = regs[r.pop("region")]
+        r["scans"] = [int(scans[reg[0]]), int(scans[reg[-1]])]
+    reasons = []
+    share = len(flagged) / len(pairs) if pairs else 0.0
+    if len(pairs) >= hc.min_pairs and share > hc.contradicted_share:
+        reasons.append(
+            f"{len(flagged)} of {len(pairs)} overlapping parts of the map contradict each "
+            "other (walls where another pass saw free space)"
+        )
+    for r in misplaced:
+        reasons.append(
+            f"scans {r['scans'][0]}-{r['scans'][1]} fit the rest of the map better "
+            f"{r['offset_m']:.2f} m / {r['offset_deg']:.1f} deg away"
+        )
+    return Health(
+        "broken" if reasons else "sound",
+        reasons,
+        len(regs),
+        len(checked),
+        len(pairs),
+        len(flagged),
+        misplaced,
+    )
+
+
+def _relocalise(
+    flagged: list[tuple[int, int]],
+    regs: list[NDArray[np.intp]],
+    poses: Array,
+    ends: list[Array],
+    hits: list[NDArray[np.bool_]],
+    points: list[Array],
+    oc: OnlineConfig,
+    method: str,
+    rng: np.random.Generator,
+) -> dict[int, list[Array]]:
+    """Per region, the corrections (its middle scan's, in its own frame) that the flagged
+    pairs found it fits better with (module docstring, step 2)."""
+    hc = oc.health
+    out: dict[int, list[Array]] = {}
+    built: tuple[int, Submap] | None = None
+    for a, b in sorted(flagged, key=lambda ab: ab[1]):  # each other region built once
+        if built is None or built[0] != b:
+            rb = regs[b]
+            mid = int(rb[len(rb) // 2])
+            sm = Submap.start(mid, poses[mid], oc.submap)
+            for j in rb:
+                sm.insert(int(j), poses[j], ends[j], hits[j])
+            sm.finish(oc.loop.field_sigma)
+            built = (b, sm)
+        sm = built[1]
+        ra = regs[a]
+        mid = int(ra[len(ra) // 2])
+        query = thin(
+            np.concatenate(
+                [
+                    geometry.transform_points(geometry.relative(poses[mid], poses[j]), points[j])
+                    for j in ra
+                ]
+            ),
+            QUERY_POINTS,
+        )
+        if len(query) < 8:
+            continue
+        guess = sm.to_local(poses[mid])
+        f = sm.fine
+        here = float(score_poses(f.values, f.origin, f.res, f.sigma, guess[None], query)[0])
+        if here >= hc.poor_fit:
+            continue
+        window = np.array([hc.window_xy, hc.window_xy, hc.window_theta])
+        cl = search_loop(sm, query, guess, method, oc, rng, True, window)
+        off = geometry.relative(guess, cl.local)
+        if (
+            cl.accepted
+            and cl.score >= here + hc.better_fit
+            and (np.hypot(off[0], off[1]) >= hc.offset_xy or abs(off[2]) >= hc.offset_theta)
+        ):
+            out.setdefault(a, []).append(off)
+    return out
+
+
+def _agreeing(moved: dict[int, list[Array]], hc: Any) -> list[dict[str, Any]]:
+    """The regions two or more of whose corrections agree (within the offsets that count
+    as a correction at all)."""
+    out = []
+    for a, offs in sorted(moved.items()):
+        for i in range(len(offs)):
+            for j in range(i + 1, len(offs)):
+                d = geometry.relative(offs[i], offs[j])
+                if np.hypot(d[0], d[1]) < hc.offset_xy and abs(d[2]) < hc.offset_theta:
+                    o = 0.5 * (offs[i] + offs[j])
+                    out.append(
+                        {
+                            "region": a,
+                            "offset_m": round(float(np.hypot(o[0], o[1])), 3),
+                            "offset_deg": round(float(np.degrees(abs(o[2]))), 2),
+                        }
+                    )
+                    break
+            else:
+                continue
+            break
+    return out
