@@ -9,7 +9,7 @@ import numpy as np
 from evoslam import geometry
 from evoslam.config import OnlineConfig
 from evoslam.log import Log
-from evoslam.online.back import nearest_node
+from evoslam.online.back import tie
 from evoslam.online.calibrate import OdometryCalibration
 from evoslam.online.loops import reach_window
 from evoslam.online.motion import check_input
@@ -101,12 +101,39 @@ def test_the_loop_window_grows_with_reach_between_its_bounds():
 
 class _Sub:
     def __init__(self) -> None:
+        self.anchor = 40
         self.nodes = [40, 41, 42, 43]
         self.local_poses = [np.array([x, 0.0, 0.1 * x]) for x in (0.0, 10.0, 20.0, 30.0)]
 
 
-def test_a_closure_is_tied_to_the_scan_nearest_where_it_matched():
-    z = np.array([21.0, 0.5, 2.1])  # the query matched near the submap's third scan
-    m, rel = nearest_node(_Sub(), z)
+def test_a_closure_is_tied_to_the_scan_nearest_where_it_matched_far_from_the_anchor():
+    z = np.array([21.0, 0.5, 2.1])  # the query matched near the submap's third scan, 20 m on
+    m, rel = tie(_Sub(), z, 10.0)
     assert m == 42
     assert np.allclose(geometry.compose(_Sub().local_poses[2], rel), z)
+    near = np.array([9.0, 0.5, 1.1])  # near the second scan, 10 m on: the anchor still holds
+    assert tie(_Sub(), near, 10.0)[0] == 40 and np.allclose(tie(_Sub(), near, 10.0)[1], near)
+    assert tie(_Sub(), near, 0.0)[0] == 41
+
+
+def test_a_submap_grows_to_hold_what_its_scans_see():
+    from evoslam.config import SubmapConfig
+    from evoslam.online.kernels import score_poses
+    from evoslam.online.submap import Submap
+
+    # a wall 2 m ahead, seen from the anchor and again 30 m on: the second scan lies
+    # beyond the start grid of 20 m
+    wall = np.stack([np.full(41, 2.0), np.linspace(-2.0, 2.0, 41)], axis=1)
+    sm = Submap.start(0, np.zeros(3), SubmapConfig(size=20.0, refresh=100))
+    sm.insert(0, np.zeros(3), wall, np.ones(41, bool))
+    before = sm.fine.values.copy()
+    far = np.array([30.0, 0.0, 0.0])
+    sm.insert(1, far, wall, np.ones(41, bool))
+    f = sm.fine
+    assert f.values.shape[0] > before.shape[0] and f.origin[0] < -10.0
+    for pose in (np.zeros(3), far):  # both views of the wall are in the field
+        assert score_poses(f.values, f.origin, f.res, f.sigma, pose[None], wall)[0] > 0.9
+    # what the grid held is where it was
+    pad = (f.values.shape[0] - before.shape[0]) // 2
+    n = before.shape[0]
+    assert np.array_equal(f.values[pad : pad + n, pad : pad + n][:, : n // 2], before[:, : n // 2])

@@ -78,7 +78,8 @@ class SubmapConfig(_Model):
     scans: int = Field(default=20, ge=2, le=100_000)
     """A new submap starts every this many processed scans; each holds twice as many."""
     size: float = Field(default=80.0, gt=0, le=1000)
-    """Side of an active submap's grid [m] (cropped when the submap is finished)."""
+    """Side of an active submap's grid [m] at its start; it grows to hold what its scans
+    see, and is cropped when the submap is finished."""
     resolution: float = Field(default=0.05, gt=0)
     """Cell size of the submaps' likelihood fields [m]."""
     field_sigma: float = Field(default=0.1, gt=0, le=2)
@@ -184,9 +185,10 @@ class LoopConfig(_Model):
     """... up to this [m] ..."""
     max_window_theta: float = Field(default=1.0, gt=0, le=3.1416)
     """... and this [rad]."""
-    nearest: bool = True
-    """A closure ties the query to the submap's scan nearest where it matched (else to
-    the submap's anchor, through the submap held rigid)."""
+    tie_beyond: float = Field(default=10.0, ge=0)
+    """A closure ties the query to the submap's anchor (the submap held rigid), unless the
+    submap's scan nearest where it matched lies more than this much travel from the anchor
+    [m]: then to that scan (0: always the nearest scan)."""
     alias_margin: float = Field(default=0.05, ge=0)
     """A closure that fits within this score of its own elsewhere along its weakest
     direction (doors along a corridor) says nothing along it: its covariance along that
@@ -296,9 +298,10 @@ class HealthConfig(_Model):
     each other ..."""
     min_pairs: int = Field(default=5, ge=1, le=100_000)
     """... of at least this many pairs."""
+    relocalise: float = Field(default=0.5, gt=0, le=1)
+    """A region contradicting another by more than this is re-localised against it ..."""
     poor_fit: float = Field(default=0.25, ge=0, le=1)
-    """A contradicted region is re-localised when its mean likelihood where the map has it
-    is below this ..."""
+    """... when its mean likelihood where the map has it is below this ..."""
     better_fit: float = Field(default=0.25, ge=0, le=1)
     """... and misplaced when it fits at least this much better (and passes the loop
     closures' score and free-space tests) ..."""
@@ -333,7 +336,6 @@ class OnlineConfig(_Model):
 
 
 UNJUDGED: dict[str, Any] = {
-    "motion": {"calibrate": False},
     "front": {"observed": False, "covariance": "constant", "check": False},
     "submap": {"bridge_gap": 0.0},
     "loop": {"covariance": "constant", "check": False},

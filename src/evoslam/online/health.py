@@ -12,10 +12,11 @@ the other better somewhere else. So, at the run's final poses:
    of those returns in cells the other saw as free (two rays or more, no return within
    two cells). Doors that opened, glass and people contradict a little; a misplaced
    region contradicts most of its overlap.
-2. Each pair contradicting more than ``health.contradiction`` is *re-localised*: the
-   region's scans as one local map, matched against the other region (a submap of its
-   scans) from where the map has it, with the loop search (Gauss–Newton, then the wide
-   evolutionary search). The region is *misplaced* there when it fits poorly where it is
+2. A region contradicting others by more than ``health.relocalise`` is *re-localised*
+   against the (three) regions it contradicts most: its scans as one local map, matched
+   against the other region (a submap of its scans) from where the map has it, with the
+   loop search (Gauss–Newton, then the wide evolutionary search at half its population
+   and generations). The region is *misplaced* there when it fits poorly where it is
    (mean likelihood below ``health.poor_fit``) and clearly better at a place of its own
    (``health.better_fit`` more, at least loop.min_score, free-space test passed) at least
    ``health.offset_xy`` or ``health.offset_theta`` away.
@@ -49,6 +50,7 @@ Array = NDArray[np.float64]
 RES = 0.1  # m: cells of the contradiction test (finer than the residual error of a sound map)
 QUERY_POINTS = 600  # a region's local map is matched with at most this many points
 NEAR_HIT = 2  # cells: a free cell this near a return of its region is a wall's edge
+RELOCALISE = 3  # regions a contradicted region is re-localised against, the worst first
 
 
 @dataclass
@@ -111,6 +113,7 @@ def assess(
     world = [geometry.transform_points(p, e) / RES for p, e in zip(poses, ends, strict=True)]
     sensor = poses[:, :2] / RES
     ret = [np.concatenate([world[j][hits[j]] for j in r]) for r in regs]
+    ret_box = [(p.min(0), p.max(0)) if len(p) else None for p in ret]
     boxes = [
         (
             np.floor(np.minimum(np.concatenate([world[j] for j in r]).min(0), sensor[r].min(0)))
@@ -131,17 +134,22 @@ def assess(
         free = (m >= 2) & ~ndimage.binary_dilation(h > 0, iterations=NEAR_HIT)
         seen = (h + m) > 0
         for a in range(len(regs)):
-            p = ret[a]
-            if abs(a - b) <= 2 or len(p) == 0:
-                continue
-            if (p.max(0) < lo).any() or (p.min(0) > hi).any():
+            p, pb = ret[a], ret_box[a]
+            if abs(a - b) <= 2 or pb is None or (pb[1] < lo).any() or (pb[0] > hi).any():
                 continue
             n_seen, n_free = _count(free, seen, lo, p)
             if n_seen >= hc.coverage * len(p):
                 pairs.append((a, b, n_free / n_seen))
     checked = {a for a, _, _ in pairs} | {b for _, b, _ in pairs}
     flagged = [(a, b) for a, b, c in pairs if c > hc.contradiction]
-    moved = _relocalise(flagged, regs, poses, ends, hits, points, oc, method, rng)
+    # each region re-localised against the few regions it contradicts most: a misplaced
+    # region needs two that agree, and people walking by contradict a little everywhere
+    worst: dict[int, list[tuple[float, int]]] = {}
+    for a, b, c in pairs:
+        if c > hc.relocalise:
+            worst.setdefault(a, []).append((c, b))
+    tried = [(a, b) for a, cs in worst.items() for _, b in sorted(cs, reverse=True)[:RELOCALISE]]
+    moved = _relocalise(tried, regs, poses, ends, hits, points, oc, method, rng)
     misplaced = _agreeing(moved, hc)
     for r in misplaced:
         reg = regs[r.pop("region")]
@@ -183,13 +191,28 @@ def _relocalise(
     """Per region, the corrections (its middle scan's, in its own frame) that the flagged
     pairs found it fits better with (module docstring, step 2)."""
     hc = oc.health
+    # the loop search with a quarter of its budget: a region's local map is a large query
+    # with a clear answer, and the check runs for every contradicted region
+    search = oc.model_copy(
+        update={
+            "loop": oc.loop.model_copy(
+                update={
+                    "population": max(2, oc.loop.population // 2),
+                    "generations": max(1, oc.loop.generations // 2),
+                }
+            )
+        }
+    )
     out: dict[int, list[Array]] = {}
     built: tuple[int, Submap] | None = None
     for a, b in sorted(flagged, key=lambda ab: ab[1]):  # each other region built once
         if built is None or built[0] != b:
             rb = regs[b]
             mid = int(rb[len(rb) // 2])
-            sm = Submap.start(mid, poses[mid], oc.submap)
+            # a grid just large enough for the region's scans (not a front-end submap's)
+            reach = np.hypot(*(poses[rb, :2] - poses[mid, :2]).T).max() + oc.scan.max_range
+            size = min(oc.submap.size, 2 * reach + 2.0)
+            sm = Submap.start(mid, poses[mid], oc.submap.model_copy(update={"size": size}))
             for j in rb:
                 sm.insert(int(j), poses[j], ends[j], hits[j])
             sm.finish(oc.loop.field_sigma)
@@ -214,7 +237,7 @@ def _relocalise(
         if here >= hc.poor_fit:
             continue
         window = np.array([hc.window_xy, hc.window_xy, hc.window_theta])
-        cl = search_loop(sm, query, guess, method, oc, rng, True, window)
+        cl = search_loop(sm, query, guess, method, search, rng, True, window)
         off = geometry.relative(guess, cl.local)
         if (
             cl.accepted

@@ -231,6 +231,8 @@ class Submap:
         see as free (people walking by) leaves the field.
         """
         local = self.to_local(pose)
+        if len(ends):
+            self._fit(geometry.transform_points(local, ends))
         f = self.fine
         rebuild = (len(self.nodes) + 1) % self.refresh == 0
         _insert(
@@ -254,6 +256,32 @@ class Submap:
         self.local_poses.append(local)
         if rebuild:
             self._rebuild()
+
+    def _fit(self, points: Array) -> None:
+        """Grow the grid (about its centre, the anchor) so that ``points`` (anchor frame)
+        lie inside it with a metre to spare. A submap of a log that keeps a scan a metre
+        or more apart spans 40 m of travel plus the laser's range, more than the grid the
+        dense logs need: its newest scans' far returns fell off the grid, and the
+        front-end matched on what was left (a corridor's heading drifted twice as fast)."""
+        f = self.fine
+        n = f.values.shape[0]
+        half = n * f.res / 2
+        need = float(np.abs(points).max()) + 1.0
+        if need <= half:
+            return
+        pad = int(np.ceil((need - half) / f.res))
+        m = n + 2 * pad
+        check_grid((m, m), f"a submap of {m * f.res:g} m at {f.res:g} m", 12)
+        values = np.full((m, m), np.float32(np.ceil(3 * self.sigma / f.res) * f.res))
+        values[pad : pad + n, pad : pad + n] = f.values
+        hits = np.zeros((m, m), np.int32)
+        misses = np.zeros((m, m), np.int32)
+        hits[pad : pad + n, pad : pad + n] = self.hits
+        misses[pad : pad + n, pad : pad + n] = self.misses
+        self.fine = Field(values, f.origin - pad * f.res, f.res, f.sigma)
+        self.hits, self.misses = hits, misses
+        if self.box[2] >= 0:  # cells touched so far, in the new grid
+            self.box += pad
 
     def _rebuild(self) -> None:
         f = self.fine
