@@ -98,6 +98,46 @@ def table(rows: list[dict[str, object]]) -> str:
     return "\n".join(lines)
 
 
+def overview(rows: list[dict[str, object]], path: Path, battery: Path) -> None:
+    """One figure of every building's run: its map (map.pgm), the estimate (red) over the
+    reference (green), titled with the ATE and the run's own verdict."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from evoslam import geometry
+    from evoslam.io.mapfile import read_map
+    from evoslam.io.trajectory import read_tum
+
+    cols = 3
+    fig, axes = plt.subplots((len(rows) + cols - 1) // cols, cols, figsize=(15, 13))
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, r in zip(axes.flat, rows, strict=False):
+        folder = Path(str(r["folder"]))
+        m = read_map(folder / "map.yaml")
+        h, w = m.data.shape
+        x0, y0 = m.origin[0], m.origin[1]
+        extent = (x0, x0 + w * m.resolution, y0, y0 + h * m.resolution)
+        ax.imshow(m.data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=extent)
+        est = read_tum(folder / "trajectory.tum").poses
+        ref = read_tum(battery / str(r["log"]) / "truth.tum").poses
+        ref_in_map = geometry.compose(geometry.align_se2(ref, est), ref)  # the map's frame
+        ax.plot(ref_in_map[:, 0], ref_in_map[:, 1], "-", color="tab:green", lw=1.2)
+        ax.plot(est[:, 0], est[:, 1], "-", color="tab:red", lw=0.8)
+        pad = 3.0
+        lo, hi = est[:, :2].min(0) - pad - 10, est[:, :2].max(0) + pad + 10
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal")
+        ax.set_title(f"{r['log']}: ATE {float(r['ate']):.3f} m, {r['verdict']}", fontsize=11)
+    fig.suptitle("estimate (red) over the reference (green), run seed 1", fontsize=12)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3, help="run seeds 1..N")
@@ -144,12 +184,13 @@ def main() -> None:
         w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         w.writerows(ok)
-    pics = []
-    for r in ok:
-        if r["seed"] == 1:
-            pic = f"{r['log']}.png"
-            shutil.copyfile(Path(str(r["folder"])) / "map.png", OUT / pic)
-            pics.append(f"![{r['log']}]({pic})")
+    pics = ["![every building's map, seed 1](overview.png)", ""]
+    firsts = [r for r in ok if r["seed"] == 1]
+    for r in firsts:
+        pic = f"{r['log']}.png"
+        shutil.copyfile(Path(str(r["folder"])) / "map.png", OUT / pic)
+        pics.append(f"![{r['log']}]({pic})")
+    overview(firsts, OUT / "overview.png", folder)
     (OUT / "README.md").write_text(
         "# The building battery\n\n"
         f"`python benchmarks/battery.py --seeds {args.seeds} --write`: `evoslam run "

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -130,3 +132,26 @@ def test_convert_to_bag_and_back_keeps_the_log(cli, datasets, tmp_path, target):
     np.testing.assert_allclose(log.odom, orig.odom, atol=1e-5)
     np.testing.assert_allclose(log.ranges, orig.ranges, atol=1e-5)
     np.testing.assert_allclose(log.times, orig.times, atol=1e-6)
+
+
+def test_a_bug_is_one_error_line_exit_3_and_its_traceback_in_a_file(monkeypatch, capsys, tmp_path):
+    import tempfile
+
+    import evoslam.cli as cli_module
+
+    def broken() -> None:
+        raise ZeroDivisionError("a bug\nsecond line")
+
+    monkeypatch.setattr(cli_module, "_run", broken)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.setattr(sys, "argv", ["evoslam", "run", "x.clf"])
+    with pytest.raises(SystemExit) as ex:
+        cli_module.main()
+    assert ex.value.code == 3
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: internal error"), err
+    assert "ZeroDivisionError: a bug (traceback: " in err and "second line" not in err
+    path = Path(err.rsplit("(traceback: ", 1)[1].rstrip(")\n"))
+    assert path.parent == tmp_path
+    text = path.read_text()
+    assert "evoslam run x.clf" in text and "Traceback" in text and "in broken" in text

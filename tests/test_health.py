@@ -108,3 +108,5 @@ def test_the_battery_verdict_is_right_both_ways(case, datasets, cli, tmp_path: P
     assert (truth_ate <= ate) if verdict == "sound" else (truth_ate >= ate)
     broken_line = "warning: the map is likely broken" in r.stderr
     assert broken_line == (verdict == "broken")
+    summary = [line for line in r.stdout.splitlines() if "health" in line]
+    assert len(summary) == 1 and verdict in summary[0], r.stdout

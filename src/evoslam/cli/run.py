@@ -305,6 +305,9 @@ def _print_run_summary(m: RunMetrics) -> None:
             f"{o.counts['loops_accepted']} accepted, {o.counts['loops_rejected']} rejected",
             *blank,
         )
+        if (h := o.health) is not None:
+            note = f" ({h['checked_regions']} of {h['regions']} regions checked)"
+            t.add_row("health", f"{h['verdict']}{note}", *blank)
         t.add_row("peak memory", f"{m.peak_memory_mb:.0f} MB", *blank)
     t.add_row("wall time", f"{m.wall_s:.2f} s", *blank)
     raw = m.truth_odometry.to_dict() if m.truth_odometry is not None else {}
