@@ -150,11 +150,13 @@ def test_measurements_that_are_not_measurements_are_left_out_or_made_safe():
     g.add_loop(2, 9, np.array([np.inf, 0.0, 0.0]))  # not finite
     g.add_loop(4, 4, np.array([0.0, 0.0, 0.0]))  # a node with itself
     g.add_loop(2, 40, np.array([1.0, 0.0, 0.0]))  # a node the graph does not hold
+    # a covariance that is not finite: left out (a zero-sigma noise would be a hard constraint)
+    assert not g.add_loop(2, 9, np.array([7.0, 0.0, 0.0]), np.full((3, 3), np.nan))
     # a covariance far too certain for GTSAM's elimination is clamped, not fatal
-    g.add_loop(3, 8, np.array([5.0, 0.0, 0.0]), np.diag([1e-30, 1e-30, 1e-30]))
+    assert g.add_loop(3, 8, np.array([5.0, 0.0, 0.0]), np.diag([1e-30, 1e-30, 1e-30]))
     g.add_node(np.array([np.nan, 0.0, 0.0]), np.array([np.nan, 0.0, 0.0]))
     g.update()
-    assert len(g.recoveries) == 4  # three closures left out, one edge entered as unknown
+    assert len(g.recoveries) == 5  # four closures left out, one edge entered as unknown
     assert g.loops == 1
     est = g.optimise_batch()
     assert np.all(np.isfinite(est)) and np.allclose(est[:12], truth, atol=1e-6)
@@ -165,5 +167,38 @@ def test_measurements_that_are_not_measurements_are_left_out_or_made_safe():
 def test_a_batch_optimisation_with_a_factor_it_cannot_use_gives_a_finite_estimate():
     g, truth = _chain()
     g.graph.add(gtsam.BetweenFactorPose2(1, 6, gtsam.Pose2(np.nan, 0.0, 0.0), g.loop_noise))
-    est = g.optimise_batch()  # LM itself gives up on the step, or the graph keeps iSAM2's
+    est = g.optimise_batch()  # LM itself gives up on the step (its error is NaN)
     assert np.all(np.isfinite(est)) and np.allclose(est, truth, atol=1e-6)
+    assert g.recoveries == []
+    # a factor LM cannot evaluate at all (a node the estimate lacks): iSAM2's estimate kept
+    g.graph.add(gtsam.BetweenFactorPose2(1, 99, gtsam.Pose2(1.0, 0.0, 0.0), g.loop_noise))
+    est = g.optimise_batch()
+    assert np.all(np.isfinite(est)) and np.allclose(est, truth, atol=1e-6)
+    assert len(g.recoveries) == 1 and "iSAM2's estimate kept" in g.recoveries[0]
+
+
+def test_a_closure_the_graph_leaves_out_is_not_counted_linked_or_replayed():
+    from evoslam.config import RunConfig
+    from evoslam.online.back import Back, Step
+    from evoslam.online.verify import LoopEdge
+
+    cfg = RunConfig.model_validate({"online": {"loop": {"check": False}}})
+    back = Back(cfg)
+    for k in range(30):
+        back.step(Step(k, np.array([float(k), 0.0, 0.0]), None, np.zeros((0, 2)), k % 10 == 0))
+    bad = LoopEdge(0, 27, np.array([27.0, 0.0, 0.0]), np.full((3, 3), np.nan))
+    assert back._enter(bad) == 0
+    assert (
+        back.stats["loops_accepted"] == 0
+        and back.closures == []
+        and back.reach.links
+        == {
+            (0, 1): 10.0,
+            (1, 2): 10.0,
+        }
+    )
+    assert any("not a measurement" in r for r in back.graph.recoveries)
+    good = LoopEdge(0, 27, np.array([27.0, 0.0, 0.0]), np.eye(3) * 1e-4)
+    assert back._enter(good) == 1
+    assert back.stats["loops_accepted"] == 1 and len(back.closures) == 1
+    assert back.reach.links[(0, 2)] == 7.0

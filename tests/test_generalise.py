@@ -5,6 +5,7 @@ scan they saw, and aliased corridors that say nothing along themselves."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from evoslam import geometry
 from evoslam.config import OnlineConfig
@@ -124,7 +125,7 @@ def test_a_submap_grows_to_hold_what_its_scans_see():
     # a wall 2 m ahead, seen from the anchor and again 30 m on: the second scan lies
     # beyond the start grid of 20 m
     wall = np.stack([np.full(41, 2.0), np.linspace(-2.0, 2.0, 41)], axis=1)
-    sm = Submap.start(0, np.zeros(3), SubmapConfig(size=20.0, refresh=100))
+    sm = Submap.start(0, np.zeros(3), SubmapConfig(size=20.0, refresh=100), reach=30.0)
     sm.insert(0, np.zeros(3), wall, np.ones(41, bool))
     before = sm.fine.values.copy()
     far = np.array([30.0, 0.0, 0.0])
@@ -137,3 +138,22 @@ def test_a_submap_grows_to_hold_what_its_scans_see():
     pad = (f.values.shape[0] - before.shape[0]) // 2
     n = before.shape[0]
     assert np.array_equal(f.values[pad : pad + n, pad : pad + n][:, : n // 2], before[:, : n // 2])
+
+
+def test_a_submap_grows_no_further_than_its_size_and_the_laser_s_reach():
+    from evoslam.config import SubmapConfig
+    from evoslam.online.submap import Submap
+
+    wall = np.stack([np.full(41, 2.0), np.linspace(-2.0, 2.0, 41)], axis=1)
+    cfg = SubmapConfig(size=20.0, refresh=100)
+    sm = Submap.start(0, np.zeros(3), cfg, reach=10.0)
+    sm.insert(0, np.zeros(3), wall, np.ones(41, bool))
+    # a scan placed 500 m away (a bad pose): the grid stops at 2 · (20 + 10) m
+    sm.insert(1, np.array([500.0, 0.0, 0.0]), wall, np.ones(41, bool))
+    side = sm.fine.values.shape[0] * sm.fine.res
+    assert sm.hits.shape == sm.fine.values.shape
+    assert 59.0 <= side <= 60.0 + 2 * sm.fine.res
+    # without a reach (a grid sized for its scans, as the health check's) it never grows
+    fixed = Submap.start(0, np.zeros(3), cfg)
+    fixed.insert(0, np.array([30.0, 0.0, 0.0]), wall, np.ones(41, bool))
+    assert fixed.fine.values.shape[0] * fixed.fine.res == pytest.approx(20.0)

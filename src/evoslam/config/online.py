@@ -192,7 +192,8 @@ class LoopConfig(_Model):
     alias_margin: float = Field(default=0.05, ge=0)
     """A closure that fits within this score of its own elsewhere along its weakest
     direction (doors along a corridor) says nothing along it: its covariance along that
-    direction is "no information" (0: not tested) ..."""
+    direction is "no information" (0: not tested; tested only for closures with the match's
+    covariance, ``covariance = "match"``) ..."""
     alias_reject: float = Field(default=0.02, ge=0)
     """... and one that fits there within this of its own, or better, is rejected ..."""
     alias_step: float = Field(default=0.5, gt=0)

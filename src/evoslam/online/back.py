@@ -261,8 +261,11 @@ class Back:
         if not out and not edge.false:
             stats["loops_inconsistent"] += 1
         grouped = len(out) > 1
+        entered = 0
         for e in out:
-            graph.add_loop(e.i, e.k, e.z, e.cov)
+            if not graph.add_loop(e.i, e.k, e.z, e.cov):
+                continue  # not a measurement: left out (the graph records it)
+            entered += 1
             if not e.false:
                 self.reach.add_closure(e.i, e.k)
             self.closures.append((e.i, e.k, self.now, e.false))
@@ -273,7 +276,7 @@ class Back:
             stats["loops_accepted"] += 1
             stats["loops_by_consensus"] += int(grouped)
             stats["loops_inconsistent"] -= int(e is not edge)  # held back before, in after all
-        return len(out)
+        return entered
 
     def _false_loops(self, k: int, recent: int, accepted: int) -> int:
         """The false closures owed after ``accepted`` more real ones, through verification

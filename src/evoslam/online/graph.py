@@ -153,19 +153,24 @@ class PoseGraph:
         self.n += 1
         return k
 
-    def add_loop(self, i: int, j: int, relative: Array, cov: Array | None = None) -> None:
+    def add_loop(self, i: int, j: int, relative: Array, cov: Array | None = None) -> bool:
         """A loop edge: pose of node j in the frame of node i (``cov``: its covariance in
-        node j's frame, else the constant loop noise), with the robust kernel."""
-        if not checked_motion(relative) or not (0 <= i < self.n and 0 <= j < self.n) or i == j:
+        node j's frame, else the constant loop noise), with the robust kernel. Returns
+        whether it went in: a loop that is not a measurement (a pose or covariance that is
+        not finite, a node the graph does not have) is left out and recorded."""
+        safe = None if cov is None else checked_cov(cov)
+        ok = checked_motion(relative) and 0 <= i < self.n and 0 <= j < self.n and i != j
+        if not ok or (cov is not None and safe is None):
             self.recoveries.append(f"loop {i}-{j}: not a measurement, left out")
-            return
+            return False
         noise = (
             self.loop_noise
-            if cov is None
-            else robust_noise(np.zeros(3), self.robust, self.robust_k, checked_cov(cov))
+            if safe is None
+            else robust_noise(np.zeros(3), self.robust, self.robust_k, safe)
         )
         self._add(_Factor("loop", gtsam.BetweenFactorPose2(i, j, _pose(relative), noise), i, j))
         self.loops += 1
+        return True
 
     def consistency(self, i: int, j: int, relative: Array, cov: Array) -> float:
         """Squared Mahalanobis distance of a loop measurement (pose of node j in node i's

@@ -204,6 +204,7 @@ def _relocalise(
         }
     )
     out: dict[int, list[Array]] = {}
+    far = max((float(np.abs(e).max()) for e in ends if len(e)), default=0.0)  # beams' reach
     built: tuple[int, Submap] | None = None
     for a, b in sorted(flagged, key=lambda ab: ab[1]):  # each other region built once
         if built is None or built[0] != b:
@@ -212,7 +213,7 @@ def _relocalise(
             # a grid just large enough for the region's scans (not a front-end submap's)
             reach = np.hypot(*(poses[rb, :2] - poses[mid, :2]).T).max() + oc.scan.max_range
             size = min(oc.submap.size, 2 * reach + 2.0)
-            sm = Submap.start(mid, poses[mid], oc.submap.model_copy(update={"size": size}))
+            sm = Submap.start(mid, poses[mid], oc.submap.model_copy(update={"size": size}), far)
             for j in rb:
                 sm.insert(int(j), poses[j], ends[j], hits[j])
             sm.finish(oc.loop.field_sigma)

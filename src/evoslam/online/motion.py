@@ -80,7 +80,8 @@ def check_input(log: Log, cfg: OnlineConfig) -> InputCheck:
     dt = np.zeros(n)
     if n > 1:
         dt[1:] = np.diff(log.times)
-    jump = (dist > cfg.motion.max_jump) & (dist > cfg.motion.max_speed * np.maximum(dt, 0.0))
+    dt = np.where(np.isfinite(dt), np.maximum(dt, 0.0), 0.0)  # no time: no travel either
+    jump = (dist > cfg.motion.max_jump) & (dist > cfg.motion.max_speed * dt)
     jump &= ~bad_step
     steps[jump | bad_step] = 0.0
     steps[0] = 0.0

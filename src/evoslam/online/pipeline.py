@@ -117,6 +117,7 @@ def run_online(
         else None
     )
     trace: list[list[float]] = []  # [scans of the log done, seconds, resident MB]
+    reach = max(oc.scan.max_range, cfg.grid.free_range)  # the farthest a beam's end lies
     with open_back(cfg) as back:
         for k, i in enumerate(index):
             full = scan_points(log, int(i), oc)
@@ -152,7 +153,7 @@ def run_online(
             front.append(F)
             started = k % N == 0
             if started:
-                submaps.append(Submap.start(k, F, oc.submap))
+                submaps.append(Submap.start(k, F, oc.submap, reach))
             ends, is_hit = beam_ends(
                 log, int(i), oc.scan.min_range, oc.scan.max_range, cfg.grid.free_range
             )
@@ -270,7 +271,7 @@ def run_online(
         online_s=time.perf_counter() - t0,
         input=chk.counts,
         warnings=chk.warnings()
-        + [f"pose graph: {r}" for r in out.recoveries]
+        + _recoveries(out.recoveries)
         + (
             [f"the map is likely broken: {'; '.join(health['reasons'])}"]
             if health is not None and health["verdict"] == "broken"
@@ -329,3 +330,15 @@ def final_check(oc: OnlineConfig) -> Check:
         return keep_constrained(moved, start, judge(fld, pts, moved, oc), start_cov)
 
     return check
+
+
+def _recoveries(recoveries: list[str], shown: int = 3) -> list[str]:
+    """The pose graph's recoveries as warnings: the first few, then how many more (all of
+    them are in metrics.json's ``backend_recoveries``)."""
+    lines = [f"pose graph: {r}" for r in recoveries[:shown]]
+    if len(recoveries) > shown:
+        lines.append(
+            f"pose graph: {len(recoveries) - shown} more recoveries (metrics.json: "
+            "backend_recoveries)"
+        )
+    return lines

@@ -167,6 +167,7 @@ class Submap:
     gap: float = 0.3  # neighbouring returns closer than this [m] are joined
     bridge: float = 0.0  # ... and up to this far apart when they continue a line [m]
     bridge_tol: float = 0.05  # ... within this distance [m]
+    grow_to: float = 0.0  # the grid grows to at most this side [m] (0: never grows)
     box: NDArray[np.int64] = field(default_factory=lambda: np.array([1 << 30, 1 << 30, -1, -1]))
     """Cells touched so far: row0, col0, row1, col1 (inclusive)."""
     nodes: list[int] = field(default_factory=list)
@@ -179,11 +180,17 @@ class Submap:
     done: bool = False  # finished
 
     @classmethod
-    def start(cls, anchor: int, pose: Array, cfg: SubmapConfig) -> Submap:
-        """An empty submap anchored at ``pose`` (the scan ``anchor``'s), ``cfg.size`` square."""
+    def start(cls, anchor: int, pose: Array, cfg: SubmapConfig, reach: float = 0.0) -> Submap:
+        """An empty submap anchored at ``pose`` (the scan ``anchor``'s), ``cfg.size`` square;
+        with a laser ``reach`` [m], it may grow to hold its scans' returns up to a side of
+        2 · (size + reach) (checked against the memory here, before any scan goes in)."""
         size, res, sigma = cfg.size, cfg.resolution, cfg.field_sigma
         n = int(np.ceil(size / res))
         check_grid((n, n), f"a submap of {size:g} m at {res:g} m", 12)
+        grow_to = 2 * (size + reach) if reach > 0 else 0.0
+        if grow_to > 0:
+            m = int(np.ceil(grow_to / res))
+            check_grid((m, m), f"a submap grown to {grow_to:g} m at {res:g} m", 12)
         cap = np.ceil(3 * sigma / res) * res
         f = Field(
             np.full((n, n), cap, dtype=np.float32), np.array([-size / 2, -size / 2]), res, sigma
@@ -199,6 +206,7 @@ class Submap:
             cfg.refresh,
             bridge=cfg.bridge_gap,
             bridge_tol=cfg.bridge_tol,
+            grow_to=grow_to,
         )
 
     @property
@@ -262,11 +270,15 @@ class Submap:
         lie inside it with a metre to spare. A submap of a log that keeps a scan a metre
         or more apart spans 40 m of travel plus the laser's range, more than the grid the
         dense logs need: its newest scans' far returns fell off the grid, and the
-        front-end matched on what was left (a corridor's heading drifted twice as fast)."""
+        front-end matched on what was left (a corridor's heading drifted twice as fast).
+        It grows to at most ``grow_to`` (returns beyond stay out, as beyond any grid)."""
         f = self.fine
         n = f.values.shape[0]
         half = n * f.res / 2
-        need = float(np.abs(points).max()) + 1.0
+        finite = points[np.all(np.isfinite(points), axis=1)]
+        if len(finite) == 0:
+            return
+        need = min(float(np.abs(finite).max()) + 1.0, self.grow_to / 2)
         if need <= half:
             return
         pad = int(np.ceil((need - half) / f.res))
