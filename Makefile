@@ -46,6 +46,7 @@ bench: $(VENV)/.test-installed
 	$(BIN)/python benchmarks/fitness_vs_accuracy.py --seeds 20 --plot docs/results/ch5/fitness_vs_accuracy.png
 	$(BIN)/python benchmarks/real_logs.py --seeds 3 --faults
 	$(BIN)/python benchmarks/stress.py --seeds 3
+	$(BIN)/python benchmarks/battery.py --seeds 3 --write
 	$(BIN)/python benchmarks/speed.py --repeat 1
 	$(BIN)/python benchmarks/fuzz.py --cases 2000 --seed 1
 

@@ -6,7 +6,7 @@ building of the battery (``$EVOSLAM_DATA/battery`` or ``../shared/datasets/batte
 and run seeds 1..N, and prints a table of ATE (mean [range] over the seeds), odometry's
 ATE, the run's own health verdict (computed without the truth: ``health`` in
 metrics.json), whether that verdict was right (a run is *broken* when its ATE exceeds
-``--broken`` metres) and wall time. With ``--write`` the table, a CSV and a picture of
+``--broken`` metres) and wall time. With ``--write`` the table, a CSV and one figure of
 every building's map (seed 1) go to ``docs/results/battery/``.
 
 ``--battery DIR`` runs another realisation of the battery's odometry (the battery's
@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import shutil
 import statistics
 import sys
 import time
@@ -34,6 +33,19 @@ from real_logs import data_dir, evoslam, spread  # the scripts' shared helpers
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "results" / "battery"
 BROKEN = 0.5  # m: a run whose ATE is above this is broken (the verdict must say so)
+# GMapping (30 particles) on the shared realisation's files, ATE [m] on the poses it
+# processed, measured when the battery was made (2026-12-23): for comparison only
+GMAPPING = {
+    "acapulco": 0.182,
+    "aces": 0.902,
+    "belgioioso": 0.256,
+    "csail": 0.137,
+    "fhw": 0.354,
+    "freiburg-campus": 2.09,
+    "infinite-corridor": 8.27,
+    "intel": 0.163,
+    "orebro": 0.499,
+}
 
 
 def battery_dir() -> Path:
@@ -72,11 +84,13 @@ def run_one(
     }
 
 
-def table(rows: list[dict[str, object]]) -> str:
+def table(rows: list[dict[str, object]], gmapping: bool = False) -> str:
+    """The page's table; ``gmapping``: with GMapping's figures on the shared realisation."""
     lines = [
         "| building | ATE [m], mean [range] over seeds | largest error [m] | odometry ATE [m] | "
-        "verdicts (right) | loops | wall [s] (median) | peak [MB] |",
-        "|---|---|---|---|---|---|---|---|",
+        "verdicts (right) | loops | wall [s] (median) | peak [MB] |"
+        + (" GMapping ATE [m] |" if gmapping else ""),
+        "|---|---|---|---|---|---|---|---|" + ("---|" if gmapping else ""),
     ]
     for name in dict.fromkeys(str(r["log"]) for r in rows):
         rs = [r for r in rows if r["log"] == name]
@@ -94,6 +108,8 @@ def table(rows: list[dict[str, object]]) -> str:
             f"{verdicts} | {round(statistics.mean(int(r['loops']) for r in ok))} | "
             f"{statistics.median(float(r['wall_s']) for r in ok):.1f} | "
             f"{max(float(r['peak_mb']) for r in ok):.0f} |"
+            + (f" {GMAPPING[name]:.3g} |" if gmapping and name in GMAPPING else "")
+            + (" |" if gmapping and name not in GMAPPING else "")
         )
     return "\n".join(lines)
 
@@ -109,6 +125,7 @@ def overview(rows: list[dict[str, object]], path: Path, battery: Path) -> None:
     from evoslam import geometry
     from evoslam.io.mapfile import read_map
     from evoslam.io.trajectory import read_tum
+    from evoslam.metrics import associate
 
     cols = 3
     fig, axes = plt.subplots((len(rows) + cols - 1) // cols, cols, figsize=(15, 13))
@@ -121,9 +138,11 @@ def overview(rows: list[dict[str, object]], path: Path, battery: Path) -> None:
         x0, y0 = m.origin[0], m.origin[1]
         extent = (x0, x0 + w * m.resolution, y0, y0 + h * m.resolution)
         ax.imshow(m.data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=extent)
-        est = read_tum(folder / "trajectory.tum").poses
-        ref = read_tum(battery / str(r["log"]) / "truth.tum").poses
-        ref_in_map = geometry.compose(geometry.align_se2(ref, est), ref)  # the map's frame
+        te = read_tum(folder / "trajectory.tum")
+        tr = read_tum(battery / str(r["log"]) / "truth.tum")
+        i, j = associate(te.times, tr.times)  # by time, as the ATE pairs them
+        est, ref = te.poses, tr.poses
+        ref_in_map = geometry.compose(geometry.align_se2(ref[j], est[i]), ref)  # map frame
         ax.plot(ref_in_map[:, 0], ref_in_map[:, 1], "-", color="tab:green", lw=1.2)
         ax.plot(est[:, 0], est[:, 1], "-", color="tab:red", lw=0.8)
         pad = 3.0
@@ -134,7 +153,7 @@ def overview(rows: list[dict[str, object]], path: Path, battery: Path) -> None:
         ax.set_title(f"{r['log']}: ATE {float(r['ate']):.3f} m, {r['verdict']}", fontsize=11)
     fig.suptitle("estimate (red) over the reference (green), run seed 1", fontsize=12)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
@@ -178,34 +197,55 @@ def main() -> None:
     print(f"verdict right on {right} of {len(ok)} runs; {len(rows) - len(ok)} failed")
     if not args.write:
         return
+    if not ok:
+        raise SystemExit("every run failed: nothing written")
+    write_page(ok, folder, args.seeds, args.config, args.broken, shared=args.battery is None)
+
+
+def write_page(
+    ok: list[dict[str, object]],
+    folder: Path,
+    seeds: int,
+    config: Path | None,
+    broken: float,
+    shared: bool,
+) -> None:
+    """docs/results/battery/: README.md (the table), results.csv and overview.png (every
+    building's map, seed 1; each run's own map.png stays in its results folder)."""
     OUT.mkdir(parents=True, exist_ok=True)
     with (OUT / "results.csv").open("w", newline="") as fh:
         keys = [k for k in ok[0] if k != "folder"]
         w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         w.writerows(ok)
-    pics = ["![every building's map, seed 1](overview.png)", ""]
-    firsts = [r for r in ok if r["seed"] == 1]
-    for r in firsts:
-        pic = f"{r['log']}.png"
-        shutil.copyfile(Path(str(r["folder"])) / "map.png", OUT / pic)
-        pics.append(f"![{r['log']}]({pic})")
-    overview(firsts, OUT / "overview.png", folder)
+    overview([r for r in ok if r["seed"] == 1], OUT / "overview.png", folder)
+    right = sum(bool(r["verdict_right"]) for r in ok)
     (OUT / "README.md").write_text(
         "# The building battery\n\n"
-        f"`python benchmarks/battery.py --seeds {args.seeds} --write`: `evoslam run "
-        "BUILDING/log.clf.gz --seed S` with the defaults on each building of the battery "
-        "(real scans of nine public buildings, simulated odometry, reference poses from "
+        f"`python benchmarks/battery.py --seeds {seeds} --write`: `evoslam run "
+        "BUILDING/log.clf.gz --seed S` "
+        + (f"with the settings of `{config.name}`" if config else "with the defaults")
+        + " on each building of the battery "
+        + ("" if shared else f"(the realisation in {folder.name}) ")
+        + "(real scans of nine public buildings, simulated odometry, reference poses from "
         "GMapping's correction; docs/decisions.md says which buildings chose settings and "
-        f"which judged them), run seeds 1-{args.seeds}. ATE: SE(2) alignment onto the "
-        "reference, RMSE of positions; the reference is good to a few centimetres, so "
-        "below about 0.05 m the figures do not rank. The verdict is the run's own "
-        f"(metrics.json `health`, computed without the reference); a run above {args.broken} m "
-        "is broken, and the verdict is right when it says `broken` exactly then.\n\n"
-        + text
+        f"which judged them), run seeds 1-{seeds}, one command at a time on a 2-core "
+        "machine. ATE: SE(2) alignment onto the reference, RMSE of positions; the "
+        "reference is good to a few centimetres, so below about 0.05 m the figures do not "
+        "rank. The verdict is the run's own (metrics.json `health`, computed without the "
+        f"reference); a run above {broken} m is broken, and the verdict is right when it "
+        "says `broken` exactly then (runs broken on purpose, and the verdict on them: "
+        "`tests/test_health.py`). Wall time: the whole command; peak: its resident set."
+        + (
+            " GMapping (30 particles) on the same files, for comparison: ATE on the poses "
+            "it processed."
+            if shared
+            else ""
+        )
+        + "\n\n"
+        + table(ok, gmapping=shared)
         + f"\n\nVerdict right on {right} of {len(ok)} runs.\n\n"
-        + "\n".join(pics)
-        + "\n"
+        + "![every building's map, seed 1: estimate over the reference](overview.png)\n"
     )
 
 
