@@ -23,6 +23,10 @@ class Light:
     def local_poses(self) -> list[np.ndarray]:  # one scan, at the centre
         return [np.array([*self.centre, 0.0])]
 
+    @property
+    def scan_xy(self) -> np.ndarray:
+        return np.asarray(self.centre, dtype=np.float64).reshape(1, 2)
+
 
 class Estimates:
     """A graph's estimates as :func:`candidates` sees them: ``true`` (up to date) and

@@ -147,7 +147,7 @@ def candidates(
     keys = np.array([finished(submaps, j).anchor for j in fin], dtype=np.intp)
     windows = np.array([reach_window(cfg, 0.0 if travel is None else travel[j]) for j in fin])
     reach = cfg.loop.radius + (windows[:, 0] - cfg.loop.window_xy)
-    local = [np.asarray(finished(submaps, j).local_poses, dtype=np.float64)[:, :2] for j in fin]
+    local = [finished(submaps, j).scan_xy for j in fin]
     owner = np.repeat(np.arange(len(fin)), [len(p) for p in local])
     pts = np.concatenate(local)
     pull = _distance(poses_of(keys, np.zeros(len(keys), bool)), pts, owner, current) <= 2 * reach

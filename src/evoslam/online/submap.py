@@ -178,6 +178,7 @@ class Submap:
     centre: Array = field(default_factory=lambda: np.zeros(2))  # mean scan position (anchor)
     failed_at: int = -(1 << 30)  # the node of the last failed wide loop search against it
     done: bool = False  # finished
+    _xy: Array | None = None  # scan_xy, once finished (a loop search reads it every time)
 
     @classmethod
     def start(cls, anchor: int, pose: Array, cfg: SubmapConfig, reach: float = 0.0) -> Submap:
@@ -212,6 +213,16 @@ class Submap:
     @property
     def finished(self) -> bool:
         return self.done
+
+    @property
+    def scan_xy(self) -> Array:
+        """Its scans' positions in the anchor frame (N, 2); kept once it is finished."""
+        if self._xy is not None:
+            return self._xy
+        xy = np.asarray(self.local_poses, dtype=np.float64).reshape(-1, 3)[:, :2]
+        if self.done:
+            self._xy = xy
+        return xy
 
     def release(self) -> None:
         """Drop the fields and masks of a finished submap (the graph side holds them
