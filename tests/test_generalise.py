@@ -106,6 +106,10 @@ class _Sub:
         self.nodes = [40, 41, 42, 43]
         self.local_poses = [np.array([x, 0.0, 0.1 * x]) for x in (0.0, 10.0, 20.0, 30.0)]
 
+    @property
+    def scan_xy(self) -> np.ndarray:  # as a finished Submap's
+        return np.asarray(self.local_poses)[:, :2]
+
 
 def test_a_closure_is_tied_to_the_scan_nearest_where_it_matched_far_from_the_anchor():
     z = np.array([21.0, 0.5, 2.1])  # the query matched near the submap's third scan, 20 m on

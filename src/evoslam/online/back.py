@@ -309,12 +309,12 @@ def tie(sm: Submap, local: Array, beyond: float) -> tuple[int, Array]:
     tie (Intel: 0.0173 against 0.0196 m tied to the nearest scan everywhere). The
     closure's covariance is in the query's own frame, which re-expressing it from another
     node of the submap does not change."""
-    poses = np.asarray(sm.local_poses, dtype=np.float64)
-    j = int(np.argmin(np.hypot(*(poses[:, :2] - local[:2]).T)))
-    travel = float(np.hypot(*np.diff(poses[: j + 1, :2], axis=0).T).sum())
+    xy = sm.scan_xy
+    j = int(np.argmin(np.hypot(*(xy - local[:2]).T)))
+    travel = float(np.hypot(*np.diff(xy[: j + 1], axis=0).T).sum())
     if travel <= beyond:
         return sm.anchor, np.asarray(local, dtype=np.float64)
-    return sm.nodes[j], geometry.relative(poses[j], local)
+    return sm.nodes[j], geometry.relative(np.asarray(sm.local_poses[j], dtype=np.float64), local)
 
 
 class Here:

@@ -114,15 +114,10 @@ def assess(
     sensor = poses[:, :2] / RES
     ret = [np.concatenate([world[j][hits[j]] for j in r]) for r in regs]
     ret_box = [(p.min(0), p.max(0)) if len(p) else None for p in ret]
-    boxes = [
-        (
-            np.floor(np.minimum(np.concatenate([world[j] for j in r]).min(0), sensor[r].min(0)))
-            - NEAR_HIT,
-            np.ceil(np.maximum(np.concatenate([world[j] for j in r]).max(0), sensor[r].max(0)))
-            + NEAR_HIT,
-        )
-        for r in regs
-    ]
+    boxes = []
+    for r in regs:
+        seen_by = np.concatenate([*(world[j] for j in r), sensor[r]])  # ends and sensors
+        boxes.append((np.floor(seen_by.min(0)) - NEAR_HIT, np.ceil(seen_by.max(0)) + NEAR_HIT))
     pairs: list[tuple[int, int, float]] = []  # (region, other region, contradiction)
     for b, rb in enumerate(regs):
         lo, hi = boxes[b]

@@ -30,7 +30,7 @@ from evoslam import beams, geometry
 from evoslam.config import OnlineConfig, RunConfig
 from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
-from evoslam.online.back import Step
+from evoslam.online.back import LOOP_STATS, Step
 from evoslam.online.calibrate import OdometryCalibration
 from evoslam.online.forked import open_back
 from evoslam.online.frontend import VERDICTS, judge, match_scan
@@ -44,7 +44,7 @@ from evoslam.online.motion import (
     single,
     thin,
 )
-from evoslam.online.quality import keep_constrained, odometry_cov, to_local, turned
+from evoslam.online.quality import keep_constrained, odometry_cov, to_local
 from evoslam.online.refine import Check, match_all, rematch
 from evoslam.online.smooth import smooth
 from evoslam.online.submap import Field, Submap
@@ -143,7 +143,7 @@ def run_online(
                         calib.observe(
                             raw,
                             geometry.relative(front[-1], F),
-                            turned(fm.scan_cov, sm.anchor_pose[2] - front[-1][2]),
+                            to_local(fm.scan_cov, front[-1][2] - sm.anchor_pose[2]),
                         )
                     if oc.front.covariance == "match":
                         cov = to_local(fm.cov, float(fm.local[2]))
@@ -309,13 +309,7 @@ def new_stats() -> dict[str, int]:
     """The counts a run reports in metrics.json, at zero."""
     return {
         "evaluations": 0,
-        "loop_searches": 0,
-        "wide_searches": 0,
-        "loops_accepted": 0,
-        "loops_rejected": 0,
-        "loops_inconsistent": 0,
-        "loops_by_consensus": 0,
-        "loops_ambiguous": 0,
+        **dict.fromkeys(LOOP_STATS, 0),
         "smooth_edges": 0,
         **{f"front_{v}": 0 for v in VERDICTS},
     }

@@ -219,13 +219,6 @@ def to_local(cov: Array, theta: float) -> Array:
     return A @ cov @ A.T
 
 
-def turned(cov: Array, angle: float) -> Array:
-    """A covariance of (x, y, θ) expressed in a frame turned by ``angle`` against its own."""
-    c, s = np.cos(angle), np.sin(angle)
-    A = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return A @ cov @ A.T
-
-
 def odometry_cov(step: Array, noise: tuple[float, float, float, float]) -> Array:
     """The odometry error model's covariance of one step (σ_xy = a + b·travel,
     σ_θ = c + d·|turn|)."""

@@ -295,7 +295,7 @@ class Submap:
         pad = int(np.ceil((need - half) / f.res))
         m = n + 2 * pad
         check_grid((m, m), f"a submap of {m * f.res:g} m at {f.res:g} m", 12)
-        values = np.full((m, m), np.float32(np.ceil(3 * self.sigma / f.res) * f.res))
+        values = np.full((m, m), np.float32(self.radius * f.res))  # as far as it reaches
         values[pad : pad + n, pad : pad + n] = f.values
         hits = np.zeros((m, m), np.int32)
         misses = np.zeros((m, m), np.int32)
