@@ -19,8 +19,10 @@ scored in one batch):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -81,9 +83,17 @@ class Found:
 
 
 def evolve(
-    fld: Field, points: Array, centre: Array, prior: Array, s: Search, rng: np.random.Generator
+    fld: Field,
+    points: Array,
+    centre: Array,
+    prior: Array,
+    s: Search,
+    rng: np.random.Generator,
+    compiled: bool = True,
 ) -> Found:
-    """The best pose of the search around ``centre`` (see :class:`Found`)."""
+    """The best pose of the search around ``centre`` (see :class:`Found`). HOM runs
+    compiled (:func:`_compiled_hom`) unless ``compiled`` is False: then the generic core's
+    loop runs it (the reference the compiled one is tested against)."""
     P, b, ops = s.population, s.window, s.ops
     archive: list[tuple[Array, Array]] = []  # every candidate scored: poses, scores
     c0 = np.asarray(centre, dtype=np.float64)
@@ -107,6 +117,8 @@ def evolve(
         return FitnessResult(f)
 
     genes = initial(P, b, 1.0, rng)  # genome 0: the prediction itself
+    if compiled and s.method in ("hom", "lbgaom"):
+        return _compiled_hom(fld, pts, c0, p0, s, genes, rng)
     if s.method == "rmhc":
         fit = score(genes)
         j = int(np.argmax(fit.values))
@@ -148,6 +160,154 @@ def evolve(
         np.concatenate([a for a, _ in archive]),
         np.concatenate([f for _, f in archive]),
     )
+
+
+def _compiled_hom(
+    fld: Field,
+    pts: Array,
+    centre: Array,
+    prior: Array,
+    s: Search,
+    genes: Array,
+    rng: np.random.Generator,
+) -> Found:
+    """HOM's search (the loop of :func:`evoslam.evolve.core.evolve` with its defaults —
+    elitism 1, 2-tournaments, uniform crossover — and :class:`~evoslam.evolve.core.HOMMutation`
+    moving every gene) as one compiled call: a pose search is a few hundred candidates,
+    and the generic loop's Python around them was most of the front-end's time. Every
+    random number is drawn here, from ``rng``, before the call."""
+    P, G, ops = s.population, s.generations, s.ops
+    n_child = P - 1
+    n_pairs = (n_child + 1) // 2
+    K = ops.n_mutation
+    entrants = rng.integers(0, P, size=(G, 2, n_pairs, 2))
+    swap = rng.random((G, n_pairs, 3))
+    normal = rng.normal(size=(G, n_child, K, 3))
+    pick = rng.random((G, n_child))
+    gene, value, poses, scores = _hom(
+        fld.values,
+        fld.origin,
+        fld.res,
+        fld.sigma,
+        centre,
+        pts,
+        prior,
+        float(s.w_xy),
+        float(s.w_th),
+        np.asarray(s.window, dtype=np.float64),
+        np.ascontiguousarray(genes),
+        ops.epsilon,
+        ops.sigma_min,
+        ops.tau,
+        TEMPERATURE_FLOOR,
+        ops.anneal,
+        entrants,
+        swap,
+        normal,
+        pick,
+    )
+    return Found(centre + gene, float(value), len(scores), poses, scores)
+
+
+@numba.njit(cache=True, nogil=True)
+def _hom(
+    field,
+    origin,
+    res,
+    sigma,
+    centre,
+    pts,
+    prior,
+    w_xy,
+    w_th,
+    bounds,
+    genes,
+    epsilon,
+    sigma_min,
+    tau,
+    floor,
+    anneal,
+    entrants,
+    swap,
+    normal,
+    pick,
+):
+    """The generations of :func:`_compiled_hom`; returns the best gene, its score and every
+    candidate scored (poses, scores)."""
+    P = genes.shape[0]
+    G = entrants.shape[0]
+    n_child = P - 1
+    n_pairs = entrants.shape[2]
+    K = normal.shape[2]
+    E = P + G * n_child * K
+    poses = np.empty((E, 3))
+    scores = np.empty(E)
+    got, fit = score_offsets(field, origin, res, sigma, centre, genes, pts, prior, w_xy, w_th)
+    poses[:P] = got
+    scores[:P] = fit
+    used = P
+    genes = genes.copy()
+    for g in range(G):
+        scale = 1.0 - anneal * g / max(G - 1, 1) if anneal != 0.0 else 1.0
+        elite = int(np.argmax(fit))
+        order = np.argsort(fit, kind="mergesort")
+        rank = np.empty(P)
+        for i in range(P):
+            rank[order[i]] = i / max(P - 1, 1)
+        children = np.empty((2 * n_pairs, 3))
+        parent_rank = np.empty(2 * n_pairs)
+        for i in range(n_pairs):
+            a = entrants[g, 0, i, 0]
+            if fit[entrants[g, 0, i, 1]] > fit[a]:
+                a = entrants[g, 0, i, 1]
+            b = entrants[g, 1, i, 0]
+            if fit[entrants[g, 1, i, 1]] > fit[b]:
+                b = entrants[g, 1, i, 1]
+            for j in range(3):
+                x = swap[g, i, j] < 0.5
+                children[i, j] = genes[b, j] if x else genes[a, j]
+                children[n_pairs + i, j] = genes[a, j] if x else genes[b, j]
+            parent_rank[i] = rank[a]
+            parent_rank[n_pairs + i] = rank[b]
+        batch = np.empty((n_child * K, 3))
+        for i in range(n_child):
+            spread = epsilon * (1.0 - parent_rank[i]) + sigma_min
+            for k in range(K):
+                for j in range(3):
+                    v = children[i, j] + normal[g, i, k, j] * (spread * bounds[j] * scale)
+                    batch[i * K + k, j] = min(max(v, -bounds[j]), bounds[j])
+        got, f = score_offsets(field, origin, res, sigma, centre, batch, pts, prior, w_xy, w_th)
+        poses[used : used + n_child * K] = got
+        scores[used : used + n_child * K] = f
+        used += n_child * K
+        new_genes = np.empty((P, 3))
+        new_fit = np.empty(P)
+        new_genes[0] = genes[elite]
+        new_fit[0] = fit[elite]
+        w = np.empty(K)
+        for i in range(n_child):
+            row = f[i * K : (i + 1) * K]
+            mean = row.mean()
+            T = tau * np.sqrt(((row - mean) ** 2).mean()) + floor
+            if T > 0:  # weights exp((F - F_max)/T), one draw by their cumulative sum
+                top = row.max()
+                for k in range(K):
+                    w[k] = math.exp((row[k] - top) / T)
+                u = pick[g, i] * w.sum()
+                c = 0.0
+                at = K - 1
+                for k in range(K):
+                    c += w[k]
+                    if c > u:
+                        at = k
+                        break
+            else:  # flat, or a NaN: uniform
+                at = min(int(pick[g, i] * K), K - 1)
+            new_genes[1 + i] = batch[i * K + at]
+            new_fit[1 + i] = f[i * K + at]
+        genes, fit = new_genes, new_fit
+    best = int(np.argmax(fit))
+    return genes[best].copy(), fit[best], poses, scores
 
 
 def match(
