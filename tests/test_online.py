@@ -16,7 +16,7 @@ from evoslam.io.carmen_writer import write_carmen
 from evoslam.io.trajectory import read_tum
 from evoslam.log import Log
 from evoslam.online.graph import PoseGraph
-from evoslam.online.matcher import Search, match
+from evoslam.online.matcher import Search, evolve, match
 from evoslam.online.motion import check_input, interpolate_poses, motion_filter, scan_points
 from evoslam.online.pipeline import beam_ends, run_online
 from evoslam.online.refine import global_field, match_all, rematch
@@ -79,6 +79,39 @@ def test_matcher_recovers_a_known_offset():
     err = geometry.relative(true_local, pose)
     assert np.hypot(err[0], err[1]) < 0.03 and abs(err[2]) < 0.01
     assert like > 0.8
+
+
+def test_the_compiled_hom_search_finds_what_the_generic_core_finds():
+    """The pose search's HOM, compiled, against the evolutionary core's loop running the
+    same operators: over 40 predictions off by up to 0.2 m and 0.1 rad, both find the pose
+    the scan fits (the searches alone, no refinement) as often and as well."""
+    log, truth = loops_world()
+    oc = OnlineConfig()
+    sm = Submap.start(0, truth[0], SubmapConfig(size=40.0, resolution=0.05, field_sigma=0.1))
+    for i in range(0, 10):
+        ends, hit = beam_ends(log, i, 0.1, 30.0)
+        sm.insert(i, truth[i], ends, hit)
+    pts = scan_points(log, 12, oc)
+    true_local = sm.to_local(truth[12])
+    s = Search("hom", 32, 8, np.array([0.3, 0.3, 0.15]), 0.0, 0.0, oc.search)
+    rng = np.random.default_rng(5)
+    got: dict[bool, list[tuple[float, float]]] = {True: [], False: []}
+    for n in range(40):
+        guess = true_local + rng.uniform(-1, 1, 3) * [0.2, 0.2, 0.1]
+        for compiled in (True, False):
+            f = evolve(sm.fine, pts, guess, guess, s, np.random.default_rng(n), compiled)
+            assert f.evaluations == len(f.scores) == 32 + 8 * 31 * oc.search.n_mutation
+            assert f.score in f.scores  # a candidate scored (HOM may draw past the best)
+            err = geometry.relative(true_local, f.pose)
+            got[compiled].append((float(np.hypot(err[0], err[1])), f.score))
+    fast, ref = np.array(got[True]), np.array(got[False])
+    assert np.mean(fast[:, 0] < 0.05) >= np.mean(ref[:, 0] < 0.05) - 0.1
+    assert np.mean(fast[:, 0] < 0.05) >= 0.8
+    assert abs(fast[:, 1].mean() - ref[:, 1].mean()) < 0.02
+    # the same generator, the same search
+    a = evolve(sm.fine, pts, guess, guess, s, np.random.default_rng(9))
+    b = evolve(sm.fine, pts, guess, guess, s, np.random.default_rng(9))
+    assert np.array_equal(a.poses, b.poses) and a.score == b.score
 
 
 def square(n_side: int = 10) -> np.ndarray:
@@ -162,8 +195,10 @@ def test_final_map_places_a_wall_between_cell_centres():
     wall = np.stack([x, np.full_like(x, 1.013)], -1)  # 1.3 cm above a cell's lower edge
     poses = np.zeros((2, 3))
     ends, hits = [wall, wall], [np.ones(len(x), bool)] * 2
-    plain, origin = global_field(poses, ends, hits, 0.05)
-    sub, origin2 = global_field(poses, ends, hits, 0.05, centroids=True)
+    plain, origin = global_field(poses, ends, hits, 0.05).crop([-1.5, -0.5], [1.5, 2.0])
+    sub, origin2 = global_field(poses, ends, hits, 0.05, centroids=True).crop(
+        [-1.5, -0.5], [1.5, 2.0]
+    )
     assert np.allclose(origin, origin2)
     col = int((0.0 - origin[0]) / 0.05)
     row = int((1.125 - origin[1]) / 0.05)  # the cell centre two cells above the wall's
@@ -186,13 +221,13 @@ def test_skipped_scans_are_matched_to_the_final_map():
         0.0,
         10,
         1,
-        lambda f, o: fields.append((f, o)),
+        fields.append,
     )
     assert len(fields) == 1
     odd = idx + 1
     guess = truth[odd] + [0.05, -0.04, 0.015]  # interpolation off by 6 cm and 0.9 deg
     pts = [scan_points(log, int(i), OnlineConfig()) for i in odd]
-    out = match_all(*fields[0], 0.05, 0.05, guess, pts, 0.0, 0.0, 10)
+    out = match_all(fields[0], 0.05, guess, pts, 0.0, 0.0, 10)
 
     def step_error(p):  # the step from each processed scan to the skipped one after it
         d = geometry.relative(done, p) - geometry.relative(truth[idx], truth[odd])

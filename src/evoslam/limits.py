@@ -24,11 +24,9 @@ MAX_ANGLE = 1e4  # [rad] headings may be unwrapped, not astronomical
 MAX_TIME = 1e11  # [s] about 3000 years of Unix time
 
 SHARE = 0.5  # a grid may take at most this share of the memory available now
-# bytes per cell: hit and miss counts (int32); the final field's peak while it is built
-# (measured with tracemalloc: 86 with the centroids of the returns, 42 without)
-COUNTS = 8
-FIELD = 96
-FIELD_PLAIN = 48
+COUNTS = 8  # bytes per cell: hit and miss counts (int32)
+RETURN_BYTES = 96  # the final field's arrays per beam of the log while its walls are found
+MAX_SAMPLES = 5_000_000  # a path sampled finer than this is too long to count its tiles
 
 
 class GridSizeError(EvoslamError):
@@ -69,3 +67,54 @@ def check_extent(
     span = pts.max(0) - pts.min(0) + 2 * (reach + margin)
     shape = tuple(float(s) / resolution + 1 for s in span[::-1])
     check_grid(shape, what, bytes_per_cell)
+
+
+def tiles_along(xy: NDArray[np.float64], reach: float, tile: float) -> int:
+    """How many square tiles of ``tile`` metres lie within ``reach`` of the path ``xy``
+    (K, 2): all that a tiled grid of what a laser saw along it can hold. The path is
+    sampled every half tile; the count is exact for its samples' discs, so the bound."""
+    pts = xy[np.all(np.isfinite(xy), axis=1)]
+    if len(pts) == 0:
+        return 0
+    seg = np.diff(pts, axis=0)
+    n = np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / (tile / 2)).astype(np.int64)
+    if n.sum() > MAX_SAMPLES:
+        return -1
+    at = np.repeat(np.arange(len(seg)), n)
+    frac = (np.arange(len(at)) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
+    samples = np.concatenate([pts[:1], pts[at] + frac[:, None] * seg[at]])
+    centres = np.unique(np.floor(samples / tile).astype(np.int64), axis=0)
+    r = math.ceil(reach / tile) + 1
+    o = np.arange(-r, r + 1)
+    off = np.stack(np.meshgrid(o, o), -1).reshape(-1, 2)
+    off = off[np.hypot(off[:, 0], off[:, 1]) <= r + 1]
+    seen = np.zeros((0, 2), np.int64)
+    step = max(1, 4_000_000 // len(off))
+    for a in range(0, len(centres), step):
+        got = (centres[a : a + step, None, :] + off[None]).reshape(-1, 2)
+        seen = np.unique(np.concatenate([seen, got]), axis=0)
+    return len(seen)
+
+
+def check_along(
+    xy: NDArray[np.float64],
+    reach: float,
+    tile: float,
+    bytes_per_tile: float,
+    fixed: float,
+    what: str,
+) -> None:
+    """Raise :class:`GridSizeError` if a tiled grid of what a laser saw within ``reach`` of
+    the path ``xy`` — tiles of ``tile`` metres, ``bytes_per_tile`` each, plus ``fixed``
+    bytes — would take more than ``SHARE`` of the memory available now."""
+    count = tiles_along(xy, reach, tile)
+    have = psutil.virtual_memory().available
+    need = count * bytes_per_tile + fixed
+    if count < 0 or need > SHARE * have:
+        size = "a path too long to count" if count < 0 else f"{count:,} tiles of {tile:g} m"
+        raise GridSizeError(
+            f"{what}: {size} within {reach:g} m of the odometry's path need "
+            f"{'more than ' + _gb(fixed) if count < 0 else _gb(need)}, more than "
+            f"{SHARE:.0%} of the memory available ({_gb(have)}); use a coarser "
+            "resolution or a shorter max_range"
+        )

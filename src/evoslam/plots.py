@@ -16,7 +16,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 from numpy.typing import NDArray
 
-from evoslam.io.mapfile import UNKNOWN, MapImage
+from evoslam.io.mapfile import FREE, OCCUPIED, UNKNOWN, MapImage
+
+MAX_PIXELS = 3000  # a map drawn larger than this a side is reduced by blocks first
 
 Array = NDArray[np.float64]
 
@@ -25,6 +27,30 @@ def _extent(img: MapImage) -> list[float]:
     h, w = img.data.shape
     x0, y0 = img.origin
     return [x0, x0 + w * img.resolution, y0, y0 + h * img.resolution]
+
+
+def shown(img: MapImage, most: int = MAX_PIXELS) -> tuple[NDArray[np.uint8], list[float]]:
+    """The image reduced by whole blocks to at most ``most`` pixels a side (drawing a large
+    map at full size costs gigabytes), each block showing its most telling cell: occupied
+    before free before unknown (a wall one cell thick stays visible); and its extent."""
+    data = img.data
+    k = -(-max(data.shape) // most)
+    if k <= 1:
+        return data, _extent(img)
+    rank = np.full(256, 3, np.uint8)  # anything else: least telling
+    rank[[OCCUPIED, FREE, UNKNOWN]] = [0, 1, 2]
+    back = np.array([OCCUPIED, FREE, UNKNOWN, UNKNOWN], np.uint8)
+    rows, cols = -(-data.shape[0] // k) * k, -(-data.shape[1] // k) * k
+    padded = np.full((rows, cols), 3, np.uint8)
+    padded[: data.shape[0], : data.shape[1]] = rank[data]
+    x0, y0 = img.origin
+    r = k * img.resolution
+    return back[padded.reshape(rows // k, k, cols // k, k).min(axis=(1, 3))], [
+        x0,
+        x0 + cols // k * r,
+        y0,
+        y0 + rows // k * r,
+    ]
 
 
 def _save(fig: plt.Figure, path: str | Path) -> None:
@@ -60,7 +86,8 @@ def _view(
     img: MapImage, paths: Sequence[Array], pad: float = 1.0
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Lower-left and upper-right corners of the observed cells and the trajectories."""
-    rows, cols = np.nonzero(img.data != UNKNOWN)
+    seen = img.data != UNKNOWN
+    rows, cols = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
     if rows.size == 0:
         rows, cols = np.array([0, img.data.shape[0] - 1]), np.array([0, img.data.shape[1] - 1])
     lo = img.origin + np.array([cols.min(), rows.min()]) * img.resolution
@@ -90,13 +117,14 @@ def plot_maps(path: str | Path, panels: Sequence[Panel]) -> None:
         1, len(panels), figsize=_size(lo, hi, len(panels)), dpi=150, squeeze=False
     )
     for ax, (sub, img, paths) in zip(axes[0], panels, strict=True):
+        data, extent = shown(img)
         ax.imshow(
-            img.data,
+            data,
             cmap="gray",
             vmin=0,
             vmax=255,
             origin="lower",
-            extent=_extent(img),
+            extent=extent,
             interpolation="antialiased",
         )
         for label, p, colour in paths:

@@ -17,19 +17,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam import faults, parallel
-from evoslam.config import RunConfig, to_toml_dict
+from evoslam.config import GridConfig, RunConfig, to_toml_dict
 from evoslam.errors import InputError
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.pipeline import run_path
 from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.mapfile import MapImage
 from evoslam.io.trajectory import Trajectory
-from evoslam.limits import COUNTS, FIELD, FIELD_PLAIN, check_extent, check_grid
+from evoslam.limits import COUNTS, RETURN_BYTES, check_along, check_extent, check_grid
 from evoslam.log import Log
 from evoslam.outcome import OnlineRun, PathSearch, RunMetrics
 from evoslam.truth import Truth, truth_metrics
 
 Array = NDArray[np.float64]
+PICTURE_CELLS = 16_000_000  # raw odometry's map, drawn beside the estimate's
 
 
 @dataclass
@@ -94,14 +95,30 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
             f"{oc.submap.resolution:g} m",
             3 * 12,
         )  # up to 3 active: field, counts
-        check_extent(
+        from evoslam.online.refine import CROP_CELLS, PAD
+        from evoslam.online.tiles import TILE_BYTES, tile_cells
+
+        res, seen = oc.submap.resolution, min(reach, oc.scan.max_range + 1.0)
+        crop = max(CROP_CELLS, (2 * (seen + PAD) / res) ** 2) * 4 * parallel.threads()
+        check_along(
             xy,
-            min(reach, oc.scan.max_range + 1.0),
-            1.0,
-            oc.submap.resolution,
-            f"{log.source}: the final field at online.submap.resolution {oc.submap.resolution:g} m",
-            FIELD if oc.final.centroids else FIELD_PLAIN,
+            seen,
+            tile_cells(res) * res,
+            TILE_BYTES,
+            r.size * RETURN_BYTES + crop,
+            f"{log.source}: the final field at online.submap.resolution {res:g} m",
         )
+
+
+def picture_grid(log: Log, g: GridConfig) -> GridConfig:
+    """The grid of raw odometry's map when it is only a picture: every other beam, and cells
+    coarse enough that a log whose odometry drifted over kilometres still draws in at most
+    :data:`PICTURE_CELLS` cells."""
+    xy = log.odom[:, :2][np.all(np.isfinite(log.odom[:, :2]), axis=1)]
+    reach = max(g.free_range, min(log.max_range, g.hit_range or np.inf))  # farthest beam end
+    span = (xy.max(0) - xy.min(0) if len(xy) else np.zeros(2)) + 2 * (reach + g.margin)
+    res = max(g.resolution, float(np.sqrt(np.prod(span) / PICTURE_CELLS)))
+    return g.model_copy(update={"beam_stride": max(2, g.beam_stride), "resolution": res})
 
 
 def estimate(
@@ -150,11 +167,7 @@ def run(
     raw_image = None
     if cfg.method != "odometry":
         # the raw-odometry map is a picture only, unless a true map is there to score it
-        raw_grid = (
-            cfg.grid
-            if truth
-            else cfg.grid.model_copy(update={"beam_stride": max(2, cfg.grid.beam_stride)})
-        )
+        raw_grid = cfg.grid if truth else picture_grid(log, cfg.grid)
         raw_image = OccupancyGrid.from_log(log, log.odom, raw_grid).to_image(raw_grid)
     m = RunMetrics(
         method=cfg.method,

@@ -18,18 +18,23 @@ from evoslam.io.mapfile import MapImage
 from evoslam.log import Log
 
 Array = NDArray[np.float64]
+BAND_CELLS = 1 << 20  # cells of the map turned into an image at once
+CHUNK = 1000  # scans cast into a map at once
 
 
-def scan_endpoints(log: Log, poses: Array, cfg: GridConfig) -> tuple[Array, Array, NDArray]:
-    """Sensor positions (N, 2), beam endpoints (N, B', 2) in the world, and hit flags (N, B').
+def scan_endpoints(
+    log: Log, poses: Array, cfg: GridConfig, rows: slice = slice(None)
+) -> tuple[Array, Array, NDArray]:
+    """Sensor positions (N, 2), beam endpoints (N, B', 2) in the world, and hit flags (N, B')
+    of the scans ``rows`` (``poses``: theirs).
 
     No-returns (and returns beyond ``hit_range``) end at ``free_range`` as misses;
     invalid readings (zero or NaN, which also pads short scans) get NaN endpoints and are
     skipped.
     """
     sensor = geometry.compose(poses, log.laser_pose)
-    r = log.ranges[:, :: cfg.beam_stride]
-    ang = log.angle_table()[:, :: cfg.beam_stride]  # each scan's own angles
+    r = log.ranges[rows, :: cfg.beam_stride]
+    ang = log.angle_table()[rows, :: cfg.beam_stride]  # each scan's own angles
     hit = (r > 0) & (r < log.max_range)
     if cfg.hit_range is not None:
         hit &= r <= cfg.hit_range
@@ -57,9 +62,19 @@ class OccupancyGrid:
 
     @classmethod
     def from_log(cls, log: Log, poses: Array, cfg: GridConfig) -> OccupancyGrid:
-        sensors, ends, hit = scan_endpoints(log, poses, cfg)
-        grid = cls.around(np.concatenate([sensors, ends.reshape(-1, 2)]), cfg)
-        grid.add(sensors, ends, hit)
+        """The map of ``log``'s scans at ``poses``, cast :data:`CHUNK` scans at a time (a
+        long log's beam ends at once would take more memory than its map)."""
+        parts = [slice(a, a + CHUNK) for a in range(0, len(poses), CHUNK)]
+        lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+        for rows in parts:  # the extent first, so that the grid is allocated once
+            sensors, ends, _ = scan_endpoints(log, poses[rows], cfg, rows)
+            pts = np.concatenate([sensors, ends.reshape(-1, 2)])
+            pts = pts[np.all(np.isfinite(pts), axis=1)]
+            if len(pts):
+                lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
+        grid = cls.around(np.stack([lo, hi]) if np.isfinite(lo).all() else poses[:, :2], cfg)
+        for rows in parts:
+            grid.add(*scan_endpoints(log, poses[rows], cfg, rows))
         return grid
 
     def to_cells(self, xy: Array) -> Array:
@@ -83,6 +98,16 @@ class OccupancyGrid:
         return 1.0 / (1.0 + np.exp(-np.clip(self.log_odds(cfg), -50, 50)))
 
     def to_image(self, cfg: GridConfig) -> MapImage:
-        return MapImage.from_probability(
-            self.probability(cfg), self.known, self.resolution, self.origin
-        )
+        """The map_server image, made a band of rows at a time (the probabilities of a large
+        map at once would take 24 bytes a cell)."""
+        rows, cols = self.hits.shape
+        band = max(1, BAND_CELLS // max(cols, 1))
+        data = np.empty((rows, cols), np.uint8)
+        for a in range(0, rows, band):
+            part = OccupancyGrid(
+                self.hits[a : a + band], self.misses[a : a + band], self.resolution, self.origin
+            )
+            data[a : a + band] = MapImage.from_probability(
+                part.probability(cfg), part.known, self.resolution, self.origin
+            ).data
+        return MapImage(data, float(self.resolution), np.asarray(self.origin, np.float64)[:2])

@@ -16,29 +16,41 @@ from evoslam.limits import check_grid
 END_NONE, END_HIT, END_MISS = 0, 1, 2
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def line_start(r0, c0, r1, c1):
+    """The state of a Bresenham walk from cell (r0, c0) to (r1, c1): |Δr|, |Δc|, the steps'
+    signs and the error term (:func:`line_step` advances it)."""
+    dr = abs(r1 - r0)
+    dc = abs(c1 - c0)
+    return dr, dc, 1 if r1 > r0 else -1, 1 if c1 > c0 else -1, dc - dr
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def line_step(r, c, err, dr, dc, sr, sc):
+    """The next cell of the walk, and its error term."""
+    e2 = 2 * err
+    if e2 > -dr:
+        err -= dr
+        c += sc
+    if e2 < dc:
+        err += dc
+        r += sr
+    return r, c, err
+
+
 @numba.njit(cache=True, nogil=True)
 def _trace(hits, misses, r0, c0, r1, c1, end):
     """Misses on the cells from (r0, c0) up to, not including, (r1, c1); then per ``end``
     nothing, a hit or a miss on (r1, c1). Returns the number of cell updates."""
     rows, cols = hits.shape
-    dr = abs(r1 - r0)
-    dc = abs(c1 - c0)
-    sr = 1 if r1 > r0 else -1
-    sc = 1 if c1 > c0 else -1
-    err = dc - dr
+    dr, dc, sr, sc, err = line_start(r0, c0, r1, c1)
     r, c = r0, c0
     n = 0
     while not (r == r1 and c == c1):
         if 0 <= r < rows and 0 <= c < cols:
             misses[r, c] += 1
             n += 1
-        e2 = 2 * err
-        if e2 > -dr:
-            err -= dr
-            c += sc
-        if e2 < dc:
-            err += dc
-            r += sr
+        r, c, err = line_step(r, c, err, dr, dc, sr, sc)
     if end != END_NONE and 0 <= r1 < rows and 0 <= c1 < cols:
         if end == END_HIT:
             hits[r1, c1] += 1

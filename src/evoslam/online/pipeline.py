@@ -48,6 +48,7 @@ from evoslam.online.quality import keep_constrained, odometry_cov, to_local
 from evoslam.online.refine import Check, match_all, rematch
 from evoslam.online.smooth import smooth
 from evoslam.online.submap import Field, Submap
+from evoslam.online.tiles import TiledField
 from evoslam.outcome import OnlineRun
 
 Array = NDArray[np.float64]
@@ -193,7 +194,7 @@ def run_online(
     stats["smooth_edges"] = 0
     t_loop = out.loop_s
     nodes = out.nodes
-    final: list[tuple[NDArray[np.float32], Array]] = []
+    final: list[TiledField] = []
     w = oc.final.prior
     w_xy, w_th = w / (2 * oc.backend.odom_sigma_xy**2), w / (2 * oc.backend.odom_sigma_theta**2)
     check = final_check(oc) if oc.final.check else None
@@ -208,7 +209,7 @@ def run_online(
             w_th,
             oc.match.refine_iterations,
             oc.final.rounds,
-            (lambda f, o: final.append((f, o))) if oc.final.skipped else None,
+            final.append if oc.final.skipped else None,
             oc.final.centroids,
             check,
         )
@@ -218,8 +219,7 @@ def run_online(
         rest = np.setdiff1d(np.flatnonzero(chk.usable), index)
         pts = [scan_points(log, int(i), oc) for i in rest]
         poses[rest] = match_all(
-            *final[0],
-            oc.submap.resolution,
+            final[0],
             oc.final.sigma,
             poses[rest],
             pts,
