@@ -12,7 +12,7 @@ import pytest
 
 from evoslam import geometry
 from evoslam.config import OnlineConfig
-from evoslam.online.health import assess
+from evoslam.online.health import assess, contradicted
 from evoslam.online.motion import scan_points
 from evoslam.online.pipeline import beam_ends
 from evoslam.sim import load_world, simulate
@@ -110,3 +110,18 @@ def test_the_battery_verdict_is_right_both_ways(case, datasets, cli, tmp_path: P
     assert broken_line == (verdict == "broken")
     summary = [line for line in r.stdout.splitlines() if "health" in line]
     assert len(summary) == 1 and verdict in summary[0], r.stdout
+
+
+def test_contradictions_one_way_are_glass_both_ways_a_tear():
+    # ten region pairs overlapping both ways; in each, the first region's returns stand in
+    # the second's free space (a window one pass saw head-on, the other through)
+    glass = [p for a in range(0, 20, 2) for p in ((a, a + 5, 0.6), (a + 5, a, 0.05))]
+    judged, flagged = contradicted(glass, 0.25, 5)
+    assert len(judged) == 10 and not flagged
+    torn = [p for a in range(0, 20, 2) for p in ((a, a + 5, 0.6), (a + 5, a, 0.4))]
+    judged, flagged = contradicted(torn, 0.25, 5)
+    assert len(judged) == 10 and len(flagged) == 10
+    # too few pairs overlap both ways to excuse anything: judged one way
+    sparse = [(0, 5, 0.6), (5, 0, 0.05), (1, 7, 0.7), (2, 9, 0.5), (3, 11, 0.1)]
+    judged, flagged = contradicted(sparse, 0.25, 5)
+    assert len(judged) == 5 and flagged == [(0, 5), (1, 7), (2, 9)]

@@ -295,8 +295,8 @@ class HealthConfig(_Model):
     """... and contradict each other when more than this share of those returns lie in
     the other's free space."""
     contradicted_share: float = Field(default=0.35, gt=0, le=1)
-    """The map is broken when more than this share of its overlapping pairs contradict
-    each other ..."""
+    """The map is broken when more than this share of its pairs that overlap each other
+    contradict each other both ways ..."""
     min_pairs: int = Field(default=5, ge=1, le=100_000)
     """... of at least this many pairs."""
     relocalise: float = Field(default=0.5, gt=0, le=1)

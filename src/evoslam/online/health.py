@@ -22,8 +22,14 @@ the other better somewhere else. So, at the run's final poses:
    ``health.offset_xy`` or ``health.offset_theta`` away.
 3. The verdict is ``broken`` when regions are misplaced by two other regions that agree on
    the correction (a repeated door along a corridor makes one pair look misplaced, not
-   two that agree), or when most overlapping pairs contradict each other
-   (``health.contradicted_share``, a map torn everywhere); else ``sound``, with the
+   two that agree), or when many pairs that overlap each other contradict each other
+   *both ways* (``health.contradicted_share``, a map torn everywhere: each region's walls
+   in the other's free space). One way only is what glass does — a window is a wall to
+   the pass that saw it head-on and free space to one whose beams went through it
+   (MIT's Killian Court: 29–38 % of its pairs one way, 11–13 % both ways; a torn map
+   contradicts both ways in half its pairs or more) — and doors and people. A map with
+   fewer than ``health.min_pairs`` pairs overlapping both ways (a sparse log) is judged
+   on its pairs one way. Else ``sound``, with the
    figures either way. A region that overlaps nothing cannot be checked: how much of the
    run could be is reported (``checked_regions``).
 """
@@ -61,8 +67,8 @@ class Health:
     reasons: list[str]
     regions: int
     checked_regions: int  # regions that overlap another one apart in time
-    pairs: int  # overlapping pairs of regions
-    contradicted: int  # pairs above the contradiction threshold
+    pairs: int  # pairs of regions that overlap each other (returns where the other looked)
+    contradicted: int  # of those, pairs that contradict each other both ways
     misplaced: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
@@ -136,7 +142,7 @@ def assess(
             if n_seen >= hc.coverage * len(p):
                 pairs.append((a, b, n_free / n_seen))
     checked = {a for a, _, _ in pairs} | {b for _, b, _ in pairs}
-    flagged = [(a, b) for a, b, c in pairs if c > hc.contradiction]
+    both, flagged = contradicted(pairs, hc.contradiction, hc.min_pairs)
     # each region re-localised against the few regions it contradicts most: a misplaced
     # region needs two that agree, and people walking by contradict a little everywhere
     worst: dict[int, list[tuple[float, int]]] = {}
@@ -150,11 +156,11 @@ def assess(
         reg = regs[r.pop("region")]
         r["scans"] = [int(scans[reg[0]]), int(scans[reg[-1]])]
     reasons = []
-    share = len(flagged) / len(pairs) if pairs else 0.0
-    if len(pairs) >= hc.min_pairs and share > hc.contradicted_share:
+    share = len(flagged) / len(both) if both else 0.0
+    if len(both) >= hc.min_pairs and share > hc.contradicted_share:
         reasons.append(
-            f"{len(flagged)} of {len(pairs)} overlapping parts of the map contradict each "
-            "other (walls where another pass saw free space)"
+            f"{len(flagged)} of {len(both)} overlapping parts of the map contradict each "
+            "other (each one's walls where the other saw free space)"
         )
     for r in misplaced:
         reasons.append(
@@ -166,10 +172,26 @@ def assess(
         reasons,
         len(regs),
         len(checked),
-        len(pairs),
+        len(both),
         len(flagged),
         misplaced,
     )
+
+
+def contradicted(
+    pairs: list[tuple[int, int, float]], limit: float, min_pairs: int
+) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """The pairs judged and those of them that contradict, from the overlapping ``pairs``
+    (region, other region, share of its returns in the other's free space). A pair
+    contradicts when each region's walls stand in the other's free space (both shares
+    above ``limit``): one way only is what glass (a wall to one pass, seen through by
+    another), doors and people do. A map with fewer than ``min_pairs`` pairs overlapping
+    both ways is judged on its pairs one way (too little to excuse anything)."""
+    c_of = {(a, b): c for a, b, c in pairs}
+    both = [(a, b) for a, b, _ in pairs if a < b and (b, a) in c_of]
+    if len(both) >= min_pairs:
+        return both, [(a, b) for a, b in both if min(c_of[a, b], c_of[b, a]) > limit]
+    return [(a, b) for a, b, _ in pairs], [(a, b) for a, b, c in pairs if c > limit]
 
 
 def _relocalise(
