@@ -32,6 +32,7 @@ from evoslam.online.graph import PoseGraph
 from evoslam.online.loops import (
     Found,
     LoopJob,
+    ScanIndex,
     candidates,
     finished,
     loop_cov,
@@ -46,6 +47,10 @@ from evoslam.online.verify import Gate, LoopEdge
 Array = NDArray[np.float64]
 LOOP_STREAM = 3  # spawned child of the seed for loop searches (0-2: the faults')
 BATCH = 16  # steps sent to the forked graph side at once
+# closures entered within this many processed scans of the last iSAM2 update wait for the
+# next one (an update's cost grows with the graph: one per search after closures made
+# time per scan grow along a long log)
+UPDATE_GAP = 6
 LOOP_STATS = (
     "loop_searches",
     "wide_searches",
@@ -114,7 +119,10 @@ class Back:
         # faults have theirs)
         self.loop_seeds = np.random.SeedSequence(cfg.seed).spawn(LOOP_STREAM + 1)[LOOP_STREAM]
         self.reach = Reach()  # the submaps' links: how far a search must reach
+        self.scan_index = ScanIndex()  # the finished submaps' scans, for the candidates
         self.pending: tuple[LoopJob, Found] | None = None
+        self.dirty = False  # closures entered that iSAM2 has not had yet
+        self.updated = 0  # the node of the last iSAM2 update
         self.cursor = 0  # where the next search's far anchors, brought up to date in turn, start
         self.loop_s = self.search_s = 0.0
 
@@ -155,8 +163,11 @@ class Back:
             self.pending = job, search_loops(job, self.store, self.method, oc)
             self.search_s += time.perf_counter() - tb
             self.loop_s += time.perf_counter() - ta
-        if k % 25 == 0:
+        if k % 25 == 0 or (self.dirty and k - self.updated >= UPDATE_GAP):
             self.graph.update()
+            if self.dirty:
+                self.graph.refresh()
+            self.dirty, self.updated = False, k
 
     def end(self) -> Outcome:
         """The last closures in, the graph optimised in batch."""
@@ -187,9 +198,13 @@ class Back:
         got, self.pending = self.pending, None
         if got is not None and self._apply(*got):
             assert self.graph is not None
-            self.graph.update()
-            if refresh:
-                self.graph.refresh()
+            if not refresh or self.now - self.updated >= UPDATE_GAP:
+                self.graph.update()
+                if refresh:
+                    self.graph.refresh()
+                self.dirty, self.updated = False, self.now
+            else:  # in at the next update, at most UPDATE_GAP scans on
+                self.dirty = True
 
     def _prepare(self, k: int) -> LoopJob:
         """The search of node ``k`` against the older submaps near it (their guesses from
@@ -206,6 +221,7 @@ class Back:
             oc,
             self.cursor,
             self.reach.distances(k),
+            self.scan_index,
         )
         query = np.zeros((0, 2))
         if ids:

@@ -28,6 +28,14 @@ Array = NDArray[np.float64]
 MIN_VAR = 1e-8  # the smallest variance an edge may claim (σ 0.1 mm, 0.1 mrad) ...
 MAX_VAR = 1e8  # ... and the largest (no information)
 MAX_COORD = 1e7  # m: a relative motion beyond this is not a measurement
+# the gate's marginals: iSAM2 is asked for one of every MARGINAL_STRIDE nodes, the others
+# carried from it along their front-end edges, and each is asked once, when first needed
+# (mostly while its node is the newest: 0.1 ms), then kept. Asked again later, an old
+# node's costs a walk up a Bayes tree that grows with every lap's closures (16 ms late in
+# a 15 000-scan log, against 0.2 ms early: what made time per scan grow along a long log);
+# closures only shrink a marginal, so a kept one errs towards accepting, as leaving out
+# the two nodes' correlation does
+MARGINAL_STRIDE = 20
 
 
 def _pose(p: Array) -> gtsam.Pose2:
@@ -115,7 +123,7 @@ class PoseGraph:
         self._estimate = np.zeros((256, 3))  # rows 0..n-1: the current estimate (grows)
         self._estimate[0] = first
         self._fresh = np.ones(256, dtype=bool)  # rows not yet pulled since refresh(): False
-        self._marginals: dict[int, Array] = {}  # iSAM2's, since the last update
+        self._marginals: dict[int, Array] = {}  # iSAM2's, as first asked (MARGINAL_STRIDE)
         self._edges: list[tuple[Array, Array]] = [(np.zeros(3), np.zeros((3, 3)))]
         self.n = 1
         self.solved = 0  # nodes iSAM2 holds
@@ -188,16 +196,22 @@ class PoseGraph:
         return float(r @ np.linalg.solve(s_est + np.asarray(cov, dtype=np.float64), r))
 
     def marginal(self, k: int) -> Array:
-        """Node k's marginal covariance (in its own frame)."""
+        """Node k's marginal covariance (in its own frame): iSAM2's of the last node it
+        holds up to k on the :data:`MARGINAL_STRIDE` grid, as it was when first asked,
+        carried along the front-end edges since (which errs larger: what ties the nodes in
+        between is left out)."""
         last = min(k, self.solved - 1)
-        if last not in self._marginals:
+        if last > 0:
+            last -= last % MARGINAL_STRIDE  # one of every few nodes is asked; the rest carried
+        cov = self._marginals.get(last)
+        if cov is None:
             try:
-                m = np.asarray(self.isam.marginalCovariance(last), dtype=np.float64)
+                cov = self._marginals[last] = np.asarray(
+                    self.isam.marginalCovariance(last), dtype=np.float64
+                )
             except RuntimeError as exc:  # taken as certain: the gate errs towards keeping out
                 self.recoveries.append(f"marginal of node {last}: {_first_line(exc)}")
-                m = np.zeros((3, 3))
-            self._marginals[last] = m
-        cov = self._marginals[last]
+                cov = np.zeros((3, 3))  # not kept: asked again next time
         for j in range(last + 1, k + 1):  # x_j = x_j-1 ∘ rel: δ_j = Ad(rel⁻¹) δ_j-1 + δ_rel
             rel, edge = self._edges[j]
             ad = _pose(rel).inverse().AdjointMap()
@@ -214,7 +228,6 @@ class PoseGraph:
         self.fresh_from = len(self.factors)
         self._pending = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
-        self._marginals.clear()
 
     def _recover(self, why: str) -> None:
         """A fresh iSAM2 over the whole graph, in steps until one solves: without the new
@@ -255,6 +268,7 @@ class PoseGraph:
             self.isam, self.graph, self.factors = isam, graph, kept
             self.loops = sum(f.kind == "loop" for f in kept)
             self._fresh[: self.n] = False
+            self._marginals.clear()  # another graph: none of them holds
             return
         raise AssertionError("the front-end chain alone did not solve")  # a prior and edges
 

@@ -124,6 +124,7 @@ def candidates(
     cfg: OnlineConfig,
     cursor: int,
     travel: Array | None = None,
+    index: ScanIndex | None = None,
 ) -> tuple[list[int], list[Array], int]:
     """The finished submaps older than ``exclude_from`` (None: not finished) that the robot
     at ``current`` may see again, nearest first: their numbers, each one's search window
@@ -140,16 +141,14 @@ def candidates(
     proportion to the map. So only the anchors whose last-known estimate lies within twice
     their reach are, and ``SWEEP`` others in turn from ``cursor`` (a position in the list of
     finished anchors, wrapped at its current length, so that the list growing does not set
-    it back): every anchor is brought up to date at least every ⌈n / SWEEP⌉ searches."""
+    it back): every anchor is brought up to date at least every ⌈n / SWEEP⌉ searches.
+    ``index``: the submaps' scan positions kept from one search to the next."""
     fin = [j for j, sm in enumerate(submaps[:exclude_from]) if sm is not None and sm.finished]
     if not fin:
         return [], [], cursor
-    keys = np.array([finished(submaps, j).anchor for j in fin], dtype=np.intp)
-    windows = np.array([reach_window(cfg, 0.0 if travel is None else travel[j]) for j in fin])
+    pts, owner, keys = (index or ScanIndex()).of(fin, submaps)
+    windows = reach_windows(cfg, np.zeros(len(fin)) if travel is None else travel[fin])
     reach = cfg.loop.radius + (windows[:, 0] - cfg.loop.window_xy)
-    local = [finished(submaps, j).scan_xy for j in fin]
-    owner = np.repeat(np.arange(len(fin)), [len(p) for p in local])
-    pts = np.concatenate(local)
     pull = _distance(poses_of(keys, np.zeros(len(keys), bool)), pts, owner, current) <= 2 * reach
     n = len(keys)
     start = cursor % n
@@ -165,13 +164,56 @@ def reach_window(cfg: OnlineConfig, travel: float) -> Array:
     the map's links: 3σ of the front-end's drift over that travel (``loop.drift``,
     ``loop.drift_theta`` per metre), at least ``loop.window_xy`` / ``window_theta``, at
     most ``loop.max_window_xy`` / ``max_window_theta``."""
+    return reach_windows(cfg, np.array([travel]))[0]
+
+
+def reach_windows(cfg: OnlineConfig, travel: Array) -> Array:
+    """:func:`reach_window` of each of ``travel`` (n,): (n, 3)."""
     lc = cfg.loop
-    xy = min(max(3 * lc.drift * travel, lc.window_xy), max(lc.max_window_xy, lc.window_xy))
-    th = min(
-        max(3 * lc.drift_theta * travel, lc.window_theta),
+    xy = np.minimum(
+        np.maximum(3 * lc.drift * travel, lc.window_xy), max(lc.max_window_xy, lc.window_xy)
+    )
+    th = np.minimum(
+        np.maximum(3 * lc.drift_theta * travel, lc.window_theta),
         max(lc.max_window_theta, lc.window_theta),
     )
-    return np.array([xy, xy, th])
+    return np.stack([xy, xy, th], axis=1)
+
+
+class ScanIndex:
+    """The finished submaps' scan positions (each in its anchor's frame), one array kept
+    from search to search: submaps finish in order, so a search adds the newly finished
+    ones instead of gathering every submap's again (a cost growing with the map)."""
+
+    def __init__(self) -> None:
+        self._reset()
+
+    def _reset(self) -> None:
+        self.fin: list[int] = []
+        self.parts: list[Array] = []
+        self.counts: list[int] = []
+        self.keys: list[int] = []
+        self.pts = np.zeros((0, 2))
+        self.owner = np.zeros(0, dtype=np.intp)
+
+    def of(
+        self, fin: list[int], submaps: Sequence[Submap | None]
+    ) -> tuple[Array, NDArray[np.intp], NDArray[np.intp]]:
+        """The scans of submaps ``fin`` (K, 2), each one's position in ``fin`` (K,), and
+        the submaps' anchors."""
+        n = len(self.fin)
+        if fin[:n] != self.fin:  # not a continuation: start again
+            self._reset()
+            n = 0
+        if len(fin) > n:
+            new = [finished(submaps, j) for j in fin[n:]]
+            self.fin = list(fin)
+            self.parts.extend(sm.scan_xy for sm in new)
+            self.counts.extend(len(sm.scan_xy) for sm in new)
+            self.keys.extend(sm.anchor for sm in new)
+            self.pts = np.concatenate(self.parts)
+            self.owner = np.repeat(np.arange(len(fin)), self.counts)
+        return self.pts, self.owner, np.array(self.keys, dtype=np.intp)
 
 
 def finished(submaps: Sequence[Submap | None], j: int) -> Submap:

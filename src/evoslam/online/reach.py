@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 Array = NDArray[np.float64]
@@ -31,6 +31,7 @@ class Reach:
         self.travel: list[float] = []  # per node: path length from the start [m]
         self.anchors: list[int] = []  # per submap: its anchor node
         self.links: dict[tuple[int, int], float] = {}  # (submap, submap) -> travel [m]
+        self.graph: csr_matrix | None = None  # the links as a sparse matrix, while they hold
 
     def add_node(self, step: Array) -> None:
         """The next node, a front-end step (previous node's frame) after the last."""
@@ -58,6 +59,7 @@ class Reach:
     def _link(self, i: int, j: int, d: float) -> None:
         key = (min(i, j), max(i, j))
         self.links[key] = min(self.links.get(key, math.inf), max(d, 0.0))
+        self.graph = None
 
     def distances(self, k: int) -> Array:
         """The least travel [m] from node ``k`` to every submap's anchor through the links."""
@@ -66,9 +68,10 @@ class Reach:
         here = self.travel[k] - self.travel[self.anchors[c]]
         if n == 1:
             return np.array([here])
-        keys = np.array(list(self.links), dtype=np.intp).reshape(-1, 2)
-        # a link of no travel still links (csgraph reads an explicit 0 as no edge)
-        w = np.maximum(np.fromiter(self.links.values(), dtype=np.float64), 1e-9)
-        g = coo_matrix((w, (keys[:, 0], keys[:, 1])), shape=(n, n)).tocsr()
-        d = dijkstra(g, directed=False, indices=c)
+        if self.graph is None or self.graph.shape[0] != n:  # links changed since the last
+            keys = np.array(list(self.links), dtype=np.intp).reshape(-1, 2)
+            # a link of no travel still links (csgraph reads an explicit 0 as no edge)
+            w = np.maximum(np.fromiter(self.links.values(), dtype=np.float64), 1e-9)
+            self.graph = coo_matrix((w, (keys[:, 0], keys[:, 1])), shape=(n, n)).tocsr()
+        d = dijkstra(self.graph, directed=False, indices=c)
         return np.where(np.isfinite(d), d, self.travel[k]) + here
