@@ -11,19 +11,24 @@ this script in the same invocation, on the same machine:
 3. **scale**: the simulator's ``loops`` world driven round its route ``--laps`` times
    (default 7: about 2.2 km, 15 700 scans; simulated once, kept in ``results/speed/``),
    with time and memory per 1000 scans along the log (the run's ``trace`` in
-   ``metrics.json``), plotted to ``docs/results/real/scale.png``.
+   ``metrics.json``), plotted to ``docs/results/real/scale.png``;
+4. **killian**: MIT Killian Court (``bags/mit-killian.clf2bag.bag``: 17 480 scans, 1.9 km),
+   wall time, peak memory and the run's own health verdict, time and memory per 1000
+   scans along it, and its map (``docs/results/real/killian.png``).
 
 Writes ``docs/results/real/speed.md``.
 
-    python benchmarks/speed.py [--repeat 1] [--only threads,load,scale] [--laps 7]
+    python benchmarks/speed.py [--repeat 1] [--only threads,load,scale,killian] [--laps 7]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -228,10 +233,60 @@ def scale_section(laps: int) -> list[str]:
     ]
 
 
+def per_thousand(trace: list[list[float]], bins: int = 6) -> list[tuple[int, int, float, float]]:
+    """The run's trace (scans done, seconds, resident MB) cut into ``bins`` stretches of the
+    log: (first scan, last scan, s per 1000 scans, resident MB at the end)."""
+    import numpy as np
+
+    tr = np.array(trace, dtype=float)
+    cut = np.linspace(0, len(tr) - 1, bins + 1).round().astype(int)
+    return [
+        (
+            int(tr[a, 0]),
+            int(tr[b, 0]),
+            (tr[b, 1] - tr[a, 1]) / (tr[b, 0] - tr[a, 0]) * 1000,
+            tr[b, 2],
+        )
+        for a, b in itertools.pairwise(cut)
+        if b > a
+    ]
+
+
+def killian_section(repeat: int) -> list[str]:
+    log = data_dir() / "bags" / "mit-killian.clf2bag.bag"
+    r = median_run(log, "killian", repeat, args=["--seed", "1"])
+    m = r["metrics"]
+    h = m.get("health") or {}
+    OUT.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(WORK / "killian" / "map.png", OUT / "killian.png")
+    rows = [f"| {a}–{b} | {t:.2f} | {mb:.0f} |" for a, b, t, mb in per_thousand(m["trace"])]
+    half = per_thousand(m["trace"], 2)
+    return [
+        f"### MIT Killian Court: `{log.name}`",
+        "",
+        "| scans | processed | wall [s] | peak memory [MB] | health | loop closures |",
+        "|---|---|---|---|---|---|",
+        f"| {m['scans']} | {m['processed_scans']} | {r['wall']:.1f} | {r['peak_mb']:.0f} | "
+        f"{h.get('verdict', '-')} | {m.get('loops_accepted', '-')} |",
+        "",
+        "Time and resident memory along the log (the main loop; the final passes come after "
+        "its last row):",
+        "",
+        "| scans of the log | s per 1000 scans | resident memory at the end [MB] |",
+        "|---|---|---|",
+        *rows,
+        "",
+        f"Second half against first: **{half[1][2] / half[0][2]:.2f}×** the time per scan.",
+        "",
+        "![Killian Court: raw odometry and the map](killian.png)",
+        "",
+    ]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=1, help="runs per figure (median)")
-    ap.add_argument("--only", default="threads,load,scale")
+    ap.add_argument("--only", default="threads,load,scale,killian")
     ap.add_argument("--threads-log", default="intel.clf.gz")
     ap.add_argument("--load-log", default="mit-csail.clf.gz")
     ap.add_argument("--laps", type=int, default=7)
@@ -255,6 +310,9 @@ def main() -> None:
     if "scale" in parts:
         text += scale_section(args.laps)
         print("\n".join(text[-7:]), flush=True)
+    if "killian" in parts:
+        text += killian_section(args.repeat)
+        print("\n".join(text[-20:]), flush=True)
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "speed.md").write_text("\n".join(text))
 
