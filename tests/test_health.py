@@ -116,12 +116,12 @@ def test_contradictions_one_way_are_glass_both_ways_a_tear():
     # ten region pairs overlapping both ways; in each, the first region's returns stand in
     # the second's free space (a window one pass saw head-on, the other through)
     glass = [p for a in range(0, 20, 2) for p in ((a, a + 5, 0.6), (a + 5, a, 0.05))]
-    judged, flagged = contradicted(glass, 0.25, 5)
-    assert len(judged) == 10 and not flagged
+    judged, flagged, how = contradicted(glass, 0.25, 5)
+    assert len(judged) == 10 and not flagged and how == "both ways"
     torn = [p for a in range(0, 20, 2) for p in ((a, a + 5, 0.6), (a + 5, a, 0.4))]
-    judged, flagged = contradicted(torn, 0.25, 5)
+    judged, flagged, _ = contradicted(torn, 0.25, 5)
     assert len(judged) == 10 and len(flagged) == 10
     # too few pairs overlap both ways to excuse anything: judged one way
     sparse = [(0, 5, 0.6), (5, 0, 0.05), (1, 7, 0.7), (2, 9, 0.5), (3, 11, 0.1)]
-    judged, flagged = contradicted(sparse, 0.25, 5)
-    assert len(judged) == 5 and flagged == [(0, 5), (1, 7), (2, 9)]
+    judged, flagged, how = contradicted(sparse, 0.25, 5)
+    assert len(judged) == 5 and flagged == [(0, 5), (1, 7), (2, 9)] and how == "one way"

@@ -14,7 +14,7 @@ from evoslam.limits import GridSizeError, check_along, tiles_along
 from evoslam.online.pipeline import beam_ends
 from evoslam.online.refine import crops, global_field
 from evoslam.online.submap import occupied
-from evoslam.online.tiles import CAP, TILE_BYTES
+from evoslam.online.tiles import CAP, tile_bytes
 from tests.test_online import loops_world
 
 
@@ -108,6 +108,7 @@ def test_the_check_before_work_counts_tiles_along_the_path():
     # astronomically long: refused before any work, and said so
     huge = np.array([[0.0, 0.0], [1e8, 0.0]])
     with pytest.raises(GridSizeError, match="a path too long to count"):
-        check_along(huge, 80.0, 6.4, TILE_BYTES, 0.0, "the final field")
+        check_along(huge, 80.0, 6.4, tile_bytes(0.05), 0.0, "the final field")
+    assert tile_bytes(0.05) == 8 * 128**2 and tile_bytes(0.005) == 8 * 256**2  # rim fits
     with pytest.raises(GridSizeError, match=r"tiles of 6.4 m within 80 m .* need"):
         check_along(straight, 80.0, 6.4, 1e12, 0.0, "the final field")

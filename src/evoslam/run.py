@@ -50,8 +50,9 @@ Progress = Callable[[int, dict[str, Any]], None]
 
 def check_ready(log: Log, cfg: RunConfig) -> None:
     """Fail before any work when the log cannot be optimised with these settings, or its
-    grids would not fit in memory (the map, and the online pipeline's submaps and final
-    field: their extent is the odometry's plus the farthest reading)."""
+    grids would not fit in memory: the map (the odometry's extent plus the farthest
+    reading), the online pipeline's submaps, and its final field (tiles within the
+    laser's reach of the odometry's path, :func:`evoslam.limits.check_along`)."""
     r = log.ranges
     finite = r[np.isfinite(r)]
     reach = min(float(finite.max()) if finite.size else 0.0, log.max_range) + 1.0
@@ -96,7 +97,7 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
             3 * 12,
         )  # up to 3 active: field, counts
         from evoslam.online.refine import CROP_CELLS, PAD
-        from evoslam.online.tiles import TILE_BYTES, tile_cells
+        from evoslam.online.tiles import tile_bytes, tile_cells
 
         res, seen = oc.submap.resolution, min(reach, oc.scan.max_range + 1.0)
         crop = max(CROP_CELLS, (2 * (seen + PAD) / res) ** 2) * 4 * parallel.threads()
@@ -104,7 +105,7 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
             xy,
             seen,
             tile_cells(res) * res,
-            TILE_BYTES,
+            tile_bytes(res),
             r.size * RETURN_BYTES + crop,
             f"{log.source}: the final field at online.submap.resolution {res:g} m",
         )

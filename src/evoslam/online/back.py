@@ -194,7 +194,9 @@ class Back:
         return self.stats["loops_accepted"]
 
     def _enter_pending(self, refresh: bool = True) -> None:
-        """The previous search's closures enter first: the next one starts from their graph."""
+        """The previous search's closures enter first; the next search starts from their
+        graph, unless iSAM2 was updated less than ``UPDATE_GAP`` scans ago: then they wait
+        in its pending factors for the next update (``dirty``)."""
         got, self.pending = self.pending, None
         if got is not None and self._apply(*got):
             assert self.graph is not None

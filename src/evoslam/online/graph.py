@@ -183,9 +183,9 @@ class PoseGraph:
     def consistency(self, i: int, j: int, relative: Array, cov: Array) -> float:
         """Squared Mahalanobis distance of a loop measurement (pose of node j in node i's
         frame, covariance ``cov`` in node j's frame) from the graph's current estimate of
-        it, under both uncertainties: the estimate's from iSAM2's marginals of the two nodes
-        (their correlation left out, which errs towards accepting; a node iSAM2 does not hold
-        yet gets the last one's carried along the front-end edges since), the
+        it, under both uncertainties: the estimate's from the two nodes' marginals
+        (:meth:`marginal`: iSAM2's of a node on a grid, as first asked, carried along the
+        front-end edges; their correlation left out, which errs towards accepting), the
         measurement's own."""
         si = self.marginal(i)
         sj = self.marginal(j)

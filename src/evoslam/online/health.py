@@ -67,8 +67,9 @@ class Health:
     reasons: list[str]
     regions: int
     checked_regions: int  # regions that overlap another one apart in time
-    pairs: int  # pairs of regions that overlap each other (returns where the other looked)
-    contradicted: int  # of those, pairs that contradict each other both ways
+    pairs: int  # pairs of regions judged (``judged``: overlapping both ways, or one way)
+    contradicted: int  # of those, pairs that contradict (both ways, or one way)
+    judged: str  # "both ways", or "one way" (too few pairs overlap both ways)
     misplaced: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
@@ -79,6 +80,7 @@ class Health:
             "checked_regions": self.checked_regions,
             "overlapping_pairs": self.pairs,
             "contradicted_pairs": self.contradicted,
+            "pairs_judged": self.judged,
             "misplaced": list(self.misplaced),
         }
 
@@ -142,7 +144,7 @@ def assess(
             if n_seen >= hc.coverage * len(p):
                 pairs.append((a, b, n_free / n_seen))
     checked = {a for a, _, _ in pairs} | {b for _, b, _ in pairs}
-    both, flagged = contradicted(pairs, hc.contradiction, hc.min_pairs)
+    both, flagged, judged = contradicted(pairs, hc.contradiction, hc.min_pairs)
     # each region re-localised against the few regions it contradicts most: a misplaced
     # region needs two that agree, and people walking by contradict a little everywhere
     worst: dict[int, list[tuple[float, int]]] = {}
@@ -160,7 +162,11 @@ def assess(
     if len(both) >= hc.min_pairs and share > hc.contradicted_share:
         reasons.append(
             f"{len(flagged)} of {len(both)} overlapping parts of the map contradict each "
-            "other (each one's walls where the other saw free space)"
+            + (
+                "other (each one's walls where the other saw free space)"
+                if judged == "both ways"
+                else "other (walls where another pass saw free space)"
+            )
         )
     for r in misplaced:
         reasons.append(
@@ -174,14 +180,16 @@ def assess(
         len(checked),
         len(both),
         len(flagged),
+        judged,
         misplaced,
     )
 
 
 def contradicted(
     pairs: list[tuple[int, int, float]], limit: float, min_pairs: int
-) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
-    """The pairs judged and those of them that contradict, from the overlapping ``pairs``
+) -> tuple[list[tuple[int, int]], list[tuple[int, int]], str]:
+    """The pairs judged, those of them that contradict, and how they were judged ("both
+    ways" or "one way"), from the overlapping ``pairs``
     (region, other region, share of its returns in the other's free space). A pair
     contradicts when each region's walls stand in the other's free space (both shares
     above ``limit``): one way only is what glass (a wall to one pass, seen through by
@@ -190,8 +198,10 @@ def contradicted(
     c_of = {(a, b): c for a, b, c in pairs}
     both = [(a, b) for a, b, _ in pairs if a < b and (b, a) in c_of]
     if len(both) >= min_pairs:
-        return both, [(a, b) for a, b in both if min(c_of[a, b], c_of[b, a]) > limit]
-    return [(a, b) for a, b, _ in pairs], [(a, b) for a, b, c in pairs if c > limit]
+        flagged = [(a, b) for a, b in both if min(c_of[a, b], c_of[b, a]) > limit]
+        return both, flagged, "both ways"
+    one = [(a, b) for a, b, _ in pairs]
+    return one, [(a, b) for a, b, c in pairs if c > limit], "one way"
 
 
 def _relocalise(

@@ -4,8 +4,10 @@ The final passes match every scan against one map of the whole log. As a dense g
 map is sized by the log's bounding box, which grows with the square of its length (a 2 km
 building: 13 GB at 5 cm); what the scans saw grows with the length. So the field is kept as
 square tiles of :data:`TILE` cells, stored only where a wall lies within the field's cap
-(:data:`CAP`, beyond which a distance says nothing to a match: the likelihood is nil and the
-re-match's prior holds the scan), and nothing is built at extent size:
+(:data:`CAP`), and nothing is built at extent size. Beyond the cap the field is flat, so a
+point more than a metre from every wall no longer pulls its scan (the re-match's Huber
+cost pulled it with constant strength at any distance: an outlier's pull — a person, a
+door, glass; with a cap of 5 m belgioioso's seeds 1–3 ended at the same ATE to the mm):
 
 - returns are counted per cell by sorting their cell numbers (only cells with returns
   exist), and the misses only for the cells that could be walls (two returns or more), by
@@ -34,13 +36,17 @@ from evoslam.limits import check_grid
 Array = NDArray[np.float64]
 TILE = 128  # cells on a tile's side (at 5 cm: 6.4 m)
 CAP = 1.0  # m: distances are exact up to this and held at it beyond
-TILE_BYTES = 2 * 4 * TILE * TILE  # a stored tile's distances, and its lookup while it is built
 
 
 def tile_cells(res: float, cap: float = CAP) -> int:
     """The side of a tile [cells]: :data:`TILE`, or larger when the cap's rim would not fit."""
     rim = math.ceil(cap / res) + 2
     return max(TILE, 1 << math.ceil(math.log2(rim)))
+
+
+def tile_bytes(res: float, cap: float = CAP) -> int:
+    """A stored tile's distances (float32) and its wall lookup while it is built (int32)."""
+    return 2 * 4 * tile_cells(res, cap) ** 2
 
 
 @dataclass
@@ -91,6 +97,8 @@ def _count_misses(index, lut, T, sensors, ends, starts, is_hit, misses):
         c0 = int(np.floor(sensors[i, 0]))
         r0 = int(np.floor(sensors[i, 1]))
         for j in range(starts[i], starts[i + 1]):
+            if np.isnan(ends[j, 0]) or np.isnan(ends[j, 1]):
+                continue  # no beam (as cast_scans skips it)
             r1 = int(np.floor(ends[j, 1]))
             c1 = int(np.floor(ends[j, 0]))
             dr, dc, sr, sc, err = line_start(r0, c0, r1, c1)
@@ -182,7 +190,7 @@ def tiled_field(
     its centre. Exact up to ``cap``, ``cap`` beyond."""
     T = tile_cells(res, cap)
     allp = np.concatenate([*world, sensors])
-    origin = allp.min(axis=0) - 1.0
+    origin = allp.min(axis=0) - max(1.0, cap)  # no wall within the cap of the grid's edge
     rows, cols, mean = walls(world, sensors, hits, origin, res, T, min_hits)
     if len(rows) == 0:
         return TiledField(
