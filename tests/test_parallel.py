@@ -61,11 +61,11 @@ def test_threads_setting_is_clamped_to_what_numba_may_use():
         assert parallel.set_threads(0) == n
         assert parallel.set_threads(n + 5) == n
         assert parallel.set_threads(1) == 1 and parallel.workers() == 0
-        if parallel.can_fork() and n == 2:
+        if parallel.can_fork() and n >= 2:
             parallel.set_threads(0)
-            assert parallel.workers() == 0  # two cores by default: no worker processes
+            assert parallel.workers() == n - 1  # by default every core, two included
             parallel.set_threads(2)
-            assert parallel.workers() == 1  # ... unless asked for
+            assert parallel.workers() == 1
     finally:
         parallel.set_threads(0)
 

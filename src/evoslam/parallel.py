@@ -40,7 +40,7 @@ from evoslam.errors import EvoslamError
 T = TypeVar("T")
 _used = 0  # 0: not set yet (all available)
 _explicit = False  # the number was asked for (--threads N), not left to the default
-AUTO_MIN = 3  # by default, worker processes only with this many cores or more
+AUTO_MIN = 2  # by default, worker processes only with this many cores or more
 
 
 def available() -> int:
@@ -69,10 +69,10 @@ def threads() -> int:
 
 
 def workers() -> int:
-    """How many processes beside this one a run may start (0: serial). By default none
-    below ``AUTO_MIN`` cores: on a 2-core machine the worker processes measured slower than
-    none (together they spent 1.38× the CPU time of one; ``docs/decisions.md``), so two
-    cores take them only when asked for (``--threads 2``)."""
+    """How many processes beside this one a run may start (0: serial): one per core
+    beyond the first, from ``AUTO_MIN`` cores (two: since the pose search was compiled, the
+    graph process beside the front-end pays there too, Intel 0.87× the wall time of a
+    serial run in paired runs; ``docs/decisions.md``), or as many as asked for."""
     if not can_fork():
         return 0
     k = threads()

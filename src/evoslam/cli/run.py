@@ -69,7 +69,7 @@ def run(
         int | None,
         typer.Option(
             help="Cores to use [default: 0, all (NUMBA_NUM_THREADS); worker processes from "
-            "3 cores up, or when given]"
+            "2 cores up]"
         ),
     ] = None,
     resolution: Annotated[float | None, typer.Option(help="Map resolution [m]")] = None,
