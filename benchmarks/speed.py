@@ -146,7 +146,7 @@ def load_section(log: Path, repeat: int) -> list[str]:
         "|---|---|---|---|",
         *rows,
         "",
-        "Target: at most 1.5× with the default threads.",
+        "Target: at most 1.3× with the default threads.",
         "",
     ]
 
