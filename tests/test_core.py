@@ -93,13 +93,15 @@ def pose_problem():
 
 @pytest.mark.parametrize("method", ["hom", "ga", "rmhc"])
 def test_the_pose_matcher_is_the_core_on_a_pose_problem(method):
-    """The matcher's search is the core's loop and operators, draw for draw: the same
-    pose from the same generator when the core is called directly."""
+    """The matcher's generic search is the core's loop and operators, draw for draw: the
+    same pose from the same generator when the core is called directly (HOM's compiled
+    search, the default, draws in another order: it is tested against this one in
+    distribution, tests/test_online.py)."""
     fld, pts = pose_problem()
     centre = np.array([0.1, -0.08, 0.05])
     ops = PoseSearchConfig()
     s = Search(method, 12, 6, np.array([0.2, 0.2, 0.1]), ops=ops)
-    found = evolve(fld, pts, centre, centre, s, np.random.default_rng(4))
+    found = evolve(fld, pts, centre, centre, s, np.random.default_rng(4), compiled=False)
 
     from evoslam.online.kernels import score_offsets
 
