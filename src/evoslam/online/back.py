@@ -164,10 +164,7 @@ class Back:
             self.search_s += time.perf_counter() - tb
             self.loop_s += time.perf_counter() - ta
         if k % 25 == 0 or (self.dirty and k - self.updated >= UPDATE_GAP):
-            self.graph.update()
-            if self.dirty:
-                self.graph.refresh()
-            self.dirty, self.updated = False, k
+            self._update(self.dirty)
 
     def end(self) -> Outcome:
         """The last closures in, the graph optimised in batch."""
@@ -199,14 +196,19 @@ class Back:
         in its pending factors for the next update (``dirty``)."""
         got, self.pending = self.pending, None
         if got is not None and self._apply(*got):
-            assert self.graph is not None
             if not refresh or self.now - self.updated >= UPDATE_GAP:
-                self.graph.update()
-                if refresh:
-                    self.graph.refresh()
-                self.dirty, self.updated = False, self.now
+                self._update(refresh)
             else:  # in at the next update, at most UPDATE_GAP scans on
                 self.dirty = True
+
+    def _update(self, refresh: bool) -> None:
+        """iSAM2 takes what is pending; ``refresh``: closures were among it, so the nodes'
+        estimates are pulled anew when next asked for."""
+        assert self.graph is not None
+        self.graph.update()
+        if refresh:
+            self.graph.refresh()
+        self.dirty, self.updated = False, self.now
 
     def _prepare(self, k: int) -> LoopJob:
         """The search of node ``k`` against the older submaps near it (their guesses from

@@ -32,16 +32,21 @@ from scipy import ndimage
 
 from evoslam.grid.raycast import line_start, line_step
 from evoslam.limits import check_grid
+from evoslam.online.submap import occupied
 
 Array = NDArray[np.float64]
 TILE = 128  # cells on a tile's side (at 5 cm: 6.4 m)
 CAP = 1.0  # m: distances are exact up to this and held at it beyond
 
 
+def _rim(res: float, cap: float) -> int:
+    """Cells around a tile that its distance transform must see to be exact up to ``cap``."""
+    return math.ceil(cap / res) + 2
+
+
 def tile_cells(res: float, cap: float = CAP) -> int:
     """The side of a tile [cells]: :data:`TILE`, or larger when the cap's rim would not fit."""
-    rim = math.ceil(cap / res) + 2
-    return max(TILE, 1 << math.ceil(math.log2(rim)))
+    return max(TILE, 1 << math.ceil(math.log2(_rim(res, cap))))
 
 
 def tile_bytes(res: float, cap: float = CAP) -> int:
@@ -171,7 +176,7 @@ def walls(
         np.concatenate(hits),
         misses,
     )
-    occ = n * 0.85 > misses * 0.4
+    occ = occupied(n, misses)
     return rows[occ], cols[occ], mean[occ] * res
 
 
@@ -196,7 +201,7 @@ def tiled_field(
         return TiledField(
             np.zeros((0, T, T), np.float32), np.full((1, 1), -1, np.int32), origin, res, cap
         )
-    rim = math.ceil(cap / res) + 2
+    rim = _rim(res, cap)
     R, C = int(rows.max()) // T + 2, int(cols.max()) // T + 2  # a rim of tiles beyond the walls
     by_tile = (rows // T) * C + cols // T
     order = np.argsort(by_tile, kind="stable")
