@@ -26,6 +26,7 @@ NEW_SINCE_SECTIONS = {
     "online.motion.calibrate",
     "online.motion.calibrate_length",
     "online.front.submap",
+    "online.front.doubt",
     "online.loop.drift",
     "online.loop.drift_theta",
     "online.loop.max_window_xy",

@@ -81,6 +81,53 @@ def test_matcher_recovers_a_known_offset():
     assert like > 0.8
 
 
+def test_a_match_far_from_its_prediction_carries_the_difference_in_its_covariance():
+    """A scan that fits 2.7 σ from odometry's prediction (inside the gate, beyond
+    ``front.doubt``) keeps its pose; its edge may be moved back towards the prediction in
+    the measure its submap did not see the scan: the covariance grows by the two poses'
+    spread times the unseen share — by half of it against a submap of half the beams, by
+    next to nothing against one that saw everything (then odometry is what is wrong)."""
+    from evoslam.online.frontend import FrontMatch, match_scan
+    from evoslam.online.quality import mahalanobis2, odometry_cov
+
+    log, truth = loops_world()
+    step = np.array([2.0, 0.0, 0.0])  # odometry's σ: 0.02 m + 10 % of the step
+    odo = odometry_cov(step, OnlineConfig().motion.odom_noise)
+
+    # the submap's frame turned against the scans' (a spread in another frame would show)
+    anchor = truth[0] + np.array([0.0, 0.0, 0.5])
+    across = geometry.transform_points(np.array([0.0, 0.0, -0.5]), np.array([[0.0, 0.6]]))[0]
+
+    def matched(beams: slice, doubt: float) -> tuple[FrontMatch, np.ndarray, np.ndarray]:
+        sm = Submap.start(0, anchor, SubmapConfig(size=40.0, resolution=0.05, field_sigma=0.1))
+        for i in range(0, 10):
+            ends, hit = beam_ends(log, i, 0.1, 30.0)
+            sm.insert(i, truth[i], ends[beams], hit[beams])
+        true_local = sm.to_local(truth[12])
+        pred = true_local + np.array([*across, 0.0])  # across the corridor: the scan says
+        oc = OnlineConfig.model_validate({"front": {"doubt": doubt}})
+        fm = match_scan(
+            sm, scan_points(log, 12, oc), pred, step, "hom", oc, np.random.default_rng(3)
+        )
+        return fm, true_local, pred
+
+    weights = {}
+    for name, beams in (("half", slice(0, 90)), ("all", slice(None))):
+        fm, true_local, pred = matched(beams, 4.0)
+        off, _, _ = matched(beams, 0.0)
+        far, _, _ = matched(beams, 30.0)
+        err = geometry.relative(true_local, fm.local)
+        assert np.hypot(err[0], err[1]) < 0.06 and fm.verdict in ("ok", "degenerate")
+        d = fm.local - pred
+        assert 4.0 < mahalanobis2(d, odo + fm.scan_cov) < OnlineConfig().front.gate
+        np.testing.assert_array_equal(fm.local, off.local)
+        np.testing.assert_array_equal(far.cov, off.cov)  # within doubt: as before
+        extra = fm.cov - off.cov
+        weights[name] = float(d @ extra @ d) / float(d @ d) ** 2
+        np.testing.assert_allclose(extra, weights[name] * np.outer(d, d), atol=1e-12)
+    assert 0.3 < weights["half"] < 0.7 and weights["all"] < 0.05
+
+
 def test_the_compiled_hom_search_finds_what_the_generic_core_finds():
     """The pose search's HOM, compiled, against the evolutionary core's loop running the
     same operators: over 40 predictions off by up to 0.2 m and 0.1 rad, both find the pose

@@ -119,6 +119,11 @@ class FrontConfig(_Model):
     gate: float = Field(default=16.27, gt=0)
     """A match whose squared Mahalanobis distance from the odometry prediction exceeds this
     (χ², 3 dof, 0.999) is doubtful: a wider search without the prior decides."""
+    doubt: float = Field(default=4.0, ge=0)
+    """A match within the gate but farther than this (the same squared distance) from the
+    prediction enters the graph with the difference added to its covariance, in the share
+    of the scan its submap did not see (0: never; only with ``check`` and the match's
+    ``covariance``; at ``gate`` or above: never, such a match is judged instead)."""
     retry_window: float = Field(default=3.0, gt=1)
     """That search's window, in multiples of window."""
     min_margin: float = Field(default=0.05, ge=0)

@@ -9,7 +9,11 @@ judged (:mod:`evoslam.online.quality`):
 
 - it agrees with the odometry prediction within the χ² gate: accepted, its
   covariance fused with odometry's (``degenerate`` when the scan constrains some
-  direction less than odometry does — along a corridor — and counted);
+  direction less than odometry does — along a corridor — and counted); one that lies
+  farther from the prediction than ``front.doubt`` (a door seen through its frame: the
+  scan fits two places and chose one) also carries the difference in its covariance, in
+  the share of the scan the submap did not see (a scan the submap saw all of is not in
+  doubt: odometry is), so that closures later can put the edge back;
 - it disagrees: a wider search without the motion prior decides. If that finds a
   distinct match (a good score, and a clear margin over its runner-up — the best other
   explanation in a direction the scan constrains), the scan is trusted over odometry in
@@ -26,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam.config import OnlineConfig
+from evoslam.geometry import wrap
 from evoslam.online.kernels import observed, score_poses
 from evoslam.online.matcher import Found, Search, match, refine
 from evoslam.online.quality import (
@@ -89,18 +94,22 @@ def match_scan(
     (submap frame) of an odometry ``step``; see the module docstring."""
     odo = odometry_cov(step, oc.motion.odom_noise)
     s = front_search(method, step, oc)
-    local, used, found = _match(sm, pts, pred, s, oc, rng)
+    local, used, found, seen = _match(sm, pts, pred, s, oc, rng)
     evals = found.evaluations
     if not oc.front.check and oc.front.covariance == "constant":
         return FrontMatch(local, odo, "ok", evals)  # nothing would use the judgement
     q = judge(sm.fine, used, local, oc)
-    if not oc.front.check or mahalanobis2(local - pred, odo + q.cov) <= oc.front.gate:
+    d2 = mahalanobis2(local - pred, odo + q.cov)
+    if not oc.front.check or d2 <= oc.front.gate:
         weak = q.degenerate(float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2])))
         verdict = "degenerate" if weak else "ok"
-        return FrontMatch(local, fuse(q.cov, odo), verdict, evals, q.cov)
+        cov = fuse(q.cov, odo)
+        if oc.front.check and 0 < oc.front.doubt < d2:  # either may be right: the graph decides
+            cov = cov + (1.0 - seen) * _spread(local - pred)
+        return FrontMatch(local, cov, verdict, evals, q.cov)
     # odometry and the scan disagree: which one is wrong?
     wide = front_search(method, step, oc, oc.front.retry_window, prior=False)
-    local2, used2, found2 = _match(sm, pts, pred, wide, oc, rng)
+    local2, used2, found2, _ = _match(sm, pts, pred, wide, oc, rng)
     evals += found2.evaluations
     q2 = judge(sm.fine, used2, local2, oc)
     if (
@@ -117,18 +126,28 @@ def match_scan(
 
 def _match(
     sm: Submap, pts: Array, pred: Array, s: Search, oc: OnlineConfig, rng: np.random.Generator
-) -> tuple[Array, Array, Found]:
+) -> tuple[Array, Array, Found, float]:
     """Search and refine; then refine again on the points in the submap's known area.
-    Returns the pose, the points it rests on, and the search's result."""
+    Returns the pose, the points it rests on, the search's result and the share of the
+    points in the known area."""
     local, _, found = match(sm.fine, pts, pred, pred, s, rng, oc.match.refine_iterations)
     used = pts
-    if oc.front.observed:
-        f = sm.fine
-        keep = observed(sm.hits, sm.misses, f.origin, f.res, local, pts, 1)
-        if 8 <= int(keep.sum()) < len(pts):
-            used = np.ascontiguousarray(pts[keep])
-            local, _ = refine([f], used, local, pred, s.w_xy, s.w_th, oc.match.refine_iterations)
-    return local, used, found
+    f = sm.fine
+    keep = observed(sm.hits, sm.misses, f.origin, f.res, local, pts, 1)
+    seen = int(keep.sum())
+    if oc.front.observed and 8 <= seen < len(pts):
+        used = np.ascontiguousarray(pts[keep])
+        local, _ = refine([f], used, local, pred, s.w_xy, s.w_th, oc.match.refine_iterations)
+    return local, used, found, seen / max(len(pts), 1)
+
+
+def _spread(delta: Array) -> Array:
+    """The spread of two poses ``delta`` (match − prediction) apart: added to an edge's
+    covariance (weighted by the share of the scan its submap did not see: what the match
+    may have fitted to the wrong place), it lets the graph move the edge between them."""
+    d = np.array(delta, dtype=np.float64)
+    d[2] = wrap(d[2])
+    return np.outer(d, d)
 
 
 def _score(sm: Submap, pts: Array, pose: Array) -> float:
