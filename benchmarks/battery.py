@@ -199,7 +199,15 @@ def main() -> None:
         return
     if not ok:
         raise SystemExit("every run failed: nothing written")
-    write_page(ok, folder, args.seeds, args.config, args.broken, shared=args.battery is None)
+    write_page(
+        ok,
+        folder,
+        args.seeds,
+        args.config,
+        args.broken,
+        shared=args.battery is None,
+        jobs=args.jobs,
+    )
 
 
 def write_page(
@@ -209,6 +217,7 @@ def write_page(
     config: Path | None,
     broken: float,
     shared: bool,
+    jobs: int = 1,
 ) -> None:
     """docs/results/battery/: README.md (the table), results.csv and overview.png (every
     building's map, seed 1; each run's own map.png stays in its results folder)."""
@@ -229,8 +238,10 @@ def write_page(
         + ("" if shared else f"(the realisation in {folder.name}) ")
         + "(real scans of nine public buildings, simulated odometry, reference poses from "
         "GMapping's correction; docs/decisions.md says which buildings chose settings and "
-        f"which judged them), run seeds 1-{seeds}, one command at a time on a 2-core "
-        "machine. ATE: SE(2) alignment onto the reference, RMSE of positions; the "
+        f"which judged them), run seeds 1-{seeds}, "
+        + ("one command" if jobs == 1 else f"{jobs} commands")
+        + " at a time on a 2-core machine (quiet timings: [speed](../real/speed.md)). "
+        "ATE: SE(2) alignment onto the reference, RMSE of positions; the "
         "reference is good to a few centimetres, so below about 0.05 m the figures do not "
         "rank. The verdict is the run's own (metrics.json `health`, computed without the "
         f"reference); a run above {broken} m is broken, and the verdict is right when it "

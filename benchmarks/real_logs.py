@@ -222,8 +222,14 @@ def main() -> None:
         f"seeds 1-{args.seeds}. Wall time is the whole command (reading, SLAM, map, writing) "
         "on a shared 2-core machine; peak memory is the process's maximum resident set. "
         "Published: Cartographer from Hess et al. 2016 (Table II), the others from "
-        "Kümmerle et al. 2009. Settings were chosen on MIT CSAIL and ACES; Intel was only "
-        "judged.\n\n" + text + fault_text + "\n\n" + "\n".join(pics) + "\n"
+        "Kümmerle et al. 2009. Settings were chosen on MIT CSAIL and ACES; Intel was "
+        "judged, except the form of one setting (`online.front.doubt`: docs/decisions.md, "
+        '"Generalisation"). Quiet, repeated timings: [speed](speed.md).\n\n'
+        + text
+        + fault_text
+        + "\n\n"
+        + "\n".join(pics)
+        + "\n"
     )
 
 
