@@ -206,3 +206,37 @@ def test_a_closure_the_graph_leaves_out_is_not_counted_linked_or_replayed():
     assert back._enter(good) == 1
     assert back.stats["loops_accepted"] == 1 and len(back.closures) == 1
     assert back.reach.links[(0, 2)] == 7.0
+
+
+def _room_scan(x: float) -> np.ndarray:
+    """The returns (robot frame, by bearing) of a robot at (x, 0) facing +x in a room
+    whose walls are x = 10 and y = ±2: 181 beams over the half plane ahead."""
+    a = np.linspace(-np.pi / 2, np.pi / 2, 181)
+    c, s = np.cos(a), np.sin(a)
+    with np.errstate(divide="ignore"):
+        t = np.minimum(
+            np.where(c > 1e-9, (10.0 - x) / c, np.inf), np.where(s != 0, 2.0 / np.abs(s), np.inf)
+        )
+    return np.stack([t * c, t * s], axis=1)
+
+
+def test_scan_to_scan_edges_take_a_stretch_out_of_the_front_end_steps():
+    """The front-end's steps 5 % too long (as a submap match makes them where the scan sees
+    what the submap did not): with the scan-to-scan ICP edges the graph's steps follow the
+    scans (the true 0.2 m), without them the front-end; never with the odometry method."""
+    from evoslam.config import RunConfig
+    from evoslam.online.back import Back, Step
+
+    steps = {}
+    for name, icp, method in (("on", 5.0, "hom"), ("off", 0.0, "hom"), ("odo", 5.0, "odometry")):
+        cfg = RunConfig.model_validate({"method": method, "online": {"backend": {"scan_icp": icp}}})
+        back = Back(cfg)
+        for k in range(31):
+            pose = np.array([0.2 * k * 1.05, 0.0, 0.0])
+            cov = np.diag([0.01, 0.01, 0.005]) ** 2 if k else None
+            back.step(Step(k, pose, cov, _room_scan(0.2 * k), k % 20 == 0))
+        out = back.end()
+        steps[name] = np.diff(out.nodes[:, 0])
+        assert out.stats["scan_edges"] == (30 if name == "on" else 0)
+    assert abs(steps["on"].mean() - 0.2) < 0.003  # most of the 0.01 m stretch gone
+    assert abs(steps["off"].mean() - 0.21) < 1e-6 and abs(steps["odo"].mean() - 0.21) < 1e-6

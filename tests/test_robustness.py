@@ -236,7 +236,7 @@ def test_marginals_of_unsolved_nodes_follow_the_edges():
 
 
 def test_point_to_line_icp_recovers_a_known_motion():
-    from evoslam.online.smooth import _order, pl_icp
+    from evoslam.online.smooth import by_bearing, pl_icp
 
     sim = world("room")
     i = 100
@@ -246,7 +246,7 @@ def test_point_to_line_icp_recovers_a_known_motion():
     ]
     pts = [p[np.isfinite(p).all(1) & (np.hypot(*p.T) < 9.9)] for p in pts]
     truth = geometry.relative(sim.truth[i], sim.truth[i + 2])
-    ref, th = _order(pts[0], np.zeros(3))
+    ref, th = by_bearing(pts[0], np.zeros(3))
     init = truth + np.array([0.05, -0.04, 0.03])
     pose, _, _, m = pl_icp(
         ref, th, np.zeros(3), np.ascontiguousarray(pts[1]), init, 15, 0.3, 0.1, 0.5, 6, 0.03

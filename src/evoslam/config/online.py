@@ -242,6 +242,11 @@ class BackendConfig(_Model):
     """Front-end edges' noise [m] ..."""
     odom_sigma_theta: float = Field(default=0.01, gt=0)
     """... and [rad]."""
+    scan_icp: float = Field(default=0.0, ge=0)
+    """Each node also measured against the one before by point-to-line ICP of their scans,
+    an edge beside the front-end's whose covariance is this κ times ICP's own (0: no such
+    edges, the default: at 5 it takes the interlaced laser's stretch out, and costs the
+    infinite corridor and ACES' battery realisations; docs/decisions.md)."""
     robust: Literal["huber", "cauchy"] = "huber"
     robust_k: float = Field(default=1.0, gt=0)
     """Robust kernel width, in units of the loop edge's sigma."""

@@ -40,6 +40,7 @@ from evoslam.online.loops import (
 )
 from evoslam.online.motion import thin
 from evoslam.online.reach import Reach
+from evoslam.online.smooth import by_bearing, icp_edge
 from evoslam.online.store import SubmapStore
 from evoslam.online.submap import Submap
 from evoslam.online.verify import Gate, LoopEdge
@@ -59,7 +60,12 @@ LOOP_STATS = (
     "loops_inconsistent",
     "loops_by_consensus",
     "loops_ambiguous",
+    "scan_edges",
 )
+ORIGIN = np.zeros(3)
+SCAN_SIGMA = 0.01  # the scan-to-scan edges' least residual σ [m] (as the final smoothing's)
+SCAN_FLOOR = np.array([0.002, 0.002, 0.001])  # ... their least σ (m, m, rad) ...
+SCAN_JUMP = (0.1, 0.05)  # ... and how far (m, rad) ICP may move from the front-end's step
 
 
 @dataclass
@@ -146,6 +152,8 @@ class Back:
         else:
             rel = geometry.relative(self.front[-2], s.pose)
             self.graph.add_node(rel, geometry.compose(self.graph.pose(k - 1), rel), s.cov)
+            if oc.backend.scan_icp > 0 and self.method != "odometry" and len(self.pts) >= 2:
+                self._scan_edge(k, rel, self.pts[-2], s.pts)
         if s.started:
             self.submaps.append(None)
             self.reach.add_submap(k)
@@ -165,6 +173,28 @@ class Back:
             self.loop_s += time.perf_counter() - ta
         if k % 25 == 0 or (self.dirty and k - self.updated >= UPDATE_GAP):
             self._update(self.dirty)
+
+    def _scan_edge(self, k: int, rel: Array, prev: Array, pts: Array) -> None:
+        """Node k measured against node k−1 by point-to-line ICP of their scans, from the
+        front-end's step ``rel``, as an edge beside the front-end's: the step a submap match
+        makes comes out long where the scan sees what the submap did not (an interlaced
+        laser: 1.3 %, and the loops closed around a map scaled so), the step between two
+        scans does not. Bearings about the robot's origin (the laser's pose is not known
+        here; it only orders the returns for the correspondence search)."""
+        assert self.graph is not None
+        e = icp_edge(
+            by_bearing(prev, ORIGIN),
+            pts,
+            ORIGIN,
+            rel,
+            self.oc.backend.scan_icp,
+            SCAN_SIGMA,
+            SCAN_FLOOR,
+            SCAN_JUMP,
+        )
+        if e is not None:
+            self.stats["scan_edges"] += 1
+            self.graph.add_scan(k - 1, k, *e)
 
     def end(self) -> Outcome:
         """The last closures in, the graph optimised in batch."""

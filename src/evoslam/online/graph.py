@@ -69,7 +69,7 @@ def gaussian(cov: Array) -> gtsam.noiseModel.Base:
 class _Factor:
     """One factor of the graph as entered, so that the graph can be rebuilt without it."""
 
-    kind: str  # "prior", "edge" (front-end) or "loop"
+    kind: str  # "prior", "edge" (front-end), "scan" (scan to scan) or "loop"
     factor: gtsam.NonlinearFactor
     i: int = 0
     j: int = 0
@@ -180,6 +180,21 @@ class PoseGraph:
         self.loops += 1
         return True
 
+    def add_scan(self, i: int, j: int, relative: Array, cov: Array) -> bool:
+        """A scan-to-scan edge beside the front-end's (pose of node j in node i's frame,
+        ``cov`` in node j's frame), with the robust kernel; not a loop closure, but left
+        out with them when the graph falls back to the front-end's chain. Returns whether
+        it went in (a pose or covariance that is not finite: left out, recorded)."""
+        safe = checked_cov(cov)
+        if not checked_motion(relative) or not 0 <= i < self.n or not 0 <= j < self.n:
+            safe = None
+        if safe is None:
+            self.recoveries.append(f"scan edge {i}-{j}: not a measurement, left out")
+            return False
+        noise = robust_noise(np.zeros(3), self.robust, self.robust_k, safe)
+        self._add(_Factor("scan", gtsam.BetweenFactorPose2(i, j, _pose(relative), noise), i, j))
+        return True
+
     def consistency(self, i: int, j: int, relative: Array, cov: Array) -> float:
         """Squared Mahalanobis distance of a loop measurement (pose of node j in node i's
         frame, covariance ``cov`` in node j's frame) from the graph's current estimate of
@@ -241,7 +256,7 @@ class PoseGraph:
             ("front-end edges at the odometry noise", set(new_loops), True),
             (
                 "loop closures left out, the front-end's chain alone",
-                {n for n, f in enumerate(self.factors) if f.kind == "loop"},
+                {n for n, f in enumerate(self.factors) if f.kind in ("loop", "scan")},
                 True,
             ),
         ]

@@ -119,11 +119,40 @@ def pl_icp(ref, bearings, lp, pts, init, iterations, d_max, d_min, gap, window, 
     return pose, H, r2, m
 
 
-def _order(points: Array, lp: Array) -> tuple[Array, Array]:
+def by_bearing(points: Array, lp: Array) -> tuple[Array, Array]:
     """A scan's returns sorted by bearing from the laser, and the bearings."""
     th = geometry.wrap(np.arctan2(points[:, 1] - lp[1], points[:, 0] - lp[0]) - lp[2])
     o = np.argsort(th, kind="stable")
     return np.ascontiguousarray(points[o]), np.ascontiguousarray(th[o])
+
+
+def icp_edge(
+    ref: tuple[Array, Array],
+    points: Array,
+    lp: Array,
+    init: Array,
+    kappa: float,
+    sigma: float,
+    floor: Array,
+    max_jump: tuple[float, float],
+) -> tuple[Array, Array] | None:
+    """Point-to-line ICP of ``points`` against ``ref`` (:func:`by_bearing` of the reference
+    scan) from ``init`` (the pose of the scan in the reference's frame): the pose and its
+    covariance in the scan's frame, or None when there are too few returns or
+    correspondences, or the result moved beyond ``max_jump`` (m, rad) from ``init``."""
+    if len(points) < 6 or len(ref[0]) < 6:
+        return None
+    pose, H, r2, m = pl_icp(
+        ref[0], ref[1], lp, np.ascontiguousarray(points), init, 15, 0.3, 0.1, 0.5, 6, 0.03
+    )
+    if m < 20:
+        return None
+    d = pose - init
+    d[2] = math.remainder(d[2], 2 * math.pi)
+    if math.hypot(d[0], d[1]) > max_jump[0] or abs(d[2]) > max_jump[1]:
+        return None
+    cov, _ = covariance(H, r2, m, sigma, kappa, floor)
+    return pose, to_local(cov, float(pose[2]))
 
 
 def icp_edges(
@@ -161,21 +190,11 @@ def _icp_edges(
     last, ref = -1, (np.zeros((0, 2)), np.zeros(0))
     for a, b in pairs:
         if a != last:
-            last, ref = a, _order(points[a], lp)
-        if len(points[b]) < 6 or len(ref[0]) < 6:
-            continue
+            last, ref = a, by_bearing(points[a], lp)
         init = geometry.relative(poses[a], poses[b])
-        pose, H, r2, m = pl_icp(
-            ref[0], ref[1], lp, np.ascontiguousarray(points[b]), init, 15, 0.3, 0.1, 0.5, 6, 0.03
-        )
-        if m < 20:
-            continue
-        d = pose - init
-        d[2] = math.remainder(d[2], 2 * math.pi)
-        if math.hypot(d[0], d[1]) > max_jump[0] or abs(d[2]) > max_jump[1]:
-            continue
-        cov, _ = covariance(H, r2, m, sigma, kappa, floor)
-        edges.append((int(a), int(b), pose, to_local(cov, float(pose[2]))))
+        e = icp_edge(ref, points[b], lp, init, kappa, sigma, floor, max_jump)
+        if e is not None:
+            edges.append((int(a), int(b), *e))
     return edges
 
 
