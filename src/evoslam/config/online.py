@@ -246,7 +246,8 @@ class BackendConfig(_Model):
     """Each node also measured against the one before by point-to-line ICP of their scans,
     an edge beside the front-end's whose covariance is this κ times ICP's own (0: no such
     edges, the default: at 5 it takes the interlaced laser's stretch out, and costs the
-    infinite corridor and ACES' battery realisations; docs/decisions.md)."""
+    infinite corridor and ACES' battery realisations; docs/decisions.md). Never with the
+    odometry method."""
     robust: Literal["huber", "cauchy"] = "huber"
     robust_k: float = Field(default=1.0, gt=0)
     """Robust kernel width, in units of the loop edge's sigma."""

@@ -192,9 +192,8 @@ class Back:
             SCAN_FLOOR,
             SCAN_JUMP,
         )
-        if e is not None:
+        if e is not None and self.graph.add_scan(k - 1, k, *e):
             self.stats["scan_edges"] += 1
-            self.graph.add_scan(k - 1, k, *e)
 
     def end(self) -> Outcome:
         """The last closures in, the graph optimised in batch."""

@@ -186,7 +186,7 @@ class PoseGraph:
         out with them when the graph falls back to the front-end's chain. Returns whether
         it went in (a pose or covariance that is not finite: left out, recorded)."""
         safe = checked_cov(cov)
-        if not checked_motion(relative) or not 0 <= i < self.n or not 0 <= j < self.n:
+        if not checked_motion(relative) or not (0 <= i < self.n and 0 <= j < self.n and i != j):
             safe = None
         if safe is None:
             self.recoveries.append(f"scan edge {i}-{j}: not a measurement, left out")
@@ -255,7 +255,7 @@ class PoseGraph:
             (f"{len(new_loops)} new loop closures left out", set(new_loops), False),
             ("front-end edges at the odometry noise", set(new_loops), True),
             (
-                "loop closures left out, the front-end's chain alone",
+                "loop closures and scan edges left out, the front-end's chain alone",
                 {n for n, f in enumerate(self.factors) if f.kind in ("loop", "scan")},
                 True,
             ),
