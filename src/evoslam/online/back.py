@@ -40,7 +40,7 @@ from evoslam.online.loops import (
 )
 from evoslam.online.motion import thin
 from evoslam.online.reach import Reach
-from evoslam.online.smooth import by_bearing, icp_edge
+from evoslam.online.smooth import ICP_FLOOR, ICP_JUMP, ICP_SIGMA, by_bearing, icp_edge
 from evoslam.online.store import SubmapStore
 from evoslam.online.submap import Submap
 from evoslam.online.verify import Gate, LoopEdge
@@ -63,9 +63,6 @@ LOOP_STATS = (
     "scan_edges",
 )
 ORIGIN = np.zeros(3)
-SCAN_SIGMA = 0.01  # the scan-to-scan edges' least residual σ [m] (as the final smoothing's)
-SCAN_FLOOR = np.array([0.002, 0.002, 0.001])  # ... their least σ (m, m, rad) ...
-SCAN_JUMP = (0.1, 0.05)  # ... and how far (m, rad) ICP may move from the front-end's step
 
 
 @dataclass
@@ -188,9 +185,9 @@ class Back:
             ORIGIN,
             rel,
             self.oc.backend.scan_icp,
-            SCAN_SIGMA,
-            SCAN_FLOOR,
-            SCAN_JUMP,
+            ICP_SIGMA,
+            ICP_FLOOR,
+            ICP_JUMP,
         )
         if e is not None and self.graph.add_scan(k - 1, k, *e):
             self.stats["scan_edges"] += 1

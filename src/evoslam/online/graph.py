@@ -166,17 +166,8 @@ class PoseGraph:
         node j's frame, else the constant loop noise), with the robust kernel. Returns
         whether it went in: a loop that is not a measurement (a pose or covariance that is
         not finite, a node the graph does not have) is left out and recorded."""
-        safe = None if cov is None else checked_cov(cov)
-        ok = checked_motion(relative) and 0 <= i < self.n and 0 <= j < self.n and i != j
-        if not ok or (cov is not None and safe is None):
-            self.recoveries.append(f"loop {i}-{j}: not a measurement, left out")
+        if not self._between("loop", i, j, relative, cov):
             return False
-        noise = (
-            self.loop_noise
-            if safe is None
-            else robust_noise(np.zeros(3), self.robust, self.robust_k, safe)
-        )
-        self._add(_Factor("loop", gtsam.BetweenFactorPose2(i, j, _pose(relative), noise), i, j))
         self.loops += 1
         return True
 
@@ -184,15 +175,24 @@ class PoseGraph:
         """A scan-to-scan edge beside the front-end's (pose of node j in node i's frame,
         ``cov`` in node j's frame), with the robust kernel; not a loop closure, but left
         out with them when the graph falls back to the front-end's chain. Returns whether
-        it went in (a pose or covariance that is not finite: left out, recorded)."""
-        safe = checked_cov(cov)
-        if not checked_motion(relative) or not (0 <= i < self.n and 0 <= j < self.n and i != j):
-            safe = None
-        if safe is None:
-            self.recoveries.append(f"scan edge {i}-{j}: not a measurement, left out")
+        it went in (as :meth:`add_loop`)."""
+        return self._between("scan", i, j, relative, cov)
+
+    def _between(self, kind: str, i: int, j: int, relative: Array, cov: Array | None) -> bool:
+        """A robust between-factor of ``kind`` ("loop" or "scan") from node i to node j, or,
+        when it is not a measurement, a recorded refusal."""
+        safe = None if cov is None else checked_cov(cov)
+        ok = checked_motion(relative) and 0 <= i < self.n and 0 <= j < self.n and i != j
+        if not ok or (cov is not None and safe is None):
+            what = "loop" if kind == "loop" else "scan edge"
+            self.recoveries.append(f"{what} {i}-{j}: not a measurement, left out")
             return False
-        noise = robust_noise(np.zeros(3), self.robust, self.robust_k, safe)
-        self._add(_Factor("scan", gtsam.BetweenFactorPose2(i, j, _pose(relative), noise), i, j))
+        noise = (
+            self.loop_noise
+            if safe is None
+            else robust_noise(np.zeros(3), self.robust, self.robust_k, safe)
+        )
+        self._add(_Factor(kind, gtsam.BetweenFactorPose2(i, j, _pose(relative), noise), i, j))
         return True
 
     def consistency(self, i: int, j: int, relative: Array, cov: Array) -> float:

@@ -28,6 +28,9 @@ from evoslam.online.quality import covariance, to_local
 
 Array = NDArray[np.float64]
 MIN_CHUNK = 400  # scan pairs a thread takes at least
+ICP_SIGMA = 0.01  # an ICP edge's least residual σ [m] ...
+ICP_FLOOR = np.array([0.002, 0.002, 0.001])  # ... its least σ (m, m, rad) ...
+ICP_JUMP = (0.1, 0.05)  # ... and how far (m, rad) it may move from where it started
 
 
 @numba.njit(cache=True, nogil=True)
@@ -207,9 +210,9 @@ def smooth(
     prior_sigmas: Array,
     gaps: tuple[int, ...] = (1, 2),
     kappa: float = 30.0,
-    sigma: float = 0.01,
+    sigma: float = ICP_SIGMA,
     floor: Array | None = None,
-    max_jump: tuple[float, float] = (0.1, 0.05),
+    max_jump: tuple[float, float] = ICP_JUMP,
 ) -> tuple[Array, int]:
     """``poses`` (N, 3) of every scan with the scans ``index`` smoothed (see the module
     docstring); ``points``: each scan's returns in the robot frame. The ICP runs from, and
@@ -217,7 +220,7 @@ def smooth(
     smooth along the scans: a scan the map-matching displaced does not drag its ICP along;
     robust priors at ``poses``, so that such a scan's prior would give way, were tried and
     cost more than they gained). Returns the poses and the number of ICP edges used."""
-    floor = np.array([0.002, 0.002, 0.001]) if floor is None else floor
+    floor = ICP_FLOOR if floor is None else floor
     seq = [
         (int(index[p]), int(index[p + g]))
         for p in range(len(index))
