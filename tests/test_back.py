@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+import pytest
 
 from evoslam.config import OnlineConfig
 from evoslam.online.graph import MAX_VAR, MIN_VAR, PoseGraph, _Factor, checked_cov
@@ -240,3 +241,53 @@ def test_scan_to_scan_edges_take_a_stretch_out_of_the_front_end_steps():
         assert out.stats["scan_edges"] == (30 if name == "on" else 0)
     assert abs(steps["on"].mean() - 0.2) < 0.003  # most of the 0.01 m stretch gone
     assert abs(steps["off"].mean() - 0.21) < 1e-6 and abs(steps["odo"].mean() - 0.21) < 1e-6
+
+
+def test_free_heading_keeps_the_translation_and_frees_the_turn():
+    from evoslam.online.quality import free_heading
+
+    a = np.array([[4.0, 1.0, 0.5], [1.0, 3.0, -0.2], [0.5, -0.2, 2.0]]) * 1e-4
+    f = free_heading(a, 0.7)
+    np.testing.assert_array_equal(f[:2, :2], a[:2, :2])
+    assert (f[2, :2] == 0).all() and (f[:2, 2] == 0).all() and f[2, 2] == pytest.approx(0.49)
+    assert a[2, 2] == 2e-4  # the input is left alone
+
+
+def test_scan_edges_leave_the_heading_to_the_front_end():
+    """The scans say the robot drives straight; the front-end says it turns 0.002 rad a
+    step (as a submap bounds it). The scan edge measures the step's translation only, so
+    the graph's headings are the front-end's."""
+    from evoslam.config import RunConfig
+    from evoslam.online.back import Back, Step
+
+    cfg = RunConfig.model_validate({"online": {"backend": {"scan_icp": 5.0}}})
+    back = Back(cfg)
+    for k in range(31):
+        pose = np.array([0.2 * k, 0.0, 0.002 * k])
+        cov = np.diag([0.01, 0.01, 0.005]) ** 2 if k else None
+        back.step(Step(k, pose, cov, _room_scan(0.2 * k), k % 20 == 0))
+    out = back.end()
+    assert out.stats["scan_edges"] == 30
+    np.testing.assert_allclose(np.diff(out.nodes[:, 2]), 0.002, atol=2e-5)
+
+
+def test_scan_edges_auto_turn_on_for_a_laser_whose_beams_move():
+    """ "auto" (the default): the scan edges' κ for an interlaced laser, none for one whose
+    beams stay put; a number is kept."""
+    from evoslam.config import RunConfig
+    from evoslam.online.back import SCAN_KAPPA, resolve_scan_edges
+    from evoslam.sim import SimConfig, load_world, simulate
+
+    plain = simulate(load_world("room"), SimConfig(), 1).log.subset(np.arange(20))
+    inter = simulate(load_world("room"), SimConfig(interlace=4), 1).log.subset(np.arange(20))
+    auto = RunConfig()
+    assert auto.online.backend.scan_icp == "auto"
+    assert resolve_scan_edges(auto, inter).online.backend.scan_icp == SCAN_KAPPA > 0
+    assert resolve_scan_edges(auto, plain).online.backend.scan_icp == 0.0
+    fixed = RunConfig.model_validate({"online": {"backend": {"scan_icp": 2.0}}})
+    assert resolve_scan_edges(fixed, plain).online.backend.scan_icp == 2.0
+    on = resolve_scan_edges(auto, inter).model_dump()
+    off = auto.model_dump()
+    assert on["online"]["backend"].pop("scan_icp") == SCAN_KAPPA
+    off["online"]["backend"].pop("scan_icp")
+    assert on == off  # nothing else changed

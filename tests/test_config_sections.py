@@ -185,3 +185,37 @@ def test_the_path_methods_share_the_chromosome_and_the_budget():
     )
     assert cfg.chromosome.segment_length == 1.0 and cfg.evaluations() == 300
     assert RunConfig(pipeline="path", method="ga").evaluations() == 40 + 80 * 39  # nominal
+
+
+def test_a_former_default_in_an_unread_section_is_not_a_setting_given():
+    """A results folder of an earlier version holds ``online.backend.scan_icp = 0.0``, the
+    default then; a path run that does not read it takes that file as it is, and still
+    refuses a value that was never the default."""
+    from evoslam.config.run import unused_settings
+
+    cfg = RunConfig.model_validate({"pipeline": "path", "method": "odometry"})
+    assert unused_settings(cfg, {"online": {"backend": {"scan_icp": 0.0}}}) == []
+    assert unused_settings(cfg, {"online": {"backend": {"scan_icp": "auto"}}}) == []
+    assert unused_settings(cfg, {"online": {"backend": {"scan_icp": 3.0}}}) == [
+        "online.backend.scan_icp"
+    ]
+
+
+@pytest.mark.parametrize(
+    "value, needle",
+    [
+        (-1, 'neither a number ≥ 0 nor "auto"'),
+        (float("nan"), 'neither a number ≥ 0 nor "auto"'),
+        ([1, 2], 'neither a number ≥ 0 nor "auto"'),
+        ("x", "'x' is not a number or 'auto'"),
+        (True, "true is not a number or 'auto'"),
+    ],
+)
+def test_the_scan_edges_kappa_is_a_number_or_auto(value, needle):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match=needle):
+        RunConfig.model_validate({"online": {"backend": {"scan_icp": value}}})
+    for ok, kappa in (("auto", "auto"), (0, 0.0), ("3", 3.0), (2.5, 2.5)):
+        cfg = RunConfig.model_validate({"online": {"backend": {"scan_icp": ok}}})
+        assert cfg.online.backend.scan_icp == kappa

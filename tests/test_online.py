@@ -332,5 +332,6 @@ def test_same_result_from_carmen_and_a_converted_bag(cli, tmp_path):
     assert abs(hom[0] - hom[1]) < 0.25 * min(hom) + 0.005  # ... equally well
     m = json.loads((tmp_path / "A-hom" / "metrics.json").read_text())
     assert m["pipeline"] == "online" and m["method"] == "hom" and m["processed_scans"] > 0
+    assert m["scan_edges"] == 0  # "auto": none for a laser whose beams stay put
     used = tomllib.loads((tmp_path / "A-hom" / "config.toml").read_text())
     assert used["online"]["final"]["rounds"] == 0  # the settings file took effect

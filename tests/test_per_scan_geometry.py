@@ -108,6 +108,7 @@ def test_interlaced_carmen_log_is_read_with_each_lines_angles(tmp_path, cli, kin
     p.write_text(interlaced_text(kind=kind))
     log = read_carmen(p)
     assert log.per_scan_geometry and log.angles.shape == log.ranges.shape == (8, 181)
+    assert log.varying_beams
     assert list(log.beam_counts()) == INTERLACED_COUNTS * 2
     np.testing.assert_allclose(np.degrees(log.angles[:, 0]), INTERLACED_STARTS * 2, atol=1e-4)
     np.testing.assert_allclose(np.diff(log.angles[1, :180]), math.radians(1.0), atol=1e-6)
@@ -137,6 +138,7 @@ def test_lines_that_agree_keep_shared_angles(tmp_path):
     p.write_text("".join(interlaced_text(8).splitlines(keepends=True)[::4]))  # phase 0 only
     log = read_carmen(p)
     assert not log.per_scan_geometry and log.angles.shape == (181,)
+    assert not log.varying_beams
     assert not any("per-scan" in n for n in log.notes)
 
 
@@ -171,6 +173,26 @@ def test_max_range_inference_ignores_nan():
 
 
 # --- the Log model ------------------------------------------------------------------------------
+
+
+def test_varying_beams_is_about_the_angles_not_the_counts():
+    """A table whose scans start at one angle and differ only in how many readings they
+    have is not an interlaced laser; one whose start angles differ is."""
+    log = per_scan_log(12)
+    assert log.varying_beams
+    a = np.radians(-90.0) + np.arange(181) * np.radians(1.0)
+    scans = [
+        Scan(0.5 * j, np.full(181 - j % 2, 2.0), a[: 181 - j % 2], np.zeros(3), 30.0)
+        for j in range(6)
+    ]
+    counts = Log.from_scans(scans)
+    assert counts.per_scan_geometry and not counts.varying_beams
+    assert not Log.from_scans(scans[:1]).varying_beams
+    # one start angle, another resolution: the beams move all the same
+    finer = Scan(
+        3.0, np.full(181, 2.0), np.radians(-90.0) + np.arange(181) * 0.017, np.zeros(3), 30.0
+    )
+    assert Log.from_scans([*scans, finer]).varying_beams
 
 
 def test_log_model_per_scan_table():
@@ -341,6 +363,7 @@ def test_online_run_maps_an_interlaced_log(cli, interlaced_sim, sim_folder, tmp_
     est = read_tum(out / "trajectory.tum")
     assert len(est) == len(log)
     assert m["truth"]["ate_rmse"] < 0.05  # measured 0.016
+    assert m["scan_edges"] > 0  # "auto": on for a laser whose beams move
     assert m["truth"]["ate_rmse"] < 0.5 * m["truth_odometry"]["ate_rmse"]
     right = phase_heading_spread(est.poses, truth)
     # the same ranges with the first scan's angles forced on every scan: each phase's scans

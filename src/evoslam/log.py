@@ -154,6 +154,21 @@ class Log:
         """Whether each scan has its own row of beam angles."""
         return self.angles.ndim == 2
 
+    @property
+    def varying_beams(self) -> bool:
+        """Whether the beams' angles change from scan to scan (a laser in interlaced mode),
+        not only their count: a beam of some scan off the same beam of the first scan with
+        readings (NaN padding ignored)."""
+        if self.angles.ndim == 1:
+            return False
+        some = np.isfinite(self.angles).any(axis=1)
+        if some.sum() < 2:
+            return False
+        rows = self.angles[some]
+        with np.errstate(invalid="ignore"):
+            off = np.abs(rows[1:] - rows[0])
+        return bool(np.any(off[np.isfinite(off)] > 1e-9))
+
     def scan_angles(self, i: int) -> Array:
         """Beam angles (B,) of scan ``i`` (NaN-padded when it has fewer readings)."""
         return self.angles[i] if self.angles.ndim == 2 else self.angles

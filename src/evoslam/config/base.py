@@ -32,6 +32,16 @@ def _number_kinds(annotation: Any) -> set[type]:
     return out
 
 
+def _words(annotation: Any) -> set[Any]:
+    """The literal values (e.g. "auto") a number setting's annotation also admits."""
+    if typing.get_origin(annotation) is Literal:
+        return set(typing.get_args(annotation))
+    out: set[Any] = set()
+    for arg in typing.get_args(annotation):
+        out |= _words(arg)
+    return out
+
+
 class _Model(BaseModel):
     # no setting is infinite or NaN: a limit that is never reached is not a setting, and
     # config.toml (TOML has no inf in every reader) must hold every setting of a run
@@ -54,11 +64,15 @@ class _Model(BaseModel):
             if not kinds:
                 continue
             for v in value if isinstance(value, list | tuple) else [value]:
+                words = _words(f.annotation)
+                also = "".join(f" or {w!r}" for w in sorted(words, key=str))
                 if isinstance(v, bool):
-                    raise ValueError(f"{key}: {str(v).lower()} is not a number")
+                    raise ValueError(f"{key}: {str(v).lower()} is not a number{also}")
+                if isinstance(v, str) and v in words:
+                    continue
                 if isinstance(v, str):  # e.g. from --set: only what a log would write
                     if not is_number(v.strip()):
-                        raise ValueError(f"{key}: {v!r} is not a number")
+                        raise ValueError(f"{key}: {v!r} is not a number{also}")
                     v = float(v)
                 if not isinstance(v, int | float):
                     continue

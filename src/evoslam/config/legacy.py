@@ -141,6 +141,11 @@ LEGACY_NAME: dict[str, str] = {new: old for old, new in RENAMED.items()}
 they had under it)."""
 
 
+FORMER_DEFAULTS: dict[str, tuple[Any, ...]] = {"online.backend.scan_icp": (0.0,)}
+"""Settings whose default changed: dotted key → the defaults earlier versions wrote. A
+results folder's own config.toml holds them where its run did not read the setting."""
+
+
 def migrate(data: dict[str, Any], where: str = "") -> tuple[dict[str, Any], list[str]]:
     """``data`` (a whole run's settings as nested tables) with every old key of
     :data:`RENAMED` moved to its new place, and the old keys it found. A key given under

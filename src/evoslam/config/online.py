@@ -3,11 +3,13 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+import math
+from typing import Annotated, Any, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from evoslam.config.base import _Model
+from evoslam.io.files import is_number
 
 
 class PoseSearchConfig(_Model):
@@ -242,15 +244,28 @@ class BackendConfig(_Model):
     """Front-end edges' noise [m] ..."""
     odom_sigma_theta: float = Field(default=0.01, gt=0)
     """... and [rad]."""
-    scan_icp: float = Field(default=0.0, ge=0)
+    scan_icp: Annotated[float, Field(ge=0)] | Literal["auto"] = "auto"
     """Each node also measured against the one before by point-to-line ICP of their scans,
-    an edge beside the front-end's whose covariance is this κ times ICP's own (0: no such
-    edges, the default: at 5 it takes the interlaced laser's stretch out, and costs the
-    infinite corridor and ACES' battery realisations; docs/decisions.md). Never with the
-    odometry method."""
+    an edge beside the front-end's for the step's translation, its covariance this κ times
+    ICP's own; 0: no such edges. "auto" (the default): κ 5 for a laser whose beams change
+    from scan to scan (interlaced: the front-end alone maps its steps long), none for
+    another (on the building battery's sparse scans the edges cost more than they gain;
+    docs/decisions.md). Never with the odometry method."""
     robust: Literal["huber", "cauchy"] = "huber"
     robust_k: float = Field(default=1.0, gt=0)
     """Robust kernel width, in units of the loop edge's sigma."""
+
+    @field_validator("scan_icp", mode="before")
+    @classmethod
+    def _kappa_or_auto(cls, v: Any) -> Any:
+        """One message for what is neither (pydantic's would name both union branches)."""
+        if v == "auto":
+            return v
+        if isinstance(v, str) and is_number(v.strip()):  # e.g. from --set
+            v = float(v)
+        if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0:
+            return v
+        raise ValueError(f'{v!r} is neither a number ≥ 0 nor "auto"')
 
 
 class FinalConfig(_Model):

@@ -8,7 +8,7 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 
 from evoslam.config.base import _Model, flatten, to_toml_dict
-from evoslam.config.legacy import migrate
+from evoslam.config.legacy import FORMER_DEFAULTS, migrate
 from evoslam.config.online import OnlineConfig
 from evoslam.config.path import (
     BudgetConfig,
@@ -206,6 +206,8 @@ def unused_settings(cfg: RunConfig, data: dict[str, Any]) -> list[str]:
         out += [
             f"{sec}.{k}"
             for k, v in flatten(table).items()
-            if not reads(cfg, f"{sec}.{k}", used) and default.get(k) != v
+            if not reads(cfg, f"{sec}.{k}", used)
+            and default.get(k) != v
+            and v not in FORMER_DEFAULTS.get(f"{sec}.{k}", ())
         ]
     return out

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from evoslam import geometry
 from evoslam.config import RunConfig
 from evoslam.faults import FalseLoops, streams
+from evoslam.log import Log
 from evoslam.online.graph import PoseGraph
 from evoslam.online.loops import (
     Found,
@@ -39,6 +40,7 @@ from evoslam.online.loops import (
     search_loops,
 )
 from evoslam.online.motion import thin
+from evoslam.online.quality import free_heading
 from evoslam.online.reach import Reach
 from evoslam.online.smooth import ICP_FLOOR, ICP_JUMP, ICP_SIGMA, by_bearing, icp_edge
 from evoslam.online.store import SubmapStore
@@ -63,6 +65,19 @@ LOOP_STATS = (
     "scan_edges",
 )
 ORIGIN = np.zeros(3)
+SCAN_KAPPA = 5.0  # the scan edges' κ where backend.scan_icp "auto" turns them on
+FREE_TURN = 1.0  # a scan edge's heading σ [rad]: no information beside the front-end's
+
+
+def resolve_scan_edges(cfg: RunConfig, log: Log) -> RunConfig:
+    """``cfg`` with ``backend.scan_icp`` "auto" made a number for ``log``: SCAN_KAPPA for a
+    laser whose beams change from scan to scan, else 0 (see that setting)."""
+    b = cfg.online.backend
+    if b.scan_icp != "auto":
+        return cfg
+    kappa = SCAN_KAPPA if log.varying_beams else 0.0
+    online = cfg.online.model_copy(update={"backend": b.model_copy(update={"scan_icp": kappa})})
+    return cfg.model_copy(update={"online": online})
 
 
 @dataclass
@@ -101,6 +116,10 @@ class Back:
     def __init__(self, cfg: RunConfig) -> None:
         oc = self.oc = cfg.online
         self.method = cfg.method
+        # "auto" is made a number by resolve_scan_edges, which knows the log; left
+        # unresolved it is a laser whose beams stay put: no scan edges
+        icp = oc.backend.scan_icp
+        self.scan_kappa = 0.0 if icp == "auto" else float(icp)
         self.searching = searches_loops(cfg)
         self.graph: PoseGraph | None = None
         self.submaps: list[Submap | None] = []  # None: not finished yet
@@ -149,7 +168,7 @@ class Back:
         else:
             rel = geometry.relative(self.front[-2], s.pose)
             self.graph.add_node(rel, geometry.compose(self.graph.pose(k - 1), rel), s.cov)
-            if oc.backend.scan_icp > 0 and self.method != "odometry" and len(self.pts) >= 2:
+            if self.scan_kappa > 0 and self.method != "odometry" and len(self.pts) >= 2:
                 self._scan_edge(k, rel, self.pts[-2], s.pts)
         if s.started:
             self.submaps.append(None)
@@ -177,19 +196,23 @@ class Back:
         makes comes out long where the scan sees what the submap did not (an interlaced
         laser: 1.3 %, and the loops closed around a map scaled so), the step between two
         scans does not. Bearings about the robot's origin (the laser's pose is not known
-        here; it only orders the returns for the correspondence search)."""
+        here; it only orders the returns for the correspondence search). The edge
+        measures the step's translation only: its heading errors are independent from step
+        to step and add up along the chain, while the front-end's are bounded by the submap
+        each scan was matched against (with the heading too, the infinite corridor's
+        realisations went 0.32 → 0.89 and 0.69 m)."""
         assert self.graph is not None
         e = icp_edge(
             by_bearing(prev, ORIGIN),
             pts,
             ORIGIN,
             rel,
-            self.oc.backend.scan_icp,
+            self.scan_kappa,
             ICP_SIGMA,
             ICP_FLOOR,
             ICP_JUMP,
         )
-        if e is not None and self.graph.add_scan(k - 1, k, *e):
+        if e is not None and self.graph.add_scan(k - 1, k, e[0], free_heading(e[1], FREE_TURN)):
             self.stats["scan_edges"] += 1
 
     def end(self) -> Outcome:

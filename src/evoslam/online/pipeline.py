@@ -30,7 +30,7 @@ from evoslam import beams, geometry
 from evoslam.config import OnlineConfig, RunConfig
 from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
-from evoslam.online.back import LOOP_STATS, Step
+from evoslam.online.back import LOOP_STATS, Step, resolve_scan_edges
 from evoslam.online.calibrate import OdometryCalibration
 from evoslam.online.forked import open_back
 from evoslam.online.frontend import VERDICTS, judge, match_scan
@@ -119,7 +119,7 @@ def run_online(
     )
     trace: list[list[float]] = []  # [scans of the log done, seconds, resident MB]
     reach = max(oc.scan.max_range, cfg.grid.free_range)  # the farthest a beam's end lies
-    with open_back(cfg) as back:
+    with open_back(resolve_scan_edges(cfg, log)) as back:
         for k, i in enumerate(index):
             full = scan_points(log, int(i), oc)
             pts = thin(full, oc.scan.max_points)

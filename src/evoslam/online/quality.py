@@ -219,6 +219,16 @@ def to_local(cov: Array, theta: float) -> Array:
     return A @ cov @ A.T
 
 
+def free_heading(cov: Array, sigma: float) -> Array:
+    """``cov`` with its heading made independent of its translation and ``sigma`` [rad]
+    wide: an edge that measures where the pose went, not which way it turned."""
+    c = np.array(cov, dtype=np.float64)
+    c[2, :2] = 0.0
+    c[:2, 2] = 0.0
+    c[2, 2] = sigma * sigma
+    return c
+
+
 def odometry_cov(step: Array, noise: tuple[float, float, float, float]) -> Array:
     """The odometry error model's covariance of one step (σ_xy = a + b·travel,
     σ_θ = c + d·|turn|)."""
