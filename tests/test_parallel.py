@@ -239,3 +239,43 @@ def test_an_error_in_the_front_end_leaves_no_graph_process():
         b.send(back.Step(0, np.zeros(3), None, np.zeros((10, 2))))
         raise RuntimeError("front-end")
     assert b.exitcode == 0  # it read the end and left
+
+
+@needs_fork
+def test_a_submap_released_right_after_it_is_sent_reaches_the_graph_process_whole(monkeypatch):
+    """The batches are written by a thread while the front-end goes on, and the front-end
+    drops a sent submap's fields at once: what the graph process reads is the submap as it
+    was sent, in the order sent."""
+    from evoslam.config import RunConfig, SubmapConfig
+    from evoslam.online import back, forked
+    from evoslam.online.submap import Submap
+
+    def record(self, s):
+        self.stats.setdefault("order", 0)
+        assert s.k == self.stats["order"]  # in order
+        self.stats["order"] += 1
+        for _, sm in s.finished:
+            self.stats["cells"] = int(sm.fine.values.size)
+
+    def end(self):
+        return back.Outcome(np.zeros((0, 3)), 0.0, self.stats, 0.0, 0.0, None)
+
+    monkeypatch.setattr(back.Back, "step", record)  # the fork inherits them
+    monkeypatch.setattr(back.Back, "end", end)
+    sm = Submap.start(0, np.zeros(3), SubmapConfig(size=40.0, resolution=0.05, field_sigma=0.1))
+    a = np.linspace(-1.5, 1.5, 181)
+    sm.insert(0, np.zeros(3), np.stack([3 * np.cos(a), 3 * np.sin(a)], -1), np.ones(181, bool))
+    sm.finish(0.3)
+    cells = sm.fine.values.size
+    with forked.Forked(RunConfig()) as b:
+        for k in range(300):
+            b.send(
+                back.Step(
+                    k, np.zeros(3), None, np.zeros((10, 2)), False, [] if k != 5 else [(0, sm)]
+                )
+            )
+            if k == 5:
+                sm.release()
+        out = b.end()
+    assert sm.fine.values.size == 0 and out.stats["cells"] == cells > 0
+    assert out.stats["order"] == 300

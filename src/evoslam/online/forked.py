@@ -1,5 +1,6 @@
 """The graph side (:class:`~evoslam.online.back.Back`) in a process of its own, forked at the
-start of a run: steps go to it in batches over a pipe, its outcome comes back at the end;
+start of a run: steps go to it in batches over a pipe (written by a thread, so that the
+front-end need not wait while the graph side is busy), its outcome comes back at the end;
 its death, its error or the front-end's ends the run cleanly. :func:`open_back` chooses
 between it and running the graph side here."""
 
@@ -8,8 +9,11 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
+import queue
 import signal
+import threading
 import time
+from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
 import psutil
@@ -17,6 +21,8 @@ import psutil
 from evoslam import parallel
 from evoslam.config import RunConfig
 from evoslam.online.back import BATCH, Back, Here, Outcome, Step, searches_loops
+
+AHEAD = 64  # batches the front-end may be ahead of the graph side before it waits
 
 
 def _own_mb(me: psutil.Process) -> float:
@@ -84,12 +90,25 @@ class Forked:
         theirs.close()  # so that its death reads here as a broken pipe
         self.batch: list[Step] = []
         self.wait_s = 0.0
+        # a thread of this process writes the batches, so that the front-end goes on while
+        # the graph side is busy (a batch with a submap's fields fills the pipe, and the
+        # graph side reads only between its steps): the same steps in the same order,
+        # pickled here before the front-end drops a sent submap's fields
+        self.ahead: queue.Queue[memoryview | None] = queue.Queue(maxsize=AHEAD)
+        self.broken = False
+        self.stop = False
+        self.sender = threading.Thread(target=self._pump, name="evoslam-graph-send", daemon=True)
+        self.sender.start()
         self.exitcode: int | None = None  # the process's, once it is joined
 
     def __enter__(self) -> Forked:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        if self.sender.is_alive():  # an error here: what is unsent stays so
+            self.stop = True  # the thread ends at its next batch (or this None)
+            with contextlib.suppress(queue.Full):
+                self.ahead.put_nowait(None)
         self.conn.close()  # it ends when it reads that (it has sent all it had by now)
         self.proc.join(timeout=5.0)
         if self.proc.is_alive():
@@ -103,14 +122,31 @@ class Forked:
         if len(self.batch) >= BATCH or s.finished:
             self._flush()
 
+    def _pump(self) -> None:
+        """The sending thread: each batch to the graph process until None; after a failed
+        write the rest is dropped (the main process learns of it at its next batch)."""
+        while (batch := self.ahead.get()) is not None and not self.stop:
+            if self.broken:
+                continue
+            try:
+                self.conn.send_bytes(batch)
+            except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
+                self.broken = True
+
     def _flush(self) -> None:
         t0 = time.perf_counter()
-        try:
-            self.conn.send(self.batch)
-        except (BrokenPipeError, ConnectionResetError, EOFError):
+        if self.broken:
             self._failed()
+        # as Connection.send pickles; waits only when AHEAD batches are still unsent
+        self.ahead.put(ForkingPickler.dumps(self.batch))
         self.batch = []
         self.wait_s += time.perf_counter() - t0
+
+    def _drain(self) -> None:
+        """Every batch handed to the sending thread written, and the thread ended."""
+        if self.sender.is_alive():
+            self.ahead.put(None)
+            self.sender.join()
 
     def _failed(self) -> None:
         """The graph side stopped: its error if it sent one, else that it died."""
@@ -133,6 +169,9 @@ class Forked:
         if self.batch:
             self._flush()
         t0 = time.perf_counter()
+        self._drain()
+        if self.broken:
+            self._failed()
         try:
             self.conn.send(None)
             ok, value = self.conn.recv()
