@@ -279,3 +279,50 @@ def test_a_submap_released_right_after_it_is_sent_reaches_the_graph_process_whol
         out = b.end()
     assert sm.fine.values.size == 0 and out.stats["cells"] == cells > 0
     assert out.stats["order"] == 300
+
+
+SEND_FAILS = """
+import errno, sys
+import numpy as np
+from multiprocessing import connection
+from evoslam.config import RunConfig
+from evoslam.online import back as bk
+from evoslam.online import forked
+calls = [0]
+real = connection.Connection._send_bytes
+def flaky(self, buf):
+    calls[0] += 1
+    if calls[0] == 3:
+        raise {exc}
+    return real(self, buf)
+connection.Connection._send_bytes = flaky  # the fork writes nothing: only here
+try:
+    with forked.Forked(RunConfig()) as b:
+        for k in range({n}):
+            b.send(bk.Step(k, np.zeros(3), None, np.zeros((10, 2))))
+        b.end()
+    print("no error")
+except BaseException as e:
+    print("raised:", type(e).__name__)
+"""
+
+
+@needs_fork
+@pytest.mark.parametrize(
+    "exc, n, name",
+    [
+        ("OSError(errno.ENOBUFS, 'no buffer space')", 200, "OSError"),
+        ("MemoryError()", 200, "MemoryError"),  # fewer batches than the queue holds ...
+        ("MemoryError()", 3000, "MemoryError"),  # ... and more
+    ],
+)
+def test_an_error_of_the_sending_thread_reaches_the_front_end(tmp_path, exc, n, name):
+    """A write that fails other than by the graph side's end is the run's error: not a
+    hang waiting for the graph side, not a run on the steps that got through."""
+    script = tmp_path / "send.py"
+    script.write_text(SEND_FAILS.format(exc=exc, n=n))
+    r = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert r.returncode == 0, r.stderr
+    assert f"raised: {name}" in r.stdout

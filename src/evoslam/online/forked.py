@@ -11,6 +11,7 @@ import multiprocessing
 import os
 import queue
 import signal
+import socket
 import threading
 import time
 from multiprocessing.reduction import ForkingPickler
@@ -97,6 +98,7 @@ class Forked:
         self.ahead: queue.Queue[memoryview | None] = queue.Queue(maxsize=AHEAD)
         self.broken = False
         self.stop = False
+        self.error: BaseException | None = None  # the sending thread's, if not the pipe's end
         self.sender = threading.Thread(target=self._pump, name="evoslam-graph-send", daemon=True)
         self.sender.start()
         self.exitcode: int | None = None  # the process's, once it is joined
@@ -109,6 +111,13 @@ class Forked:
             self.stop = True  # the thread ends at its next batch (or this None)
             with contextlib.suppress(queue.Full):
                 self.ahead.put_nowait(None)
+            with contextlib.suppress(OSError):  # a write under way ends (EPIPE), the graph
+                end = socket.socket(fileno=os.dup(self.conn.fileno()))  # side reads the end
+                try:
+                    end.shutdown(socket.SHUT_RDWR)
+                finally:
+                    end.close()
+            self.sender.join(timeout=5.0)  # then nobody else has the pipe
         self.conn.close()  # it ends when it reads that (it has sent all it had by now)
         self.proc.join(timeout=5.0)
         if self.proc.is_alive():
@@ -130,7 +139,10 @@ class Forked:
                 continue
             try:
                 self.conn.send_bytes(batch)
-            except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
+            except (BrokenPipeError, ConnectionResetError):  # the graph side ended
+                self.broken = True
+            except BaseException as exc:  # not the graph side's end: the main thread raises it
+                self.error = exc
                 self.broken = True
 
     def _flush(self) -> None:
@@ -149,7 +161,10 @@ class Forked:
             self.sender.join()
 
     def _failed(self) -> None:
-        """The graph side stopped: its error if it sent one, else that it died."""
+        """The graph side stopped: its error if it sent one, else that it died (or the
+        sending thread's own error)."""
+        if self.error is not None:
+            raise self.error
         try:
             ok, value = self.conn.recv()
         except (EOFError, OSError):
