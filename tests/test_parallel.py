@@ -296,6 +296,8 @@ def flaky(self, buf):
         raise {exc}
     return real(self, buf)
 connection.Connection._send_bytes = flaky  # the fork writes nothing: only here
+bk.Back.step = lambda self, s: None  # a graph side that takes any step (the fork's too)
+bk.Back.end = lambda self: bk.Outcome(np.zeros((0, 3)), 0.0, dict(), 0.0, 0.0, None)
 try:
     with forked.Forked(RunConfig()) as b:
         for k in range({n}):
