@@ -63,9 +63,9 @@ class _Model(BaseModel):
             kinds = _number_kinds(f.annotation)
             if not kinds:
                 continue
+            words = _words(f.annotation)
+            also = "".join(f" or {w!r}" for w in sorted(words, key=str))
             for v in value if isinstance(value, list | tuple) else [value]:
-                words = _words(f.annotation)
-                also = "".join(f" or {w!r}" for w in sorted(words, key=str))
                 if isinstance(v, bool):
                     raise ValueError(f"{key}: {str(v).lower()} is not a number{also}")
                 if isinstance(v, str) and v in words:
