@@ -121,7 +121,10 @@ def assess(
     world = [geometry.transform_points(p, e) / RES for p, e in zip(poses, ends, strict=True)]
     sensor = poses[:, :2] / RES
     ret = [np.concatenate([world[j][hits[j]] for j in r]) for r in regs]
-    ret_box = [(p.min(0), p.max(0)) if len(p) else None for p in ret]
+    has = np.array([len(p) > 0 for p in ret])
+    ret_lo = np.array([p.min(0) if len(p) else (np.inf, np.inf) for p in ret]).reshape(-1, 2)
+    ret_hi = np.array([p.max(0) if len(p) else (-np.inf, -np.inf) for p in ret]).reshape(-1, 2)
+    near = np.abs(np.arange(len(regs))[:, None] - np.arange(len(regs))) <= 2
     boxes = []
     for r in regs:
         seen_by = np.concatenate([*(world[j] for j in r), sensor[r]])  # ends and sensors
@@ -136,13 +139,14 @@ def assess(
             cast_scans(h, m, (sensor[j] - lo)[None], (world[j] - lo)[None], hits[j][None])
         free = (m >= 2) & ~ndimage.binary_dilation(h > 0, iterations=NEAR_HIT)
         seen = (h + m) > 0
-        for a in range(len(regs)):
-            p, pb = ret[a], ret_box[a]
-            if abs(a - b) <= 2 or pb is None or (pb[1] < lo).any() or (pb[0] > hi).any():
-                continue
+        # the other regions whose returns' box meets this one's (tested at once: one by one
+        # it cost a second on Intel)
+        meets = has & ~near[b] & (ret_hi >= lo).all(1) & (ret_lo <= hi).all(1)
+        for a in np.flatnonzero(meets):
+            p = ret[a]
             n_seen, n_free = _count(free, seen, lo, p)
             if n_seen >= hc.coverage * len(p):
-                pairs.append((a, b, n_free / n_seen))
+                pairs.append((int(a), b, n_free / n_seen))
     checked = {a for a, _, _ in pairs} | {b for _, b, _ in pairs}
     both, flagged, judged = contradicted(pairs, hc.contradiction, hc.min_pairs)
     # each region re-localised against the few regions it contradicts most: a misplaced

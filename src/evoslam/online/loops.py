@@ -149,11 +149,14 @@ def candidates(
     pts, owner, keys = (index or ScanIndex()).of(fin, submaps)
     windows = reach_windows(cfg, np.zeros(len(fin)) if travel is None else travel[fin])
     reach = cfg.loop.radius + (windows[:, 0] - cfg.loop.window_xy)
-    pull = _distance(poses_of(keys, np.zeros(len(keys), bool)), pts, owner, current) <= 2 * reach
+    d = _distance(poses_of(keys, np.zeros(len(keys), bool)), pts, owner, current)
+    pull = d <= 2 * reach
     n = len(keys)
     start = cursor % n
     pull[(start + np.arange(min(SWEEP, n))) % n] = True
-    d = _distance(poses_of(keys, pull), pts, owner, current)
+    anchors = poses_of(keys, pull)
+    sel = pull[owner]  # the others' estimates, and so their distances, stay as they were
+    d[pull] = _distance(anchors, pts[sel], owner[sel], current)
     near = np.flatnonzero(d <= reach)
     order = near[np.argsort(d[near] / reach[near], kind="stable")][: cfg.loop.candidates]
     return [fin[j] for j in order], [windows[j] for j in order], (start + SWEEP) % n

@@ -32,6 +32,7 @@ class Reach:
         self.anchors: list[int] = []  # per submap: its anchor node
         self.links: dict[tuple[int, int], float] = {}  # (submap, submap) -> travel [m]
         self.graph: csr_matrix | None = None  # the links as a sparse matrix, while they hold
+        self._from: tuple[int, Array] | None = None  # the last Dijkstra's source and result
 
     def add_node(self, step: Array) -> None:
         """The next node, a front-end step (previous node's frame) after the last."""
@@ -59,7 +60,7 @@ class Reach:
     def _link(self, i: int, j: int, d: float) -> None:
         key = (min(i, j), max(i, j))
         self.links[key] = min(self.links.get(key, math.inf), max(d, 0.0))
-        self.graph = None
+        self.graph = self._from = None
 
     def distances(self, k: int) -> Array:
         """The least travel [m] from node ``k`` to every submap's anchor through the links."""
@@ -73,5 +74,8 @@ class Reach:
             # a link of no travel still links (csgraph reads an explicit 0 as no edge)
             w = np.maximum(np.fromiter(self.links.values(), dtype=np.float64), 1e-9)
             self.graph = coo_matrix((w, (keys[:, 0], keys[:, 1])), shape=(n, n)).tocsr()
-        d = dijkstra(self.graph, directed=False, indices=c)
+            self._from = None
+        if self._from is None or self._from[0] != c:  # the searches of one submap share it
+            self._from = (c, dijkstra(self.graph, directed=False, indices=c))
+        d = self._from[1]
         return np.where(np.isfinite(d), d, self.travel[k]) + here

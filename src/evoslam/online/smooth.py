@@ -46,8 +46,11 @@ def _correspond(ref, bearings, lp, pose, pts, d_max, gap, window, A, b):
         py = pts[k, 1]
         x = c * px - s * py + pose[0]
         y = s * px + c * py + pose[1]
-        th = math.atan2(y - lp[1], x - lp[0]) - lp[2]
-        th = math.atan2(math.sin(th), math.cos(th))  # wrapped, as the sorted bearings
+        th = math.atan2(y - lp[1], x - lp[0]) - lp[2]  # wrapped, as the sorted bearings:
+        if th > math.pi:  # one turn at most off (a transcendental pair here was a third of
+            th -= 2 * math.pi  # the ICP's time)
+        elif th < -math.pi:
+            th += 2 * math.pi
         j0 = np.searchsorted(bearings, th)
         best = -1
         bd = d_max * d_max
@@ -172,33 +175,23 @@ def icp_edges(
     ``pairs`` (those of one reference scan one after another), from and checked against
     their current ``poses``."""
     lp = np.asarray(lp, dtype=np.float64)
+    ij = np.asarray(pairs, dtype=np.intp).reshape(-1, 2)
+    inits = geometry.relative(poses[ij[:, 0]], poses[ij[:, 1]])  # all at once: per pair
+    # it was a sixth of the time
 
     def part(lo: int, hi: int) -> list[tuple[int, int, Array, Array]]:
-        return _icp_edges(poses, points, lp, pairs[lo:hi], kappa, sigma, floor, max_jump)
+        edges = []
+        last, ref = -1, (np.zeros((0, 2)), np.zeros(0))
+        for q in range(lo, hi):
+            a, b = int(ij[q, 0]), int(ij[q, 1])
+            if a != last:
+                last, ref = a, by_bearing(points[a], lp)
+            e = icp_edge(ref, points[b], lp, inits[q], kappa, sigma, floor, max_jump)
+            if e is not None:
+                edges.append((a, b, *e))
+        return edges
 
-    return [e for chunk in parallel.chunks(part, len(pairs), MIN_CHUNK) for e in chunk]
-
-
-def _icp_edges(
-    poses: Array,
-    points: list[Array],
-    lp: Array,
-    pairs: list[tuple[int, int]],
-    kappa: float,
-    sigma: float,
-    floor: Array,
-    max_jump: tuple[float, float],
-) -> list[tuple[int, int, Array, Array]]:
-    edges = []
-    last, ref = -1, (np.zeros((0, 2)), np.zeros(0))
-    for a, b in pairs:
-        if a != last:
-            last, ref = a, by_bearing(points[a], lp)
-        init = geometry.relative(poses[a], poses[b])
-        e = icp_edge(ref, points[b], lp, init, kappa, sigma, floor, max_jump)
-        if e is not None:
-            edges.append((int(a), int(b), *e))
-    return edges
+    return [e for chunk in parallel.chunks(part, len(ij), MIN_CHUNK) for e in chunk]
 
 
 def smooth(

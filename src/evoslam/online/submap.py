@@ -155,6 +155,27 @@ def occupied(hits: NDArray[np.int32], misses: NDArray[np.int32]) -> NDArray[np.b
     return hits * 0.85 > misses * 0.4
 
 
+@numba.njit(cache=True, nogil=True)
+def _refield(values, hits, misses, r0, r1, c0, c1, res, radius):
+    """The field in rows r0:r1, cols c0:c1 made anew from the :func:`occupied` cells there
+    (one pass, no window-sized temporaries: a grown submap's window is 10⁶ cells)."""
+    n = 0
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            if hits[r, c] * 0.85 > misses[r, c] * 0.4:
+                n += 1
+    pts = np.empty((n, 2))
+    q = 0
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            values[r, c] = radius * res
+            if hits[r, c] * 0.85 > misses[r, c] * 0.4:
+                pts[q, 0] = c + 0.5
+                pts[q, 1] = r + 0.5
+                q += 1
+    splat(values, pts, res, radius)
+
+
 @dataclass
 class Submap:
     anchor: int  # node (processed-scan number) whose frame the submap lives in
@@ -314,11 +335,7 @@ class Submap:
         r1, c1 = (min(int(v) + pad + 1, n) for v in self.box[2:])
         if r1 <= r0 or c1 <= c0:
             return
-        win = (slice(r0, r1), slice(c0, c1))
-        rows, cols = np.nonzero(occupied(self.hits[win], self.misses[win]))
-        f.values[win] = self.radius * f.res
-        pts = np.stack([cols + c0 + 0.5, rows + r0 + 0.5], axis=-1).astype(np.float64)
-        splat(f.values, pts, f.res, self.radius)
+        _refield(f.values, self.hits, self.misses, r0, r1, c0, c1, f.res, self.radius)
 
     def finish(self, coarse_sigma: float) -> None:
         """Crop to the data; add the coarse field and the free-space mask (done once)."""
