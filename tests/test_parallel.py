@@ -328,3 +328,23 @@ def test_an_error_of_the_sending_thread_reaches_the_front_end(tmp_path, exc, n, 
     )
     assert r.returncode == 0, r.stderr
     assert f"raised: {name}" in r.stdout
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim")
+def test_freed_heap_is_handed_back_between_phases():
+    """What a phase freed below the heap's top stays resident until ``give_back``: in a
+    child process (a clean heap), 150 MB of 100 kB blocks under one block that pins the
+    heap's top are freed, then given back."""
+    script = (
+        "import psutil\n"
+        "from evoslam.limits import give_back\n"
+        "rss = lambda: psutil.Process().memory_info().rss / 2**20\n"
+        "blocks = [bytearray(100_000) for _ in range(1500)]\n"
+        "pin = bytearray(100_000)\n"
+        "del blocks\n"
+        "held = rss()\n"
+        "give_back()\n"
+        "print(held - rss())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert float(out.stdout) > 100  # MB handed back of the 150 freed

@@ -9,7 +9,10 @@ the settings before the run starts, so that the error comes before the work.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import math
+import sys
 
 import numpy as np
 import psutil
@@ -27,6 +30,27 @@ SHARE = 0.5  # a grid may take at most this share of the memory available now
 COUNTS = 8  # bytes per cell: hit and miss counts (int32)
 RETURN_BYTES = 96  # the final field's arrays per beam of the log while its walls are found
 MAX_SAMPLES = 5_000_000  # a path sampled finer than this is too long to count its tiles
+
+
+def _trimmer() -> ctypes._CFuncPtr | None:
+    if not sys.platform.startswith("linux"):
+        return None
+    with contextlib.suppress(OSError, AttributeError):
+        return ctypes.CDLL(None).malloc_trim
+    return None
+
+
+_TRIM = _trimmer()
+
+
+def give_back() -> None:
+    """Hand the free pages of the heap back to the system (glibc's ``malloc_trim``; a no-op
+    elsewhere). glibc keeps what a run freed — the scans' temporaries, a finished pass's
+    arrays — as holes in its heap, resident: on Intel 190 MB of the 470 MB the main
+    process held after its run. Called between the run's phases, so that one phase's peak
+    does not stand on the last one's leftovers."""
+    if _TRIM is not None:
+        _TRIM(0)
 
 
 class GridSizeError(EvoslamError):

@@ -15,6 +15,7 @@ from evoslam.config import RunConfig, to_toml_dict
 from evoslam.io.carmen_writer import write_carmen
 from evoslam.io.mapfile import write_map
 from evoslam.io.trajectory import write_tum
+from evoslam.limits import give_back
 from evoslam.log import Log
 from evoslam.results import write_json, write_toml
 from evoslam.run import RunOutput
@@ -43,6 +44,7 @@ def write_results(
         panels.insert(
             0, (f"{name}: raw odometry", out.raw_image, _paths(log, log.odom, "odometry", truth))
         )
+    give_back()  # the drawing's buffers on a heap without the run's holes
     plot_maps(folder / "map.png", panels)
     if out.history:
         write_history(folder / "history.csv", out.history)

@@ -21,6 +21,7 @@ import psutil
 
 from evoslam import parallel
 from evoslam.config import RunConfig
+from evoslam.limits import give_back
 from evoslam.online.back import BATCH, Back, Here, Outcome, Step, searches_loops
 
 AHEAD = 64  # batches the front-end may be ahead of the graph side before it waits
@@ -51,9 +52,11 @@ def _serve(conn: Any, theirs: Any, cfg: RunConfig, loops: Any, memory: Any, pare
                 back.step(s)
             loops.value = back.loops
             if n % 16 == 0:
+                give_back()
                 memory.value = _own_mb(me)
             n += 1
         out = back.end()
+        give_back()
         out.memory_mb = _own_mb(me)
         conn.send((True, out))  # a closed pipe here (Ctrl-C while it waited): OSError above
     except (EOFError, OSError):  # the main process stopped (Ctrl-C, an error of its own)

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from evoslam import beams, geometry
 from evoslam.config import OnlineConfig, RunConfig
+from evoslam.limits import give_back
 from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
 from evoslam.online.back import LOOP_STATS, Step, resolve_scan_edges
@@ -171,6 +172,7 @@ def run_online(
             for _, sm in finished:  # the graph side has what it needs of their fields
                 sm.release()
             if k % TRACE_EVERY == 0:
+                give_back()
                 trace.append(
                     [
                         int(i) + 1,
@@ -198,6 +200,7 @@ def run_online(
     w = oc.final.prior
     w_xy, w_th = w / (2 * oc.backend.odom_sigma_xy**2), w / (2 * oc.backend.odom_sigma_theta**2)
     check = final_check(oc) if oc.final.check else None
+    give_back()  # each final pass on what the main loop left, not on its freed leftovers
     if oc.final.rounds and method != "odometry":
         nodes = rematch(
             nodes,
@@ -229,6 +232,7 @@ def run_online(
             check,
         )
     if oc.smooth.enabled and method != "odometry":
+        give_back()
         use = np.flatnonzero(chk.usable)
         pts = [
             scan_points(log, int(i), oc) if chk.usable[i] else np.zeros((0, 2))
@@ -245,6 +249,7 @@ def run_online(
         )
     health = None
     if oc.health.enabled and method != "odometry":
+        give_back()
         th = time.perf_counter()
         got = assess(
             poses[index],

@@ -20,7 +20,8 @@ from numpy.typing import NDArray
 
 from evoslam.online.submap import Field, Submap
 
-CACHE = 48  # finished submaps kept unpacked (searches near one place reuse them)
+CACHE = 8  # finished submaps kept unpacked (searches near one place reuse them; 48 took
+# 150 MB more on ACES for 17 fewer unpackings of 929 searches, 0.1 s)
 
 
 def _pack(values: NDArray[np.float32]) -> tuple[bytes, float]:
