@@ -29,6 +29,9 @@ def test_the_readme_example_runs_and_saves_what_the_cli_writes(cli, room, tmp_pa
     assert result.map.data.shape == tuple(result.metrics.map_cells)
     assert isinstance(result.metrics.search, OnlineRun)
     assert result.metrics.online.counts["loop_searches"] > 0
+    with pytest.raises(InputError, match="is not an existing folder"):
+        result.write(tmp_path / "missing")  # one clear error, nothing half-written
+    assert not (tmp_path / "missing").exists()
     folder = result.save(tmp_path / "api")
     assert folder == tmp_path / "api"
     assert {"map.yaml", "map.pgm", "trajectory.tum", "metrics.json", "config.toml"} <= {

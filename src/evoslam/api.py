@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam.config import RunConfig, load_config, read_toml, unused_settings, used_sections
-from evoslam.errors import ConfigError
+from evoslam.errors import ConfigError, InputError
 from evoslam.io.mapfile import MapImage
 from evoslam.log import Log
 from evoslam.outcome import RunMetrics
@@ -108,7 +108,14 @@ class Result:
         :meth:`save` for a folder that appears whole or not at all)."""
         from evoslam.write import write_results
 
-        write_results(Path(folder), self.log, self.output, self.config, self.truth)
+        folder = Path(folder)
+        if not folder.is_dir():  # checked before any file is written
+            raise InputError(
+                "is not an existing folder: Result.write writes into one "
+                "(Result.save makes its folder)",
+                folder,
+            )
+        write_results(folder, self.log, self.output, self.config, self.truth)
 
     def save(self, folder: str | Path | None = None) -> Path:
         """Write the results folder ``folder`` (default ``results/<UTC time>``) in one step:
