@@ -7,7 +7,7 @@ import numpy as np
 
 from evoslam.online.kernels import jacobians, score_offsets, score_poses, splat
 from evoslam.online.quality import UNKNOWN, assess, invert
-from evoslam.online.submap import Field, densify
+from evoslam.online.submap import Field, _refield, densify, occupied
 
 
 def _field(rng: np.random.Generator) -> Field:
@@ -118,3 +118,24 @@ def test_the_compiled_assessment_is_the_information_of_its_points() -> None:
     assert np.all(np.linalg.eigvalsh(qb.cov - q.cov) >= -1e-12)
     # too few points: no information at all
     assert np.array_equal(assess(f, pts[:3], pose, 0.02, 30.0, floor).cov, UNKNOWN)
+
+
+def test_a_field_rebuilt_in_one_pass_is_the_splat_of_its_occupied_cells() -> None:
+    """The compiled rebuild equals the reference: reset the window, splat the centres of its
+    occupied cells (the rule of :func:`occupied`); cells outside the window stay."""
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        n = int(rng.integers(8, 60))
+        hits = rng.integers(0, 4, (n, n)).astype(np.int32) * (rng.random((n, n)) < 0.2)
+        misses = rng.integers(0, 6, (n, n)).astype(np.int32)
+        res, radius = float(rng.choice([0.05, 0.1])), int(rng.integers(1, 4))
+        before = rng.random((n, n)).astype(np.float32)
+        r0, c0 = (int(v) for v in rng.integers(0, n // 2, 2))
+        r1, c1 = (int(v) for v in rng.integers(n // 2 + 1, n + 1, 2))
+        got = before.copy()
+        _refield(got, hits.astype(np.int32), misses, r0, r1, c0, c1, res, radius)
+        want = before.copy()
+        want[r0:r1, c0:c1] = radius * res
+        rows, cols = np.nonzero(occupied(hits[r0:r1, c0:c1], misses[r0:r1, c0:c1]))
+        splat(want, np.stack([cols + c0 + 0.5, rows + r0 + 0.5], axis=-1), res, radius)
+        assert np.array_equal(got, want)

@@ -330,11 +330,19 @@ def test_an_error_of_the_sending_thread_reaches_the_front_end(tmp_path, exc, n, 
     assert f"raised: {name}" in r.stdout
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim")
+def _plain_glibc() -> bool:
+    import platform
+
+    from evoslam import limits
+
+    return limits._TRIM is not None and platform.libc_ver()[0] == "glibc"
+
+
+@pytest.mark.skipif(not _plain_glibc(), reason="glibc's malloc_trim")
 def test_freed_heap_is_handed_back_between_phases():
     """What a phase freed below the heap's top stays resident until ``give_back``: in a
-    child process (a clean heap), 150 MB of 100 kB blocks under one block that pins the
-    heap's top are freed, then given back."""
+    child process (a clean heap, glibc's own allocator at its defaults), 150 MB of 100 kB
+    blocks under one block that pins the heap's top are freed, then given back."""
     script = (
         "import psutil\n"
         "from evoslam.limits import give_back\n"
@@ -346,5 +354,12 @@ def test_freed_heap_is_handed_back_between_phases():
         "give_back()\n"
         "print(held - rss())\n"
     )
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith("MALLOC_") and k not in ("GLIBC_TUNABLES", "LD_PRELOAD")
+    }
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True, env=env
+    )
     assert float(out.stdout) > 100  # MB handed back of the 150 freed

@@ -13,6 +13,7 @@ import contextlib
 import ctypes
 import math
 import sys
+from collections.abc import Callable
 
 import numpy as np
 import psutil
@@ -32,11 +33,15 @@ RETURN_BYTES = 96  # the final field's arrays per beam of the log while its wall
 MAX_SAMPLES = 5_000_000  # a path sampled finer than this is too long to count its tiles
 
 
-def _trimmer() -> ctypes._CFuncPtr | None:
+def _trimmer() -> Callable[[int], int] | None:
+    """glibc's ``int malloc_trim(size_t pad)``, where there is one (not on musl, macOS)."""
     if not sys.platform.startswith("linux"):
         return None
     with contextlib.suppress(OSError, AttributeError):
-        return ctypes.CDLL(None).malloc_trim
+        trim = ctypes.CDLL(None).malloc_trim
+        trim.argtypes = [ctypes.c_size_t]
+        trim.restype = ctypes.c_int
+        return trim
     return None
 
 

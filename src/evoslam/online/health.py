@@ -124,7 +124,6 @@ def assess(
     has = np.array([len(p) > 0 for p in ret])
     ret_lo = np.array([p.min(0) if len(p) else (np.inf, np.inf) for p in ret]).reshape(-1, 2)
     ret_hi = np.array([p.max(0) if len(p) else (-np.inf, -np.inf) for p in ret]).reshape(-1, 2)
-    near = np.abs(np.arange(len(regs))[:, None] - np.arange(len(regs))) <= 2
     boxes = []
     for r in regs:
         seen_by = np.concatenate([*(world[j] for j in r), sensor[r]])  # ends and sensors
@@ -141,7 +140,8 @@ def assess(
         seen = (h + m) > 0
         # the other regions whose returns' box meets this one's (tested at once: one by one
         # it cost a second on Intel)
-        meets = has & ~near[b] & (ret_hi >= lo).all(1) & (ret_lo <= hi).all(1)
+        apart = np.abs(np.arange(len(regs)) - b) > 2
+        meets = has & apart & (ret_hi >= lo).all(1) & (ret_lo <= hi).all(1)
         for a in np.flatnonzero(meets):
             p = ret[a]
             n_seen, n_free = _count(free, seen, lo, p)

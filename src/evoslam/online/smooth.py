@@ -46,10 +46,10 @@ def _correspond(ref, bearings, lp, pose, pts, d_max, gap, window, A, b):
         py = pts[k, 1]
         x = c * px - s * py + pose[0]
         y = s * px + c * py + pose[1]
-        th = math.atan2(y - lp[1], x - lp[0]) - lp[2]  # wrapped, as the sorted bearings:
-        if th > math.pi:  # one turn at most off (a transcendental pair here was a third of
+        th = math.atan2(y - lp[1], x - lp[0]) - lp[2]  # wrapped, as the sorted bearings,
+        while th > math.pi:  # by whole turns (atan2 of its sine and cosine was a third of
             th -= 2 * math.pi  # the ICP's time)
-        elif th < -math.pi:
+        while th < -math.pi:
             th += 2 * math.pi
         j0 = np.searchsorted(bearings, th)
         best = -1

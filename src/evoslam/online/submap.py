@@ -150,26 +150,30 @@ def _insert(
         splat(values, dense, res, radius)
 
 
+HIT_LOGODDS = 0.85  # a cell's log-odds per hit and per miss, as GridConfig's
+MISS_LOGODDS = 0.4
+
+
 def occupied(hits: NDArray[np.int32], misses: NDArray[np.int32]) -> NDArray[np.bool_]:
-    """Cells whose log-odds (0.85 per hit, −0.4 per miss, as GridConfig) is positive."""
-    return hits * 0.85 > misses * 0.4
+    """Cells whose log-odds (``HIT_LOGODDS`` per hit, −``MISS_LOGODDS`` per miss) is positive."""
+    return hits * HIT_LOGODDS > misses * MISS_LOGODDS
 
 
 @numba.njit(cache=True, nogil=True)
 def _refield(values, hits, misses, r0, r1, c0, c1, res, radius):
     """The field in rows r0:r1, cols c0:c1 made anew from the :func:`occupied` cells there
-    (one pass, no window-sized temporaries: a grown submap's window is 10⁶ cells)."""
+    (compiled, no window-sized temporaries: a grown submap's window is 10⁶ cells)."""
     n = 0
     for r in range(r0, r1):
         for c in range(c0, c1):
-            if hits[r, c] * 0.85 > misses[r, c] * 0.4:
+            if hits[r, c] * HIT_LOGODDS > misses[r, c] * MISS_LOGODDS:
                 n += 1
     pts = np.empty((n, 2))
     q = 0
     for r in range(r0, r1):
         for c in range(c0, c1):
             values[r, c] = radius * res
-            if hits[r, c] * 0.85 > misses[r, c] * 0.4:
+            if hits[r, c] * HIT_LOGODDS > misses[r, c] * MISS_LOGODDS:
                 pts[q, 0] = c + 0.5
                 pts[q, 1] = r + 0.5
                 q += 1
