@@ -121,7 +121,7 @@ def assess(
     world = [geometry.transform_points(p, e) / RES for p, e in zip(poses, ends, strict=True)]
     sensor = poses[:, :2] / RES
     ret = [np.concatenate([world[j][hits[j]] for j in r]) for r in regs]
-    has = np.array([len(p) > 0 for p in ret])
+    # an empty region's box is inverted (inf, -inf): it meets no other
     ret_lo = np.array([p.min(0) if len(p) else (np.inf, np.inf) for p in ret]).reshape(-1, 2)
     ret_hi = np.array([p.max(0) if len(p) else (-np.inf, -np.inf) for p in ret]).reshape(-1, 2)
     boxes = []
@@ -141,7 +141,7 @@ def assess(
         # the other regions whose returns' box meets this one's (tested at once: one by one
         # it cost a second on Intel)
         apart = np.abs(np.arange(len(regs)) - b) > 2
-        meets = has & apart & (ret_hi >= lo).all(1) & (ret_lo <= hi).all(1)
+        meets = apart & (ret_hi >= lo).all(1) & (ret_lo <= hi).all(1)
         for a in np.flatnonzero(meets):
             p = ret[a]
             n_seen, n_free = _count(free, seen, lo, p)

@@ -159,6 +159,12 @@ def occupied(hits: NDArray[np.int32], misses: NDArray[np.int32]) -> NDArray[np.b
     return hits * HIT_LOGODDS > misses * MISS_LOGODDS
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _occupied_cell(hits: int, misses: int) -> bool:
+    """:func:`occupied` of one cell, compiled."""
+    return hits * HIT_LOGODDS > misses * MISS_LOGODDS
+
+
 @numba.njit(cache=True, nogil=True)
 def _refield(values, hits, misses, r0, r1, c0, c1, res, radius):
     """The field in rows r0:r1, cols c0:c1 made anew from the :func:`occupied` cells there
@@ -166,14 +172,14 @@ def _refield(values, hits, misses, r0, r1, c0, c1, res, radius):
     n = 0
     for r in range(r0, r1):
         for c in range(c0, c1):
-            if hits[r, c] * HIT_LOGODDS > misses[r, c] * MISS_LOGODDS:
+            if _occupied_cell(hits[r, c], misses[r, c]):
                 n += 1
     pts = np.empty((n, 2))
     q = 0
     for r in range(r0, r1):
         for c in range(c0, c1):
             values[r, c] = radius * res
-            if hits[r, c] * HIT_LOGODDS > misses[r, c] * MISS_LOGODDS:
+            if _occupied_cell(hits[r, c], misses[r, c]):
                 pts[q, 0] = c + 0.5
                 pts[q, 1] = r + 0.5
                 q += 1
