@@ -282,11 +282,11 @@ def test_scan_edges_auto_turn_on_for_a_laser_whose_beams_move():
     inter = simulate(load_world("room"), SimConfig(interlace=4), 1).log.subset(np.arange(20))
     auto = RunConfig()
     assert auto.online.backend.scan_icp == "auto"
-    assert resolve_scan_edges(auto, inter).online.backend.scan_icp == SCAN_KAPPA > 0
-    assert resolve_scan_edges(auto, plain).online.backend.scan_icp == 0.0
+    assert resolve_scan_edges(auto, inter.varying_beams).online.backend.scan_icp == SCAN_KAPPA > 0
+    assert resolve_scan_edges(auto, plain.varying_beams).online.backend.scan_icp == 0.0
     fixed = RunConfig.model_validate({"online": {"backend": {"scan_icp": 2.0}}})
-    assert resolve_scan_edges(fixed, plain).online.backend.scan_icp == 2.0
-    on = resolve_scan_edges(auto, inter).model_dump()
+    assert resolve_scan_edges(fixed, plain.varying_beams).online.backend.scan_icp == 2.0
+    on = resolve_scan_edges(auto, inter.varying_beams).model_dump()
     off = auto.model_dump()
     assert on["online"]["backend"].pop("scan_icp") == SCAN_KAPPA
     off["online"]["backend"].pop("scan_icp")

@@ -13,8 +13,8 @@ import pytest
 from evoslam import geometry
 from evoslam.config import OnlineConfig
 from evoslam.online.health import assess, contradicted
+from evoslam.online.mapper import beam_ends
 from evoslam.online.motion import scan_points
-from evoslam.online.pipeline import beam_ends
 from evoslam.sim import load_world, simulate
 
 

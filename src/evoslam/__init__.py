@@ -1,7 +1,9 @@
 """evoslam: 2D laser SLAM by evolutionary optimisation.
 
 The Python API (:mod:`evoslam.api`): :func:`load_log`, :func:`slam` (a :class:`Result`:
-poses, map, typed metrics, ``save``), :func:`settings` and :class:`RunConfig`. Beside it:
+poses, map, typed metrics, ``save``), :func:`settings` and :class:`RunConfig`; the same
+pipeline a scan at a time: :class:`Mapper` (with a :class:`Laser`) and :func:`replay` (a log
+at its own pace, with latencies). Beside it:
 :mod:`evoslam.geometry` (SE(2) pose arrays), :mod:`evoslam.sim` (the thesis' simulator),
 :mod:`evoslam.metrics`. ``import evoslam`` stays light: these load when first used.
 """
@@ -9,11 +11,11 @@ poses, map, typed metrics, ``save``), :func:`settings` and :class:`RunConfig`. B
 from typing import Any
 
 __version__ = "0.1.0"
-__all__ = ["Result", "RunConfig", "load_log", "settings", "slam"]
+__all__ = ["Laser", "Mapper", "Result", "RunConfig", "load_log", "replay", "settings", "slam"]
 
 
 def __getattr__(name: str) -> Any:
-    if name in ("Result", "load_log", "settings", "slam"):
+    if name in ("Laser", "Mapper", "Result", "load_log", "replay", "settings", "slam"):
         from evoslam import api
 
         return getattr(api, name)

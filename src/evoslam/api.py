@@ -1,4 +1,5 @@
-"""The Python API: what ``evoslam run`` does, as three functions and a result.
+"""The Python API: what ``evoslam run`` does, as three functions and a result, and the
+same pipeline fed one scan at a time (:class:`Mapper`).
 
     import evoslam
 
@@ -9,6 +10,15 @@
     result.metrics.online.counts["loops_accepted"]      # typed: evoslam.outcome
     result.save("results/intel")                        # the results folder, whole or not at all
 
+A robot's scans as they arrive (``laser``: an :class:`evoslam.Laser`; the adapters of
+:mod:`evoslam.io.ros_msgs` make them from ROS messages):
+
+    with evoslam.Mapper({"seed": 1}, laser=laser) as mapper:
+        for stamp, ranges, odometry in scans:
+            pose = mapper.add(stamp, ranges, odometry)  # x, y, θ of this scan, at once
+        image = mapper.map()                              # the map so far (MapImage)
+        result = mapper.finish()                          # what slam() returns
+
 Settings are a :class:`~evoslam.config.RunConfig`, a dict of its sections, or a TOML file
 (as ``--config``); the command line builds them the same way and runs the same steps:
 :func:`evoslam.run.check_ready`, :func:`evoslam.run.run`, :func:`evoslam.write.write_results`.
@@ -16,6 +26,8 @@ Settings are a :class:`~evoslam.config.RunConfig`, a dict of its sections, or a 
 
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,12 +35,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from evoslam import faults, parallel
 from evoslam.config import RunConfig, load_config, read_toml, unused_settings, used_sections
 from evoslam.errors import ConfigError, InputError
 from evoslam.io.mapfile import MapImage
-from evoslam.log import Log
-from evoslam.outcome import RunMetrics
-from evoslam.run import Progress, RunOutput, check_ready, run
+from evoslam.limits import MAX_ANGLE, MAX_COORD, MAX_READING, MAX_TIME
+from evoslam.log import Log, pad_rows
+from evoslam.online.mapper import Laser, OnlineMapper
+from evoslam.outcome import Replay, RunMetrics
+from evoslam.run import Progress, RunOutput, check_ready, measure, run
 from evoslam.truth import Truth, find_truth
 
 Settings = RunConfig | dict[str, Any] | str | Path | None
@@ -155,3 +170,250 @@ def slam(
     check_ready(log, cfg)
     out = run(log, cfg, truth if truth else None, progress)
     return Result(log, cfg, out, truth if truth else None, inputs)
+
+
+MAX_BEAMS = 100_000  # readings of one scan: more is no laser's
+MAX_LAG = 1.0  # [s of the log] a replayed scan waits at most this long for the mapper
+
+
+def check_laser(laser: Laser) -> Laser:
+    """``laser`` as float arrays, or a ConfigError saying what is wrong with it."""
+    if not isinstance(laser, Laser):
+        raise ConfigError(f"laser must be an evoslam.Laser, not {type(laser).__name__}")
+    a = np.asarray(laser.angles, dtype=np.float64)
+    pose = np.asarray(laser.pose, dtype=np.float64)
+    if a.ndim != 1 or not 3 <= len(a) <= MAX_BEAMS:
+        raise ConfigError(
+            f"laser.angles has shape {a.shape}, expected one angle per beam, 3 to {MAX_BEAMS:,}"
+        )
+    if not np.all(np.isfinite(a)) or np.abs(a).max() > 2 * math.pi:
+        raise ConfigError("laser.angles must be finite angles within ±2π rad")
+    mr = float(laser.max_range)
+    if not (math.isfinite(mr) and 0 < mr <= MAX_READING):
+        raise ConfigError(f"laser.max_range is {mr}, expected a range in (0, {MAX_READING:g}] m")
+    if pose.shape != (3,) or not np.all(np.isfinite(pose)) or np.abs(pose[:2]).max() > 100:
+        raise ConfigError(
+            f"laser.pose is {pose.tolist()}, expected x, y [m] within 100 m of the robot, θ [rad]"
+        )
+    return Laser(a, mr, pose, bool(laser.varying_beams))
+
+
+class Mapper:
+    """The online pipeline fed one scan at a time, as a robot's scans arrive.
+
+    ``add`` places each scan at once (the front-end's pose: the graph's loop corrections
+    come with ``finish``), ``map`` draws the map so far, ``finish`` runs the final passes
+    and returns what :func:`slam` returns for the same scans — the same poses, bit for
+    bit. A context manager: leaving it without ``finish`` ends the graph process."""
+
+    def __init__(
+        self, config: Settings = None, laser: Laser | None = None, name: str = "mapper"
+    ) -> None:
+        cfg = settings(config)
+        if cfg.pipeline != "online":
+            raise ConfigError("a Mapper runs the online pipeline, not the path pipeline")
+        if faults.active(cfg.faults):
+            raise ConfigError(
+                "[faults] are injected into a whole log: run it with evoslam.slam or "
+                "evoslam run, not a Mapper"
+            )
+        if laser is None:
+            raise ConfigError("a Mapper needs laser=evoslam.Laser(angles, max_range, pose)")
+        self.laser = check_laser(laser)
+        self.config = cfg
+        self.name = name
+        self._t0 = time.perf_counter()
+        self._threads = parallel.set_threads(cfg.threads)
+        self._m = OnlineMapper(cfg, self.laser)
+        self._m.warm_up()
+        self._times: list[float] = []
+        self._ranges: list[NDArray[np.float64]] = []
+        self._angles: list[NDArray[np.float64] | None] = []
+        self._odom: list[NDArray[np.float64]] = []
+        self._poses: list[NDArray[np.float64]] = []
+        self._done = False
+
+    def __enter__(self) -> Mapper:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """End the graph side without finishing (``finish`` also ends it)."""
+        self._m.close()
+        self._done = True
+
+    def add(
+        self,
+        stamp: float,
+        ranges: Any,
+        odometry: Any,
+        angles: Any = None,
+    ) -> NDArray[np.float64]:
+        """Take one scan: its time [s], its ranges [m] (one per beam of the laser, or of
+        ``angles`` when this scan has its own; NaN: no reading, +inf or at least
+        ``max_range``: no return), the robot's odometry pose (x, y, θ) at that time.
+        Returns the scan's pose (x, y, θ)."""
+        if self._done:
+            raise ConfigError("this Mapper has finished (or was closed): start a new one")
+        n = len(self._times)
+        where = f"{self.name}, scan {n}"
+        t = float(stamp)
+        if not (math.isfinite(t) and abs(t) <= MAX_TIME):
+            raise InputError(f"{where}: the stamp is {t}, expected a time within {MAX_TIME:g} s")
+        a = self.laser.angles if angles is None else np.asarray(angles, dtype=np.float64)
+        if angles is not None and (a.ndim != 1 or not 3 <= len(a) <= MAX_BEAMS):
+            raise InputError(f"{where}: angles of shape {a.shape}, expected 3 to {MAX_BEAMS:,}")
+        if angles is not None and (not np.all(np.isfinite(a)) or np.abs(a).max() > 2 * math.pi):
+            raise InputError(f"{where}: angles must be finite angles within ±2π rad")
+        r = np.array(ranges, dtype=np.float64, copy=True)
+        if r.shape != a.shape:
+            raise InputError(
+                f"{where}: {r.size} ranges of shape {r.shape}, expected one per beam: {a.shape}"
+            )
+        bad = ~np.isnan(r) & ((r < 0) | ((r > MAX_READING) & np.isfinite(r)) | (r == -np.inf))
+        if bad.any():
+            raise InputError(
+                f"{where}: range {r[bad][0]} at beam {int(np.argmax(bad))}, expected NaN, +inf or "
+                f"a range in [0, {MAX_READING:g}] m"
+            )
+        r[r == np.inf] = self.laser.max_range
+        o = np.asarray(odometry, dtype=np.float64)
+        if o.shape != (3,):
+            raise InputError(f"{where}: odometry of shape {o.shape}, expected x, y, θ")
+        if np.isfinite(o).all() and (np.abs(o[:2]).max() > MAX_COORD or abs(o[2]) > MAX_ANGLE):
+            raise InputError(
+                f"{where}: odometry {o.tolist()} beyond {MAX_COORD:g} m / {MAX_ANGLE:g} rad"
+            )
+        one = Log(
+            np.array([t]),
+            r[None],
+            a if angles is None else a[None],
+            o[None],
+            self.laser.max_range,
+            self.laser.pose,
+            source=self.name,
+        )
+        self._m.add(one, 0)
+        self._times.append(t)
+        self._ranges.append(r)
+        self._angles.append(None if angles is None else a)
+        self._odom.append(o)
+        self._poses.append(self._m.pose.copy())
+        return self._m.pose.copy()
+
+    @property
+    def pose(self) -> NDArray[np.float64]:
+        """The latest scan's pose (x, y, θ)."""
+        return self._m.pose.copy()
+
+    @property
+    def loops(self) -> int:
+        """Loop closures accepted so far."""
+        return self._m.loops
+
+    def trajectory(self) -> NDArray[np.float64]:
+        """Every scan's pose so far (N, 3), as ``add`` returned them."""
+        return np.array(self._poses).reshape(-1, 3)
+
+    def map(self) -> MapImage | None:
+        """The map so far (scans at the poses ``add`` returned; None before the first scan
+        is processed): each call casts only the scans since the last."""
+        return self._m.map()
+
+    def log(self) -> Log:
+        """The scans so far as one log."""
+        if not self._times:
+            raise InputError(f"{self.name}: no scans")
+        if any(x is not None for x in self._angles):
+            rows = [self.laser.angles if x is None else x for x in self._angles]
+            ranges, angles = pad_rows(self._ranges), pad_rows(rows)
+        else:
+            ranges, angles = np.stack(self._ranges), self.laser.angles
+        return Log(
+            np.array(self._times),
+            ranges,
+            angles,
+            np.stack(self._odom),
+            self.laser.max_range,
+            self.laser.pose,
+            source=self.name,
+        )
+
+    def finish(self, truth: Truth | None = None) -> Result:
+        """The final passes over every scan so far; the Result :func:`slam` returns."""
+        if self._done:
+            raise ConfigError("this Mapper has finished (or was closed): start a new one")
+        log = self.log()
+        try:
+            check_ready(log, self.config)
+            poses, info = self._m.finish(log)
+        finally:
+            self.close()
+        out = measure(log, self.config, poses, info, self._t0, self._threads, truth)
+        return Result(log, self.config, out, truth)
+
+
+def replay(
+    log: Log,
+    config: Settings = None,
+    rate: float = 1.0,
+    truth: Truth | None = None,
+) -> Result:
+    """``log`` fed to a :class:`Mapper` at its own pace, ``rate`` times faster: each scan
+    arrives at its stamp on the replay's clock and waits until the mapper is free (a log's
+    scans may come in bursts); one that has waited longer than :data:`MAX_LAG` of the log's
+    time by then is dropped: the mapper fell behind, and a robot's driver keeps the newest.
+    The Result's ``metrics.realtime`` has the latencies (arrival to pose) and the drops."""
+    cfg = settings(config)
+    if not (math.isfinite(rate) and 0 < rate <= 1e6):
+        raise ConfigError(f"the replay rate is {rate}, expected a speed-up in (0, 1e6]")
+    if len(log) and np.any(np.diff(log.times) < 0):
+        raise InputError("a replay needs its scans in time order", log.source)
+    check_ready(log, cfg)
+    laser = Laser.of(log)
+    per_scan = log.per_scan_geometry
+    lag = MAX_LAG / rate
+    lat: list[float] = []
+    own: list[float] = []
+    late = skipped = 0
+    t_first = float(log.times[0]) if len(log) else 0.0
+    with Mapper(cfg, laser, name=log.source or "replay") as mapper:
+        start = time.perf_counter()
+        for i in range(len(log)):
+            due = start + (float(log.times[i]) - t_first) / rate
+            wait = due - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            elif -wait > lag:
+                skipped += 1  # the mapper fell behind
+                continue
+            angles = log.scan_angles(i) if per_scan else None
+            began = time.perf_counter()
+            if angles is not None:
+                keep = ~np.isnan(angles)
+                mapper.add(log.times[i], log.ranges[i][keep], log.odom[i], angles[keep])
+            else:
+                mapper.add(log.times[i], log.ranges[i], log.odom[i])
+            done = time.perf_counter()
+            lat.append(done - due)
+            own.append(done - began)
+            nxt = float(log.times[i + 1]) if i + 1 < len(log) else np.inf
+            late += int(done > start + (nxt - t_first) / rate)
+        res = mapper.finish(truth)
+    ms = np.array(lat) * 1000.0 if lat else np.zeros(1)
+    add = np.array(own) * 1000.0 if own else np.zeros(1)
+    res.output.metrics.realtime = Replay(
+        rate=rate,
+        scans=len(log),
+        skipped=skipped,
+        p50_ms=round(float(np.percentile(ms, 50)), 3),
+        p99_ms=round(float(np.percentile(ms, 99)), 3),
+        max_ms=round(float(ms.max()), 3),
+        late=late,
+        add_p50_ms=round(float(np.percentile(add, 50)), 3),
+        add_p99_ms=round(float(np.percentile(add, 99)), 3),
+        add_max_ms=round(float(add.max()), 3),
+    )
+    return res

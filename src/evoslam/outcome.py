@@ -115,6 +115,27 @@ class OnlineRun:
 
 
 @dataclass
+class Replay:
+    """A replay at the log's own pace (``rate`` times faster): each scan's latency, from
+    its arrival (its stamp on the replay's clock) to its pose, and the scans dropped
+    because a newer one had arrived before the mapper was free for them."""
+
+    rate: float
+    scans: int  # the scans that arrived
+    skipped: int  # of which dropped
+    p50_ms: float  # arrival to pose, waits behind earlier scans included
+    p99_ms: float
+    max_ms: float
+    late: int  # scans whose pose came after the next scan's arrival
+    add_p50_ms: float  # the mapper's own time per scan (Mapper.add)
+    add_p99_ms: float
+    add_max_ms: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
 class RunMetrics:
     """One run of one log: what it ran on, what it cost, what its pipeline did and, with a
     truth, how close it came."""
@@ -136,6 +157,7 @@ class RunMetrics:
     faults: dict[str, Any] | None = None  # the faults injected, and what they met
     truth: TruthMetrics | None = None
     truth_odometry: TruthMetrics | None = None  # raw odometry's, for comparison
+    realtime: Replay | None = None  # a replay at the log's pace (evoslam run --realtime)
 
     @property
     def online(self) -> OnlineRun | None:
@@ -153,7 +175,7 @@ class RunMetrics:
         """The ``metrics.json`` layout."""
         # the run's own figures as they are (asdict would deep-copy the search's trace and
         # the truths only for them to be dropped); the parts write their own
-        parts = ("search", "faults", "truth", "truth_odometry", "peak_memory_mb")
+        parts = ("search", "faults", "truth", "truth_odometry", "realtime", "peak_memory_mb")
         d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in parts}
         d["map_cells"] = list(self.map_cells)
         if self.search is not None:
@@ -164,5 +186,7 @@ class RunMetrics:
             d["truth"] = self.truth.to_dict()
         if self.truth_odometry is not None:
             d["truth_odometry"] = self.truth_odometry.to_dict()
+        if self.realtime is not None:
+            d["realtime"] = self.realtime.to_dict()
         d["peak_memory_mb"] = self.peak_memory_mb
         return d

@@ -157,6 +157,25 @@ def run(
     if faults.active(cfg.faults):
         log, injected = faults.inject(log, cfg.faults, cfg.seed)
     poses, info, history = estimate(log, cfg, progress, truth.trajectory if truth else None)
+    return measure(log, cfg, poses, info, t0, used, truth, history, injected)
+
+
+def measure(
+    log: Log,
+    cfg: RunConfig,
+    poses: Array,
+    info: OnlineRun | PathSearch | None,
+    t0: float,
+    used: int,
+    truth: Truth | None = None,
+    history: list[dict[str, Any]] | None = None,
+    injected: dict[str, Any] | None = None,
+) -> RunOutput:
+    """The run's map and metrics from its poses (``t0``: when the run started, by
+    ``time.perf_counter``; ``used``: the cores it ran on; ``injected``: the faults'
+    report)."""
+    history = history or []
+    injected = injected or {}
     met = info.faults if isinstance(info, OnlineRun) else None  # what false loops met
     fault_report = (
         {**to_toml_dict(cfg.faults), **injected, **(met or {})}

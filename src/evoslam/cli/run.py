@@ -64,6 +64,14 @@ def run(
             "frames, trajectory, loop closures, map) to scrub through in Foxglove"
         ),
     ] = None,
+    realtime: Annotated[
+        float | None,
+        typer.Option(
+            help="Replay the log at its own pace, RATE times faster (1: real time), scan by "
+            "scan through the live mapper: latencies and dropped scans in metrics.json",
+            metavar="RATE",
+        ),
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed", min=0)] = None,
     threads: Annotated[
         int | None,
@@ -108,7 +116,7 @@ def run(
     Settings come from the defaults, then --config FILE (TOML, any subset of the
     sections; see docs/usage.md), then these flags.
     """
-    from evoslam.api import slam
+    from evoslam.api import replay, slam
     from evoslam.config import RunConfig, load_config
     from evoslam.results import results_folder
     from evoslam.run import check_ready
@@ -157,6 +165,8 @@ def run(
             "mutation": ("lbgaom.mutation", mutation),
         },
     )
+    if realtime is not None and cfg.pipeline != "online":
+        raise ConfigError("--realtime replays the log through the online pipeline's mapper")
     if record is not None:
         from evoslam.io.mcap_writer import check_record
 
@@ -166,8 +176,12 @@ def run(
     gt = find_truth(log, truth, truth_map)
     inputs = [p for p in (log, truth, truth_map, config) if p is not None]
     with results_folder(out, inputs=inputs) as folder:
-        with generation_progress(cfg) as progress:
-            res = slam(lg, cfg, gt, progress)  # the Python API's run (evoslam.api)
+        if realtime is not None:
+            with stage(f"replaying at {realtime:g}× the log's pace"):
+                res = replay(lg, cfg, realtime, gt)  # the live mapper, fed as a robot would
+        else:
+            with generation_progress(cfg) as progress:
+                res = slam(lg, cfg, gt, progress)  # the Python API's run (evoslam.api)
         with stage("writing results"):
             res.write(folder)
     if record is not None:
@@ -309,6 +323,14 @@ def _print_run_summary(m: RunMetrics) -> None:
             note = f" ({h['checked_regions']} of {h['regions']} regions checked)"
             t.add_row("health", f"{h['verdict']}{note}", *blank)
         t.add_row("peak memory", f"{m.peak_memory_mb:.0f} MB", *blank)
+    if (rt := m.realtime) is not None:
+        t.add_row(
+            f"latency at {rt.rate:g}×",
+            f"p50 {rt.p50_ms:.1f}, p99 {rt.p99_ms:.1f}, max {rt.max_ms:.0f} ms "
+            f"(the mapper's own: p99 {rt.add_p99_ms:.1f}); {rt.skipped} of {rt.scans} "
+            "scans dropped",
+            *blank,
+        )
     t.add_row("wall time", f"{m.wall_s:.2f} s", *blank)
     raw = m.truth_odometry.to_dict() if m.truth_odometry is not None else {}
     for k, v in (m.truth.to_dict() if m.truth is not None else {}).items():

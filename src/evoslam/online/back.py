@@ -28,7 +28,6 @@ from numpy.typing import NDArray
 from evoslam import geometry
 from evoslam.config import RunConfig
 from evoslam.faults import FalseLoops, streams
-from evoslam.log import Log
 from evoslam.online.graph import PoseGraph
 from evoslam.online.loops import (
     Found,
@@ -69,13 +68,14 @@ SCAN_KAPPA = 5.0  # the scan edges' κ where backend.scan_icp "auto" turns them 
 FREE_TURN = 1.0  # a scan edge's heading σ [rad]: no information beside the front-end's
 
 
-def resolve_scan_edges(cfg: RunConfig, log: Log) -> RunConfig:
-    """``cfg`` with ``backend.scan_icp`` "auto" made a number for ``log``: SCAN_KAPPA for a
-    laser whose beams change from scan to scan, else 0 (see that setting)."""
+def resolve_scan_edges(cfg: RunConfig, varying_beams: bool) -> RunConfig:
+    """``cfg`` with ``backend.scan_icp`` "auto" made a number for the laser: SCAN_KAPPA for
+    one whose beams change from scan to scan (``varying_beams``), else 0 (see that
+    setting)."""
     b = cfg.online.backend
     if b.scan_icp != "auto":
         return cfg
-    kappa = SCAN_KAPPA if log.varying_beams else 0.0
+    kappa = SCAN_KAPPA if varying_beams else 0.0
     online = cfg.online.model_copy(update={"backend": b.model_copy(update={"scan_icp": kappa})})
     return cfg.model_copy(update={"online": online})
 
@@ -116,7 +116,7 @@ class Back:
     def __init__(self, cfg: RunConfig) -> None:
         oc = self.oc = cfg.online
         self.method = cfg.method
-        # "auto" is made a number by resolve_scan_edges, which knows the log; left
+        # "auto" is made a number by resolve_scan_edges, which knows the laser; left
         # unresolved it is a laser whose beams stay put: no scan edges
         icp = oc.backend.scan_icp
         self.scan_kappa = 0.0 if icp == "auto" else float(icp)
