@@ -87,9 +87,15 @@ def test_incremental_input_checks_are_check_inputs_on_bad_odometry_and_stamps():
         feed_all.add(log, i)
     assert feed_all.index == motion_filter(chk.odom, log.times, chk.usable, oc).tolist()
     feed_all.close()
+    one = log.subset(np.array([300]))  # a log of one scan, its heading unwrapped
+    m1 = OnlineMapper(RunConfig(method="odometry"), Laser.of(one))
+    assert np.array_equal(m1._check(one, 0)[1], check_input(one, oc).odom[0])
 
 
-def test_the_map_during_a_run_is_the_scans_so_far_drawn_only_where_they_changed():
+def test_the_map_during_a_run_is_the_scans_so_far_drawn_only_where_they_changed(monkeypatch):
+    from evoslam.online import mapper as live
+
+    monkeypatch.setattr(live, "MAP_PAD", 0.5)  # the grid grows many times in the room
     log = room_log()
     with evoslam.Mapper({"seed": 1}, laser=Laser.of(log)) as mapper:
         assert mapper.map() is None  # nothing processed yet
@@ -117,6 +123,7 @@ def test_the_map_during_a_run_is_the_scans_so_far_drawn_only_where_they_changed(
         assert np.allclose(image.origin, fresh.origin + np.array([c, a]) * cfg.resolution)
         known = (fresh.hits + fresh.misses) > 0
         assert known[a:b, c:d].sum() == known.sum()  # the crop holds everything seen
+        assert m.grown > 3
         mapper.finish()
 
 
@@ -204,3 +211,51 @@ def test_ros_messages_become_mapper_arguments():
         odometry_of(odo)
     with evoslam.Mapper({"method": "odometry"}, laser=laser) as m:
         assert np.allclose(m.add(stamp, r, pose), pose)
+
+
+def _live_view_client():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "live_view.py"
+    spec = importlib.util.spec_from_file_location("live_view", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_live_view_streams_every_channel_to_a_websocket_client(tmp_path):
+    pytest.importorskip("foxglove")
+    lv = _live_view_client()
+    log = room_log()
+    topics, client, res = lv.watch(log, {"seed": 2}, 20.0, every=0.2)
+    assert set(topics) == {"/scan", "/tf", "/loop_closures", "/trajectory", "/map"}
+    for topic, messages in topics.items():
+        times = [t for t, _ in messages]
+        assert len(times) >= 2, topic
+        assert times == sorted(times) and times[-1] > times[0], topic  # as the run goes
+    assert len(topics["/scan"]) == len(log)  # every scan the mapper took
+    assert len(topics["/loop_closures"]) == res.metrics.online.counts["loops_accepted"]
+    data, cell, origin = lv.grid_image(client.decode("/map", topics["/map"][-1][1]))
+    assert np.array_equal(data, res.map.data) and cell == res.map.resolution  # the final map
+    assert np.allclose(origin, res.map.origin)
+    lv.draw(topics, client, tmp_path / "live.png")
+    assert (tmp_path / "live.png").stat().st_size > 10_000
+
+
+def test_the_live_flag_serves_and_refuses_what_it_cannot(cli, tmp_path):
+    pytest.importorskip("foxglove")
+    from evoslam.io.carmen_writer import write_carmen
+
+    write_carmen(tmp_path / "log.clf", room_log())
+    r = cli("run", tmp_path / "log.clf", "--live", "0", "--out", tmp_path / "out")
+    assert r.returncode == 0, r.stderr
+    assert "live view: ws://127.0.0.1:" in r.stderr
+    assert (tmp_path / "out" / "trajectory.tum").exists()
+    for bad, said in (
+        (["--live", "70000"], "expected a port"),
+        (["--live", "0", "--pipeline", "path"], "--live"),
+    ):
+        r = cli("run", tmp_path / "log.clf", *bad, "--out", tmp_path / "bad")
+        assert r.returncode == 2 and said in r.stderr and "Traceback" not in r.stderr
+        assert not (tmp_path / "bad").exists()

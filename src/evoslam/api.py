@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -180,17 +182,20 @@ def check_laser(laser: Laser) -> Laser:
     """``laser`` as float arrays, or a ConfigError saying what is wrong with it."""
     if not isinstance(laser, Laser):
         raise ConfigError(f"laser must be an evoslam.Laser, not {type(laser).__name__}")
-    a = np.asarray(laser.angles, dtype=np.float64)
-    pose = np.asarray(laser.pose, dtype=np.float64)
-    if a.ndim != 1 or not 3 <= len(a) <= MAX_BEAMS:
+    a = np.array(laser.angles, dtype=np.float64)  # copies: the caller may reuse its arrays
+    pose = np.array(laser.pose, dtype=np.float64)
+    if a.ndim != 1 or not 1 <= len(a) <= MAX_BEAMS:
         raise ConfigError(
-            f"laser.angles has shape {a.shape}, expected one angle per beam, 3 to {MAX_BEAMS:,}"
+            f"laser.angles has shape {a.shape}, expected one angle per beam, 1 to {MAX_BEAMS:,}"
         )
     if not np.all(np.isfinite(a)) or np.abs(a).max() > 2 * math.pi:
         raise ConfigError("laser.angles must be finite angles within ±2π rad")
     mr = float(laser.max_range)
-    if not (math.isfinite(mr) and 0 < mr <= MAX_READING):
-        raise ConfigError(f"laser.max_range is {mr}, expected a range in (0, {MAX_READING:g}] m")
+    if not (0 < mr <= MAX_READING or mr == math.inf):
+        raise ConfigError(
+            f"laser.max_range is {mr}, expected a range in (0, {MAX_READING:g}] m "
+            "(inf: the laser marks no reading as a no-return)"
+        )
     if pose.shape != (3,) or not np.all(np.isfinite(pose)) or np.abs(pose[:2]).max() > 100:
         raise ConfigError(
             f"laser.pose is {pose.tolist()}, expected x, y [m] within 100 m of the robot, θ [rad]"
@@ -225,7 +230,13 @@ class Mapper:
         self._t0 = time.perf_counter()
         self._threads = parallel.set_threads(cfg.threads)
         self._m = OnlineMapper(cfg, self.laser)
-        self._m.warm_up()
+        # the graph process ends with this object even when nobody closes it
+        self._finalizer = weakref.finalize(self, self._m.close)
+        try:
+            self._m.warm_up()
+        except BaseException:
+            self._m.close()
+            raise
         self._times: list[float] = []
         self._ranges: list[NDArray[np.float64]] = []
         self._angles: list[NDArray[np.float64] | None] = []
@@ -256,15 +267,17 @@ class Mapper:
         ``max_range``: no return), the robot's odometry pose (x, y, θ) at that time.
         Returns the scan's pose (x, y, θ)."""
         if self._done:
-            raise ConfigError("this Mapper has finished (or was closed): start a new one")
+            raise ConfigError(
+                "this Mapper has finished (or was closed, or stopped at an error): start a new one"
+            )
         n = len(self._times)
         where = f"{self.name}, scan {n}"
         t = float(stamp)
         if not (math.isfinite(t) and abs(t) <= MAX_TIME):
             raise InputError(f"{where}: the stamp is {t}, expected a time within {MAX_TIME:g} s")
-        a = self.laser.angles if angles is None else np.asarray(angles, dtype=np.float64)
-        if angles is not None and (a.ndim != 1 or not 3 <= len(a) <= MAX_BEAMS):
-            raise InputError(f"{where}: angles of shape {a.shape}, expected 3 to {MAX_BEAMS:,}")
+        a = self.laser.angles if angles is None else np.array(angles, dtype=np.float64)
+        if angles is not None and (a.ndim != 1 or not 1 <= len(a) <= MAX_BEAMS):
+            raise InputError(f"{where}: angles of shape {a.shape}, expected 1 to {MAX_BEAMS:,}")
         if angles is not None and (not np.all(np.isfinite(a)) or np.abs(a).max() > 2 * math.pi):
             raise InputError(f"{where}: angles must be finite angles within ±2π rad")
         r = np.array(ranges, dtype=np.float64, copy=True)
@@ -278,8 +291,9 @@ class Mapper:
                 f"{where}: range {r[bad][0]} at beam {int(np.argmax(bad))}, expected NaN, +inf or "
                 f"a range in [0, {MAX_READING:g}] m"
             )
-        r[r == np.inf] = self.laser.max_range
-        o = np.asarray(odometry, dtype=np.float64)
+        if math.isfinite(self.laser.max_range):
+            r[r == np.inf] = self.laser.max_range
+        o = np.array(odometry, dtype=np.float64)  # copied: a robot may reuse its buffer
         if o.shape != (3,):
             raise InputError(f"{where}: odometry of shape {o.shape}, expected x, y, θ")
         if np.isfinite(o).all() and (np.abs(o[:2]).max() > MAX_COORD or abs(o[2]) > MAX_ANGLE):
@@ -295,7 +309,11 @@ class Mapper:
             self.laser.pose,
             source=self.name,
         )
-        self._m.add(one, 0)
+        try:
+            self._m.add(one, 0)
+        except BaseException:  # the graph side is gone with it: nothing more can be added
+            self._done = True
+            raise
         self._times.append(t)
         self._ranges.append(r)
         self._angles.append(None if angles is None else a)
@@ -344,9 +362,11 @@ class Mapper:
     def finish(self, truth: Truth | None = None) -> Result:
         """The final passes over every scan so far; the Result :func:`slam` returns."""
         if self._done:
-            raise ConfigError("this Mapper has finished (or was closed): start a new one")
-        log = self.log()
+            raise ConfigError(
+                "this Mapper has finished (or was closed, or stopped at an error): start a new one"
+            )
         try:
+            log = self.log()
             check_ready(log, self.config)
             poses, info = self._m.finish(log)
         finally:
@@ -355,26 +375,31 @@ class Mapper:
         return Result(log, self.config, out, truth)
 
 
+Watch = Callable[["Mapper", float, NDArray[np.float64], NDArray[np.float64] | None], None]
+
+
 def replay(
     log: Log,
     config: Settings = None,
-    rate: float = 1.0,
+    rate: float | None = 1.0,
     truth: Truth | None = None,
+    watch: Watch | None = None,
 ) -> Result:
     """``log`` fed to a :class:`Mapper` at its own pace, ``rate`` times faster: each scan
     arrives at its stamp on the replay's clock and waits until the mapper is free (a log's
     scans may come in bursts); one that has waited longer than :data:`MAX_LAG` of the log's
     time by then is dropped: the mapper fell behind, and a robot's driver keeps the newest.
-    The Result's ``metrics.realtime`` has the latencies (arrival to pose) and the drops."""
+    The Result's ``metrics.realtime`` has the latencies (arrival to pose) and the drops.
+    ``rate`` None: every scan as soon as the mapper takes it (no latencies). ``watch``
+    (mapper, stamp, ranges, angles or None) is called after each scan the mapper took."""
     cfg = settings(config)
-    if not (math.isfinite(rate) and 0 < rate <= 1e6):
+    if rate is not None and not (math.isfinite(rate) and 0 < rate <= 1e6):
         raise ConfigError(f"the replay rate is {rate}, expected a speed-up in (0, 1e6]")
-    if len(log) and np.any(np.diff(log.times) < 0):
-        raise InputError("a replay needs its scans in time order", log.source)
+    if not np.all(np.isfinite(log.times)) or np.any(np.diff(log.times) < 0):
+        raise InputError("a replay needs finite stamps in time order", log.source)
     check_ready(log, cfg)
     laser = Laser.of(log)
     per_scan = log.per_scan_geometry
-    lag = MAX_LAG / rate
     lat: list[float] = []
     own: list[float] = []
     late = skipped = 0
@@ -382,26 +407,32 @@ def replay(
     with Mapper(cfg, laser, name=log.source or "replay") as mapper:
         start = time.perf_counter()
         for i in range(len(log)):
-            due = start + (float(log.times[i]) - t_first) / rate
-            wait = due - time.perf_counter()
-            if wait > 0:
-                time.sleep(wait)
-            elif -wait > lag:
-                skipped += 1  # the mapper fell behind
-                continue
+            due = time.perf_counter()
+            if rate is not None:
+                due = start + (float(log.times[i]) - t_first) / rate
+                wait = due - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+                elif -wait > MAX_LAG / rate:
+                    skipped += 1  # the mapper fell behind
+                    continue
             angles = log.scan_angles(i) if per_scan else None
-            began = time.perf_counter()
+            ranges = log.ranges[i]
             if angles is not None:
                 keep = ~np.isnan(angles)
-                mapper.add(log.times[i], log.ranges[i][keep], log.odom[i], angles[keep])
-            else:
-                mapper.add(log.times[i], log.ranges[i], log.odom[i])
+                angles, ranges = angles[keep], ranges[keep]
+            began = time.perf_counter()
+            mapper.add(log.times[i], ranges, log.odom[i], angles)
             done = time.perf_counter()
             lat.append(done - due)
             own.append(done - began)
-            nxt = float(log.times[i + 1]) if i + 1 < len(log) else np.inf
-            late += int(done > start + (nxt - t_first) / rate)
+            if rate is not None and i + 1 < len(log):
+                late += int(done > start + (float(log.times[i + 1]) - t_first) / rate)
+            if watch is not None:
+                watch(mapper, float(log.times[i]), ranges, angles)
         res = mapper.finish(truth)
+    if rate is None:
+        return res
     ms = np.array(lat) * 1000.0 if lat else np.zeros(1)
     add = np.array(own) * 1000.0 if own else np.zeros(1)
     res.output.metrics.realtime = Replay(

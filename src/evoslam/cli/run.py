@@ -72,6 +72,14 @@ def run(
             metavar="RATE",
         ),
     ] = None,
+    live: Annotated[
+        int | None,
+        typer.Option(
+            help="Serve the run as it happens over the Foxglove WebSocket protocol on "
+            "127.0.0.1:PORT (0: any free port): scans, poses, loop closures, the map",
+            metavar="PORT",
+        ),
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed", min=0)] = None,
     threads: Annotated[
         int | None,
@@ -165,8 +173,11 @@ def run(
             "mutation": ("lbgaom.mutation", mutation),
         },
     )
-    if realtime is not None and cfg.pipeline != "online":
-        raise ConfigError("--realtime replays the log through the online pipeline's mapper")
+    if realtime is not None and not 0 < realtime <= 1e6:
+        raise ConfigError(f"--realtime {realtime:g}: expected a speed-up in (0, 1e6]")
+    for flag, given in (("--realtime", realtime), ("--live", live)):
+        if given is not None and cfg.pipeline != "online":
+            raise ConfigError(f"{flag} feeds the log through the online pipeline's mapper")
     if record is not None:
         from evoslam.io.mcap_writer import check_record
 
@@ -176,7 +187,9 @@ def run(
     gt = find_truth(log, truth, truth_map)
     inputs = [p for p in (log, truth, truth_map, config) if p is not None]
     with results_folder(out, inputs=inputs) as folder:
-        if realtime is not None:
+        if live is not None:
+            res = _served(lg, cfg, live, realtime, gt)
+        elif realtime is not None:
             with stage(f"replaying at {realtime:g}× the log's pace"):
                 res = replay(lg, cfg, realtime, gt)  # the live mapper, fed as a robot would
         else:
@@ -195,6 +208,22 @@ def run(
         err_console.print(f"warning: {escape(w)}")
     _print_run_summary(res.metrics)
     out_console.print(f"results: {final}")
+
+
+def _served(lg: Any, cfg: Any, port: int, rate: float | None, gt: Any) -> Any:
+    """The run fed through the live mapper while a Foxglove WebSocket server shows it."""
+    from evoslam.api import replay
+    from evoslam.io.live import LiveView
+
+    view = LiveView(port)
+    try:
+        err_console.print(f"live view: {view.url} (Foxglove: Open connection → Foxglove WebSocket)")
+        with stage("mapping live" + (f" at {rate:g}× the log's pace" if rate else "")):
+            res = replay(lg, cfg, rate, gt, watch=view.scan)
+        view.finish(res)  # the final path and map
+        return res
+    finally:
+        view.close()
 
 
 def _check_used(cfg: Any, config: Path | None, flags: dict[str, tuple[str, object]]) -> None:

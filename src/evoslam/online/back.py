@@ -408,6 +408,10 @@ class Here:
     def memory_mb(self) -> float:
         return 0.0
 
+    def closures_since(self, n: int) -> list[tuple[int, int, bool]]:
+        """The closures entered after the first ``n`` (node i, node k, injected)."""
+        return [] if self.back is None else [(i, k, f) for i, k, _, f in self.back.closures[n:]]
+
     def end(self) -> Outcome:
         """The outcome; the graph and the packed submaps are dropped (the final passes,
         where the run's memory peaks, do not need them)."""

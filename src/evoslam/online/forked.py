@@ -25,6 +25,7 @@ from evoslam.limits import give_back
 from evoslam.online.back import BATCH, Back, Here, Outcome, Step, searches_loops
 
 AHEAD = 64  # batches the front-end may be ahead of the graph side before it waits
+RING = 1024  # the latest closures the graph process shows the main one during a run
 
 
 def _own_mb(me: psutil.Process) -> float:
@@ -36,7 +37,9 @@ def _own_mb(me: psutil.Process) -> float:
         return 0.0
 
 
-def _serve(conn: Any, theirs: Any, cfg: RunConfig, loops: Any, memory: Any, parent: int) -> None:
+def _serve(
+    conn: Any, theirs: Any, cfg: RunConfig, loops: Any, memory: Any, ring: Any, parent: int
+) -> None:
     """The forked graph side: take batches of steps until None, then send the outcome
     (or the error that stopped it). ``theirs``: the main process's end of the pipe, closed
     here so that the main process closing it reads here as the end."""
@@ -50,6 +53,10 @@ def _serve(conn: Any, theirs: Any, cfg: RunConfig, loops: Any, memory: Any, pare
         while (batch := conn.recv()) is not None:
             for s in batch:
                 back.step(s)
+            for j in range(ring[0], len(back.closures)):  # shown before they are counted
+                i, k, _, false = back.closures[j]
+                ring[1 + 3 * (j % RING) : 4 + 3 * (j % RING)] = [i, k, int(false)]
+            ring[0] = len(back.closures)
             loops.value = back.loops
             if n % 16 == 0:
                 give_back()
@@ -78,10 +85,12 @@ class Forked:
         self.conn, theirs = ctx.Pipe()
         self.loops_v = ctx.Value("l", 0, lock=False)
         self.memory_v = ctx.Value("d", 0.0, lock=False)
+        # [closures so far, then (node i, node k, injected) of the latest RING]
+        self.ring = ctx.Array("l", 1 + 3 * RING, lock=False)
         self.proc = ctx.Process(
             target=_serve,
             daemon=True,
-            args=(theirs, self.conn, cfg, self.loops_v, self.memory_v, os.getpid()),
+            args=(theirs, self.conn, cfg, self.loops_v, self.memory_v, self.ring, os.getpid()),
         )
         try:
             self.proc.start()
@@ -177,6 +186,16 @@ class Forked:
     @property
     def loops(self) -> int:
         return int(self.loops_v.value)
+
+    def closures_since(self, n: int) -> list[tuple[int, int, bool]]:
+        """The closures entered after the first ``n`` (node i, node k, injected), as far as
+        the graph process has shown them (the latest :data:`RING`)."""
+        total = int(self.ring[0])
+        r = self.ring
+        return [
+            (int(r[1 + 3 * (j % RING)]), int(r[2 + 3 * (j % RING)]), bool(r[3 + 3 * (j % RING)]))
+            for j in range(max(n, total - RING), total)
+        ]
 
     @property
     def memory_mb(self) -> float:

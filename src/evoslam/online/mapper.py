@@ -138,7 +138,9 @@ class Laser:
     """The laser a mapper is fed from: its beams' angles in the laser frame [rad] (B,),
     the range at and beyond which a reading is a no-return [m], its pose on the robot
     (x, y, θ) and whether its beams move from scan to scan (an interlaced laser: the
-    back-end then adds scan-to-scan edges, ``online.backend.scan_icp`` "auto")."""
+    back-end then adds scan-to-scan edges, ``online.backend.scan_icp`` "auto"; a log's own
+    is found from its angles, so give it for such a laser to match ``slam`` on the same
+    scans)."""
 
     angles: Array
     max_range: float
@@ -207,6 +209,7 @@ class OnlineMapper:
         # rows and columns to draw again (r0, r1, c0, c1) and those that are known
         self.live: OccupancyGrid | None = None
         self.live_scans = 0
+        self.grown = 0  # times the live grid was made larger
         self.image = np.zeros((0, 0), np.uint8)
         self.dirty = self.known_box = np.zeros(4, np.intp)
 
@@ -403,6 +406,11 @@ class OnlineMapper:
         """Loop closures the graph side has accepted so far."""
         return 0 if self.back is None else self.back.loops
 
+    def closures_since(self, n: int) -> list[tuple[int, int, bool]]:
+        """Loop closures the graph side entered after its first ``n``: (processed scan i,
+        processed scan k, injected by the faults)."""
+        return [] if self.back is None else self.back.closures_since(n)
+
     def map_grid(self) -> OccupancyGrid | None:
         """The occupancy counts of every processed scan at its front-end pose, brought up to
         date with the scans since the last call (None before the first processed scan)."""
@@ -427,7 +435,7 @@ class OnlineMapper:
                 self.live.to_cells(world)[None],
                 hit[None],
             )
-        self.live_scans = len(self.front)
+            self.live_scans = k + 1  # cast once, even when a later scan's grid fails
         return self.live
 
     def _hold(self, pts: Array) -> None:
@@ -458,6 +466,7 @@ class OnlineMapper:
             self.known_box = self.known_box + np.array([r0, r0, c0, c0])
         self.live = OccupancyGrid(hits, misses, res, lo)
         self.image = image
+        self.grown += g is not None
 
     def map(self) -> MapImage | None:
         """The current map (front-end poses) as a map_server image cropped to what is known,

@@ -86,7 +86,7 @@ def check_input(log: Log, cfg: OnlineConfig) -> InputCheck:
     steps[jump | bad_step] = 0.0
     steps[0] = 0.0
     start = raw[int(np.argmax(finite))] if finite.any() else np.zeros(3)
-    odom = geometry.integrate(start, steps[1:]) if n > 1 else start[None].copy()
+    odom = geometry.integrate(start, steps[1:])  # wrapped, as a scan by scan mapper has it
     back = np.zeros(n, dtype=bool)
     if n > 1:
         back[1:] = log.times[1:] < np.maximum.accumulate(log.times)[:-1]
