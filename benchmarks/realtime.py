@@ -112,7 +112,7 @@ def main() -> None:
         "waits behind earlier scans included (Intel's log stores its scans in bursts of up to "
         "14 within a few milliseconds); the mapper's own: the time of `Mapper.add`. A scan is "
         "dropped when the mapper is more than 1 s of the log behind it. How it works: "
-        "[design](../../design.md), *The live mapper*; why: "
+        "[design](../../design.md), *The online pipeline*; why: "
         "[decisions](../../decisions.md), *Live*.\n\n"
         + head
         + "\n"

@@ -228,7 +228,7 @@ def test_the_live_view_streams_every_channel_to_a_websocket_client(tmp_path):
     pytest.importorskip("foxglove")
     lv = _live_view_client()
     log = room_log()
-    topics, client, res = lv.watch(log, {"seed": 2}, 20.0, every=0.2)
+    topics, client, res = lv.watch(log, {"seed": 2}, None, every=0.2)  # nothing dropped
     assert set(topics) == {"/scan", "/tf", "/loop_closures", "/trajectory", "/map"}
     for topic, messages in topics.items():
         times = [t for t, _ in messages]

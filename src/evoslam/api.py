@@ -395,8 +395,10 @@ def replay(
     cfg = settings(config)
     if rate is not None and not (math.isfinite(rate) and 0 < rate <= 1e6):
         raise ConfigError(f"the replay rate is {rate}, expected a speed-up in (0, 1e6]")
-    if not np.all(np.isfinite(log.times)) or np.any(np.diff(log.times) < 0):
-        raise InputError("a replay needs finite stamps in time order", log.source)
+    if not np.all(np.isfinite(log.times)):
+        raise InputError("a replay needs finite stamps", log.source)
+    if rate is not None and np.any(np.diff(log.times) < 0):
+        raise InputError("a replay at the log's pace needs its stamps in time order", log.source)
     check_ready(log, cfg)
     laser = Laser.of(log)
     per_scan = log.per_scan_geometry

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -124,11 +124,7 @@ def run(
     Settings come from the defaults, then --config FILE (TOML, any subset of the
     sections; see docs/usage.md), then these flags.
     """
-    from evoslam.api import replay, slam
     from evoslam.config import RunConfig, load_config
-    from evoslam.results import results_folder
-    from evoslam.run import check_ready
-    from evoslam.truth import find_truth
 
     cfg = load_config(
         RunConfig,
@@ -182,13 +178,59 @@ def run(
         from evoslam.io.mcap_writer import check_record
 
         check_record(record, [p for p in (log, truth, truth_map, config) if p is not None])
+    with ExitStack() as stack:
+        view = None
+        if live is not None:  # the port and the SDK before any work
+            from evoslam.io.live import LiveView
+
+            view = LiveView(live)
+            stack.callback(view.close)
+        res = _mapped(log, cfg, truth, truth_map, config, out, realtime, view)
+    if record is not None:
+        from evoslam.io.mcap_writer import write_mcap
+
+        with stage(f"recording {record}"):
+            closures = res.metrics.online.closures if res.metrics.online else []
+            write_mcap(record, res.log, res.poses, res.map, closures)  # the scans it took
+    final = out if out is not None else Path("results/latest").resolve()
+    for w in res.metrics.warnings:
+        err_console.print(f"warning: {escape(w)}")
+    _print_run_summary(res.metrics)
+    out_console.print(f"results: {final}")
+
+
+def _mapped(
+    log: Path,
+    cfg: Any,
+    truth: Path | None,
+    truth_map: Path | None,
+    config: Path | None,
+    out: Path | None,
+    realtime: float | None,
+    view: Any,
+) -> Any:
+    """Read, check, run (batch, replayed, or live with ``view``) and write the results."""
+    from evoslam.api import replay, slam
+    from evoslam.results import results_folder
+    from evoslam.run import check_ready
+    from evoslam.truth import find_truth
+
     lg = read_input(log, cfg.log.model_dump())
     check_ready(lg, cfg)
     gt = find_truth(log, truth, truth_map)
     inputs = [p for p in (log, truth, truth_map, config) if p is not None]
     with results_folder(out, inputs=inputs) as folder:
-        if live is not None:
-            res = _served(lg, cfg, live, realtime, gt)
+        if view is not None:
+            err_console.print(
+                f"live view: {view.url} (Foxglove: Open connection → Foxglove WebSocket)"
+            )
+            pace = f" at {realtime:g}× the log's pace" if realtime else ""
+            with stage("mapping live" + pace):
+                res = replay(lg, cfg, realtime, gt, watch=view.scan)
+            try:
+                view.finish(res)  # the final path and map
+            except Exception as exc:  # the view is a picture: the run's results stand
+                err_console.print(f"warning: the live view's last messages: {escape(str(exc))}")
         elif realtime is not None:
             with stage(f"replaying at {realtime:g}× the log's pace"):
                 res = replay(lg, cfg, realtime, gt)  # the live mapper, fed as a robot would
@@ -197,33 +239,7 @@ def run(
                 res = slam(lg, cfg, gt, progress)  # the Python API's run (evoslam.api)
         with stage("writing results"):
             res.write(folder)
-    if record is not None:
-        from evoslam.io.mcap_writer import write_mcap
-
-        with stage(f"recording {record}"):
-            closures = res.metrics.online.closures if res.metrics.online else []
-            write_mcap(record, lg, res.poses, res.map, closures)
-    final = out if out is not None else Path("results/latest").resolve()
-    for w in res.metrics.warnings:
-        err_console.print(f"warning: {escape(w)}")
-    _print_run_summary(res.metrics)
-    out_console.print(f"results: {final}")
-
-
-def _served(lg: Any, cfg: Any, port: int, rate: float | None, gt: Any) -> Any:
-    """The run fed through the live mapper while a Foxglove WebSocket server shows it."""
-    from evoslam.api import replay
-    from evoslam.io.live import LiveView
-
-    view = LiveView(port)
-    try:
-        err_console.print(f"live view: {view.url} (Foxglove: Open connection → Foxglove WebSocket)")
-        with stage("mapping live" + (f" at {rate:g}× the log's pace" if rate else "")):
-            res = replay(lg, cfg, rate, gt, watch=view.scan)
-        view.finish(res)  # the final path and map
-        return res
-    finally:
-        view.close()
+    return res
 
 
 def _check_used(cfg: Any, config: Path | None, flags: dict[str, tuple[str, object]]) -> None:

@@ -31,6 +31,7 @@ from evoslam.io.mcap_writer import (
 
 Array = NDArray[np.float64]
 EVERY = 1.0  # [s of wall time] between two maps and paths sent during a run
+BACKLOG = 8192  # messages a slow client may fall behind by (a scan is a few kB)
 
 
 class LiveView:
@@ -44,15 +45,23 @@ class LiveView:
         self.ctx = foxglove.Context()
         try:
             self.server = foxglove.start_server(
-                name="evoslam", host="127.0.0.1", port=port, context=self.ctx
+                name="evoslam",
+                host="127.0.0.1",
+                port=port,
+                context=self.ctx,
+                message_backlog_size=BACKLOG,
             )
         except Exception as exc:  # the SDK's error for a port in use or not allowed
             raise ConfigError(f"--live {port}: cannot serve on that port ({exc})") from None
-        self.scans = ch.LaserScanChannel("/scan", context=self.ctx)
-        self.tf = ch.FrameTransformChannel("/tf", context=self.ctx)
-        self.loops = ch.SceneUpdateChannel("/loop_closures", context=self.ctx)
-        self.path = ch.PosesInFrameChannel("/trajectory", context=self.ctx)
-        self.map = ch.GridChannel("/map", context=self.ctx)
+        try:
+            self.scans = ch.LaserScanChannel("/scan", context=self.ctx)
+            self.tf = ch.FrameTransformChannel("/tf", context=self.ctx)
+            self.loops = ch.SceneUpdateChannel("/loop_closures", context=self.ctx)
+            self.path = ch.PosesInFrameChannel("/trajectory", context=self.ctx)
+            self.map = ch.GridChannel("/map", context=self.ctx)
+        except BaseException:
+            self.server.stop()
+            raise
         self.every = every
         self.shown = 0  # closures sent
         self.last = -np.inf  # when the map and the path were last sent
@@ -73,11 +82,11 @@ class LiveView:
         a = laser.angles if angles is None else angles
         self.scans.log(laser_scan(m, t, ranges, a, laser.max_range, laser.pose), log_time=ns)
         front = mapper._m.front
-        for i, k, false in mapper._m.closures_since(self.shown):
-            if max(i, k) < len(front):
-                ends = np.array([front[i][:2], front[k][:2]])
-                self.loops.log(closure_line(m, t, ends, false, self.shown), log_time=ns)
-            self.shown += 1
+        total, new = mapper._m.closures_since(self.shown)
+        for n, (i, k, false) in enumerate(new, start=total - len(new)):
+            ends = np.array([front[i][:2], front[k][:2]])
+            self.loops.log(closure_line(m, t, ends, false, n), log_time=ns)
+        self.shown = total
         if time.perf_counter() - self.last >= self.every:
             self.show(t, mapper.trajectory(), mapper.map())
 

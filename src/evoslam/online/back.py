@@ -408,9 +408,11 @@ class Here:
     def memory_mb(self) -> float:
         return 0.0
 
-    def closures_since(self, n: int) -> list[tuple[int, int, bool]]:
-        """The closures entered after the first ``n`` (node i, node k, injected)."""
-        return [] if self.back is None else [(i, k, f) for i, k, _, f in self.back.closures[n:]]
+    def closures_since(self, n: int) -> tuple[int, list[tuple[int, int, bool]]]:
+        """The closures entered so far, and those after the first ``n`` (node i, node k,
+        injected)."""
+        got = [] if self.back is None else self.back.closures
+        return len(got), [(i, k, f) for i, k, _, f in got[n:]]
 
     def end(self) -> Outcome:
         """The outcome; the graph and the packed submaps are dropped (the final passes,

@@ -187,12 +187,12 @@ class Forked:
     def loops(self) -> int:
         return int(self.loops_v.value)
 
-    def closures_since(self, n: int) -> list[tuple[int, int, bool]]:
-        """The closures entered after the first ``n`` (node i, node k, injected), as far as
-        the graph process has shown them (the latest :data:`RING`)."""
+    def closures_since(self, n: int) -> tuple[int, list[tuple[int, int, bool]]]:
+        """The closures entered so far, and those after the first ``n`` (node i, node k,
+        injected) as far as the graph process has shown them (the latest :data:`RING`)."""
         total = int(self.ring[0])
         r = self.ring
-        return [
+        return total, [
             (int(r[1 + 3 * (j % RING)]), int(r[2 + 3 * (j % RING)]), bool(r[3 + 3 * (j % RING)]))
             for j in range(max(n, total - RING), total)
         ]

@@ -406,10 +406,10 @@ class OnlineMapper:
         """Loop closures the graph side has accepted so far."""
         return 0 if self.back is None else self.back.loops
 
-    def closures_since(self, n: int) -> list[tuple[int, int, bool]]:
-        """Loop closures the graph side entered after its first ``n``: (processed scan i,
-        processed scan k, injected by the faults)."""
-        return [] if self.back is None else self.back.closures_since(n)
+    def closures_since(self, n: int) -> tuple[int, list[tuple[int, int, bool]]]:
+        """How many loop closures the graph side has entered, and those after its first
+        ``n``: (processed scan i, processed scan k, injected by the faults)."""
+        return (0, []) if self.back is None else self.back.closures_since(n)
 
     def map_grid(self) -> OccupancyGrid | None:
         """The occupancy counts of every processed scan at its front-end pose, brought up to
