@@ -174,6 +174,7 @@ class Back:
             self.submaps.append(None)
             self.reach.add_submap(k)
         for j, sm in s.finished:
+            sm.complete(oc.loop.field_sigma)  # closed by the front-end, its fields made here
             if self.searching:
                 self.store.add(j, sm)
             light = copy.copy(sm)

@@ -374,7 +374,7 @@ class OnlineMapper:
             if not sm.finished:
                 sm.insert(k, F, ends, is_hit)
                 if len(sm.nodes) >= 2 * self.N:
-                    sm.finish(oc.loop.field_sigma)
+                    sm.close()  # its fields are the graph side's to make
                     finished.append((n, sm))
         self.back.send(Step(k, F, cov, pts, started, finished))
         for _, sm in finished:  # the graph side has what it needs of their fields

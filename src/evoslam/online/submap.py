@@ -207,6 +207,7 @@ class Submap:
     free: NDArray[np.bool_] | None = None
     known: NDArray[np.uint8] | None = None  # cells some beam saw (finished submaps)
     centre: Array = field(default_factory=lambda: np.zeros(2))  # mean scan position (anchor)
+    cut: tuple[int, int] = (0, 0)  # rows, cols cut off by close() (fine's origin is before)
     failed_at: int = -(1 << 30)  # the node of the last failed wide loop search against it
     done: bool = False  # finished
     _xy: Array | None = None  # scan_xy, once finished (a loop search reads it every time)
@@ -339,27 +340,55 @@ class Submap:
 
     def _rebuild(self) -> None:
         f = self.fine
-        n = f.values.shape[0]
+        rows, cols = f.values.shape  # square until closed
         pad = self.radius + 1
         r0, c0 = (max(int(v) - pad, 0) for v in self.box[:2])
-        r1, c1 = (min(int(v) + pad + 1, n) for v in self.box[2:])
+        r1, c1 = min(int(self.box[2]) + pad + 1, rows), min(int(self.box[3]) + pad + 1, cols)
         if r1 <= r0 or c1 <= c0:
             return
         _refield(f.values, self.hits, self.misses, r0, r1, c0, c1, f.res, self.radius)
 
     def finish(self, coarse_sigma: float) -> None:
         """Crop to the data; add the coarse field and the free-space mask (done once)."""
+        self.close()
+        self.complete(coarse_sigma)
+
+    def close(self) -> None:
+        """Take no more scans: the front-end's part of :meth:`finish`, cheap. The grids are
+        cut to the data with the field's reach around it (all that :meth:`complete` reads),
+        so that a finished submap travels small; :meth:`complete` (the graph side's part:
+        the field rebuilt, the coarse field, the masks) gives the same fields from them."""
+        f = self.fine
+        n = f.values.shape[0]  # square while it takes scans
+        pad = self.radius + 1
+        r0, c0 = (max(int(v) - pad, 0) for v in self.box[:2])
+        r1, c1 = (min(int(v) + pad + 1, n) for v in self.box[2:])
+        if r1 > r0 and c1 > c0:
+            cut = (slice(r0, r1), slice(c0, c1))
+            # the origin stays the whole grid's until complete() crops again (one sum of
+            # offsets, as finish() always made it: the same bits)
+            self.fine = Field(np.ascontiguousarray(f.values[cut]), f.origin, f.res, f.sigma)
+            self.hits = np.ascontiguousarray(self.hits[cut])
+            self.misses = np.ascontiguousarray(self.misses[cut])
+            self.box = self.box - np.array([r0, c0, r0, c0])
+            self.cut = (r0, c0)
+        self.done = True
+
+    def complete(self, coarse_sigma: float) -> None:
+        """The graph side's part of :meth:`finish`, once (a closed submap's fields)."""
+        if self.coarse is not None:
+            return
         self._rebuild()
         f = self.fine
-        n = f.values.shape[0]
+        rows, cols = f.values.shape
         r0, c0 = (max(int(v), 0) for v in self.box[:2])
-        r1, c1 = (min(int(v) + 1, n) for v in self.box[2:])
+        r1, c1 = min(int(self.box[2]) + 1, rows), min(int(self.box[3]) + 1, cols)
         if r1 <= r0 or c1 <= c0:
             r0, c0, r1, c1 = 0, 0, 1, 1
         crop = (slice(r0, r1), slice(c0, c1))
         self.fine = Field(
             np.ascontiguousarray(f.values[crop]),
-            f.origin + np.array([c0, r0]) * f.res,
+            f.origin + np.array([c0 + self.cut[1], r0 + self.cut[0]]) * f.res,
             f.res,
             f.sigma,
         )
