@@ -265,6 +265,7 @@ class Submap:
             np.zeros((0, 0), np.float32), self.fine.origin, self.fine.res, self.fine.sigma
         )
         self.free = self.known = None
+        self.hits = self.misses = np.zeros((0, 0), dtype=np.int32)  # a closed one's counts
 
     @property
     def radius(self) -> int:
