@@ -250,6 +250,12 @@ class Mapper:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _check_open(self) -> None:
+        if self._done:
+            raise ConfigError(
+                "this Mapper has finished (or was closed, or stopped at an error): start a new one"
+            )
+
     def close(self) -> None:
         """End the graph side without finishing (``finish`` also ends it)."""
         self._m.close()
@@ -266,10 +272,7 @@ class Mapper:
         ``angles`` when this scan has its own; NaN: no reading, +inf or at least
         ``max_range``: no return), the robot's odometry pose (x, y, θ) at that time.
         Returns the scan's pose (x, y, θ)."""
-        if self._done:
-            raise ConfigError(
-                "this Mapper has finished (or was closed, or stopped at an error): start a new one"
-            )
+        self._check_open()
         n = len(self._times)
         where = f"{self.name}, scan {n}"
         t = float(stamp)
@@ -361,10 +364,7 @@ class Mapper:
 
     def finish(self, truth: Truth | None = None) -> Result:
         """The final passes over every scan so far; the Result :func:`slam` returns."""
-        if self._done:
-            raise ConfigError(
-                "this Mapper has finished (or was closed, or stopped at an error): start a new one"
-            )
+        self._check_open()
         try:
             log = self.log()
             check_ready(log, self.config)

@@ -188,7 +188,6 @@ class OnlineMapper:
         self.prev_t = 0.0
         self.start: Array | None = None  # the first finite odometry: the path's start
         self.sum_th = self.sum_x = self.sum_y = 0.0  # the integration's running sums
-        self.odom_now = np.zeros(3)  # the latest scan's cleaned odometry
         self.counts = dict.fromkeys(
             ("time_backwards", "odometry_jumps", "empty_scans", "bad_odometry"), 0
         )
@@ -221,9 +220,7 @@ class OnlineMapper:
         the first real scans wait for none of it; the run's state and random stream are not
         touched."""
         oc = self.oc
-        if self.back is None:
-            self.back = open_back(self.cfg)
-            self.back.__enter__()
+        self._open()
         a = np.linspace(-np.pi, np.pi, 180, endpoint=False)
         ends = np.stack([4.0 * np.cos(a), 3.0 * np.sin(a)], axis=1)
         hit = np.ones(len(a), dtype=np.bool_)
@@ -235,6 +232,13 @@ class OnlineMapper:
             choose_submap([sm, sm], ends, pred, oc)
             match_scan(sm, ends, pred, step, self.method, oc, np.random.default_rng(0))
         sm.finish(oc.loop.field_sigma)
+
+    def _open(self) -> Here | Forked:
+        """The graph side, started the first time it is needed."""
+        if self.back is None:
+            self.back = open_back(self.cfg)
+            self.back.__enter__()
+        return self.back
 
     def add(self, src: Log, j: int) -> bool:
         """Take scan ``j`` of ``src`` as the run's next scan; whether it was processed (its
@@ -249,7 +253,6 @@ class OnlineMapper:
         i = self.n
         self.n += 1
         usable, odom = self._check(src, j)
-        self.odom_now = odom
         keep = usable and self._moved(odom, float(src.times[j]))
         if not keep:
             if self.front:
@@ -323,9 +326,7 @@ class OnlineMapper:
     def _process(self, src: Log, j: int, i: int, odom: Array) -> None:
         oc, cfg = self.oc, self.cfg
         k = len(self.index)
-        if self.back is None:
-            self.back = open_back(cfg)
-            self.back.__enter__()
+        back = self._open()
         full = scan_points(src, j, oc)
         pts = thin(full, oc.scan.max_points)
         if self.method == "lbgaom":
@@ -376,7 +377,7 @@ class OnlineMapper:
                 if len(sm.nodes) >= 2 * self.N:
                     sm.close()  # its fields are the graph side's to make
                     finished.append((n, sm))
-        self.back.send(Step(k, F, cov, pts, started, finished))
+        back.send(Step(k, F, cov, pts, started, finished))
         for _, sm in finished:  # the graph side has what it needs of their fields
             sm.release()
         if k % TRACE_EVERY == 0:
@@ -385,7 +386,7 @@ class OnlineMapper:
                 [
                     i + 1,
                     round(time.perf_counter() - self.t0, 3),
-                    round(rss_mb() + self.back.memory_mb, 1),
+                    round(rss_mb() + back.memory_mb, 1),
                 ]
             )
         if self.progress is not None:
@@ -394,7 +395,7 @@ class OnlineMapper:
                 {
                     "total": self.total,
                     "processed": k + 1,
-                    "loops": self.back.loops,
+                    "loops": back.loops,
                     "scans_per_s": (i + 1) / (time.perf_counter() - self.t0),
                 },
             )
@@ -420,21 +421,16 @@ class OnlineMapper:
             ends, hit = self.ends_hist[k][:: g.beam_stride], self.hit_hist[k][:: g.beam_stride]
             world = geometry.transform_points(F, ends)
             sensor = geometry.transform_points(F, self.laser.pose[None, :2])
-            self._hold(np.vstack([world, sensor]))
+            here = np.vstack([world, sensor])  # the scan's ends, then the laser
+            self._hold(here)
             assert self.live is not None
-            cells = self.live.to_cells(np.vstack([world, sensor]))
+            cells = self.live.to_cells(here)
             lo, hi = np.floor(cells.min(0)).astype(int), np.floor(cells.max(0)).astype(int)
             d = self.dirty
             self.dirty = np.array(
                 [min(d[0], lo[1]), max(d[1], hi[1] + 1), min(d[2], lo[0]), max(d[3], hi[0] + 1)]
             )
-            cast_scans(
-                self.live.hits,
-                self.live.misses,
-                self.live.to_cells(sensor),
-                self.live.to_cells(world)[None],
-                hit[None],
-            )
+            cast_scans(self.live.hits, self.live.misses, cells[-1:], cells[None, :-1], hit[None])
             self.live_scans = k + 1  # cast once, even when a later scan's grid fails
         return self.live
 

@@ -339,12 +339,16 @@ class Submap:
         if self.box[2] >= 0:  # cells touched so far, in the new grid
             self.box += pad
 
+    def _window(self, pad: int) -> tuple[int, int, int, int]:
+        """Rows r0:r1 and columns c0:c1 of the touched cells with ``pad`` around them, within
+        the grid (empty when nothing was touched)."""
+        rows, cols = self.fine.values.shape
+        r0, c0 = (max(int(v) - pad, 0) for v in self.box[:2])
+        return r0, min(int(self.box[2]) + pad + 1, rows), c0, min(int(self.box[3]) + pad + 1, cols)
+
     def _rebuild(self) -> None:
         f = self.fine
-        rows, cols = f.values.shape  # square until closed
-        pad = self.radius + 1
-        r0, c0 = (max(int(v) - pad, 0) for v in self.box[:2])
-        r1, c1 = min(int(self.box[2]) + pad + 1, rows), min(int(self.box[3]) + pad + 1, cols)
+        r0, r1, c0, c1 = self._window(self.radius + 1)
         if r1 <= r0 or c1 <= c0:
             return
         _refield(f.values, self.hits, self.misses, r0, r1, c0, c1, f.res, self.radius)
@@ -360,10 +364,7 @@ class Submap:
         so that a finished submap travels small; :meth:`complete` (the graph side's part:
         the field rebuilt, the coarse field, the masks) gives the same fields from them."""
         f = self.fine
-        n = f.values.shape[0]  # square while it takes scans
-        pad = self.radius + 1
-        r0, c0 = (max(int(v) - pad, 0) for v in self.box[:2])
-        r1, c1 = (min(int(v) + pad + 1, n) for v in self.box[2:])
+        r0, r1, c0, c1 = self._window(self.radius + 1)  # what _rebuild reads
         if r1 > r0 and c1 > c0:
             cut = (slice(r0, r1), slice(c0, c1))
             # the origin stays the whole grid's until complete() crops again (one sum of
@@ -381,9 +382,7 @@ class Submap:
             return
         self._rebuild()
         f = self.fine
-        rows, cols = f.values.shape
-        r0, c0 = (max(int(v), 0) for v in self.box[:2])
-        r1, c1 = min(int(self.box[2]) + 1, rows), min(int(self.box[3]) + 1, cols)
+        r0, r1, c0, c1 = self._window(0)
         if r1 <= r0 or c1 <= c0:
             r0, c0, r1, c1 = 0, 0, 1, 1
         crop = (slice(r0, r1), slice(c0, c1))
