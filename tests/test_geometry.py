@@ -54,3 +54,23 @@ def test_align_recovers_transform():
 def test_quaternion_round_trip():
     th = np.linspace(-3.1, 3.1, 50)
     np.testing.assert_allclose(g.quaternion_to_yaw(g.yaw_to_quaternion(th)), th, atol=1e-12)
+
+
+def test_single_pose_path_gives_the_array_path_bits():
+    """compose/inverse of one pose take a float path (math's cos/sin); it must give the
+    broadcast path's bits, or a run fed scan by scan would drift from the batch run."""
+    rng = np.random.default_rng(7)
+    a = rng.normal(0, 50, (20000, 3))
+    b = rng.normal(0, 5, (20000, 3))
+    a[::97, 2] = np.pi
+    a[::89, 2] = -np.pi
+    b[::83] = 0.0
+    whole_c, whole_i = g.compose(a, b), g.inverse(a)
+    one_c = np.array([g.compose(p, q) for p, q in zip(a, b, strict=True)])
+    one_i = np.array([g.inverse(p) for p in a])
+    assert np.array_equal(whole_c, one_c) and np.array_equal(whole_i, one_i)
+    # not finite: the array path, NaN through as before (math.cos would raise)
+    bad = np.array([1.0, 2.0, np.inf])
+    with np.errstate(invalid="ignore"):
+        assert np.isnan(g.compose(bad, b[0])[:2]).all()
+        assert np.isnan(g.inverse(bad)).any()

@@ -5,6 +5,11 @@ its incremental input checks are check_input's; map() during a run; the real-tim
 from __future__ import annotations
 
 import json
+import os
+import re
+import signal
+import subprocess
+import sys
 from functools import cache
 from types import SimpleNamespace
 
@@ -12,7 +17,7 @@ import numpy as np
 import pytest
 
 import evoslam
-from evoslam import geometry
+from evoslam import geometry, parallel
 from evoslam.config import RunConfig
 from evoslam.errors import ConfigError, InputError
 from evoslam.grid.occupancy import OccupancyGrid
@@ -149,6 +154,72 @@ def test_a_replay_at_the_logs_pace_reports_latencies_and_equals_the_batch_run(cl
     assert "latency at 40×" in r.stdout
     r = cli("run", folder / "log.clf", "--realtime", "40", "--pipeline", "path")
     assert r.returncode == 2 and "--realtime" in r.stderr and "Traceback" not in r.stderr
+
+
+TWO_CORES = """
+import os, signal, sys, threading
+import numpy as np
+import evoslam
+from evoslam import parallel
+from evoslam.errors import ConfigError
+from evoslam.online.forked import Forked
+from evoslam.online.mapper import Laser
+from evoslam.sim import load_world, simulate
+log = simulate(load_world("room"), None, 1).log
+settings = {"seed": 3, "online": {"loop": {"every": 2}}}
+one = evoslam.slam(log, {**settings, "threads": 1}).poses  # no process, no thread beside
+with evoslam.Mapper({**settings, "threads": 2}, laser=Laser.of(log)) as mapper:
+    assert isinstance(mapper._m.back, Forked)
+    for i in range(len(log)):
+        mapper.add(log.times[i], log.ranges[i], log.odom[i])
+    assert mapper._m.worker is not None  # the inserts ran on their thread
+    two = mapper.finish().poses
+print("same bits:", np.array_equal(one, two))
+with evoslam.Mapper({**settings, "threads": 2}, laser=Laser.of(log)) as mapper:
+    back = mapper._m.back
+    for i in range(40):
+        mapper.add(log.times[i], log.ranges[i], log.odom[i])
+    os.kill(back.proc.pid, signal.SIGKILL)
+    back.proc.join()
+    try:
+        for i in range(40, len(log)):
+            mapper.add(log.times[i], log.ranges[i], log.odom[i])
+    except parallel.WorkerError as exc:
+        print("raised at scan", i, "of", len(log), ":", exc)
+    try:
+        mapper.map()
+    except parallel.WorkerError as exc:
+        print("map:", exc)
+    try:
+        mapper.add(log.times[-1], log.ranges[-1], log.odom[-1])
+    except ConfigError as exc:
+        print("then:", exc)
+threads = [t.name for t in threading.enumerate() if t.name.startswith("evoslam")]
+print("left:", mapper._m.worker, mapper._m.back, back.exitcode, threads)  # joined: its code
+"""
+
+
+@pytest.mark.skipif(not parallel.can_fork(), reason="no fork on this platform")
+def test_on_two_cores_the_inserts_thread_gives_the_same_bits_and_passes_on_failures(tmp_path):
+    """With a core beside it, a processed scan's inserts and its step to the graph process
+    run on a thread once its pose is out (the suite's runs have one core each, so this runs
+    in a process of its own with two): the poses are one core's bit for bit, and what fails
+    on that thread (here the graph process, killed mid-run) is raised by a later add, after
+    which the Mapper takes no more scans and leaves neither thread nor process behind."""
+    script = tmp_path / "two_cores.py"
+    script.write_text(TWO_CORES)
+    env = {**os.environ, "NUMBA_NUM_THREADS": "2"}
+    r = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert r.returncode == 0, r.stderr
+    out = r.stdout.splitlines()
+    assert out[0] == "same bits: True"
+    raised = re.fullmatch(r"raised at scan (\d+) of (\d+) : the graph process died", out[1])
+    assert raised and int(raised[1]) < int(raised[2]) - 1  # by an add, not left to finish
+    assert out[2] == "map: the graph process died"  # the same error again, not a new one
+    assert out[3].startswith("then: ") and "stopped at an error" in out[3]
+    assert out[4] == f"left: None None {-signal.SIGKILL} []"
 
 
 def test_bad_scans_and_settings_are_refused_with_what_was_expected():

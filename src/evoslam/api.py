@@ -247,8 +247,14 @@ class Mapper:
     def __enter__(self) -> Mapper:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, kind: object, exc: BaseException | None, tb: object) -> None:
+        if exc is None:
+            self.close()
+            return
+        unseen = self._m.close()  # the error in flight is the one to raise
+        self._done = True
+        if unseen is not None and unseen is not exc:
+            exc.add_note(f"and the last scan's inserts had raised: {unseen!r}")
 
     def _check_open(self) -> None:
         if self._done:
@@ -257,9 +263,12 @@ class Mapper:
             )
 
     def close(self) -> None:
-        """End the graph side without finishing (``finish`` also ends it)."""
-        self._m.close()
+        """End the graph side without finishing (``finish`` also ends it); raises what the
+        last scan's inserts raised, if no call has raised it yet."""
+        unseen = self._m.close()
         self._done = True
+        if unseen is not None:
+            raise unseen
 
     def add(
         self,
@@ -341,7 +350,11 @@ class Mapper:
     def map(self) -> MapImage | None:
         """The map so far (scans at the poses ``add`` returned; None before the first scan
         is processed): each call casts only the scans since the last."""
-        return self._m.map()
+        try:
+            return self._m.map()
+        except BaseException:  # a scan's inserts failed: the Mapper has ended
+            self._done = True
+            raise
 
     def log(self) -> Log:
         """The scans so far as one log."""

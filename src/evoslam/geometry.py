@@ -7,10 +7,35 @@ handled in one call.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 Array = NDArray[np.float64]
+TWO_PI = 2.0 * np.pi
+
+
+def _one(p: ArrayLike) -> tuple[float, float, float] | None:
+    """A single finite pose as three floats, else None (the array path handles it).
+
+    Per-scan code composes single poses thousands of times a second; as floats these take
+    a tenth of numpy's time on 0-d slices, with the same operations in the same order and
+    numpy's own cos and sin (which may be SIMD code of its own, not the C library's), so
+    the same bits: tests/test_geometry.py checks it."""
+    if type(p) is np.ndarray and p.shape == (3,) and p.dtype == np.float64:
+        x, y, t = p.tolist()
+        if math.isfinite(x) and math.isfinite(y) and math.isfinite(t):
+            return x, y, t
+    return None
+
+
+def _cos_sin(t: float) -> tuple[float, float]:
+    return float(np.cos(t)), float(np.sin(t))
+
+
+def _wrap1(a: float) -> float:
+    return (a + math.pi) % TWO_PI - math.pi
 
 
 def wrap(angle: ArrayLike) -> Array:
@@ -21,6 +46,11 @@ def wrap(angle: ArrayLike) -> Array:
 
 def compose(a: ArrayLike, b: ArrayLike) -> Array:
     """a ⊕ b: pose b expressed in frame a, carried to the world frame."""
+    if (p := _one(a)) is not None and (q := _one(b)) is not None:
+        c1, s1 = _cos_sin(p[2])
+        return np.array(
+            [p[0] + c1 * q[0] - s1 * q[1], p[1] + s1 * q[0] + c1 * q[1], _wrap1(p[2] + q[2])]
+        )
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
@@ -31,6 +61,9 @@ def compose(a: ArrayLike, b: ArrayLike) -> Array:
 
 def inverse(p: ArrayLike) -> Array:
     """⊖p such that p ⊕ (⊖p) = identity."""
+    if (q := _one(p)) is not None:
+        c1, s1 = _cos_sin(q[2])
+        return np.array([-c1 * q[0] - s1 * q[1], s1 * q[0] - c1 * q[1], _wrap1(-q[2])])
     p = np.asarray(p, dtype=np.float64)
     c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
     x = -c * p[..., 0] - s * p[..., 1]

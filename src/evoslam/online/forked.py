@@ -161,8 +161,17 @@ class Forked:
         t0 = time.perf_counter()
         if self.broken:
             self._failed()
-        # as Connection.send pickles; waits only when AHEAD batches are still unsent
-        self.ahead.put(ForkingPickler.dumps(self.batch))
+        # as Connection.send pickles; waits only when AHEAD batches are still unsent, and
+        # not for a sending thread that has ended (the front-end's inserts run on a thread
+        # of their own, which nobody interrupts)
+        data = ForkingPickler.dumps(self.batch)
+        while True:
+            try:
+                self.ahead.put(data, timeout=0.25)
+                break
+            except queue.Full:
+                if self.stop or not self.sender.is_alive():
+                    raise parallel.WorkerError("the graph side was ended") from None
         self.batch = []
         self.wait_s += time.perf_counter() - t0
 

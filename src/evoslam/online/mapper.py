@@ -5,7 +5,11 @@
 what needs only the scans so far: the input checks of :func:`~evoslam.online.motion.check_input`
 and the motion filter, made incremental with the same arithmetic (the same odometry to the
 last bit), the front-end's match and the submaps' inserts, and the step handed to the graph
-side (:mod:`evoslam.online.back`, in a process of its own when a core is free). What needs
+side (:mod:`evoslam.online.back`, in a process of its own when a core is free). With that
+process, ``add`` returns a processed scan's pose once it is matched and the scan's inserts
+and step run on a thread while the next scans come in (:meth:`OnlineMapper._insert`): the
+next processed scan, ``map()`` and ``finish`` wait for them, and what they raise is raised
+there (one processed scan later than the scan it came from). What needs
 the whole log — the graph's batch optimisation, the final re-match, the smoothing and the
 health check — runs in :meth:`finish`.
 
@@ -15,8 +19,10 @@ graph's loop corrections arrive with :meth:`finish`.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -50,6 +56,7 @@ Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
 TRACE_EVERY = 250  # processed scans between two rows of the time and memory trace
 HEALTH_STREAM = 4  # spawned child of the seed for the health check's searches (3: loops')
+INSERTS_THREAD = "evoslam-inserts"  # the thread a processed scan's inserts run on
 MAP_PAD = 20.0  # m the live map grows by beyond what a scan needs (fewer re-allocations)
 
 
@@ -199,6 +206,7 @@ class OnlineMapper:
         self.ends_hist: list[Array] = []
         self.hit_hist: list[NDArray[np.bool_]] = []
         self.submaps: list[Submap] = []
+        self.active: list[int] = []  # the submaps not yet closed (a long log has thousands)
         self.stats = {"evaluations": 0, **{f"front_{v}": 0 for v in VERDICTS}}
         self.t_match = 0.0
         self.trace: list[list[float]] = []  # [scans of the log done, seconds, resident MB]
@@ -211,6 +219,10 @@ class OnlineMapper:
         self.grown = 0  # times the live grid was made larger
         self.image = np.zeros((0, 0), np.uint8)
         self.dirty = self.known_box = np.zeros(4, np.intp)
+        # a processed scan's inserts run on this thread while the next scans come in
+        self.worker: ThreadPoolExecutor | None = None
+        self.pending: Future[None] | None = None
+        self.failed: BaseException | None = None  # what an insert raised: the mapper ended
 
     # ---- per scan ---------------------------------------------------------------------
 
@@ -250,6 +262,8 @@ class OnlineMapper:
             raise
 
     def _add(self, src: Log, j: int) -> bool:
+        if self.failed is not None:
+            raise self.failed
         i = self.n
         self.n += 1
         usable, odom = self._check(src, j)
@@ -324,7 +338,7 @@ class OnlineMapper:
         )
 
     def _process(self, src: Log, j: int, i: int, odom: Array) -> None:
-        oc, cfg = self.oc, self.cfg
+        oc = self.oc
         k = len(self.index)
         back = self._open()
         full = scan_points(src, j, oc)
@@ -343,7 +357,8 @@ class OnlineMapper:
             F = geometry.compose(self.front[-1], step)
             if oc.front.covariance == "match":
                 cov = odometry_cov(step, oc.motion.odom_noise)  # unless a match says more
-            active = [s for s in self.submaps if not s.finished]
+            self._settle()  # the last scan's inserts: the submaps are read from here on
+            active = [self.submaps[n] for n in self.active]
             if self.method != "odometry" and active and len(pts) >= 3:
                 ta = time.perf_counter()
                 sm = choose_submap(active, pts, F, oc)
@@ -364,19 +379,55 @@ class OnlineMapper:
         self.odom_kept, self.t_kept = odom, float(src.times[j])
         self.front.append(F)
         self.pose = F
+        if isinstance(back, Forked):  # the pose is out; the rest overlaps what comes next
+            if self.worker is None:
+                self.worker = ThreadPoolExecutor(1, thread_name_prefix=INSERTS_THREAD)
+            self.pending = self.worker.submit(self._insert, src, j, i, k, F, cov, pts, back)
+        else:  # one core: nothing to overlap with
+            self._insert(src, j, i, k, F, cov, pts, back)
+        if self.progress is not None:
+            self.progress(
+                i + 1,
+                {
+                    "total": self.total,
+                    "processed": k + 1,
+                    "loops": back.loops,
+                    "scans_per_s": (i + 1) / (time.perf_counter() - self.t0),
+                },
+            )
+
+    def _insert(
+        self,
+        src: Log,
+        j: int,
+        i: int,
+        k: int,
+        F: Array,
+        cov: Array | None,
+        pts: Array,
+        back: Here | Forked,
+    ) -> None:
+        """What processed scan ``k`` (scan ``j`` of ``src``, the run's ``i``) does after its
+        pose is known: the submaps (one started, the scan inserted, the full ones closed)
+        and its step to the graph side. Nothing of it is read before the next scan's
+        match, which waits for it (:meth:`_settle`)."""
+        oc, cfg = self.oc, self.cfg
         started = k % self.N == 0
         if started:
             self.submaps.append(Submap.start(k, F, oc.submap, self.reach))
+            self.active.append(len(self.submaps) - 1)
         ends, is_hit = beam_ends(src, j, oc.scan.min_range, oc.scan.max_range, cfg.grid.free_range)
         self.ends_hist.append(ends)
         self.hit_hist.append(is_hit)
         finished = []
-        for n, sm in enumerate(self.submaps):
-            if not sm.finished:
-                sm.insert(k, F, ends, is_hit)
-                if len(sm.nodes) >= 2 * self.N:
-                    sm.close()  # its fields are the graph side's to make
-                    finished.append((n, sm))
+        for n in self.active:
+            sm = self.submaps[n]
+            sm.insert(k, F, ends, is_hit)
+            if len(sm.nodes) >= 2 * self.N:
+                sm.close()  # its fields are the graph side's to make
+                finished.append((n, sm))
+        if finished:
+            self.active = [n for n in self.active if not self.submaps[n].finished]
         back.send(Step(k, F, cov, pts, started, finished))
         for _, sm in finished:  # the graph side has what it needs of their fields
             sm.release()
@@ -389,16 +440,17 @@ class OnlineMapper:
                     round(rss_mb() + back.memory_mb, 1),
                 ]
             )
-        if self.progress is not None:
-            self.progress(
-                i + 1,
-                {
-                    "total": self.total,
-                    "processed": k + 1,
-                    "loops": back.loops,
-                    "scans_per_s": (i + 1) / (time.perf_counter() - self.t0),
-                },
-            )
+
+    def _settle(self) -> None:
+        """Wait for the last processed scan's :meth:`_insert`; what it raised ends the
+        mapper (closed, and every later call raises it again)."""
+        if self.failed is not None:
+            raise self.failed
+        f, self.pending = self.pending, None
+        if f is not None and (exc := f.exception()) is not None:
+            self.failed = exc
+            self.close()
+            raise exc
 
     # ---- during a run -----------------------------------------------------------------
 
@@ -416,6 +468,7 @@ class OnlineMapper:
         """The occupancy counts of every processed scan at its front-end pose, brought up to
         date with the scans since the last call (None before the first processed scan)."""
         g = self.cfg.grid
+        self._settle()
         for k in range(self.live_scans, len(self.front)):
             F = self.front[k]
             ends, hit = self.ends_hist[k][:: g.beam_stride], self.hit_hist[k][:: g.beam_stride]
@@ -496,11 +549,23 @@ class OnlineMapper:
         origin = grid.origin + np.array([c, a]) * grid.resolution
         return MapImage(self.image[a:b, c:d].copy(), float(grid.resolution), origin)
 
-    def close(self) -> None:
-        """End the graph side (its process, if it has one) without finishing."""
+    def close(self) -> BaseException | None:
+        """End the graph side (its process, if it has one) and the inserts' thread without
+        finishing. Returns what the last scan's inserts raised if nobody has seen it yet
+        (an error of theirs found before the closing began, not one the closing caused)."""
+        f, self.pending = self.pending, None
+        unseen = f.exception() if f is not None and f.done() else None
         back, self.back = self.back, None
         if back is not None:
+            # first, so that inserts waiting on the pipe to the graph process stop waiting
             back.__exit__(None, None, None)
+        worker, self.worker = self.worker, None
+        on_it = threading.current_thread().name.startswith(INSERTS_THREAD)  # a finalizer
+        if f is not None and not on_it:
+            f.exception()  # the inserts ended (an error of the closing's own is no news)
+        if worker is not None:
+            worker.shutdown(wait=not on_it)
+        return unseen
 
     # ---- the end ----------------------------------------------------------------------
 
@@ -509,6 +574,10 @@ class OnlineMapper:
         and what the run did: the graph's batch optimisation, then the final passes."""
         if len(log) != self.n:
             raise ValueError(f"the run had {self.n} scans, the log {len(log)}")
+        self._settle()  # what the last scan's inserts raised ends the run here
+        if self.worker is not None:
+            self.worker.shutdown()
+            self.worker = None
         oc, cfg, method = self.oc, self.cfg, self.method
         chk = check_input(log, oc)
         if not self.index:
