@@ -24,7 +24,7 @@ from evoslam.evolve.pipeline import run_path
 from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.mapfile import MapImage
 from evoslam.io.trajectory import Trajectory
-from evoslam.limits import COUNTS, RETURN_BYTES, check_along, check_extent, check_grid
+from evoslam.limits import COUNTS, RETURN_BYTES, check_along, check_extent, check_grid, give_back
 from evoslam.log import Log
 from evoslam.outcome import OnlineRun, PathSearch, RunMetrics
 from evoslam.truth import Truth, truth_metrics
@@ -183,6 +183,7 @@ def measure(
         else None
     )
     t_est = time.perf_counter() - t0
+    give_back()  # the maps drawn on a heap without the last pass's holes
     image = OccupancyGrid.from_log(log, poses, cfg.grid).to_image(cfg.grid)
     raw_image = None
     if cfg.method != "odometry":

@@ -637,6 +637,8 @@ class OnlineMapper:
                 oc.match.refine_iterations,
                 check,
             )
+        final.clear()  # each pass's arrays dropped before the next pass makes its own
+        pts = []
         if oc.smooth.enabled and method != "odometry":
             give_back()
             use = np.flatnonzero(chk.usable)
@@ -653,6 +655,7 @@ class OnlineMapper:
                 np.array([oc.smooth.sigma_xy] * 2 + [oc.smooth.sigma_theta]),
                 kappa=oc.match.kappa,
             )
+            pts = []
         health = None
         if oc.health.enabled and method != "odometry":
             give_back()
