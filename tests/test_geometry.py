@@ -57,7 +57,7 @@ def test_quaternion_round_trip():
 
 
 def test_single_pose_path_gives_the_array_path_bits():
-    """compose/inverse of one pose take a float path (math's cos/sin); it must give the
+    """compose/inverse of one pose take a float path (numpy's cos/sin of a float); it must give the
     broadcast path's bits, or a run fed scan by scan would drift from the batch run."""
     rng = np.random.default_rng(7)
     a = rng.normal(0, 50, (20000, 3))
@@ -69,7 +69,7 @@ def test_single_pose_path_gives_the_array_path_bits():
     one_c = np.array([g.compose(p, q) for p, q in zip(a, b, strict=True)])
     one_i = np.array([g.inverse(p) for p in a])
     assert np.array_equal(whole_c, one_c) and np.array_equal(whole_i, one_i)
-    # not finite: the array path, NaN through as before (math.cos would raise)
+    # not finite: the array path, NaN through as before
     bad = np.array([1.0, 2.0, np.inf])
     with np.errstate(invalid="ignore"):
         assert np.isnan(g.compose(bad, b[0])[:2]).all()

@@ -250,8 +250,13 @@ class Mapper:
     def __exit__(self, kind: object, exc: BaseException | None, tb: object) -> None:
         if exc is None:
             self.close()
-            return
-        unseen = self._m.close()  # the error in flight is the one to raise
+        else:
+            self._close_under(exc)
+
+    def _close_under(self, exc: BaseException) -> None:
+        """Close while ``exc`` is raised: it stays the error; an unseen one of the inserts'
+        goes with it as a note."""
+        unseen = self._m.close()
         self._done = True
         if unseen is not None and unseen is not exc:
             exc.add_note(f"and the last scan's inserts had raised: {unseen!r}")
@@ -382,8 +387,10 @@ class Mapper:
             log = self.log()
             check_ready(log, self.config)
             poses, info = self._m.finish(log)
-        finally:
-            self.close()
+        except BaseException as exc:
+            self._close_under(exc)
+            raise
+        self.close()
         out = measure(log, self.config, poses, info, self._t0, self._threads, truth)
         return Result(log, self.config, out, truth)
 

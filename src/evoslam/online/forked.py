@@ -129,7 +129,8 @@ class Forked:
                     end.shutdown(socket.SHUT_RDWR)
                 finally:
                     end.close()
-            self.sender.join(timeout=5.0)  # then nobody else has the pipe
+            if threading.current_thread() is not self.sender:  # (a finalizer may run there)
+                self.sender.join(timeout=5.0)  # then nobody else has the pipe
         self.conn.close()  # it ends when it reads that (it has sent all it had by now)
         self.proc.join(timeout=5.0)
         if self.proc.is_alive():

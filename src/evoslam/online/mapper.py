@@ -257,8 +257,10 @@ class OnlineMapper:
         pose is then the front-end's, else odometry carried from the last processed one)."""
         try:
             return self._add(src, j)
-        except BaseException:
-            self.close()
+        except BaseException as exc:
+            unseen = self.close()
+            if unseen is not None and unseen is not exc:
+                exc.add_note(f"and the last scan's inserts had raised: {unseen!r}")
             raise
 
     def _add(self, src: Log, j: int) -> bool:
