@@ -254,12 +254,9 @@ class Mapper:
             self._close_under(exc)
 
     def _close_under(self, exc: BaseException) -> None:
-        """Close while ``exc`` is raised: it stays the error; an unseen one of the inserts'
-        goes with it as a note."""
-        unseen = self._m.close()
+        """Close while ``exc`` is raised: it stays the error."""
+        self._m.close_under(exc)
         self._done = True
-        if unseen is not None and unseen is not exc:
-            exc.add_note(f"and the last scan's inserts had raised: {unseen!r}")
 
     def _check_open(self) -> None:
         if self._done:

@@ -41,7 +41,7 @@ def _wrap1(a: float) -> float:
 def wrap(angle: ArrayLike) -> Array:
     """Wrap angles to [-pi, pi)."""
     a = np.asarray(angle, dtype=np.float64)
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+    return (a + np.pi) % TWO_PI - np.pi
 
 
 def compose(a: ArrayLike, b: ArrayLike) -> Array:

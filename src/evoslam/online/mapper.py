@@ -258,9 +258,7 @@ class OnlineMapper:
         try:
             return self._add(src, j)
         except BaseException as exc:
-            unseen = self.close()
-            if unseen is not None and unseen is not exc:
-                exc.add_note(f"and the last scan's inserts had raised: {unseen!r}")
+            self.close_under(exc)
             raise
 
     def _add(self, src: Log, j: int) -> bool:
@@ -561,13 +559,24 @@ class OnlineMapper:
         if back is not None:
             # first, so that inserts waiting on the pipe to the graph process stop waiting
             back.__exit__(None, None, None)
-        worker, self.worker = self.worker, None
         on_it = threading.current_thread().name.startswith(INSERTS_THREAD)  # a finalizer
         if f is not None and not on_it:
             f.exception()  # the inserts ended (an error of the closing's own is no news)
-        if worker is not None:
-            worker.shutdown(wait=not on_it)
+        self._end_inserts(wait=not on_it)
         return unseen
+
+    def close_under(self, exc: BaseException) -> None:
+        """:meth:`close` while ``exc`` is raised: it stays the error, and an error of the
+        last scan's inserts that nobody has seen goes with it as a note."""
+        unseen = self.close()
+        if unseen is not None and unseen is not exc:
+            exc.add_note(f"and the last scan's inserts had raised: {unseen!r}")
+
+    def _end_inserts(self, wait: bool = True) -> None:
+        """The inserts' thread ended (a new run of scans would start another)."""
+        worker, self.worker = self.worker, None
+        if worker is not None:
+            worker.shutdown(wait=wait)
 
     # ---- the end ----------------------------------------------------------------------
 
@@ -577,9 +586,7 @@ class OnlineMapper:
         if len(log) != self.n:
             raise ValueError(f"the run had {self.n} scans, the log {len(log)}")
         self._settle()  # what the last scan's inserts raised ends the run here
-        if self.worker is not None:
-            self.worker.shutdown()
-            self.worker = None
+        self._end_inserts()
         oc, cfg, method = self.oc, self.cfg, self.method
         chk = check_input(log, oc)
         if not self.index:
