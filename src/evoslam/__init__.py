@@ -3,7 +3,7 @@
 The Python API (:mod:`evoslam.api`): :func:`load_log`, :func:`slam` (a :class:`Result`:
 poses, map, typed metrics, ``save``), :func:`settings` and :class:`RunConfig`; the same
 pipeline a scan at a time: :class:`Mapper` (with a :class:`Laser`) and :func:`replay` (a log
-at its own pace, with latencies). Beside it:
+at its own pace, with latencies); a robot on a saved map: :class:`Localizer`. Beside it:
 :mod:`evoslam.geometry` (SE(2) pose arrays), :mod:`evoslam.sim` (the thesis' simulator),
 :mod:`evoslam.metrics`. ``import evoslam`` stays light: these load when first used.
 """
@@ -11,7 +11,17 @@ at its own pace, with latencies). Beside it:
 from typing import Any
 
 __version__ = "0.1.0"
-__all__ = ["Laser", "Mapper", "Result", "RunConfig", "load_log", "replay", "settings", "slam"]
+__all__ = [
+    "Laser",
+    "Localizer",
+    "Mapper",
+    "Result",
+    "RunConfig",
+    "load_log",
+    "replay",
+    "settings",
+    "slam",
+]
 
 
 def __getattr__(name: str) -> Any:
@@ -19,6 +29,10 @@ def __getattr__(name: str) -> Any:
         from evoslam import api
 
         return getattr(api, name)
+    if name == "Localizer":
+        from evoslam.localize import Localizer
+
+        return Localizer
     if name == "RunConfig":
         from evoslam.config import RunConfig
 

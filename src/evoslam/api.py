@@ -203,6 +203,43 @@ def check_laser(laser: Laser) -> Laser:
     return Laser(a, mr, pose, bool(laser.varying_beams))
 
 
+def check_scan(
+    laser: Laser, where: str, stamp: Any, ranges: Any, odometry: Any, angles: Any = None
+) -> tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """One scan as a robot hands it over, checked: (time, ranges with +inf at the laser's
+    range, the beams' angles, odometry), or an InputError naming ``where`` and what was
+    expected. Copies: a robot may reuse its buffers."""
+    t = float(stamp)
+    if not (math.isfinite(t) and abs(t) <= MAX_TIME):
+        raise InputError(f"{where}: the stamp is {t}, expected a time within {MAX_TIME:g} s")
+    a = laser.angles if angles is None else np.array(angles, dtype=np.float64)
+    if angles is not None and (a.ndim != 1 or not 1 <= len(a) <= MAX_BEAMS):
+        raise InputError(f"{where}: angles of shape {a.shape}, expected 1 to {MAX_BEAMS:,}")
+    if angles is not None and (not np.all(np.isfinite(a)) or np.abs(a).max() > 2 * math.pi):
+        raise InputError(f"{where}: angles must be finite angles within ±2π rad")
+    r = np.array(ranges, dtype=np.float64, copy=True)
+    if r.shape != a.shape:
+        raise InputError(
+            f"{where}: {r.size} ranges of shape {r.shape}, expected one per beam: {a.shape}"
+        )
+    bad = ~np.isnan(r) & ((r < 0) | ((r > MAX_READING) & np.isfinite(r)) | (r == -np.inf))
+    if bad.any():
+        raise InputError(
+            f"{where}: range {r[bad][0]} at beam {int(np.argmax(bad))}, expected NaN, +inf or "
+            f"a range in [0, {MAX_READING:g}] m"
+        )
+    if math.isfinite(laser.max_range):
+        r[r == np.inf] = laser.max_range
+    o = np.array(odometry, dtype=np.float64)
+    if o.shape != (3,):
+        raise InputError(f"{where}: odometry of shape {o.shape}, expected x, y, θ")
+    if np.isfinite(o).all() and (np.abs(o[:2]).max() > MAX_COORD or abs(o[2]) > MAX_ANGLE):
+        raise InputError(
+            f"{where}: odometry {o.tolist()} beyond {MAX_COORD:g} m / {MAX_ANGLE:g} rad"
+        )
+    return t, r, a, o
+
+
 class Mapper:
     """The online pipeline fed one scan at a time, as a robot's scans arrive.
 
@@ -284,36 +321,9 @@ class Mapper:
         ``max_range``: no return), the robot's odometry pose (x, y, θ) at that time.
         Returns the scan's pose (x, y, θ)."""
         self._check_open()
-        n = len(self._times)
-        where = f"{self.name}, scan {n}"
-        t = float(stamp)
-        if not (math.isfinite(t) and abs(t) <= MAX_TIME):
-            raise InputError(f"{where}: the stamp is {t}, expected a time within {MAX_TIME:g} s")
-        a = self.laser.angles if angles is None else np.array(angles, dtype=np.float64)
-        if angles is not None and (a.ndim != 1 or not 1 <= len(a) <= MAX_BEAMS):
-            raise InputError(f"{where}: angles of shape {a.shape}, expected 1 to {MAX_BEAMS:,}")
-        if angles is not None and (not np.all(np.isfinite(a)) or np.abs(a).max() > 2 * math.pi):
-            raise InputError(f"{where}: angles must be finite angles within ±2π rad")
-        r = np.array(ranges, dtype=np.float64, copy=True)
-        if r.shape != a.shape:
-            raise InputError(
-                f"{where}: {r.size} ranges of shape {r.shape}, expected one per beam: {a.shape}"
-            )
-        bad = ~np.isnan(r) & ((r < 0) | ((r > MAX_READING) & np.isfinite(r)) | (r == -np.inf))
-        if bad.any():
-            raise InputError(
-                f"{where}: range {r[bad][0]} at beam {int(np.argmax(bad))}, expected NaN, +inf or "
-                f"a range in [0, {MAX_READING:g}] m"
-            )
-        if math.isfinite(self.laser.max_range):
-            r[r == np.inf] = self.laser.max_range
-        o = np.array(odometry, dtype=np.float64)  # copied: a robot may reuse its buffer
-        if o.shape != (3,):
-            raise InputError(f"{where}: odometry of shape {o.shape}, expected x, y, θ")
-        if np.isfinite(o).all() and (np.abs(o[:2]).max() > MAX_COORD or abs(o[2]) > MAX_ANGLE):
-            raise InputError(
-                f"{where}: odometry {o.tolist()} beyond {MAX_COORD:g} m / {MAX_ANGLE:g} rad"
-            )
+        t, r, a, o = check_scan(
+            self.laser, f"{self.name}, scan {len(self._times)}", stamp, ranges, odometry, angles
+        )
         one = Log(
             np.array([t]),
             r[None],

@@ -347,3 +347,36 @@ def plot_paths_and_profiles(
     if title:
         fig.suptitle(title, fontsize=9)
     _finish(fig, bx, path, "segment", ylabel, "", legend_size=7)
+
+
+def plot_localization(
+    path: str | Path,
+    img: MapImage,
+    poses: Array,
+    searching: NDArray[np.bool_],
+    lost: Sequence[int],
+    reference: Array | None = None,
+    title: str = "",
+) -> None:
+    """A localisation run on its map: the estimate while the global search ran (dots) and
+    while it tracked (line), where it was lost (crosses), and a reference path if given."""
+    ok = np.isfinite(poses).all(axis=1)
+    paths = [] if reference is None else [reference]
+    lo, hi = _view(img, [*paths, poses[ok]] if ok.any() else paths)
+    fig, ax = plt.subplots(figsize=_size(lo, hi), dpi=150)
+    data, extent = shown(img)
+    ax.imshow(data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=extent)
+    if reference is not None:
+        ax.plot(reference[:, 0], reference[:, 1], "-", color="0.6", lw=2.5, label="reference")
+    track = np.where(ok & ~searching, 1.0, np.nan)[:, None] * poses
+    ax.plot(track[:, 0], track[:, 1], "-", color="tab:blue", lw=1.0, label="tracking")
+    g = ok & searching
+    if g.any():
+        ax.plot(poses[g, 0], poses[g, 1], ".", color="tab:red", ms=3, label="global search")
+    if len(lost):
+        k = np.asarray(lost)
+        ax.plot(poses[k, 0], poses[k, 1], "x", color="k", ms=7, label="lost")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    _finish(fig, ax, path, "x [m]", "y [m]", title, loc="upper right", legend_size=7)

@@ -1,5 +1,5 @@
 """The ``evoslam`` command line: a module per command (info, run, eval, simulate, demo,
-convert, lines, experiment, report, data) on one typer app.
+convert, lines, experiment, report, data, localize) on one typer app.
 
 Thin: it parses flags, calls the library, prints tables. Every
 :class:`~evoslam.errors.EvoslamError` becomes one ``error:`` line on stderr
@@ -18,7 +18,7 @@ import numpy as np
 import typer
 
 from evoslam import __version__
-from evoslam.cli import data, evaluate, experiment, info, run, sim, tools
+from evoslam.cli import data, evaluate, experiment, info, localize, run, sim, tools
 from evoslam.cli.common import app, err_console, out_console
 from evoslam.errors import ConfigError, EvoslamError, InputWarning
 
@@ -26,6 +26,7 @@ from evoslam.errors import ConfigError, EvoslamError, InputWarning
 app.command()(info.info)
 app.command()(run.run)
 app.command("eval")(evaluate.eval_)
+app.command()(localize.localize)
 app.command()(sim.simulate)
 app.command()(sim.demo)
 app.command()(tools.convert)

@@ -81,8 +81,9 @@ def read_map(path_yaml: str | Path) -> MapImage:
         meta = yaml.safe_load(read_text(path_yaml, "map YAML"))
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
+        what = " ".join(str(getattr(exc, "problem", None) or exc).split())  # one line
         raise InputError(
-            f"not valid YAML ({exc})", path_yaml, None if mark is None else mark.line + 1
+            f"not valid YAML ({what})", path_yaml, None if mark is None else mark.line + 1
         ) from None
     if not isinstance(meta, dict):
         raise InputError("expected a map_server YAML mapping", path_yaml)

@@ -50,6 +50,17 @@ LUT_N = 2048
 _LUT = np.exp(-0.5 * (np.arange(LUT_N + 2) * (LUT_TOP / LUT_N)) ** 2)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def likelihood_at(field, ri, ci, scale):
+    """exp(−d²/2σ²) of cell (ri, ci), interpolated in the table; ``scale`` = LUT_N / (LUT_TOP
+    σ) turns the cell's distance [m] into a table index (0 beyond the table)."""
+    t = field[ri, ci] * scale
+    if t < LUT_N:
+        k = int(t)
+        return _LUT[k] + (t - k) * (_LUT[k + 1] - _LUT[k])
+    return 0.0
+
+
 @numba.njit(cache=True, nogil=True)
 def score_poses(field, origin, res, sigma, poses, points):
     """Mean likelihood exp(−d²/2σ²) (nearest cell, 0 outside) of ``points`` (B, 2) at each
@@ -73,10 +84,7 @@ def score_poses(field, origin, res, sigma, poses, points):
             ci = math.floor(x)
             ri = math.floor(y)
             if 0 <= ri < rows and 0 <= ci < cols:
-                t = field[ri, ci] * scale
-                if t < LUT_N:
-                    k = int(t)
-                    acc += _LUT[k] + (t - k) * (_LUT[k + 1] - _LUT[k])
+                acc += likelihood_at(field, ri, ci, scale)
         out[p] = acc / max(B, 1)
     return out
 

@@ -1,0 +1,217 @@
+"""A saved map as what localisation scores poses on: the distance field of its occupied
+cells, its free cells (where a robot can be), and two batched scores of scan points.
+
+Any map_server map works (evoslam's or another's: trinary PGM + YAML, read by
+:func:`evoslam.io.mapfile.read_map`). The field is the online pipeline's kind
+(:class:`evoslam.online.submap.Field`: a capped distance [m] per cell, the likelihood
+exp(−d²/2σ²) looked up by :func:`evoslam.online.kernels.score_poses`), so the tracker can
+use the online matcher on it unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from evoslam.config.localize import FieldConfig
+from evoslam.errors import InputError
+from evoslam.io.mapfile import FREE, OCCUPIED, MapImage
+from evoslam.limits import check_grid
+from evoslam.online.kernels import LUT_N, LUT_TOP, gauss_newton, likelihood_at
+from evoslam.online.submap import Field
+
+Array = NDArray[np.float64]
+MIN_FREE = 4  # free cells: fewer is no map a robot can be localised in
+MIN_OCCUPIED = 10  # occupied cells: fewer give a scan nothing to agree with
+FIELD_BYTES = 32  # per cell while the field is made (the transform's float64 and indices)
+
+
+@dataclass
+class MapField:
+    """The map's field, its free cells and where they are."""
+
+    field: Field
+    free: NDArray[np.bool_]  # (rows, cols): cells a robot can stand in
+    free_xy: Array  # (F, 2) centres of the free cells
+    image: MapImage
+    global_sigma: float = 0.25  # σ of the global searches' likelihood
+    walls: Array | None = None  # the map's wall directions (:func:`wall_directions`)
+
+    @property
+    def res(self) -> float:
+        return self.field.res
+
+    @property
+    def extent(self) -> tuple[float, float]:
+        """Width and height [m] of the map."""
+        rows, cols = self.free.shape
+        return cols * self.res, rows * self.res
+
+    def uniform(self, n: int, rng: np.random.Generator, headings: Array | None = None) -> Array:
+        """``n`` poses uniform over the free space (a free cell, a point in it, a heading:
+        uniform, or one of ``headings`` (modulo π, either way round) within 2°)."""
+        k = rng.integers(0, len(self.free_xy), n)
+        xy = self.free_xy[k] + rng.uniform(-0.5, 0.5, (n, 2)) * self.res
+        if headings is None or len(headings) == 0:
+            th = rng.uniform(-math.pi, math.pi, n)
+        else:
+            th = headings[rng.integers(0, len(headings), n)] + math.pi * rng.integers(0, 2, n)
+            th = (th + rng.normal(0.0, math.radians(2.0), n) + math.pi) % (2 * math.pi) - math.pi
+        return np.column_stack([xy, th])
+
+    def mean_likelihood(self, poses: Array, points: Array) -> Array:
+        """HOM's fitness: mean exp(−d²/2σ²) (σ: ``global_sigma``) of ``points`` (B, 2, robot
+        frame) at each pose (P, 3); 0 where the pose is not on a free cell."""
+        f = self.field
+        return _score(
+            f.values, self.free, f.origin, f.res, self.global_sigma, poses, points, 0, 0.0, 0.0
+        )
+
+    def climb(self, pose: Array, points: Array, iterations: int) -> tuple[Array, float]:
+        """Gauss–Newton from ``pose`` on the sharp field (σ of the tracker), and the mean
+        likelihood there (0 off the free cells)."""
+        f = self.field
+        out, _ = gauss_newton(
+            f.values, f.origin, f.res, f.sigma, pose, points, pose, 0.0, 0.0, iterations
+        )
+        s = _score(f.values, self.free, f.origin, f.res, f.sigma, out[None], points, 0, 0.0, 0.0)
+        return out, float(s[0])
+
+    def amcl_weight(self, poses: Array, points: Array, z_hit: float, z_rand: float) -> Array:
+        """AMCL's likelihood-field weight: 1 + Σ pz³, pz = z_hit·exp(−d²/2σ²) + z_rand / R
+        (R the laser's range; here the field's points come already cut to it, so R is the
+        largest range among them); 0 where the pose is not on a free cell."""
+        f = self.field
+        reach = float(np.hypot(points[:, 0], points[:, 1]).max()) if len(points) else 1.0
+        return _score(
+            f.values, self.free, f.origin, f.res, self.global_sigma, poses, points, 1, z_hit,
+            z_rand / max(reach, 1e-6),
+        )  # fmt: skip
+
+
+def map_field(image: MapImage, cfg: FieldConfig, where: str = "map") -> MapField:
+    """The :class:`MapField` of ``image``, or an InputError when it is not a map a robot can
+    be localised in (too few free or occupied cells, a grid too large)."""
+    rows, cols = image.data.shape
+    check_grid((rows, cols), f"the field of the map {where}", FIELD_BYTES)
+    occupied = image.data == OCCUPIED
+    free = image.data == FREE
+    if occupied.sum() < MIN_OCCUPIED:
+        raise InputError(
+            f"{int(occupied.sum())} occupied cells, expected at least {MIN_OCCUPIED}: "
+            "a map with walls to agree with",
+            where,
+        )
+    if free.sum() < MIN_FREE:
+        raise InputError(
+            f"{int(free.sum())} free cells, expected at least {MIN_FREE}: free space for the "
+            "robot to be in",
+            where,
+        )
+    # a scan's returns lie on surfaces that face free space: the field is the distance to
+    # those (a filled map's solid walls would let points deep inside them score as hits);
+    # two cells of reach, as a map's free rays may stop a cell short of the wall
+    surface = occupied & ndimage.binary_dilation(free, np.ones((3, 3), bool), iterations=2)
+    if surface.sum() < MIN_OCCUPIED:
+        raise InputError(
+            f"{int(surface.sum())} occupied cells beside free space, expected at least "
+            f"{MIN_OCCUPIED}: walls a scan can see",
+            where,
+        )
+    # the exact Euclidean transform, capped: only the surfaces' neighbourhood matters
+    d = ndimage.distance_transform_edt(~surface) * image.resolution
+    values = np.minimum(d, cfg.cap).astype(np.float32)
+    fld = Field(values, np.asarray(image.origin, dtype=np.float64), image.resolution, cfg.sigma)
+    return MapField(
+        fld, free, image.cell_centers(free), image, cfg.global_sigma, wall_directions(image)
+    )
+
+
+@numba.njit(cache=True, nogil=True)
+def _score(field, free, origin, res, sigma, poses, points, kind, z_hit, z_rand):
+    """kind 0: mean likelihood; kind 1: AMCL's 1 + Σ (z_hit·likelihood + z_rand)³. The
+    likelihood interpolated in the table of :mod:`evoslam.online.kernels`; a point off the
+    field has none; a pose off the free cells scores 0."""
+    rows, cols = field.shape
+    scale = LUT_N / (LUT_TOP * sigma)
+    inv_res = 1.0 / res
+    P = poses.shape[0]
+    B = points.shape[0]
+    out = np.zeros(P)
+    for p in range(P):
+        ox = (poses[p, 0] - origin[0]) * inv_res
+        oy = (poses[p, 1] - origin[1]) * inv_res
+        pc = math.floor(ox)
+        pr = math.floor(oy)
+        if not (0 <= pr < rows and 0 <= pc < cols) or not free[pr, pc]:
+            continue
+        c = math.cos(poses[p, 2])
+        s = math.sin(poses[p, 2])
+        acc = 0.0
+        for b in range(B):
+            x = (c * points[b, 0] - s * points[b, 1]) * inv_res + ox
+            y = (s * points[b, 0] + c * points[b, 1]) * inv_res + oy
+            ci = math.floor(x)
+            ri = math.floor(y)
+            like = 0.0
+            if 0 <= ri < rows and 0 <= ci < cols:
+                like = likelihood_at(field, ri, ci, scale)
+            if kind == 0:
+                acc += like
+            else:
+                pz = z_hit * like + z_rand
+                acc += pz * pz * pz
+        out[p] = acc / max(B, 1) if kind == 0 else 1.0 + acc
+    return out
+
+
+ORIENT_BINS = 180  # 1° bins of a wall's direction, modulo π
+
+
+def wall_directions(image: MapImage) -> Array:
+    """Histogram (``ORIENT_BINS``, modulo π, sums to 1) of the directions of the map's walls:
+    the occupancy image's gradients (Sobel on a blurred image), weighted by their strength."""
+    occ = ndimage.gaussian_filter((image.data == OCCUPIED).astype(np.float64), 1.0)
+    gy = ndimage.sobel(occ, axis=0)
+    gx = ndimage.sobel(occ, axis=1)
+    mag = np.hypot(gx, gy)
+    strong = mag > 0.1 * mag.max() if mag.max() > 0 else mag > 0
+    # a wall runs across its gradient
+    angle = (np.arctan2(gy[strong], gx[strong]) + math.pi / 2) % math.pi
+    return _histogram(angle, mag[strong])
+
+
+def scan_directions(points: Array, gap: float = 0.3) -> Array:
+    """The same histogram for a scan's points (in their order): the directions between
+    neighbours closer than ``gap`` [m]."""
+    d = np.diff(points, axis=0)
+    length = np.hypot(d[:, 0], d[:, 1])
+    ok = (length > 1e-6) & (length < gap)
+    return _histogram(np.arctan2(d[ok, 1], d[ok, 0]) % math.pi, np.ones(int(ok.sum())))
+
+
+def _histogram(angle: Array, weight: Array) -> Array:
+    h = np.bincount(
+        np.minimum((angle / math.pi * ORIENT_BINS).astype(np.intp), ORIENT_BINS - 1),
+        weights=weight,
+        minlength=ORIENT_BINS,
+    )
+    h = ndimage.gaussian_filter1d(h, 2.0, mode="wrap")
+    s = h.sum()
+    return h / s if s > 0 else np.full(ORIENT_BINS, 1.0 / ORIENT_BINS)
+
+
+def heading_candidates(walls: Array, scan: Array, n: int) -> Array:
+    """The ``n`` rotations (rad, modulo π) that best lay the scan's wall directions onto the
+    map's: the peaks of the circular cross-correlation of the two histograms. Each stands
+    for two headings, θ and θ + π."""
+    corr = np.real(np.fft.ifft(np.fft.fft(walls) * np.conj(np.fft.fft(scan))))
+    peak = (corr >= np.roll(corr, 1)) & (corr >= np.roll(corr, -1))
+    idx = np.flatnonzero(peak)
+    idx = idx[np.argsort(-corr[idx], kind="stable")][:n]
+    return idx * (math.pi / ORIENT_BINS)

@@ -1,0 +1,322 @@
+"""Localisation on a saved map, one scan at a time: :class:`Localizer`.
+
+Two states. *Global*: the pose is unknown (no initial pose, or it was lost); the global
+search (HOM or MCL, :mod:`evoslam.localize.search`) runs on every scan until it converges.
+*Tracking* (HOM only; MCL keeps filtering, as AMCL does): each scan is matched on the map
+from the odometry's prediction by the online pipeline's pose search and Gauss–Newton
+(:func:`evoslam.online.matcher.match`); a run of matches that disagree with the map
+(score below ``track.lost``, ``track.lost_after`` in a row) means the robot is lost — a
+kidnapping, or a wrong convergence — and the global search starts again over the whole
+map, the last pose one of its hypotheses.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from evoslam import beams, geometry
+from evoslam.config.base import load_config
+from evoslam.config.localize import LocalizeConfig
+from evoslam.errors import ConfigError, InputError
+from evoslam.io.mapfile import MapImage, read_map
+from evoslam.localize.field import MapField, map_field
+from evoslam.localize.search import MCL, HOMSearch
+from evoslam.online.mapper import Laser
+from evoslam.online.matcher import Search, match
+from evoslam.online.motion import single, thin
+from evoslam.online.quality import odometry_cov
+
+Array = NDArray[np.float64]
+MIN_POINTS = 4  # returns a scan needs to be scored at all
+GLOBAL, TRACKING = "global", "tracking"
+
+Settings = LocalizeConfig | dict[str, Any] | str | Path | None
+
+
+def localize_settings(config: Settings = None) -> LocalizeConfig:
+    """``config`` as :class:`LocalizeConfig`: itself, a dict of its keys, or a TOML file
+    (its ``[localize]`` table, or the whole file when it has none)."""
+    if isinstance(config, LocalizeConfig):
+        return config
+    if config is None or isinstance(config, dict):
+        return load_config(LocalizeConfig, None, config or {})
+    if isinstance(config, str | Path):
+        from evoslam.config.base import read_toml
+
+        data = read_toml(config)
+        return load_config(LocalizeConfig, None, data.get("localize", data))
+    raise ConfigError(
+        f"settings must be a LocalizeConfig, a dict or a TOML file, not {type(config).__name__}"
+    )
+
+
+@dataclass
+class Trace:
+    """What the localiser did, scan by scan."""
+
+    times: list[float] = field(default_factory=list)
+    poses: list[Array] = field(default_factory=list)
+    states: list[str] = field(default_factory=list)
+    scores: list[float] = field(default_factory=list)
+    evaluations: list[int] = field(default_factory=list)
+    events: list[tuple[int, str]] = field(default_factory=list)  # (scan, "converged"/"lost")
+
+
+class Localizer:
+    """A robot's pose on a fixed map, scan by scan (see the module's docstring).
+
+    ``map``: a :class:`~evoslam.io.mapfile.MapImage` or a map_server YAML; ``laser``: an
+    :class:`evoslam.Laser`; ``initial``: a pose (x, y, θ) on the map to track from, or None
+    for a global start. ``add(stamp, ranges, odometry)`` returns the pose estimate."""
+
+    def __init__(
+        self,
+        map: MapImage | str | Path,
+        settings: Settings = None,
+        laser: Laser | None = None,
+        initial: Any = None,
+        name: str = "localizer",
+    ) -> None:
+        from evoslam.api import check_laser  # the Mapper's checks of a laser
+
+        self.config = cfg = localize_settings(settings)
+        where = str(map) if isinstance(map, str | Path) else "map"
+        image = read_map(map) if isinstance(map, str | Path) else map
+        if not isinstance(image, MapImage):
+            raise ConfigError(f"map must be a MapImage or a map YAML, not {type(map).__name__}")
+        if laser is None:
+            raise ConfigError("a Localizer needs laser=evoslam.Laser(angles, max_range, pose)")
+        self.laser = check_laser(laser)
+        self.field: MapField = map_field(image, cfg.field, where)
+        self.name = name
+        self.rng = np.random.default_rng(cfg.seed)
+        alpha = tuple(cfg.odometry_noise)
+        self.search = (
+            HOMSearch(cfg.hom, self.field, alpha, self.rng)
+            if cfg.method == "hom"
+            else MCL(cfg.mcl, self.field, alpha, self.rng)
+        )
+        t = cfg.track
+        self._track = Search(
+            "hom", t.population, t.generations, np.array([*t.window[:1], *t.window])
+        )
+        self.trace = Trace()
+        self.state = GLOBAL
+        self.pose: Array | None = None
+        self._odom: Array | None = None
+        self._window: deque[tuple[Array, Array]] = deque(maxlen=cfg.hom.window)
+        self._bad = 0
+        self._challenge = 0
+        self.converged_once = False
+        self.losses = 0
+        self.recoveries = 0
+        if initial is not None:
+            self.reset(initial)
+
+    def reset(self, pose: Any = None) -> None:
+        """Track from ``pose`` (x, y, θ on the map), or with None search the whole map again."""
+        if pose is None:
+            self.state, self._bad = GLOBAL, 0
+            self.search.reset(self.pose)
+            self._window.clear()
+            return
+        p = np.array(pose, dtype=np.float64)
+        if p.shape != (3,) or not np.isfinite(p).all():
+            raise ConfigError(f"the initial pose is {p.tolist()}, expected finite x, y, θ")
+        f = self.field
+        col, row = np.floor((p[:2] - f.field.origin) / f.res).astype(int)
+        rows, cols = f.free.shape
+        if not (0 <= row < rows and 0 <= col < cols):
+            w, h = f.extent
+            o = f.field.origin
+            raise InputError(
+                f"the initial pose ({p[0]:g}, {p[1]:g}) is outside the map, which spans "
+                f"x {o[0]:g} to {o[0] + w:g} m, y {o[1]:g} to {o[1] + h:g} m",
+                self.name,
+            )
+        if not f.free[row, col]:
+            raise InputError(
+                f"the initial pose ({p[0]:g}, {p[1]:g}) is not on the map's free space",
+                self.name,
+            )
+        p[2] = float(geometry.wrap(p[2]))
+        self.pose, self._bad = p, 0
+        self.state = TRACKING
+        if self.config.method == "mcl":  # AMCL's initial pose: its particles around it
+            self.search.particles = self.pose + self.rng.normal(
+                0.0, [0.25, 0.25, 0.1], (self.config.mcl.min_particles, 3)
+            )
+            n = len(self.search.particles)
+            self.search.weights = np.full(n, 1.0 / n)
+
+    def points(self, ranges: Array, angles: Array) -> Array:
+        """The scan's returns (K, 2) in the robot frame."""
+        c, lp = self.config, self.laser.pose
+        r = single(ranges)
+        ok = np.isfinite(r) & (r >= c.min_range) & (r < min(c.max_range, self.laser.max_range))
+        a = np.round(single(angles), 6)[ok] + lp[2]
+        return np.ascontiguousarray(beams.ends(lp[0], lp[1], a, r[ok]))
+
+    def add(self, stamp: Any, ranges: Any, odometry: Any, angles: Any = None) -> Array:
+        """Take one scan (as :meth:`evoslam.Mapper.add` does); returns the pose estimate."""
+        from evoslam.api import check_scan
+
+        n = len(self.trace.times)
+        t, r, a, o = check_scan(
+            self.laser, f"{self.name}, scan {n}", stamp, ranges, odometry, angles
+        )
+        if not np.isfinite(o).all():
+            raise InputError(f"{self.name}, scan {n}: odometry {o.tolist()} is not finite")
+        step = np.zeros(3) if self._odom is None else geometry.relative(self._odom, o)
+        self._odom = o
+        pts = self.points(r, a)
+        c = self.config
+        if math.hypot(step[0], step[1]) > c.jump or abs(step[2]) > 1.0:
+            self._window.clear()  # odometry that jumped cannot place the last scans
+        self._window.append((o, pts))
+        score, evals = math.nan, 0
+        if self.state == TRACKING and c.method == "hom":
+            assert self.pose is not None
+            pred = geometry.compose(self.pose, step)
+            if len(pts) >= MIN_POINTS:
+                self.pose, score, found = match(
+                    self.field.field,
+                    thin(pts, c.track.beams),
+                    pred,
+                    pred,
+                    self._tracking(step),
+                    self.rng,
+                    c.track.iterations,
+                )
+                evals = found.evaluations
+                self._bad = self._bad + 1 if score < c.track.lost else 0
+                self.search.predict(step)
+                if self._bad == 0:
+                    evals += self._verify(n, pts)
+            else:
+                self.search.predict(step)
+                self.pose = pred
+            if self._bad >= c.track.lost_after:
+                self.losses += 1
+                self.trace.events.append((n, "lost"))
+                self.reset(None)
+        else:
+            self.search.predict(step)
+            if len(pts) >= MIN_POINTS:
+                got = self.search.update(
+                    self._cloud() if c.method == "hom" else thin(pts, c.beams), pts
+                )
+                self.pose, score, evals = got.pose, got.score, got.evaluations
+                self._converge(got.converged, n)
+            elif self.pose is not None:
+                self.pose = geometry.compose(self.pose, step)
+        pose = self.pose if self.pose is not None else np.full(3, np.nan)
+        tr = self.trace
+        tr.times.append(t)
+        tr.poses.append(pose.copy())
+        tr.states.append(self.state)
+        tr.scores.append(score)
+        tr.evaluations.append(evals)
+        return pose.copy()
+
+    def _tracking(self, step: Array) -> Search:
+        """The tracker's search for one odometry step: its window, and the prediction's pull
+        by the odometry error model (as the online front-end's)."""
+        t = self.config.track
+        odo = odometry_cov(step, t.odom_noise)
+        w_xy, w_th = t.prior / (2 * odo[0, 0]), t.prior / (2 * odo[2, 2])
+        return replace(self._track, w_xy=w_xy, w_th=w_th)
+
+    def _verify(self, n: int, pts: Array) -> int:
+        """While tracking, HOM's population keeps searching the map (one generation every
+        ``track.verify_every`` scans, the tracked pose one of its individuals): a hypothesis
+        elsewhere that explains the window clearly better than the tracked pose, for
+        ``hom.confirm`` such scans in a row, takes over — a wrong convergence, or a
+        kidnapping after which the scans still agree with the map where the pose is.
+        Returns the evaluations it took."""
+        c, s, f = self.config, self.search, self.field
+        if n % c.track.verify_every:
+            return 0
+        cloud = self._cloud()
+        got = s.update(cloud, pts, generations=1, keep=self.pose)
+        _, own = f.climb(self.pose, cloud, 0)
+        away = np.hypot(*(s.leaders[:, :2] - self.pose[:2]).T) > c.hom.apart
+        best = int(np.argmax(np.where(away, s.sharp, -1.0)))
+        ahead = bool(away.any()) and s.sharp[best] - own >= c.hom.margin
+        self._challenge = self._challenge + 1 if ahead else 0
+        if self._challenge >= c.hom.confirm:
+            self._challenge = 0
+            self.losses += 1
+            self.recoveries += 1
+            self.trace.events.append((n, "relocalised"))
+            start = s.leaders[best].copy()
+            self.pose, _, found = match(
+                f.field, thin(pts, c.track.beams), start, start, self._track, self.rng,
+                c.track.iterations,
+            )  # fmt: skip
+            return got.evaluations + 1 + found.evaluations
+        return got.evaluations + 1
+
+    def _converge(self, converged: bool, n: int) -> None:
+        """Note a convergence (HOM then tracks); MCL's "lost" is its cluster thinning out."""
+        was = self.trace.events[-1][1] if self.trace.events else None
+        if converged and was != "converged":
+            self.trace.events.append((n, "converged"))
+            if self.converged_once:
+                self.recoveries += 1
+            self.converged_once = True
+            self.state, self._bad = TRACKING, 0
+        elif not converged and was == "converged" and self.config.method == "mcl":
+            self.losses += 1
+            self.trace.events.append((n, "lost"))
+            self.state = GLOBAL
+
+    def _cloud(self) -> Array:
+        """HOM's fitness points: the window's scans in the current scan's frame, by odometry,
+        ``beams`` of them evenly."""
+        o = self._odom
+        parts = [
+            pts
+            if k == len(self._window) - 1
+            else geometry.transform_points(geometry.relative(o, ok), pts)
+            for k, (ok, pts) in enumerate(self._window)
+        ]
+        return thin(np.ascontiguousarray(np.concatenate(parts)), self.config.beams)
+
+    @property
+    def trajectory(self) -> Array:
+        return np.array(self.trace.poses).reshape(-1, 3)
+
+    def metrics(self) -> dict[str, Any]:
+        """metrics.json's ``localize`` section (see docs/usage.md)."""
+        tr = self.trace
+        t0 = tr.times[0] if tr.times else 0.0
+        first = next((k for k, e in tr.events if e == "converged"), None)
+        ev = np.array(tr.evaluations, dtype=np.int64)
+        sc = np.array(tr.scores)
+        return {
+            "method": self.config.method,
+            "scans": len(tr.times),
+            "converged": first is not None,
+            "first_convergence": None
+            if first is None
+            else {"scan": first, "seconds": round(tr.times[first] - t0, 3)},
+            "losses": self.losses,
+            "recoveries": self.recoveries,
+            "evaluations": int(ev.sum()),
+            "evaluations_to_convergence": None if first is None else int(ev[: first + 1].sum()),
+            "score_mean": None if not np.isfinite(sc).any() else round(float(np.nanmean(sc)), 4),
+            "events": [{"scan": k, "event": e} for k, e in tr.events],
+            "per_scan": {
+                "state": list(tr.states),
+                "score": [None if not math.isfinite(s) else round(s, 4) for s in tr.scores],
+                "evaluations": [int(e) for e in ev],
+            },
+        }

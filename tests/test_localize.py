@@ -1,0 +1,229 @@
+"""Localisation on a saved map (evoslam.Localizer, evoslam localize): a global start finds
+the pose, a kidnapping is detected and recovered from, tracking stays on the truth, the
+same seed gives the same poses, and bad maps, poses and references get one clear error."""
+
+from __future__ import annotations
+
+import json
+import math
+from functools import cache
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+import evoslam
+from evoslam import geometry
+from evoslam.config.localize import MCLConfig
+from evoslam.errors import ConfigError, InputError
+from evoslam.io.mapfile import FREE, OCCUPIED, UNKNOWN, MapImage, write_map
+from evoslam.io.trajectory import write_tum
+from evoslam.localize import Localizer, localize_settings
+from evoslam.localize.field import heading_candidates, map_field, scan_directions, wall_directions
+from evoslam.localize.run import localize_log
+from evoslam.localize.search import MCL, cleared
+from evoslam.online.mapper import Laser
+from evoslam.sim import load_world, simulate
+from evoslam.simulate import truth_map, write_simulation
+
+
+@cache
+def building():
+    """The simulated ``building`` world: its log, true poses and true map."""
+    sim = simulate(load_world("building"), None, 1)
+    return sim.log, sim.truth, truth_map(sim.world)
+
+
+def errors(est: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = np.hypot(*(est[:, :2] - ref[:, :2]).T)
+    h = np.abs(geometry.wrap(est[:, 2] - ref[:, 2]))
+    return d, h
+
+
+def test_global_start_finds_the_pose_and_tracks_it():
+    log, truth, image = building()
+    s = 200
+    loc, _ = localize_log(log, image, localize_settings({"seed": 2}), None, range(s, s + 150))
+    m = loc.metrics()
+    assert m["converged"] and m["losses"] == 0
+    k = m["first_convergence"]["scan"]
+    assert m["first_convergence"]["seconds"] < 15.0
+    d, h = errors(loc.trajectory[k:], truth[s + k : s + 150])
+    assert d.max() < 0.3 and h.max() < math.radians(5)  # converged right, and stayed
+    # tracking on the truth: the simulator's ray casting in the world's cells puts a scan of
+    # its true map about 5 cm forward of the true pose (measured: +4.9 cm along the robot's
+    # heading, 0.0 across it), which a map made from the scans does not have
+    assert d.mean() < 0.08 and np.degrees(h).mean() < 1.0
+    assert m["evaluations_to_convergence"] < m["evaluations"]
+    assert set(m["per_scan"]["state"]) == {"global", "tracking"}
+
+
+def test_the_same_seed_gives_the_same_poses_and_another_seed_other_draws():
+    log, _, image = building()
+    runs = [
+        localize_log(log, image, localize_settings({"seed": seed}), None, range(500, 540))[0]
+        for seed in (4, 4, 5)
+    ]
+    a, b, c = (r.trajectory for r in runs)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("method", ["hom", "mcl"])
+def test_a_kidnapping_is_detected_and_recovered_from(method):
+    log, truth, image = building()
+    s, j, end = 300, 330, 480
+    odom = log.odom.copy()  # carried off at scan j: 12 m away, turned 2 rad, as odometry sees it
+    base = odom[j - 1]
+    odom[j:] = geometry.compose(
+        geometry.compose(base, [12.0, -3.0, 2.0]), geometry.relative(base, odom[j:])
+    )
+    cfg = localize_settings({"seed": 3, "method": method})
+    loc, _ = localize_log(log, image, cfg, truth[s], range(s, end), odom)
+    est = loc.trajectory
+    d, h = errors(est, truth[s:end])
+    assert d[: j - s].max() < 0.1  # tracked from the initial pose
+    assert d[j - s] > 3.0  # the jump carried the estimate off
+    ok = (d < 0.3) & (h < math.radians(5))
+    bad = np.flatnonzero(~ok)
+    back = bad[-1] + 1
+    assert back < len(ok) - 20  # found again, and stayed found to the end
+    assert log.times[s + back] - log.times[j] < 25.0
+    if method == "hom":
+        assert loc.losses >= 1 and loc.recoveries >= 1
+        assert any(e in ("lost", "relocalised") for _, e in loc.trace.events)
+
+
+def test_mcl_adapts_its_particles_and_keeps_them_within_bounds():
+    log, truth, image = building()
+    cfg = localize_settings({"method": "mcl", "seed": 1})
+    loc, _ = localize_log(log, image, cfg, None, range(700, 800))
+    ev = np.array(loc.trace.evaluations)
+    assert ev[0] == cfg.mcl.max_particles
+    assert ev[-1] < ev[0] / 4  # KLD: fewer once the particles gathered
+    assert (ev >= cfg.mcl.min_particles).all()
+    d, _ = errors(loc.trajectory[-20:], truth[780:800])
+    assert d.max() < 0.3
+
+
+def test_kld_bound_grows_with_the_bins_filled():
+    mf = map_field(building()[2], localize_settings({}).field)
+    mcl = MCL(
+        MCLConfig(min_particles=10, max_particles=50_000), mf, (0.2,) * 4, np.random.default_rng(0)
+    )
+    n = mcl._kld_limit(np.array([1, 2, 10, 100, 1000]))
+    assert n[0] == 10 and np.all(np.diff(n[1:]) > 0)
+    # Fox 2003: n = χ²(k − 1, z) / 2ε, of which the bound is the Wilson–Hilferty form
+    exact = chi2.ppf(0.99, np.array([9, 99, 999])) / (2 * 0.01)
+    assert np.allclose(n[2:], exact, rtol=0.01)
+
+
+def test_clearing_holds_each_niche_to_its_capacity():
+    genes = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [0.3, 0, 0], [5.0, 0, 0], [0, 0, 3.0]])
+    fit = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4])
+    sel, leaders = cleared(genes, fit, 1.0, 2)
+    assert sel.tolist() == [0.9, 0.8, 0.0, 0.0, 0.5, 0.4]  # a niche keeps its best two
+    assert leaders.tolist() == [0, 4, 5]  # a different heading is another hypothesis
+
+
+def test_heading_candidates_find_a_rotated_room():
+    img = np.full((200, 200), FREE, np.uint8)
+    img[[20, 180], 20:181] = OCCUPIED
+    img[20:181, [20, 120, 180]] = OCCUPIED
+    walls = wall_directions(MapImage(img, 0.05, np.zeros(2)))
+    # a scan of straight walls at 30°, 120°
+    t = np.linspace(0, 4, 80)
+    a = math.radians(30)
+    pts = np.concatenate(
+        [
+            np.column_stack([t * math.cos(a), t * math.sin(a) + 1]),
+            np.column_stack([-t * math.sin(a) + 4, t * math.cos(a)]),
+        ]
+    )
+    cand = heading_candidates(walls, scan_directions(pts), 2)
+    err = np.degrees(np.abs((cand - math.radians(-30) + math.pi / 2) % (math.pi / 2) - math.pi / 4))
+    assert (np.abs(err - 45) < 2).any()  # a rotation of −30° modulo the room's 90°
+
+
+def test_localizer_checks_its_input():
+    log, _truth, image = building()
+    laser = Laser.of(log)
+    with pytest.raises(ConfigError, match="needs laser"):
+        Localizer(image)
+    with pytest.raises(InputError, match="outside the map"):
+        Localizer(image, laser=laser, initial=[1e4, 0, 0])
+    wall = np.argwhere(image.data == OCCUPIED)[0]
+    xy = image.origin + (wall[::-1] + 0.5) * image.resolution
+    with pytest.raises(InputError, match="not on the map's free space"):
+        Localizer(image, laser=laser, initial=[xy[0], xy[1], 0])
+    loc = Localizer(image, laser=laser)
+    with pytest.raises(InputError, match="expected one per beam"):
+        loc.add(0.0, np.ones(3), [0, 0, 0])
+    with pytest.raises(InputError, match="not finite"):
+        loc.add(0.0, log.ranges[0], [np.nan, 0, 0])
+    with pytest.raises(ConfigError, match="invalid setting"):
+        localize_settings({"hom": {"population": 1}})
+    blank = MapImage(np.full((50, 50), UNKNOWN, np.uint8), 0.05, np.zeros(2))
+    with pytest.raises(InputError, match="occupied cells"):
+        Localizer(blank, laser=laser)
+    walls = MapImage(np.full((50, 50), OCCUPIED, np.uint8), 0.05, np.zeros(2))
+    with pytest.raises(InputError, match="free cells"):
+        Localizer(walls, laser=laser)
+
+
+@pytest.fixture(scope="module")
+def sim_folder(tmp_path_factory):
+    d = tmp_path_factory.mktemp("loc")
+    write_simulation(d / "sim", "room", 1, make_dir=True)
+    return d
+
+
+def test_cli_localizes_and_writes_its_results(sim_folder, cli):
+    sim = sim_folder / "sim"
+    out = sim_folder / "L"
+    r = cli(
+        "localize", sim / "truth_map.yaml", sim / "log.clf", "--reference", sim / "truth.tum",
+        "--out", out, "--seed", "2",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    m = json.loads((out / "metrics.json").read_text())["localize"]
+    assert m["converged"]
+    assert m["reference"]["after_convergence"]["within_0.3m_5deg"] > 0.95
+    assert m["reference"]["after_convergence"]["position_mean_m"] < 0.05
+    for name in ("trajectory.tum", "localize.png", "config.toml"):
+        assert (out / name).stat().st_size > 0
+    assert "results:" in r.stdout
+
+
+def test_cli_bad_input_is_one_error_line(sim_folder, cli):
+    sim = sim_folder / "sim"
+    log = sim / "log.clf"
+    junk = sim_folder / "junk.yaml"
+    junk.write_text("image: [1, 2\n")
+    empty = sim_folder / "empty.yaml"
+    write_map(empty, MapImage(np.full((40, 40), UNKNOWN, np.uint8), 0.05, np.zeros(2)))
+    ref = sim_folder / "other.tum"
+    write_tum(ref, np.arange(5.0) + 1000, np.zeros((5, 3)))
+    cases = [
+        (["localize", junk, log], "junk.yaml"),
+        (["localize", empty, log], "occupied cells"),
+        (["localize", sim / "truth_map.yaml", log, "--initial", "1,2"], "--initial"),
+        (["localize", sim / "truth_map.yaml", log, "--initial", "900,0,0"], "outside the map"),
+        (["localize", sim / "truth_map.yaml", log, "--method", "pso"], "method"),
+        (["localize", sim / "truth_map.yaml", log, "--reference", ref], "other.tum"),
+        (["localize", sim / "truth_map.yaml", sim / "nothing.clf"], "nothing.clf"),
+    ]
+    for args, what in cases:
+        r = cli(*args, "--out", sim_folder / "bad")
+        assert r.returncode == 2, (args, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:") and what in lines[0], (
+            args,
+            r.stderr,
+        )
+        assert not (sim_folder / "bad").exists()
+
+
+def test_localizer_is_in_the_package():
+    assert evoslam.Localizer is Localizer
+    assert "Localizer" in evoslam.__all__
