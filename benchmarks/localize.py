@@ -66,9 +66,12 @@ def _inputs(name: str, folder: str):
     import evoslam
     from evoslam.io.mapfile import read_map
     from evoslam.io.trajectory import read_tum
+    from evoslam.localize.run import aligned
 
     log = evoslam.load_log(log_path(name))
-    ref = read_tum(Path(folder) / "trajectory.tum").poses
+    path = Path(folder) / "trajectory.tum"
+    tr = read_tum(path)
+    ref = aligned(tr.times, tr.poses, log.times, path)  # by time: a row per scan
     return log, read_map(Path(folder) / "map.yaml"), ref
 
 

@@ -58,15 +58,28 @@ def test_global_start_finds_the_pose_and_tracks_it():
     assert set(m["per_scan"]["state"]) == {"global", "tracking"}
 
 
-def test_the_same_seed_gives_the_same_poses_and_another_seed_other_draws():
+@pytest.mark.parametrize("method", ["hom", "mcl"])
+def test_the_same_seed_gives_the_same_poses_and_another_seed_other_draws(method):
     log, _, image = building()
     runs = [
-        localize_log(log, image, localize_settings({"seed": seed}), None, range(500, 540))[0]
+        localize_log(
+            log, image, localize_settings({"seed": seed, "method": method}), None, range(500, 530)
+        )[0]
         for seed in (4, 4, 5)
     ]
     a, b, c = (r.trajectory for r in runs)
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("population", [10, 40])
+def test_a_small_population_keeps_its_size(population):
+    """Fewer niches than elites must not shrink the population (it did, then crashed)."""
+    log, _, image = building()
+    cfg = localize_settings({"seed": 1, "hom": {"population": population, "immigrants": 0}})
+    loc, _ = localize_log(log, image, cfg, None, range(500, 540))
+    assert loc.search.genes is not None and len(loc.search.genes) == population
+    assert len(loc.trajectory) == 40
 
 
 @pytest.mark.parametrize("method", ["hom", "mcl"])
@@ -89,9 +102,30 @@ def test_a_kidnapping_is_detected_and_recovered_from(method):
     back = bad[-1] + 1
     assert back < len(ok) - 20  # found again, and stayed found to the end
     assert log.times[s + back] - log.times[j] < 25.0
+    # a loss and a recovery, counted as such from a pose given at the start
+    assert loc.losses >= 1 and loc.recoveries >= 1
     if method == "hom":
-        assert loc.losses >= 1 and loc.recoveries >= 1
         assert any(e in ("lost", "relocalised") for _, e in loc.trace.events)
+
+
+def test_a_kidnapping_into_disagreement_is_lost_then_found():
+    """Turned on the spot as odometry sees it, with the verification off: the tracker's
+    matches disagree with the map, the pose is declared lost, and the global search finds
+    it again (a recovery)."""
+    log, truth, image = building()
+    s, j, end = 300, 330, 480
+    odom = log.odom.copy()
+    base = odom[j - 1]
+    odom[j:] = geometry.compose(
+        geometry.compose(base, [0.0, 0.0, math.pi / 2]), geometry.relative(base, odom[j:])
+    )
+    cfg = localize_settings({"seed": 3, "track": {"verify_every": 10_000}})
+    loc, _ = localize_log(log, image, cfg, truth[s], range(s, end), odom)
+    events = [e for _, e in loc.trace.events]
+    assert "lost" in events and events[-1] == "converged"
+    assert loc.losses >= 1 and loc.recoveries >= 1
+    d, _ = errors(loc.trajectory[-20:], truth[end - 20 : end])
+    assert d.max() < 0.3
 
 
 def test_mcl_adapts_its_particles_and_keeps_them_within_bounds():
@@ -99,9 +133,9 @@ def test_mcl_adapts_its_particles_and_keeps_them_within_bounds():
     cfg = localize_settings({"method": "mcl", "seed": 1})
     loc, _ = localize_log(log, image, cfg, None, range(700, 800))
     ev = np.array(loc.trace.evaluations)
-    assert ev[0] == cfg.mcl.max_particles
+    assert ev[0] == cfg.mcl.max_particles + 1  # its particles, and the estimate scored
     assert ev[-1] < ev[0] / 4  # KLD: fewer once the particles gathered
-    assert (ev >= cfg.mcl.min_particles).all()
+    assert (ev > cfg.mcl.min_particles).all()
     d, _ = errors(loc.trajectory[-20:], truth[780:800])
     assert d.max() < 0.3
 
@@ -159,8 +193,8 @@ def test_localizer_checks_its_input():
     loc = Localizer(image, laser=laser)
     with pytest.raises(InputError, match="expected one per beam"):
         loc.add(0.0, np.ones(3), [0, 0, 0])
-    with pytest.raises(InputError, match="not finite"):
-        loc.add(0.0, log.ranges[0], [np.nan, 0, 0])
+    loc.add(0.0, log.ranges[0], [np.nan, 0, 0])  # as evoslam run: no motion from it
+    assert loc.bad_odometry == 1 and loc.metrics()["bad_odometry"] == 1
     with pytest.raises(ConfigError, match="invalid setting"):
         localize_settings({"hom": {"population": 1}})
     blank = MapImage(np.full((50, 50), UNKNOWN, np.uint8), 0.05, np.zeros(2))
@@ -195,6 +229,33 @@ def test_cli_localizes_and_writes_its_results(sim_folder, cli):
     assert "results:" in r.stdout
 
 
+def test_cli_reads_method_and_seed_from_a_config_file_and_flags_win(sim_folder, cli):
+    sim = sim_folder / "sim"
+    toml = sim_folder / "loc.toml"
+    toml.write_text(
+        '[localize]\nmethod = "mcl"\nseed = 7\n\n[localize.mcl]\nmax_particles = 3000\n'
+    )
+    for extra, method, seed in (([], "mcl", 7), (["--method", "hom", "--seed", "2"], "hom", 2)):
+        out = sim_folder / f"C{method}"
+        r = cli(
+            "localize",
+            sim / "truth_map.yaml",
+            sim / "log.clf",
+            "--config",
+            toml,
+            "--out",
+            out,
+            *extra,
+        )
+        assert r.returncode == 0, r.stderr
+        m = json.loads((out / "metrics.json").read_text())["localize"]
+        saved = (out / "config.toml").read_text()
+        assert (
+            m["method"] == method and f'method = "{method}"' in saved and f"seed = {seed}" in saved
+        )
+        assert "max_particles = 3000" in saved
+
+
 def test_cli_bad_input_is_one_error_line(sim_folder, cli):
     sim = sim_folder / "sim"
     log = sim / "log.clf"
@@ -204,6 +265,10 @@ def test_cli_bad_input_is_one_error_line(sim_folder, cli):
     write_map(empty, MapImage(np.full((40, 40), UNKNOWN, np.uint8), 0.05, np.zeros(2)))
     ref = sim_folder / "other.tum"
     write_tum(ref, np.arange(5.0) + 1000, np.zeros((5, 3)))
+    scalar = sim_folder / "scalar.toml"
+    scalar.write_text("localize = 3\n")
+    negative = sim_folder / "negative.toml"
+    negative.write_text("[localize]\nodometry_noise = [-1.0, 0.2, 0.2, 0.2]\n")
     cases = [
         (["localize", junk, log], "junk.yaml"),
         (["localize", empty, log], "occupied cells"),
@@ -212,6 +277,8 @@ def test_cli_bad_input_is_one_error_line(sim_folder, cli):
         (["localize", sim / "truth_map.yaml", log, "--method", "pso"], "method"),
         (["localize", sim / "truth_map.yaml", log, "--reference", ref], "other.tum"),
         (["localize", sim / "truth_map.yaml", sim / "nothing.clf"], "nothing.clf"),
+        (["localize", sim / "truth_map.yaml", log, "--config", scalar], "expected a table"),
+        (["localize", sim / "truth_map.yaml", log, "--config", negative], "odometry_noise"),
     ]
     for args, what in cases:
         r = cli(*args, "--out", sim_folder / "bad")

@@ -23,7 +23,7 @@ from evoslam.cli.common import (
     read_input,
     stage,
 )
-from evoslam.errors import ConfigError, InputError
+from evoslam.errors import ConfigError
 
 
 def _pose(text: str | None) -> list[float] | None:
@@ -80,13 +80,15 @@ def localize(
     from evoslam.io.mapfile import read_map
     from evoslam.io.trajectory import read_tum
     from evoslam.localize.field import map_field
-    from evoslam.localize.run import localize_log, write_localize
+    from evoslam.localize.run import aligned, localize_log, write_localize
     from evoslam.results import results_folder
 
     start = _pose(initial)
     data = read_toml(config) if config is not None else {}
     data = data.get("localize", data)
-    flags = {"method": method, "seed": seed}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{config}: localize is {data!r}, expected a table of settings")
+    flags = {k: v for k, v in {"method": method, "seed": seed}.items() if v is not None}
     cfg = load_config(LocalizeConfig, None, deep_update(data, flags))
     with stage(f"reading {map}"):
         image = read_map(map)
@@ -95,7 +97,7 @@ def localize(
     ref = None
     if reference is not None:
         tr = read_tum(reference)
-        ref = _aligned(tr.times, tr.poses, lg.times, reference)
+        ref = aligned(tr.times, tr.poses, lg.times, reference)
     inputs = [p for p in (map, log, reference, config) if p is not None]
     with results_folder(out, inputs=inputs) as folder:
         with stage(f"localising {len(lg)} scans on {map}"):
@@ -120,26 +122,10 @@ def localize(
     out_console.print(f"results: {out if out is not None else Path('results/latest').resolve()}")
 
 
-def _aligned(times: np.ndarray, poses: np.ndarray, want: np.ndarray, path: Path) -> np.ndarray:
-    """The reference's pose at each of the log's scan times (within 1 ms), or an error."""
-    k = np.clip(np.searchsorted(times, want), 0, len(times) - 1)
-    k1 = np.clip(k - 1, 0, len(times) - 1)
-    k = np.where(np.abs(times[k1] - want) < np.abs(times[k] - want), k1, k)
-    off = np.abs(times[k] - want)
-    if off.max() > 1e-3:
-        i = int(np.argmax(off))
-        raise InputError(
-            f"no pose within 1 ms of the log's scan {i} (t = {want[i]:.3f} s); expected the "
-            "trajectory of this log's scans (e.g. its mapping run's trajectory.tum)",
-            path,
-        )
-    return poses[k]
-
-
 def _against(est: np.ndarray, ref: np.ndarray, loc) -> dict[str, object]:
     """Position and heading errors against the reference, from the first convergence on."""
     first = next((k for k, e in loc.trace.events if e == "converged"), None)
-    if first is None and loc.trace.states and loc.trace.states[0] == "tracking":
+    if loc.trace.states and loc.trace.states[0] == "tracking":
         first = 0  # tracking from an initial pose
     if first is None:
         return {"after_convergence": None}

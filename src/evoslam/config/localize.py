@@ -8,11 +8,15 @@ particle-filter step, and AMCL's Monte Carlo localisation as the baseline."""
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field
 
 from evoslam.config.base import _Model
+
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
+Alpha = Annotated[float, Field(ge=0, le=10)]
 
 
 class FieldConfig(_Model):
@@ -41,7 +45,7 @@ class GlobalConfig(_Model):
     """A child of rank r (1 best) spreads by (epsilon · (1 − r) + sigma_min) × ``spread`` ..."""
     sigma_min: float = Field(default=0.05, ge=0)
     """... so the best refine and the worst explore."""
-    spread: tuple[float, float] = (1.0, 0.5)
+    spread: tuple[Positive, Positive] = (1.0, 0.5)
     """The unit of that spread: metres for x and y, radians for θ."""
     tau: float = Field(default=0.5, gt=0)
     """Resampling temperature among a child's particles, in units of their score std."""
@@ -100,7 +104,7 @@ class TrackConfig(_Model):
 
     beams: int = Field(default=360, ge=10, le=100_000)
     """Points of a scan the tracker matches (evenly along the scan)."""
-    window: tuple[float, float] = (0.3, 0.15)
+    window: tuple[Positive, Positive] = (0.3, 0.15)
     """Half-widths [m, rad] of the pose search around the prediction."""
     population: int = Field(default=16, ge=2, le=10_000)
     generations: int = Field(default=4, ge=0, le=100)
@@ -109,11 +113,15 @@ class TrackConfig(_Model):
     prior: float = Field(default=0.01, ge=0)
     """Weight of the odometry prediction in the match (as ``online.front.motion_prior``:
     w / 2σ² per unit of squared deviation), so that a corridor does not let it slide ..."""
-    odom_noise: tuple[float, float, float, float] = (0.02, 0.1, 0.02, 0.1)
+    odom_noise: tuple[Positive, NonNegative, Positive, NonNegative] = (0.02, 0.1, 0.02, 0.1)
     """... with σ_xy = a + b·travel and σ_θ = c + d·|turn| of the step (as
     ``online.motion.odom_noise``)."""
     lost: float = Field(default=0.25, ge=0, le=1)
-    """A match scoring below this (mean likelihood) disagrees with the map ..."""
+    """A match scoring below this (mean likelihood) disagrees with the map, and so does one
+    below ``drop`` × the median of the last ``typical`` matches that agreed (a wrong pose
+    among a building's walls still scores about half of a right one's) ..."""
+    drop: float = Field(default=0.7, gt=0, le=1)
+    typical: int = Field(default=50, ge=1, le=100_000)
     lost_after: int = Field(default=5, ge=1, le=10_000)
     """... and this many in a row mean the pose is lost: the global search starts again."""
     verify_every: int = Field(default=2, ge=1, le=10_000)
@@ -130,10 +138,11 @@ class LocalizeConfig(_Model):
     seed: int = Field(default=1, ge=0, le=2**32 - 1)
     beams: int = Field(default=90, ge=4, le=10_000)
     """Points of a scan (or of the HOM window) one evaluation scores, for both searches."""
-    odometry_noise: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 0.2)
-    """Both searches move their hypotheses by odometry with AMCL's noise model: rotation from
-    rotation, rotation from translation, translation from translation, translation from
-    rotation (the α1–α4 of *Probabilistic Robotics*, as ROS amcl reads them)."""
+    odometry_noise: tuple[Alpha, Alpha, Alpha, Alpha] = (0.2, 0.2, 0.2, 0.2)
+    """MCL moves its particles by odometry with AMCL's noise model: rotation from rotation,
+    rotation from translation, translation from translation, translation from rotation (the
+    α1–α4 of *Probabilistic Robotics*, as ROS amcl reads them). HOM moves its population
+    without noise: its mutation is the particle-filter step."""
     jump: float = Field(default=2.0, gt=0)
     """[m] an odometry step longer than this (or turning over 1 rad) does not carry the
     last scans into the next one's HOM window."""

@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
@@ -22,7 +21,7 @@ from evoslam.config.localize import FieldConfig
 from evoslam.errors import InputError
 from evoslam.io.mapfile import FREE, OCCUPIED, MapImage
 from evoslam.limits import check_grid
-from evoslam.online.kernels import LUT_N, LUT_TOP, gauss_newton, likelihood_at
+from evoslam.online.kernels import gauss_newton, score_on_free
 from evoslam.online.submap import Field
 
 Array = NDArray[np.float64]
@@ -68,7 +67,7 @@ class MapField:
         """HOM's fitness: mean exp(−d²/2σ²) (σ: ``global_sigma``) of ``points`` (B, 2, robot
         frame) at each pose (P, 3); 0 where the pose is not on a free cell."""
         f = self.field
-        return _score(
+        return score_on_free(
             f.values, self.free, f.origin, f.res, self.global_sigma, poses, points, 0, 0.0, 0.0
         )
 
@@ -79,16 +78,19 @@ class MapField:
         out, _ = gauss_newton(
             f.values, f.origin, f.res, f.sigma, pose, points, pose, 0.0, 0.0, iterations
         )
-        s = _score(f.values, self.free, f.origin, f.res, f.sigma, out[None], points, 0, 0.0, 0.0)
+        out[2] = (out[2] + math.pi) % (2 * math.pi) - math.pi
+        s = score_on_free(
+            f.values, self.free, f.origin, f.res, f.sigma, out[None], points, 0, 0.0, 0.0
+        )
         return out, float(s[0])
 
-    def amcl_weight(self, poses: Array, points: Array, z_hit: float, z_rand: float) -> Array:
+    def amcl_weight(
+        self, poses: Array, points: Array, z_hit: float, z_rand: float, reach: float
+    ) -> Array:
         """AMCL's likelihood-field weight: 1 + Σ pz³, pz = z_hit·exp(−d²/2σ²) + z_rand / R
-        (R the laser's range; here the field's points come already cut to it, so R is the
-        largest range among them); 0 where the pose is not on a free cell."""
+        (R = ``reach``, the laser's range); 0 where the pose is not on a free cell."""
         f = self.field
-        reach = float(np.hypot(points[:, 0], points[:, 1]).max()) if len(points) else 1.0
-        return _score(
+        return score_on_free(
             f.values, self.free, f.origin, f.res, self.global_sigma, poses, points, 1, z_hit,
             z_rand / max(reach, 1e-6),
         )  # fmt: skip
@@ -132,45 +134,8 @@ def map_field(image: MapImage, cfg: FieldConfig, where: str = "map") -> MapField
     )
 
 
-@numba.njit(cache=True, nogil=True)
-def _score(field, free, origin, res, sigma, poses, points, kind, z_hit, z_rand):
-    """kind 0: mean likelihood; kind 1: AMCL's 1 + Σ (z_hit·likelihood + z_rand)³. The
-    likelihood interpolated in the table of :mod:`evoslam.online.kernels`; a point off the
-    field has none; a pose off the free cells scores 0."""
-    rows, cols = field.shape
-    scale = LUT_N / (LUT_TOP * sigma)
-    inv_res = 1.0 / res
-    P = poses.shape[0]
-    B = points.shape[0]
-    out = np.zeros(P)
-    for p in range(P):
-        ox = (poses[p, 0] - origin[0]) * inv_res
-        oy = (poses[p, 1] - origin[1]) * inv_res
-        pc = math.floor(ox)
-        pr = math.floor(oy)
-        if not (0 <= pr < rows and 0 <= pc < cols) or not free[pr, pc]:
-            continue
-        c = math.cos(poses[p, 2])
-        s = math.sin(poses[p, 2])
-        acc = 0.0
-        for b in range(B):
-            x = (c * points[b, 0] - s * points[b, 1]) * inv_res + ox
-            y = (s * points[b, 0] + c * points[b, 1]) * inv_res + oy
-            ci = math.floor(x)
-            ri = math.floor(y)
-            like = 0.0
-            if 0 <= ri < rows and 0 <= ci < cols:
-                like = likelihood_at(field, ri, ci, scale)
-            if kind == 0:
-                acc += like
-            else:
-                pz = z_hit * like + z_rand
-                acc += pz * pz * pz
-        out[p] = acc / max(B, 1) if kind == 0 else 1.0 + acc
-    return out
-
-
 ORIENT_BINS = 180  # 1° bins of a wall's direction, modulo π
+MIN_DIRECTIONS = 10  # neighbour pairs a scan needs to tell its walls' directions
 
 
 def wall_directions(image: MapImage) -> Array:
@@ -186,12 +151,15 @@ def wall_directions(image: MapImage) -> Array:
     return _histogram(angle, mag[strong])
 
 
-def scan_directions(points: Array, gap: float = 0.3) -> Array:
+def scan_directions(points: Array, gap: float = 0.3) -> Array | None:
     """The same histogram for a scan's points (in their order): the directions between
-    neighbours closer than ``gap`` [m]."""
+    neighbours closer than ``gap`` [m]; None when too few neighbours are that close to
+    tell a direction (a sparse or far scan)."""
     d = np.diff(points, axis=0)
     length = np.hypot(d[:, 0], d[:, 1])
     ok = (length > 1e-6) & (length < gap)
+    if ok.sum() < MIN_DIRECTIONS:
+        return None
     return _histogram(np.arctan2(d[ok, 1], d[ok, 0]) % math.pi, np.ones(int(ok.sum())))
 
 
@@ -206,12 +174,17 @@ def _histogram(angle: Array, weight: Array) -> Array:
     return h / s if s > 0 else np.full(ORIENT_BINS, 1.0 / ORIENT_BINS)
 
 
-def heading_candidates(walls: Array, scan: Array, n: int) -> Array:
+def heading_candidates(walls: Array, scan: Array | None, n: int) -> Array | None:
     """The ``n`` rotations (rad, modulo π) that best lay the scan's wall directions onto the
     map's: the peaks of the circular cross-correlation of the two histograms. Each stands
-    for two headings, θ and θ + π."""
+    for two headings, θ and θ + π. None when the scan tells no direction, or the
+    correlation is flat (no rotation fits better than another)."""
+    if scan is None:
+        return None
     corr = np.real(np.fft.ifft(np.fft.fft(walls) * np.conj(np.fft.fft(scan))))
     peak = (corr >= np.roll(corr, 1)) & (corr >= np.roll(corr, -1))
     idx = np.flatnonzero(peak)
+    if corr.max() - corr.min() <= 1e-3 * max(abs(corr.max()), 1e-12):
+        return None
     idx = idx[np.argsort(-corr[idx], kind="stable")][:n]
     return idx * (math.pi / ORIENT_BINS)

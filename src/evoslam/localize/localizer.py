@@ -103,6 +103,9 @@ class Localizer:
             if cfg.method == "hom"
             else MCL(cfg.mcl, self.field, alpha, self.rng)
         )
+        if isinstance(self.search, MCL):
+            lr = self.laser.max_range
+            self.search.reach = min(cfg.max_range, lr) if math.isfinite(lr) else cfg.max_range
         t = cfg.track
         self._track = Search(
             "hom", t.population, t.generations, np.array([*t.window[:1], *t.window])
@@ -114,6 +117,8 @@ class Localizer:
         self._window: deque[tuple[Array, Array]] = deque(maxlen=cfg.hom.window)
         self._bad = 0
         self._challenge = 0
+        self._good: deque[float] = deque(maxlen=cfg.track.typical)
+        self.bad_odometry = 0
         self.converged_once = False
         self.losses = 0
         self.recoveries = 0
@@ -122,6 +127,8 @@ class Localizer:
 
     def reset(self, pose: Any = None) -> None:
         """Track from ``pose`` (x, y, θ on the map), or with None search the whole map again."""
+        self._challenge = 0
+        self._good.clear()
         if pose is None:
             self.state, self._bad = GLOBAL, 0
             self.search.reset(self.pose)
@@ -149,6 +156,7 @@ class Localizer:
         p[2] = float(geometry.wrap(p[2]))
         self.pose, self._bad = p, 0
         self.state = TRACKING
+        self.converged_once = True  # a pose given counts as found: a later one recovers
         if self.config.method == "mcl":  # AMCL's initial pose: its particles around it
             self.search.particles = self.pose + self.rng.normal(
                 0.0, [0.25, 0.25, 0.1], (self.config.mcl.min_particles, 3)
@@ -172,8 +180,9 @@ class Localizer:
         t, r, a, o = check_scan(
             self.laser, f"{self.name}, scan {n}", stamp, ranges, odometry, angles
         )
-        if not np.isfinite(o).all():
-            raise InputError(f"{self.name}, scan {n}: odometry {o.tolist()} is not finite")
+        if not np.isfinite(o).all():  # as evoslam run: this scan's odometry says nothing
+            self.bad_odometry += 1
+            o = self._odom if self._odom is not None else np.zeros(3)
         step = np.zeros(3) if self._odom is None else geometry.relative(self._odom, o)
         self._odom = o
         pts = self.points(r, a)
@@ -186,20 +195,27 @@ class Localizer:
             assert self.pose is not None
             pred = geometry.compose(self.pose, step)
             if len(pts) >= MIN_POINTS:
+                dense = thin(pts, c.track.beams)
                 self.pose, score, found = match(
                     self.field.field,
-                    thin(pts, c.track.beams),
+                    dense,
                     pred,
                     pred,
                     self._tracking(step),
                     self.rng,
                     c.track.iterations,
                 )
-                evals = found.evaluations
-                self._bad = self._bad + 1 if score < c.track.lost else 0
+                self.pose[2] = float(geometry.wrap(self.pose[2]))
+                # in evaluations of ``beams`` points: the candidates and the Gauss–Newton steps
+                evals = round((found.evaluations + c.track.iterations + 1) * len(dense) / c.beams)
+                self._bad = self._bad + 1 if self._disagrees(score) else 0
+                if self._bad == 0:
+                    self._good.append(score)
                 self.search.predict(step)
                 if self._bad == 0:
                     evals += self._verify(n, pts)
+                else:
+                    self._challenge = 0
             else:
                 self.search.predict(step)
                 self.pose = pred
@@ -225,6 +241,14 @@ class Localizer:
         tr.scores.append(score)
         tr.evaluations.append(evals)
         return pose.copy()
+
+    def _disagrees(self, score: float) -> bool:
+        """Is a tracked match's ``score`` one that disagrees with the map: below the floor, or
+        well below the matches that agreed lately (once there are ten of them)?"""
+        t = self.config.track
+        if score < t.lost:
+            return True
+        return len(self._good) >= 10 and score < t.drop * float(np.median(self._good))
 
     def _tracking(self, step: Array) -> Search:
         """The tracker's search for one odometry step: its window, and the prediction's pull
@@ -253,15 +277,18 @@ class Localizer:
         self._challenge = self._challenge + 1 if ahead else 0
         if self._challenge >= c.hom.confirm:
             self._challenge = 0
+            self._good.clear()
             self.losses += 1
             self.recoveries += 1
             self.trace.events.append((n, "relocalised"))
             start = s.leaders[best].copy()
+            dense = thin(pts, c.track.beams)
             self.pose, _, found = match(
-                f.field, thin(pts, c.track.beams), start, start, self._track, self.rng,
-                c.track.iterations,
-            )  # fmt: skip
-            return got.evaluations + 1 + found.evaluations
+                f.field, dense, start, start, self._track, self.rng, c.track.iterations
+            )
+            self.pose[2] = float(geometry.wrap(self.pose[2]))
+            extra = round((found.evaluations + c.track.iterations + 1) * len(dense) / c.beams)
+            return got.evaluations + 1 + extra
         return got.evaluations + 1
 
     def _converge(self, converged: bool, n: int) -> None:
@@ -310,6 +337,7 @@ class Localizer:
             else {"scan": first, "seconds": round(tr.times[first] - t0, 3)},
             "losses": self.losses,
             "recoveries": self.recoveries,
+            "bad_odometry": self.bad_odometry,
             "evaluations": int(ev.sum()),
             "evaluations_to_convergence": None if first is None else int(ev[: first + 1].sum()),
             "score_mean": None if not np.isfinite(sc).any() else round(float(np.nanmean(sc)), 4),

@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 
 from evoslam.config.base import to_toml_dict
 from evoslam.config.localize import LocalizeConfig
+from evoslam.errors import InputError
 from evoslam.io.mapfile import MapImage
 from evoslam.io.trajectory import write_tum
 from evoslam.localize.localizer import GLOBAL, Localizer
@@ -21,6 +22,25 @@ from evoslam.online.mapper import Laser
 from evoslam.results import write_json, write_toml
 
 Array = NDArray[np.float64]
+
+
+def aligned(times: Array, poses: Array, want: Array, path: str | Path) -> Array:
+    """A reference trajectory's pose at each of a log's scan times (the nearest, within
+    1 ms), or an InputError naming ``path`` and the first scan without one."""
+    order = np.argsort(times, kind="stable")
+    times, poses = times[order], poses[order]
+    k = np.clip(np.searchsorted(times, want), 0, len(times) - 1)
+    k1 = np.clip(k - 1, 0, len(times) - 1)
+    k = np.where(np.abs(times[k1] - want) < np.abs(times[k] - want), k1, k)
+    off = np.abs(times[k] - want)
+    if len(off) and off.max() > 1e-3:
+        i = int(np.argmax(off))
+        raise InputError(
+            f"no pose within 1 ms of the log's scan {i} (t = {want[i]:.3f} s); expected the "
+            "trajectory of this log's scans (e.g. its mapping run's trajectory.tum)",
+            path,
+        )
+    return poses[k]
 
 
 def localize_log(

@@ -178,13 +178,12 @@ class HOMSearch:
             genes[worst] = self.seed(len(worst), scan)
             fit[worst] = mf.mean_likelihood(genes[worst], points)
             used += len(worst)
-        E = min(c.elites, P - 2)
-        n_child = P - E
-        n_pairs = (n_child + 1) // 2
         cap = max(1, round(c.niche * P))
         for _ in range(c.generations if generations is None else generations):
             sel, leaders = cleared(genes, fit, c.apart, cap)
-            elite = leaders[:E]  # the best of each of the best niches carry over
+            elite = leaders[: min(c.elites, P - 2)]  # the best of the best niches carry over
+            n_child = P - len(elite)  # (fewer niches than elites: more children)
+            n_pairs = (n_child + 1) // 2
             pa = tournament(sel, n_pairs, 2, rng)
             pb = tournament(sel, n_pairs, 2, rng)
             c1, c2 = crossover(genes[pa], genes[pb], "uniform", 1.0, rng, 1)
@@ -211,7 +210,7 @@ class HOMSearch:
         for j, i in enumerate(top):
             genes[i], sharp[j] = mf.climb(genes[i], points, c.iterations)
         fit[top] = mf.mean_likelihood(genes[top], points)
-        used += len(top) * (c.iterations + 2)
+        used += len(top) * (c.iterations + 3)  # the climb's first cost, its steps, two scores
         self.genes = genes
         self.leaders, self.sharp = genes[top].copy(), sharp
         order = np.argsort(-sharp, kind="stable")
@@ -237,6 +236,7 @@ class MCL:
     mf: MapField
     alpha: tuple[float, ...]
     rng: np.random.Generator
+    reach: float = 30.0  # [m] the laser's range (AMCL's z_rand is 1 / range)
     particles: Array = field(init=False)
     weights: Array = field(init=False)
     w_slow: float = field(init=False, default=0.0)
@@ -259,7 +259,7 @@ class MCL:
     def update(self, points: Array, scan: Array | None = None) -> Update:
         c = self.cfg
         n = len(self.particles)
-        p = self.mf.amcl_weight(self.particles, points, c.z_hit, c.z_rand)
+        p = self.mf.amcl_weight(self.particles, points, c.z_hit, c.z_rand, self.reach)
         w = self.weights * p
         total = float(w.sum())
         if total > 0:
@@ -273,8 +273,8 @@ class MCL:
             setattr(self, name, w_avg if old == 0.0 else old + a * (w_avg - old))
         pose, share = self.estimate()
         self._resample()
-        score = float(self.mf.mean_likelihood(pose[None], points)[0])
-        return Update(pose, score, n, share >= 0.9)
+        _, score = self.mf.climb(pose, points, 0)  # the tracker's measure, as HOM reports
+        return Update(pose, score, n + 1, share >= 0.9)
 
     def _bins(self, poses: Array) -> NDArray[np.int64]:
         c = self.cfg
@@ -324,6 +324,8 @@ class MCL:
         fresh = rng.random(M) < inject
         if fresh.any():
             new[fresh] = self.mf.uniform(int(fresh.sum()), rng)
+        if inject > 0:  # as amcl: the averages start again after an injection
+            self.w_slow = self.w_fast = 0.0
         _, first = np.unique(self._bins(new), axis=0, return_index=True)
         k = np.zeros(M, dtype=np.int64)
         k[first] = 1
