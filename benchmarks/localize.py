@@ -40,6 +40,7 @@ TRIAL = 45.0  # s of log time a trial runs
 WITHIN = 30.0  # s of log time to converge
 SETTLE = 10.0  # s tracked before a kidnapping
 POS, HEAD = 0.3, math.radians(5.0)  # success: within these of the reference
+TRUST = 0.5  # a reference pose whose scan fits the map half as well as the log's median: unjudged
 
 
 def log_path(name: str) -> Path:
@@ -72,7 +73,27 @@ def _inputs(name: str, folder: str):
     path = Path(folder) / "trajectory.tum"
     tr = read_tum(path)
     ref = aligned(tr.times, tr.poses, log.times, path)  # by time: a row per scan
-    return log, read_map(Path(folder) / "map.yaml"), ref
+    image = read_map(Path(folder) / "map.yaml")
+    return log, image, ref, trusted(log, image, ref)
+
+
+def trusted(log, image, ref: np.ndarray) -> np.ndarray:
+    """The scans whose reference pose the map agrees with: its scan's mean likelihood there
+    (the tracker's measure) at least ``TRUST`` × the log's median. The reference is the
+    mapping run's pose at every scan, and at a scan that run did not process itself (a pose
+    carried by odometry from its neighbours, re-matched only where its final pass's check
+    let it) it can be wrong; a trial is judged at the others. Independent of the method."""
+    from evoslam.localize import Localizer, localize_settings
+    from evoslam.online.mapper import Laser
+    from evoslam.online.motion import thin
+
+    loc = Localizer(image, localize_settings({}), Laser.of(log))
+    score = np.zeros(len(log))
+    for i in range(len(log)):
+        pts = loc.points(log.ranges[i], log.scan_angles(i))
+        if len(pts) >= 4:
+            score[i] = loc.field.climb(ref[i], thin(pts, 360), 0)[1]
+    return score >= TRUST * np.median(score)
 
 
 def errors(est: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -88,7 +109,7 @@ def trial(task: tuple) -> dict[str, object]:
     from evoslam.localize.run import localize_log
 
     name, folder, method, kind, start, seed, jump, extra = task
-    log, image, ref = _inputs(name, folder)
+    log, image, ref, trust = _inputs(name, folder)
     t = log.times
     cfg = localize_settings({**json.loads(extra), "method": method, "seed": seed})
     odom = log.odom
@@ -106,7 +127,8 @@ def trial(task: tuple) -> dict[str, object]:
     loc, seconds = localize_log(log, image, cfg, initial, range(start, end), odom)
     est = loc.trajectory
     d, h = errors(est, ref[start:end])
-    ok = (d < POS) & (h < HEAD)
+    judged = trust[start:end]
+    ok = ((d < POS) & (h < HEAD)) | ~judged
     first = start if kind == "global" else j
     k0 = first - start
     bad = np.flatnonzero(~ok[k0:])
@@ -124,9 +146,10 @@ def trial(task: tuple) -> dict[str, object]:
         "scans": int(k - k0) if success else None,
         "evaluations": int(ev[k0 : k + 1].sum()) if success else None,
         "evaluations_all": int(ev[k0:].sum()),
-        "track_m": float(d[k:].mean()) if success else None,
-        "track_deg": float(np.degrees(h[k:]).mean()) if success else None,
-        "track_max_m": float(d[k:].max()) if success else None,
+        "track_m": float(d[k:][judged[k:]].mean()) if success else None,
+        "track_deg": float(np.degrees(h[k:][judged[k:]]).mean()) if success else None,
+        "track_max_m": float(d[k:][judged[k:]].max()) if success else None,
+        "unjudged": int((~judged).sum()),
         "declared": loc.metrics()["converged"],
         "losses": loc.losses,
         "speed": float(span / seconds) if seconds > 0 else None,
@@ -137,7 +160,7 @@ def trial(task: tuple) -> dict[str, object]:
 def tasks(
     name: str, folder: Path, methods: list[str], starts: int, kidnaps: int, seed: int, extra: str
 ):
-    log, _, _ = _inputs(name, str(folder))
+    log, _, _, _ = _inputs(name, str(folder))
     t = log.times
     rng = np.random.default_rng(seed)
     last = int(np.searchsorted(t, t[-1] - TRIAL - SETTLE)) - 1
@@ -242,6 +265,43 @@ def plot(rows: list[dict[str, object]], path: Path) -> None:
     plt.close(fig)
 
 
+def examples(name: str, folder: Path, seed: int) -> None:
+    """Two pictures for the docs: one global start and one kidnapping on ``name``'s map
+    (HOM), drawn as a benchmark of one of each would draw them."""
+    from evoslam.geometry import compose, relative
+    from evoslam.localize import localize_settings
+    from evoslam.localize.run import localize_log
+    from evoslam.plots import plot_localization
+
+    log, image, ref, _ = _inputs(name, str(folder))
+    for _, _, method, kind, start, tseed, jump, _ in tasks(name, folder, ["hom"], 1, 1, seed, "{}"):
+        t = log.times
+        odom, initial = log.odom, None
+        if kind == "kidnap":
+            j = int(np.searchsorted(t, t[start] + SETTLE))
+            odom = odom.copy()
+            base = odom[j - 1]
+            odom[j:] = compose(compose(base, jump), relative(base, odom[j:]))
+            initial = ref[start]
+            end = int(np.searchsorted(t, t[j] + TRIAL, side="right"))
+        else:
+            end = int(np.searchsorted(t, t[start] + TRIAL, side="right"))
+        cfg = localize_settings({"method": method, "seed": tseed})
+        loc, _ = localize_log(log, image, cfg, initial, range(start, end), odom)
+        states = np.array(loc.trace.states)
+        lost = [k for k, e in loc.trace.events if e in ("lost", "relocalised")]
+        what = "global start" if kind == "global" else f"kidnapped {np.hypot(*jump[:2]):.0f} m"
+        plot_localization(
+            OUT / f"{name}-{kind}.png",
+            image,
+            loc.trajectory,
+            states == "global",
+            lost,
+            ref[start:end],
+            title=f"{name}: {what} at scan {start} (HOM, seed {tseed})",
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--logs", default="intel,aces,mit-csail")
@@ -254,6 +314,9 @@ def main() -> None:
     ap.add_argument("--write", action="store_true")
     ap.add_argument("--tag", default="", help="suffix of the rows file in --work")
     ap.add_argument(
+        "--examples", action="store_true", help="only draw one global start and one kidnapping"
+    )
+    ap.add_argument(
         "--settings", default="{}", help="localisation settings as JSON, e.g. '{\"beams\": 60}'"
     )
     a = ap.parse_args()
@@ -262,7 +325,13 @@ def main() -> None:
     todo = []
     for name in a.logs.split(","):
         folder = make_map(name, a.work)
+        if a.examples:
+            OUT.mkdir(parents=True, exist_ok=True)
+            examples(name, folder, a.seed)
+            continue
         todo += tasks(name, folder, methods, a.starts, a.kidnaps, a.seed, a.settings)
+    if a.examples:
+        return
     t0 = time.perf_counter()
     with ProcessPoolExecutor(a.jobs) as pool:
         rows = list(pool.map(trial, todo, chunksize=4))

@@ -359,7 +359,8 @@ def plot_localization(
     title: str = "",
 ) -> None:
     """A localisation run on its map: the estimate while the global search ran (dots) and
-    while it tracked (line), where it was lost (crosses), and a reference path if given."""
+    while it tracked (line, broken where it jumped), where it was lost or relocalised
+    (crosses), and a reference path if given."""
     ok = np.isfinite(poses).all(axis=1)
     paths = [] if reference is None else [reference]
     lo, hi = _view(img, [*paths, poses[ok]] if ok.any() else paths)
@@ -369,13 +370,15 @@ def plot_localization(
     if reference is not None:
         ax.plot(reference[:, 0], reference[:, 1], "-", color="0.6", lw=2.5, label="reference")
     track = np.where(ok & ~searching, 1.0, np.nan)[:, None] * poses
+    jump = np.r_[False, np.hypot(*np.diff(poses[:, :2], axis=0).T) > 1.0]
+    track[jump] = np.nan  # a relocalisation is a jump, not a path
     ax.plot(track[:, 0], track[:, 1], "-", color="tab:blue", lw=1.0, label="tracking")
     g = ok & searching
     if g.any():
         ax.plot(poses[g, 0], poses[g, 1], ".", color="tab:red", ms=3, label="global search")
     if len(lost):
         k = np.asarray(lost)
-        ax.plot(poses[k, 0], poses[k, 1], "x", color="k", ms=7, label="lost")
+        ax.plot(poses[k, 0], poses[k, 1], "x", color="k", ms=7, label="lost / relocalised")
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")

@@ -98,7 +98,7 @@ def write_localize(
         image,
         tr,
         states == GLOBAL,
-        [k for k, e in loc.trace.events if e == "lost"],
+        [k for k, e in loc.trace.events if e in ("lost", "relocalised")],
         reference,
         title=f"{Path(sources.get('log', 'log')).name} on {Path(sources.get('map', 'map')).name}"
         f" — {loc.config.method}",
