@@ -63,7 +63,11 @@ def test_the_same_seed_gives_the_same_poses_and_another_seed_other_draws(method)
     log, _, image = building()
     runs = [
         localize_log(
-            log, image, localize_settings({"seed": seed, "method": method}), None, range(500, 530)
+            log,
+            image,
+            localize_settings({"seed": seed, "method": method, "mcl": {"max_particles": 4000}}),
+            None,
+            range(500, 530),
         )[0]
         for seed in (4, 4, 5)
     ]
