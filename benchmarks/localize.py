@@ -11,7 +11,9 @@ on the same field with the same unit of cost):
   seconds the odometry jumps by 5–20 m in a random direction and turns by a random
   heading; recovered likewise within ``WITHIN`` seconds of the jump.
 
-It prints, and with ``--write`` writes to docs/results/localize/: the success rate, the
+Scans whose reference pose its own scan contradicts (below half the log's median agreement
+with the map) are not judged, for either method (:func:`trusted`). It prints, and with
+``--write`` writes to docs/results/localize/: the success rate, the
 time (log seconds and scans) and evaluations to converge (median over the successes), the
 tracking error after convergence, and the speed against the log's own pace; and figures.
 
@@ -132,7 +134,9 @@ def trial(task: tuple) -> dict[str, object]:
     first = start if kind == "global" else j
     k0 = first - start
     bad = np.flatnonzero(~ok[k0:])
-    k = k0 + (int(bad[-1]) + 1 if len(bad) else 0)  # from here on within the bounds
+    k = k0 + (int(bad[-1]) + 1 if len(bad) else 0)  # from here on within the bounds ...
+    while k < len(ok) and not judged[k]:
+        k += 1  # ... from a scan that is judged
     success = k < len(ok) and t[start + k] - t_from <= WITHIN
     ev = np.array(loc.trace.evaluations)
     span = t[end - 1] - t[start]

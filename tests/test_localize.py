@@ -107,7 +107,8 @@ def test_a_kidnapping_is_detected_and_recovered_from(method):
     assert back < len(ok) - 20  # found again, and stayed found to the end
     assert log.times[s + back] - log.times[j] < 25.0
     # a loss and a recovery, counted as such from a pose given at the start
-    assert loc.losses >= 1 and loc.recoveries >= 1
+    assert loc.losses >= 1 and 1 <= loc.recoveries <= loc.losses
+    assert loc.trace.events[0][0] >= j - s  # nothing happened before the jump
     if method == "hom":
         assert any(e in ("lost", "relocalised") for _, e in loc.trace.events)
 
@@ -184,7 +185,7 @@ def test_heading_candidates_find_a_rotated_room():
 
 
 def test_localizer_checks_its_input():
-    log, _truth, image = building()
+    log, truth, image = building()
     laser = Laser.of(log)
     with pytest.raises(ConfigError, match="needs laser"):
         Localizer(image)
@@ -199,6 +200,10 @@ def test_localizer_checks_its_input():
         loc.add(0.0, np.ones(3), [0, 0, 0])
     loc.add(0.0, log.ranges[0], [np.nan, 0, 0])  # as evoslam run: no motion from it
     assert loc.bad_odometry == 1 and loc.metrics()["bad_odometry"] == 1
+    tracked = Localizer(image, laser=laser, initial=truth[300])
+    tracked.add(log.times[300], log.ranges[300], [np.nan, np.nan, np.nan])
+    after = tracked.add(log.times[301], log.ranges[301], log.odom[301])
+    assert np.hypot(*(after[:2] - truth[301, :2])) < 0.1  # no step from a made-up odometry
     with pytest.raises(ConfigError, match="invalid setting"):
         localize_settings({"hom": {"population": 1}})
     blank = MapImage(np.full((50, 50), UNKNOWN, np.uint8), 0.05, np.zeros(2))

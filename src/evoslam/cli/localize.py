@@ -89,7 +89,10 @@ def localize(
     if not isinstance(data, dict):
         raise ConfigError(f"{config}: localize is {data!r}, expected a table of settings")
     flags = {k: v for k, v in {"method": method, "seed": seed}.items() if v is not None}
-    cfg = load_config(LocalizeConfig, None, deep_update(data, flags))
+    try:
+        cfg = load_config(LocalizeConfig, None, deep_update(data, flags))
+    except ConfigError as exc:  # name the file the setting came from
+        raise ConfigError(f"{config}: {exc}" if config is not None else str(exc)) from None
     with stage(f"reading {map}"):
         image = read_map(map)
         map_field(image, cfg.field, str(map))  # not a usable map: said before the log is read

@@ -41,9 +41,9 @@ class GlobalConfig(_Model):
     """Generations per scan; between scans every individual moves by the odometry step."""
     n_mutation: int = Field(default=2, ge=1, le=100)
     """Particles drawn around each child; one replaces it."""
-    epsilon: float = Field(default=1.0, ge=0)
+    epsilon: float = Field(default=1.0, ge=0, le=100)
     """A child of rank r (1 best) spreads by (epsilon · (1 − r) + sigma_min) × ``spread`` ..."""
-    sigma_min: float = Field(default=0.05, ge=0)
+    sigma_min: float = Field(default=0.05, ge=0, le=100)
     """... so the best refine and the worst explore."""
     spread: tuple[Positive, Positive] = (1.0, 0.5)
     """The unit of that spread: metres for x and y, radians for θ."""
@@ -121,7 +121,8 @@ class TrackConfig(_Model):
     below ``drop`` × the median of the last ``typical`` matches that agreed (a wrong pose
     among a building's walls still scores about half of a right one's) ..."""
     drop: float = Field(default=0.7, gt=0, le=1)
-    typical: int = Field(default=50, ge=1, le=100_000)
+    """(once ten matches have agreed)"""
+    typical: int = Field(default=50, ge=10, le=100_000)
     lost_after: int = Field(default=5, ge=1, le=10_000)
     """... and this many in a row mean the pose is lost: the global search starts again."""
     verify_every: int = Field(default=2, ge=1, le=10_000)

@@ -5,9 +5,10 @@ search (HOM or MCL, :mod:`evoslam.localize.search`) runs on every scan until it 
 *Tracking* (HOM only; MCL keeps filtering, as AMCL does): each scan is matched on the map
 from the odometry's prediction by the online pipeline's pose search and Gauss–Newton
 (:func:`evoslam.online.matcher.match`); a run of matches that disagree with the map
-(score below ``track.lost``, ``track.lost_after`` in a row) means the robot is lost — a
-kidnapping, or a wrong convergence — and the global search starts again over the whole
-map, the last pose one of its hypotheses.
+(below ``track.lost``, or well below the matches that agreed lately; ``track.lost_after``
+in a row) means the robot is lost — a kidnapping, or a wrong convergence — and the global
+search starts again over the whole map, the last pose one of its hypotheses; a hypothesis
+elsewhere that the population finds clearly better takes over ("relocalised").
 """
 
 from __future__ import annotations
@@ -51,7 +52,13 @@ def localize_settings(config: Settings = None) -> LocalizeConfig:
         from evoslam.config.base import read_toml
 
         data = read_toml(config)
-        return load_config(LocalizeConfig, None, data.get("localize", data))
+        data = data.get("localize", data)
+        if not isinstance(data, dict):
+            raise ConfigError(f"{config}: localize is {data!r}, expected a table of settings")
+        try:
+            return load_config(LocalizeConfig, None, data)
+        except ConfigError as exc:
+            raise ConfigError(f"{config}: {exc}") from None
     raise ConfigError(
         f"settings must be a LocalizeConfig, a dict or a TOML file, not {type(config).__name__}"
     )
@@ -66,7 +73,9 @@ class Trace:
     states: list[str] = field(default_factory=list)
     scores: list[float] = field(default_factory=list)
     evaluations: list[int] = field(default_factory=list)
-    events: list[tuple[int, str]] = field(default_factory=list)  # (scan, "converged"/"lost")
+    events: list[tuple[int, str]] = field(
+        default_factory=list
+    )  # (scan, converged/lost/relocalised)
 
 
 class Localizer:
@@ -119,7 +128,7 @@ class Localizer:
         self._challenge = 0
         self._good: deque[float] = deque(maxlen=cfg.track.typical)
         self.bad_odometry = 0
-        self.converged_once = False
+        self._found = False  # converged (or given a pose) and not lost since
         self.losses = 0
         self.recoveries = 0
         if initial is not None:
@@ -127,10 +136,10 @@ class Localizer:
 
     def reset(self, pose: Any = None) -> None:
         """Track from ``pose`` (x, y, θ on the map), or with None search the whole map again."""
-        self._challenge = 0
-        self._good.clear()
         if pose is None:
-            self.state, self._bad = GLOBAL, 0
+            self.state, self._bad, self._found = GLOBAL, 0, False
+            self._challenge = 0
+            self._good.clear()
             self.search.reset(self.pose)
             self._window.clear()
             return
@@ -154,9 +163,10 @@ class Localizer:
                 self.name,
             )
         p[2] = float(geometry.wrap(p[2]))
-        self.pose, self._bad = p, 0
+        self.pose, self._bad, self._challenge = p, 0, 0
+        self._good.clear()
         self.state = TRACKING
-        self.converged_once = True  # a pose given counts as found: a later one recovers
+        self._found = True  # a pose given counts as found: a convergence after a loss recovers
         if self.config.method == "mcl":  # AMCL's initial pose: its particles around it
             self.search.particles = self.pose + self.rng.normal(
                 0.0, [0.25, 0.25, 0.1], (self.config.mcl.min_particles, 3)
@@ -180,16 +190,19 @@ class Localizer:
         t, r, a, o = check_scan(
             self.laser, f"{self.name}, scan {n}", stamp, ranges, odometry, angles
         )
-        if not np.isfinite(o).all():  # as evoslam run: this scan's odometry says nothing
+        moved = np.isfinite(o).all()
+        if not moved:  # as evoslam run: this scan's odometry says nothing (no motion)
             self.bad_odometry += 1
-            o = self._odom if self._odom is not None else np.zeros(3)
-        step = np.zeros(3) if self._odom is None else geometry.relative(self._odom, o)
-        self._odom = o
+        step = np.zeros(3) if self._odom is None or not moved else geometry.relative(self._odom, o)
+        if moved:
+            self._odom = o
         pts = self.points(r, a)
+        self._last_pts = pts
         c = self.config
         if math.hypot(step[0], step[1]) > c.jump or abs(step[2]) > 1.0:
             self._window.clear()  # odometry that jumped cannot place the last scans
-        self._window.append((o, pts))
+        if self._odom is not None:  # (a scan before any odometry joins no window)
+            self._window.append((self._odom, pts))
         score, evals = math.nan, 0
         if self.state == TRACKING and c.method == "hom":
             assert self.pose is not None
@@ -292,23 +305,27 @@ class Localizer:
         return got.evaluations + 1
 
     def _converge(self, converged: bool, n: int) -> None:
-        """Note a convergence (HOM then tracks); MCL's "lost" is its cluster thinning out."""
-        was = self.trace.events[-1][1] if self.trace.events else None
-        if converged and was != "converged":
+        """Note a convergence (HOM then tracks; one after a loss is a recovery); MCL's loss
+        is its cluster thinning out again."""
+        if converged and not self._found:
+            was = self.trace.events[-1][1] if self.trace.events else None
             self.trace.events.append((n, "converged"))
-            if self.converged_once:
+            if was == "lost":
                 self.recoveries += 1
-            self.converged_once = True
+            self._found = True
             self.state, self._bad = TRACKING, 0
-        elif not converged and was == "converged" and self.config.method == "mcl":
+        elif not converged and self._found and self.config.method == "mcl":
             self.losses += 1
             self.trace.events.append((n, "lost"))
+            self._found = False
             self.state = GLOBAL
 
     def _cloud(self) -> Array:
         """HOM's fitness points: the window's scans in the current scan's frame, by odometry,
         ``beams`` of them evenly."""
         o = self._odom
+        if o is None or not self._window:
+            return thin(self._last_pts, self.config.beams)
         parts = [
             pts
             if k == len(self._window) - 1
