@@ -206,6 +206,10 @@ def test_localizer_checks_its_input():
     assert np.hypot(*(after[:2] - truth[301, :2])) < 0.1  # no step from a made-up odometry
     with pytest.raises(ConfigError, match="invalid setting"):
         localize_settings({"hom": {"population": 1}})
+    with pytest.raises(ConfigError, match="min_particles"):
+        localize_settings({"mcl": {"min_particles": 600, "max_particles": 500}})
+    with pytest.raises(ConfigError, match="min_range"):
+        localize_settings({"min_range": 40.0})
     blank = MapImage(np.full((50, 50), UNKNOWN, np.uint8), 0.05, np.zeros(2))
     with pytest.raises(InputError, match="occupied cells"):
         Localizer(blank, laser=laser)

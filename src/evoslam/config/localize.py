@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from evoslam.config.base import _Model
 
@@ -98,6 +98,15 @@ class MCLConfig(_Model):
     alpha_slow: float = Field(default=0.001, ge=0, le=1)
     alpha_fast: float = Field(default=0.1, ge=0, le=1)
 
+    @model_validator(mode="after")
+    def _counts(self) -> MCLConfig:
+        if self.min_particles > self.max_particles:
+            raise ValueError(
+                f"min_particles ({self.min_particles}) is above max_particles "
+                f"({self.max_particles})"
+            )
+        return self
+
 
 class TrackConfig(_Model):
     """Once converged: each scan matched from the odometry's prediction on the map."""
@@ -154,3 +163,11 @@ class LocalizeConfig(_Model):
     hom: GlobalConfig = GlobalConfig()
     mcl: MCLConfig = MCLConfig()
     track: TrackConfig = TrackConfig()
+
+    @model_validator(mode="after")
+    def _ranges(self) -> LocalizeConfig:
+        if self.min_range >= self.max_range:
+            raise ValueError(
+                f"min_range ({self.min_range:g} m) is not below max_range ({self.max_range:g} m)"
+            )
+        return self
