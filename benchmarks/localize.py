@@ -104,34 +104,41 @@ def errors(est: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(np.isfinite(d), d, np.inf), np.where(np.isfinite(h), h, np.inf)
 
 
-def trial(task: tuple) -> dict[str, object]:
-    """One global start or kidnapping (``kind``) of ``method`` at scan ``start``."""
+def run_trial(task: tuple):
+    """Run one global start or kidnapping (``kind``) of ``method`` at scan ``start``: the
+    localiser, its seconds, the scan the trial is judged from (the start, or the jump) and
+    the scan after its last."""
     from evoslam.geometry import compose, relative
     from evoslam.localize import localize_settings
     from evoslam.localize.run import localize_log
 
     name, folder, method, kind, start, seed, jump, extra = task
-    log, image, ref, trust = _inputs(name, folder)
+    log, image, ref, _ = _inputs(name, folder)
     t = log.times
     cfg = localize_settings({**json.loads(extra), "method": method, "seed": seed})
-    odom = log.odom
-    if kind == "global":
-        t_from, initial = t[start], None
-        end = int(np.searchsorted(t, t[start] + TRIAL, side="right"))
-    else:
+    odom, initial, first = log.odom, None, start
+    if kind == "kidnap":
         initial = ref[start]
-        j = int(np.searchsorted(t, t[start] + SETTLE))
-        t_from = t[j]
-        end = int(np.searchsorted(t, t_from + TRIAL, side="right"))
-        odom = odom.copy()  # the robot is carried off: its odometry jumps at scan j
-        base = odom[j - 1]
-        odom[j:] = compose(compose(base, jump), relative(base, odom[j:]))
+        first = int(np.searchsorted(t, t[start] + SETTLE))
+        odom = odom.copy()  # the robot is carried off: its odometry jumps at that scan
+        base = odom[first - 1]
+        odom[first:] = compose(compose(base, jump), relative(base, odom[first:]))
+    end = int(np.searchsorted(t, t[first] + TRIAL, side="right"))
     loc, seconds = localize_log(log, image, cfg, initial, range(start, end), odom)
+    return loc, seconds, first, end
+
+
+def trial(task: tuple) -> dict[str, object]:
+    """One global start or kidnapping, judged (see the module's docstring)."""
+    name, folder, method, kind, start = task[:5]
+    log, _, ref, trust = _inputs(name, folder)
+    t = log.times
+    loc, seconds, first, end = run_trial(task)
+    t_from = t[first]
     est = loc.trajectory
     d, h = errors(est, ref[start:end])
     judged = trust[start:end]
     ok = ((d < POS) & (h < HEAD)) | ~judged
-    first = start if kind == "global" else j
     k0 = first - start
     bad = np.flatnonzero(~ok[k0:])
     k = k0 + (int(bad[-1]) + 1 if len(bad) else 0)  # from here on within the bounds ...
@@ -272,26 +279,12 @@ def plot(rows: list[dict[str, object]], path: Path) -> None:
 def examples(name: str, folder: Path, seed: int) -> None:
     """Two pictures for the docs: one global start and one kidnapping on ``name``'s map
     (HOM), drawn as a benchmark of one of each would draw them."""
-    from evoslam.geometry import compose, relative
-    from evoslam.localize import localize_settings
-    from evoslam.localize.run import localize_log
     from evoslam.plots import plot_localization
 
-    log, image, ref, _ = _inputs(name, str(folder))
-    for _, _, method, kind, start, tseed, jump, _ in tasks(name, folder, ["hom"], 1, 1, seed, "{}"):
-        t = log.times
-        odom, initial = log.odom, None
-        if kind == "kidnap":
-            j = int(np.searchsorted(t, t[start] + SETTLE))
-            odom = odom.copy()
-            base = odom[j - 1]
-            odom[j:] = compose(compose(base, jump), relative(base, odom[j:]))
-            initial = ref[start]
-            end = int(np.searchsorted(t, t[j] + TRIAL, side="right"))
-        else:
-            end = int(np.searchsorted(t, t[start] + TRIAL, side="right"))
-        cfg = localize_settings({"method": method, "seed": tseed})
-        loc, _ = localize_log(log, image, cfg, initial, range(start, end), odom)
+    _, image, ref, _ = _inputs(name, str(folder))
+    for task in tasks(name, folder, ["hom"], 1, 1, seed, "{}"):
+        _, _, _, kind, start, tseed, jump, _ = task
+        loc, _, _, end = run_trial(task)
         states = np.array(loc.trace.states)
         lost = [k for k, e in loc.trace.events if e in ("lost", "relocalised")]
         what = "global start" if kind == "global" else f"kidnapped {np.hypot(*jump[:2]):.0f} m"

@@ -75,24 +75,15 @@ def localize(
 ) -> None:
     """Localise a log on a saved map: a global search when no initial pose is given, then
     tracking, and the global search again when the scans stop agreeing with the map."""
-    from evoslam.config.base import deep_update, load_config, read_toml
-    from evoslam.config.localize import LocalizeConfig
     from evoslam.io.mapfile import read_map
     from evoslam.io.trajectory import read_tum
+    from evoslam.localize import localize_settings
     from evoslam.localize.field import map_field
     from evoslam.localize.run import aligned, localize_log, write_localize
     from evoslam.results import results_folder
 
     start = _pose(initial)
-    data = read_toml(config) if config is not None else {}
-    data = data.get("localize", data)
-    if not isinstance(data, dict):
-        raise ConfigError(f"{config}: localize is {data!r}, expected a table of settings")
-    flags = {k: v for k, v in {"method": method, "seed": seed}.items() if v is not None}
-    try:
-        cfg = load_config(LocalizeConfig, None, deep_update(data, flags))
-    except ConfigError as exc:  # name the file the setting came from
-        raise ConfigError(f"{config}: {exc}" if config is not None else str(exc)) from None
+    cfg = localize_settings(config, {"method": method, "seed": seed})
     with stage(f"reading {map}"):
         image = read_map(map)
         map_field(image, cfg.field, str(map))  # not a usable map: said before the log is read

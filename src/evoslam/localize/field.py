@@ -21,7 +21,7 @@ from evoslam.config.localize import FieldConfig
 from evoslam.errors import InputError
 from evoslam.io.mapfile import FREE, OCCUPIED, MapImage
 from evoslam.limits import check_grid
-from evoslam.online.kernels import gauss_newton, score_on_free
+from evoslam.online.kernels import amcl_weights, gauss_newton, score_poses
 from evoslam.online.submap import Field
 
 Array = NDArray[np.float64]
@@ -63,13 +63,27 @@ class MapField:
             th = (th + rng.normal(0.0, math.radians(2.0), n) + math.pi) % (2 * math.pi) - math.pi
         return np.column_stack([xy, th])
 
-    def mean_likelihood(self, poses: Array, points: Array) -> Array:
-        """HOM's fitness: mean exp(−d²/2σ²) (σ: ``global_sigma``) of ``points`` (B, 2, robot
-        frame) at each pose (P, 3); 0 where the pose is not on a free cell."""
+    def cells(self, xy: Array) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.bool_]]:
+        """Row and column of the cell under each point (..., 2), and whether it is on the map."""
+        col, row = np.floor((np.asarray(xy) - self.field.origin) / self.res).astype(np.intp).T
+        rows, cols = self.free.shape
+        return row, col, (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+
+    def on_free(self, poses: Array) -> NDArray[np.bool_]:
+        """Which poses (P, 3) stand on a free cell."""
+        row, col, inside = self.cells(poses[:, :2])
+        out = np.zeros(len(poses), dtype=bool)
+        out[inside] = self.free[row[inside], col[inside]]
+        return out
+
+    def mean_likelihood(self, poses: Array, points: Array, sigma: float | None = None) -> Array:
+        """HOM's fitness: mean exp(−d²/2σ²) (σ: ``global_sigma`` unless given) of ``points``
+        (B, 2, robot frame) at each pose (P, 3), the online matcher's score; 0 where the pose
+        is not on a free cell."""
         f = self.field
-        return score_on_free(
-            f.values, self.free, f.origin, f.res, self.global_sigma, poses, points, 0, 0.0, 0.0
-        )
+        s = self.global_sigma if sigma is None else sigma
+        out = score_poses(f.values, f.origin, f.res, s, np.ascontiguousarray(poses), points)
+        return np.where(self.on_free(poses), out, 0.0)
 
     def climb(self, pose: Array, points: Array, iterations: int) -> tuple[Array, float]:
         """Gauss–Newton from ``pose`` on the sharp field (σ of the tracker), and the mean
@@ -79,10 +93,7 @@ class MapField:
             f.values, f.origin, f.res, f.sigma, pose, points, pose, 0.0, 0.0, iterations
         )
         out[2] = (out[2] + math.pi) % (2 * math.pi) - math.pi
-        s = score_on_free(
-            f.values, self.free, f.origin, f.res, f.sigma, out[None], points, 0, 0.0, 0.0
-        )
-        return out, float(s[0])
+        return out, float(self.mean_likelihood(out[None], points, f.sigma)[0])
 
     def amcl_weight(
         self, poses: Array, points: Array, z_hit: float, z_rand: float, reach: float
@@ -90,10 +101,11 @@ class MapField:
         """AMCL's likelihood-field weight: 1 + Σ pz³, pz = z_hit·exp(−d²/2σ²) + z_rand / R
         (R = ``reach``, the laser's range); 0 where the pose is not on a free cell."""
         f = self.field
-        return score_on_free(
-            f.values, self.free, f.origin, f.res, self.global_sigma, poses, points, 1, z_hit,
-            z_rand / max(reach, 1e-6),
+        out = amcl_weights(
+            f.values, f.origin, f.res, self.global_sigma, np.ascontiguousarray(poses), points,
+            z_hit, z_rand / max(reach, 1e-6),
         )  # fmt: skip
+        return np.where(self.on_free(poses), out, 0.0)
 
 
 def map_field(image: MapImage, cfg: FieldConfig, where: str = "map") -> MapField:

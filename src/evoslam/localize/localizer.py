@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam import beams, geometry
-from evoslam.config.base import load_config
+from evoslam.config.base import deep_update, load_config, read_toml
 from evoslam.config.localize import LocalizeConfig
 from evoslam.errors import ConfigError, InputError
 from evoslam.io.mapfile import MapImage, read_map
@@ -41,23 +41,27 @@ GLOBAL, TRACKING = "global", "tracking"
 Settings = LocalizeConfig | dict[str, Any] | str | Path | None
 
 
-def localize_settings(config: Settings = None) -> LocalizeConfig:
+def localize_settings(
+    config: Settings = None, overrides: dict[str, Any] | None = None
+) -> LocalizeConfig:
     """``config`` as :class:`LocalizeConfig`: itself, a dict of its keys, or a TOML file
-    (its ``[localize]`` table, or the whole file when it has none)."""
-    if isinstance(config, LocalizeConfig):
+    (its ``[localize]`` table, or the whole file when it has none); ``overrides`` (the
+    command line's flags; None values dropped) win over it."""
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+    if isinstance(config, LocalizeConfig) and not overrides:
         return config
+    if isinstance(config, LocalizeConfig):
+        config = config.model_dump()
     if config is None or isinstance(config, dict):
-        return load_config(LocalizeConfig, None, config or {})
+        return load_config(LocalizeConfig, None, deep_update(config or {}, overrides))
     if isinstance(config, str | Path):
-        from evoslam.config.base import read_toml
-
         data = read_toml(config)
         data = data.get("localize", data)
         if not isinstance(data, dict):
             raise ConfigError(f"{config}: localize is {data!r}, expected a table of settings")
         try:
-            return load_config(LocalizeConfig, None, data)
-        except ConfigError as exc:
+            return load_config(LocalizeConfig, None, deep_update(data, overrides))
+        except ConfigError as exc:  # name the file the setting came from
             raise ConfigError(f"{config}: {exc}") from None
     raise ConfigError(
         f"settings must be a LocalizeConfig, a dict or a TOML file, not {type(config).__name__}"
@@ -147,9 +151,8 @@ class Localizer:
         if p.shape != (3,) or not np.isfinite(p).all():
             raise ConfigError(f"the initial pose is {p.tolist()}, expected finite x, y, θ")
         f = self.field
-        col, row = np.floor((p[:2] - f.field.origin) / f.res).astype(int)
-        rows, cols = f.free.shape
-        if not (0 <= row < rows and 0 <= col < cols):
+        _, _, inside = f.cells(p[None, :2])
+        if not inside[0]:
             w, h = f.extent
             o = f.field.origin
             raise InputError(
@@ -157,7 +160,7 @@ class Localizer:
                 f"x {o[0]:g} to {o[0] + w:g} m, y {o[1]:g} to {o[1] + h:g} m",
                 self.name,
             )
-        if not f.free[row, col]:
+        if not f.on_free(p[None])[0]:
             raise InputError(
                 f"the initial pose ({p[0]:g}, {p[1]:g}) is not on the map's free space",
                 self.name,
@@ -208,19 +211,7 @@ class Localizer:
             assert self.pose is not None
             pred = geometry.compose(self.pose, step)
             if len(pts) >= MIN_POINTS:
-                dense = thin(pts, c.track.beams)
-                self.pose, score, found = match(
-                    self.field.field,
-                    dense,
-                    pred,
-                    pred,
-                    self._tracking(step),
-                    self.rng,
-                    c.track.iterations,
-                )
-                self.pose[2] = float(geometry.wrap(self.pose[2]))
-                # in evaluations of ``beams`` points: the candidates and the Gauss–Newton steps
-                evals = round((found.evaluations + c.track.iterations + 1) * len(dense) / c.beams)
+                self.pose, score, evals = self._match(pts, pred, self._tracking(step))
                 self._bad = self._bad + 1 if self._disagrees(score) else 0
                 if self._bad == 0:
                     self._good.append(score)
@@ -263,6 +254,19 @@ class Localizer:
             return True
         return len(self._good) >= 10 and score < t.drop * float(np.median(self._good))
 
+    def _match(self, pts: Array, start: Array, search: Search) -> tuple[Array, float, int]:
+        """The scan matched on the map from ``start`` (the online matcher: ``search``, then
+        Gauss–Newton): its pose, score and the evaluations it took, in units of ``beams``
+        points (the candidates and the Gauss–Newton steps)."""
+        c = self.config
+        dense = thin(pts, c.track.beams)
+        pose, score, found = match(
+            self.field.field, dense, start, start, search, self.rng, c.track.iterations
+        )
+        pose[2] = float(geometry.wrap(pose[2]))
+        evals = round((found.evaluations + c.track.iterations + 1) * len(dense) / c.beams)
+        return pose, score, evals
+
     def _tracking(self, step: Array) -> Search:
         """The tracker's search for one odometry step: its window, and the prediction's pull
         by the odometry error model (as the online front-end's)."""
@@ -294,13 +298,7 @@ class Localizer:
             self.losses += 1
             self.recoveries += 1
             self.trace.events.append((n, "relocalised"))
-            start = s.leaders[best].copy()
-            dense = thin(pts, c.track.beams)
-            self.pose, _, found = match(
-                f.field, dense, start, start, self._track, self.rng, c.track.iterations
-            )
-            self.pose[2] = float(geometry.wrap(self.pose[2]))
-            extra = round((found.evaluations + c.track.iterations + 1) * len(dense) / c.beams)
+            self.pose, _, extra = self._match(pts, s.leaders[best].copy(), self._track)
             return got.evaluations + 1 + extra
         return got.evaluations + 1
 

@@ -26,7 +26,7 @@ from scipy.stats import norm
 
 from evoslam import geometry
 from evoslam.config.localize import GlobalConfig, MCLConfig
-from evoslam.evolve.core import resample
+from evoslam.evolve.core import ranks, resample, spread
 from evoslam.evolve.operators import crossover, tournament
 from evoslam.localize.field import MapField, heading_candidates, scan_directions
 
@@ -188,10 +188,9 @@ class HOMSearch:
             pb = tournament(sel, n_pairs, 2, rng)
             c1, c2 = crossover(genes[pa], genes[pb], "uniform", 1.0, rng, 1)
             children = np.concatenate([c1, c2])[:n_child]
-            rank = np.empty(P)
-            rank[np.argsort(sel, kind="stable")] = np.arange(P) / (P - 1)
+            rank = ranks(sel)
             parent = np.concatenate([rank[pa], rank[pb]])[:n_child]
-            sigma = (c.epsilon * (1.0 - parent) + c.sigma_min)[:, None] * unit
+            sigma = spread(parent, unit, c.epsilon, c.sigma_min)
             batch = children[:, None, :] + rng.normal(size=(n_child, K, 3)) * sigma[:, None, :]
             batch[..., 2] = geometry.wrap(batch[..., 2])
             batch = batch.reshape(-1, 3)

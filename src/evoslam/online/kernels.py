@@ -307,12 +307,10 @@ def observed(hits, misses, origin, res, pose, points, reach):
 
 
 @numba.njit(cache=True, nogil=True)
-def score_on_free(field, free, origin, res, sigma, poses, points, kind, z_hit, z_rand):
-    """Localisation's scores (:mod:`evoslam.localize.field`) of ``points`` at each pose:
-    kind 0 their mean likelihood (as :func:`score_poses`), kind 1 AMCL's 1 + Σ (z_hit ·
-    likelihood + z_rand)³; a point off the field has none; a pose off the ``free`` cells
-    scores 0. Here, beside :func:`likelihood_at`, so that numba's cache, which follows its
-    own file only, sees a change to either."""
+def amcl_weights(field, origin, res, sigma, poses, points, z_hit, z_rand):
+    """AMCL's likelihood-field weight of ``points`` (B, 2) at each pose (P, 3): 1 + Σ (z_hit ·
+    likelihood + z_rand)³, the likelihood as :func:`score_poses` looks it up (none off the
+    field) — for localisation on a saved map (:mod:`evoslam.localize.field`)."""
     rows, cols = field.shape
     scale = LUT_N / (LUT_TOP * sigma)
     inv_res = 1.0 / res
@@ -320,14 +318,10 @@ def score_on_free(field, free, origin, res, sigma, poses, points, kind, z_hit, z
     B = points.shape[0]
     out = np.zeros(P)
     for p in range(P):
-        ox = (poses[p, 0] - origin[0]) * inv_res
-        oy = (poses[p, 1] - origin[1]) * inv_res
-        pc = math.floor(ox)
-        pr = math.floor(oy)
-        if not (0 <= pr < rows and 0 <= pc < cols) or not free[pr, pc]:
-            continue
         c = math.cos(poses[p, 2])
         s = math.sin(poses[p, 2])
+        ox = (poses[p, 0] - origin[0]) * inv_res
+        oy = (poses[p, 1] - origin[1]) * inv_res
         acc = 0.0
         for b in range(B):
             x = (c * points[b, 0] - s * points[b, 1]) * inv_res + ox
@@ -337,10 +331,7 @@ def score_on_free(field, free, origin, res, sigma, poses, points, kind, z_hit, z
             like = 0.0
             if 0 <= ri < rows and 0 <= ci < cols:
                 like = likelihood_at(field, ri, ci, scale)
-            if kind == 0:
-                acc += like
-            else:
-                pz = z_hit * like + z_rand
-                acc += pz * pz * pz
-        out[p] = acc / max(B, 1) if kind == 0 else 1.0 + acc
+            pz = z_hit * like + z_rand
+            acc += pz * pz * pz
+        out[p] = 1.0 + acc
     return out
