@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from functools import cache
 
 import numpy as np
@@ -80,10 +81,64 @@ def test_the_same_seed_gives_the_same_poses_and_another_seed_other_draws(method)
 def test_a_small_population_keeps_its_size(population):
     """Fewer niches than elites must not shrink the population (it did, then crashed)."""
     log, _, image = building()
-    cfg = localize_settings({"seed": 1, "hom": {"population": population, "immigrants": 0}})
-    loc, _ = localize_log(log, image, cfg, None, range(500, 540))
+    hom = {"population": population, "density": 0, "immigrants": 0}
+    loc, _ = localize_log(
+        log, image, localize_settings({"seed": 1, "hom": hom}), None, range(500, 540)
+    )
     assert loc.search.genes is not None and len(loc.search.genes) == population
     assert len(loc.trajectory) == 40
+
+
+def test_the_population_follows_the_free_space_between_its_bounds():
+    """``density`` per m² of free space, at least ``population``, at most ``max_population``."""
+    log, _, image = building()
+    area = len(map_field(image, localize_settings().field).free_xy) * image.resolution**2
+    assert 500 < area < 2500  # the building world (so that the bounds below bite)
+    laser = Laser.of(log)
+    for hom, want in [
+        ({"density": 2.0}, round(2.0 * area)),
+        ({"density": 2.0, "population": 5000}, 5000),
+        ({"density": 2.0, "population": 100, "max_population": 300}, 300),
+    ]:
+        loc = Localizer(image, {"hom": hom}, laser)
+        loc.add(log.times[0], log.ranges[0], log.odom[0])
+        assert len(loc.search.genes) == want, hom
+    with pytest.raises(
+        ConfigError, match=re.escape("population (1000) is above max_population (300)")
+    ):
+        localize_settings({"hom": {"max_population": 300}})
+    with pytest.raises(
+        ConfigError, match=re.escape("track.settled (60) is above track.typical (50)")
+    ):
+        localize_settings({"track": {"settled": 60}})
+
+
+def test_tracking_cuts_the_population_and_a_loss_seeds_it_at_full_size():
+    """While a pose is tracked the search keeps ``population`` individuals, its leaders
+    first; lost, it searches the map again with the population the map's area asks for."""
+    log, _, image = building()
+    s, end = 200, 300
+    cfg = localize_settings({"seed": 2, "hom": {"density": 4.0, "population": 500}})
+    loc, _ = localize_log(log, image, cfg, None, range(s, end))
+    full = loc.search.size
+    assert full > 2 * 500 and loc.metrics()["converged"]  # found with the full population
+    assert loc.state == "tracking" and len(loc.search.genes) == 500
+    s2 = loc.search
+    top = s2.genes[s2.top].copy()
+    s2.shrink(200)  # the leaders survive a cut, first
+    assert len(s2.genes) == 200 and np.array_equal(s2.genes[: len(top)], top)
+    loc.reset(None)  # lost: the next scan seeds the whole map again
+    loc.add(log.times[end], log.ranges[end], log.odom[end])
+    assert loc.state == "global" and len(loc.search.genes) == full
+
+
+def test_the_drop_rule_counts_once_settled_matches_agreed():
+    log, truth, image = building()
+    for settled, after in [(3, True), (4, False)]:
+        loc = Localizer(image, {"track": {"settled": settled}}, Laser.of(log), initial=truth[0])
+        loc._good.extend([0.8, 0.8, 0.8])
+        assert loc._disagrees(0.5) is after  # 0.5 < 0.7 × 0.8, above the floor of 0.25
+        assert loc._disagrees(0.2)  # below the floor: always
 
 
 @pytest.mark.parametrize("method", ["hom", "mcl"])

@@ -36,7 +36,13 @@ class GlobalConfig(_Model):
     particles around each child, spread by its parent's rank, and keeps one by weight."""
 
     population: int = Field(default=1000, ge=10, le=100_000)
-    """Individuals, seeded uniformly over the map's free space with uniform headings."""
+    """Individuals at least, seeded over the map's free space (and, while a pose is
+    tracked, the population kept to watch for a better one elsewhere) ..."""
+    density: float = Field(default=3.0, ge=0, le=1000)
+    """... and this many per m² of it (a search spread over a larger building needs more
+    to find the right basin among the free space) ..."""
+    max_population: int = Field(default=20_000, ge=10, le=100_000)
+    """... up to this many."""
     generations: int = Field(default=1, ge=1, le=100)
     """Generations per scan; between scans every individual moves by the odometry step."""
     n_mutation: int = Field(default=2, ge=1, le=100)
@@ -79,6 +85,15 @@ class GlobalConfig(_Model):
     """... and at least this much above the best climber more than ``apart`` away."""
     apart: float = Field(default=1.0, gt=0)
     """[m] what counts as another hypothesis."""
+
+    @model_validator(mode="after")
+    def _sizes(self) -> GlobalConfig:
+        if self.population > self.max_population:
+            raise ValueError(
+                f"population ({self.population}) is above max_population "
+                f"({self.max_population}): raise max_population with it"
+            )
+        return self
 
 
 class MCLConfig(_Model):
@@ -130,8 +145,10 @@ class TrackConfig(_Model):
     below ``drop`` × the median of the last ``typical`` matches that agreed (a wrong pose
     among a building's walls still scores about half of a right one's) ..."""
     drop: float = Field(default=0.7, gt=0, le=1)
-    """(once ten matches have agreed)"""
-    typical: int = Field(default=50, ge=10, le=100_000)
+    settled: int = Field(default=3, ge=1, le=100_000)
+    """(the drop counts once this many matches have agreed: few, as a sparse log's scans
+    are metres apart and a kidnapping soon after a convergence must not wait for many)"""
+    typical: int = Field(default=50, ge=1, le=100_000)
     lost_after: int = Field(default=5, ge=1, le=10_000)
     """... and this many in a row mean the pose is lost: the global search starts again."""
     verify_every: int = Field(default=2, ge=1, le=10_000)
@@ -166,6 +183,11 @@ class LocalizeConfig(_Model):
 
     @model_validator(mode="after")
     def _ranges(self) -> LocalizeConfig:
+        if self.track.settled > self.track.typical:
+            raise ValueError(
+                f"track.settled ({self.track.settled}) is above track.typical "
+                f"({self.track.typical}), the matches it is counted among"
+            )
         if self.min_range >= self.max_range:
             raise ValueError(
                 f"min_range ({self.min_range:g} m) is not below max_range ({self.max_range:g} m)"

@@ -248,11 +248,11 @@ class Localizer:
 
     def _disagrees(self, score: float) -> bool:
         """Is a tracked match's ``score`` one that disagrees with the map: below the floor, or
-        well below the matches that agreed lately (once there are ten of them)?"""
+        well below the matches that agreed lately (once ``track.settled`` have)?"""
         t = self.config.track
         if score < t.lost:
             return True
-        return len(self._good) >= 10 and score < t.drop * float(np.median(self._good))
+        return len(self._good) >= t.settled and score < t.drop * float(np.median(self._good))
 
     def _match(self, pts: Array, start: Array, search: Search) -> tuple[Array, float, int]:
         """The scan matched on the map from ``start`` (the online matcher: ``search``, then
@@ -286,7 +286,8 @@ class Localizer:
         if n % c.track.verify_every:
             return 0
         cloud = self._cloud()
-        got = s.update(cloud, pts, generations=1, keep=self.pose)
+        s.shrink(c.hom.population)
+        got = s.update(cloud, pts, generations=1, keep=self.pose, size=c.hom.population)
         _, own = f.climb(self.pose, cloud, 0)
         away = np.hypot(*(s.leaders[:, :2] - self.pose[:2]).T) > c.hom.apart
         best = int(np.argmax(np.where(away, s.sharp, -1.0)))

@@ -119,8 +119,13 @@ class HOMSearch:
     streak: int = field(init=False, default=0)
     leaders: Array = field(init=False, default_factory=lambda: np.zeros((0, 3)))
     sharp: Array = field(init=False, default_factory=lambda: np.zeros(0))  # their scores
+    size: int = field(init=False, default=0)  # the population: by the free space's area
+    top: NDArray[np.intp] = field(init=False, default_factory=lambda: np.zeros(0, np.intp))
 
     def __post_init__(self) -> None:
+        c = self.cfg
+        area = len(self.mf.free_xy) * self.mf.res**2
+        self.size = max(c.population, min(c.max_population, round(c.density * area)))
         self.reset()
 
     def reset(self, keep: Array | None = None) -> None:
@@ -143,6 +148,19 @@ class HOMSearch:
             [self.mf.uniform(m, self.rng, cand), self.mf.uniform(n - m, self.rng)]
         )
 
+    def shrink(self, n: int) -> None:
+        """Keep ``n`` individuals: the leading niches' best and a random draw of the rest
+        (while a pose is tracked the search only watches for a better one elsewhere, and
+        its cost must not grow with the map)."""
+        g = self.genes
+        if g is None or len(g) <= n:
+            return
+        lead = self.top[:n]
+        others = np.setdiff1d(np.arange(len(g)), lead)
+        rest = np.sort(self.rng.choice(others, n - len(lead), replace=False))
+        self.genes = np.concatenate([g[lead], g[rest]])
+        self.top = np.arange(len(lead))
+
     def predict(self, step: Array) -> None:
         """Every individual moves by the odometry step as it is: the mutation is HOM's
         particle-filter step (noise here would scatter the best before they are scored)."""
@@ -154,23 +172,34 @@ class HOMSearch:
             self.best = geometry.compose(self.best, step)
 
     def update(
-        self, points: Array, scan: Array, generations: int | None = None, keep: Array | None = None
+        self,
+        points: Array,
+        scan: Array,
+        generations: int | None = None,
+        keep: Array | None = None,
+        size: int | None = None,
     ) -> Update:
         """One scan: ``points`` the fitness' (the window's), ``scan`` this scan's own returns
         in their order (for the headings of fresh individuals); ``generations`` instead of
-        the setting's, ``keep`` a pose to hold in the population (the tracked one)."""
+        the setting's, ``keep`` a pose to hold in the population (the tracked one), ``size``
+        the population to seed if there is none (instead of the map's)."""
         c, mf, rng = self.cfg, self.mf, self.rng
-        P, K = c.population, c.n_mutation
+        K = c.n_mutation
         unit = np.array([c.spread[0], c.spread[0], c.spread[1]])
         if self.genes is None:
-            self.genes = self.seed(P, scan)
+            self.genes = self.seed(size or self.size, scan)
             if self.keep is not None:
                 self.genes[0] = self.keep
         genes = self.genes
-        if keep is not None:
-            genes[0] = keep
+        P = len(genes)
         fit = mf.mean_likelihood(genes, points)
         used = P
+        if keep is not None:  # held at 0; the worst makes way (0 holds the best niche's best)
+            w = int(np.argmin(fit))
+            genes[w], fit[w] = genes[0], fit[0]
+            genes[0] = keep
+            fit[0] = mf.mean_likelihood(genes[:1], points)[0]
+            used += 1
         n_new = round(c.immigrants * P)
         if n_new:  # the worst make way for fresh samples of the free space
             worst = np.argsort(fit, kind="stable")[:n_new]
@@ -211,7 +240,7 @@ class HOMSearch:
         fit[top] = mf.mean_likelihood(genes[top], points)
         used += len(top) * (c.iterations + 3)  # the climb's first cost, its steps, two scores
         self.genes = genes
-        self.leaders, self.sharp = genes[top].copy(), sharp
+        self.leaders, self.sharp, self.top = genes[top].copy(), sharp, top
         order = np.argsort(-sharp, kind="stable")
         b = int(top[order[0]])
         pose, score = genes[b].copy(), float(sharp[order[0]])
