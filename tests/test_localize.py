@@ -362,3 +362,14 @@ def test_cli_bad_input_is_one_error_line(sim_folder, cli):
 def test_localizer_is_in_the_package():
     assert evoslam.Localizer is Localizer
     assert "Localizer" in evoslam.__all__
+
+
+def test_the_drawn_track_breaks_at_relocalisations_and_jumps_not_at_sparse_steps():
+    from evoslam.plots import track_breaks
+
+    poses = np.zeros((12, 3))
+    poses[:, 0] = np.arange(12) * 1.2  # a sparse log: 1.2 m between scans
+    poses[8:, 1] += 15.0  # carried 15 m between scans 7 and 8
+    breaks = track_breaks(poses, [4])
+    assert np.flatnonzero(breaks).tolist() == [4, 8]
+    assert not track_breaks(poses[:8], []).any()

@@ -349,6 +349,17 @@ def plot_paths_and_profiles(
     _finish(fig, bx, path, "segment", ylabel, "", legend_size=7)
 
 
+def track_breaks(poses: Array, lost: Sequence[int]) -> NDArray[np.bool_]:
+    """Where a localisation's drawn track breaks: at each of the ``lost`` scans (lost or
+    relocalised) and at a step over five times the run's median step (and over 1 m: a
+    sparse log's scans are a metre apart)."""
+    step = np.hypot(*np.diff(poses[:, :2], axis=0).T)
+    typical = float(np.nanmedian(step)) if np.isfinite(step).any() else 0.0
+    jump = np.r_[False, step > max(1.0, 5.0 * typical)]
+    jump[[k for k in lost if 0 <= k < len(jump)]] = True
+    return jump
+
+
 def plot_localization(
     path: str | Path,
     img: MapImage,
@@ -370,8 +381,7 @@ def plot_localization(
     if reference is not None:
         ax.plot(reference[:, 0], reference[:, 1], "-", color="0.6", lw=2.5, label="reference")
     track = np.where(ok & ~searching, 1.0, np.nan)[:, None] * poses
-    jump = np.r_[False, np.hypot(*np.diff(poses[:, :2], axis=0).T) > 1.0]
-    track[jump] = np.nan  # a relocalisation is a jump, not a path
+    track[track_breaks(poses, lost)] = np.nan  # a relocalisation is not a path
     ax.plot(track[:, 0], track[:, 1], "-", color="tab:blue", lw=1.0, label="tracking")
     g = ok & searching
     if g.any():
