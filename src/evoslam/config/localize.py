@@ -182,7 +182,7 @@ class LocalizeConfig(_Model):
     track: TrackConfig = TrackConfig()
 
     @model_validator(mode="after")
-    def _ranges(self) -> LocalizeConfig:
+    def _consistent(self) -> LocalizeConfig:
         if self.track.settled > self.track.typical:
             raise ValueError(
                 f"track.settled ({self.track.settled}) is above track.typical "

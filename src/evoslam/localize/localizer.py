@@ -286,7 +286,6 @@ class Localizer:
         if n % c.track.verify_every:
             return 0
         cloud = self._cloud()
-        s.shrink(c.hom.population)
         got = s.update(cloud, pts, generations=1, keep=self.pose, size=c.hom.population)
         _, own = f.climb(self.pose, cloud, 0)
         away = np.hypot(*(s.leaders[:, :2] - self.pose[:2]).T) > c.hom.apart

@@ -182,7 +182,7 @@ class HOMSearch:
         """One scan: ``points`` the fitness' (the window's), ``scan`` this scan's own returns
         in their order (for the headings of fresh individuals); ``generations`` instead of
         the setting's, ``keep`` a pose to hold in the population (the tracked one), ``size``
-        the population to seed if there is none (instead of the map's)."""
+        the population to run with instead of the map's (seeded, or cut by :meth:`shrink`)."""
         c, mf, rng = self.cfg, self.mf, self.rng
         K = c.n_mutation
         unit = np.array([c.spread[0], c.spread[0], c.spread[1]])
@@ -190,6 +190,8 @@ class HOMSearch:
             self.genes = self.seed(size or self.size, scan)
             if self.keep is not None:
                 self.genes[0] = self.keep
+        elif size:
+            self.shrink(size)
         genes = self.genes
         P = len(genes)
         fit = mf.mean_likelihood(genes, points)
