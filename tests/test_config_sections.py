@@ -27,6 +27,7 @@ NEW_SINCE_SECTIONS = {
     "online.motion.calibrate_length",
     "online.front.submap",
     "online.front.doubt",
+    "online.front.referee",
     "online.backend.scan_icp",
     "online.loop.drift",
     "online.loop.drift_theta",

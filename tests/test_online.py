@@ -336,3 +336,57 @@ def test_same_result_from_carmen_and_a_converted_bag(cli, tmp_path):
     assert m["scan_edges"] == 0  # "auto": none for a laser whose beams stay put
     used = tomllib.loads((tmp_path / "A-hom" / "config.toml").read_text())
     assert used["online"]["final"]["rounds"] == 0  # the settings file took effect
+
+
+def _room_returns(pose: np.ndarray) -> np.ndarray:
+    """Robot-frame returns (by bearing) of a robot at ``pose`` in the 8 m × 5 m room
+    [-2, 6] × [-2.5, 2.5]: 361 beams all round."""
+    a = np.linspace(-np.pi, np.pi, 361, endpoint=False) + pose[2]
+    c, s = np.cos(a), np.sin(a)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx = np.where(
+            c > 1e-9, (6.0 - pose[0]) / c, np.where(c < -1e-9, (-2.0 - pose[0]) / c, np.inf)
+        )
+        ty = np.where(
+            s > 1e-9, (2.5 - pose[1]) / s, np.where(s < -1e-9, (-2.5 - pose[1]) / s, np.inf)
+        )
+    t = np.minimum(tx, ty)
+    world = np.stack([pose[0] + t * c, pose[1] + t * s], axis=1)
+    return geometry.transform_points(geometry.inverse(pose), world)
+
+
+def test_the_scan_before_overrules_a_match_that_turned_where_it_does_not_fit():
+    """A match 3° off the true step (as a scan that sees little of its submap can fit its
+    walls turned) that the previous scan's ICP moves back, nearer the prediction: the ICP's
+    step is kept (``icp``). A right match, a referee that is off, or a prediction on the
+    match's side keep the match as it was."""
+    from evoslam.online.frontend import FrontMatch, referee
+    from evoslam.online.quality import odometry_cov
+    from evoslam.online.smooth import by_bearing
+
+    lp = np.zeros(3)
+    prev_pose, pose = np.array([0.0, 0.0, 0.0]), np.array([1.5, 0.2, 0.3])
+    prev = by_bearing(_room_returns(prev_pose), lp)
+    pts = _room_returns(pose)
+    step = geometry.relative(prev_pose, pose)
+    scan_cov = np.diag([0.01, 0.01, 0.005]) ** 2
+    on = OnlineConfig.model_validate({"front": {"referee": True}})
+
+    def judged(local: np.ndarray, pred: np.ndarray, oc: OnlineConfig = on) -> FrontMatch:
+        fm = FrontMatch(local, odometry_cov(step, oc.motion.odom_noise), "ok", 7, scan_cov)
+        return referee(fm, pts, prev, prev_pose, pred, step, lp, oc)
+
+    wrong = pose + np.array([0.05, -0.04, np.radians(3.0)])
+    near = pose + np.array([0.01, 0.0, np.radians(0.5)])  # odometry: a little off
+    out = judged(wrong, near)
+    assert out.verdict == "icp" and out.evaluations == 7
+    err = geometry.relative(pose, out.local)
+    assert np.hypot(err[0], err[1]) < 0.01 and abs(err[2]) < np.radians(0.1)
+    assert out.scan_cov is not None and np.all(np.linalg.eigvalsh(out.cov) > 0)
+    right = judged(pose, near)
+    assert right.verdict == "ok" and right.local is pose
+    off = judged(wrong, near, OnlineConfig())  # referee off (the default)
+    assert off.verdict == "ok" and off.local is wrong
+    beyond = wrong + np.array([0.0, 0.0, np.radians(1.0)])  # odometry on the match's side
+    kept = judged(wrong, beyond)
+    assert kept.verdict == "ok" and kept.local is wrong

@@ -126,6 +126,10 @@ class FrontConfig(_Model):
     prediction enters the graph with the difference added to its covariance, in the share
     of the scan its submap did not see (0: never; only with ``check`` and the match's
     ``covariance``; at ``gate`` or above: never, such a match is judged instead)."""
+    referee: bool = False
+    """A match that agreed with odometry is checked against the step measured from the
+    previous processed scan alone (point-to-line ICP); when the two lie farther apart than
+    ``doubt``, the one nearer the prediction is kept (only with ``check``)."""
     retry_window: float = Field(default=3.0, gt=1)
     """That search's window, in multiples of window."""
     min_margin: float = Field(default=0.05, ge=0)

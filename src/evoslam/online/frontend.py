@@ -20,6 +20,9 @@ judged (:mod:`evoslam.online.quality`):
   the directions it constrains, odometry in the others (``rescued``: a slip, or
   odometry worse than its error model); otherwise the odometry prediction is kept with
   odometry's covariance (``fallback``).
+
+With ``front.referee`` a match that agreed is also checked against ICP to the scan before
+it (:func:`referee`; off by default: docs/decisions.md says what it costs where).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from evoslam import geometry
 from evoslam.config import OnlineConfig
 from evoslam.geometry import wrap
 from evoslam.online.kernels import observed, score_poses
@@ -42,10 +46,11 @@ from evoslam.online.quality import (
     mahalanobis2,
     odometry_cov,
 )
+from evoslam.online.smooth import ICP_FLOOR, ICP_SIGMA, icp_edge
 from evoslam.online.submap import Field, Submap
 
 Array = NDArray[np.float64]
-VERDICTS = ("ok", "degenerate", "rescued", "fallback")
+VERDICTS = ("ok", "degenerate", "rescued", "fallback", "icp")
 
 
 @dataclass(frozen=True)
@@ -122,6 +127,62 @@ def match_scan(
             keep_constrained(local2, pred, q2, odo), fuse(q2.cov, odo), "rescued", evals
         )
     return FrontMatch(np.asarray(pred, dtype=np.float64).copy(), odo, "fallback", evals)
+
+
+def referee(
+    fm: FrontMatch,
+    pts: Array,
+    prev: tuple[Array, Array],
+    prev_local: Array,
+    pred: Array,
+    step: Array,
+    lp: Array,
+    oc: OnlineConfig,
+) -> FrontMatch:
+    """``fm`` checked against the step measured from the previous processed scan alone
+    (point-to-line ICP of ``pts``, robot frame, against ``prev``, that scan's
+    :func:`~evoslam.online.smooth.by_bearing` returns, started from the match's own step):
+    when ICP moves it farther than ``front.doubt`` (under both covariances) and to a pose
+    nearer the prediction ``pred`` (odometry's error model decides; all in the submap frame,
+    the previous scan at ``prev_local``), the ICP's pose is kept (``icp``, its covariance
+    fused with odometry's). A scan that sees little of its submap (a room entered through
+    a door the submap saw only through its frame) can fit the submap's walls at a wrong
+    turn that the scan just before it, seeing the same room, does not allow."""
+    if fm.scan_cov is None or not oc.front.referee:
+        return fm  # only a match that agreed with odometry: the others were judged already
+    odo = odometry_cov(step, oc.motion.odom_noise)
+    s_xy, s_th = float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2]))
+    reach = (oc.front.window * s_xy, oc.front.window * s_th)  # as far as the search looks
+    # from the match's own step: ICP from the prediction stays in the prediction's basin
+    # when that is off, and would side with it for that reason alone
+    e = icp_edge(
+        prev,
+        pts,
+        lp,
+        geometry.relative(prev_local, fm.local),
+        oc.match.kappa,
+        ICP_SIGMA,
+        ICP_FLOOR,
+        reach,
+    )
+    if e is None:
+        return fm
+    rel, cov_own = e
+    local = geometry.compose(prev_local, rel)
+    cov = _rotate(cov_own, float(local[2]))  # an additive perturbation in the submap frame
+    if mahalanobis2(fm.local - local, fm.scan_cov + cov) <= oc.front.doubt:
+        return fm
+    if mahalanobis2(local - pred, odo) >= mahalanobis2(fm.local - pred, odo):
+        return fm
+    return FrontMatch(local, fuse(cov, odo), "icp", fm.evaluations, cov)
+
+
+def _rotate(cov: Array, theta: float) -> Array:
+    """The inverse of :func:`~evoslam.online.quality.to_local`: a pose's own-frame
+    covariance as an additive perturbation in the frame its heading ``theta`` is in."""
+    c, s = np.cos(theta), np.sin(theta)
+    A = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return A @ cov @ A.T
 
 
 def _match(

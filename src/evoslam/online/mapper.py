@@ -41,13 +41,13 @@ from evoslam.log import Log
 from evoslam.online.back import LOOP_STATS, Here, Step, resolve_scan_edges
 from evoslam.online.calibrate import OdometryCalibration
 from evoslam.online.forked import Forked, open_back
-from evoslam.online.frontend import VERDICTS, judge, match_scan
+from evoslam.online.frontend import VERDICTS, judge, match_scan, referee
 from evoslam.online.health import assess
 from evoslam.online.kernels import score_poses
 from evoslam.online.motion import check_input, interpolate_poses, scan_points, single, thin
 from evoslam.online.quality import keep_constrained, odometry_cov, to_local
 from evoslam.online.refine import Check, match_all, rematch
-from evoslam.online.smooth import smooth
+from evoslam.online.smooth import by_bearing, smooth
 from evoslam.online.submap import Field, Submap
 from evoslam.online.tiles import TiledField
 from evoslam.outcome import OnlineRun
@@ -203,6 +203,7 @@ class OnlineMapper:
         self.odom_kept: Array | None = None  # the last processed scan's cleaned odometry
         self.t_kept = 0.0  # ... and its stamp
         self.front: list[Array] = []
+        self.prev_scan: tuple[Array, Array] | None = None  # its returns by bearing (referee)
         self.ends_hist: list[Array] = []
         self.hit_hist: list[NDArray[np.bool_]] = []
         self.submaps: list[Submap] = []
@@ -362,7 +363,13 @@ class OnlineMapper:
             if self.method != "odometry" and active and len(pts) >= 3:
                 ta = time.perf_counter()
                 sm = choose_submap(active, pts, F, oc)
-                fm = match_scan(sm, pts, sm.to_local(F), step, self.method, oc, self.rng)
+                pred = sm.to_local(F)
+                fm = match_scan(sm, pts, pred, step, self.method, oc, self.rng)
+                if oc.front.check and oc.front.referee and self.prev_scan is not None:
+                    prev_local = sm.to_local(self.front[-1])
+                    fm = referee(
+                        fm, full, self.prev_scan, prev_local, pred, step, src.laser_pose, oc
+                    )
                 F = geometry.compose(sm.anchor_pose, fm.local)
                 if self.calib is not None and fm.scan_cov is not None:
                     self.calib.observe(
@@ -376,6 +383,8 @@ class OnlineMapper:
                 self.stats[f"front_{fm.verdict}"] += 1
                 self.t_match += time.perf_counter() - ta
         self.index.append(i)
+        if oc.front.referee:
+            self.prev_scan = by_bearing(full, src.laser_pose)
         self.odom_kept, self.t_kept = odom, float(src.times[j])
         self.front.append(F)
         self.pose = F
