@@ -129,7 +129,8 @@ class FrontConfig(_Model):
     referee: bool = False
     """A match that agreed with odometry is checked against the step measured from the
     previous processed scan alone (point-to-line ICP); when the two lie farther apart than
-    ``doubt``, the one nearer the prediction is kept (only with ``check``)."""
+    ``doubt``, the one nearer the prediction is kept (only with ``check`` and a ``doubt``
+    above 0)."""
     retry_window: float = Field(default=3.0, gt=1)
     """That search's window, in multiples of window."""
     min_margin: float = Field(default=0.05, ge=0)

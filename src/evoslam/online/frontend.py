@@ -148,12 +148,13 @@ def referee(
     fused with odometry's). A scan that sees little of its submap (a room entered through
     a door the submap saw only through its frame) can fit the submap's walls at a wrong
     turn that the scan just before it, seeing the same room, does not allow."""
-    if fm.scan_cov is None or not oc.front.referee:
+    if fm.scan_cov is None or not oc.front.referee or oc.front.doubt <= 0:
         return fm  # only a match that agreed with odometry: the others were judged already
     odo = odometry_cov(step, oc.motion.odom_noise)
     s_xy, s_th = float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2]))
     reach = (oc.front.window * s_xy, oc.front.window * s_th)  # as far as the search looks
-    # from the match's own step: ICP from the prediction stays in the prediction's basin
+    # κ as the front-end's own covariances; from the match's own step: ICP from the
+    # prediction stays in the prediction's basin
     # when that is off, and would side with it for that reason alone
     e = icp_edge(
         prev,
