@@ -45,6 +45,7 @@ from evoslam.online.quality import (
     keep_constrained,
     mahalanobis2,
     odometry_cov,
+    to_local,
 )
 from evoslam.online.smooth import ICP_FLOOR, ICP_SIGMA, icp_edge
 from evoslam.online.submap import Field, Submap
@@ -71,8 +72,7 @@ def front_search(
 ) -> Search:
     """The search of one step: window (``scale`` × ``front.window`` σ) and prior from the
     odometry error model."""
-    odo = odometry_cov(step, oc.motion.odom_noise)
-    s_xy, s_th = float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2]))
+    _, s_xy, s_th = _odometry(step, oc)
     window = scale * oc.front.window * np.array([s_xy, s_xy, s_th])
     w = oc.front.motion_prior if prior else 0.0
     return Search(
@@ -84,6 +84,12 @@ def front_search(
         w / (2 * s_th**2),
         oc.search,
     )
+
+
+def _odometry(step: Array, oc: OnlineConfig) -> tuple[Array, float, float]:
+    """Odometry's covariance of ``step`` and its σ along x, y [m] and the heading [rad]."""
+    odo = odometry_cov(step, oc.motion.odom_noise)
+    return odo, float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2]))
 
 
 def match_scan(
@@ -150,12 +156,11 @@ def referee(
     turn that the scan just before it, seeing the same room, does not allow."""
     if fm.scan_cov is None or not oc.front.referee or oc.front.doubt <= 0:
         return fm  # only a match that agreed with odometry: the others were judged already
-    odo = odometry_cov(step, oc.motion.odom_noise)
-    s_xy, s_th = float(np.sqrt(odo[0, 0])), float(np.sqrt(odo[2, 2]))
+    odo, s_xy, s_th = _odometry(step, oc)
     reach = (oc.front.window * s_xy, oc.front.window * s_th)  # as far as the search looks
     # κ as the front-end's own covariances; from the match's own step: ICP from the
-    # prediction stays in the prediction's basin
-    # when that is off, and would side with it for that reason alone
+    # prediction stays in the prediction's basin when that is off, and would side with it
+    # for that reason alone
     e = icp_edge(
         prev,
         pts,
@@ -170,20 +175,12 @@ def referee(
         return fm
     rel, cov_own = e
     local = geometry.compose(prev_local, rel)
-    cov = _rotate(cov_own, float(local[2]))  # an additive perturbation in the submap frame
+    cov = to_local(cov_own, -float(local[2]))  # back to additive, in the submap frame
     if mahalanobis2(fm.local - local, fm.scan_cov + cov) <= oc.front.doubt:
         return fm
     if mahalanobis2(local - pred, odo) >= mahalanobis2(fm.local - pred, odo):
         return fm
     return FrontMatch(local, fuse(cov, odo), "icp", fm.evaluations, cov)
-
-
-def _rotate(cov: Array, theta: float) -> Array:
-    """The inverse of :func:`~evoslam.online.quality.to_local`: a pose's own-frame
-    covariance as an additive perturbation in the frame its heading ``theta`` is in."""
-    c, s = np.cos(theta), np.sin(theta)
-    A = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return A @ cov @ A.T
 
 
 def _match(
