@@ -358,8 +358,8 @@ def _room_returns(pose: np.ndarray) -> np.ndarray:
 def test_the_scan_before_overrules_a_match_that_turned_where_it_does_not_fit():
     """A match 3° off the true step (as a scan that sees little of its submap can fit its
     walls turned) that the previous scan's ICP moves back, nearer the prediction: the ICP's
-    step is kept (``icp``). A right match, a referee that is off, or a prediction on the
-    match's side keep the match as it was."""
+    step is kept (``icp``). A right match, a referee that is off, a scan its submap saw
+    enough of, or a prediction on the match's side keep the match as it was."""
     from evoslam.online.frontend import FrontMatch, referee
     from evoslam.online.quality import odometry_cov
     from evoslam.online.smooth import by_bearing
@@ -370,10 +370,13 @@ def test_the_scan_before_overrules_a_match_that_turned_where_it_does_not_fit():
     pts = _room_returns(pose)
     step = geometry.relative(prev_pose, pose)
     scan_cov = np.diag([0.01, 0.01, 0.005]) ** 2
-    on = OnlineConfig.model_validate({"front": {"referee": True}})
+    on = OnlineConfig.model_validate({"front": {"referee": 0.9}})
 
-    def judged(local: np.ndarray, pred: np.ndarray, oc: OnlineConfig = on) -> FrontMatch:
-        fm = FrontMatch(local, odometry_cov(step, oc.motion.odom_noise), "ok", 7, scan_cov)
+    def judged(
+        local: np.ndarray, pred: np.ndarray, oc: OnlineConfig = on, seen: float = 0.6
+    ) -> FrontMatch:
+        odo = odometry_cov(step, oc.motion.odom_noise)
+        fm = FrontMatch(local, odo, "ok", 7, scan_cov, seen)
         return referee(fm, pts, prev, prev_pose, pred, step, lp, oc)
 
     wrong = pose + np.array([0.05, -0.04, np.radians(3.0)])
@@ -387,6 +390,8 @@ def test_the_scan_before_overrules_a_match_that_turned_where_it_does_not_fit():
     assert right.verdict == "ok" and right.local is pose
     off = judged(wrong, near, OnlineConfig())  # referee off (the default)
     assert off.verdict == "ok" and off.local is wrong
+    enough = judged(wrong, near, seen=0.95)  # the submap saw the scan: its match stands
+    assert enough.verdict == "ok" and enough.local is wrong
     beyond = wrong + np.array([0.0, 0.0, np.radians(1.0)])  # odometry on the match's side
     kept = judged(wrong, beyond)
     assert kept.verdict == "ok" and kept.local is wrong

@@ -126,11 +126,12 @@ class FrontConfig(_Model):
     prediction enters the graph with the difference added to its covariance, in the share
     of the scan its submap did not see (0: never; only with ``check`` and the match's
     ``covariance``; at ``gate`` or above: never, such a match is judged instead)."""
-    referee: bool = False
-    """A match that agreed with odometry is checked against the step measured from the
-    previous processed scan alone (point-to-line ICP); when the two lie farther apart than
-    ``doubt``, the one nearer the prediction is kept (only with ``check`` and a ``doubt``
-    above 0)."""
+    referee: float = Field(default=0.0, ge=0, le=1)
+    """A match that agreed with odometry, on a scan less than this share of which fell where
+    its submap saw anything (0: none), is checked against the step measured
+    from the previous processed scan alone (point-to-line ICP); when the two lie farther
+    apart than ``doubt``, the one nearer the prediction is kept (only with ``check`` and a
+    ``doubt`` above 0)."""
     retry_window: float = Field(default=3.0, gt=1)
     """That search's window, in multiples of window."""
     min_margin: float = Field(default=0.05, ge=0)

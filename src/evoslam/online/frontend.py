@@ -65,6 +65,7 @@ class FrontMatch:
     verdict: str
     evaluations: int
     scan_cov: Array | None = None  # the scan's own covariance (before fusion), if it agreed
+    seen: float = 1.0  # the share of the scan in its submap's known area, if it agreed
 
 
 def front_search(
@@ -117,7 +118,7 @@ def match_scan(
         cov = fuse(q.cov, odo)
         if oc.front.check and 0 < oc.front.doubt < d2:  # either may be right: the graph decides
             cov = cov + (1.0 - seen) * _spread(local - pred)
-        return FrontMatch(local, cov, verdict, evals, q.cov)
+        return FrontMatch(local, cov, verdict, evals, q.cov, seen)
     # odometry and the scan disagree: which one is wrong?
     wide = front_search(method, step, oc, oc.front.retry_window, prior=False)
     local2, used2, found2, _ = _match(sm, pts, pred, wide, oc, rng)
@@ -147,15 +148,16 @@ def referee(
 ) -> FrontMatch:
     """``fm`` checked against the step measured from the previous processed scan alone
     (point-to-line ICP of ``pts``, robot frame, against ``prev``, that scan's
-    :func:`~evoslam.online.smooth.by_bearing` returns, started from the match's own step):
+    :func:`~evoslam.online.smooth.by_bearing` returns, started from the match's own step),
+    when less than ``front.referee`` of the scan fell where its submap saw anything:
     when ICP moves it farther than ``front.doubt`` (under both covariances) and to a pose
     nearer the prediction ``pred`` (odometry's error model decides; all in the submap frame,
     the previous scan at ``prev_local``), the ICP's pose is kept (``icp``, its covariance
     fused with odometry's). A scan that sees little of its submap (a room entered through
     a door the submap saw only through its frame) can fit the submap's walls at a wrong
     turn that the scan just before it, seeing the same room, does not allow."""
-    if fm.scan_cov is None or not oc.front.referee or oc.front.doubt <= 0:
-        return fm  # only a match that agreed with odometry: the others were judged already
+    if fm.scan_cov is None or fm.seen >= oc.front.referee or oc.front.doubt <= 0:
+        return fm  # a match that agreed with odometry, on a scan its submap saw little of
     odo, s_xy, s_th = _odometry(step, oc)
     reach = (oc.front.window * s_xy, oc.front.window * s_th)  # as far as the search looks
     # κ as the front-end's own covariances; from the match's own step: ICP from the
@@ -180,7 +182,7 @@ def referee(
         return fm
     if mahalanobis2(local - pred, odo) >= mahalanobis2(fm.local - pred, odo):
         return fm
-    return FrontMatch(local, fuse(cov, odo), "icp", fm.evaluations, cov)
+    return FrontMatch(local, fuse(cov, odo), "icp", fm.evaluations, cov, fm.seen)
 
 
 def _match(
