@@ -53,6 +53,7 @@ NEW_SINCE_SECTIONS = {
             "offset_theta",
             "window_xy",
             "window_theta",
+            "repair",
         )
     ),
 }

@@ -347,6 +347,11 @@ class HealthConfig(_Model):
     """The re-localisation's window [m] ..."""
     window_theta: float = Field(default=0.6, gt=0, le=3.1416)
     """... and [rad]."""
+    repair: bool = True
+    """The last misplaced stretch, when no region after it is verified in place, is moved
+    to the log's end as one rigid piece where its correction says, and kept if the map
+    checked again has fewer misplaced regions and no more contradicting pairs (misplaced
+    regions before it are only reported)."""
 
 
 class OnlineConfig(_Model):

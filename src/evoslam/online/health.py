@@ -32,6 +32,13 @@ the other better somewhere else. So, at the run's final poses:
    on its pairs one way. Else ``sound``, with the
    figures either way. A region that overlaps nothing cannot be checked: how much of the
    run could be is reported (``checked_regions``).
+4. The last misplaced stretch is moved where its correction says (:func:`mend`,
+   ``health.repair``), from the first of its regions to the log's last scan as one rigid
+   piece (the step into it is where the run broke), and the map is checked again: the move
+   is kept only when fewer regions are misplaced and no more pairs contradict each other
+   (a later stretch that a closure had put right would now be out of place). Misplaced
+   regions before it are only reported: moving one alone would tear the trajectory at both
+   of its ends.
 """
 
 from __future__ import annotations
@@ -71,6 +78,11 @@ class Health:
     contradicted: int  # of those, pairs that contradict (both ways, or one way)
     judged: str  # "both ways", or "one way" (too few pairs overlap both ways)
     misplaced: list[dict[str, Any]] = field(default_factory=list)
+    # per misplaced region: its first, middle and last processed scan, and its middle
+    # scan's correction in its own frame (what :func:`repair` applies; not reported)
+    corrections: list[tuple[int, int, int, Array]] = field(default_factory=list)
+    # regions whose returns fell where other regions looked and contradicted none of them
+    verified: frozenset[int] = frozenset()
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -158,8 +170,10 @@ def assess(
     tried = [(a, b) for a, cs in worst.items() for _, b in sorted(cs, reverse=True)[:RELOCALISE]]
     moved = _relocalise(tried, regs, poses, ends, hits, points, oc, method, rng)
     misplaced = _agreeing(moved, hc)
+    corrections = []
     for r in misplaced:
         reg = regs[r.pop("region")]
+        corrections.append((int(reg[0]), int(reg[len(reg) // 2]), int(reg[-1]), r.pop("offset")))
         r["scans"] = [int(scans[reg[0]]), int(scans[reg[-1]])]
     reasons = []
     share = len(flagged) / len(both) if both else 0.0
@@ -186,7 +200,93 @@ def assess(
         len(flagged),
         judged,
         misplaced,
+        corrections,
+        frozenset({a for a, _, _ in pairs} - {a for a, _, c in pairs if c > hc.contradiction}),
     )
+
+
+def repair(
+    poses: Array, index: NDArray[np.intp], health: Health, oc: OnlineConfig
+) -> tuple[Array, int, Array] | None:
+    """The run's poses (every scan's, ``index``: the processed scans' numbers, as
+    :func:`assess` was given them) with the stretch from the last misplaced region to the
+    log's end moved where that region's correction says (module docstring, step 4), as one
+    rigid piece that also takes the misplaced regions right before it whose corrections
+    agree with its own (within ``health.offset_xy`` / ``offset_theta``). Returns the poses,
+    the first scan moved and the move (a pose: the correction as a transform of the map's
+    frame), or None when nothing is misplaced or a region after the last misplaced one is
+    verified where it is (a closure put the run right again). The move starts at the
+    stretch's first processed scan; scans the motion filter skipped before it stay."""
+    if not health.corrections:
+        return None
+    hc = oc.health
+    proc = poses[index]
+    by_last = {last: (first, mid, off) for first, mid, last, off in health.corrections}
+    end = max(by_last)
+    if any(r > end // hc.region for r in health.verified):
+        return None
+    move: Array | None = None
+    start = -1
+    while end in by_last:
+        first, mid, off = by_last[end]
+        # the correction as a move of the map's frame: the middle scan to where it fits
+        t = geometry.compose(geometry.compose(proc[mid], off), geometry.inverse(proc[mid]))
+        if move is not None:
+            # where the stretch's move puts this region against where its own correction
+            # does (at the region: as world moves they differ by the lever to the origin)
+            d = geometry.relative(
+                geometry.compose(move, proc[mid]), geometry.compose(proc[mid], off)
+            )
+            if np.hypot(d[0], d[1]) >= hc.offset_xy or abs(d[2]) >= hc.offset_theta:
+                break  # a region misplaced another way: the stretch begins after it
+        else:
+            move = t  # the last region's correction moves the whole stretch
+        start, end = first, first - 1
+    assert move is not None
+    first_scan = int(index[start])
+    out = poses.copy()
+    out[first_scan:] = geometry.compose(move, poses[first_scan:])
+    return out, first_scan, move
+
+
+def mend(
+    poses: Array,
+    index: NDArray[np.intp],
+    ends: list[Array],
+    hits: list[NDArray[np.bool_]],
+    points: list[Array],
+    oc: OnlineConfig,
+    method: str,
+    rng: np.random.Generator,
+    health: Health,
+) -> tuple[Array, Health, dict[str, Any] | None]:
+    """:func:`repair` tried on a run judged ``health`` and kept only when the map checked
+    again (:func:`assess`, the same inputs) has fewer misplaced regions, as many regions
+    checked at least, judged the same way, and no larger share of contradicting pairs (a
+    move that took the stretch out of the check's sight would otherwise pass). Returns the
+    poses and the health to report, and what was tried (None: nothing to try)."""
+    got = repair(poses, index, health, oc)
+    if got is None:
+        return poses, health, None
+    moved, first, _ = got
+    again = assess(moved[index], ends, hits, points, index, oc, method, rng)
+    kept = (
+        len(again.misplaced) < len(health.misplaced)
+        and again.checked_regions >= health.checked_regions
+        and again.judged == health.judged
+        and again.contradicted * max(health.pairs, 1) <= health.contradicted * max(again.pairs, 1)
+    )
+    tried = {
+        "scans": [first, len(poses) - 1],
+        "offset_m": round(float(np.hypot(*(moved[first, :2] - poses[first, :2]))), 3),
+        "offset_deg": round(
+            float(np.degrees(abs(geometry.wrap(moved[first, 2] - poses[first, 2])))), 2
+        ),
+        "kept": kept,
+        "verdict_before": health.verdict,
+        "reasons_before": list(health.reasons),
+    }
+    return (moved, again, tried) if kept else (poses, health, tried)
 
 
 def contradicted(
@@ -293,6 +393,7 @@ def _agreeing(moved: dict[int, list[Array]], hc: Any) -> list[dict[str, Any]]:
                     out.append(
                         {
                             "region": a,
+                            "offset": o,
                             "offset_m": round(float(np.hypot(o[0], o[1])), 3),
                             "offset_deg": round(float(np.degrees(abs(o[2]))), 2),
                         }

@@ -42,7 +42,7 @@ from evoslam.online.back import LOOP_STATS, Here, Step, resolve_scan_edges
 from evoslam.online.calibrate import OdometryCalibration
 from evoslam.online.forked import Forked, open_back
 from evoslam.online.frontend import VERDICTS, judge, match_scan, referee
-from evoslam.online.health import assess
+from evoslam.online.health import assess, mend
 from evoslam.online.kernels import score_poses
 from evoslam.online.motion import check_input, interpolate_poses, scan_points, single, thin
 from evoslam.online.quality import keep_constrained, odometry_cov, to_local
@@ -675,22 +675,34 @@ class OnlineMapper:
             )
             pts = []
         health = None
+        repaired: list[str] = []
         if oc.health.enabled and method != "odometry":
             give_back()
             th = time.perf_counter()
-            got = assess(
-                poses[index],
-                ends_hist,
-                hit_hist,
-                [scan_points(log, int(i), oc) for i in index],
-                index,
-                oc,
-                method,
-                np.random.default_rng(
-                    np.random.SeedSequence(cfg.seed).spawn(HEALTH_STREAM + 1)[-1]
-                ),
+            points = [scan_points(log, int(i), oc) for i in index]
+            rng = np.random.default_rng(
+                np.random.SeedSequence(cfg.seed).spawn(HEALTH_STREAM + 1)[-1]
             )
-            health = {**got.to_dict(), "seconds": round(time.perf_counter() - th, 3)}
+            got = assess(poses[index], ends_hist, hit_hist, points, index, oc, method, rng)
+            tried = None
+            if oc.health.repair:
+                # the repaired map judged again with the same stream's next draws
+                poses, got, tried = mend(
+                    poses, index, ends_hist, hit_hist, points, oc, method, rng, got
+                )
+            if tried is not None and tried["kept"]:
+                lo, hi = tried["scans"]
+                repaired.append(
+                    f"scans {lo}-{hi} moved as one piece {tried['offset_m']:.2f} m / "
+                    f"{tried['offset_deg']:.1f} deg, where the rest of the map has them "
+                    f"({'; '.join(tried['reasons_before'])})"
+                )
+            points = []
+            health = {
+                **got.to_dict(),
+                "repaired": [] if tried is None else [tried],
+                "seconds": round(time.perf_counter() - th, 3),
+            }
         return poses, OnlineRun(
             len(index),
             len(self.submaps),
@@ -706,6 +718,7 @@ class OnlineMapper:
             input=chk.counts,
             warnings=chk.warnings()
             + _recoveries(out.recoveries)
+            + repaired
             + (
                 [f"the map is likely broken: {'; '.join(health['reasons'])}"]
                 if health is not None and health["verdict"] == "broken"
