@@ -79,6 +79,22 @@ def _moved(poses: np.ndarray, cut: int, move: tuple[float, float, float]) -> np.
     return out
 
 
+def test_a_misplaced_region_with_people_in_it_is_still_found():
+    # the second time round shifted a metre, and people in its corridors: an eighth more
+    # returns, 1-2 m ahead of the robot, which fall in free space wherever the region is
+    # placed (more than a loop closure's free-space test allows, less than a contradiction)
+    poses = _moved(_loops()[0], 420, (1.0, 0.0, 0.0))
+    _, ends, hits, pts, index = _loops()
+    rng = np.random.default_rng(5)
+    crowd = list(pts)
+    for j in range(420, len(pts)):
+        k = len(pts[j]) // 8
+        crowd[j] = np.vstack([pts[j], np.c_[rng.uniform(1.0, 2.0, k), rng.uniform(-0.3, 0.3, k)]])
+    h = assess(poses, ends, hits, crowd, index, OnlineConfig(), "hom", np.random.default_rng(1))
+    assert h.verdict == "broken" and h.misplaced, h
+    assert any(abs(r["offset_m"] - 1.0) < 0.15 for r in h.misplaced), h.misplaced
+
+
 def _mend(poses: np.ndarray):
     """The verdict on ``poses`` (every scan's), then :func:`mend` on it."""
     _, ends, hits, pts, index = _loops()

@@ -18,8 +18,9 @@ the other better somewhere else. So, at the run's final poses:
    loop search (Gauss–Newton, then the wide evolutionary search at half its population
    and generations). The region is *misplaced* there when it fits poorly where it is
    (mean likelihood below ``health.poor_fit``) and clearly better at a place of its own
-   (``health.better_fit`` more, at least loop.min_score, free-space test passed) at least
-   ``health.offset_xy`` or ``health.offset_theta`` away.
+   (``health.better_fit`` more, at least loop.min_score, and no more of its returns in the
+   other region's free space than ``health.contradiction``) at least ``health.offset_xy``
+   or ``health.offset_theta`` away.
 3. The verdict is ``broken`` when regions are misplaced by two other regions that agree on
    the correction (a repeated door along a corridor makes one pair look misplaced, not
    two that agree), or when many pairs that overlap each other contradict each other
@@ -371,8 +372,13 @@ def _relocalise(
         window = np.array([hc.window_xy, hc.window_xy, hc.window_theta])
         cl = search_loop(sm, query, guess, method, search, rng, True, window)
         off = geometry.relative(guess, cl.local)
+        # the closure's score, but not its free-space test: that bounds one scan's returns
+        # in free space at 5 %, a region's many returns seen through doors and past people
+        # come near it where it fits; a region that contradicts no more than a sound pair
+        # does (health.contradiction) is where it belongs
         if (
-            cl.accepted
+            cl.score >= oc.loop.min_score
+            and cl.free <= hc.contradiction
             and cl.score >= here + hc.better_fit
             and (np.hypot(off[0], off[1]) >= hc.offset_xy or abs(off[2]) >= hc.offset_theta)
         ):
