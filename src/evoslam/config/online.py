@@ -350,8 +350,8 @@ class HealthConfig(_Model):
     repair: bool = True
     """The last misplaced stretch, when no region after it is verified in place, is moved
     to the log's end as one rigid piece where its correction says, and kept if the map
-    checked again has fewer misplaced regions and no more contradicting pairs (misplaced
-    regions before it are only reported)."""
+    checked again has fewer misplaced regions, as many checked, and no larger share of
+    contradicting pairs (misplaced regions before it are only reported)."""
 
 
 class OnlineConfig(_Model):

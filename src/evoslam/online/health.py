@@ -35,9 +35,10 @@ the other better somewhere else. So, at the run's final poses:
    run could be is reported (``checked_regions``).
 4. The last misplaced stretch is moved where its correction says (:func:`mend`,
    ``health.repair``), from the first of its regions to the log's last scan as one rigid
-   piece (the step into it is where the run broke), and the map is checked again: the move
-   is kept only when fewer regions are misplaced and no more pairs contradict each other
-   (a later stretch that a closure had put right would now be out of place). Misplaced
+   piece (the step into it is where the run broke), unless a region after it is verified
+   in place (a closure put the run right there), and the map is checked again: the move is
+   kept only when fewer regions are misplaced, as many are checked, judged the same way,
+   with no larger share of contradicting pairs. Misplaced
    regions before it are only reported: moving one alone would tear the trajectory at both
    of its ends.
 """
