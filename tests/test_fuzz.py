@@ -50,7 +50,11 @@ def test_the_campaign_sees_a_crash(tmp_path, monkeypatch):
         raise ZeroDivisionError("a bug")
 
     monkeypatch.setattr(tr, "read_tum", broken)
+    import tempfile
+
     import evoslam.cli as cli
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # its traceback file goes here
 
     case = fz.Case(
         0, "tum", ["eval", str(tmp_path / "x.tum"), "--truth", str(tmp_path / "x.tum")], wrong=False
@@ -58,3 +62,4 @@ def test_the_campaign_sees_a_crash(tmp_path, monkeypatch):
     (tmp_path / "x.tum").write_text("1 0 0 0 0 0 0 1\n")
     out = fz.run_case(case, cli.main)
     assert out.status == "crash" and "ZeroDivisionError" in out.detail
+    assert len(list(tmp_path.glob("evoslam-crash-*.txt"))) == 1
