@@ -12,7 +12,9 @@ on the same field with the same unit of cost):
   heading; recovered likewise within ``WITHIN`` seconds of the jump.
 
 Scans whose reference pose its own scan contradicts (below half the log's median agreement
-with the map) are not judged, for either method (:func:`trusted`). It prints, and with
+with the map), and the scans of a stall (the same odometry reading repeated, then a step
+that catches up the motion: the reference there is held from before it), are not judged,
+for either method (:func:`trusted`). It prints, and with
 ``--write`` writes to docs/results/localize/: the success rate, the
 time (log seconds and scans) and evaluations to converge (median over the successes), the
 tracking error after convergence, and the speed against the log's own pace; and figures.
@@ -43,6 +45,7 @@ WITHIN = 30.0  # s of log time to converge
 SETTLE = 10.0  # s tracked before a kidnapping
 POS, HEAD = 0.3, math.radians(5.0)  # success: within these of the reference
 TRUST = 0.5  # a reference pose whose scan fits the map half as well as the log's median: unjudged
+STALL_M, STALL_TURN = 0.05, math.radians(2.0)  # a stall's catch-up: its scans unjudged
 
 
 def log_path(name: str) -> Path:
@@ -84,7 +87,12 @@ def trusted(log, image, ref: np.ndarray) -> np.ndarray:
     (the tracker's measure) at least ``TRUST`` × the log's median. The reference is the
     mapping run's pose at every scan, and at a scan that run did not process itself (a pose
     carried by odometry from its neighbours, re-matched only where its final pass's check
-    let it) it can be wrong; a trial is judged at the others. Independent of the method."""
+    let it) it can be wrong; a trial is judged at the others. Nor are the scans of a stall
+    (:func:`stalls`): the mapping run does not process a scan without motion, so its pose
+    there is the last one held, wherever the robot went while the odometry stalled (MIT
+    CSAIL turns 85° through such a stall, at scans 1580–1583, where the held reference fits
+    its scans 0.31–0.55 and poses turning through it 0.93–0.97). Independent of the
+    method."""
     from evoslam.localize import Localizer, localize_settings
     from evoslam.online.mapper import Laser
     from evoslam.online.motion import thin
@@ -95,7 +103,32 @@ def trusted(log, image, ref: np.ndarray) -> np.ndarray:
         pts = loc.points(log.ranges[i], log.scan_angles(i))
         if len(pts) >= 4:
             score[i] = loc.field.climb(ref[i], thin(pts, 360), 0)[1]
-    return score >= TRUST * np.median(score)
+    return (score >= TRUST * np.median(score)) & ~stalls(log.odom)
+
+
+def stalls(odom: np.ndarray) -> np.ndarray:
+    """The scans of each run of exactly repeated odometry readings that ends in a step of
+    more than ``STALL_M`` or ``STALL_TURN`` (the motion of the run caught up; a robot that
+    stood still moves less when it starts again)."""
+    from evoslam.geometry import relative
+
+    n = len(odom)
+    same = np.zeros(n, dtype=bool)
+    same[1:] = (odom[1:] == odom[:-1]).all(axis=1)
+    out = np.zeros(n, dtype=bool)
+    i = 1
+    while i < n:
+        if not same[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and same[j + 1]:
+            j += 1
+        if j + 1 < n:  # the run i..j repeats reading i - 1; reading j + 1 ends it
+            step = relative(odom[i - 1], odom[j + 1])
+            out[i : j + 1] = math.hypot(step[0], step[1]) > STALL_M or abs(step[2]) > STALL_TURN
+        i = j + 1
+    return out
 
 
 def errors(est: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

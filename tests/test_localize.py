@@ -168,6 +168,41 @@ def test_a_kidnapping_is_detected_and_recovered_from(method):
         assert any(e in ("lost", "relocalised") for _, e in loc.trace.events)
 
 
+def test_odometry_that_stalls_in_a_turn_is_tracked_through_and_caught_up_once():
+    """Odometry stuck at one reading for 4 scans while the robot turns 46°, then caught up
+    in one step (as MIT CSAIL's at scan 1580, with 85°): the stalled scans are matched from
+    the estimate's own last motion, and the catch-up is applied from the pose before the
+    stall. Matched as a robot standing still instead (``stall`` 0), the scans follow part
+    of the turn from a prediction that did not move, and the catch-up turns the pose past
+    it."""
+    log, truth, image = building()
+    s, j, end = 440, 462, 520
+    odom = log.odom.copy()
+    odom[j : j + 4] = odom[j - 1]
+    during, after = {}, {}
+    for stall in (10, 0):
+        cfg = localize_settings({"seed": 3, "track": {"stall": stall}})
+        loc, _ = localize_log(log, image, cfg, truth[s], range(s, end), odom)
+        d, h = errors(loc.trajectory[j - s :], truth[j:end])
+        during[stall] = (d[:4].max(), np.degrees(h[:4].max()))
+        after[stall] = (d[4:].max(), np.degrees(h[4:].max()))
+        assert loc.stalled_odometry == (4 if stall else 0)
+        assert loc.metrics()["stalled_odometry"] == loc.stalled_odometry
+    assert during[10][0] < 0.1 and during[10][1] < 1.0  # the turn followed while stalled
+    assert after[10][0] < 0.1 and after[10][1] < 0.5
+    assert after[0][1] > 2.0  # the turn counted twice, in part
+    # at most ``track.stall`` scans in a row: odometry stuck for 15, the first 10 (the rest
+    # matched as a robot standing still), and the catch-up still applied from before it
+    stuck = log.odom.copy()
+    stuck[j : j + 15] = stuck[j - 1]
+    loc, _ = localize_log(
+        log, image, localize_settings({"seed": 3}), truth[s], range(s, end), stuck
+    )
+    assert loc.stalled_odometry == 10
+    d, h = errors(loc.trajectory[j - s + 15 :], truth[j + 15 : end])
+    assert d.max() < 0.1 and np.degrees(h.max()) < 0.5  # caught up once, from before it
+
+
 def test_a_kidnapping_into_disagreement_is_lost_then_found():
     """Turned on the spot as odometry sees it, with the verification off: the tracker's
     matches disagree with the map, the pose is declared lost, and the global search finds

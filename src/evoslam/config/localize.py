@@ -151,6 +151,11 @@ class TrackConfig(_Model):
     typical: int = Field(default=50, ge=1, le=100_000)
     lost_after: int = Field(default=5, ge=1, le=10_000)
     """... and this many in a row mean the pose is lost: the global search starts again."""
+    stall: int = Field(default=10, ge=0, le=100_000)
+    """hom: a scan whose odometry repeats the last reading exactly (odometry that stalled
+    while the robot moved, to catch up later in one step; or a robot standing still) is
+    matched from the tracked pose's own last motion, and the step that catches up is applied
+    from the pose before the stall; for at most this many scans in a row (0: never)."""
     verify_every: int = Field(default=2, ge=1, le=10_000)
     """hom: while tracking, one generation of the global search every this many scans; a
     hypothesis elsewhere ahead of the tracked pose by ``hom.margin`` for ``hom.confirm``

@@ -9,6 +9,12 @@ from the odometry's prediction by the online pipeline's pose search and Gauss–
 in a row) means the robot is lost — a kidnapping, or a wrong convergence — and the global
 search starts again over the whole map, the last pose one of its hypotheses; a hypothesis
 elsewhere that the population finds clearly better takes over ("relocalised").
+
+Odometry can stall: the same reading for a few scans while the robot moves, then the whole
+motion in one step. A scan whose odometry repeats the last reading exactly (at most
+``track.stall`` in a row) is matched from the estimate's own last motion instead, and
+counts neither for nor against the pose; the step that catches up is applied from the
+pose before the stall, so that the motion the matches followed is not counted twice.
 """
 
 from __future__ import annotations
@@ -130,8 +136,12 @@ class Localizer:
         self._window: deque[tuple[Array, Array]] = deque(maxlen=cfg.hom.window)
         self._bad = 0
         self._challenge = 0
+        self._held = 0  # scans in a row whose odometry repeated the last reading
+        self._anchor: Array | None = None  # the tracked pose when the odometry stalled
+        self._motion = np.zeros(3)  # the tracked pose's last step
         self._good: deque[float] = deque(maxlen=cfg.track.typical)
         self.bad_odometry = 0
+        self.stalled_odometry = 0  # scans matched as odometry stalled (see _stalled)
         self._found = False  # converged (or given a pose) and not lost since
         self.losses = 0
         self.recoveries = 0
@@ -146,6 +156,7 @@ class Localizer:
             self._good.clear()
             self.search.reset(self.pose)
             self._window.clear()
+            self._anchor, self._motion = None, np.zeros(3)
             return
         p = np.array(pose, dtype=np.float64)
         if p.shape != (3,) or not np.isfinite(p).all():
@@ -167,6 +178,7 @@ class Localizer:
             )
         p[2] = float(geometry.wrap(p[2]))
         self.pose, self._bad, self._challenge = p, 0, 0
+        self._anchor, self._motion = None, np.zeros(3)
         self._good.clear()
         self.state = TRACKING
         self._found = True  # a pose given counts as found: a convergence after a loss recovers
@@ -197,19 +209,40 @@ class Localizer:
         if not moved:  # as evoslam run: this scan's odometry says nothing (no motion)
             self.bad_odometry += 1
         step = np.zeros(3) if self._odom is None or not moved else geometry.relative(self._odom, o)
+        c = self.config
+        # odometry that repeats the last reading exactly: a robot standing still, or
+        # odometry that stalled while the robot moved, to catch up later in one step (a
+        # reading that says nothing, inside a stall, is part of it)
+        if moved:
+            repeated = self._odom is not None and np.array_equal(o, self._odom)
+        else:
+            repeated = self._anchor is not None
+        tracking = self.state == TRACKING and c.method == "hom"
+        stalled = repeated and tracking and self._held < c.track.stall
+        self._held = self._held + 1 if repeated else 0
+        before, events = self.pose, len(self.trace.events)
         if moved:
             self._odom = o
         pts = self.points(r, a)
         self._last_pts = pts
-        c = self.config
         if math.hypot(step[0], step[1]) > c.jump or abs(step[2]) > 1.0:
             self._window.clear()  # odometry that jumped cannot place the last scans
-        if self._odom is not None:  # (a scan before any odometry joins no window)
+        if self._odom is not None and not stalled:  # (a scan before any odometry: none)
             self._window.append((self._odom, pts))
         score, evals = math.nan, 0
-        if self.state == TRACKING and c.method == "hom":
+        if stalled:
             assert self.pose is not None
-            pred = geometry.compose(self.pose, step)
+            self.search.predict(step)
+            score, evals = self._stalled(pts)
+            self.stalled_odometry += 1
+        elif tracking:
+            assert self.pose is not None
+            # the step odometry reports after a stall covers the stall's scans too (a stall
+            # longer than ``track.stall`` included: its scans past that are matched as still)
+            base = self.pose
+            if self._anchor is not None and moved and not repeated:
+                base, self._anchor = self._anchor, None
+            pred = geometry.compose(base, step)
             if len(pts) >= MIN_POINTS:
                 self.pose, score, evals = self._match(pts, pred, self._tracking(step))
                 self._bad = self._bad + 1 if self._disagrees(score) else 0
@@ -237,6 +270,11 @@ class Localizer:
                 self._converge(got.converged, n)
             elif self.pose is not None:
                 self.pose = geometry.compose(self.pose, step)
+        if tracking and self.state == TRACKING and len(self.trace.events) == events:
+            assert before is not None and self.pose is not None
+            self._motion = geometry.relative(before, self.pose)  # (a scan tracked throughout)
+        else:  # a convergence, a loss, a relocalisation's leap, MCL: no motion known
+            self._motion = np.zeros(3)
         pose = self.pose if self.pose is not None else np.full(3, np.nan)
         tr = self.trace
         tr.times.append(t)
@@ -245,6 +283,22 @@ class Localizer:
         tr.scores.append(score)
         tr.evaluations.append(evals)
         return pose.copy()
+
+    def _stalled(self, pts: Array) -> tuple[float, int]:
+        """A scan whose odometry stalled: matched from the tracked pose moved on by its last
+        step (the odometry says nothing of this scan's motion), kept if the match agrees with
+        the map, the prediction otherwise; the pose before the stall is kept for the step
+        that catches up. Returns the match's score and the evaluations it took."""
+        assert self.pose is not None
+        if self._anchor is None:
+            self._anchor = self.pose.copy()
+        pred = geometry.compose(self.pose, self._motion)
+        if len(pts) < MIN_POINTS:
+            self.pose = pred
+            return math.nan, 0
+        pose, score, evals = self._match(pts, pred, self._tracking(self._motion))
+        self.pose = pred if self._disagrees(score) else pose
+        return score, evals
 
     def _disagrees(self, score: float) -> bool:
         """Is a tracked match's ``score`` one that disagrees with the map: below the floor, or
@@ -299,6 +353,7 @@ class Localizer:
             self.recoveries += 1
             self.trace.events.append((n, "relocalised"))
             self.pose, _, extra = self._match(pts, s.leaders[best].copy(), self._track)
+            self._anchor = None  # a stall's pose before it was the track given up
             return got.evaluations + 1 + extra
         return got.evaluations + 1
 
@@ -353,6 +408,7 @@ class Localizer:
             "losses": self.losses,
             "recoveries": self.recoveries,
             "bad_odometry": self.bad_odometry,
+            "stalled_odometry": self.stalled_odometry,
             "evaluations": int(ev.sum()),
             "evaluations_to_convergence": None if first is None else int(ev[: first + 1].sum()),
             "score_mean": None if not np.isfinite(sc).any() else round(float(np.nanmean(sc)), 4),
