@@ -14,7 +14,8 @@ on the same field with the same unit of cost):
 Scans whose reference pose its own scan contradicts (below half the log's median agreement
 with the map), and the scans of a stall (the same odometry reading repeated, then a step
 that catches up the motion: the reference there is held from before it), are not judged,
-for either method (:func:`trusted`). It prints, and with
+for either method; where a scan refutes its reference (a pose beyond the success bounds
+fits it clearly better) either pose counts (:func:`trusted`). It prints, and with
 ``--write`` writes to docs/results/localize/: the success rate, the
 time (log seconds and scans) and evaluations to converge (median over the successes), the
 tracking error after convergence, and the speed against the log's own pace; and figures.
@@ -46,6 +47,9 @@ SETTLE = 10.0  # s tracked before a kidnapping
 POS, HEAD = 0.3, math.radians(5.0)  # success: within these of the reference
 TRUST = 0.5  # a reference pose whose scan fits the map half as well as the log's median: unjudged
 STALL_M, STALL_TURN = 0.05, math.radians(2.0)  # a stall's catch-up: its scans unjudged
+# a reference pose its own scan refutes: a pose found from it (Gauss–Newton from headings
+# every REFIT_STEP within ±REFIT_TURN) beyond the success bounds fits it REFIT_GAIN better
+REFIT_TURN, REFIT_STEP, REFIT_GAIN = math.radians(20.0), math.radians(2.0), 0.1
 
 
 def log_path(name: str) -> Path:
@@ -79,10 +83,10 @@ def _inputs(name: str, folder: str):
     tr = read_tum(path)
     ref = aligned(tr.times, tr.poses, log.times, path)  # by time: a row per scan
     image = read_map(Path(folder) / "map.yaml")
-    return log, image, ref, trusted(log, image, ref)
+    return log, image, ref, *trusted(log, image, ref)
 
 
-def trusted(log, image, ref: np.ndarray) -> np.ndarray:
+def trusted(log, image, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The scans whose reference pose the map agrees with: its scan's mean likelihood there
     (the tracker's measure) at least ``TRUST`` × the log's median. The reference is the
     mapping run's pose at every scan, and at a scan that run did not process itself (a pose
@@ -91,19 +95,37 @@ def trusted(log, image, ref: np.ndarray) -> np.ndarray:
     (:func:`stalls`): the mapping run does not process a scan without motion, so its pose
     there is the last one held, wherever the robot went while the odometry stalled (MIT
     CSAIL turns 85° through such a stall, at scans 1580–1583, where the held reference fits
-    its scans 0.31–0.55 and poses turning through it 0.93–0.97). Independent of the
-    method."""
+    its scans 0.31–0.55 and poses turning through it 0.93–0.97). Independent of the method.
+
+    Also, per scan, the pose its own scan puts in the reference's place where it refutes
+    it (NaN elsewhere): the best pose Gauss–Newton finds from the reference turned by up to
+    ``REFIT_TURN``, when that lies beyond the success bounds and fits the scan
+    ``REFIT_GAIN`` better (Intel: scans stamped within 1 ms of each other while the robot
+    turns, where the mapping run's pose fits its scan 0.60–0.84 and one 6–15° away
+    0.93–0.999; 53 of 13 631 scans). A pose near either is right there (:func:`trial`)."""
+    from evoslam.geometry import relative
     from evoslam.localize import Localizer, localize_settings
     from evoslam.online.mapper import Laser
     from evoslam.online.motion import thin
 
     loc = Localizer(image, localize_settings({}), Laser.of(log))
     score = np.zeros(len(log))
+    refit = np.full((len(log), 3), np.nan)
+    turns = np.arange(-REFIT_TURN, REFIT_TURN + 1e-9, REFIT_STEP)
     for i in range(len(log)):
         pts = loc.points(log.ranges[i], log.scan_angles(i))
-        if len(pts) >= 4:
-            score[i] = loc.field.climb(ref[i], thin(pts, 360), 0)[1]
-    return (score >= TRUST * np.median(score)) & ~stalls(log.odom)
+        if len(pts) < 4:
+            continue
+        p = thin(pts, 360)
+        score[i] = loc.field.climb(ref[i], p, 0)[1]
+        q, best = max(
+            (loc.field.climb(ref[i] + (0.0, 0.0, t), p, 10) for t in turns), key=lambda qs: qs[1]
+        )
+        d = relative(ref[i], q)
+        far = math.hypot(d[0], d[1]) > POS or abs(d[2]) > HEAD
+        if far and best >= score[i] + REFIT_GAIN:
+            refit[i] = q
+    return (score >= TRUST * np.median(score)) & ~stalls(log.odom), refit
 
 
 def stalls(odom: np.ndarray) -> np.ndarray:
@@ -146,7 +168,7 @@ def run_trial(task: tuple):
     from evoslam.localize.run import localize_log
 
     name, folder, method, kind, start, seed, jump, extra = task
-    log, image, ref, _ = _inputs(name, folder)
+    log, image, ref, _, _ = _inputs(name, folder)
     t = log.times
     cfg = localize_settings({**json.loads(extra), "method": method, "seed": seed})
     odom, initial, first = log.odom, None, start
@@ -164,12 +186,20 @@ def run_trial(task: tuple):
 def trial(task: tuple) -> dict[str, object]:
     """One global start or kidnapping, judged (see the module's docstring)."""
     name, folder, method, kind, start = task[:5]
-    log, _, ref, trust = _inputs(name, folder)
+    log, _, ref, trust, refit = _inputs(name, folder)
     t = log.times
     loc, seconds, first, end = run_trial(task)
     t_from = t[first]
     est = loc.trajectory
     d, h = errors(est, ref[start:end])
+    # where its own scan refutes the reference, the nearer of the two poses (trusted())
+    alt = refit[start:end]
+    has = np.isfinite(alt[:, 0])
+    if has.any():
+        d2, h2 = errors(est[has], alt[has])
+        nearer = np.maximum(d2 / POS, h2 / HEAD) < np.maximum(d[has] / POS, h[has] / HEAD)
+        idx = np.flatnonzero(has)[nearer]
+        d[idx], h[idx] = d2[nearer], h2[nearer]
     judged = trust[start:end]
     ok = ((d < POS) & (h < HEAD)) | ~judged
     k0 = first - start
@@ -204,7 +234,7 @@ def trial(task: tuple) -> dict[str, object]:
 def tasks(
     name: str, folder: Path, methods: list[str], starts: int, kidnaps: int, seed: int, extra: str
 ):
-    log, _, _, _ = _inputs(name, str(folder))
+    log, _, _, _, _ = _inputs(name, str(folder))
     t = log.times
     rng = np.random.default_rng(seed)
     last = int(np.searchsorted(t, t[-1] - TRIAL - SETTLE)) - 1
@@ -314,7 +344,7 @@ def examples(name: str, folder: Path, seed: int) -> None:
     (HOM), drawn as a benchmark of one of each would draw them."""
     from evoslam.plots import plot_localization
 
-    _, image, ref, _ = _inputs(name, str(folder))
+    _, image, ref, _, _ = _inputs(name, str(folder))
     for task in tasks(name, folder, ["hom"], 1, 1, seed, "{}"):
         _, _, _, kind, start, tseed, jump, _ = task
         loc, _, _, end = run_trial(task)

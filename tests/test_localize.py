@@ -4,6 +4,7 @@ same seed gives the same poses, and bad maps, poses and references get one clear
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -21,6 +22,7 @@ from evoslam.io.mapfile import FREE, OCCUPIED, UNKNOWN, MapImage, write_map
 from evoslam.io.trajectory import write_tum
 from evoslam.localize import Localizer, localize_settings
 from evoslam.localize.field import heading_candidates, map_field, scan_directions, wall_directions
+from evoslam.localize.localizer import challenge
 from evoslam.localize.run import localize_log
 from evoslam.localize.search import MCL, cleared
 from evoslam.online.mapper import Laser
@@ -201,6 +203,53 @@ def test_odometry_that_stalls_in_a_turn_is_tracked_through_and_caught_up_once():
     assert loc.stalled_odometry == 10
     d, h = errors(loc.trajectory[j - s + 15 :], truth[j + 15 : end])
     assert d.max() < 0.1 and np.degrees(h.max()) < 0.5  # caught up once, from before it
+
+
+def test_a_scan_out_of_step_with_its_odometry_does_not_carry_the_track_off():
+    """A scan taken two scans before its odometry reading says (stamped out of step, as
+    Intel's within 1 ms of each other while the robot turns) is matched where it was taken,
+    23° from the prediction; the next scan, matched from there, would start as far off and
+    fit poorly. It is matched from odometry's own pose too, and the better fit goes on."""
+    log, truth, image = building()
+    s, j, end = 440, 462, 500
+    turn = np.degrees(geometry.wrap(truth[j, 2] - truth[j - 2, 2]))
+    assert abs(turn) > 15  # a turn, so the scan's own pose is far from its odometry's
+    ranges = log.ranges.copy()
+    ranges[j] = log.ranges[j - 2]
+    out_of_step = dataclasses.replace(log, ranges=ranges)
+    loc, _ = localize_log(
+        out_of_step, image, localize_settings({"seed": 3}), truth[s], range(s, end)
+    )
+    d, h = errors(loc.trajectory[j - s :], truth[j:end])
+    assert np.degrees(h[0]) > 10  # the scan out of step: where it was taken
+    assert d[1:].max() < 0.1 and np.degrees(h[1:].max()) < 1.0  # the next ones: on track
+    assert not [e for _, e in loc.trace.events]  # no loss
+
+
+def test_a_challenger_counts_on_only_as_one_place_moved_with_the_pose():
+    """The verifications in a row that count towards a relocalisation: the same place
+    elsewhere, moved as the tracked pose moved, counts on; a place that jumps from alias
+    to alias, or one that stays where it was while the pose moves, starts the count again;
+    none ahead ends it."""
+    pose = np.array([0.0, 0.0, 0.0])
+    there = np.array([10.0, 5.0, 1.0])  # the challenger, 10 m away
+    n, rival = challenge(0, None, pose, there, True, 1.0)
+    assert n == 1
+    for _ in range(5):  # both move 1.5 m and turn 0.4 rad: one place, seen again
+        step = np.array([1.5, 0.2, 0.4])
+        pose, there = geometry.compose(pose, step), geometry.compose(there, step)
+        n, rival = challenge(n, rival, pose, there, True, 1.0)
+    assert n == 6
+    # the best place elsewhere now 2 m along from where that one went: another alias
+    alias = geometry.compose(there, [2.0, 0.0, 0.0])
+    n, rival = challenge(n, rival, pose, alias, True, 1.0)
+    assert n == 1
+    n, rival = challenge(n, rival, pose, alias, True, 1.0)  # seen again, pose still
+    assert n == 2
+    pose = geometry.compose(pose, [1.5, 0.0, 0.0])  # the pose moves, that place does not
+    n, rival = challenge(n, rival, pose, alias, True, 1.0)
+    assert n == 1
+    assert challenge(n, rival, pose, alias, False, 1.0) == (0, None)
 
 
 def test_a_kidnapping_into_disagreement_is_lost_then_found():

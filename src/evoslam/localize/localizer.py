@@ -34,7 +34,7 @@ from evoslam.config.localize import LocalizeConfig
 from evoslam.errors import ConfigError, InputError
 from evoslam.io.mapfile import MapImage, read_map
 from evoslam.localize.field import MapField, map_field
-from evoslam.localize.search import MCL, HOMSearch
+from evoslam.localize.search import MCL, HOMSearch, one_hypothesis
 from evoslam.online.mapper import Laser
 from evoslam.online.matcher import Search, match
 from evoslam.online.motion import single, thin
@@ -45,6 +45,30 @@ MIN_POINTS = 4  # returns a scan needs to be scored at all
 GLOBAL, TRACKING = "global", "tracking"
 
 Settings = LocalizeConfig | dict[str, Any] | str | Path | None
+
+
+def challenge(
+    count: int,
+    rival: tuple[Array, Array] | None,
+    pose: Array,
+    leader: Array,
+    ahead: bool,
+    apart: float,
+) -> tuple[int, tuple[Array, Array] | None]:
+    """A verification's challenge to the tracked ``pose``: the verifications in a row
+    (``count``) that a place elsewhere, ``leader``, fitted clearly better (``ahead``), and
+    ``rival``, that place and the tracked pose at the last one (None when none was ahead).
+    It counts on only as the same place, moved as the tracked pose moved since (one
+    hypothesis, as the global search's convergence judges it): along an aliased corridor
+    the best place elsewhere jumps from one alias to the next (ACES scans 3440–3470: four
+    places 2–40 m apart, each ahead of the right pose for a verification or two), which is
+    no place to go to."""
+    if not ahead:
+        return 0, None
+    same = rival is not None and one_hypothesis(
+        geometry.compose(rival[0], geometry.relative(rival[1], pose)), leader, apart
+    )
+    return (count + 1 if same else 1), (leader.copy(), pose.copy())
 
 
 def localize_settings(
@@ -136,9 +160,13 @@ class Localizer:
         self._window: deque[tuple[Array, Array]] = deque(maxlen=cfg.hom.window)
         self._bad = 0
         self._challenge = 0
+        self._rival: tuple[Array, Array] | None = None  # the challenger, and the pose then
         self._held = 0  # scans in a row whose odometry repeated the last reading
         self._anchor: Array | None = None  # the tracked pose when the odometry stalled
         self._motion = np.zeros(3)  # the tracked pose's last step
+        # odometry's own pose after a match that left the search window (see _track_scan)
+        self._second: Array | None = None
+        self._leapt = False  # the last tracked match left the window, or came back to it
         self._good: deque[float] = deque(maxlen=cfg.track.typical)
         self.bad_odometry = 0
         self.stalled_odometry = 0  # scans matched as odometry stalled (see _stalled)
@@ -152,11 +180,11 @@ class Localizer:
         """Track from ``pose`` (x, y, θ on the map), or with None search the whole map again."""
         if pose is None:
             self.state, self._bad, self._found = GLOBAL, 0, False
-            self._challenge = 0
+            self._challenge, self._rival = 0, None
             self._good.clear()
             self.search.reset(self.pose)
             self._window.clear()
-            self._anchor, self._motion = None, np.zeros(3)
+            self._anchor, self._motion, self._second = None, np.zeros(3), None
             return
         p = np.array(pose, dtype=np.float64)
         if p.shape != (3,) or not np.isfinite(p).all():
@@ -177,8 +205,8 @@ class Localizer:
                 self.name,
             )
         p[2] = float(geometry.wrap(p[2]))
-        self.pose, self._bad, self._challenge = p, 0, 0
-        self._anchor, self._motion = None, np.zeros(3)
+        self.pose, self._bad, self._challenge, self._rival = p, 0, 0, None
+        self._anchor, self._motion, self._second = None, np.zeros(3), None
         self._good.clear()
         self.state = TRACKING
         self._found = True  # a pose given counts as found: a convergence after a loss recovers
@@ -241,10 +269,10 @@ class Localizer:
             # longer than ``track.stall`` included: its scans past that are matched as still)
             base = self.pose
             if self._anchor is not None and moved and not repeated:
-                base, self._anchor = self._anchor, None
+                base, self._anchor, self._second = self._anchor, None, None
             pred = geometry.compose(base, step)
             if len(pts) >= MIN_POINTS:
-                self.pose, score, evals = self._match(pts, pred, self._tracking(step))
+                self.pose, score, evals = self._track_scan(pts, base, step)
                 self._bad = self._bad + 1 if self._disagrees(score) else 0
                 if self._bad == 0:
                     self._good.append(score)
@@ -252,10 +280,10 @@ class Localizer:
                 if self._bad == 0:
                     evals += self._verify(n, pts)
                 else:
-                    self._challenge = 0
+                    self._challenge, self._rival = 0, None
             else:
                 self.search.predict(step)
-                self.pose = pred
+                self.pose, self._second = pred, None
             if self._bad >= c.track.lost_after:
                 self.losses += 1
                 self.trace.events.append((n, "lost"))
@@ -272,7 +300,8 @@ class Localizer:
                 self.pose = geometry.compose(self.pose, step)
         if tracking and self.state == TRACKING and len(self.trace.events) == events:
             assert before is not None and self.pose is not None
-            self._motion = geometry.relative(before, self.pose)  # (a scan tracked throughout)
+            leapt = not stalled and len(pts) >= MIN_POINTS and self._leapt
+            self._motion = step if leapt else geometry.relative(before, self.pose)
         else:  # a convergence, a loss, a relocalisation's leap, MCL: no motion known
             self._motion = np.zeros(3)
         pose = self.pose if self.pose is not None else np.full(3, np.nan)
@@ -284,6 +313,34 @@ class Localizer:
         tr.evaluations.append(evals)
         return pose.copy()
 
+    def _track_scan(self, pts: Array, base: Array, step: Array) -> tuple[Array, float, int]:
+        """One tracked scan matched from ``base`` moved by odometry's ``step``: its pose,
+        score and evaluations. A match that leaves the search window around the prediction
+        (Gauss–Newton walked out of it) is a turn or a shift odometry did not report; or a
+        scan stamped out of step with its odometry reading, taken where the robot was a
+        moment before or after (Intel: three scans within 1 ms while turning, one matched
+        16° from where odometry and the next scans put it). Its pose stands for its scan,
+        and the next scan is matched from both that pose and odometry's own (the
+        prediction carried on): the better fit goes on."""
+        search = self._tracking(step)
+        pose, score, evals = self._match(pts, geometry.compose(base, step), search)
+        second, self._second = self._second, None
+        if second is not None:
+            alt = geometry.compose(second, step)
+            p2, s2, e2 = self._match(pts, alt, search)
+            evals += e2
+            if s2 > score:
+                pose, score, base = p2, s2, second
+        pred = geometry.compose(base, step)
+        off = geometry.relative(pred, pose)
+        w = self.config.track.window
+        if max(abs(off[0]), abs(off[1])) > w[0] or abs(off[2]) > w[1]:
+            self._second = pred
+        # the pose's own motion (what a stall extrapolates) is odometry's across a leap: to
+        # where a scan out of step was taken, or back from there
+        self._leapt = self._second is not None or base is second
+        return pose, score, evals
+
     def _stalled(self, pts: Array) -> tuple[float, int]:
         """A scan whose odometry stalled: matched from the tracked pose moved on by its last
         step (the odometry says nothing of this scan's motion), kept if the match agrees with
@@ -292,6 +349,7 @@ class Localizer:
         assert self.pose is not None
         if self._anchor is None:
             self._anchor = self.pose.copy()
+        self._second = None  # (the motion through a stall is the pose's own)
         pred = geometry.compose(self.pose, self._motion)
         if len(pts) < MIN_POINTS:
             self.pose = pred
@@ -345,15 +403,18 @@ class Localizer:
         away = np.hypot(*(s.leaders[:, :2] - self.pose[:2]).T) > c.hom.apart
         best = int(np.argmax(np.where(away, s.sharp, -1.0)))
         ahead = bool(away.any()) and s.sharp[best] - own >= c.hom.margin
-        self._challenge = self._challenge + 1 if ahead else 0
+        self._challenge, self._rival = challenge(
+            self._challenge, self._rival, self.pose, s.leaders[best], ahead, c.hom.apart
+        )
         if self._challenge >= c.hom.confirm:
-            self._challenge = 0
+            self._challenge, self._rival = 0, None
             self._good.clear()
             self.losses += 1
             self.recoveries += 1
             self.trace.events.append((n, "relocalised"))
             self.pose, _, extra = self._match(pts, s.leaders[best].copy(), self._track)
-            self._anchor = None  # a stall's pose before it was the track given up
+            # a stall's pose before it, and odometry's own, were the track given up
+            self._anchor = self._second = None
             return got.evaluations + 1 + extra
         return got.evaluations + 1
 

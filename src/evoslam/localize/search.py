@@ -61,6 +61,15 @@ def sample_motion(poses: Array, step: Array, alpha: tuple[float, ...], rng) -> A
     )
 
 
+def one_hypothesis(a: Array, b: Array, apart: float) -> bool:
+    """Are poses ``a`` and ``b`` one hypothesis seen twice: within ``apart``/2 m and 0.3
+    rad (a convergence's best climber, scan after scan; a tracked pose's challenger)?"""
+    return bool(
+        math.hypot(a[0] - b[0], a[1] - b[1]) < apart / 2
+        and abs(float(geometry.wrap(a[2] - b[2]))) < 0.3
+    )
+
+
 @numba.njit(cache=True, nogil=True)
 def cleared(genes: Array, fit: Array, apart: float, cap: int) -> tuple[Array, NDArray[np.int64]]:
     """Clearing (Pétrowski 1996): the fitness selection sees, with at most ``cap``
@@ -248,10 +257,7 @@ class HOMSearch:
         pose, score = genes[b].copy(), float(sharp[order[0]])
         far = np.hypot(*(genes[top, :2] - pose[:2]).T) > c.apart
         runner = float(sharp[far].max()) if far.any() else 0.0
-        same = self.best is not None and (
-            math.hypot(*(pose[:2] - self.best[:2])) < c.apart / 2
-            and abs(float(geometry.wrap(pose[2] - self.best[2]))) < 0.3
-        )
+        same = self.best is not None and one_hypothesis(pose, self.best, c.apart)
         clear = score >= c.accept and score - runner >= c.margin
         self.streak = self.streak + 1 if clear and (same or self.streak == 0) else int(clear)
         self.best = pose

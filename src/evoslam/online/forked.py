@@ -7,6 +7,7 @@ between it and running the graph side here."""
 from __future__ import annotations
 
 import contextlib
+import gc
 import multiprocessing
 import os
 import queue
@@ -92,6 +93,10 @@ class Forked:
             daemon=True,
             args=(theirs, self.conn, cfg, self.loops_v, self.memory_v, self.ring, os.getpid()),
         )
+        # the graph process shares this one's pages until it writes them; its collector
+        # would write every object it scans, so the objects made so far are kept out of
+        # its collections (Intel: its own pages 150 -> 131 MB)
+        gc.freeze()
         try:
             self.proc.start()
         except OSError as exc:  # no memory or no process left for a fork
@@ -100,6 +105,8 @@ class Forked:
             raise parallel.WorkerError(
                 f"could not start the graph process ({exc}); --threads 1 runs without it"
             ) from None
+        finally:
+            gc.unfreeze()
         theirs.close()  # so that its death reads here as a broken pipe
         self.batch: list[Step] = []
         self.wait_s = 0.0
