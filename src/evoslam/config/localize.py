@@ -159,7 +159,7 @@ class TrackConfig(_Model):
     verify_every: int = Field(default=2, ge=1, le=10_000)
     """hom: while tracking, one generation of the global search every this many scans; a
     hypothesis elsewhere ahead of the tracked pose by ``hom.margin`` for ``hom.confirm``
-    of them in a row takes over."""
+    of them in a row, as one place moved as the tracked pose moved, takes over."""
 
 
 class LocalizeConfig(_Model):
