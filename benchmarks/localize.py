@@ -103,7 +103,6 @@ def trusted(log, image, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ``REFIT_GAIN`` better (Intel: scans stamped within 1 ms of each other while the robot
     turns, where the mapping run's pose fits its scan 0.60–0.84 and one 6–15° away
     0.93–0.999; 53 of 13 631 scans). A pose near either is right there (:func:`trial`)."""
-    from evoslam.geometry import relative
     from evoslam.localize import Localizer, localize_settings
     from evoslam.online.mapper import Laser
     from evoslam.online.motion import thin
@@ -121,8 +120,8 @@ def trusted(log, image, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         q, best = max(
             (loc.field.climb(ref[i] + (0.0, 0.0, t), p, 10) for t in turns), key=lambda qs: qs[1]
         )
-        d = relative(ref[i], q)
-        far = math.hypot(d[0], d[1]) > POS or abs(d[2]) > HEAD
+        d, h = errors(q[None], ref[i : i + 1])
+        far = not (d[0] < POS and h[0] < HEAD)  # beyond the success bounds (trial())
         if far and best >= score[i] + REFIT_GAIN:
             refit[i] = q
     return (score >= TRUST * np.median(score)) & ~stalls(log.odom), refit

@@ -166,7 +166,6 @@ class Localizer:
         self._motion = np.zeros(3)  # the tracked pose's last step
         # odometry's own pose after a match that left the search window (see _track_scan)
         self._second: Array | None = None
-        self._leapt = False  # the last tracked match left the window, or came back to it
         self._good: deque[float] = deque(maxlen=cfg.track.typical)
         self.bad_odometry = 0
         self.stalled_odometry = 0  # scans matched as odometry stalled (see _stalled)
@@ -257,7 +256,7 @@ class Localizer:
             self._window.clear()  # odometry that jumped cannot place the last scans
         if self._odom is not None and not stalled:  # (a scan before any odometry: none)
             self._window.append((self._odom, pts))
-        score, evals = math.nan, 0
+        score, evals, leapt = math.nan, 0, False
         if stalled:
             assert self.pose is not None
             self.search.predict(step)
@@ -272,7 +271,7 @@ class Localizer:
                 base, self._anchor, self._second = self._anchor, None, None
             pred = geometry.compose(base, step)
             if len(pts) >= MIN_POINTS:
-                self.pose, score, evals = self._track_scan(pts, base, step)
+                self.pose, score, evals, leapt = self._track_scan(pts, base, step)
                 self._bad = self._bad + 1 if self._disagrees(score) else 0
                 if self._bad == 0:
                     self._good.append(score)
@@ -300,7 +299,8 @@ class Localizer:
                 self.pose = geometry.compose(self.pose, step)
         if tracking and self.state == TRACKING and len(self.trace.events) == events:
             assert before is not None and self.pose is not None
-            leapt = not stalled and len(pts) >= MIN_POINTS and self._leapt
+            # across a leap (to where a scan out of step was taken, or back from there) the
+            # pose's own motion, which a stall extrapolates, is odometry's
             self._motion = step if leapt else geometry.relative(before, self.pose)
         else:  # a convergence, a loss, a relocalisation's leap, MCL: no motion known
             self._motion = np.zeros(3)
@@ -313,9 +313,10 @@ class Localizer:
         tr.evaluations.append(evals)
         return pose.copy()
 
-    def _track_scan(self, pts: Array, base: Array, step: Array) -> tuple[Array, float, int]:
+    def _track_scan(self, pts: Array, base: Array, step: Array) -> tuple[Array, float, int, bool]:
         """One tracked scan matched from ``base`` moved by odometry's ``step``: its pose,
-        score and evaluations. A match that leaves the search window around the prediction
+        score and evaluations, and whether it leapt (left the window, or came back to it
+        from odometry's pose). A match that leaves the search window around the prediction
         (Gauss–Newton walked out of it) is a turn or a shift odometry did not report; or a
         scan stamped out of step with its odometry reading, taken where the robot was a
         moment before or after (Intel: three scans within 1 ms while turning, one matched
@@ -336,10 +337,7 @@ class Localizer:
         w = self.config.track.window
         if max(abs(off[0]), abs(off[1])) > w[0] or abs(off[2]) > w[1]:
             self._second = pred
-        # the pose's own motion (what a stall extrapolates) is odometry's across a leap: to
-        # where a scan out of step was taken, or back from there
-        self._leapt = self._second is not None or base is second
-        return pose, score, evals
+        return pose, score, evals, self._second is not None or base is second
 
     def _stalled(self, pts: Array) -> tuple[float, int]:
         """A scan whose odometry stalled: matched from the tracked pose moved on by its last
