@@ -4,6 +4,7 @@ graph's recovery from what GTSAM cannot solve."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import gtsam
 import numpy as np
@@ -203,10 +204,27 @@ def test_a_closure_the_graph_leaves_out_is_not_counted_linked_or_replayed():
         }
     )
     assert any("not a measurement" in r for r in back.graph.recoveries)
+    assert back.tied == set()  # left out: it ties nothing
     good = LoopEdge(0, 27, np.array([27.0, 0.0, 0.0]), np.eye(3) * 1e-4)
     assert back._enter(good) == 1
     assert back.stats["loops_accepted"] == 1 and len(back.closures) == 1
     assert back.reach.links[(0, 2)] == 7.0
+    assert back.tied == {(0, 2)}  # submap 0 (its anchor, node 0) and node 27's submap, 2
+    false = LoopEdge(10, 28, np.array([18.0, 0.0, 0.0]), np.eye(3) * 1e-4, false=True)
+    back.false_loops = SimpleNamespace(accepted=0)  # what _enter counts of an injected one
+    assert back._enter(false) == 1
+    assert back.tied == {(0, 2)}  # an injected closure ties nothing
+
+
+def test_a_candidate_tied_to_a_nearer_searched_one_is_not_searched():
+    from evoslam.online.loops import untied
+
+    assert untied([5, 2, 9], set()) == [0, 1, 2]
+    assert untied([5, 2, 9], {(2, 5)}) == [0, 2]  # 2 is tied to the nearer 5
+    assert untied([5, 2, 9], {(5, 9)}) == [0, 1]
+    # 9 is tied only to 2, which is not searched (tied to 5): 9 is searched
+    assert untied([5, 2, 9], {(2, 5), (2, 9)}) == [0, 2]
+    assert untied([5, 2, 9], {(2, 9)}) == [0, 1]  # 9 tied to the nearer, searched 2
 
 
 def _room_scan(x: float) -> np.ndarray:

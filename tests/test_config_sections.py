@@ -34,6 +34,7 @@ NEW_SINCE_SECTIONS = {
     "online.loop.max_window_xy",
     "online.loop.max_window_theta",
     "online.loop.tie_beyond",
+    "online.loop.tied",
     "online.loop.alias_margin",
     "online.loop.alias_reject",
     "online.loop.alias_step",

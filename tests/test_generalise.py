@@ -89,6 +89,15 @@ def test_reach_is_the_least_travel_through_the_links():
     # through submap 9's anchor (node 90): 5 m back to it, 2 m on to node 92, then tied
     assert d[0] == 7.0 and d[1] == 17.0 and d[5] == 45.0
     assert r.submap_of(0) == 0 and r.submap_of(99) == 9
+    links = r.graph
+    assert links is not None
+    # ties the same two submaps by a longer travel: nothing changes
+    assert r.add_closure(0, 95) == (0, 9)
+    assert r.graph is links and r.links[(0, 9)] == 2.0
+    assert np.array_equal(r.distances(95), d)
+    r.add_closure(0, 90)  # a shorter tie: the links are made anew
+    assert r.graph is None and r.links[(0, 9)] == 0.0
+    assert np.isclose(r.distances(95)[0], 5.0)  # a tie of no travel still links: 1e-9
 
 
 def test_the_loop_window_grows_with_reach_between_its_bounds():

@@ -184,6 +184,11 @@ class LoopConfig(_Model):
     """Candidate submaps: centre within this distance of the current estimate [m]."""
     candidates: int = Field(default=3, ge=1, le=1_000)
     """At most this many (nearest) candidate submaps per search."""
+    tied: bool = True
+    """Skip a candidate that a closure already tied to a nearer candidate the same search
+    searches: a place mapped on several passes has a submap of each, and once they are tied
+    to each other a closure to the nearest ties the robot to them all (off: every
+    candidate is searched)."""
     window_xy: float = Field(default=2.0, gt=0)
     """The wide search's window around the graph's estimate [m] ..."""
     window_theta: float = Field(default=0.4, gt=0)

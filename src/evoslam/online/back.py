@@ -37,6 +37,7 @@ from evoslam.online.loops import (
     finished,
     loop_cov,
     search_loops,
+    untied,
 )
 from evoslam.online.motion import thin
 from evoslam.online.quality import free_heading
@@ -142,6 +143,7 @@ class Back:
         self.loop_seeds = np.random.SeedSequence(cfg.seed).spawn(LOOP_STREAM + 1)[LOOP_STREAM]
         self.reach = Reach()  # the submaps' links: how far a search must reach
         self.scan_index = ScanIndex()  # the finished submaps' scans, for the candidates
+        self.tied: set[tuple[int, int]] = set()  # submaps a closure tied: (lower, higher)
         self.pending: tuple[LoopJob, Found] | None = None
         self.dirty = False  # closures entered that iSAM2 has not had yet
         self.updated = 0  # the node of the last iSAM2 update
@@ -277,6 +279,9 @@ class Back:
             self.reach.distances(k),
             self.scan_index,
         )
+        if oc.loop.tied:
+            keep = untied(ids, self.tied)
+            ids, windows = [ids[n] for n in keep], [windows[n] for n in keep]
         query = np.zeros((0, 2))
         if ids:
             # the query: this scan and the previous few, in this scan's frame
@@ -336,8 +341,9 @@ class Back:
             if not graph.add_loop(e.i, e.k, e.z, e.cov):
                 continue  # not a measurement: left out (the graph records it)
             entered += 1
-            if not e.false:
-                self.reach.add_closure(e.i, e.k)
+            # the faults' closures neither tie submaps nor shorten the searches' reach
+            if not e.false and (pair := self.reach.add_closure(e.i, e.k)) is not None:
+                self.tied.add(pair)
             self.closures.append((e.i, e.k, self.now, e.false))
             if e.false:
                 assert fl is not None

@@ -36,6 +36,8 @@ MAX_COORD = 1e7  # m: a relative motion beyond this is not a measurement
 # closures only shrink a marginal, so a kept one errs towards accepting, as leaving out
 # the two nodes' correlation does
 MARGINAL_STRIDE = 20
+RELINEARIZE = 0.1  # iSAM2: a variable is relinearised when its update exceeds this ...
+WILDFIRE = 0.01  # ... and back-substitution goes on only where a change exceeds this
 
 
 def _pose(p: Array) -> gtsam.Pose2:
@@ -347,9 +349,17 @@ class PoseGraph:
 
 
 def _isam() -> gtsam.ISAM2:
+    # GTSAM's defaults for relinearisation (a pose whose update exceeds 0.1, checked every
+    # 10th update); back-substitution stops where a change falls below 1 cm / 0.01 rad
+    # (the wildfire threshold; GTSAM's 0.001). Tighter, every lap's closures relinearised
+    # and back-substituted into the whole graph: the graph side's time per scan grew with
+    # the graph (docs/decisions.md, "Scale").
     params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(0.01)
-    params.relinearizeSkip = 10  # GTSAM's default: checking every update grew with the log
+    params.setRelinearizeThreshold(RELINEARIZE)
+    params.relinearizeSkip = 10
+    gn = gtsam.ISAM2GaussNewtonParams()
+    gn.setWildfireThreshold(WILDFIRE)
+    params.setOptimizationParams(gn)
     return gtsam.ISAM2(params)
 
 

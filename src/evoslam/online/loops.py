@@ -162,6 +162,17 @@ def candidates(
     return [fin[j] for j in order], [windows[j] for j in order], (start + SWEEP) % n
 
 
+def untied(ids: list[int], tied: set[tuple[int, int]]) -> list[int]:
+    """The positions in ``ids`` (candidate submaps, nearest first) of those to search:
+    each one unless a closure tied it (a pair ``(lower, higher)`` in ``tied``) to a nearer
+    candidate that is searched."""
+    kept: list[int] = []
+    for n, j in enumerate(ids):
+        if all((min(j, ids[m]), max(j, ids[m])) not in tied for m in kept):
+            kept.append(n)
+    return kept
+
+
 def reach_window(cfg: OnlineConfig, travel: float) -> Array:
     """The loop search's window (m, m, rad) towards a submap ``travel`` metres away through
     the map's links: 3σ of the front-end's drift over that travel (``loop.drift``,

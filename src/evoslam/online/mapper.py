@@ -229,11 +229,11 @@ class OnlineMapper:
 
     def warm_up(self) -> None:
         """Load the compiled kernels a scan needs (from numba's cache: a few hundred ms the
-        first time) on a made-up room, and start the graph side (a process's fork), so that
-        the first real scans wait for none of it; the run's state and random stream are not
-        touched."""
+        first time) on a made-up room, then start the graph side (a process's fork, which
+        shares the kernels the two sides have in common instead of loading its own), so
+        that the first real scans wait for none of it; the run's state and random stream
+        are not touched."""
         oc = self.oc
-        self._open()
         a = np.linspace(-np.pi, np.pi, 180, endpoint=False)
         ends = np.stack([4.0 * np.cos(a), 3.0 * np.sin(a)], axis=1)
         hit = np.ones(len(a), dtype=np.bool_)
@@ -245,6 +245,7 @@ class OnlineMapper:
             choose_submap([sm, sm], ends, pred, oc)
             match_scan(sm, ends, pred, step, self.method, oc, np.random.default_rng(0))
         sm.finish(oc.loop.field_sigma)
+        self._open()
 
     def _open(self) -> Here | Forked:
         """The graph side, started the first time it is needed."""

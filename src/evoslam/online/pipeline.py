@@ -36,6 +36,7 @@ def run_online(
     scans fed to an :class:`~evoslam.online.mapper.OnlineMapper` one by one, then its
     final passes."""
     mapper = OnlineMapper(cfg, Laser.of(log), progress, total=len(log))
+    mapper.warm_up()
     for i in range(len(log)):
         mapper.add(log, i)
     return mapper.finish(log)

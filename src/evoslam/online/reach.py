@@ -46,12 +46,16 @@ class Reach:
         if j:
             self._link(j - 1, j, self.travel[anchor] - self.travel[self.anchors[j - 1]])
 
-    def add_closure(self, anchor: int, k: int) -> None:
-        """A closure between node ``anchor`` (a submap's) and node ``k`` ties their submaps
-        (what lies between ``k`` and its submap's anchor is travel)."""
+    def add_closure(self, anchor: int, k: int) -> tuple[int, int] | None:
+        """A closure between node ``anchor`` (a submap's, or one of its scans) and node
+        ``k`` ties their submaps, the newest started at or before each (what lies between
+        ``k`` and its submap's anchor is travel); returns the pair tied (lower, higher),
+        None when both are one submap."""
         i, j = self.submap_of(anchor), self.submap_of(k)
-        if i != j:
-            self._link(i, j, self.travel[k] - self.travel[self.anchors[j]])
+        if i == j:
+            return None
+        self._link(i, j, self.travel[k] - self.travel[self.anchors[j]])
+        return (min(i, j), max(i, j))
 
     def submap_of(self, k: int) -> int:
         """The newest submap anchored at or before node ``k``."""
@@ -59,8 +63,10 @@ class Reach:
 
     def _link(self, i: int, j: int, d: float) -> None:
         key = (min(i, j), max(i, j))
-        self.links[key] = min(self.links.get(key, math.inf), max(d, 0.0))
-        self.graph = self._from = None
+        d = max(d, 0.0)
+        if d < self.links.get(key, math.inf):  # most closures re-tie submaps already tied
+            self.links[key] = d
+            self.graph = self._from = None
 
     def distances(self, k: int) -> Array:
         """The least travel [m] from node ``k`` to every submap's anchor through the links."""
