@@ -349,11 +349,11 @@ class PoseGraph:
 
 
 def _isam() -> gtsam.ISAM2:
-    # GTSAM's defaults for relinearisation (a pose whose update exceeds 0.1, checked every
-    # 10th update); back-substitution stops where a change falls below 1 cm / 0.01 rad
-    # (the wildfire threshold; GTSAM's 0.001). Tighter, every lap's closures relinearised
-    # and back-substituted into the whole graph: the graph side's time per scan grew with
-    # the graph (docs/decisions.md, "Scale").
+    # GTSAM's relinearisation (a pose whose update exceeds 0.1, checked every 10th
+    # update); back-substitution stops where a change falls below 1 cm / 0.01 rad (the
+    # wildfire threshold; GTSAM's is 0.001). At 0.01 and 0.001 every lap's closures were
+    # relinearised and back-substituted through the whole graph, and the graph side's time
+    # per scan grew with it (docs/decisions.md, "Scale").
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(RELINEARIZE)
     params.relinearizeSkip = 10
