@@ -204,16 +204,16 @@ def test_a_closure_the_graph_leaves_out_is_not_counted_linked_or_replayed():
         }
     )
     assert any("not a measurement" in r for r in back.graph.recoveries)
-    assert back.tied == set()  # left out: it ties nothing
+    assert back.reach.tied == set()  # left out: it ties nothing
     good = LoopEdge(0, 27, np.array([27.0, 0.0, 0.0]), np.eye(3) * 1e-4)
     assert back._enter(good) == 1
     assert back.stats["loops_accepted"] == 1 and len(back.closures) == 1
     assert back.reach.links[(0, 2)] == 7.0
-    assert back.tied == {(0, 2)}  # submap 0 (its anchor, node 0) and node 27's submap, 2
+    assert back.reach.tied == {(0, 2)}  # submap 0 (its anchor, node 0) and node 27's submap, 2
     false = LoopEdge(10, 28, np.array([18.0, 0.0, 0.0]), np.eye(3) * 1e-4, false=True)
     back.false_loops = SimpleNamespace(accepted=0)  # what _enter counts of an injected one
     assert back._enter(false) == 1
-    assert back.tied == {(0, 2)}  # an injected closure ties nothing
+    assert back.reach.tied == {(0, 2)}  # an injected closure ties nothing
 
 
 def test_a_candidate_tied_to_a_nearer_searched_one_is_not_searched():

@@ -92,8 +92,8 @@ def test_reach_is_the_least_travel_through_the_links():
     links = r.graph
     assert links is not None
     # ties the same two submaps by a longer travel: nothing changes
-    assert r.add_closure(0, 95) == (0, 9)
-    assert r.graph is links and r.links[(0, 9)] == 2.0
+    r.add_closure(0, 95)
+    assert r.graph is links and r.links[(0, 9)] == 2.0 and r.tied == {(0, 9)}
     assert np.array_equal(r.distances(95), d)
     r.add_closure(0, 90)  # a shorter tie: the links are made anew
     assert r.graph is None and r.links[(0, 9)] == 0.0

@@ -143,7 +143,6 @@ class Back:
         self.loop_seeds = np.random.SeedSequence(cfg.seed).spawn(LOOP_STREAM + 1)[LOOP_STREAM]
         self.reach = Reach()  # the submaps' links: how far a search must reach
         self.scan_index = ScanIndex()  # the finished submaps' scans, for the candidates
-        self.tied: set[tuple[int, int]] = set()  # submaps a closure tied: (lower, higher)
         self.pending: tuple[LoopJob, Found] | None = None
         self.dirty = False  # closures entered that iSAM2 has not had yet
         self.updated = 0  # the node of the last iSAM2 update
@@ -280,7 +279,7 @@ class Back:
             self.scan_index,
         )
         if oc.loop.tied:
-            keep = untied(ids, self.tied)
+            keep = untied(ids, self.reach.tied)
             ids, windows = [ids[n] for n in keep], [windows[n] for n in keep]
         query = np.zeros((0, 2))
         if ids:
@@ -341,9 +340,8 @@ class Back:
             if not graph.add_loop(e.i, e.k, e.z, e.cov):
                 continue  # not a measurement: left out (the graph records it)
             entered += 1
-            # the faults' closures neither tie submaps nor shorten the searches' reach
-            if not e.false and (pair := self.reach.add_closure(e.i, e.k)) is not None:
-                self.tied.add(pair)
+            if not e.false:  # the faults' closures neither tie submaps nor shorten reach
+                self.reach.add_closure(e.i, e.k)
             self.closures.append((e.i, e.k, self.now, e.false))
             if e.false:
                 assert fl is not None

@@ -31,6 +31,7 @@ class Reach:
         self.travel: list[float] = []  # per node: path length from the start [m]
         self.anchors: list[int] = []  # per submap: its anchor node
         self.links: dict[tuple[int, int], float] = {}  # (submap, submap) -> travel [m]
+        self.tied: set[tuple[int, int]] = set()  # (lower, higher): linked by a closure
         self.graph: csr_matrix | None = None  # the links as a sparse matrix, while they hold
         self._from: tuple[int, Array] | None = None  # the last Dijkstra's source and result
 
@@ -46,16 +47,14 @@ class Reach:
         if j:
             self._link(j - 1, j, self.travel[anchor] - self.travel[self.anchors[j - 1]])
 
-    def add_closure(self, anchor: int, k: int) -> tuple[int, int] | None:
+    def add_closure(self, anchor: int, k: int) -> None:
         """A closure between node ``anchor`` (a submap's, or one of its scans) and node
         ``k`` ties their submaps, the newest started at or before each (what lies between
-        ``k`` and its submap's anchor is travel); returns the pair tied (lower, higher),
-        None when both are one submap."""
+        ``k`` and its submap's anchor is travel), and counts them in ``tied``."""
         i, j = self.submap_of(anchor), self.submap_of(k)
-        if i == j:
-            return None
-        self._link(i, j, self.travel[k] - self.travel[self.anchors[j]])
-        return (min(i, j), max(i, j))
+        if i != j:
+            self._link(i, j, self.travel[k] - self.travel[self.anchors[j]])
+            self.tied.add((min(i, j), max(i, j)))
 
     def submap_of(self, k: int) -> int:
         """The newest submap anchored at or before node ``k``."""
