@@ -618,6 +618,10 @@ class OnlineMapper:
         finally:
             back.__exit__(None, None, None)
         stats = {**self.stats, **out.stats, "smooth_edges": 0}
+        # the submaps still open are read by nothing from here on: their grids (two of
+        # 80 m at 5 cm, 60 MB) would otherwise stay through every final pass
+        n_submaps = len(self.submaps)
+        self.submaps, self.active = [], []
         ends_hist, hit_hist = self.ends_hist, self.hit_hist
         nodes = out.nodes
         final: list[TiledField] = []
@@ -706,7 +710,7 @@ class OnlineMapper:
             }
         return poses, OnlineRun(
             len(index),
-            len(self.submaps),
+            n_submaps,
             stats,
             match_s=self.t_match,
             loop_s=out.loop_s,
