@@ -72,7 +72,8 @@ def test_the_api_refuses_what_the_command_refuses(room, tmp_path):
     with pytest.raises(InputError, match="holds an input"):
         result.save(here)  # would replace the folder the log is in
     assert (here / "log.clf").exists()
-    with pytest.raises(ConfigError, match=r"ga\.generations: not used by the online pipeline"):
+    unused = r"settings: ga\.generations: a setting that the online pipeline does not use"
+    with pytest.raises(ConfigError, match=unused):
         evoslam.slam(log, {"ga": {"generations": 5}})  # evoslam run exits 2 on it too
     with pytest.raises(ConfigError, match="log must be a Log"):
         evoslam.slam(3)  # type: ignore[arg-type]

@@ -222,3 +222,30 @@ def test_the_scan_edges_kappa_is_a_number_or_auto(value, needle):
     for ok, kappa in (("auto", "auto"), (0, 0.0), ("3", 3.0), (2.5, 2.5)):
         cfg = RunConfig.model_validate({"online": {"backend": {"scan_icp": ok}}})
         assert cfg.online.backend.scan_icp == kappa
+
+
+def test_every_run_flag_sets_the_setting_it_names_and_is_refused_where_unread(cli, tmp_path):
+    from evoslam.api import settings
+    from evoslam.config.flags import RUN_FLAGS, overrides, unread
+
+    for name, f in RUN_FLAGS.items():  # each names a setting that exists
+        *sec, key = f.key.split(".")
+        model = type(getattr(RunConfig(), sec[0])) if sec else RunConfig
+        assert key in model.model_fields, (name, f.key)
+    # each flag lands on its setting (path GA with HOM's settings read too: LBGAOM's hom)
+    given = {"pipeline": "path", "method": "lbgaom", "mutation": "hom", "epsilon": 0.3}
+    cfg = settings(None, {**given, "seed": 4, "resolution": 0.2, "generations": 3, "q": 4})
+    assert (cfg.seed, cfg.grid.resolution, cfg.ga.generations, cfg.ga.q) == (4, 0.2, 3, 4)
+    assert (cfg.lbgaom.mutation, cfg.hom.epsilon) == ("hom", 0.3)
+    assert overrides({"q": 2, "seed": None, "threads": 1}) == {"ga": {"q": 2}, "threads": 1}
+    # spelt as typed; the run's own settings are read by every run
+    online = RunConfig()
+    assert unread(online, {"p_crossover": 0.5, "q": 3, "seed": 1, "threads": 2}) == [
+        "--p-crossover",
+        "--q",
+    ]
+    with pytest.raises(ConfigError, match=r"--q, settings: ga\.q: settings that the online"):
+        settings({"ga": {"q": 5}}, {"q": 3})
+    # the command's options are the table's, each one reaching its setting
+    r = cli("run", "--help")
+    assert all(f.flag(n) in r.stdout for n, f in RUN_FLAGS.items())

@@ -38,7 +38,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam import faults, parallel
-from evoslam.config import RunConfig, load_config, read_toml, unused_settings, used_sections
+from evoslam.config import RunConfig, deep_update, load_config, read_toml, unused_settings
+from evoslam.config.flags import overrides, unread
+from evoslam.config.run import refuse_unused
 from evoslam.errors import ConfigError, InputError
 from evoslam.io.mapfile import MapImage
 from evoslam.limits import MAX_ANGLE, MAX_COORD, MAX_READING, MAX_TIME
@@ -51,34 +53,40 @@ from evoslam.truth import Truth, find_truth
 Settings = RunConfig | dict[str, Any] | str | Path | None
 
 
-def settings(config: Settings = None) -> RunConfig:
+def settings(
+    config: Settings = None,
+    flags: dict[str, Any] | None = None,
+    sections: dict[str, Any] | None = None,
+) -> RunConfig:
     """A run's settings from a RunConfig (as it is), a dict of sections or a TOML file
-    (defaults for whatever it leaves out), or the defaults (None)."""
+    (defaults for whatever it leaves out), or the defaults (None); ``flags``: ``evoslam
+    run``'s setting flags on top (name: value, None where not given; the table
+    :data:`evoslam.config.flags.RUN_FLAGS`) and ``sections`` (settings every run reads,
+    such as the command's ``log`` options). Settings the run would ignore are refused,
+    naming each one: the flags, and a file's or a dict's that differ from their defaults
+    (a results folder's own config.toml passes)."""
+    given = {k: v for k, v in (flags or {}).items() if v is not None}
+    over = deep_update(sections or {}, overrides(given))
     if isinstance(config, RunConfig):
+        if given or sections:
+            raise ConfigError("flags go on a settings file, a dict or the defaults")
         return config
     if config is None:
-        return RunConfig()
-    if isinstance(config, dict):
-        cfg, data, where = load_config(RunConfig, None, config), config, "settings"
+        cfg, data, where = load_config(RunConfig, None, over), {}, ""
+    elif isinstance(config, dict):
+        cfg = load_config(RunConfig, None, deep_update(config, over))
+        data, where = config, "settings"
     elif isinstance(config, str | Path):
-        cfg, data, where = load_config(RunConfig, config), read_toml(config), str(config)
+        cfg = load_config(RunConfig, config, over)
+        data, where = read_toml(config), str(config)
     else:
         raise ConfigError(
             f"settings must be a RunConfig, a dict or a TOML file's path, not "
             f"{type(config).__name__}"
         )
-    unused = unused_settings(cfg, data)  # as evoslam run refuses them
-    if unused:
-        raise ConfigError(
-            f"{where}: {', '.join(unused)}: not used by "
-            + (
-                f"{cfg.method} on the path pipeline"
-                if cfg.pipeline == "path"
-                else "the online pipeline"
-            )
-            + f" (it reads {', '.join(sorted(used_sections(cfg)))}); remove them or choose "
-            "the pipeline or method that uses them"
-        )
+    refuse_unused(
+        cfg, [*unread(cfg, given), *(f"{where}: {k}" for k in unused_settings(cfg, data))]
+    )
     return cfg
 
 

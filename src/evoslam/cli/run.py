@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import inspect
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Annotated, Any
@@ -36,22 +37,34 @@ from evoslam.errors import ConfigError
 from evoslam.outcome import RunMetrics
 
 
+def setting_flags(fn: Callable[..., None]) -> Callable[..., None]:
+    """``fn`` (a command taking ``**flags``) with an option for each setting of
+    :data:`~evoslam.config.flags.RUN_FLAGS` after its first parameter: typer reads the
+    options from the signature, and ``fn`` gets them in ``flags``."""
+    from evoslam.config.flags import RUN_FLAGS
+
+    sig = inspect.signature(fn, eval_str=True)
+    params = list(sig.parameters.values())
+    assert params[-1].kind is inspect.Parameter.VAR_KEYWORD
+    made = [
+        inspect.Parameter(
+            name,
+            inspect.Parameter.KEYWORD_ONLY,
+            default=None,
+            annotation=Annotated[f.type | None, typer.Option(*f.names, help=f.help, **f.option)],
+        )
+        for name, f in RUN_FLAGS.items()
+    ]
+    rest = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in params[1:-1]]
+    fn.__signature__ = sig.replace(parameters=[params[0], *made, *rest])  # type: ignore[attr-defined]
+    fn.__annotations__ = {**fn.__annotations__, **{p.name: p.annotation for p in made}}
+    return fn
+
+
+@setting_flags
 def run(
     log: LogOpt,
-    method: Annotated[
-        str | None,
-        typer.Option(
-            help="Optimiser: hom (online default), ga, lbgaom, rmhc, odometry (path default); "
-            "pf, de, es on the path pipeline"
-        ),
-    ] = None,
-    pipeline: Annotated[
-        str | None,
-        typer.Option(
-            help="online (default: scan matching, submaps, loop closure, pose graph) or path "
-            "(the thesis' whole-path optimisation)"
-        ),
-    ] = None,
+    *,
     out: Annotated[
         Path | None,
         typer.Option(help="Results folder [default: results/<UTC time>/, results/latest]"),
@@ -80,95 +93,28 @@ def run(
             metavar="PORT",
         ),
     ] = None,
-    seed: Annotated[int | None, typer.Option(help="Random seed", min=0)] = None,
-    threads: Annotated[
-        int | None,
-        typer.Option(
-            help="Cores to use [default: 0, all (NUMBA_NUM_THREADS); worker processes from "
-            "2 cores up]"
-        ),
-    ] = None,
-    resolution: Annotated[float | None, typer.Option(help="Map resolution [m]")] = None,
     truth: Annotated[
         Path | None, typer.Option(help="True trajectory (TUM) [default: truth.tum beside the log]")
     ] = None,
     truth_map: Annotated[
         Path | None, typer.Option(help="True map (YAML) [default: truth_map.yaml beside the log]")
     ] = None,
-    layer: Annotated[int | None, typer.Option(help="Map fitness: Layer 1 or 2")] = None,
-    generations: Annotated[int | None, typer.Option(help="GA generations")] = None,
-    population: Annotated[int | None, typer.Option(help="GA population size")] = None,
-    p_crossover: Annotated[float | None, typer.Option(help="Crossover probability")] = None,
-    p_mutation: Annotated[float | None, typer.Option(help="Mutation probability per gene")] = None,
-    q: Annotated[int | None, typer.Option("--q", help="Tournament size")] = None,
-    crossover: Annotated[str | None, typer.Option(help="uniform, one_point or two_point")] = None,
-    segment_length: Annotated[float | None, typer.Option(help="Path segment length [m]")] = None,
-    max_evaluations: Annotated[
-        int | None,
-        typer.Option(help="Evaluation budget of the path optimiser (equal-budget comparisons)"),
-    ] = None,
-    epsilon: Annotated[
-        float | None,
-        typer.Option(help="HOM: spread of the worst-ranked individual [fraction of bound]"),
-    ] = None,
-    n_mutation: Annotated[int | None, typer.Option(help="HOM: particles per mutation")] = None,
-    mutation: Annotated[str | None, typer.Option(help="LBGAOM mutation: gaussian or hom")] = None,
     beams: BeamsOpt = None,
     laser: LaserOpt = None,
     max_range: MaxRangeOpt = None,
     scan_topic: ScanTopicOpt = None,
     odom_topic: OdomTopicOpt = None,
+    **flags: Any,
 ) -> None:
     """Estimate the robot path of a log, map it, and write the results folder.
 
     Settings come from the defaults, then --config FILE (TOML, any subset of the
     sections; see docs/usage.md), then these flags.
     """
-    from evoslam.config import RunConfig, load_config
+    from evoslam.api import settings
 
-    cfg = load_config(
-        RunConfig,
-        config,
-        {
-            "method": method,
-            "pipeline": pipeline,
-            "seed": seed,
-            "threads": threads,
-            "grid": {"resolution": resolution},
-            "fitness": {"layer": layer},
-            "ga": {
-                "generations": generations,
-                "population": population,
-                "p_crossover": p_crossover,
-                "p_mutation": p_mutation,
-                "q": q,
-                "crossover": crossover,
-            },
-            "chromosome": {"segment_length": segment_length},
-            "budget": {"max_evaluations": max_evaluations},
-            "hom": {"epsilon": epsilon, "n_mutation": n_mutation},
-            "lbgaom": {"mutation": mutation},
-            "log": log_options(beams, laser, max_range, scan_topic, odom_topic),
-        },
-    )
-    _check_used(
-        cfg,
-        config,
-        {
-            "layer": ("fitness.layer", layer),
-            "generations": ("ga.generations", generations),
-            "population": ("ga.population", population),
-            "p-crossover": ("ga.p_crossover", p_crossover),
-            "p-mutation": ("ga.p_mutation", p_mutation),
-            "q": ("ga.q", q),
-            "crossover": ("ga.crossover", crossover),
-            "segment-length": ("chromosome.segment_length", segment_length),
-            "max-evaluations": ("budget.max_evaluations", max_evaluations),
-            "epsilon": ("hom.epsilon", epsilon),
-            "n-mutation": ("hom.n_mutation", n_mutation),
-            "mutation": ("lbgaom.mutation", mutation),
-        },
-    )
+    logs = {"log": log_options(beams, laser, max_range, scan_topic, odom_topic)}
+    cfg = settings(config, flags, logs)
     if realtime is not None and not 0 < realtime <= 1e6:
         raise ConfigError(f"--realtime {realtime:g}: expected a speed-up in (0, 1e6]")
     for flag, given in (("--realtime", realtime), ("--live", live)):
@@ -209,73 +155,37 @@ def _mapped(
     realtime: float | None,
     view: Any,
 ) -> Any:
-    """Read, check, run (batch, replayed, or live with ``view``) and write the results."""
+    """Read, run (batch, replayed, or live with ``view``) and write the results. The run
+    checks the log against its settings before any work (:func:`evoslam.run.check_ready`,
+    in the API's ``slam`` and ``replay``) and the results folder is checked here before it;
+    the folder is made when there are results to put in it."""
     from evoslam.api import replay, slam
-    from evoslam.results import results_folder
-    from evoslam.run import check_ready
+    from evoslam.results import check_out, results_folder
     from evoslam.truth import find_truth
 
-    lg = read_input(log, cfg.log.model_dump())
-    check_ready(lg, cfg)
-    gt = find_truth(log, truth, truth_map)
     inputs = [p for p in (log, truth, truth_map, config) if p is not None]
-    with results_folder(out, inputs=inputs) as folder:
-        if view is not None:
-            err_console.print(
-                f"live view: {view.url} (Foxglove: Open connection → Foxglove WebSocket)"
-            )
-            pace = f" at {realtime:g}× the log's pace" if realtime else ""
-            with stage("mapping live" + pace):
-                res = replay(lg, cfg, realtime, gt, watch=view.scan)
-            try:
-                view.finish(res)  # the final path and map
-            except Exception as exc:  # the view is a picture: the run's results stand
-                err_console.print(f"warning: the live view's last messages: {escape(str(exc))}")
-        elif realtime is not None:
-            with stage(f"replaying at {realtime:g}× the log's pace"):
-                res = replay(lg, cfg, realtime, gt)  # the live mapper, fed as a robot would
-        else:
-            with generation_progress(cfg) as progress:
-                res = slam(lg, cfg, gt, progress)  # the Python API's run (evoslam.api)
-        with stage("writing results"):
-            res.write(folder)
+    if out is not None:
+        check_out(out, inputs)
+    lg = read_input(log, cfg.log.model_dump())
+    gt = find_truth(log, truth, truth_map)
+    if view is not None:
+        err_console.print(f"live view: {view.url} (Foxglove: Open connection → Foxglove WebSocket)")
+        pace = f" at {realtime:g}× the log's pace" if realtime else ""
+        with stage("mapping live" + pace):
+            res = replay(lg, cfg, realtime, gt, watch=view.scan)
+        try:
+            view.finish(res)  # the final path and map
+        except Exception as exc:  # the view is a picture: the run's results stand
+            err_console.print(f"warning: the live view's last messages: {escape(str(exc))}")
+    elif realtime is not None:
+        with stage(f"replaying at {realtime:g}× the log's pace"):
+            res = replay(lg, cfg, realtime, gt)  # the live mapper, fed as a robot would
+    else:
+        with generation_progress(cfg) as progress:
+            res = slam(lg, cfg, gt, progress)  # the Python API's run (evoslam.api)
+    with results_folder(out, inputs=inputs) as folder, stage("writing results"):
+        res.write(folder)
     return res
-
-
-def _check_used(cfg: Any, config: Path | None, flags: dict[str, tuple[str, object]]) -> None:
-    """Refuse what the run would ignore: flags (name: setting, value) of settings the
-    pipeline and method do not read (exit 2, naming them), and such settings of the
-    ``--config`` file that differ from their defaults (a results folder's own config.toml
-    passes)."""
-    from evoslam.config import read_toml, reads, unused_settings, used_sections
-
-    used = used_sections(cfg)
-    given = [
-        f"--{name}"
-        for name, (key, value) in flags.items()
-        if value is not None and not reads(cfg, key, used)
-    ]
-    in_file = unused_settings(cfg, read_toml(config)) if config is not None else []
-    if not given and not in_file:
-        return
-    what = (
-        f"{cfg.method} on the {cfg.pipeline} pipeline"
-        if cfg.pipeline == "path"
-        else "the online pipeline"
-    )
-    where = (
-        "; the online search is set in --config FILE ([online.front] population, "
-        "generations, [online.loop] population, generations, [online.search])"
-        if cfg.pipeline == "online"
-        else ""
-    )
-    names = [*given, *(f"{config}: {k}" for k in in_file)]
-    raise ConfigError(
-        f"{', '.join(names)}: {'a setting' if len(names) == 1 else 'settings'} "
-        f"that {what} does not use (it reads {', '.join(sorted(used))}); remove "
-        f"{'it' if len(names) == 1 else 'them'}, or choose the pipeline or "
-        f"method that uses {'it' if len(names) == 1 else 'them'}{where}"
-    )
 
 
 @contextmanager

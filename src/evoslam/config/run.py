@@ -24,6 +24,7 @@ from evoslam.config.path import (
     PFConfig,
     RMHCConfig,
 )
+from evoslam.errors import ConfigError
 
 
 class FaultConfig(_Model):
@@ -181,8 +182,11 @@ def used_sections(cfg: RunConfig) -> set[str]:
 
 
 def reads(cfg: RunConfig, key: str, used: set[str] | None = None) -> bool:
-    """Does the run ``cfg`` read the setting ``key`` (``section.name``)?"""
+    """Does the run ``cfg`` read the setting ``key`` (``section.name``; a top-level name,
+    such as ``seed``, every run reads)?"""
     sec, _, name = key.partition(".")
+    if not name:
+        return True
     if sec not in (used_sections(cfg) if used is None else used):
         return False
     in_ga = cfg.method != "hom" or cfg.hom.search == "ga"  # the GA's own loop runs
@@ -211,3 +215,27 @@ def unused_settings(cfg: RunConfig, data: dict[str, Any]) -> list[str]:
             and v not in FORMER_DEFAULTS.get(f"{sec}.{k}", ())
         ]
     return out
+
+
+def refuse_unused(cfg: RunConfig, names: list[str]) -> None:
+    """A ConfigError naming the settings ``names`` (flags, or a file's or a dict's settings
+    with where they were given) that the run ``cfg`` would ignore; nothing when none."""
+    if not names:
+        return
+    what = (
+        f"{cfg.method} on the {cfg.pipeline} pipeline"
+        if cfg.pipeline == "path"
+        else "the online pipeline"
+    )
+    where = (
+        "; the online search is set in --config FILE ([online.front] population, "
+        "generations, [online.loop] population, generations, [online.search])"
+        if cfg.pipeline == "online" and any(n.startswith("--") for n in names)
+        else ""
+    )
+    one = len(names) == 1
+    raise ConfigError(
+        f"{', '.join(names)}: {'a setting' if one else 'settings'} that {what} does not use "
+        f"(it reads {', '.join(sorted(used_sections(cfg)))}); remove {'it' if one else 'them'}, "
+        f"or choose the pipeline or method that uses {'it' if one else 'them'}{where}"
+    )
