@@ -71,11 +71,7 @@ def eval_(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object")] = False,
 ) -> None:
     """Evaluate a result against relations (Kümmerle et al.) or a true trajectory and map."""
-    from evoslam import metrics
     from evoslam.datasets import resolve_log, resolve_relations
-    from evoslam.io import read_log
-    from evoslam.io.mapfile import read_map
-    from evoslam.io.trajectory import read_tum
 
     if (relations is None) == (truth is None):
         raise ConfigError("give exactly one of --relations FILE or --truth TRUTH.tum")
@@ -83,26 +79,53 @@ def eval_(
     with stage(f"reading {result}"):
         times, poses, image = _load_estimate(result, None)
     if relations is not None:
-        rel = metrics.read_relations(relations)
-        odometry = read_log(odom).odometry if odom is not None else None
-        m: dict[str, Any] = metrics.relations_error(times, poses, rel, odometry)
-        keys = ["trans_mean", "trans_std", "trans_min", "trans_max", "rot_mean", "rot_std", "n"]
-        data = {k: m[k] for k in keys}
-        if as_json:
-            out_console.print_json(json.dumps(data))
-            return
-        t = Table(title=f"{result} vs {relations.name}")
-        for c in ("", "mean", "std", "min", "max"):
-            t.add_column(c)
-        t.add_row(
-            "translation \\[m]", *(f"{m['trans_' + s]:.3f}" for s in ("mean", "std", "min", "max"))
-        )
-        t.add_row(
-            "rotation \\[deg]", *(f"{m['rot_' + s]:.3f}" for s in ("mean", "std", "min", "max"))
-        )
-        out_console.print(t)
-        out_console.print(f"{m['n']} relations")
+        _against_relations(result, times, poses, relations, odom, as_json)
+    else:
+        assert truth is not None  # exactly one of the two was given
+        _against_truth(result, times, poses, image, truth, map_, as_json)
+
+
+def _against_relations(
+    result: Path, times: Any, poses: Any, relations: Path, odom: Path | None, as_json: bool
+) -> None:
+    """The relations error of an estimate (Kümmerle et al.), printed."""
+    from evoslam import metrics
+    from evoslam.io import read_log
+
+    rel = metrics.read_relations(relations)
+    odometry = read_log(odom).odometry if odom is not None else None
+    m: dict[str, Any] = metrics.relations_error(times, poses, rel, odometry)
+    keys = ["trans_mean", "trans_std", "trans_min", "trans_max", "rot_mean", "rot_std", "n"]
+    data = {k: m[k] for k in keys}
+    if as_json:
+        out_console.print_json(json.dumps(data))
         return
+    t = Table(title=f"{result} vs {relations.name}")
+    for c in ("", "mean", "std", "min", "max"):
+        t.add_column(c)
+    t.add_row(
+        "translation \\[m]", *(f"{m['trans_' + s]:.3f}" for s in ("mean", "std", "min", "max"))
+    )
+    t.add_row("rotation \\[deg]", *(f"{m['rot_' + s]:.3f}" for s in ("mean", "std", "min", "max")))
+    out_console.print(t)
+    out_console.print(f"{m['n']} relations")
+
+
+def _against_truth(
+    result: Path,
+    times: Any,
+    poses: Any,
+    image: Any,
+    truth: Path,
+    map_: Path | None,
+    as_json: bool,
+) -> None:
+    """The trajectory error against a true trajectory, and the map's against a true map
+    (given, or the simulator's beside the trajectory), printed."""
+    from evoslam import metrics
+    from evoslam.io.mapfile import read_map
+    from evoslam.io.trajectory import read_tum
+
     tr = read_tum(truth)
     m, align = metrics.trajectory_error(times, poses, tr.times, tr.poses)
     data = {

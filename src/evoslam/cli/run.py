@@ -115,15 +115,7 @@ def run(
 
     logs = {"log": log_options(beams, laser, max_range, scan_topic, odom_topic)}
     cfg = settings(config, flags, logs)
-    if realtime is not None and not 0 < realtime <= 1e6:
-        raise ConfigError(f"--realtime {realtime:g}: expected a speed-up in (0, 1e6]")
-    for flag, given in (("--realtime", realtime), ("--live", live)):
-        if given is not None and cfg.pipeline != "online":
-            raise ConfigError(f"{flag} feeds the log through the online pipeline's mapper")
-    if record is not None:
-        from evoslam.io.mcap_writer import check_record
-
-        check_record(record, [p for p in (log, truth, truth_map, config) if p is not None])
+    _check_modes(cfg, realtime, live, record, [log, truth, truth_map, config])
     with ExitStack() as stack:
         view = None
         if live is not None:  # the port and the SDK before any work
@@ -143,6 +135,27 @@ def run(
         err_console.print(f"warning: {escape(w)}")
     _print_run_summary(res.metrics)
     out_console.print(f"results: {final}")
+
+
+def _check_modes(
+    cfg: Any,
+    realtime: float | None,
+    live: int | None,
+    record: Path | None,
+    inputs: list[Path | None],
+) -> None:
+    """The replay, live and recording flags checked before any work: a replay's speed-up,
+    the online pipeline for the first two, a recording that replaces none of the run's
+    ``inputs``."""
+    if realtime is not None and not 0 < realtime <= 1e6:
+        raise ConfigError(f"--realtime {realtime:g}: expected a speed-up in (0, 1e6]")
+    for flag, given in (("--realtime", realtime), ("--live", live)):
+        if given is not None and cfg.pipeline != "online":
+            raise ConfigError(f"{flag} feeds the log through the online pipeline's mapper")
+    if record is not None:
+        from evoslam.io.mcap_writer import check_record
+
+        check_record(record, [p for p in inputs if p is not None])
 
 
 def _mapped(

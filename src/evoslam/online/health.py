@@ -55,6 +55,7 @@ from scipy import ndimage
 
 from evoslam import geometry
 from evoslam.config import OnlineConfig
+from evoslam.config.online import HealthConfig
 from evoslam.grid.raycast import cast_scans
 from evoslam.online.kernels import score_poses
 from evoslam.online.loops import search_loop
@@ -116,24 +117,17 @@ def _count(free, seen, lo, pts):
     return n_seen, n_free
 
 
-def assess(
-    poses: Array,
-    ends: list[Array],
+def _overlaps(
+    regs: list[NDArray[np.intp]],
+    world: list[Array],
+    sensor: Array,
     hits: list[NDArray[np.bool_]],
-    points: list[Array],
-    scans: NDArray[np.intp],
-    oc: OnlineConfig,
-    method: str,
-    rng: np.random.Generator,
-) -> Health:
-    """The health of a run from its processed scans: final ``poses`` (N, 3), beam ends and
-    which are returns (robot frame, as the submaps took them), the matching points, and
-    each one's scan number in the log (for the report)."""
-    hc = oc.health
-    n = len(poses)
-    regs = [np.arange(a, min(a + hc.region, n)) for a in range(0, n, hc.region)]
-    world = [geometry.transform_points(p, e) / RES for p, e in zip(poses, ends, strict=True)]
-    sensor = poses[:, :2] / RES
+    hc: HealthConfig,
+) -> list[tuple[int, int, float]]:
+    """The pairs (region, other region, contradiction) of regions more than two apart
+    whose returns the other saw enough of (``health.coverage``): the share of the
+    region's returns that fall where the other saw free space. ``world`` and ``sensor``:
+    the beams' ends and the sensor's places, in cells."""
     ret = [np.concatenate([world[j][hits[j]] for j in r]) for r in regs]
     # an empty region's box is inverted (inf, -inf): it meets no other
     ret_lo = np.array([p.min(0) if len(p) else (np.inf, np.inf) for p in ret]).reshape(-1, 2)
@@ -161,6 +155,28 @@ def assess(
             n_seen, n_free = _count(free, seen, lo, p)
             if n_seen >= hc.coverage * len(p):
                 pairs.append((int(a), b, n_free / n_seen))
+    return pairs
+
+
+def assess(
+    poses: Array,
+    ends: list[Array],
+    hits: list[NDArray[np.bool_]],
+    points: list[Array],
+    scans: NDArray[np.intp],
+    oc: OnlineConfig,
+    method: str,
+    rng: np.random.Generator,
+) -> Health:
+    """The health of a run from its processed scans: final ``poses`` (N, 3), beam ends and
+    which are returns (robot frame, as the submaps took them), the matching points, and
+    each one's scan number in the log (for the report)."""
+    hc = oc.health
+    n = len(poses)
+    regs = [np.arange(a, min(a + hc.region, n)) for a in range(0, n, hc.region)]
+    world = [geometry.transform_points(p, e) / RES for p, e in zip(poses, ends, strict=True)]
+    sensor = poses[:, :2] / RES
+    pairs = _overlaps(regs, world, sensor, hits, hc)
     checked = {a for a, _, _ in pairs} | {b for _, b, _ in pairs}
     both, flagged, judged = contradicted(pairs, hc.contradiction, hc.min_pairs)
     # each region re-localised against the few regions it contradicts most: a misplaced

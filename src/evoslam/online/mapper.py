@@ -597,7 +597,7 @@ class OnlineMapper:
             raise ValueError(f"the run had {self.n} scans, the log {len(log)}")
         self._settle()  # what the last scan's inserts raised ends the run here
         self._end_inserts()
-        oc, cfg, method = self.oc, self.cfg, self.method
+        oc = self.oc
         chk = check_input(log, oc)
         if not self.index:
             self.close()
@@ -622,92 +622,8 @@ class OnlineMapper:
         # 80 m at 5 cm, 60 MB) would otherwise stay through every final pass
         n_submaps = len(self.submaps)
         self.submaps, self.active = [], []
-        ends_hist, hit_hist = self.ends_hist, self.hit_hist
-        nodes = out.nodes
-        final: list[TiledField] = []
-        w = oc.final.prior
-        w_xy = w / (2 * oc.backend.odom_sigma_xy**2)
-        w_th = w / (2 * oc.backend.odom_sigma_theta**2)
-        check = final_check(oc) if oc.final.check else None
-        give_back()  # each final pass on what the main loop left, not on its freed leftovers
-        if oc.final.rounds and method != "odometry":
-            nodes = rematch(
-                nodes,
-                ends_hist,
-                hit_hist,
-                oc.submap.resolution,
-                oc.final.sigma,
-                w_xy,
-                w_th,
-                oc.match.refine_iterations,
-                oc.final.rounds,
-                final.append if oc.final.skipped else None,
-                oc.final.centroids,
-                check,
-            )
-        before = interpolate_poses(chk.odom, log.times, index, out.nodes)
-        poses = interpolate_poses(chk.odom, log.times, index, nodes)
-        if final:
-            rest = np.setdiff1d(np.flatnonzero(chk.usable), index)
-            pts = [scan_points(log, int(i), oc) for i in rest]
-            poses[rest] = match_all(
-                final[0],
-                oc.final.sigma,
-                poses[rest],
-                pts,
-                w_xy,
-                w_th,
-                oc.match.refine_iterations,
-                check,
-            )
-        final.clear()  # each pass's arrays dropped before the next pass makes its own
-        pts = []
-        if oc.smooth.enabled and method != "odometry":
-            give_back()
-            use = np.flatnonzero(chk.usable)
-            pts = [
-                scan_points(log, int(i), oc) if chk.usable[i] else np.zeros((0, 2))
-                for i in range(len(log))
-            ]
-            poses, stats["smooth_edges"] = smooth(
-                poses,
-                before,
-                pts,
-                log.laser_pose,
-                use,
-                np.array([oc.smooth.sigma_xy] * 2 + [oc.smooth.sigma_theta]),
-                kappa=oc.match.kappa,
-            )
-            pts = []
-        health = None
-        repaired: list[str] = []
-        if oc.health.enabled and method != "odometry":
-            give_back()
-            th = time.perf_counter()
-            points = [scan_points(log, int(i), oc) for i in index]
-            rng = np.random.default_rng(
-                np.random.SeedSequence(cfg.seed).spawn(HEALTH_STREAM + 1)[-1]
-            )
-            got = assess(poses[index], ends_hist, hit_hist, points, index, oc, method, rng)
-            tried = None
-            if oc.health.repair:
-                # the repaired map judged again with the same stream's next draws
-                poses, got, tried = mend(
-                    poses, index, ends_hist, hit_hist, points, oc, method, rng, got
-                )
-            if tried is not None and tried["kept"]:
-                lo, hi = tried["scans"]
-                repaired.append(
-                    f"scans {lo}-{hi} moved as one piece {tried['offset_m']:.2f} m / "
-                    f"{tried['offset_deg']:.1f} deg, where the rest of the map has them "
-                    f"({'; '.join(tried['reasons_before'])})"
-                )
-            points = []
-            health = {
-                **got.to_dict(),
-                "repaired": [] if tried is None else [tried],
-                "seconds": round(time.perf_counter() - th, 3),
-            }
+        poses, stats["smooth_edges"] = self._final_poses(log, chk, index, out.nodes)
+        poses, health, repaired = self._health(log, poses, index)
         return poses, OnlineRun(
             len(index),
             n_submaps,
@@ -738,3 +654,108 @@ class OnlineMapper:
                 (int(index[i]), int(index[k]), int(index[n]), f) for i, k, n, f in out.closures
             ],
         )
+
+    def _final_poses(
+        self, log: Log, chk: Any, index: NDArray[np.intp], nodes: Array
+    ) -> tuple[Array, int]:
+        """Every scan's pose from the graph's ``nodes`` (the processed scans ``index``):
+        the final re-match, the skipped scans matched on its field, the smoothing; with
+        the number of the smoothing's ICP edges."""
+        oc, method = self.oc, self.method
+        ends_hist, hit_hist = self.ends_hist, self.hit_hist
+        graph_nodes = nodes
+        final: list[TiledField] = []
+        w = oc.final.prior
+        w_xy = w / (2 * oc.backend.odom_sigma_xy**2)
+        w_th = w / (2 * oc.backend.odom_sigma_theta**2)
+        check = final_check(oc) if oc.final.check else None
+        give_back()  # each final pass on what the main loop left, not on its freed leftovers
+        if oc.final.rounds and method != "odometry":
+            nodes = rematch(
+                nodes,
+                ends_hist,
+                hit_hist,
+                oc.submap.resolution,
+                oc.final.sigma,
+                w_xy,
+                w_th,
+                oc.match.refine_iterations,
+                oc.final.rounds,
+                final.append if oc.final.skipped else None,
+                oc.final.centroids,
+                check,
+            )
+        before = interpolate_poses(chk.odom, log.times, index, graph_nodes)
+        poses = interpolate_poses(chk.odom, log.times, index, nodes)
+        if final:
+            rest = np.setdiff1d(np.flatnonzero(chk.usable), index)
+            pts = [scan_points(log, int(i), oc) for i in rest]
+            poses[rest] = match_all(
+                final[0],
+                oc.final.sigma,
+                poses[rest],
+                pts,
+                w_xy,
+                w_th,
+                oc.match.refine_iterations,
+                check,
+            )
+        final.clear()  # each pass's arrays dropped before the next pass makes its own
+        pts = []
+        edges = 0
+        if oc.smooth.enabled and method != "odometry":
+            give_back()
+            use = np.flatnonzero(chk.usable)
+            pts = [
+                scan_points(log, int(i), oc) if chk.usable[i] else np.zeros((0, 2))
+                for i in range(len(log))
+            ]
+            poses, edges = smooth(
+                poses,
+                before,
+                pts,
+                log.laser_pose,
+                use,
+                np.array([oc.smooth.sigma_xy] * 2 + [oc.smooth.sigma_theta]),
+                kappa=oc.match.kappa,
+            )
+            pts = []
+        return poses, edges
+
+    def _health(
+        self, log: Log, poses: Array, index: NDArray[np.intp]
+    ) -> tuple[Array, dict[str, Any] | None, list[str]]:
+        """The run's health from its final ``poses`` (None when not checked), the poses
+        with a misplaced end moved back when that mends the map, and the warnings saying
+        so."""
+        oc, method = self.oc, self.method
+        if not oc.health.enabled or method == "odometry":
+            return poses, None, []
+        ends_hist, hit_hist = self.ends_hist, self.hit_hist
+        give_back()
+        th = time.perf_counter()
+        points = [scan_points(log, int(i), oc) for i in index]
+        rng = np.random.default_rng(
+            np.random.SeedSequence(self.cfg.seed).spawn(HEALTH_STREAM + 1)[-1]
+        )
+        got = assess(poses[index], ends_hist, hit_hist, points, index, oc, method, rng)
+        tried = None
+        if oc.health.repair:
+            # the repaired map judged again with the same stream's next draws
+            poses, got, tried = mend(
+                poses, index, ends_hist, hit_hist, points, oc, method, rng, got
+            )
+        repaired = []
+        if tried is not None and tried["kept"]:
+            lo, hi = tried["scans"]
+            repaired.append(
+                f"scans {lo}-{hi} moved as one piece {tried['offset_m']:.2f} m / "
+                f"{tried['offset_deg']:.1f} deg, where the rest of the map has them "
+                f"({'; '.join(tried['reasons_before'])})"
+            )
+        health = {
+            **got.to_dict(),
+            "repaired": [] if tried is None else [tried],
+            "seconds": round(time.perf_counter() - th, 3),
+        }
+        return poses, health, repaired

@@ -210,6 +210,53 @@ def _compiled_hom(
 
 
 @numba.njit(cache=True, nogil=True)
+def _crossover(genes, fit, rank, entrants, swap):
+    """One generation's children of :func:`_hom`: each pair of parents the better of two
+    entrants each (``entrants`` (2, pairs, 2)), their genes swapped where ``swap`` < 0.5;
+    with each child's parent's rank."""
+    n_pairs = entrants.shape[1]
+    children = np.empty((2 * n_pairs, 3))
+    parent_rank = np.empty(2 * n_pairs)
+    for i in range(n_pairs):
+        a = entrants[0, i, 0]
+        if fit[entrants[0, i, 1]] > fit[a]:
+            a = entrants[0, i, 1]
+        b = entrants[1, i, 0]
+        if fit[entrants[1, i, 1]] > fit[b]:
+            b = entrants[1, i, 1]
+        for j in range(3):
+            x = swap[i, j] < 0.5
+            children[i, j] = genes[b, j] if x else genes[a, j]
+            children[n_pairs + i, j] = genes[a, j] if x else genes[b, j]
+        parent_rank[i] = rank[a]
+        parent_rank[n_pairs + i] = rank[b]
+    return children, parent_rank
+
+
+@numba.njit(cache=True, nogil=True)
+def _draw(row, tau, floor, u01):
+    """Which of one child's particles (their scores ``row``) it keeps: drawn with weights
+    exp((F − F_max)/T), T = tau · their spread + floor, by ``u01`` on the weights'
+    cumulative sum; uniformly when T is not positive (all equal, or a NaN)."""
+    K = row.shape[0]
+    mean = row.mean()
+    T = tau * np.sqrt(((row - mean) ** 2).mean()) + floor
+    if not T > 0:
+        return min(int(u01 * K), K - 1)
+    top = row.max()
+    w = np.empty(K)
+    for k in range(K):
+        w[k] = math.exp((row[k] - top) / T)
+    u = u01 * w.sum()
+    c = 0.0
+    for k in range(K):
+        c += w[k]
+        if c > u:
+            return k
+    return K - 1
+
+
+@numba.njit(cache=True, nogil=True)
 def _hom(
     field,
     origin,
@@ -237,7 +284,6 @@ def _hom(
     P = genes.shape[0]
     G = entrants.shape[0]
     n_child = P - 1
-    n_pairs = entrants.shape[2]
     K = normal.shape[2]
     E = P + G * n_child * K
     poses = np.empty((E, 3))
@@ -254,21 +300,7 @@ def _hom(
         rank = np.empty(P)
         for i in range(P):
             rank[order[i]] = i / max(P - 1, 1)
-        children = np.empty((2 * n_pairs, 3))
-        parent_rank = np.empty(2 * n_pairs)
-        for i in range(n_pairs):
-            a = entrants[g, 0, i, 0]
-            if fit[entrants[g, 0, i, 1]] > fit[a]:
-                a = entrants[g, 0, i, 1]
-            b = entrants[g, 1, i, 0]
-            if fit[entrants[g, 1, i, 1]] > fit[b]:
-                b = entrants[g, 1, i, 1]
-            for j in range(3):
-                x = swap[g, i, j] < 0.5
-                children[i, j] = genes[b, j] if x else genes[a, j]
-                children[n_pairs + i, j] = genes[a, j] if x else genes[b, j]
-            parent_rank[i] = rank[a]
-            parent_rank[n_pairs + i] = rank[b]
+        children, parent_rank = _crossover(genes, fit, rank, entrants[g], swap[g])
         batch = np.empty((n_child * K, 3))
         for i in range(n_child):
             spread = epsilon * (1.0 - parent_rank[i]) + sigma_min
@@ -284,27 +316,10 @@ def _hom(
         new_fit = np.empty(P)
         new_genes[0] = genes[elite]
         new_fit[0] = fit[elite]
-        w = np.empty(K)
         for i in range(n_child):
-            row = f[i * K : (i + 1) * K]
-            mean = row.mean()
-            T = tau * np.sqrt(((row - mean) ** 2).mean()) + floor
-            if T > 0:  # weights exp((F - F_max)/T), one draw by their cumulative sum
-                top = row.max()
-                for k in range(K):
-                    w[k] = math.exp((row[k] - top) / T)
-                u = pick[g, i] * w.sum()
-                c = 0.0
-                at = K - 1
-                for k in range(K):
-                    c += w[k]
-                    if c > u:
-                        at = k
-                        break
-            else:  # flat, or a NaN: uniform
-                at = min(int(pick[g, i] * K), K - 1)
-            new_genes[1 + i] = batch[i * K + at]
-            new_fit[1 + i] = f[i * K + at]
+            at = i * K + _draw(f[i * K : (i + 1) * K], tau, floor, pick[g, i])
+            new_genes[1 + i] = batch[at]
+            new_fit[1 + i] = f[at]
         genes, fit = new_genes, new_fit
     best = int(np.argmax(fit))
     return genes[best].copy(), fit[best], poses, scores
