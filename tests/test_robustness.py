@@ -25,6 +25,7 @@ from evoslam.online.submap import Field
 from evoslam.online.verify import Gate, LoopEdge
 from evoslam.run import run
 from evoslam.sim import load_world, simulate
+from evoslam.streams import Streams
 from evoslam.truth import Truth
 
 
@@ -154,7 +155,7 @@ def test_faults_do_not_change_the_methods_random_choices():
     assert armed.metrics.faults is not None
     assert armed.metrics.faults["false_loops_injected"] == 0
     np.testing.assert_array_equal(plain.poses, armed.poses)
-    assert faults.streams(5)[2].random() != np.random.default_rng(5).random()
+    assert Streams(5).rng("false").random() != np.random.default_rng(5).random()
 
 
 def test_a_corridor_match_is_unconstrained_along_the_corridor_only():

@@ -28,15 +28,9 @@ from numpy.typing import NDArray
 from evoslam import geometry
 from evoslam.config import FaultConfig
 from evoslam.log import Log, OdometryStream
+from evoslam.streams import Streams
 
 Array = NDArray[np.float64]
-
-
-def streams(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
-    """The faults' generators (dropout, slip, false loops), spawned from ``seed``'s: one
-    each, so that turning one fault on does not change another."""
-    a, b, c = np.random.default_rng(seed).spawn(3)
-    return a, b, c
 
 
 def active(cfg: FaultConfig) -> bool:
@@ -45,7 +39,8 @@ def active(cfg: FaultConfig) -> bool:
 
 def inject(log: Log, cfg: FaultConfig, seed: int) -> tuple[Log, dict[str, Any]]:
     """``log`` with its dropout and slip faults, and what was injected."""
-    rng_drop, rng_slip, _ = streams(seed)
+    s = Streams(seed)  # one stream per fault: turning one on does not move another's
+    rng_drop, rng_slip = s.rng("dropout"), s.rng("slip")
     report: dict[str, Any] = {}
     ranges = log.ranges
     if cfg.dropout:

@@ -23,6 +23,7 @@ from evoslam.io.trajectory import Trajectory
 from evoslam.lines import extract_lines
 from evoslam.log import Log
 from evoslam.outcome import PathSearch
+from evoslam.streams import Streams
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
@@ -116,7 +117,7 @@ def run_path(
             spent[0] += time.perf_counter() - t
             return {"ate": err["ate_rmse"], "wall_s": wall}
 
-    res = optimise(cfg, chrom, fitness, np.random.default_rng(cfg.seed), progress, track)
+    res = optimise(cfg, chrom, fitness, Streams(cfg.seed).main(), progress, track)
     dt = time.perf_counter() - t0 - spent[0]
     info = PathSearch(
         res.best,

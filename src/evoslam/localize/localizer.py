@@ -39,6 +39,7 @@ from evoslam.online.mapper import Laser
 from evoslam.online.matcher import Search, match
 from evoslam.online.motion import single, thin
 from evoslam.online.quality import odometry_cov
+from evoslam.streams import Streams
 
 Array = NDArray[np.float64]
 MIN_POINTS = 4  # returns a scan needs to be scored at all
@@ -139,7 +140,7 @@ class Localizer:
         self.laser = check_laser(laser)
         self.field: MapField = map_field(image, cfg.field, where)
         self.name = name
-        self.rng = np.random.default_rng(cfg.seed)
+        self.rng = Streams(cfg.seed).main()
         alpha = tuple(cfg.odometry_noise)
         self.search = (
             HOMSearch(cfg.hom, self.field, alpha, self.rng)

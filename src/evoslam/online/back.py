@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from evoslam import geometry
 from evoslam.config import RunConfig
-from evoslam.faults import FalseLoops, streams
+from evoslam.faults import FalseLoops
 from evoslam.online.graph import PoseGraph
 from evoslam.online.loops import (
     Found,
@@ -46,9 +46,9 @@ from evoslam.online.smooth import ICP_FLOOR, ICP_JUMP, ICP_SIGMA, by_bearing, ic
 from evoslam.online.store import SubmapStore
 from evoslam.online.submap import Submap
 from evoslam.online.verify import Gate, LoopEdge
+from evoslam.streams import Streams
 
 Array = NDArray[np.float64]
-LOOP_STREAM = 3  # spawned child of the seed for loop searches (0-2: the faults')
 BATCH = 16  # steps sent to the forked graph side at once
 # closures entered within this many processed scans of the last iSAM2 update wait for the
 # next one (an update's cost grows with the graph: one per search after closures made
@@ -134,13 +134,13 @@ class Back:
         self.gate = Gate(oc.loop.gate) if oc.loop.check else None
         fc = cfg.faults
         self.false_loops = (
-            FalseLoops(fc.false_loops, fc.false_loop_distance, streams(cfg.seed)[2])
+            FalseLoops(fc.false_loops, fc.false_loop_distance, Streams(cfg.seed).rng("false"))
             if fc.false_loops
             else None
         )
         # the loop searches' generators: one each, from a stream of the seed's own (the
         # faults have theirs)
-        self.loop_seeds = np.random.SeedSequence(cfg.seed).spawn(LOOP_STREAM + 1)[LOOP_STREAM]
+        self.loop_seeds = Streams(cfg.seed).seeds("loops")
         self.reach = Reach()  # the submaps' links: how far a search must reach
         self.scan_index = ScanIndex()  # the finished submaps' scans, for the candidates
         self.pending: tuple[LoopJob, Found] | None = None

@@ -51,11 +51,11 @@ from evoslam.online.smooth import by_bearing, smooth
 from evoslam.online.submap import Field, Submap
 from evoslam.online.tiles import TiledField
 from evoslam.outcome import OnlineRun
+from evoslam.streams import Streams
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
 TRACE_EVERY = 250  # processed scans between two rows of the time and memory trace
-HEALTH_STREAM = 4  # spawned child of the seed for the health check's searches (3: loops')
 INSERTS_THREAD = "evoslam-inserts"  # the thread a processed scan's inserts run on
 MAP_PAD = 20.0  # m the live map grows by beyond what a scan needs (fewer re-allocations)
 
@@ -178,7 +178,7 @@ class OnlineMapper:
         self.laser = laser
         oc = self.oc = cfg.online
         self.progress, self.total = progress, total
-        self.rng = np.random.default_rng(cfg.seed)
+        self.rng = Streams(cfg.seed).main()
         self.method = cfg.method
         self.N = oc.submap.scans
         self.reach = max(oc.scan.max_range, cfg.grid.free_range)  # farthest a beam ends
@@ -735,9 +735,7 @@ class OnlineMapper:
         give_back()
         th = time.perf_counter()
         points = [scan_points(log, int(i), oc) for i in index]
-        rng = np.random.default_rng(
-            np.random.SeedSequence(self.cfg.seed).spawn(HEALTH_STREAM + 1)[-1]
-        )
+        rng = Streams(self.cfg.seed).rng("health")
         got = assess(poses[index], ends_hist, hit_hist, points, index, oc, method, rng)
         tried = None
         if oc.health.repair:

@@ -20,6 +20,7 @@ from evoslam.sim.config import SimConfig, resolve
 from evoslam.sim.laser import lasserDirection
 from evoslam.sim.robot import robotmove
 from evoslam.sim.world import World
+from evoslam.streams import Streams
 
 
 @dataclass
@@ -46,7 +47,7 @@ def simulate(world: World, cfg: SimConfig | None = None, seed: int = 0) -> SimRe
             f"world '{world.name}' has no path: expected waypoints (a 'path:' or "
             "labels in its floor plan)"
         )
-    rng = np.random.default_rng(seed)
+    rng = Streams(seed).main()
     motion = robotmove(world, world.waypoints, cfg, rng)
     idx = np.arange(0, len(motion.times), cfg.scan_every)
     truth = motion.poses[idx]
