@@ -20,3 +20,32 @@ def test_no_function_of_the_commands_or_the_online_pipeline_is_over_80_lines():
                     if lines > LONG:
                         long.append(f"{folder}/{f.name}:{n.lineno} {n.name} ({lines} lines)")
     assert not long, long
+
+
+def test_design_names_every_module_where_its_package_is_described():
+    """docs/design.md is the map of the code: each module appears in it, by path or by name
+    where its package is described (a row of the table of parts, or a section, that names
+    the package: ``online/`` ... ``health.py``)."""
+    root = Path(__file__).parents[1]
+    blocks: list[str] = []  # each table row; each section's other lines together
+    section: list[str] = []
+    for line in (root / "docs" / "design.md").read_text().splitlines():
+        if line.startswith("#"):
+            blocks.append("\n".join(section))
+            section = []
+        elif line.startswith("|"):
+            blocks.append(line)
+        else:
+            section.append(line)
+    blocks.append("\n".join(section))
+    src = root / "src" / "evoslam"
+    missing = []
+    for f in sorted(src.rglob("*.py")):
+        rel = f.relative_to(src).as_posix()
+        pkg = rel.rpartition("/")[0]
+        named = any(
+            rel in b or (f"`{f.name}`" in b and (not pkg or f"{pkg}/" in b)) for b in blocks
+        )
+        if f.name != "__init__.py" and not named:
+            missing.append(rel)
+    assert not missing, missing
