@@ -74,7 +74,16 @@ def test_loop_and_hill_climber_count_every_genome_and_find_the_peak():
     score, seen = bowl(target)
     start = np.zeros((1, 4))
     best, fit, evals = core.hill_climb(
-        start, score(start), score, bounds, 600, 15, 0.3, 1.0, rng, anneal=0.8
+        start,
+        score(start),
+        score,
+        bounds,
+        budget=600,
+        batch=15,
+        sigma=0.3,
+        p_gene=1.0,
+        rng=rng,
+        anneal=0.8,
     )
     assert evals == seen["rows"] == 600
     assert fit.values[0] > score(start).values[0] and np.abs(best[0] - target).max() < 0.2
@@ -131,11 +140,11 @@ def test_the_pose_matcher_is_the_core_on_a_pose_problem(method):
             core.take(fit, np.array([j])),
             score,
             s.window,
-            12 + 6 * 11,
-            11,
-            ops.sigma_rmhc,
-            1.0,
-            rng,
+            budget=12 + 6 * 11,
+            batch=11,
+            sigma=ops.sigma_rmhc,
+            p_gene=1.0,
+            rng=rng,
             evaluations=12,
             anneal=ops.anneal,
         )

@@ -100,7 +100,15 @@ def _mend(poses: np.ndarray):
     _, ends, hits, pts, index = _loops()
     h = _verdict(poses[index])
     return h, *mend(
-        poses, index, ends, hits, pts, OnlineConfig(), "hom", np.random.default_rng(2), h
+        poses,
+        index,
+        ends,
+        hits,
+        pts,
+        oc=OnlineConfig(),
+        method="hom",
+        rng=np.random.default_rng(2),
+        health=h,
     )
 
 

@@ -49,3 +49,26 @@ def test_design_names_every_module_where_its_package_is_described():
         if f.name != "__init__.py" and not named:
             missing.append(rel)
     assert not missing, missing
+
+
+WIDE = 9  # positional parameters: beyond, a call is a row of values nobody can read
+
+
+def test_wide_signatures_take_their_settings_by_keyword():
+    """Outside the compiled kernels (numba calls them positionally) and the commands
+    (typer fills their options), no function takes more than nine positional parameters."""
+    import ast
+
+    src = Path(__file__).parents[1] / "src" / "evoslam"
+    wide = []
+    for f in sorted(src.rglob("*.py")):
+        if f.relative_to(src).parts[0] == "cli":
+            continue
+        for n in ast.walk(ast.parse(f.read_text())):
+            if not isinstance(n, ast.FunctionDef):
+                continue
+            if any("jit" in ast.unparse(d) for d in n.decorator_list):
+                continue
+            if len(n.args.posonlyargs) + len(n.args.args) > WIDE:
+                wide.append(f"{f.relative_to(src)}:{n.lineno} {n.name}")
+    assert not wide, wide

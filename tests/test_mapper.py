@@ -162,14 +162,14 @@ import numpy as np
 import evoslam
 from evoslam import parallel
 from evoslam.errors import ConfigError
-from evoslam.online.forked import Forked
+from evoslam.online.forked import GraphProcess
 from evoslam.online.mapper import Laser
 from evoslam.sim import load_world, simulate
 log = simulate(load_world("room"), None, 1).log
 settings = {"seed": 3, "online": {"loop": {"every": 2}}}
 one = evoslam.slam(log, {**settings, "threads": 1}).poses  # no process, no thread beside
 with evoslam.Mapper({**settings, "threads": 2}, laser=Laser.of(log)) as mapper:
-    assert isinstance(mapper._m.back, Forked)
+    assert isinstance(mapper._m.back, GraphProcess)
     for i in range(len(log)):
         mapper.add(log.times[i], log.ranges[i], log.odom[i])
     assert mapper._m.worker is not None  # the inserts ran on their thread

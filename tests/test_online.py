@@ -31,6 +31,10 @@ def loops_world():
     return res.log, res.truth
 
 
+# the final passes' settings in these tests: 5 cm cells and field, no prior, one round
+FINAL = {"res": 0.05, "sigma": 0.05, "w_xy": 0.0, "w_th": 0.0, "iterations": 10, "rounds": 1}
+
+
 def straight_log(n: int, step: float, turn: float = 0.0, dt: float = 0.1) -> Log:
     odom = geometry.integrate(np.zeros(3), np.tile([step, 0.0, turn], (n - 1, 1)))
     angles = np.linspace(-np.pi / 2, np.pi / 2, 31)
@@ -233,7 +237,7 @@ def test_final_rematch_pulls_a_displaced_scan_back_onto_the_map():
         return np.hypot(d[:, 0], d[:, 1]), np.abs(d[:, 2])
 
     assert step_error(poses)[0][14] > 0.07
-    t, th = step_error(rematch(poses, list(ends), list(hits), 0.05, 0.05, 0.0, 0.0, 10, 1))
+    t, th = step_error(rematch(poses, list(ends), list(hits), **FINAL))
     assert t[14] < 0.015 and t[15] < 0.015 and th[14] < 0.003 and th[15] < 0.003  # 3, 7 mm
     assert np.delete(t, [14, 15]).max() < 0.03  # the rest stays in place (measured 2 cm)
 
@@ -259,18 +263,7 @@ def test_skipped_scans_are_matched_to_the_final_map():
     idx = np.arange(0, 60, 2)  # the processed scans; the odd ones were skipped
     ends, hits = zip(*(beam_ends(log, int(i), 0.1, 30.0) for i in idx), strict=True)
     fields = []
-    done = rematch(
-        truth[idx],
-        list(ends),
-        list(hits),
-        0.05,
-        0.05,
-        0.0,
-        0.0,
-        10,
-        1,
-        fields.append,
-    )
+    done = rematch(truth[idx], list(ends), list(hits), **FINAL, extra=fields.append)
     assert len(fields) == 1
     odd = idx + 1
     guess = truth[odd] + [0.05, -0.04, 0.015]  # interpolation off by 6 cm and 0.9 deg

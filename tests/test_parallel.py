@@ -180,7 +180,7 @@ when = sys.argv[1]
 if when == "end":  # killed while the main process waits for the outcome
     bk.Back.end = lambda self: time.sleep(60)
 try:
-    with forked.Forked(RunConfig()) as back:
+    with forked.GraphProcess(RunConfig()) as back:
         if when == "start":
             os.kill(back.proc.pid, signal.SIGKILL)
             back.proc.join()
@@ -222,7 +222,7 @@ def test_an_error_in_the_graph_process_reaches_the_main_process(monkeypatch):
     monkeypatch.setattr(back.Back, "step", fail)  # the fork inherits it
     with (
         pytest.raises(parallel.WorkerError, match="ValueError: bad step 40"),
-        forked.Forked(RunConfig()) as b,
+        forked.GraphProcess(RunConfig()) as b,
     ):
         for k in range(2000):
             b.send(back.Step(k, np.zeros(3), None, np.zeros((10, 2))))
@@ -235,7 +235,7 @@ def test_an_error_in_the_front_end_leaves_no_graph_process():
     from evoslam.config import RunConfig
     from evoslam.online import back, forked
 
-    with pytest.raises(RuntimeError, match="front-end"), forked.Forked(RunConfig()) as b:
+    with pytest.raises(RuntimeError, match="front-end"), forked.GraphProcess(RunConfig()) as b:
         b.send(back.Step(0, np.zeros(3), None, np.zeros((10, 2))))
         raise RuntimeError("front-end")
     assert b.exitcode == 0  # it read the end and left
@@ -267,7 +267,7 @@ def test_a_submap_released_right_after_it_is_sent_reaches_the_graph_process_whol
     sm.insert(0, np.zeros(3), np.stack([3 * np.cos(a), 3 * np.sin(a)], -1), np.ones(181, bool))
     sm.finish(0.3)
     cells = sm.fine.values.size
-    with forked.Forked(RunConfig()) as b:
+    with forked.GraphProcess(RunConfig()) as b:
         for k in range(300):
             b.send(
                 back.Step(
@@ -299,7 +299,7 @@ connection.Connection._send_bytes = flaky  # the fork writes nothing: only here
 bk.Back.step = lambda self, s: None  # a graph side that takes any step (the fork's too)
 bk.Back.end = lambda self: bk.Outcome(np.zeros((0, 3)), 0.0, dict(), 0.0, 0.0, None)
 try:
-    with forked.Forked(RunConfig()) as b:
+    with forked.GraphProcess(RunConfig()) as b:
         for k in range({n}):
             b.send(bk.Step(k, np.zeros(3), None, np.zeros((10, 2))))
         b.end()

@@ -406,7 +406,7 @@ class Mapper:
             self._close_under(exc)
             raise
         self.close()
-        out = measure(log, self.config, poses, info, self._t0, self._threads, truth)
+        out = measure(log, self.config, poses, info, t0=self._t0, used=self._threads, truth=truth)
         return Result(log, self.config, out, truth)
 
 

@@ -157,7 +157,9 @@ def run(
     if faults.active(cfg.faults):
         log, injected = faults.inject(log, cfg.faults, cfg.seed)
     poses, info, history = estimate(log, cfg, progress, truth.trajectory if truth else None)
-    return measure(log, cfg, poses, info, t0, used, truth, history, injected)
+    return measure(
+        log, cfg, poses, info, t0=t0, used=used, truth=truth, history=history, injected=injected
+    )
 
 
 def measure(
@@ -165,6 +167,7 @@ def measure(
     cfg: RunConfig,
     poses: Array,
     info: OnlineRun | PathSearch | None,
+    *,
     t0: float,
     used: int,
     truth: Truth | None = None,

@@ -67,11 +67,11 @@ def run_rmhc(
         cur_fit,
         lambda g: fitness(chrom.decode(g)),
         chrom.bounds,
-        budget,
-        cfg.batch,
-        cfg.sigma,
-        cfg.p_gene,
-        rng,
+        budget=budget,
+        batch=cfg.batch,
+        sigma=cfg.sigma,
+        p_gene=cfg.p_gene,
+        rng=rng,
         on_step=log,
     )
     return _result(chrom, current, cur_fit, history, evals)

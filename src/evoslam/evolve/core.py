@@ -342,6 +342,7 @@ def hill_climb(
     fit: FitnessResult,
     score: Score,
     bounds: Array,
+    *,
     budget: int,
     batch: int,
     sigma: float,

@@ -90,7 +90,7 @@ class MapField:
         likelihood there (0 off the free cells)."""
         f = self.field
         out, _ = gauss_newton(
-            f.values, f.origin, f.res, f.sigma, pose, points, pose, 0.0, 0.0, iterations
+            f, pose, points, prior=pose, w_xy=0.0, w_th=0.0, iterations=iterations
         )
         out[2] = (out[2] + math.pi) % (2 * math.pi) - math.pi
         return out, float(self.mean_likelihood(out[None], points, f.sigma)[0])

@@ -5,9 +5,9 @@ reads the pose graph: front-end poses live in their own frame. Everything that r
 or changes the graph — its nodes and updates, the loop-closure searches against
 finished submaps, their verification — is :class:`Back`, fed one :class:`Step` per
 processed scan. With a spare core it runs in a process forked at the start of the
-run (:class:`~evoslam.online.forked.Forked`): the front-end sends its steps in batches
+run (:class:`~evoslam.online.forked.GraphProcess`): the front-end sends its steps in batches
 through a pipe and goes on, and the two halves, each about half of the main loop's work, overlap.
-Otherwise the same object runs here (:class:`Here`). Either way it sees the same
+Otherwise the same object runs here (:class:`GraphInline`). Either way it sees the same
 steps in the same order and every loop search draws from its own generator, so the
 result does not depend on where it ran.
 
@@ -391,14 +391,14 @@ def tie(sm: Submap, local: Array, beyond: float) -> tuple[int, Array]:
     return sm.nodes[j], geometry.relative(np.asarray(sm.local_poses[j], dtype=np.float64), local)
 
 
-class Here:
+class GraphInline:
     """The graph side in this process."""
 
     def __init__(self, cfg: RunConfig) -> None:
         self.back: Back | None = Back(cfg)
         self.loops = 0
 
-    def __enter__(self) -> Here:
+    def __enter__(self) -> GraphInline:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -23,7 +23,7 @@ import psutil
 from evoslam import parallel
 from evoslam.config import RunConfig
 from evoslam.limits import give_back
-from evoslam.online.back import BATCH, Back, Here, Outcome, Step, searches_loops
+from evoslam.online.back import BATCH, Back, GraphInline, Outcome, Step, searches_loops
 
 AHEAD = 64  # batches the front-end may be ahead of the graph side before it waits
 RING = 1024  # the latest closures the graph process shows the main one during a run
@@ -76,7 +76,7 @@ def _serve(
         conn.close()
 
 
-class Forked:
+class GraphProcess:
     """The graph side in a process of its own (a context manager: the process ends with
     it). Steps go in batches of ``BATCH``; a finished submap travels with its fields,
     which this process then drops."""
@@ -122,7 +122,7 @@ class Forked:
         self.sender.start()
         self.exitcode: int | None = None  # the process's, once it is joined
 
-    def __enter__(self) -> Forked:
+    def __enter__(self) -> GraphProcess:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -239,7 +239,7 @@ class Forked:
         return out
 
 
-def open_back(cfg: RunConfig) -> Here | Forked:
+def open_back(cfg: RunConfig) -> GraphInline | GraphProcess:
     """The graph side: forked when it searches loops (else it is a few updates of the
     graph) and a worker process may run beside this one (and this process may start one:
     a Dask worker's may not), else here."""
@@ -248,5 +248,5 @@ def open_back(cfg: RunConfig) -> Here | Forked:
         and parallel.workers() > 0
         and not multiprocessing.current_process().daemon
     ):
-        return Forked(cfg)
-    return Here(cfg)
+        return GraphProcess(cfg)
+    return GraphInline(cfg)

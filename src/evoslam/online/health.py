@@ -186,7 +186,7 @@ def assess(
         if c > hc.relocalise:
             worst.setdefault(a, []).append((c, b))
     tried = [(a, b) for a, cs in worst.items() for _, b in sorted(cs, reverse=True)[:RELOCALISE]]
-    moved = _relocalise(tried, regs, poses, ends, hits, points, oc, method, rng)
+    moved = _relocalise(tried, regs, poses, ends, hits, points, oc=oc, method=method, rng=rng)
     misplaced = _agreeing(moved, hc)
     corrections = []
     for r in misplaced:
@@ -273,6 +273,7 @@ def mend(
     ends: list[Array],
     hits: list[NDArray[np.bool_]],
     points: list[Array],
+    *,
     oc: OnlineConfig,
     method: str,
     rng: np.random.Generator,
@@ -333,6 +334,7 @@ def _relocalise(
     ends: list[Array],
     hits: list[NDArray[np.bool_]],
     points: list[Array],
+    *,
     oc: OnlineConfig,
     method: str,
     rng: np.random.Generator,

@@ -11,10 +11,14 @@ likelihood is quartic) with a Huber weight, plus the motion prior.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from evoslam.online.submap import Field
 
 Array = NDArray[np.float64]
 
@@ -209,23 +213,22 @@ def _lm(field, origin, res, sigma, pose, points, prior, w_xy, w_th, iterations):
 
 
 def gauss_newton(
-    field: NDArray[np.float32],
-    origin: Array,
-    res: float,
-    sigma: float,
+    field: Field,
     pose: Array,
     points: Array,
+    *,
     prior: Array,
     w_xy: float,
     w_th: float,
     iterations: int,
 ) -> tuple[Array, float]:
-    """Levenberg–Marquardt-damped Gauss–Newton on the cost of :func:`normal_equations`."""
+    """Levenberg–Marquardt-damped Gauss–Newton on the cost of :func:`normal_equations`, on
+    ``field`` (its values, corner, cell size and σ)."""
     out, cost = _lm(
-        field,
-        np.asarray(origin, dtype=np.float64),
-        float(res),
-        float(sigma),
+        field.values,
+        np.asarray(field.origin, dtype=np.float64),
+        float(field.res),
+        float(field.sigma),
         np.asarray(pose, dtype=np.float64),
         np.ascontiguousarray(points, np.float64),
         np.asarray(prior, dtype=np.float64),

@@ -38,9 +38,9 @@ from evoslam.io.mapfile import UNKNOWN, MapImage
 from evoslam.limits import give_back
 from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
-from evoslam.online.back import LOOP_STATS, Here, Step, resolve_scan_edges
+from evoslam.online.back import LOOP_STATS, GraphInline, Step, resolve_scan_edges
 from evoslam.online.calibrate import OdometryCalibration
-from evoslam.online.forked import Forked, open_back
+from evoslam.online.forked import GraphProcess, open_back
 from evoslam.online.frontend import VERDICTS, judge, match_scan, referee
 from evoslam.online.health import assess, mend
 from evoslam.online.kernels import score_poses
@@ -211,7 +211,7 @@ class OnlineMapper:
         self.stats = {"evaluations": 0, **{f"front_{v}": 0 for v in VERDICTS}}
         self.t_match = 0.0
         self.trace: list[list[float]] = []  # [scans of the log done, seconds, resident MB]
-        self.back: Here | Forked | None = None  # opened at the first processed scan
+        self.back: GraphInline | GraphProcess | None = None  # opened at the first processed scan
         self.pose = np.zeros(3)  # the latest scan's pose
         # map(): the grid of the scans so far, how many it holds, its image, the image's
         # rows and columns to draw again (r0, r1, c0, c1) and those that are known
@@ -247,7 +247,7 @@ class OnlineMapper:
         sm.finish(oc.loop.field_sigma)
         self._open()
 
-    def _open(self) -> Here | Forked:
+    def _open(self) -> GraphInline | GraphProcess:
         """The graph side, started the first time it is needed."""
         if self.back is None:
             self.back = open_back(self.cfg)
@@ -389,7 +389,7 @@ class OnlineMapper:
         self.odom_kept, self.t_kept = odom, float(src.times[j])
         self.front.append(F)
         self.pose = F
-        if isinstance(back, Forked):  # the pose is out; the rest overlaps what comes next
+        if isinstance(back, GraphProcess):  # the pose is out; the rest overlaps what comes next
             if self.worker is None:
                 self.worker = ThreadPoolExecutor(1, thread_name_prefix=INSERTS_THREAD)
             self.pending = self.worker.submit(self._insert, src, j, i, k, F, cov, pts, back)
@@ -415,7 +415,7 @@ class OnlineMapper:
         F: Array,
         cov: Array | None,
         pts: Array,
-        back: Here | Forked,
+        back: GraphInline | GraphProcess,
     ) -> None:
         """What processed scan ``k`` (scan ``j`` of ``src``, the run's ``i``) does after its
         pose is known: the submaps (one started, the scan inserted, the full ones closed)
@@ -675,15 +675,15 @@ class OnlineMapper:
                 nodes,
                 ends_hist,
                 hit_hist,
-                oc.submap.resolution,
-                oc.final.sigma,
-                w_xy,
-                w_th,
-                oc.match.refine_iterations,
-                oc.final.rounds,
-                final.append if oc.final.skipped else None,
-                oc.final.centroids,
-                check,
+                res=oc.submap.resolution,
+                sigma=oc.final.sigma,
+                w_xy=w_xy,
+                w_th=w_th,
+                iterations=oc.match.refine_iterations,
+                rounds=oc.final.rounds,
+                extra=final.append if oc.final.skipped else None,
+                centroids=oc.final.centroids,
+                check=check,
             )
         before = interpolate_poses(chk.odom, log.times, index, graph_nodes)
         poses = interpolate_poses(chk.odom, log.times, index, nodes)
@@ -716,7 +716,7 @@ class OnlineMapper:
                 pts,
                 log.laser_pose,
                 use,
-                np.array([oc.smooth.sigma_xy] * 2 + [oc.smooth.sigma_theta]),
+                prior_sigmas=np.array([oc.smooth.sigma_xy] * 2 + [oc.smooth.sigma_theta]),
                 kappa=oc.match.kappa,
             )
             pts = []
@@ -741,7 +741,7 @@ class OnlineMapper:
         if oc.health.repair:
             # the repaired map judged again with the same stream's next draws
             poses, got, tried = mend(
-                poses, index, ends_hist, hit_hist, points, oc, method, rng, got
+                poses, index, ends_hist, hit_hist, points, oc=oc, method=method, rng=rng, health=got
             )
         repaired = []
         if tried is not None and tried["kept"]:

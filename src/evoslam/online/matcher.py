@@ -127,11 +127,11 @@ def evolve(
             take(fit, np.array([j])),
             score,
             b,
-            P + s.generations * (P - 1),
-            P - 1,
-            ops.sigma_rmhc,
-            1.0,
-            rng,
+            budget=P + s.generations * (P - 1),
+            batch=P - 1,
+            sigma=ops.sigma_rmhc,
+            p_gene=1.0,
+            rng=rng,
             evaluations=P,
             anneal=ops.anneal,
         )
@@ -354,7 +354,7 @@ def refine(
     """Gauss–Newton on each field in turn (coarse to fine); (pose, mean f on the last)."""
     for f in stages if iterations > 0 else []:
         pose, _ = gauss_newton(
-            f.values, f.origin, f.res, f.sigma, pose, points, prior, w_xy, w_th, iterations
+            f, pose, points, prior=prior, w_xy=w_xy, w_th=w_th, iterations=iterations
         )
     rf = stages[-1]
     like = float(score_poses(rf.values, rf.origin, rf.res, rf.sigma, pose[None], points)[0])

@@ -57,6 +57,7 @@ def rematch(
     poses: Array,
     ends: list[Array],
     hits: list[NDArray[np.bool_]],
+    *,
     res: float,
     sigma: float,
     w_xy: float,
@@ -110,7 +111,13 @@ def match_all(
                 if len(points[k]) >= 3:
                     p = start[k]
                     moved, _ = gauss_newton(
-                        values, origin, fld.res, sigma, p, points[k], p, w_xy, w_th, iterations
+                        whole,
+                        p,
+                        points[k],
+                        prior=p,
+                        w_xy=w_xy,
+                        w_th=w_th,
+                        iterations=iterations,
                     )
                     out[k - base] = moved if check is None else check(moved, p, whole, points[k])
         return out

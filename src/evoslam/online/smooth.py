@@ -200,6 +200,7 @@ def smooth(
     points: list[Array],
     lp: Array,
     index: NDArray[np.intp],
+    *,
     prior_sigmas: Array,
     gaps: tuple[int, ...] = (1, 2),
     kappa: float = 30.0,
