@@ -107,6 +107,18 @@ def test_run_failure_leaves_no_folder(cli, tmp_path):
     r = cli("run", p, "--out", out)
     assert r.returncode == 2 and not out.exists()
     assert [q.name for q in tmp_path.iterdir()] == ["bad.clf"]
+    # nor the folders it would have gone in
+    r = cli("run", tmp_path / "missing.clf", "--out", tmp_path / "deep" / "er" / "R")
+    assert r.returncode == 2 and [q.name for q in tmp_path.iterdir()] == ["bad.clf"]
+
+
+def test_an_unwritable_default_results_place_is_refused_before_the_log_is_read(cli, tmp_path):
+    p = tmp_path / "bad.clf"  # its second line would be the error, were the log read first
+    p.write_text("FLASER 3 1 2 3 0 0 0 0 0 0 1.0 h 1.0\nFLASER 3 1 2\n")
+    (tmp_path / "results").write_text("a file where the results folder goes\n")
+    r = cli("run", p, cwd=tmp_path)
+    assert r.returncode == 2 and "results: is not a folder" in r.stderr, r.stderr
+    assert "bad.clf:2" not in r.stderr and "Traceback" not in r.stderr
 
 
 def test_default_out_and_latest_link(cli, tmp_path):

@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 
 from evoslam import faults, parallel
 from evoslam.config import RunConfig, deep_update, load_config, read_toml, unused_settings
+from evoslam.config.base import drop_none
 from evoslam.config.flags import overrides, unread
 from evoslam.config.run import refuse_unused
 from evoslam.errors import ConfigError, InputError
@@ -66,7 +67,7 @@ def settings(
     naming each one: the flags, and a file's or a dict's that differ from their defaults
     (a results folder's own config.toml passes)."""
     given = {k: v for k, v in (flags or {}).items() if v is not None}
-    over = deep_update(sections or {}, overrides(given))
+    over = deep_update(drop_none(sections or {}), overrides(given))
     if isinstance(config, RunConfig):
         if given or sections:
             raise ConfigError("flags go on a settings file, a dict or the defaults")

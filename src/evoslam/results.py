@@ -48,10 +48,12 @@ def _resolve(p: Path) -> Path:
         raise InputError(f"cannot be resolved ({exc})", p) from None
 
 
-def check_out(final: Path, inputs: Sequence[str | Path] = ()) -> None:
+def check_out(final: Path, inputs: Sequence[str | Path] = (), make: bool = True) -> None:
     """Reject, before any work, a results folder that cannot be written, or whose
     replacement would lose what is not evoslam's: the current folder or one above it, a
-    folder evoslam did not write, a folder holding one of the run's ``inputs``."""
+    folder evoslam did not write, a folder holding one of the run's ``inputs``. ``make``:
+    create the folders it goes in (else only check that they could be: a run refused
+    later leaves nothing behind)."""
     here = Path.cwd()
     if final.name in ("", ".", "..") or _resolve(final) in (here, *here.parents):
         raise InputError(
@@ -80,6 +82,15 @@ def check_out(final: Path, inputs: Sequence[str | Path] = ()) -> None:
                     final,
                 )
     parent = final.parent
+    if not make:
+        top = parent  # the nearest folder that exists: where the rest would be made
+        while not top.exists() and top != top.parent:
+            top = top.parent
+        if not top.is_dir():
+            raise InputError("is not a folder", top)
+        if not os.access(top, os.W_OK | os.X_OK):
+            raise InputError("permission denied: cannot write the results folder here", top)
+        return
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -173,12 +173,12 @@ def _mapped(
     in the API's ``slam`` and ``replay``) and the results folder is checked here before it;
     the folder is made when there are results to put in it."""
     from evoslam.api import replay, slam
-    from evoslam.results import check_out, results_folder
+    from evoslam.results import check_out, default_out, results_folder
     from evoslam.truth import find_truth
 
     inputs = [p for p in (log, truth, truth_map, config) if p is not None]
-    if out is not None:
-        check_out(out, inputs)
+    # where the results go, checked before the work (made only when they are there)
+    check_out(out if out is not None else default_out(), inputs, make=False)
     lg = read_input(log, cfg.log.model_dump())
     gt = find_truth(log, truth, truth_map)
     if view is not None:

@@ -143,7 +143,7 @@ def load_config(
     """Build ``model`` from defaults, a TOML file and a dict of overrides (None values dropped)."""
     data = _migrated(read_toml(path) if path is not None else {}, f"{path}: ")
     # the flags win over the file; a dict of an earlier version's keys (the API) is read too
-    data = _migrated(deep_update(data, _drop_none(overrides or {})), "settings: ")
+    data = _migrated(deep_update(data, drop_none(overrides or {})), "settings: ")
     try:
         return model.model_validate(data)
     except ValidationError as exc:
@@ -167,8 +167,8 @@ def _migrated(data: dict[str, Any], where: str) -> dict[str, Any]:
     return data
 
 
-def _drop_none(d: dict[str, Any]) -> dict[str, Any]:
-    return {k: _drop_none(v) if isinstance(v, dict) else v for k, v in d.items() if v is not None}
+def drop_none(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: drop_none(v) if isinstance(v, dict) else v for k, v in d.items() if v is not None}
 
 
 def to_toml_dict(cfg: BaseModel) -> dict[str, Any]:

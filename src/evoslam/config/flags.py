@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from evoslam.config.run import RunConfig, reads
+from evoslam.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,12 @@ RUN_FLAGS: dict[str, Flag] = {
 
 def overrides(given: dict[str, Any]) -> dict[str, Any]:
     """The settings (RunConfig's sections) that the flags ``given`` (name: value, None:
-    not given) set."""
+    not given) set; a name not in :data:`RUN_FLAGS` is a ConfigError."""
+    unknown = sorted(set(given) - set(RUN_FLAGS))
+    if unknown:
+        raise ConfigError(
+            f"{', '.join(unknown)}: not a flag of evoslam run (they are: {', '.join(RUN_FLAGS)})"
+        )
     out: dict[str, Any] = {}
     for name, value in given.items():
         if value is None:

@@ -228,9 +228,10 @@ def refuse_unused(cfg: RunConfig, names: list[str]) -> None:
         else "the online pipeline"
     )
     where = (
-        "; the online search is set in --config FILE ([online.front] population, "
-        "generations, [online.loop] population, generations, [online.search])"
-        if cfg.pipeline == "online" and any(n.startswith("--") for n in names)
+        "; the online search is set in the settings ([online.front] population, "
+        "generations, [online.loop] population, generations, [online.search]; on the "
+        "command line through --config FILE)"
+        if cfg.pipeline == "online"
         else ""
     )
     one = len(names) == 1
