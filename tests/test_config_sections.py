@@ -20,53 +20,17 @@ from evoslam.experiments.spec import canonical_key
 OLD = Path(__file__).parent / "data" / "config_flat_online.toml"
 
 
-# online settings that came after the flat layout (they have no old name to migrate from)
-NEW_SINCE_SECTIONS = {
-    "online.motion.max_speed",
-    "online.motion.calibrate",
-    "online.motion.calibrate_length",
-    "online.front.submap",
-    "online.front.doubt",
-    "online.front.referee",
-    "online.backend.scan_icp",
-    "online.loop.drift",
-    "online.loop.drift_theta",
-    "online.loop.max_window_xy",
-    "online.loop.max_window_theta",
-    "online.loop.tie_beyond",
-    "online.loop.tied",
-    "online.loop.alias_margin",
-    "online.loop.alias_reject",
-    "online.loop.alias_step",
-    *(
-        f"online.health.{k}"
-        for k in (
-            "enabled",
-            "region",
-            "coverage",
-            "contradiction",
-            "contradicted_share",
-            "min_pairs",
-            "relocalise",
-            "poor_fit",
-            "better_fit",
-            "offset_xy",
-            "offset_theta",
-            "window_xy",
-            "window_theta",
-            "repair",
-        )
-    ),
-}
-
-
-def test_every_moved_setting_lands_on_a_setting_and_every_online_setting_has_its_old_name():
+def test_every_moved_setting_lands_on_a_setting_and_every_flat_online_name_has_moved():
+    """Checked against the record of the flat layout (an earlier version's config file,
+    every [online] setting it had), not against today's settings: a setting added since
+    is one model's field and nothing else."""
     new = flatten(to_toml_dict(RunConfig()))
     assert all(v in new or v == "budget.max_evaluations" for v in RENAMED.values())  # None
     assert len(set(RENAMED.values())) == len(RENAMED)  # one old name each
-    online = {k for k in new if k.startswith("online.") and not k.startswith("online.search.")}
-    old = {v for v in RENAMED.values() if v.startswith("online.")}
-    assert online == old | NEW_SINCE_SECTIONS and not old & NEW_SINCE_SECTIONS
+    flat = tomllib.loads(OLD.read_text())["online"]
+    old_names = {f"online.{k}" for k, v in flat.items() if not isinstance(v, dict)}
+    assert old_names == {k for k in RENAMED if k.startswith("online.")}
+    assert all(RENAMED[k].startswith("online.") for k in old_names)  # into its sections
 
 
 def test_a_flat_online_config_of_an_earlier_version_reads_as_its_sections():
