@@ -81,24 +81,19 @@ def check_out(final: Path, inputs: Sequence[str | Path] = (), make: bool = True)
                     "would delete; give another folder",
                     final,
                 )
-    parent = final.parent
-    if not make:
-        top = parent  # the nearest folder that exists: where the rest would be made
+    top = final.parent  # the folder the results go in (unmade: the nearest that exists)
+    if make:
+        try:
+            top.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"cannot create output folder ({exc.strerror})", top) from None
+    else:
         while not top.exists() and top != top.parent:
             top = top.parent
-        if not top.is_dir():
-            raise InputError("is not a folder", top)
-        if not os.access(top, os.W_OK | os.X_OK):
-            raise InputError("permission denied: cannot write the results folder here", top)
-        return
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create output folder ({exc.strerror})", parent) from None
-    if not parent.is_dir():
-        raise InputError("is not a folder", parent)
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError("permission denied: cannot write the results folder here", parent)
+    if not top.is_dir():
+        raise InputError("is not a folder", top)
+    if not os.access(top, os.W_OK | os.X_OK):
+        raise InputError("permission denied: cannot write the results folder here", top)
 
 
 def alive(pid: int) -> bool:

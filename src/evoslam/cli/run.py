@@ -115,7 +115,8 @@ def run(
 
     logs = {"log": log_options(beams, laser, max_range, scan_topic, odom_topic)}
     cfg = settings(config, flags, logs)
-    _check_modes(cfg, realtime, live, record, [log, truth, truth_map, config])
+    inputs = [p for p in (log, truth, truth_map, config) if p is not None]
+    _check_modes(cfg, realtime, live, record, inputs)
     with ExitStack() as stack:
         view = None
         if live is not None:  # the port and the SDK before any work
@@ -123,7 +124,7 @@ def run(
 
             view = LiveView(live)
             stack.callback(view.close)
-        res = _mapped(log, cfg, truth, truth_map, config, out, realtime, view)
+        res = _mapped(log, cfg, truth, truth_map, inputs, out, realtime, view)
     if record is not None:
         from evoslam.io.mcap_writer import write_mcap
 
@@ -142,7 +143,7 @@ def _check_modes(
     realtime: float | None,
     live: int | None,
     record: Path | None,
-    inputs: list[Path | None],
+    inputs: list[Path],
 ) -> None:
     """The replay, live and recording flags checked before any work: a replay's speed-up,
     the online pipeline for the first two, a recording that replaces none of the run's
@@ -155,7 +156,7 @@ def _check_modes(
     if record is not None:
         from evoslam.io.mcap_writer import check_record
 
-        check_record(record, [p for p in inputs if p is not None])
+        check_record(record, inputs)
 
 
 def _mapped(
@@ -163,7 +164,7 @@ def _mapped(
     cfg: Any,
     truth: Path | None,
     truth_map: Path | None,
-    config: Path | None,
+    inputs: list[Path],
     out: Path | None,
     realtime: float | None,
     view: Any,
@@ -176,7 +177,6 @@ def _mapped(
     from evoslam.results import check_out, default_out, results_folder
     from evoslam.truth import find_truth
 
-    inputs = [p for p in (log, truth, truth_map, config) if p is not None]
     # where the results go, checked before the work (made only when they are there)
     check_out(out if out is not None else default_out(), inputs, make=False)
     lg = read_input(log, cfg.log.model_dump())

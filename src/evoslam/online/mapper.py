@@ -663,7 +663,8 @@ class OnlineMapper:
         the number of the smoothing's ICP edges."""
         oc, method = self.oc, self.method
         ends_hist, hit_hist = self.ends_hist, self.hit_hist
-        graph_nodes = nodes
+        # the graph's poses, smooth along the scans: what the smoothing's ICP starts from
+        before = interpolate_poses(chk.odom, log.times, index, nodes)
         final: list[TiledField] = []
         w = oc.final.prior
         w_xy = w / (2 * oc.backend.odom_sigma_xy**2)
@@ -685,7 +686,6 @@ class OnlineMapper:
                 centroids=oc.final.centroids,
                 check=check,
             )
-        before = interpolate_poses(chk.odom, log.times, index, graph_nodes)
         poses = interpolate_poses(chk.odom, log.times, index, nodes)
         if final:
             rest = np.setdiff1d(np.flatnonzero(chk.usable), index)
