@@ -18,14 +18,12 @@ from numpy.typing import NDArray
 
 from evoslam import faults, parallel
 from evoslam.config import GridConfig, RunConfig, to_toml_dict
-from evoslam.errors import InputError
-from evoslam.evolve.chromosome import PathChromosome
-from evoslam.evolve.pipeline import run_path
 from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.mapfile import MapImage
 from evoslam.io.trajectory import Trajectory
-from evoslam.limits import COUNTS, RETURN_BYTES, check_along, check_extent, check_grid, give_back
+from evoslam.limits import check_extent, give_back
 from evoslam.log import Log
+from evoslam.methods import PIPELINES, method
 from evoslam.outcome import OnlineRun, PathSearch, RunMetrics
 from evoslam.truth import Truth, truth_metrics
 
@@ -51,64 +49,22 @@ Progress = Callable[[int, dict[str, Any]], None]
 def check_ready(log: Log, cfg: RunConfig) -> None:
     """Fail before any work when the log cannot be optimised with these settings, or its
     grids would not fit in memory: the map (the odometry's extent plus the farthest
-    reading), the online pipeline's submaps, and its final field (tiles within the
-    laser's reach of the odometry's path, :func:`evoslam.limits.check_along`)."""
+    reading), then the checks of the run's method (:mod:`evoslam.methods`: the path
+    optimisers' chromosome and fitness grids, the online pipeline's submaps and its final
+    field)."""
     r = log.ranges
     finite = r[np.isfinite(r)]
     reach = min(float(finite.max()) if finite.size else 0.0, log.max_range) + 1.0
-    xy = log.odom[:, :2]
     g = cfg.grid
     check_extent(
-        xy,
+        log.odom[:, :2],
         reach,
         g.margin,
         g.resolution,
         f"{log.source}: the map at --resolution {g.resolution:g} m with margin {g.margin:g} m",
     )
-    if cfg.pipeline == "path" and cfg.method != "odometry":
-        log.check_time_order("the path pipeline's optimisers")
-        PathChromosome.from_odometry(log.odom, cfg.chromosome, log.source)
-    if cfg.pipeline == "path" and cfg.method not in ("odometry", "lbgaom"):  # grid fitness
-        f = cfg.fitness  # one grid per individual scored at once: one per thread
-        rs = r[:, :: f.beam_stride]  # the beams the fitness uses, as it tells a return
-        hit = (rs > 0) & (rs < log.max_range) & (rs <= (f.hit_range or np.inf))
-        if not np.any(hit):  # raw odometry's map would score 0/0
-            raise InputError(
-                "no laser returns among the beams the fitness uses (every reading a "
-                "no-return, invalid, or beyond fitness.hit_range): the path fitness has no "
-                "map to score",
-                log.source,
-            )
-        check_extent(
-            xy,
-            reach,
-            1.0,
-            f.resolution,
-            f"{log.source}: the fitness grids at fitness.resolution {f.resolution:g} m",
-            COUNTS * parallel.threads(),
-        )
-    if cfg.pipeline == "online" and cfg.method != "odometry":
-        oc = cfg.online
-        n = oc.submap.size / oc.submap.resolution
-        check_grid(
-            (n, n),
-            f"a submap of {oc.submap.size:g} m at online.submap.resolution "
-            f"{oc.submap.resolution:g} m",
-            3 * 12,
-        )  # up to 3 active: field, counts
-        from evoslam.online.refine import CROP_CELLS, PAD
-        from evoslam.online.tiles import tile_bytes, tile_cells
-
-        res, seen = oc.submap.resolution, min(reach, oc.scan.max_range + 1.0)
-        crop = max(CROP_CELLS, (2 * (seen + PAD) / res) ** 2) * 4 * parallel.threads()
-        check_along(
-            xy,
-            seen,
-            tile_cells(res) * res,
-            tile_bytes(res),
-            r.size * RETURN_BYTES + crop,
-            f"{log.source}: the final field at online.submap.resolution {res:g} m",
-        )
+    for check in method(cfg).checks:
+        check(log, cfg, reach)
 
 
 def picture_grid(log: Log, g: GridConfig) -> GridConfig:
@@ -131,12 +87,7 @@ def estimate(
     per-generation history (with the best path's ATE and the wall time when
     ``cfg.ga.track_truth`` and ``truth`` are given).
     """
-    if cfg.pipeline == "online":
-        from evoslam.online.pipeline import run_online
-
-        poses, info = run_online(log, cfg, progress)
-        return poses, info, []
-    return run_path(log, cfg, progress, truth)
+    return PIPELINES[cfg.pipeline].run(log, cfg, progress, truth)
 
 
 def peak_memory_mb(worker_mb: float = 0.0) -> float:

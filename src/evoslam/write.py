@@ -17,6 +17,7 @@ from evoslam.io.mapfile import write_map
 from evoslam.io.trajectory import write_tum
 from evoslam.limits import give_back
 from evoslam.log import Log
+from evoslam.methods import fitness_name
 from evoslam.results import write_json, write_toml
 from evoslam.run import RunOutput
 from evoslam.truth import Truth, truth_alignment
@@ -51,8 +52,7 @@ def write_results(
         plot_convergence(
             folder / "convergence.png",
             out.history,
-            title=f"{name} — {cfg.method}, "
-            + ("lines" if cfg.method == "lbgaom" else f"Layer {cfg.fitness.layer}"),
+            title=f"{name} — {cfg.method}, {fitness_name(cfg)}",
         )
     write_json(folder / "metrics.json", out.metrics.to_dict())
     write_toml(folder / "config.toml", to_toml_dict(cfg))

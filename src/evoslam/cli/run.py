@@ -34,6 +34,7 @@ from evoslam.cli.common import (
     stage,
 )
 from evoslam.errors import ConfigError
+from evoslam.methods import fitness_name
 from evoslam.outcome import RunMetrics
 
 
@@ -224,8 +225,7 @@ def generation_progress(cfg: Any) -> Iterator[Any]:
     ) as prog:
         budget = cfg.evaluations()
         task = prog.add_task(
-            f"{cfg.method} ({'lines' if cfg.method == 'lbgaom' else f'Layer {cfg.fitness.layer}'}),"
-            " evaluations",
+            f"{cfg.method} ({fitness_name(cfg)}), evaluations",
             total=budget,
             best="-",
         )

@@ -48,20 +48,10 @@ from evoslam.config.path import (
     PFConfig,
     RMHCConfig,
 )
-from evoslam.config.run import (
-    LBGAOM_EVALUATIONS,
-    LBGAOM_POPULATION,
-    FaultConfig,
-    RunConfig,
-    reads,
-    unused_settings,
-    used_sections,
-)
+from evoslam.config.run import FaultConfig, RunConfig
 
 __all__ = [
     "FLOAT_LIMIT",
-    "LBGAOM_EVALUATIONS",
-    "LBGAOM_POPULATION",
     "RENAMED",
     "UNJUDGED",
     "BackendConfig",
@@ -95,8 +85,5 @@ __all__ = [
     "load_config",
     "migrate",
     "read_toml",
-    "reads",
     "to_toml_dict",
-    "unused_settings",
-    "used_sections",
 ]

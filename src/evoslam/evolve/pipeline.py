@@ -12,16 +12,14 @@ from numpy.typing import NDArray
 
 from evoslam import metrics
 from evoslam.config import RunConfig
-from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
-from evoslam.evolve.core import GaussianMutation
-from evoslam.evolve.ga import GAResult, Initial, Track, run_ga
-from evoslam.evolve.hom import hom_mutation, run_hom_mean
+from evoslam.evolve.ga import GAResult, Initial, Track
 from evoslam.evolve.lbgaom import LineFitness
 from evoslam.fitness import PathFitness
 from evoslam.io.trajectory import Trajectory
 from evoslam.lines import extract_lines
 from evoslam.log import Log
+from evoslam.methods import PIPELINES, Search, method
 from evoslam.outcome import PathSearch
 from evoslam.streams import Streams
 
@@ -38,36 +36,14 @@ def optimise(
     track: Track | None = None,
     initial: Initial | None = None,
 ) -> GAResult:
-    """Run the configured path optimiser on one fitness (``track`` and ``initial``: GA, HOM
-    and LBGAOM). Every optimiser stops at the budget (``cfg.evaluations()``); the GA's
-    family also after ``ga.generations``."""
-    budget, n = cfg.budget.max_evaluations, cfg.evaluations()
-    if cfg.method == "ga":
-        return run_ga(chrom, fitness, cfg.ga, rng, progress, None, track, initial, budget)
-    if cfg.method == "hom" and cfg.hom.search == "mean":
-        if initial is not None:
-            raise ValueError("hom.search = 'mean' starts from raw odometry: no initial hook")
-        return run_hom_mean(chrom, fitness, n, cfg.hom, cfg.es, rng, progress, track)
-    if cfg.method == "hom":
-        mutation = hom_mutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds)
-        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial, budget)
-    if cfg.method == "rmhc":
-        return run_rmhc(chrom, fitness, n, cfg.rmhc, rng, progress)
-    if cfg.method == "pf":
-        return run_pf(chrom, fitness, n, cfg.pf, rng, progress)
-    if cfg.method == "de":
-        return run_de(chrom, fitness, n, cfg.ga, cfg.de, rng, progress)
-    if cfg.method == "es":
-        return run_es(chrom, fitness, n, cfg.es, rng, progress)
-    if cfg.method == "lbgaom":
-        lb = cfg.lbgaom
-        mutation = (
-            hom_mutation(cfg.hom, cfg.ga.p_mutation, chrom.bounds)
-            if lb.mutation == "hom"
-            else GaussianMutation(cfg.ga.p_mutation, lb.sigma, chrom.bounds)
-        )
-        return run_ga(chrom, fitness, cfg.ga, rng, progress, mutation, track, initial, budget)
-    raise ValueError(f"no path optimiser {cfg.method!r}")
+    """Run the configured path optimiser (its entry in :mod:`evoslam.methods`) on one
+    fitness (``track`` and ``initial``: GA, HOM and LBGAOM). Every optimiser stops at the
+    budget (``cfg.evaluations()``); the GA's family also after ``ga.generations``."""
+    entry = PIPELINES["path"].methods.get(cfg.method)  # the method's, on any pipeline's cfg
+    optimiser = entry.optimise if entry else None
+    if optimiser is None:
+        raise ValueError(f"no path optimiser {cfg.method!r}")
+    return optimiser(cfg, Search(chrom, fitness, rng, progress, track, initial))
 
 
 def line_fitness(log: Log, cfg: RunConfig) -> tuple[LineFitness, dict[str, int]]:
@@ -93,11 +69,12 @@ def run_path(
 ) -> tuple[Array, PathSearch | None, list[dict[str, Any]]]:
     """The path pipeline's estimate of ``log``: the path, what the search did (None for raw
     odometry), the history of the search (see :func:`evoslam.run.estimate`)."""
-    if cfg.method == "odometry":
+    scores = method(cfg).fitness
+    if scores is None:  # raw odometry
         return log.odom.copy(), None, []
     chrom = PathChromosome.from_odometry(log.odom, cfg.chromosome, log.source)
     found: dict[str, int] = {}
-    if cfg.method == "lbgaom":
+    if scores == "lines":
         fitness, found = line_fitness(log, cfg)
         primitives = fitness.primitives
     else:
