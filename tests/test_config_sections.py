@@ -11,8 +11,10 @@ from pathlib import Path
 import pytest
 import tomli_w
 
-from evoslam.config import RENAMED, RunConfig, migrate, to_toml_dict
+from evoslam.config import RunConfig, load_config, to_toml_dict
 from evoslam.config.base import flatten
+from evoslam.config.legacy import RENAMED, migrate  # the migrations' own tables
+from evoslam.config.schema import SCHEMA_VERSION, upgrade
 from evoslam.errors import ConfigError
 from evoslam.experiments.runner import _filled, _first_difference
 from evoslam.experiments.spec import canonical_key
@@ -43,8 +45,9 @@ def test_a_flat_online_config_of_an_earlier_version_reads_as_its_sections():
     # the same run as the settings written in sections today
     now = RunConfig.model_validate(tomllib.loads(_toml(cfg)))
     assert now == cfg
-    # an experiment's stored run with the old settings is the same run, not a stale one
-    assert _first_difference(_filled(old), cfg.model_dump(mode="json")) is None
+    # an experiment's stored run with the old settings, as the store's migration brings it,
+    # is the same run, not a stale one
+    assert _first_difference(_filled(upgrade(old)[0]), cfg.model_dump(mode="json")) is None
     assert canonical_key("online.loop_every", "x") == "online.loop.every"
     assert canonical_key("max_evaluations", "x") == "budget.max_evaluations"
 
@@ -100,9 +103,9 @@ def test_every_old_setting_lands_where_its_value_and_default_were():
 
 
 def test_experiments_keep_their_tests_seeds_and_old_names():
-    """A test that varies a moved setting keeps its identity and so its seeds (ch5-compare's
-    stored HOM run 0 on the loops world had seed 130346830), and an experiment file's old
-    flat online names still resolve."""
+    """A test that varies a moved setting is named by today's names and keeps its identity
+    and so its seeds (ch5-compare's stored HOM run 0 on the loops world had seed
+    130346830), and an experiment file's old flat online names still resolve."""
     from evoslam.experiments.spec import load_experiment
 
     exp = load_experiment(Path(__file__).parents[1] / "experiments" / "ch5" / "compare.toml")
@@ -110,20 +113,37 @@ def test_experiments_keep_their_tests_seeds_and_old_names():
         t for t in exp.tests() if t.params["method"] == "hom" and t.params["world"] == "loops"
     )
     assert test.params["budget.max_evaluations"] == 5000
-    assert '"ga.max_evaluations": 5000' in test.key
+    assert '"budget.max_evaluations": 5000' in test.key and "ga." not in test.key
     assert exp.run_seed(test, 0) == 130346830
     assert canonical_key("loop_every", "x") == "online.loop.every"
     with pytest.raises(ConfigError, match=r"online\.loop\.every"):
         canonical_key("every", "x")  # a section's own name needs its dots: says which
 
 
-def test_stored_runs_read_moved_settings_at_their_new_names(tmp_path):
-    from evoslam.experiments.store import Store
-
-    store = Store(tmp_path / "s.db")
-    store.register("e", "e.toml", {}, ["ga.max_evaluations"])
-    assert store.experiments()[0]["varied"] == ["budget.max_evaluations"]
-    store.close()
+def test_settings_say_their_layout_and_are_migrated_once(tmp_path):
+    """A file without ``schema_version`` is of the flat layout and is read through the
+    migrations; what evoslam writes says the version it wrote, so reading it back moves
+    nothing; a file of a newer layout is refused, naming it."""
+    flat = tomllib.loads(OLD.read_text())
+    data, moved = upgrade(flat, "old.toml: ")
+    assert data["schema_version"] == SCHEMA_VERSION and len(moved) == len(RENAMED) - 1
+    assert upgrade(data) == (data, [])  # once: at the current version nothing moves again
+    cfg = RunConfig.model_validate(flat)
+    written = to_toml_dict(cfg)
+    assert written["schema_version"] == SCHEMA_VERSION
+    path = tmp_path / "config.toml"
+    path.write_text(tomli_w.dumps(written))
+    assert load_config(RunConfig, path) == cfg
+    path.write_text(tomli_w.dumps({**written, "schema_version": SCHEMA_VERSION + 1}))
+    with pytest.raises(ConfigError, match=r"config\.toml: schema_version 3: written by a newer"):
+        load_config(RunConfig, path)
+    with pytest.raises(ConfigError, match="schema_version must be a whole number"):
+        RunConfig.model_validate({"schema_version": "2"})
+    # a dict of old names on top of a file of the current layout is migrated too
+    path.write_text(tomli_w.dumps(written))
+    with pytest.warns(UserWarning, match="online.loop_every is now online.loop.every"):
+        both = load_config(RunConfig, path, {"online": {"loop_every": 3}})
+    assert both.online.loop.every == 3 and both.online.final == cfg.online.final
 
 
 def test_a_setting_given_under_its_old_and_new_name_must_agree():

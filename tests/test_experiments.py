@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from evoslam.config import RunConfig
-from evoslam.errors import ConfigError
+from evoslam.errors import ConfigError, InputError
 from evoslam.experiments.report import write_report
 from evoslam.experiments.runner import run_experiment
 from evoslam.experiments.spec import load_experiment
@@ -339,3 +339,56 @@ def test_stored_settings_without_a_newer_key_are_not_other_settings():
     assert _first_difference(_filled(old), cfg) == "ga.q: 5 → 3"
     old["ga"] = cfg["ga"]
     assert _first_difference(_filled(old), cfg) == "lbgaom.min_length: 0.3 → None"
+
+
+DATA = Path(__file__).parent / "data"
+
+
+def test_a_store_made_before_loads_resumes_and_reruns_its_runs_with_the_same_seeds(tmp_path):
+    """tests/data/store_before.sqlite was made by an earlier version (the flat settings
+    layout; a test varying a setting that has moved since, ``ga.max_evaluations``). Opened
+    now it is migrated once: its tests are named by today's settings, their seed numbers
+    kept; its runs are not re-run nor taken for runs of other settings; and a run deleted
+    from it runs again with the seed, and so the result, it had."""
+    import shutil
+
+    db = tmp_path / "before.sqlite"
+    shutil.copy(DATA / "store_before.sqlite", db)
+    was = (
+        sqlite3.connect(db)
+        .execute("SELECT test, run, seed, best_fitness FROM runs ORDER BY seed")
+        .fetchall()
+    )
+    assert len(was) == 4 and all('"ga.max_evaluations"' in t for t, *_ in was)
+    store = Store(db)
+    assert store.db.execute("PRAGMA user_version").fetchone()[0] == 2
+    exp = load_experiment(DATA / "store_before.toml")
+    kept = store.identities("before")
+    assert sorted(kept) == sorted(t.key for t in exp.tests())  # today's names
+    runs = store.runs("before")
+    assert {k for r in runs for k in r["params"]} == {"budget.max_evaluations", "ga.p_mutation"}
+    for stored_config in store.finished("before").values():  # at today's layout
+        assert stored_config["schema_version"] == 2 and "max_evaluations" not in stored_config["ga"]
+        assert RunConfig.model_validate(stored_config).budget.max_evaluations in (24, 30)
+    counts = run_experiment(exp, store, workers=1)
+    assert (counts["skipped"], counts["ok"], counts["stale"]) == (4, 0, 0)
+    with store.db:
+        store.db.execute("DELETE FROM history WHERE run=1")
+        store.db.execute("DELETE FROM runs WHERE run=1")
+    assert run_experiment(exp, store, workers=1)["ok"] == 2
+    now = store.db.execute("SELECT seed, best_fitness FROM runs ORDER BY seed").fetchall()
+    assert now == [(s, f) for _, _, s, f in was]
+    store.close()
+    again = Store(db)  # migrated once: opened again, nothing moves
+    assert again.identities("before") == kept
+    again.close()
+
+
+def test_a_store_of_a_newer_layout_is_refused_naming_it(tmp_path):
+    db = tmp_path / "newer.sqlite"
+    Store(db).close()
+    con = sqlite3.connect(db)
+    con.execute("PRAGMA user_version = 9")
+    con.close()
+    with pytest.raises(InputError, match=r"newer\.sqlite: an experiment store of layout 9"):
+        Store(db)

@@ -72,3 +72,24 @@ def test_wide_signatures_take_their_settings_by_keyword():
             if len(n.args.posonlyargs) + len(n.args.args) > WIDE:
                 wide.append(f"{f.relative_to(src)}:{n.lineno} {n.name}")
     assert not wide, wide
+
+
+def test_only_the_loader_imports_the_names_of_earlier_versions():
+    """Settings of earlier versions are read in one place (config/schema.py, through its
+    migrations); every other module asks it, so an old name cannot leak into another."""
+    import ast
+
+    src = Path(__file__).parents[1] / "src" / "evoslam"
+    importers = []
+    for f in sorted(src.rglob("*.py")):
+        for n in ast.walk(ast.parse(f.read_text())):
+            names = (
+                [n.module or ""] + [f"{n.module}.{a.name}" for a in n.names]
+                if isinstance(n, ast.ImportFrom)
+                else [a.name for a in n.names]
+                if isinstance(n, ast.Import)
+                else []
+            )
+            if any(m == "evoslam.config.legacy" for m in names):
+                importers.append(str(f.relative_to(src)))
+    assert importers == ["config/schema.py"], importers

@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from evoslam.config.base import flatten, to_toml_dict
-from evoslam.config.legacy import FORMER_DEFAULTS, migrate
 from evoslam.config.path import HOMConfig
+from evoslam.config.schema import former_default, upgrade
 from evoslam.errors import ConfigError, InputError
 
 if TYPE_CHECKING:
@@ -384,7 +384,7 @@ def unused_settings(cfg: RunConfig, data: dict[str, Any]) -> list[str]:
     read and that differ from their defaults: a results folder's own ``config.toml`` holds
     every section, at its defaults where the run did not use it, and passes."""
     out: list[str] = []
-    for sec, table in migrate(data)[0].items():
+    for sec, table in upgrade(data)[0].items():
         if not isinstance(table, dict) or not hasattr(cfg, sec):
             continue
         default = flatten(to_toml_dict(type(getattr(cfg, sec))()))
@@ -393,7 +393,7 @@ def unused_settings(cfg: RunConfig, data: dict[str, Any]) -> list[str]:
             for k, v in flatten(table).items()
             if not reads(cfg, f"{sec}.{k}")
             and default.get(k) != v
-            and v not in FORMER_DEFAULTS.get(f"{sec}.{k}", ())
+            and not former_default(f"{sec}.{k}", v)
         ]
     return out
 

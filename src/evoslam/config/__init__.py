@@ -3,11 +3,11 @@
 Precedence: defaults < ``--config FILE`` < command-line flags. The settings
 actually used are written as ``config.toml`` next to every result.
 
-One model per section, in five modules: ``base`` (the checked base model and the TOML
+One model per section, in these modules: ``base`` (the checked base model and the TOML
 files), ``path`` (log, grid, fitness, chromosome, budget and the path optimisers),
 ``online`` (the online pipeline's sections and its pose search), ``run``
-(:class:`RunConfig`, which holds them all, and the faults), ``legacy`` (settings that moved,
-still read).
+(:class:`RunConfig`, which holds them all, and the faults), ``schema`` (the loader of
+settings earlier versions wrote, through the migrations of ``legacy``).
 """
 
 from evoslam.config.base import (
@@ -18,7 +18,6 @@ from evoslam.config.base import (
     read_toml,
     to_toml_dict,
 )
-from evoslam.config.legacy import RENAMED, migrate
 from evoslam.config.online import (
     UNJUDGED,
     BackendConfig,
@@ -52,7 +51,6 @@ from evoslam.config.run import FaultConfig, RunConfig
 
 __all__ = [
     "FLOAT_LIMIT",
-    "RENAMED",
     "UNJUDGED",
     "BackendConfig",
     "BudgetConfig",
@@ -83,7 +81,6 @@ __all__ = [
     "deep_update",
     "describe",
     "load_config",
-    "migrate",
     "read_toml",
     "to_toml_dict",
 ]

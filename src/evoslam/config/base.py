@@ -12,7 +12,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 
-from evoslam.config.legacy import RENAMED, migrate
+from evoslam.config.schema import current_name, upgrade
 from evoslam.errors import ConfigError, InputError, InputWarning
 from evoslam.io.files import is_number, read_text
 
@@ -141,9 +141,11 @@ def load_config(
     model: type[_Model], path: str | Path | None = None, overrides: dict[str, Any] | None = None
 ) -> Any:
     """Build ``model`` from defaults, a TOML file and a dict of overrides (None values dropped)."""
-    data = _migrated(read_toml(path) if path is not None else {}, f"{path}: ")
-    # the flags win over the file; a dict of an earlier version's keys (the API) is read too
-    data = _migrated(deep_update(data, drop_none(overrides or {})), "settings: ")
+    data = read_toml(path) if path is not None else {}
+    over = drop_none(overrides or {})
+    if "schema_version" in model.model_fields:  # settings an earlier version wrote, too
+        data, over = _upgraded(data, f"{path}: "), _upgraded(over, "settings: ")
+    data = deep_update(data, over)  # the flags win over the file
     try:
         return model.model_validate(data)
     except ValidationError as exc:
@@ -151,12 +153,12 @@ def load_config(
         raise ConfigError(f"{where}invalid setting: {describe(exc)}") from None
 
 
-def _migrated(data: dict[str, Any], where: str) -> dict[str, Any]:
+def _upgraded(data: dict[str, Any], where: str) -> dict[str, Any]:
     """``data`` with the settings of an earlier version read at their new place, saying so
     (a results folder of an earlier version re-runs)."""
-    data, old = migrate(data, where)
+    data, old = upgrade(data, where)
     if old:
-        shown = ", ".join(f"{k} is now {RENAMED[k]}" for k in old[:3])
+        shown = ", ".join(f"{k} is now {current_name(k)}" for k in old[:3])
         more = f" and {len(old) - 3} more (docs/usage.md)" if len(old) > 3 else ""
         warnings.warn(
             InputWarning(

@@ -1,5 +1,6 @@
-"""Settings that moved: the flat ``[online]`` keys of earlier versions (``loop_every``,
-``final_rounds``, ...) now live in the online pipeline's sections (``[online.loop] every``,
+"""The migration to the settings' layout 2 (:mod:`evoslam.config.schema` applies it, and
+nothing else imports this module): the flat ``[online]`` keys of layout 1 (``loop_every``,
+``final_rounds``, ...) live in the online pipeline's sections (``[online.loop] every``,
 ``[online.final] rounds``), and the chromosome and budget left ``[ga]``. A config file, a
 results folder's ``config.toml`` or a stored experiment run written before still loads:
 :func:`migrate` moves each old key to its new place (docs/decisions.md)."""

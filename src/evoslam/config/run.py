@@ -8,7 +8,6 @@ from typing import Any
 from pydantic import Field, field_validator, model_validator
 
 from evoslam.config.base import _Model
-from evoslam.config.legacy import migrate
 from evoslam.config.online import OnlineConfig
 from evoslam.config.path import (
     BudgetConfig,
@@ -24,6 +23,7 @@ from evoslam.config.path import (
     PFConfig,
     RMHCConfig,
 )
+from evoslam.config.schema import SCHEMA_VERSION, upgrade
 
 
 class FaultConfig(_Model):
@@ -53,6 +53,9 @@ class FaultConfig(_Model):
 class RunConfig(_Model):
     """Everything ``evoslam run`` uses."""
 
+    schema_version: int = Field(SCHEMA_VERSION, ge=SCHEMA_VERSION, le=SCHEMA_VERSION)
+    """The settings' layout (config/schema.py): a file of an earlier one is read through
+    its migrations."""
     method: str = "hom"
     """A method of the pipeline (evoslam/methods.py). Default: hom for the online pipeline,
     odometry for the path pipeline."""
@@ -87,7 +90,7 @@ class RunConfig(_Model):
 
         if not isinstance(data, dict):
             return data
-        data = migrate(data)[0]  # settings of earlier versions (config.legacy)
+        data = upgrade(data)[0]  # settings an earlier version wrote (config.schema)
         pipeline = data.get("pipeline", "online")
         if pipeline not in PIPELINES:
             return data  # the field's own check names it

@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from evoslam import parallel
-from evoslam.config import RunConfig, migrate
+from evoslam.config import RunConfig
 from evoslam.errors import ConfigError
 from evoslam.experiments.spec import Experiment
 from evoslam.experiments.store import Store
@@ -41,15 +41,15 @@ def _filled(stored: dict[str, Any], defaults: dict[str, Any] | None = None) -> d
     """A stored run's settings with the keys added to evoslam since filled in with their
     ``defaults`` (``RunConfig()``'s; pass them when filling many runs): a new option whose
     default keeps the old behaviour is no difference, while a stored key that no longer
-    exists still shows (``key: value → None``). Settings that moved since are read at their
-    new place (:func:`evoslam.config.migrate`)."""
+    exists still shows (``key: value → None``). The store has brought settings that moved
+    since to their new place when it was opened (:mod:`evoslam.experiments.store`)."""
 
     def merge(default: Any, old: Any) -> Any:
         if isinstance(default, dict) and isinstance(old, dict):
             return {**default, **{k: merge(default.get(k), v) for k, v in old.items()}}
         return old
 
-    return merge(defaults or RunConfig().model_dump(mode="json"), migrate(stored)[0])
+    return merge(defaults or RunConfig().model_dump(mode="json"), stored)
 
 
 def pending_tasks(
@@ -58,12 +58,13 @@ def pending_tasks(
     """Tasks of the runs not yet stored, each test's parameters by test key, and how the
     stored runs' settings differ from the current ones (one entry per stale run)."""
     done = store.finished(exp.name)
+    kept = store.identities(exp.name)
     defaults = RunConfig().model_dump(mode="json")
     tasks, params, stale = [], {}, []
     for test in exp.tests():
         params[test.key] = test.params
         for run in range(exp.runs):
-            seed = exp.run_seed(test, run)
+            seed = exp.run_seed(test, run, kept.get(test.key))
             cfg = exp.config(test, seed).model_dump(mode="json")
             if (test.key, run) in done:
                 diff = _first_difference(_filled(done[(test.key, run)], defaults), cfg)
@@ -142,6 +143,7 @@ def run_experiment(
     if scheduler:
         _distributed()  # before anything is stored
     store.register(exp.name, exp.source, exp.to_dict(), exp.varied)
+    store.keep_identities(exp.name, {t.key: t.identity for t in exp.tests()})  # new ones
     tasks, params, stale = pending_tasks(exp, store)
     total = len(exp.tests()) * exp.runs
     counts: dict[str, Any] = {

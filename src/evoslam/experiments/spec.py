@@ -41,9 +41,9 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from evoslam.config import RENAMED, OnlineConfig, RunConfig, deep_update, describe, read_toml
+from evoslam.config import OnlineConfig, RunConfig, deep_update, describe, read_toml
 from evoslam.config.base import flatten
-from evoslam.config.legacy import LEGACY_NAME
+from evoslam.config.schema import current_name, first_name, moved_to
 from evoslam.datasets import DATASETS
 from evoslam.errors import ConfigError
 
@@ -74,14 +74,15 @@ def canonical_key(key: str, where: str) -> str:
     The data keys ``world`` and ``sim_seed`` may be varied too."""
     if key in ("world", "sim_seed"):
         return key
-    key = RENAMED.get(key, key)  # a setting that moved (config.legacy)
+    key = current_name(key)  # a setting that moved (config.schema)
     parts = key.split(".")
     top = RunConfig.model_fields
     if len(parts) == 1:
         if key in top and key not in SECTIONS:
             return key
-        if f"online.{key}" in RENAMED:  # an old flat [online] name (loop_every)
-            return RENAMED[f"online.{key}"]
+        flat = moved_to(f"online.{key}")  # an old flat [online] name (loop_every)
+        if flat:
+            return flat
         owners = _section_fields().get(key, [])
         if len(owners) == 1:
             return f"{owners[0]}.{key}"
@@ -136,12 +137,17 @@ class Test:
 
     @property
     def key(self) -> str:
-        """A stable identity (canonical JSON of the parameters): a setting that moved is
-        named as it was (``ga.max_evaluations``), so a test keeps its stored runs and its
-        seeds (:meth:`Experiment.run_seed`) across the move."""
-        return json.dumps(
-            {LEGACY_NAME.get(k, k): v for k, v in self.params.items()}, sort_keys=True
-        )
+        """The test as the store names it: canonical JSON of its parameters."""
+        return json.dumps(self.params, sort_keys=True)
+
+    @property
+    def identity(self) -> int:
+        """The number a new test's seeds derive from: its parameters under the names the
+        settings were first released with (``ga.max_evaluations``), so it does not change
+        when a setting moves. The store keeps each test's number with its runs, and a
+        stored test's seeds come from there (:meth:`Experiment.run_seed`)."""
+        first = {first_name(k): v for k, v in self.params.items()}
+        return zlib.crc32(json.dumps(first, sort_keys=True).encode())
 
 
 def _fmt(v: Any) -> str:
@@ -179,9 +185,10 @@ class Experiment:
                 )
         return out
 
-    def run_seed(self, test: Test, run: int) -> int:
-        """Seed of one run, from the base seed, the test's identity and the run number."""
-        tid = zlib.crc32(test.key.encode())
+    def run_seed(self, test: Test, run: int, identity: int | None = None) -> int:
+        """Seed of one run, from the base seed, the test's identity (the stored one, when
+        given; else :attr:`Test.identity`) and the run number."""
+        tid = test.identity if identity is None else identity
         return int(np.random.SeedSequence([self.seed, tid, run]).generate_state(1)[0])
 
     def config(self, test: Test, seed: int) -> RunConfig:
