@@ -210,10 +210,13 @@ def test_a_closure_the_graph_leaves_out_is_not_counted_linked_or_replayed():
     assert back.stats["loops_accepted"] == 1 and len(back.closures) == 1
     assert back.reach.links[(0, 2)] == 7.0
     assert back.reach.tied == {(0, 2)}  # submap 0 (its anchor, node 0) and node 27's submap, 2
-    false = LoopEdge(10, 28, np.array([18.0, 0.0, 0.0]), np.eye(3) * 1e-4, false=True)
-    back.false_loops = SimpleNamespace(accepted=0)  # what _enter counts of an injected one
+    told: list[LoopEdge] = []  # a closure source (the faults') is told what entered
+    source = SimpleNamespace(entered=told.append)
+    false = LoopEdge(10, 28, np.array([18.0, 0.0, 0.0]), np.eye(3) * 1e-4, by=source)
     assert back._enter(false) == 1
+    assert told == [false] and back.stats["loops_accepted"] == 1  # not the searches'
     assert back.reach.tied == {(0, 2)}  # an injected closure ties nothing
+    assert back.closures[-1] == (10, 28, back.now, True)
 
 
 def test_a_candidate_tied_to_a_nearer_searched_one_is_not_searched():

@@ -7,9 +7,10 @@
 - **slip**: odometry slip bursts — for a moment the wheels report travel and turning that
   did not happen, and every later odometry pose keeps the offset;
 
-and, inside the online pipeline (:class:`FalseLoops`), **false loop closures**: constraints
-between places far apart, as a matcher fooled by two similar places would make them, sent
-through the same verification and back-end as the real ones.
+and, in the online pipeline's stream of loop closures (:class:`FalseLoops`, a closure
+source of its graph side, :class:`~evoslam.online.back.ClosureSource`), **false loop
+closures**: constraints between places far apart, as a matcher fooled by two similar places
+would make them, sent through the same verification and back-end as the real ones.
 
 The faults draw from their own generators, spawned from the run's seed
 (:func:`streams`): the method's random choices stay the same with and without faults,
@@ -19,8 +20,9 @@ so a difference in the result is the fault's.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,6 +31,11 @@ from evoslam import geometry
 from evoslam.config import FaultConfig
 from evoslam.log import Log, OdometryStream
 from evoslam.streams import Streams
+
+if TYPE_CHECKING:
+    from evoslam.config import RunConfig
+    from evoslam.online.back import Back
+    from evoslam.online.verify import LoopEdge
 
 Array = NDArray[np.float64]
 
@@ -137,5 +144,39 @@ class FalseLoops:
         self.injected += 1
         return node, pose
 
+    def after(self, back: Back, k: int, recent: int, accepted: int) -> Iterator[LoopEdge]:
+        """The false closures owed after ``accepted`` more real ones, for node ``k``
+        against the ``recent`` submaps finished then, each with a real closure's
+        covariance; what cannot be placed yet (no submap far enough) stays owed."""
+        from evoslam.online.loops import loop_cov
+        from evoslam.online.verify import LoopEdge
+
+        graph, oc = back.graph, back.oc
+        assert graph is not None
+        anchors = [
+            (sm.anchor, graph.pose(sm.anchor), sm.centre, 0.5 * oc.loop.radius)
+            for sm in back.submaps[:recent]
+            if sm is not None
+        ]
+        owed = self.owed(accepted)
+        for j in range(owed):
+            made = self.draw(k, graph.pose(k), anchors)
+            if made is None:
+                self.debt += owed - j  # no place far enough yet: owed later
+                return
+            yield LoopEdge(made[0], k, made[1], loop_cov(oc), by=self)
+
+    def entered(self, edge: LoopEdge) -> None:
+        self.accepted += 1
+
     def report(self) -> dict[str, int]:
         return {"false_loops_injected": self.injected, "false_loops_accepted": self.accepted}
+
+
+def closure_faults(cfg: RunConfig) -> list[FalseLoops]:
+    """The closure sources the run's faults add to its graph side (none, or the false
+    loops, drawing from their own stream)."""
+    fc = cfg.faults
+    if not fc.false_loops:
+        return []
+    return [FalseLoops(fc.false_loops, fc.false_loop_distance, Streams(cfg.seed).rng("false"))]

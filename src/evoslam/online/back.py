@@ -12,22 +12,24 @@ steps in the same order and every loop search draws from its own generator, so t
 result does not depend on where it ran.
 
 A loop search's closures enter the graph when the next search is prepared, as if
-the search had run in the meantime (it once did, in a worker of its own).
+the search had run in the meantime (it once did, in a worker of its own). Closures from
+other sources (:class:`ClosureSource`: the faults' false loops, :mod:`evoslam.faults`)
+follow each search's, through the same verification.
 """
 
 from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from evoslam import geometry
 from evoslam.config import RunConfig
-from evoslam.faults import FalseLoops
 from evoslam.online.graph import PoseGraph
 from evoslam.online.loops import (
     Found,
@@ -35,7 +37,6 @@ from evoslam.online.loops import (
     ScanIndex,
     candidates,
     finished,
-    loop_cov,
     search_loops,
     untied,
 )
@@ -102,19 +103,38 @@ class Outcome:
     stats: dict[str, int]  # the loop counts (LOOP_STATS)
     loop_s: float  # time spent on loops (preparing, searching, entering) [s]
     search_s: float  # of which searching [s]
-    faults: dict[str, Any] | None  # the false-loop faults' report
+    faults: dict[str, Any] | None  # the closure sources' reports (None: no source)
     memory_mb: float = 0.0  # what a forked graph side added to the run's memory [MB]
     wait_s: float = 0.0  # time the front-end waited for it [s]
     # every closure entered into the graph: (node i, node k, the node being processed when
-    # it entered, injected by the faults)
+    # it entered, made by a closure source: the faults)
     closures: list[tuple[int, int, int, bool]] = field(default_factory=list)
     recoveries: list[str] = field(default_factory=list)  # the graph's (PoseGraph.recoveries)
 
 
-class Back:
-    """The pose graph, the finished submaps (packed) and the loop closures."""
+class ClosureSource(Protocol):
+    """Closures from elsewhere than the loop searches, offered after each search's."""
 
-    def __init__(self, cfg: RunConfig) -> None:
+    def after(self, back: Back, k: int, recent: int, accepted: int) -> Iterator[LoopEdge]:
+        """The closures to offer at node ``k`` after a search that accepted ``accepted``
+        (``recent``: the submaps finished then), one at a time: each is verified and
+        entered before the next is asked for."""
+        ...
+
+    def entered(self, edge: LoopEdge) -> None:
+        """``edge`` (one of this source's) passed verification into the graph."""
+        ...
+
+    def report(self) -> dict[str, Any]:
+        """What the source did, for metrics.json."""
+        ...
+
+
+class Back:
+    """The pose graph, the finished submaps (packed) and the loop closures; ``sources``:
+    closures from elsewhere than the searches (the faults')."""
+
+    def __init__(self, cfg: RunConfig, sources: Sequence[ClosureSource] = ()) -> None:
         oc = self.oc = cfg.online
         self.method = cfg.method
         # "auto" is made a number by resolve_scan_edges, which knows the laser; left
@@ -132,12 +152,7 @@ class Back:
         self.closures: list[tuple[int, int, int, bool]] = []  # see Outcome.closures
         self.now = 0  # the node being processed
         self.gate = Gate(oc.loop.gate) if oc.loop.check else None
-        fc = cfg.faults
-        self.false_loops = (
-            FalseLoops(fc.false_loops, fc.false_loop_distance, Streams(cfg.seed).rng("false"))
-            if fc.false_loops
-            else None
-        )
+        self.sources = list(sources)
         # the loop searches' generators: one each, from a stream of the seed's own (the
         # faults have theirs)
         self.loop_seeds = Streams(cfg.seed).seeds("loops")
@@ -225,14 +240,14 @@ class Back:
         tb = time.perf_counter()
         self.loop_s += tb - ta
         nodes = self.graph.optimise_batch()
-        fl = self.false_loops
+        reports = [s.report() for s in self.sources]
         return Outcome(
             nodes,
             time.perf_counter() - tb,
             self.stats,
             self.loop_s,
             self.search_s,
-            None if fl is None else fl.report(),
+            {k: v for r in reports for k, v in r.items()} if reports else None,
             closures=self.closures,
             recoveries=self.graph.recoveries,
         )
@@ -300,7 +315,7 @@ class Back:
 
     def _apply(self, job: LoopJob, found: Found) -> bool:
         """Count the searches of ``job``; enter the closures that pass verification (and
-        the false ones the faults owe, through the same verification) into the graph."""
+        then the sources' closures, through the same verification) into the graph."""
         stats, graph = self.stats, self.graph
         assert graph is not None
         before = stats["loops_accepted"]
@@ -318,8 +333,10 @@ class Back:
             assert cov is not None
             m, z = tie(sm, cl.local, self.oc.loop.tie_beyond)
             entered += self._enter(LoopEdge(m, job.k, z, cov))
-        if self.false_loops is not None:
-            entered += self._false_loops(job.k, job.recent, stats["loops_accepted"] - before)
+        accepted = stats["loops_accepted"] - before
+        for source in self.sources:
+            for edge in source.after(self, job.k, job.recent, accepted):
+                entered += self._enter(edge)
         return entered > 0
 
     def _enter(self, edge: LoopEdge) -> int:
@@ -327,12 +344,12 @@ class Back:
         it agrees with the graph (the calibrated χ² gate), or — when it does not — itself
         and the held-back closures, once enough agree with each other (a correction the
         graph did not expect, made by several matches; see
-        :class:`~evoslam.online.verify.Gate`). Counts real closures in the stats, false
-        ones in the faults' report; returns how many entered."""
-        stats, graph, fl = self.stats, self.graph, self.false_loops
+        :class:`~evoslam.online.verify.Gate`). Counts the searches' closures in the stats;
+        a source's are told to it; returns how many entered."""
+        stats, graph = self.stats, self.graph
         assert graph is not None
         out = [edge] if self.gate is None else self.gate.admit(edge, graph)
-        if not out and not edge.false:
+        if not out and edge.by is None:
             stats["loops_inconsistent"] += 1
         grouped = len(out) > 1
         entered = 0
@@ -340,37 +357,16 @@ class Back:
             if not graph.add_loop(e.i, e.k, e.z, e.cov):
                 continue  # not a measurement: left out (the graph records it)
             entered += 1
-            if not e.false:  # the faults' closures neither tie submaps nor shorten reach
+            if e.by is None:  # a source's closures neither tie submaps nor shorten reach
                 self.reach.add_closure(e.i, e.k)
-            self.closures.append((e.i, e.k, self.now, e.false))
-            if e.false:
-                assert fl is not None
-                fl.accepted += 1
+            self.closures.append((e.i, e.k, self.now, e.by is not None))
+            if e.by is not None:
+                e.by.entered(e)
                 continue
             stats["loops_accepted"] += 1
             stats["loops_by_consensus"] += int(grouped)
             stats["loops_inconsistent"] -= int(e is not edge)  # held back before, in after all
         return entered
-
-    def _false_loops(self, k: int, recent: int, accepted: int) -> int:
-        """The false closures owed after ``accepted`` more real ones, through verification
-        into the graph; returns how many entries that made."""
-        graph, fl, oc = self.graph, self.false_loops, self.oc
-        assert graph is not None and fl is not None
-        anchors = [
-            (sm.anchor, graph.pose(sm.anchor), sm.centre, 0.5 * oc.loop.radius)
-            for sm in self.submaps[:recent]
-            if sm is not None
-        ]
-        owed = fl.owed(accepted)
-        n = 0
-        for j in range(owed):
-            made = fl.draw(k, graph.pose(k), anchors)
-            if made is None:
-                fl.debt += owed - j  # no place far enough yet: owed later
-                break
-            n += self._enter(LoopEdge(made[0], k, made[1], loop_cov(oc), false=True))
-        return n
 
 
 def tie(sm: Submap, local: Array, beyond: float) -> tuple[int, Array]:
@@ -392,10 +388,10 @@ def tie(sm: Submap, local: Array, beyond: float) -> tuple[int, Array]:
 
 
 class GraphInline:
-    """The graph side in this process."""
+    """The graph side in this process (``sources``: see :class:`Back`)."""
 
-    def __init__(self, cfg: RunConfig) -> None:
-        self.back: Back | None = Back(cfg)
+    def __init__(self, cfg: RunConfig, sources: Sequence[ClosureSource] = ()) -> None:
+        self.back: Back | None = Back(cfg, sources)
         self.loops = 0
 
     def __enter__(self) -> GraphInline:

@@ -15,6 +15,7 @@ import signal
 import socket
 import threading
 import time
+from collections.abc import Sequence
 from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
@@ -22,8 +23,17 @@ import psutil
 
 from evoslam import parallel
 from evoslam.config import RunConfig
+from evoslam.faults import closure_faults
 from evoslam.limits import give_back
-from evoslam.online.back import BATCH, Back, GraphInline, Outcome, Step, searches_loops
+from evoslam.online.back import (
+    BATCH,
+    Back,
+    ClosureSource,
+    GraphInline,
+    Outcome,
+    Step,
+    searches_loops,
+)
 
 AHEAD = 64  # batches the front-end may be ahead of the graph side before it waits
 RING = 1024  # the latest closures the graph process shows the main one during a run
@@ -39,7 +49,14 @@ def _own_mb(me: psutil.Process) -> float:
 
 
 def _serve(
-    conn: Any, theirs: Any, cfg: RunConfig, loops: Any, memory: Any, ring: Any, parent: int
+    conn: Any,
+    theirs: Any,
+    cfg: RunConfig,
+    sources: Sequence[ClosureSource],
+    loops: Any,
+    memory: Any,
+    ring: Any,
+    parent: int,
 ) -> None:
     """The forked graph side: take batches of steps until None, then send the outcome
     (or the error that stopped it). ``theirs``: the main process's end of the pipe, closed
@@ -49,7 +66,7 @@ def _serve(
     theirs.close()
     me = psutil.Process()
     try:
-        back = Back(cfg)
+        back = Back(cfg, sources)
         n = 0
         while (batch := conn.recv()) is not None:
             for s in batch:
@@ -81,7 +98,7 @@ class GraphProcess:
     it). Steps go in batches of ``BATCH``; a finished submap travels with its fields,
     which this process then drops."""
 
-    def __init__(self, cfg: RunConfig) -> None:
+    def __init__(self, cfg: RunConfig, sources: Sequence[ClosureSource] = ()) -> None:
         ctx = multiprocessing.get_context("fork")
         self.conn, theirs = ctx.Pipe()
         self.loops_v = ctx.Value("l", 0, lock=False)
@@ -91,7 +108,16 @@ class GraphProcess:
         self.proc = ctx.Process(
             target=_serve,
             daemon=True,
-            args=(theirs, self.conn, cfg, self.loops_v, self.memory_v, self.ring, os.getpid()),
+            args=(
+                theirs,
+                self.conn,
+                cfg,
+                sources,
+                self.loops_v,
+                self.memory_v,
+                self.ring,
+                os.getpid(),
+            ),
         )
         # the graph process shares this one's pages until it writes them; its collector
         # would write every object it scans, so the objects made so far are kept out of
@@ -242,11 +268,13 @@ class GraphProcess:
 def open_back(cfg: RunConfig) -> GraphInline | GraphProcess:
     """The graph side: forked when it searches loops (else it is a few updates of the
     graph) and a worker process may run beside this one (and this process may start one:
-    a Dask worker's may not), else here."""
+    a Dask worker's may not), else here. The faults' closures join the searches' there
+    (:func:`evoslam.faults.closure_faults`)."""
+    sources = closure_faults(cfg)
     if (
         searches_loops(cfg)
         and parallel.workers() > 0
         and not multiprocessing.current_process().daemon
     ):
-        return GraphProcess(cfg)
-    return GraphInline(cfg)
+        return GraphProcess(cfg, sources)
+    return GraphInline(cfg, sources)

@@ -24,6 +24,7 @@ can still be wrong: two similar places. Two tests keep such closures out:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -42,13 +43,14 @@ CHAIN = np.diag([0.05, 0.05, 0.02]) ** 2  # the graph's short chains between two
 @dataclass(frozen=True, eq=False)  # identity: two closures may share (i, k)
 class LoopEdge:
     """A closure: the pose of node k in node i's frame, its covariance in k's frame;
-    ``false``: injected by the faults (for their accounting only: verified the same)."""
+    ``by``: the source that made it when not the loop search (a fault injecting closures,
+    :class:`~evoslam.online.back.ClosureSource`: verified the same, told what enters)."""
 
     i: int
     k: int
     z: Array
     cov: Array
-    false: bool = False
+    by: Any = None
 
 
 class Gate:
