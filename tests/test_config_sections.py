@@ -178,7 +178,7 @@ def test_a_former_default_in_an_unread_section_is_not_a_setting_given():
     """A results folder of an earlier version holds ``online.backend.scan_icp = 0.0``, the
     default then; a path run that does not read it takes that file as it is, and still
     refuses a value that was never the default."""
-    from evoslam.methods import unused_settings
+    from evoslam.config.methods import unused_settings
 
     cfg = RunConfig.model_validate({"pipeline": "path", "method": "odometry"})
     assert unused_settings(cfg, {"online": {"backend": {"scan_icp": 0.0}}}) == []

@@ -1,5 +1,6 @@
-"""The registry of pipelines and methods (evoslam/methods.py): its declarations name real
-settings, the command's help names every method, and a method added as one entry runs."""
+"""The registry of pipelines and methods (evoslam/config/methods.py): its declarations name
+real settings, checks and runners, the command's help names every method, and a method
+added as one entry runs."""
 
 from __future__ import annotations
 
@@ -12,8 +13,8 @@ import evoslam
 from evoslam.config import RunConfig, to_toml_dict
 from evoslam.config.base import flatten
 from evoslam.config.flags import RUN_FLAGS
+from evoslam.config.methods import PIPELINES, method, reads, used_sections
 from evoslam.errors import ConfigError
-from evoslam.methods import PIPELINES, method, reads, used_sections
 
 
 def _every_run() -> list[RunConfig]:
@@ -47,6 +48,25 @@ def test_every_declared_read_is_a_setting_or_a_section():
         declared = method(run).reads(run)
         assert declared <= sections | settings, (run.pipeline, run.method, declared)
         assert used_sections(run) <= sections
+
+
+def test_every_named_check_and_runner_exists():
+    """The entries name their checks and runners (the settings sit below what runs them):
+    each name is found, and each path optimiser is a function of (settings, search)."""
+    import inspect
+
+    from evoslam.config.methods import runner
+    from evoslam.run import CHECKS
+
+    named = set()
+    for entry in PIPELINES.values():
+        assert len(inspect.signature(runner(entry.run)).parameters) == 4  # log, cfg, ...
+        for m in entry.methods.values():
+            named |= set(m.checks)
+            if m.optimise is not None:
+                assert list(inspect.signature(runner(m.optimise)).parameters)[:2] == ["cfg", "s"]
+            assert (m.optimise is None) == (m.fitness is None or entry.name == "online")
+    assert named == set(CHECKS)  # each check is some method's, and none is missing
 
 
 def test_the_method_flag_names_every_method_of_every_pipeline():

@@ -179,7 +179,7 @@ def test_lbgaom_reports_its_lines(cli, thesis3, tmp_path):
 
 def test_lbgaom_gets_a_larger_population_and_budget_unless_they_are_set():
     from evoslam.config import RunConfig, to_toml_dict
-    from evoslam.methods import LBGAOM_EVALUATIONS, LBGAOM_POPULATION
+    from evoslam.config.methods import LBGAOM_EVALUATIONS, LBGAOM_POPULATION
 
     cfg = RunConfig(pipeline="path", method="lbgaom")
     assert (cfg.ga.population, cfg.budget.max_evaluations) == (

@@ -41,11 +41,11 @@ from evoslam import faults, parallel
 from evoslam.config import RunConfig, deep_update, load_config, read_toml
 from evoslam.config.base import drop_none
 from evoslam.config.flags import overrides, unread
+from evoslam.config.methods import refuse_unused, unused_settings
 from evoslam.errors import ConfigError, InputError
 from evoslam.io.mapfile import MapImage
 from evoslam.limits import MAX_ANGLE, MAX_COORD, MAX_READING, MAX_TIME
 from evoslam.log import Log, pad_rows
-from evoslam.methods import refuse_unused, unused_settings
 from evoslam.online.mapper import Laser, OnlineMapper
 from evoslam.outcome import Replay, RunMetrics
 from evoslam.run import Progress, RunOutput, check_ready, measure, run

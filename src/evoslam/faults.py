@@ -144,13 +144,10 @@ class FalseLoops:
         self.injected += 1
         return node, pose
 
-    def after(self, back: Back, k: int, recent: int, accepted: int) -> Iterator[LoopEdge]:
+    def after(self, back: Back, k: int, recent: int, accepted: int) -> Iterator[tuple[int, Array]]:
         """The false closures owed after ``accepted`` more real ones, for node ``k``
-        against the ``recent`` submaps finished then, each with a real closure's
-        covariance; what cannot be placed yet (no submap far enough) stays owed."""
-        from evoslam.online.loops import loop_cov
-        from evoslam.online.verify import LoopEdge
-
+        against the ``recent`` submaps finished then; what cannot be placed yet (no
+        submap far enough) stays owed."""
         graph, oc = back.graph, back.oc
         assert graph is not None
         anchors = [
@@ -164,7 +161,7 @@ class FalseLoops:
             if made is None:
                 self.debt += owed - j  # no place far enough yet: owed later
                 return
-            yield LoopEdge(made[0], k, made[1], loop_cov(oc), by=self)
+            yield made
 
     def entered(self, edge: LoopEdge) -> None:
         self.accepted += 1

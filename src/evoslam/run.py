@@ -18,12 +18,13 @@ from numpy.typing import NDArray
 
 from evoslam import faults, parallel
 from evoslam.config import GridConfig, RunConfig, to_toml_dict
+from evoslam.config.methods import PIPELINES, method, runner
+from evoslam.errors import InputError
 from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.mapfile import MapImage
 from evoslam.io.trajectory import Trajectory
 from evoslam.limits import check_extent, give_back
 from evoslam.log import Log
-from evoslam.methods import PIPELINES, method
 from evoslam.outcome import OnlineRun, PathSearch, RunMetrics
 from evoslam.truth import Truth, truth_metrics
 
@@ -46,10 +47,80 @@ class RunOutput:
 Progress = Callable[[int, dict[str, Any]], None]
 
 
+def _time_ordered(log: Log, cfg: RunConfig, reach: float) -> None:
+    """The path optimisers' chromosome: odometry in time order, segments that fit."""
+    from evoslam.evolve.chromosome import PathChromosome
+
+    log.check_time_order("the path pipeline's optimisers")
+    PathChromosome.from_odometry(log.odom, cfg.chromosome, log.source)
+
+
+def _grid_fitness(log: Log, cfg: RunConfig, reach: float) -> None:
+    """Layer 1 / 2's fitness: returns to score, and one grid per individual scored at once
+    (one per thread) that fits in memory."""
+    from evoslam import parallel
+    from evoslam.limits import COUNTS, check_extent
+
+    f = cfg.fitness
+    rs = log.ranges[:, :: f.beam_stride]  # the beams the fitness uses, as it tells a return
+    hit = (rs > 0) & (rs < log.max_range) & (rs <= (f.hit_range or np.inf))
+    if not np.any(hit):  # raw odometry's map would score 0/0
+        raise InputError(
+            "no laser returns among the beams the fitness uses (every reading a "
+            "no-return, invalid, or beyond fitness.hit_range): the path fitness has no "
+            "map to score",
+            log.source,
+        )
+    check_extent(
+        log.odom[:, :2],
+        reach,
+        1.0,
+        f.resolution,
+        f"{log.source}: the fitness grids at fitness.resolution {f.resolution:g} m",
+        COUNTS * parallel.threads(),
+    )
+
+
+def _online_memory(log: Log, cfg: RunConfig, reach: float) -> None:
+    """The online pipeline's grids: its submaps (up to 3 active, field and counts), and
+    its final field (tiles within the laser's reach of the odometry's path)."""
+    from evoslam import parallel
+    from evoslam.limits import RETURN_BYTES, check_along, check_grid
+    from evoslam.online.refine import CROP_CELLS, PAD
+    from evoslam.online.tiles import tile_bytes, tile_cells
+
+    oc = cfg.online
+    n = oc.submap.size / oc.submap.resolution
+    check_grid(
+        (n, n),
+        f"a submap of {oc.submap.size:g} m at online.submap.resolution {oc.submap.resolution:g} m",
+        3 * 12,
+    )
+    res, seen = oc.submap.resolution, min(reach, oc.scan.max_range + 1.0)
+    crop = max(CROP_CELLS, (2 * (seen + PAD) / res) ** 2) * 4 * parallel.threads()
+    check_along(
+        log.odom[:, :2],
+        seen,
+        tile_cells(res) * res,
+        tile_bytes(res),
+        log.ranges.size * RETURN_BYTES + crop,
+        f"{log.source}: the final field at online.submap.resolution {res:g} m",
+    )
+
+
+CHECKS: dict[str, Callable[[Log, RunConfig, float], None]] = {
+    "chromosome": _time_ordered,
+    "grid fitness": _grid_fitness,
+    "online memory": _online_memory,
+}
+"""The checks before any work a method's entry names (evoslam/config/methods.py): each
+takes the log, the settings and how far the laser reaches [m]."""
+
+
 def check_ready(log: Log, cfg: RunConfig) -> None:
     """Fail before any work when the log cannot be optimised with these settings, or its
     grids would not fit in memory: the map (the odometry's extent plus the farthest
-    reading), then the checks of the run's method (:mod:`evoslam.methods`: the path
+    reading), then the checks its method's entry names (:data:`CHECKS`: the path
     optimisers' chromosome and fitness grids, the online pipeline's submaps and its final
     field)."""
     r = log.ranges
@@ -63,8 +134,8 @@ def check_ready(log: Log, cfg: RunConfig) -> None:
         g.resolution,
         f"{log.source}: the map at --resolution {g.resolution:g} m with margin {g.margin:g} m",
     )
-    for check in method(cfg).checks:
-        check(log, cfg, reach)
+    for name in method(cfg).checks:
+        CHECKS[name](log, cfg, reach)
 
 
 def picture_grid(log: Log, g: GridConfig) -> GridConfig:
@@ -87,7 +158,7 @@ def estimate(
     per-generation history (with the best path's ATE and the wall time when
     ``cfg.ga.track_truth`` and ``truth`` are given).
     """
-    return PIPELINES[cfg.pipeline].run(log, cfg, progress, truth)
+    return runner(PIPELINES[cfg.pipeline].run)(log, cfg, progress, truth)
 
 
 def peak_memory_mb(worker_mb: float = 0.0) -> float:

@@ -12,12 +12,12 @@ from numpy.typing import NDArray
 
 from evoslam import geometry
 from evoslam.config import RunConfig, to_toml_dict
+from evoslam.config.methods import fitness_name
 from evoslam.io.carmen_writer import write_carmen
 from evoslam.io.mapfile import write_map
 from evoslam.io.trajectory import write_tum
 from evoslam.limits import give_back
 from evoslam.log import Log
-from evoslam.methods import fitness_name
 from evoslam.results import write_json, write_toml
 from evoslam.run import RunOutput
 from evoslam.truth import Truth, truth_alignment

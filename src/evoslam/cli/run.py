@@ -33,8 +33,8 @@ from evoslam.cli.common import (
     read_input,
     stage,
 )
+from evoslam.config.methods import fitness_name
 from evoslam.errors import ConfigError
-from evoslam.methods import fitness_name
 from evoslam.outcome import RunMetrics
 
 

@@ -12,9 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from evoslam.config.methods import reads
 from evoslam.config.run import RunConfig
 from evoslam.errors import ConfigError
-from evoslam.methods import reads
 
 
 @dataclass(frozen=True)

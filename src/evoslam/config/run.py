@@ -1,5 +1,5 @@
 """Everything ``evoslam run`` uses (:class:`RunConfig`) and the faults it may inject; which
-of its sections a run reads is its method's entry in :mod:`evoslam.methods`."""
+of its sections a run reads is its method's entry in :mod:`evoslam.config.methods`."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from typing import Any
 from pydantic import Field, field_validator, model_validator
 
 from evoslam.config.base import _Model
+from evoslam.config.methods import PIPELINES, check_method, check_pipeline
 from evoslam.config.online import OnlineConfig
 from evoslam.config.path import (
     BudgetConfig,
@@ -57,10 +58,10 @@ class RunConfig(_Model):
     """The settings' layout (config/schema.py): a file of an earlier one is read through
     its migrations."""
     method: str = "hom"
-    """A method of the pipeline (evoslam/methods.py). Default: hom for the online pipeline,
+    """A method of the pipeline (evoslam/config/methods.py). Default: hom for the online pipeline,
     odometry for the path pipeline."""
     pipeline: str = "online"
-    """online or path (evoslam/methods.py)."""
+    """online or path (evoslam/config/methods.py)."""
     seed: int = Field(1, ge=0, lt=2**63)
     threads: int = Field(0, ge=0, le=4_096)
     """Cores a run keeps busy (numba's threads and evoslam's worker processes); 0: all that
@@ -86,8 +87,6 @@ class RunConfig(_Model):
     def _default_method(cls, data: Any) -> Any:
         """The pipeline's default method when none is given, and the method's own defaults
         where the user set none (its registry entry's ``settle``)."""
-        from evoslam.methods import PIPELINES, check_method
-
         if not isinstance(data, dict):
             return data
         data = upgrade(data)[0]  # settings an earlier version wrote (config.schema)
@@ -105,10 +104,7 @@ class RunConfig(_Model):
     @field_validator("pipeline")
     @classmethod
     def _known_pipeline(cls, v: str) -> str:
-        from evoslam.methods import PIPELINES
-
-        if v not in PIPELINES:
-            raise ValueError(f"no pipeline {v!r}: evoslam runs {' or '.join(PIPELINES)}")
+        check_pipeline(v)
         return v
 
     @model_validator(mode="after")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -12,19 +13,85 @@ from numpy.typing import NDArray
 
 from evoslam import metrics
 from evoslam.config import RunConfig
+from evoslam.config.methods import PIPELINES, method, runner
+from evoslam.evolve.baselines import run_de, run_es, run_pf, run_rmhc
 from evoslam.evolve.chromosome import PathChromosome
-from evoslam.evolve.ga import GAResult, Initial, Track
+from evoslam.evolve.core import GaussianMutation
+from evoslam.evolve.ga import GAResult, Initial, Track, run_ga
+from evoslam.evolve.hom import hom_mutation, run_hom_mean
 from evoslam.evolve.lbgaom import LineFitness
 from evoslam.fitness import PathFitness
 from evoslam.io.trajectory import Trajectory
 from evoslam.lines import extract_lines
 from evoslam.log import Log
-from evoslam.methods import PIPELINES, Search, method
 from evoslam.outcome import PathSearch
 from evoslam.streams import Streams
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, dict[str, Any]], None]
+
+
+@dataclass(frozen=True)
+class Search:
+    """What a path optimiser searches with: the chromosome, the fitness, the run's random
+    generator, and the GA family's hooks (``track``: values per generation; ``initial``:
+    the first population)."""
+
+    chrom: PathChromosome
+    fitness: Any
+    rng: np.random.Generator
+    progress: Progress | None = None
+    track: Track | None = None
+    initial: Initial | None = None
+
+
+# ---- the path optimisers the registry names (evoslam/config/methods.py)
+
+
+def ga(cfg: RunConfig, s: Search, mutation: Any = None) -> GAResult:
+    """The GA (its fixed mutation, unless another is given)."""
+    budget = cfg.budget.max_evaluations
+    return run_ga(
+        s.chrom, s.fitness, cfg.ga, s.rng, s.progress, mutation, s.track, s.initial, budget
+    )
+
+
+def hom(cfg: RunConfig, s: Search) -> GAResult:
+    """HOM: the GA with the particle-filter mutation, or around a mean path."""
+    if cfg.hom.search == "mean":
+        if s.initial is not None:
+            raise ValueError("hom.search = 'mean' starts from raw odometry: no initial hook")
+        n = cfg.evaluations()
+        return run_hom_mean(s.chrom, s.fitness, n, cfg.hom, cfg.es, s.rng, s.progress, s.track)
+    return ga(cfg, s, hom_mutation(cfg.hom, cfg.ga.p_mutation, s.chrom.bounds))
+
+
+def lbgaom(cfg: RunConfig, s: Search) -> GAResult:
+    """LBGAOM: the GA on the lines' fitness, with a Gaussian or HOM's mutation."""
+    lb, bounds = cfg.lbgaom, s.chrom.bounds
+    mutation = (
+        hom_mutation(cfg.hom, cfg.ga.p_mutation, bounds)
+        if lb.mutation == "hom"
+        else GaussianMutation(cfg.ga.p_mutation, lb.sigma, bounds)
+    )
+    return ga(cfg, s, mutation)
+
+
+def rmhc(cfg: RunConfig, s: Search) -> GAResult:
+    return run_rmhc(s.chrom, s.fitness, cfg.evaluations(), cfg.rmhc, s.rng, s.progress)
+
+
+def pf(cfg: RunConfig, s: Search) -> GAResult:
+    return run_pf(s.chrom, s.fitness, cfg.evaluations(), cfg.pf, s.rng, s.progress)
+
+
+def de(cfg: RunConfig, s: Search) -> GAResult:
+    """DE (its first population spread as the GA's)."""
+    return run_de(s.chrom, s.fitness, cfg.evaluations(), cfg.ga, cfg.de, s.rng, s.progress)
+
+
+def es(cfg: RunConfig, s: Search) -> GAResult:
+    return run_es(s.chrom, s.fitness, cfg.evaluations(), cfg.es, s.rng, s.progress)
 
 
 def optimise(
@@ -36,14 +103,13 @@ def optimise(
     track: Track | None = None,
     initial: Initial | None = None,
 ) -> GAResult:
-    """Run the configured path optimiser (its entry in :mod:`evoslam.methods`) on one
+    """Run the configured path optimiser (its entry in :mod:`evoslam.config.methods`) on one
     fitness (``track`` and ``initial``: GA, HOM and LBGAOM). Every optimiser stops at the
     budget (``cfg.evaluations()``); the GA's family also after ``ga.generations``."""
     entry = PIPELINES["path"].methods.get(cfg.method)  # the method's, on any pipeline's cfg
-    optimiser = entry.optimise if entry else None
-    if optimiser is None:
+    if entry is None or entry.optimise is None:
         raise ValueError(f"no path optimiser {cfg.method!r}")
-    return optimiser(cfg, Search(chrom, fitness, rng, progress, track, initial))
+    return runner(entry.optimise)(cfg, Search(chrom, fitness, rng, progress, track, initial))
 
 
 def line_fitness(log: Log, cfg: RunConfig) -> tuple[LineFitness, dict[str, int]]:

@@ -37,6 +37,7 @@ from evoslam.online.loops import (
     ScanIndex,
     candidates,
     finished,
+    loop_cov,
     search_loops,
     untied,
 )
@@ -115,10 +116,11 @@ class Outcome:
 class ClosureSource(Protocol):
     """Closures from elsewhere than the loop searches, offered after each search's."""
 
-    def after(self, back: Back, k: int, recent: int, accepted: int) -> Iterator[LoopEdge]:
+    def after(self, back: Back, k: int, recent: int, accepted: int) -> Iterator[tuple[int, Array]]:
         """The closures to offer at node ``k`` after a search that accepted ``accepted``
-        (``recent``: the submaps finished then), one at a time: each is verified and
-        entered before the next is asked for."""
+        (``recent``: the submaps finished then), one at a time, as (node i, the pose of k
+        in i's frame), each with a loop search's covariance: each is verified and entered
+        before the next is asked for."""
         ...
 
     def entered(self, edge: LoopEdge) -> None:
@@ -335,8 +337,8 @@ class Back:
             entered += self._enter(LoopEdge(m, job.k, z, cov))
         accepted = stats["loops_accepted"] - before
         for source in self.sources:
-            for edge in source.after(self, job.k, job.recent, accepted):
-                entered += self._enter(edge)
+            for i, z in source.after(self, job.k, job.recent, accepted):
+                entered += self._enter(LoopEdge(i, job.k, z, loop_cov(self.oc), by=source))
         return entered > 0
 
     def _enter(self, edge: LoopEdge) -> int:

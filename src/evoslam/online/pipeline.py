@@ -18,6 +18,8 @@ submaps stay rigid; the graph moves whole submaps with their anchor nodes.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -40,3 +42,12 @@ def run_online(
     for i in range(len(log)):
         mapper.add(log, i)
     return mapper.finish(log)
+
+
+def estimate(
+    log: Log, cfg: RunConfig, progress: Progress | None = None, truth: Any = None
+) -> tuple[Array, OnlineRun, list[dict[str, Any]]]:
+    """The online pipeline as the registry runs it (evoslam/config/methods.py): the poses,
+    what the run did, and no per-generation history (the truth is not used while mapping)."""
+    poses, info = run_online(log, cfg, progress)
+    return poses, info, []
