@@ -28,7 +28,7 @@ from scipy.stats import spearmanr
 from evoslam.config import FitnessConfig, RunConfig
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.pipeline import optimise
-from evoslam.fitness import PathFitness
+from evoslam.fitness.grid import PathFitness
 from evoslam.io.mapfile import MapImage
 from evoslam.metrics import trajectory_error
 from evoslam.plots import plot_paths_and_profiles

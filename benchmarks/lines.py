@@ -24,12 +24,12 @@ import numpy as np
 from evoslam.config import GAConfig, RunConfig
 from evoslam.config.methods import LBGAOM_POPULATION
 from evoslam.evolve.pipeline import line_fitness
-from evoslam.fitness import PathFitness
+from evoslam.fitness.grid import PathFitness
 from evoslam.io.carmen import read_carmen
 from evoslam.io.trajectory import Trajectory
 from evoslam.lines import extract_lines
 from evoslam.metrics import trajectory_error
-from evoslam.run import estimate
+from evoslam.run.steps import estimate
 from evoslam.sim import load_world, simulate
 
 

@@ -26,7 +26,7 @@ from skimage.draw import line
 from evoslam.config import ChromosomeConfig, FitnessConfig, GAConfig
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.ga import run_ga
-from evoslam.fitness import PathFitness, beam_points
+from evoslam.fitness.grid import PathFitness, beam_points
 from evoslam.metrics import trajectory_error
 from evoslam.sim import SimConfig, load_world, simulate
 

@@ -23,7 +23,7 @@ from evoslam.config import RunConfig
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.ga import initial_population
 from evoslam.evolve.pipeline import optimise
-from evoslam.fitness import PathFitness
+from evoslam.fitness.grid import PathFitness
 from evoslam.metrics import trajectory_error
 from evoslam.sim import load_world, simulate
 

@@ -31,9 +31,9 @@ from evoslam import faults, geometry, metrics
 from evoslam.config import UNJUDGED, RunConfig
 from evoslam.io.trajectory import Trajectory
 from evoslam.plots import plot_maps
-from evoslam.run import run
+from evoslam.run.steps import run
+from evoslam.run.truth import Truth
 from evoslam.sim import SimConfig, load_world, simulate
-from evoslam.truth import Truth
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "results" / "robustness"

@@ -8,7 +8,7 @@ import pytest
 from evoslam.config import PoseSearchConfig, RunConfig
 from evoslam.evolve import core
 from evoslam.experiments.spec import canonical_key
-from evoslam.fitness import FitnessResult
+from evoslam.fitness.grid import FitnessResult
 from evoslam.online.matcher import TEMPERATURE_FLOOR, Search, evolve
 from evoslam.online.submap import Field
 

@@ -285,7 +285,7 @@ max_evaluations = [480, 240]
 def test_tracked_runs_record_ate_and_time_per_generation_and_report_time_to_accuracy(tmp_path):
     from evoslam.experiments.task import _load
     from evoslam.metrics import trajectory_error
-    from evoslam.run import estimate
+    from evoslam.run.steps import estimate
 
     exp = load_experiment(write(tmp_path, TRACK))
     store = Store(tmp_path / "t.db")

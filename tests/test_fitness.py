@@ -8,7 +8,7 @@ from skimage.draw import line
 
 from evoslam import geometry
 from evoslam.config import FitnessConfig, GridConfig
-from evoslam.fitness import PathFitness
+from evoslam.fitness.grid import PathFitness
 from evoslam.grid.likelihood import likelihood_field, scan_fitness
 from evoslam.grid.occupancy import OccupancyGrid, scan_endpoints
 from evoslam.sim import SimConfig, load_world, simulate

@@ -22,7 +22,7 @@ from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.core import resample_one, spread
 from evoslam.evolve.ga import run_ga
 from evoslam.evolve.hom import drift_particles, hom_mutation, run_hom_mean
-from evoslam.fitness import FitnessResult, PathFitness
+from evoslam.fitness.grid import FitnessResult, PathFitness
 from evoslam.sim import load_world, simulate
 
 

@@ -7,8 +7,8 @@ import pytest
 
 from evoslam import geometry
 from evoslam.config import RunConfig
-from evoslam.evolve.lbgaom import merge_blocks
 from evoslam.evolve.pipeline import line_fitness
+from evoslam.fitness.lines import merge_blocks
 from evoslam.sim import load_world, simulate
 
 
@@ -126,7 +126,7 @@ def test_a_segment_listed_either_way_is_the_same_directed_line(offices):
     """Directed lines take their side from where the laser is, not from the order of a
     segment's endpoints: reversing the endpoints of every other scan's segments leaves the
     score unchanged (reversing every segment would not tell, the lattice being symmetric)."""
-    from evoslam.evolve.lbgaom import LineFitness
+    from evoslam.fitness.lines import LineFitness
     from evoslam.lines import SCAN, X1, X2, Y1, Y2, Lines
 
     sim, _ = offices

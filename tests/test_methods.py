@@ -56,7 +56,7 @@ def test_every_named_check_and_runner_exists():
     import inspect
 
     from evoslam.config.methods import runner
-    from evoslam.run import CHECKS
+    from evoslam.run.steps import CHECKS
 
     named = set()
     for entry in PIPELINES.values():

@@ -15,12 +15,12 @@ from evoslam.io import read_log
 from evoslam.io.carmen_writer import write_carmen
 from evoslam.io.trajectory import read_tum
 from evoslam.log import Log
+from evoslam.online.final import global_field, match_all, rematch
 from evoslam.online.graph import PoseGraph
 from evoslam.online.mapper import beam_ends
 from evoslam.online.matcher import Search, evolve, match
 from evoslam.online.motion import check_input, interpolate_poses, motion_filter, scan_points
 from evoslam.online.pipeline import run_online
-from evoslam.online.refine import global_field, match_all, rematch
 from evoslam.online.submap import Submap
 from evoslam.sim import load_world, simulate
 

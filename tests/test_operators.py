@@ -11,7 +11,7 @@ from evoslam.config import ChromosomeConfig, GAConfig
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.ga import run_ga
 from evoslam.evolve.operators import crossover, fixed_mutation, tournament
-from evoslam.fitness import FitnessResult
+from evoslam.fitness.grid import FitnessResult
 
 
 def test_selection_pressure_grows_with_q():

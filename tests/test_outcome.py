@@ -11,10 +11,10 @@ import pytest
 from evoslam.config import RunConfig
 from evoslam.io.trajectory import Trajectory
 from evoslam.outcome import OnlineRun, PathSearch, RunMetrics, TruthMetrics
-from evoslam.run import run
+from evoslam.run.steps import run
+from evoslam.run.truth import Truth
+from evoslam.run.write import write_results
 from evoslam.sim import load_world, simulate
-from evoslam.truth import Truth
-from evoslam.write import write_results
 
 RUN_KEYS = {
     "method",

@@ -13,7 +13,7 @@ import pytest
 from evoslam import geometry
 from evoslam.config import FitnessConfig, GridConfig, RunConfig
 from evoslam.errors import InputError
-from evoslam.fitness import beam_points
+from evoslam.fitness.grid import beam_points
 from evoslam.grid.occupancy import scan_endpoints
 from evoslam.io import read_log
 from evoslam.io.carmen import flaser_angles, infer_max_range, read_carmen

@@ -23,10 +23,10 @@ from evoslam.online.graph import PoseGraph
 from evoslam.online.quality import assess
 from evoslam.online.submap import Field
 from evoslam.online.verify import Gate, LoopEdge
-from evoslam.run import run
+from evoslam.run.steps import run
+from evoslam.run.truth import Truth
 from evoslam.sim import load_world, simulate
 from evoslam.streams import Streams
-from evoslam.truth import Truth
 
 
 @cache

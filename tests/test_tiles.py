@@ -11,8 +11,8 @@ from scipy import ndimage
 from evoslam import geometry
 from evoslam.grid.raycast import cast_scans
 from evoslam.limits import GridSizeError, check_along, tiles_along
+from evoslam.online.final import crops, global_field
 from evoslam.online.mapper import beam_ends
-from evoslam.online.refine import crops, global_field
 from evoslam.online.submap import occupied
 from evoslam.online.tiles import CAP, tile_bytes
 from tests.test_online import loops_world

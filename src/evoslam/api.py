@@ -21,7 +21,8 @@ A robot's scans as they arrive (``laser``: an :class:`evoslam.Laser`; the adapte
 
 Settings are a :class:`~evoslam.config.RunConfig`, a dict of its sections, or a TOML file
 (as ``--config``); the command line builds them the same way and runs the same steps:
-:func:`evoslam.run.check_ready`, :func:`evoslam.run.run`, :func:`evoslam.write.write_results`.
+:func:`evoslam.run.steps.check_ready`, :func:`evoslam.run.steps.run`,
+:func:`evoslam.run.write.write_results`.
 """
 
 from __future__ import annotations
@@ -48,8 +49,8 @@ from evoslam.limits import MAX_ANGLE, MAX_COORD, MAX_READING, MAX_TIME
 from evoslam.log import Log, pad_rows
 from evoslam.online.mapper import Laser, OnlineMapper
 from evoslam.outcome import Replay, RunMetrics
-from evoslam.run import Progress, RunOutput, check_ready, measure, run
-from evoslam.truth import Truth, find_truth
+from evoslam.run.steps import Progress, RunOutput, check_ready, measure, run
+from evoslam.run.truth import Truth, find_truth
 
 Settings = RunConfig | dict[str, Any] | str | Path | None
 
@@ -132,7 +133,7 @@ class Result:
     def write(self, folder: str | Path) -> None:
         """Write the results' files into an existing ``folder``, as they are (see
         :meth:`save` for a folder that appears whole or not at all)."""
-        from evoslam.write import write_results
+        from evoslam.run.write import write_results
 
         folder = Path(folder)
         if not folder.is_dir():  # checked before any file is written

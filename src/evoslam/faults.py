@@ -34,8 +34,6 @@ from evoslam.streams import Streams
 
 if TYPE_CHECKING:
     from evoslam.config import RunConfig
-    from evoslam.online.back import Back
-    from evoslam.online.verify import LoopEdge
 
 Array = NDArray[np.float64]
 
@@ -144,10 +142,11 @@ class FalseLoops:
         self.injected += 1
         return node, pose
 
-    def after(self, back: Back, k: int, recent: int, accepted: int) -> Iterator[tuple[int, Array]]:
+    def after(self, back: Any, k: int, recent: int, accepted: int) -> Iterator[tuple[int, Array]]:
         """The false closures owed after ``accepted`` more real ones, for node ``k``
-        against the ``recent`` submaps finished then; what cannot be placed yet (no
-        submap far enough) stays owed."""
+        against the ``recent`` submaps finished then (``back``: the graph side,
+        :class:`~evoslam.online.back.Back`, which this wraps the closures of); what cannot
+        be placed yet (no submap far enough) stays owed."""
         graph, oc = back.graph, back.oc
         assert graph is not None
         anchors = [
@@ -163,7 +162,7 @@ class FalseLoops:
                 return
             yield made
 
-    def entered(self, edge: LoopEdge) -> None:
+    def entered(self, edge: Any) -> None:
         self.accepted += 1
 
     def report(self) -> dict[str, int]:

@@ -171,12 +171,12 @@ def _mapped(
     view: Any,
 ) -> Any:
     """Read, run (batch, replayed, or live with ``view``) and write the results. The run
-    checks the log against its settings before any work (:func:`evoslam.run.check_ready`,
+    checks the log against its settings before any work (:func:`evoslam.run.steps.check_ready`,
     in the API's ``slam`` and ``replay``) and the results folder is checked here before it;
     the folder is made when there are results to put in it."""
     from evoslam.api import replay, slam
     from evoslam.results import check_out, default_out, results_folder
-    from evoslam.truth import find_truth
+    from evoslam.run.truth import find_truth
 
     # where the results go, checked before the work (made only when they are there)
     check_out(out if out is not None else default_out(), inputs, make=False)

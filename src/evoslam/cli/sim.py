@@ -50,10 +50,10 @@ def demo(
     """Simulate the thesis world, run the best available method, evaluate it against the truth."""
     from evoslam.config import RunConfig
     from evoslam.results import results_folder
-    from evoslam.run import run as run_log
+    from evoslam.run.steps import run as run_log
+    from evoslam.run.truth import find_truth
+    from evoslam.run.write import write_results
     from evoslam.simulate import write_simulation
-    from evoslam.truth import find_truth
-    from evoslam.write import write_results
 
     t0 = time.perf_counter()
     with results_folder(out) as folder:

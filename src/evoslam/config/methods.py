@@ -5,8 +5,8 @@ it shares), which checks run before any work (each with its own memory estimate)
 scores, what it sets where the user set nothing, and what runs it. :class:`RunConfig`
 takes its pipeline and method names, and their defaults, from :data:`PIPELINES`; the check
 that a run reads every setting it is given (:func:`reads`, :func:`refuse_unused`), the
-checks before any work (:func:`evoslam.run.check_ready`, by the names of
-:data:`evoslam.run.CHECKS`) and the run itself (:func:`evoslam.run.estimate`,
+checks before any work (:func:`evoslam.run.steps.check_ready`, by the names of
+:data:`evoslam.run.steps.CHECKS`) and the run itself (:func:`evoslam.run.steps.estimate`,
 :func:`evoslam.evolve.pipeline.optimise`) look the entry up.
 
 The settings sit below what runs them, so an entry names its runner (``module:function``)
@@ -61,7 +61,7 @@ class Method:
 
     ``reads``: the sections and single settings (``section.name``) its run reads beyond
     :data:`RUN_READS`, given the settings; ``checks``: the names of the checks run before
-    any work (:data:`evoslam.run.CHECKS`); ``optimise`` and ``fitness``: a path
+    any work (:data:`evoslam.run.steps.CHECKS`); ``optimise`` and ``fitness``: a path
     optimiser (``module:function``, called with the settings and an
     :class:`evoslam.evolve.pipeline.Search`) and what it scores (None: raw odometry);
     ``settle``: the method's own defaults, written into the settings where the user set

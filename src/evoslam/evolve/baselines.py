@@ -25,7 +25,7 @@ from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.core import hill_climb
 from evoslam.evolve.es import SepCMA
 from evoslam.evolve.ga import Fitness, GAResult, Progress, history_row, initial_population
-from evoslam.fitness import FitnessResult, PathFitness
+from evoslam.fitness.grid import FitnessResult, PathFitness
 
 Array = NDArray[np.float64]
 

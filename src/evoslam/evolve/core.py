@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam.evolve.operators import crossover, fixed_mutation, tournament
-from evoslam.fitness import FitnessResult
+from evoslam.fitness.grid import FitnessResult
 
 Array = NDArray[np.float64]
 Score = Callable[[Array], FitnessResult]

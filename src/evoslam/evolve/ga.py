@@ -21,7 +21,7 @@ from evoslam.config import GAConfig
 from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.core import FixedMutation, Loop, Mutation, evolve, ranks
 from evoslam.evolve.core import initial as initial_genes
-from evoslam.fitness import FitnessResult
+from evoslam.fitness.grid import FitnessResult
 
 Array = NDArray[np.float64]
 Fitness = Callable[[Array], FitnessResult]

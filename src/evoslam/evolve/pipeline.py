@@ -19,8 +19,8 @@ from evoslam.evolve.chromosome import PathChromosome
 from evoslam.evolve.core import GaussianMutation
 from evoslam.evolve.ga import GAResult, Initial, Track, run_ga
 from evoslam.evolve.hom import hom_mutation, run_hom_mean
-from evoslam.evolve.lbgaom import LineFitness
-from evoslam.fitness import PathFitness
+from evoslam.fitness.grid import PathFitness
+from evoslam.fitness.lines import LineFitness
 from evoslam.io.trajectory import Trajectory
 from evoslam.lines import extract_lines
 from evoslam.log import Log
@@ -134,7 +134,7 @@ def run_path(
     log: Log, cfg: RunConfig, progress: Progress | None = None, truth: Trajectory | None = None
 ) -> tuple[Array, PathSearch | None, list[dict[str, Any]]]:
     """The path pipeline's estimate of ``log``: the path, what the search did (None for raw
-    odometry), the history of the search (see :func:`evoslam.run.estimate`)."""
+    odometry), the history of the search (see :func:`evoslam.run.steps.estimate`)."""
     scores = method(cfg).fitness
     if scores is None:  # raw odometry
         return log.odom.copy(), None, []

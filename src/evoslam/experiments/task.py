@@ -39,8 +39,8 @@ def _simulated(world: str, sim_seed: int):
 def _load(source: dict[str, Any]):
     """The log of a task and its ground truth (simulated worlds are cached per process)."""
     from evoslam.io.trajectory import Trajectory
+    from evoslam.run.truth import Truth, find_truth
     from evoslam.simulate import truth_map
-    from evoslam.truth import Truth, find_truth
 
     if "world" in source:
         log, truth, world = _simulated(source["world"], int(source.get("sim_seed", 1)))
@@ -62,8 +62,8 @@ def execute(task: RunTask, threads: int | None = None) -> dict[str, Any]:
 
             numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
         from evoslam.grid.occupancy import OccupancyGrid
-        from evoslam.run import estimate
-        from evoslam.truth import truth_metrics
+        from evoslam.run.steps import estimate
+        from evoslam.run.truth import truth_metrics
 
         cfg = RunConfig.model_validate(task.config)
         log, truth = _load(task.source)

@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from evoslam.config import GridConfig
-from evoslam.fitness import ScanFitness
+from evoslam.fitness.grid import ScanFitness
 from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.mapfile import FREE_THRESH, OCCUPIED_THRESH
 
@@ -28,7 +28,7 @@ def likelihood_field(
 def scan_fitness(
     grid: OccupancyGrid, cfg: GridConfig, sigma: float = 0.1, free_penalty: float = 0.5
 ) -> ScanFitness:
-    """The scan-to-map fitness of :mod:`evoslam.fitness` for ``grid``."""
+    """The scan-to-map fitness of :mod:`evoslam.fitness.grid` for ``grid``."""
     p = grid.probability(cfg)
     known = grid.known
     field = likelihood_field(known & (p > OCCUPIED_THRESH), grid.resolution, sigma)

@@ -40,13 +40,13 @@ from evoslam.lines import SCAN, X1, X2, Y1, Y2, extract_lines
 from evoslam.log import Log
 from evoslam.online.back import LOOP_STATS, GraphInline, Step, resolve_scan_edges
 from evoslam.online.calibrate import OdometryCalibration
+from evoslam.online.final import Check, match_all, rematch
 from evoslam.online.forked import GraphProcess, open_back
 from evoslam.online.frontend import VERDICTS, judge, match_scan, referee
 from evoslam.online.health import assess, mend
 from evoslam.online.kernels import score_poses
 from evoslam.online.motion import check_input, interpolate_poses, scan_points, single, thin
 from evoslam.online.quality import keep_constrained, odometry_cov, to_local
-from evoslam.online.refine import Check, match_all, rematch
 from evoslam.online.smooth import by_bearing, smooth
 from evoslam.online.submap import Field, Submap
 from evoslam.online.tiles import TiledField

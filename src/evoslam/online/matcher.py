@@ -37,7 +37,7 @@ from evoslam.evolve.core import (
     take,
 )
 from evoslam.evolve.core import evolve as run
-from evoslam.fitness import FitnessResult
+from evoslam.fitness.grid import FitnessResult
 from evoslam.online.kernels import gauss_newton, score_offsets, score_poses
 from evoslam.online.submap import Field
 

@@ -19,8 +19,8 @@ from evoslam.io.trajectory import write_tum
 from evoslam.limits import give_back
 from evoslam.log import Log
 from evoslam.results import write_json, write_toml
-from evoslam.run import RunOutput
-from evoslam.truth import Truth, truth_alignment
+from evoslam.run.steps import RunOutput
+from evoslam.run.truth import Truth, truth_alignment
 
 Array = NDArray[np.float64]
 

@@ -43,7 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from evoslam import geometry
-from evoslam.fitness import FitnessResult
+from evoslam.fitness.grid import FitnessResult
 from evoslam.lines import SCAN, X1, X2, Y1, Y2, Lines
 
 Array = NDArray[np.float64]

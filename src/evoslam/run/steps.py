@@ -2,7 +2,7 @@
 (:func:`check_ready`), inject the faults asked for, estimate a pose for every scan with the
 online pipeline (:mod:`evoslam.online.pipeline`) or the path pipeline
 (:mod:`evoslam.evolve.pipeline`), cast the map, and measure (against the truth, when there
-is one: :mod:`evoslam.truth`). The results folder is written by :mod:`evoslam.write`.
+is one: :mod:`evoslam.run.truth`). The results folder is written by :mod:`evoslam.run.write`.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from evoslam.io.trajectory import Trajectory
 from evoslam.limits import check_extent, give_back
 from evoslam.log import Log
 from evoslam.outcome import OnlineRun, PathSearch, RunMetrics
-from evoslam.truth import Truth, truth_metrics
+from evoslam.run.truth import Truth, truth_metrics
 
 Array = NDArray[np.float64]
 PICTURE_CELLS = 16_000_000  # raw odometry's map, drawn beside the estimate's
@@ -86,7 +86,7 @@ def _online_memory(log: Log, cfg: RunConfig, reach: float) -> None:
     its final field (tiles within the laser's reach of the odometry's path)."""
     from evoslam import parallel
     from evoslam.limits import RETURN_BYTES, check_along, check_grid
-    from evoslam.online.refine import CROP_CELLS, PAD
+    from evoslam.online.final import CROP_CELLS, PAD
     from evoslam.online.tiles import tile_bytes, tile_cells
 
     oc = cfg.online
