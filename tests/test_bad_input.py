@@ -403,6 +403,26 @@ def test_settings_that_would_overflow_or_exhaust_memory(cli, tmp_path, toml, nee
 
 
 @pytest.mark.parametrize(
+    "toml, needle",
+    [
+        ('pipeline = ["path"]\n', "pipeline: Input should be a valid string"),
+        ("[pipeline]\nmethod = 'ga'\n", "pipeline: Input should be a valid string"),
+        ('pipeline = "path"\nmethod = "lbgaom"\nga = 5\n', "ga: Input should be a valid dict"),
+        ('pipeline = "path"\nmethod = "lbgaom"\nbudget = "x"\n', "budget: Input should be"),
+        ('method = "xyz"\n', "method 'xyz' is not one evoslam has; the online pipeline takes"),
+    ],
+)
+def test_settings_of_the_wrong_kind_name_their_setting(cli, tmp_path, toml, needle):
+    """Before a method's own defaults are filled in, a pipeline or section of the wrong
+    kind is left for its own check to name."""
+    p = tmp_path / "c.toml"
+    p.write_text(toml)
+    out = tmp_path / "R"
+    clean_error(cli("run", log(tmp_path), "--config", p, "--out", out), str(p), needle)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
     "fault, needle",
     [("range_max", "range_max is nan"), ("odometry", "message 3 of"), ("one_beam_angle", None)],
 )

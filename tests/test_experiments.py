@@ -392,3 +392,26 @@ def test_a_store_of_a_newer_layout_is_refused_naming_it(tmp_path):
     con.close()
     with pytest.raises(InputError, match=r"newer\.sqlite: an experiment store of layout 9"):
         Store(db)
+
+
+def test_a_store_of_this_layout_is_opened_without_a_write(tmp_path):
+    """Opening a store migrates only what is behind: one of this layout is not written
+    (so reading a store, as ``evoslam report`` does, needs no right to write it)."""
+    db = tmp_path / "s.sqlite"
+    Store(db).close()
+    before = db.read_bytes()
+    store = Store(db)
+    wal = Path(f"{db}-wal")
+    assert not wal.exists() or wal.stat().st_size == 0
+    store.close()
+    assert db.read_bytes() == before
+
+
+def test_every_settings_migration_has_its_store_migration():
+    """A stored run's settings and its test's names are migrated with the store: a
+    settings layout without a store step to the same layout would leave stored runs in
+    the old names, every one of them stale."""
+    from evoslam.config.schema import MIGRATIONS as SETTINGS
+    from evoslam.experiments.store import MIGRATIONS as STORE
+
+    assert [to for to, _ in STORE] == [to for to, _ in SETTINGS]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 LONG = 80  # lines: a function of the command line or the online pipeline longer reads as several
@@ -20,6 +21,22 @@ def test_no_function_of_the_commands_or_the_online_pipeline_is_over_80_lines():
                     if lines > LONG:
                         long.append(f"{folder}/{f.name}:{n.lineno} {n.name} ({lines} lines)")
     assert not long, long
+
+
+def test_every_file_design_names_exists():
+    """The other direction: a file docs/design.md names exists, by its path (below
+    ``src/evoslam/`` or the repository's root) or, named bare, somewhere in the package."""
+    root = Path(__file__).parents[1]
+    src = root / "src" / "evoslam"
+    names = {f.name for f in src.rglob("*.py")}
+    text = (root / "docs" / "design.md").read_text()
+    stale = [
+        name
+        for name in sorted(set(re.findall(r"[\w/.]*\w\.py\b", text)))
+        if not ((src / name).exists() or (root / name).exists())
+        and ("/" in name or name not in names)
+    ]
+    assert not stale, f"docs/design.md names files that do not exist: {stale}"
 
 
 def test_design_names_every_module_where_its_package_is_described():

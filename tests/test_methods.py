@@ -33,8 +33,9 @@ def _every_run() -> list[RunConfig]:
                                 lbgaom={"mutation": mutation},
                             )
                         )
-                    except ValueError:
-                        continue  # hom.search = "mean" is HOM's on the path pipeline only
+                    except ValueError as e:  # "mean" is HOM's on the path pipeline only
+                        assert search == "mean" and "hom.search = 'mean'" in str(e), e
+                        assert (p, m) != ("path", "hom"), e
     return out
 
 
@@ -43,7 +44,8 @@ def test_every_declared_read_is_a_setting_or_a_section():
     sections = {k for k, v in to_toml_dict(cfg).items() if isinstance(v, dict)}
     settings = {f"{s}.{k.split('.')[0]}" for s in sections for k in flatten(to_toml_dict(cfg)[s])}
     runs = _every_run()
-    assert len(runs) >= 20
+    methods = sum(len(e.methods) for e in PIPELINES.values())
+    assert len(runs) == 2 * (methods + 1)  # each lbgaom.mutation; path HOM's search "mean"
     for run in runs:
         declared = method(run).reads(run)
         assert declared <= sections | settings, (run.pipeline, run.method, declared)
@@ -82,7 +84,9 @@ def test_the_method_flag_names_every_method_of_every_pipeline():
 def test_a_method_of_the_other_pipeline_or_none_is_refused_naming_what_runs():
     with pytest.raises(ValueError, match="pf' works on the path pipeline only; the online"):
         RunConfig(method="pf")
-    with pytest.raises(ValueError, match="no method 'annealing'; the path pipeline takes"):
+    with pytest.raises(
+        ValueError, match="method 'annealing' is not one evoslam has; the path pipeline takes"
+    ):
         RunConfig(pipeline="path", method="annealing")
     with pytest.raises(ConfigError, match="pipeline: no pipeline 'batch'"):
         evoslam.settings({"pipeline": "batch"})

@@ -21,6 +21,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
+from pydantic import BaseModel
+
 from evoslam.config.base import flatten, to_toml_dict
 from evoslam.config.path import HOMConfig
 from evoslam.config.schema import former_default, upgrade
@@ -111,7 +113,7 @@ def _settle_lbgaom(data: dict[str, Any]) -> dict[str, Any]:
     if "generations" not in ga and "max_evaluations" not in budget:
         add.setdefault("ga", {})["generations"] = 100_000
         add["budget"] = {"max_evaluations": LBGAOM_EVALUATIONS}
-    return {**data, **{sec: _with(data.get(sec), v) for sec, v in add.items()}}
+    return {**data, **{sec: _with(data[sec], v) if sec in data else v for sec, v in add.items()}}
 
 
 def _given(data: dict[str, Any], section: str) -> set[str]:
@@ -123,12 +125,13 @@ def _given(data: dict[str, Any], section: str) -> set[str]:
 
 
 def _with(section: Any, values: dict[str, Any]) -> Any:
-    """A section (a dict, a model or nothing) with ``values`` added."""
-    if section is None:
-        return values
+    """A section (a dict or a model) with ``values`` added; anything else as it is, for the
+    section's own check to name."""
     if isinstance(section, dict):
         return {**section, **values}
-    return section.model_copy(update=values)
+    if isinstance(section, BaseModel):
+        return section.model_copy(update=values)
+    return section
 
 
 def _path_reads(own: tuple[str, ...], ga: tuple[str, ...] = GA_BUDGET, fitness: bool = True):
@@ -221,7 +224,7 @@ def check_method(pipeline: str, name: str) -> None:
     what = (
         f"method {name!r} works on the {others[0]} pipeline only"
         if len(others) == 1
-        else f"no method {name!r}"
+        else f"method {name!r} is not one evoslam has"
     )
     raise ValueError(
         f"{what}; the {pipeline} pipeline takes {', '.join(takes[:-1])} or {takes[-1]}"

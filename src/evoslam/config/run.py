@@ -91,7 +91,7 @@ class RunConfig(_Model):
             return data
         data = upgrade(data)[0]  # settings an earlier version wrote (config.schema)
         pipeline = data.get("pipeline", "online")
-        if pipeline not in PIPELINES:
+        if not isinstance(pipeline, str) or pipeline not in PIPELINES:
             return data  # the field's own check names it
         if data.get("method") is None:
             data = {**data, "method": PIPELINES[pipeline].default}

@@ -59,8 +59,12 @@ def upgrade(data: dict[str, Any], where: str = "") -> tuple[dict[str, Any], list
 
 
 def current_name(key: str) -> str:
-    """A setting's name now (``section.name``), given its name in any earlier version."""
-    return legacy.RENAMED.get(key, key)
+    """A setting's name now (``section.name``), given its name in any earlier version
+    (through every rename, should it have moved more than once)."""
+    seen = {key}
+    while (key := legacy.RENAMED.get(key, key)) not in seen:
+        seen.add(key)
+    return key
 
 
 def moved_to(key: str) -> str | None:

@@ -2,7 +2,7 @@
 
 The thesis' searches — the GA, HOM and hill climbing — run here for every *problem*: genes
 in [−bounds, bounds] (G,) and a batched score of genomes (n, G) →
-:class:`~evoslam.fitness.FitnessResult` (higher is better). The path optimisers hand it
+:class:`~evoslam.fitness.grid.FitnessResult` (higher is better). The path optimisers hand it
 paths (a genome is a whole path's corrections: :mod:`evoslam.evolve.ga`,
 :mod:`evoslam.evolve.hom`, RMHC in :mod:`evoslam.evolve.baselines`), the online matcher
 poses (a genome is one pose's offset from its prediction: :mod:`evoslam.online.matcher`).

@@ -154,6 +154,8 @@ class Store:
                 f"reads layouts up to {VERSION}); upgrade evoslam to read it",
                 self.path,
             )
+        if v == VERSION and made:
+            return  # nothing to write: a store of this layout opens read-only too
         with self.db:
             for to, step in MIGRATIONS:
                 if to > v:
