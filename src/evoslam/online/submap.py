@@ -376,6 +376,35 @@ class Submap:
             self.cut = (r0, c0)
         self.done = True
 
+    def __getstate__(self) -> dict[str, object]:
+        """A closed submap on its way to be completed (to the graph process) travels as its
+        counts alone, in the fewest bytes that hold them: :meth:`complete` makes the field
+        anew from them over the whole closed grid, so its values would be sent for nothing
+        (a third of a batch's bytes, which wait in the main process while the graph side is
+        busy)."""
+        state = self.__dict__.copy()
+        if self.done and self.coarse is None and self.hits.size:
+            f = self.fine
+            state["fine"] = Field(np.zeros((0, 0), np.float32), f.origin, f.res, f.sigma)
+            top = max(int(self.hits.max()), int(self.misses.max()))
+            if top <= np.iinfo(np.uint16).max:
+                state["hits"], state["misses"] = (
+                    self.hits.astype(np.uint16),
+                    self.misses.astype(np.uint16),
+                )
+            state["_shipped"] = True
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        if state.pop("_shipped", False):
+            hits = np.ascontiguousarray(state["hits"], dtype=np.int32)
+            f = state["fine"]
+            assert isinstance(f, Field)
+            state["hits"] = hits
+            state["misses"] = np.ascontiguousarray(state["misses"], dtype=np.int32)
+            state["fine"] = Field(np.zeros(hits.shape, np.float32), f.origin, f.res, f.sigma)
+        self.__dict__.update(state)
+
     def complete(self, coarse_sigma: float) -> None:
         """The graph side's part of :meth:`finish`, once (a closed submap's fields)."""
         if self.coarse is not None:
