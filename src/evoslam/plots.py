@@ -123,6 +123,8 @@ def plot_maps(path: str | Path, panels: Sequence[Panel]) -> None:
             cmap="gray",
             vmin=0,
             vmax=255,
+            # grey levels resampled as they are (before the colour map: a third of the memory)
+            interpolation_stage="data",
             origin="lower",
             extent=extent,
             interpolation="antialiased",
@@ -185,6 +187,7 @@ def plot_world(
         cmap="gray",
         vmin=0,
         vmax=255,
+        interpolation_stage="data",
         origin="lower",
         extent=_extent(img),
         interpolation="nearest",
@@ -317,6 +320,7 @@ def plot_paths_and_profiles(
         cmap="gray",
         vmin=0,
         vmax=255,
+        interpolation_stage="data",
         origin="lower",
         extent=_extent(img),
         interpolation="nearest",
@@ -377,7 +381,15 @@ def plot_localization(
     lo, hi = _view(img, [*paths, poses[ok]] if ok.any() else paths)
     fig, ax = plt.subplots(figsize=_size(lo, hi), dpi=150)
     data, extent = shown(img)
-    ax.imshow(data, cmap="gray", vmin=0, vmax=255, origin="lower", extent=extent)
+    ax.imshow(
+        data,
+        cmap="gray",
+        vmin=0,
+        vmax=255,
+        interpolation_stage="data",
+        origin="lower",
+        extent=extent,
+    )
     if reference is not None:
         ax.plot(reference[:, 0], reference[:, 1], "-", color="0.6", lw=2.5, label="reference")
     track = np.where(ok & ~searching, 1.0, np.nan)[:, None] * poses

@@ -5,7 +5,9 @@ otherwise, which keep every scan's own angles (the reader: :mod:`evoslam.io.carm
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +16,7 @@ from numpy.typing import NDArray
 from evoslam import geometry
 from evoslam.errors import InputError
 from evoslam.io.carmen import flaser_angles
-from evoslam.io.files import atomic_write_text
+from evoslam.io.files import atomic_write_lines
 from evoslam.log import Log
 
 Array = NDArray[np.float64]
@@ -50,32 +52,27 @@ def write_carmen(
     poses = log.odom if poses is None else np.asarray(poses, dtype=np.float64)
     if poses.shape != (len(log), 3):
         raise ValueError(f"need one pose per scan: {poses.shape} for {len(log)} scans")
-    ranges = np.minimum(log.ranges, log.max_range) if math.isfinite(log.max_range) else log.ranges
-    ranges = np.where(np.isnan(ranges), 0.0, ranges)
     as_flaser = not log.per_scan_geometry and np.allclose(
         log.angles, flaser_angles(log.n_beams), rtol=0.0, atol=1e-6
     )
-    lines: list[tuple[float, int, str]] = []
-    if as_flaser:
-        for i in range(len(log)):
-            t = float(log.times[i])
-            p = _fmt(poses[i], ".6f")
-            lines.append(
-                (
-                    t,
-                    1,
-                    f"FLASER {log.n_beams} {_fmt(ranges[i], '.3f')} {p} {p} "
-                    f"{t:.6f} {hostname} {t:.6f}",
-                )
-            )
-    else:
-        lines += _robotlaser_lines(path, log, poses, ranges, hostname)
-    if odometry and log.odometry is not None:
-        for t, pose in zip(log.odometry.times, log.odometry.poses, strict=True):
-            lines.append(
-                (float(t), 0, f"ODOM {_fmt(pose, '.6f')} 0 0 0 {t:.6f} {hostname} {t:.6f}")
-            )
-    lines.sort(key=lambda x: (x[0], x[1]))
+    scan = (
+        _flaser_line(log, poses, hostname)
+        if as_flaser
+        else _robotlaser_line(path, log, poses, hostname)
+    )
+    # the lines in time order, each made as it is written (the whole text of a long log
+    # held at once was the run's peak memory)
+    order = [(float(t), 1, i) for i, t in enumerate(log.times)]
+    odom = log.odometry if odometry else None
+    if odom is not None:
+        order += [(float(t), 0, j) for j, t in enumerate(odom.times)]
+    order.sort(key=lambda x: (x[0], x[1]))
+
+    def odom_line(j: int) -> str:
+        assert odom is not None
+        t = float(odom.times[j])
+        return f"ODOM {_fmt(odom.poses[j], '.6f')} 0 0 0 {t:.6f} {hostname} {t:.6f}"
+
     if as_flaser:
         head = [
             "# written by evoslam",
@@ -95,15 +92,35 @@ def write_carmen(
     if odometry:
         head.append("# ODOM x y theta tv rv accel ipc_timestamp ipc_hostname logger_timestamp")
     head += [f"# {h}" for h in header.splitlines() if h]
-    text = "\n".join(head + [s for _, _, s in lines]) + "\n"
-    atomic_write_text(path, text)
+    lines = (scan(i) if kind else odom_line(i) for _, kind, i in order)
+    atomic_write_lines(path, itertools.chain(head, lines))
 
 
-def _robotlaser_lines(
-    path: Path, log: Log, poses: Array, ranges: Array, hostname: str
-) -> list[tuple[float, int, str]]:
-    """ROBOTLASER1 lines of every scan: its own start angle, resolution and count (the
-    angles exactly, as ``repr`` digits), the laser's world pose = robot pose ∘ laser pose."""
+def _ranges(log: Log, i: int, n: int | None = None) -> Array:
+    """Scan ``i``'s ranges as written: at most the maximum range, an invalid one 0."""
+    r = log.ranges[i] if n is None else log.ranges[i, :n]
+    if math.isfinite(log.max_range):
+        r = np.minimum(r, log.max_range)
+    return np.where(np.isnan(r), 0.0, r)
+
+
+def _flaser_line(log: Log, poses: Array, hostname: str) -> Callable[[int], str]:
+    """Scan i's FLASER line: both pose triples set to its pose."""
+
+    def line(i: int) -> str:
+        t = float(log.times[i])
+        p = _fmt(poses[i], ".6f")
+        return (
+            f"FLASER {log.n_beams} {_fmt(_ranges(log, i), '.3f')} {p} {p} "
+            f"{t:.6f} {hostname} {t:.6f}"
+        )
+
+    return line
+
+
+def _robotlaser_line(path: Path, log: Log, poses: Array, hostname: str) -> Callable[[int], str]:
+    """Scan i's ROBOTLASER1 line: its own start angle, resolution and count (the angles
+    exactly, as ``repr`` digits), the laser's world pose = robot pose ∘ laser pose."""
     counts = log.beam_counts()
     fov = log.field_of_view
     # an infinite maximum range cannot be written: 0 makes the reader infer it again
@@ -111,8 +128,8 @@ def _robotlaser_lines(
     lp = np.asarray(log.laser_pose, dtype=np.float64)
     mounted = bool(np.any(lp != 0.0))
     laser_world = geometry.compose(poses, lp) if mounted else poses
-    out: list[tuple[float, int, str]] = []
-    for i in range(len(log)):
+
+    def line(i: int) -> str:
         n = int(counts[i])
         a = log.scan_angles(i)[:n]
         start = float(a[0]) if n else 0.0
@@ -124,14 +141,11 @@ def _robotlaser_lines(
                 path,
             )
         t = float(log.times[i])
-        rng = _fmt(ranges[i, :n], ".3f")
-        out.append(
-            (
-                t,
-                1,
-                f"ROBOTLASER1 0 {start!r} {fov!r} {res!r} {max_range!r} 0.01 0 {n}"
-                f"{' ' if n else ''}{rng} 0 {_fmt(laser_world[i], '.6f')} "
-                f"{_fmt(poses[i], '.6f')} 0 0 0 0 0 {t:.6f} {hostname} {t:.6f}",
-            )
+        rng = _fmt(_ranges(log, i, n), ".3f")
+        return (
+            f"ROBOTLASER1 0 {start!r} {fov!r} {res!r} {max_range!r} 0.01 0 {n}"
+            f"{' ' if n else ''}{rng} 0 {_fmt(laser_world[i], '.6f')} "
+            f"{_fmt(poses[i], '.6f')} 0 0 0 0 0 {t:.6f} {hostname} {t:.6f}"
         )
-    return out
+
+    return line

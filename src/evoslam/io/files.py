@@ -17,7 +17,7 @@ import re
 import stat
 import warnings
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from evoslam.errors import InputError, InputWarning
@@ -133,10 +133,20 @@ def read_text(path: str | Path, what: str = "file") -> str:
 
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename."""
+    _atomic_write(path, (text,))
+
+
+def atomic_write_lines(path: Path, lines: Iterable[str]) -> None:
+    """Write ``lines``, each ended by a newline, as :func:`atomic_write_text` writes a
+    text, made one by one (a long log's text is never held whole)."""
+    _atomic_write(path, (f"{line}\n" for line in lines))
+
+
+def _atomic_write(path: Path, chunks: Iterable[str]) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
+            fh.writelines(chunks)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
