@@ -45,6 +45,7 @@ the other better somewhere else. So, at the run's final poses:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -162,7 +163,7 @@ def assess(
     poses: Array,
     ends: list[Array],
     hits: list[NDArray[np.bool_]],
-    points: list[Array],
+    points: Sequence[Array],
     scans: NDArray[np.intp],
     oc: OnlineConfig,
     method: str,
@@ -272,7 +273,7 @@ def mend(
     index: NDArray[np.intp],
     ends: list[Array],
     hits: list[NDArray[np.bool_]],
-    points: list[Array],
+    points: Sequence[Array],
     *,
     oc: OnlineConfig,
     method: str,
@@ -333,7 +334,7 @@ def _relocalise(
     poses: Array,
     ends: list[Array],
     hits: list[NDArray[np.bool_]],
-    points: list[Array],
+    points: Sequence[Array],
     *,
     oc: OnlineConfig,
     method: str,

@@ -45,9 +45,16 @@ from evoslam.online.forked import GraphProcess, open_back
 from evoslam.online.frontend import VERDICTS, judge, match_scan, referee
 from evoslam.online.health import assess, mend
 from evoslam.online.kernels import score_poses
-from evoslam.online.motion import check_input, interpolate_poses, scan_points, single, thin
+from evoslam.online.motion import (
+    ScanPoints,
+    check_input,
+    interpolate_poses,
+    scan_points,
+    single,
+    thin,
+)
 from evoslam.online.quality import keep_constrained, odometry_cov, to_local
-from evoslam.online.smooth import by_bearing, smooth
+from evoslam.online.smooth import along, by_bearing, smooth
 from evoslam.online.submap import Field, Submap
 from evoslam.online.tiles import TiledField
 from evoslam.outcome import OnlineRun
@@ -710,16 +717,10 @@ class OnlineMapper:
                 scan_points(log, int(i), oc) if chk.usable[i] else np.zeros((0, 2))
                 for i in range(len(log))
             ]
-            poses, edges = smooth(
-                poses,
-                before,
-                pts,
-                log.laser_pose,
-                use,
-                prior_sigmas=np.array([oc.smooth.sigma_xy] * 2 + [oc.smooth.sigma_theta]),
-                kappa=oc.match.kappa,
-            )
-            pts = []
+            found = along(before, pts, log.laser_pose, use, kappa=oc.match.kappa)
+            pts = []  # not needed by the optimisation, which sets the phase's peak memory
+            sigmas = np.array([oc.smooth.sigma_xy] * 2 + [oc.smooth.sigma_theta])
+            poses, edges = smooth(poses, found, use, prior_sigmas=sigmas), len(found)
         return poses, edges
 
     def _health(
@@ -734,7 +735,7 @@ class OnlineMapper:
         ends_hist, hit_hist = self.ends_hist, self.hit_hist
         give_back()
         th = time.perf_counter()
-        points = [scan_points(log, int(i), oc) for i in index]
+        points = ScanPoints(log, index, oc)  # the few regions' scans the check reads
         rng = Streams(self.cfg.seed).rng("health")
         got = assess(poses[index], ends_hist, hit_hist, points, index, oc, method, rng)
         tried = None

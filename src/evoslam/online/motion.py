@@ -11,7 +11,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +33,26 @@ def scan_points(log: Log, i: int, cfg: OnlineConfig) -> Array:
     a = np.round(log.scan_angles(i), 6)[ok] + lp[2]  # bags store angles as float32 sums
     pts = beams.ends(lp[0], lp[1], a, r[ok])
     return np.ascontiguousarray(pts)
+
+
+class ScanPoints(Sequence[Array]):
+    """The points of scans ``index`` (:func:`scan_points`), each made when it is asked for:
+    a check that reads a few regions' scans need not hold every scan's points."""
+
+    def __init__(self, log: Log, index: NDArray[np.intp], cfg: OnlineConfig):
+        self.log, self.index, self.cfg = log, index, cfg
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    @overload
+    def __getitem__(self, j: int) -> Array: ...
+    @overload
+    def __getitem__(self, j: slice) -> list[Array]: ...
+    def __getitem__(self, j: int | slice) -> Array | list[Array]:
+        if isinstance(j, slice):
+            return [self[k] for k in range(*j.indices(len(self)))]
+        return scan_points(self.log, int(self.index[j]), self.cfg)
 
 
 def single(ranges: Array) -> Array:

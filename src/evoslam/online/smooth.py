@@ -194,26 +194,24 @@ def icp_edges(
     return [e for chunk in parallel.chunks(part, len(ij), MIN_CHUNK) for e in chunk]
 
 
-def smooth(
-    poses: Array,
+def along(
     start: Array,
     points: list[Array],
     lp: Array,
     index: NDArray[np.intp],
     *,
-    prior_sigmas: Array,
     gaps: tuple[int, ...] = (1, 2),
     kappa: float = 30.0,
     sigma: float = ICP_SIGMA,
     floor: Array | None = None,
     max_jump: tuple[float, float] = ICP_JUMP,
-) -> tuple[Array, int]:
-    """``poses`` (N, 3) of every scan with the scans ``index`` smoothed (see the module
-    docstring); ``points``: each scan's returns in the robot frame. The ICP runs from, and
-    is checked against, the relative poses of ``start`` (the poses before the map-matching,
-    smooth along the scans: a scan the map-matching displaced does not drag its ICP along;
-    robust priors at ``poses``, so that such a scan's prior would give way, were tried and
-    cost more than they gained). Returns the poses and the number of ICP edges used."""
+) -> list[tuple[int, int, Array, Array]]:
+    """The smoothing's ICP edges between the scans ``index`` ``gaps`` apart; ``points``:
+    each scan's returns in the robot frame. The ICP runs from, and is checked against, the
+    relative poses of ``start`` (the poses before the map-matching, smooth along the scans:
+    a scan the map-matching displaced does not drag its ICP along; robust priors at the
+    poses, so that such a scan's prior would give way, were tried and cost more than they
+    gained)."""
     floor = ICP_FLOOR if floor is None else floor
     seq = [
         (int(index[p]), int(index[p + g]))
@@ -221,9 +219,21 @@ def smooth(
         for g in gaps
         if p + g < len(index)
     ]
-    edges = icp_edges(start, points, lp, seq, kappa, sigma, floor, max_jump)
+    return icp_edges(start, points, lp, seq, kappa, sigma, floor, max_jump)
+
+
+def smooth(
+    poses: Array,
+    edges: list[tuple[int, int, Array, Array]],
+    index: NDArray[np.intp],
+    *,
+    prior_sigmas: Array,
+) -> Array:
+    """``poses`` (N, 3) of every scan with the scans ``index`` smoothed (see the module
+    docstring) along the ICP ``edges`` (:func:`along`: made first, so that the scans'
+    points can be dropped before the optimisation)."""
     if not edges:
-        return poses, 0
+        return poses
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     prior = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(prior_sigmas, dtype=np.float64))
@@ -243,4 +253,4 @@ def smooth(
     out = poses.copy()
     got = np.asarray(gtsam.utilities.extractPose2(res), dtype=np.float64)  # in key order
     out[np.sort(index)] = got
-    return out, len(edges)
+    return out
