@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -59,6 +60,25 @@ def _save(fig: plt.Figure, path: str | Path) -> None:
     fig.savefig(tmp, dpi=fig.dpi, bbox_inches="tight")
     plt.close(fig)
     os.replace(tmp, path)
+
+
+def _grey(
+    ax: plt.Axes, data: NDArray[np.uint8], extent: list[float], interpolation: str, **kw: Any
+) -> None:
+    """A map's grey levels, resampled to the figure's pixels as they are: through the colour
+    map first they would be floating-point RGBA at the figure's size (72 MB for Intel's two
+    panels against 31)."""
+    ax.imshow(
+        data,
+        cmap="gray",
+        vmin=0,
+        vmax=255,
+        interpolation_stage="data",
+        origin="lower",
+        extent=extent,
+        interpolation=interpolation,
+        **kw,
+    )
 
 
 def _finish(
@@ -118,17 +138,7 @@ def plot_maps(path: str | Path, panels: Sequence[Panel]) -> None:
     )
     for ax, (sub, img, paths) in zip(axes[0], panels, strict=True):
         data, extent = shown(img)
-        ax.imshow(
-            data,
-            cmap="gray",
-            vmin=0,
-            vmax=255,
-            # grey levels resampled as they are (before the colour map: a third of the memory)
-            interpolation_stage="data",
-            origin="lower",
-            extent=extent,
-            interpolation="antialiased",
-        )
+        _grey(ax, data, extent, "antialiased")
         for label, p, colour in paths:
             ax.plot(p[:, 0], p[:, 1], "-", color=colour, lw=1.0, label=label, alpha=0.9)
             ax.plot(p[0, 0], p[0, 1], "o", color=colour, ms=4)
@@ -182,16 +192,7 @@ def plot_world(
     img = MapImage(np.where(occupied, 0, 254).astype(np.uint8), resolution, origin)
     lo, hi = _view(img, [truth] + ([] if odometry is None else [odometry]))
     fig, ax = plt.subplots(figsize=_size(lo, hi), dpi=150)
-    ax.imshow(
-        img.data,
-        cmap="gray",
-        vmin=0,
-        vmax=255,
-        interpolation_stage="data",
-        origin="lower",
-        extent=_extent(img),
-        interpolation="nearest",
-    )
+    _grey(ax, img.data, _extent(img), "nearest")
     ax.plot(truth[:, 0], truth[:, 1], "-", color="tab:green", lw=1.2, label="true path")
     if odometry is not None:
         ax.plot(
@@ -315,17 +316,7 @@ def plot_paths_and_profiles(
     fig, (ax, bx) = plt.subplots(
         1, 2, figsize=(width, height), dpi=130, gridspec_kw={"width_ratios": [1.2, 1.0]}
     )
-    ax.imshow(
-        img.data,
-        cmap="gray",
-        vmin=0,
-        vmax=255,
-        interpolation_stage="data",
-        origin="lower",
-        extent=_extent(img),
-        interpolation="nearest",
-        alpha=0.5,
-    )
+    _grey(ax, img.data, _extent(img), "nearest", alpha=0.5)
     ax.plot(truth[:, 0], truth[:, 1], "-", color="black", lw=1.4, label="true path")
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for (label, p), c in zip(paths.items(), colours, strict=False):
@@ -381,15 +372,7 @@ def plot_localization(
     lo, hi = _view(img, [*paths, poses[ok]] if ok.any() else paths)
     fig, ax = plt.subplots(figsize=_size(lo, hi), dpi=150)
     data, extent = shown(img)
-    ax.imshow(
-        data,
-        cmap="gray",
-        vmin=0,
-        vmax=255,
-        interpolation_stage="data",
-        origin="lower",
-        extent=extent,
-    )
+    _grey(ax, data, extent, "auto")
     if reference is not None:
         ax.plot(reference[:, 0], reference[:, 1], "-", color="0.6", lw=2.5, label="reference")
     track = np.where(ok & ~searching, 1.0, np.nan)[:, None] * poses
