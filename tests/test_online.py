@@ -394,31 +394,41 @@ def test_a_closed_submap_travels_as_its_counts_and_completes_to_the_same_fields(
     """A submap the front-end closed goes to the graph process pickled: it travels without
     its field (the graph side makes it anew from the counts) and with its counts in the
     fewest bytes that hold them, and completes there to the fields, bit for bit, that a
-    submap finished in one process has."""
+    submap finished in one process has, also one whose scans lie off its grid; copied or
+    pickled elsewhere a submap keeps everything."""
+    import copy
     import pickle
+
+    from evoslam.online.forked import _dumps
 
     log, truth = loops_world()
     cfg = SubmapConfig(size=40.0, resolution=0.05, field_sigma=0.1)
-    made = []
-    for _ in range(2):
+
+    def made(off: float) -> Submap:
         sm = Submap.start(0, truth[0], cfg)
         for i in range(0, 12):
             ends, hit = beam_ends(log, i, 0.1, 30.0)
-            sm.insert(i, truth[i], ends, hit)
-        made.append(sm)
-    here, sent = made
-    here.finish(0.3)
-    sent.close()
-    whole = sent.fine.values.nbytes + sent.hits.nbytes + sent.misses.nbytes
-    data = pickle.dumps(sent)
-    assert len(data) < 0.4 * whole  # uint16 counts, no field: a third of the bytes
-    there = pickle.loads(data)
-    assert there.hits.dtype == np.int32 and there.fine.values.shape == sent.hits.shape
-    there.complete(0.3)
-    for name in ("fine", "coarse"):
-        a, b = getattr(here, name), getattr(there, name)
-        assert np.array_equal(a.values, b.values) and np.array_equal(a.origin, b.origin)
-    assert np.array_equal(here.free, there.free) and np.array_equal(here.known, there.known)
-    # a finished one (and an open one) travels as it is
-    again = pickle.loads(pickle.dumps(here))
+            sm.insert(i, truth[i] + [off, 0.0, 0.0], ends, hit)
+        return sm
+
+    for off in (0.0, 100.0):  # 100 m: nothing on the grid, which close() leaves uncut
+        here, sent = made(off), made(off)
+        here.finish(0.3)
+        sent.close()
+        whole = sent.fine.values.nbytes + sent.hits.nbytes + sent.misses.nbytes
+        data = _dumps([sent])
+        if off == 0.0:
+            assert len(data) < 0.4 * whole  # uint16 counts, no field: a third of the bytes
+            kept = copy.copy(sent)  # elsewhere the whole submap
+            assert np.array_equal(kept.fine.values, sent.fine.values)
+            assert len(pickle.dumps(sent)) > whole
+        (there,) = pickle.loads(data)
+        assert there.hits.dtype == np.int32 and there.fine.values.shape == sent.hits.shape
+        there.complete(0.3)
+        for name in ("fine", "coarse"):
+            a, b = getattr(here, name), getattr(there, name)
+            assert np.array_equal(a.values, b.values) and np.array_equal(a.origin, b.origin)
+        assert np.array_equal(here.free, there.free) and np.array_equal(here.known, there.known)
+    # a finished one travels as it is
+    (again,) = pickle.loads(_dumps([here]))
     assert np.array_equal(again.coarse.values, here.coarse.values)

@@ -63,7 +63,11 @@ def _save(fig: plt.Figure, path: str | Path) -> None:
 
 
 def _grey(
-    ax: plt.Axes, data: NDArray[np.uint8], extent: list[float], interpolation: str, **kw: Any
+    ax: plt.Axes,
+    data: NDArray[np.uint8],
+    extent: list[float],
+    interpolation: str | None,
+    **kw: Any,
 ) -> None:
     """A map's grey levels, resampled to the figure's pixels as they are: through the colour
     map first they would be floating-point RGBA at the figure's size (72 MB for Intel's two
@@ -372,7 +376,7 @@ def plot_localization(
     lo, hi = _view(img, [*paths, poses[ok]] if ok.any() else paths)
     fig, ax = plt.subplots(figsize=_size(lo, hi), dpi=150)
     data, extent = shown(img)
-    _grey(ax, data, extent, "auto")
+    _grey(ax, data, extent, None)  # matplotlib's default
     if reference is not None:
         ax.plot(reference[:, 0], reference[:, 1], "-", color="0.6", lw=2.5, label="reference")
     track = np.where(ok & ~searching, 1.0, np.nan)[:, None] * poses

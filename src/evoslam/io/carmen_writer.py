@@ -65,6 +65,8 @@ def write_carmen(
     order = [(float(t), 1, i) for i, t in enumerate(log.times)]
     odom = log.odometry if odometry else None
     if odom is not None:
+        if len(odom.poses) != len(odom.times):
+            raise ValueError(f"odometry: {len(odom.poses)} poses for {len(odom.times)} times")
         order += [(float(t), 0, j) for j, t in enumerate(odom.times)]
     order.sort(key=lambda x: (x[0], x[1]))
 

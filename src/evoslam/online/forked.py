@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import io
 import multiprocessing
 import os
+import pickle
 import queue
 import signal
 import socket
@@ -34,6 +36,7 @@ from evoslam.online.back import (
     Step,
     searches_loops,
 )
+from evoslam.online.submap import Submap
 
 AHEAD = 64  # batches the front-end may be ahead of the graph side before it waits
 RING = 1024  # the latest closures the graph process shows the main one during a run
@@ -93,10 +96,19 @@ def _serve(
         conn.close()
 
 
+def _dumps(batch: list[Step]) -> memoryview:
+    """A batch pickled as ``ForkingPickler.dumps`` does, closed submaps as their counts."""
+    buf = io.BytesIO()
+    pickler = ForkingPickler(buf, pickle.HIGHEST_PROTOCOL)
+    pickler.dispatch_table[Submap] = Submap.shipped  # this pickler's own table
+    pickler.dump(batch)
+    return buf.getbuffer()
+
+
 class GraphProcess:
     """The graph side in a process of its own (a context manager: the process ends with
-    it). Steps go in batches of ``BATCH``; a finished submap travels with its fields,
-    which this process then drops."""
+    it). Steps go in batches of ``BATCH``; a closed submap travels as its counts
+    (:meth:`Submap.shipped`), and this process then drops its fields."""
 
     def __init__(self, cfg: RunConfig, sources: Sequence[ClosureSource] = ()) -> None:
         ctx = multiprocessing.get_context("fork")
@@ -137,7 +149,7 @@ class GraphProcess:
         self.batch: list[Step] = []
         self.wait_s = 0.0
         # a thread of this process writes the batches, so that the front-end goes on while
-        # the graph side is busy (a batch with a submap's fields fills the pipe, and the
+        # the graph side is busy (a batch with a submap's counts fills the pipe, and the
         # graph side reads only between its steps): the same steps in the same order,
         # pickled here before the front-end drops a sent submap's fields
         self.ahead: queue.Queue[memoryview | None] = queue.Queue(maxsize=AHEAD)
@@ -198,7 +210,7 @@ class GraphProcess:
         # as Connection.send pickles; waits only when AHEAD batches are still unsent, and
         # not for a sending thread that has ended (the front-end's inserts run on a thread
         # of their own, which nobody interrupts)
-        data = ForkingPickler.dumps(self.batch)
+        data = _dumps(self.batch)
         while True:
             try:
                 self.ahead.put(data, timeout=0.25)

@@ -10,6 +10,7 @@ the small cropped grid) and a free-space mask from ray casting its scans.
 from __future__ import annotations
 
 import math
+import pickle
 from dataclasses import dataclass, field
 
 import numba
@@ -184,6 +185,24 @@ def _refield(values, hits, misses, r0, r1, c0, c1, res, radius):
                 pts[q, 1] = r + 0.5
                 q += 1
     splat(values, pts, res, radius)
+
+
+def _arrived(state: dict[str, object]) -> Submap:
+    """A submap :meth:`Submap.shipped` sent: its counts as int32 again, its field at the
+    value a new submap's cells start with (:meth:`Submap.complete` writes every cell)."""
+    sm = Submap.__new__(Submap)
+    hits = np.ascontiguousarray(state["hits"], dtype=np.int32)
+    f = state["fine"]
+    assert isinstance(f, Field)
+    cap = np.ceil(3 * float(state["sigma"]) / f.res) * f.res  # as Submap.start fills a grid
+    state = {
+        **state,
+        "hits": hits,
+        "misses": np.ascontiguousarray(state["misses"], dtype=np.int32),
+        "fine": Field(np.full(hits.shape, cap, np.float32), f.origin, f.res, f.sigma),
+    }
+    sm.__dict__.update(state)
+    return sm
 
 
 @dataclass
@@ -376,34 +395,22 @@ class Submap:
             self.cut = (r0, c0)
         self.done = True
 
-    def __getstate__(self) -> dict[str, object]:
-        """A closed submap on its way to be completed (to the graph process) travels as its
-        counts alone, in the fewest bytes that hold them: :meth:`complete` makes the field
-        anew from them over the whole closed grid, so its values would be sent for nothing
-        (a third of a batch's bytes, which wait in the main process while the graph side is
-        busy)."""
+    def shipped(self) -> tuple[object, ...]:
+        """How the pipe to the graph process pickles a submap (a reducer of its pickler's
+        own table; ``copy`` and other pickling keep the whole object). A closed submap on its
+        way to be completed travels as its counts alone, in the fewest bytes that hold them:
+        :meth:`complete` makes the field anew from them over the whole closed grid, so its
+        values would be sent for nothing (a third of a batch's bytes, which wait in the main
+        process while the graph side is busy)."""
+        if not (self.done and self.coarse is None and self.hits.size):
+            return self.__reduce_ex__(pickle.HIGHEST_PROTOCOL)
         state = self.__dict__.copy()
-        if self.done and self.coarse is None and self.hits.size:
-            f = self.fine
-            state["fine"] = Field(np.zeros((0, 0), np.float32), f.origin, f.res, f.sigma)
-            top = max(int(self.hits.max()), int(self.misses.max()))
-            if top <= np.iinfo(np.uint16).max:
-                state["hits"], state["misses"] = (
-                    self.hits.astype(np.uint16),
-                    self.misses.astype(np.uint16),
-                )
-            state["_shipped"] = True
-        return state
-
-    def __setstate__(self, state: dict[str, object]) -> None:
-        if state.pop("_shipped", False):
-            hits = np.ascontiguousarray(state["hits"], dtype=np.int32)
-            f = state["fine"]
-            assert isinstance(f, Field)
-            state["hits"] = hits
-            state["misses"] = np.ascontiguousarray(state["misses"], dtype=np.int32)
-            state["fine"] = Field(np.zeros(hits.shape, np.float32), f.origin, f.res, f.sigma)
-        self.__dict__.update(state)
+        f = self.fine
+        state["fine"] = Field(np.zeros((0, 0), np.float32), f.origin, f.res, f.sigma)
+        if max(int(self.hits.max()), int(self.misses.max())) <= np.iinfo(np.uint16).max:
+            state["hits"] = self.hits.astype(np.uint16)
+            state["misses"] = self.misses.astype(np.uint16)
+        return _arrived, (state,)
 
     def complete(self, coarse_sigma: float) -> None:
         """The graph side's part of :meth:`finish`, once (a closed submap's fields)."""
