@@ -140,18 +140,24 @@ def walls(
     world, from ``sensors[i]``): rows, columns and the mean of the returns in each, for the
     cells at least ``min_hits`` returns fell in whose log-odds (as
     :func:`evoslam.online.submap.occupied`) is positive."""
-    cells = [(w - origin) / res for w in world]
-    ret = np.concatenate([c[h] for c, h in zip(cells, hits, strict=True)])
+    # every scan's ends in cell units, once (not a list of them and its concatenation:
+    # with the temporaries below, this pass set the final passes' peak memory)
+    cells = (np.concatenate(world) - origin) / res if world else np.zeros((0, 2))
+    hit = np.concatenate(hits) if hits else np.zeros(0, bool)
+    ret = cells[hit]
     if len(ret) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))
     col = np.floor(ret[:, 0]).astype(np.int64)
     row = np.floor(ret[:, 1]).astype(np.int64)
     width = int(col.max()) + 1
     flat = row * width + col
+    del col, row
     uniq, inv, n = np.unique(flat, return_inverse=True, return_counts=True)
+    del flat
     mean = np.stack(
         [np.bincount(inv, ret[:, 0]) / n, np.bincount(inv, ret[:, 1]) / n], axis=1
     )  # cell units
+    del inv, ret
     keep = n >= min_hits
     uniq, n, mean = uniq[keep], n[keep], mean[keep]
     rows, cols = np.divmod(uniq, width)
@@ -164,16 +170,16 @@ def walls(
     index.flat[tid] = np.arange(len(tid), dtype=np.int32)
     lut = np.full((len(tid), T, T), -1, np.int32)
     lut[slot, rows - tr * T, cols - tc * T] = np.arange(len(uniq), dtype=np.int32)
-    starts = np.concatenate([[0], np.cumsum([len(c) for c in cells])]).astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum([len(w) for w in world])]).astype(np.int64)
     misses = np.zeros(len(uniq), np.int64)
     _count_misses(
         index,
         lut,
         T,
         np.ascontiguousarray((sensors - origin) / res),
-        np.ascontiguousarray(np.concatenate(cells)),
+        np.ascontiguousarray(cells),
         starts,
-        np.concatenate(hits),
+        hit,
         misses,
     )
     occ = occupied(n, misses)
@@ -194,8 +200,10 @@ def tiled_field(
     fell in; ``centroids``: to the mean of the returns in the nearest such cell instead of
     its centre. Exact up to ``cap``, ``cap`` beyond."""
     T = tile_cells(res, cap)
-    allp = np.concatenate([*world, sensors])
-    origin = allp.min(axis=0) - max(1.0, cap)  # no wall within the cap of the grid's edge
+    # no wall within the cap of the grid's edge (the least of every end and sensor, taken
+    # without a copy of them all)
+    low = np.min([sensors.min(axis=0), *(w.min(axis=0) for w in world if len(w))], axis=0)
+    origin = low - max(1.0, cap)
     rows, cols, mean = walls(world, sensors, hits, origin, res, T, min_hits)
     if len(rows) == 0:
         return TiledField(
