@@ -142,8 +142,11 @@ def walls(
     :func:`evoslam.online.submap.occupied`) is positive."""
     # every scan's ends in cell units, once (not a list of them and its concatenation:
     # with the temporaries below, this pass set the final passes' peak memory)
-    cells = (np.concatenate(world) - origin) / res if world else np.zeros((0, 2))
-    hit = np.concatenate(hits) if hits else np.zeros(0, bool)
+    for w, h in zip(world, hits, strict=True):  # a mask of each scan's returns
+        if len(h) != len(w) or h.dtype != np.bool_:
+            raise ValueError(f"a scan of {len(w)} ends needs a mask of as many bools")
+    cells = (np.concatenate(world) - origin) / res
+    hit = np.concatenate(hits)
     ret = cells[hit]
     if len(ret) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))
@@ -202,7 +205,7 @@ def tiled_field(
     T = tile_cells(res, cap)
     # no wall within the cap of the grid's edge (the least of every end and sensor, taken
     # without a copy of them all)
-    low = np.min([sensors.min(axis=0), *(w.min(axis=0) for w in world if len(w))], axis=0)
+    low = np.min([a.min(axis=0) for a in (*world, sensors) if len(a)], axis=0)
     origin = low - max(1.0, cap)
     rows, cols, mean = walls(world, sensors, hits, origin, res, T, min_hits)
     if len(rows) == 0:
