@@ -137,15 +137,14 @@ def _with(section: Any, values: dict[str, Any]) -> Any:
 def _path_reads(own: tuple[str, ...], ga: tuple[str, ...] = GA_BUDGET, fitness: bool = True):
     """A path optimiser's reads: the genes and the budget, ``ga``'s settings, the fitness
     (not LBGAOM's: its lines are its own section) and ``own`` sections."""
-    names = frozenset((*PATH_SEARCH, *ga, *own, *(("fitness",) if fitness else ())))
-    return lambda cfg: names
+    return _fixed(*PATH_SEARCH, *ga, *own, *(("fitness",) if fitness else ()))
 
 
 def _hom_reads(cfg: RunConfig) -> frozenset[str]:
     """HOM inside the GA reads the GA's loop and all of HOM; around a mean path (an ES's
     loop), the budget, the ES and HOM's settings but its mutation's."""
     if cfg.hom.search == "ga":
-        return frozenset((*PATH_SEARCH, "fitness", *GA_LOOP, "hom"))
+        return _path_reads(("hom",), GA_LOOP)(cfg)
     mean = (f"hom.{k}" for k in HOMConfig.model_fields if k not in HOM_IN_GA)
     return frozenset((*PATH_SEARCH, "fitness", *GA_BUDGET, "ga.track_truth", "es", *mean))
 

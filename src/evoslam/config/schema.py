@@ -69,7 +69,7 @@ def current_name(key: str) -> str:
 
 def moved_to(key: str) -> str | None:
     """Where the old setting ``key`` lives now; None when it did not move."""
-    return legacy.RENAMED.get(key)
+    return current_name(key) if key in legacy.RENAMED else None
 
 
 def first_name(key: str) -> str:

@@ -23,7 +23,14 @@ from evoslam.errors import InputError
 from evoslam.grid.occupancy import OccupancyGrid
 from evoslam.io.mapfile import MapImage
 from evoslam.io.trajectory import Trajectory
-from evoslam.limits import check_extent, give_back
+from evoslam.limits import (
+    COUNTS,
+    RETURN_BYTES,
+    check_along,
+    check_extent,
+    check_grid,
+    give_back,
+)
 from evoslam.log import Log
 from evoslam.outcome import OnlineRun, PathSearch, RunMetrics
 from evoslam.run.truth import Truth, truth_metrics
@@ -58,9 +65,6 @@ def _time_ordered(log: Log, cfg: RunConfig, reach: float) -> None:
 def _grid_fitness(log: Log, cfg: RunConfig, reach: float) -> None:
     """Layer 1 / 2's fitness: returns to score, and one grid per individual scored at once
     (one per thread) that fits in memory."""
-    from evoslam import parallel
-    from evoslam.limits import COUNTS, check_extent
-
     f = cfg.fitness
     rs = log.ranges[:, :: f.beam_stride]  # the beams the fitness uses, as it tells a return
     hit = (rs > 0) & (rs < log.max_range) & (rs <= (f.hit_range or np.inf))
@@ -84,8 +88,6 @@ def _grid_fitness(log: Log, cfg: RunConfig, reach: float) -> None:
 def _online_memory(log: Log, cfg: RunConfig, reach: float) -> None:
     """The online pipeline's grids: its submaps (up to 3 active, field and counts), and
     its final field (tiles within the laser's reach of the odometry's path)."""
-    from evoslam import parallel
-    from evoslam.limits import RETURN_BYTES, check_along, check_grid
     from evoslam.online.final import CROP_CELLS, PAD
     from evoslam.online.tiles import tile_bytes, tile_cells
 
