@@ -596,3 +596,20 @@ def moving(tmp_path, ranges: str) -> os.PathLike:
         )
     )
     return p
+
+
+def test_a_log_that_states_no_maximum_range_is_drawn_without_truth(cli, tmp_path):
+    # FLASER states no maximum range, and readings that do not pile up at their largest
+    # leave it unknown (inf): raw odometry's picture took its cells' size from it
+    p = tmp_path / "unstated.clf"
+    p.write_text(
+        "".join(
+            f"FLASER 3 1.0 2.5 {4 + 0.1 * i:.1f} {0.3 * i:.1f} 0 0 {0.3 * i:.1f} 0 0 {i} h {i}\n"
+            for i in range(10)
+        )
+    )
+    assert read_carmen(p).max_range == float("inf")
+    args = ["--pipeline", "path", "--method", "hom", "--generations", "2"]
+    r = cli("run", p, *args, "--segment-length", "0.5", "--out", tmp_path / "R")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "R" / "map.png").stat().st_size > 0
