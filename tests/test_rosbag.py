@@ -78,6 +78,27 @@ def test_round_trip(log: Log, tmp_path: Path, version: int, tf: bool) -> None:
     assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left
 
 
+@pytest.mark.parametrize("version", [1, 2])
+def test_a_log_that_states_no_maximum_range(log: Log, tmp_path: Path, version: int) -> None:
+    # a CARMEN FLASER log may leave its no-return value unknown (inf); a LaserScan's
+    # range_max must be finite, and a reading at it would read back as no return
+    ranges = np.where(log.valid_mask(), log.ranges, np.inf)
+    unstated = Log(
+        times=log.times,
+        ranges=ranges,
+        angles=log.angles,
+        odom=log.odom,
+        max_range=np.inf,
+        laser_pose=log.laser_pose,
+        odometry=log.odometry,
+    )
+    got = read_bag(write_bag(unstated, bag_path(tmp_path, version), version=version))
+    assert np.isfinite(got.max_range)
+    np.testing.assert_array_equal(got.valid_mask(), unstated.valid_mask())
+    ok = unstated.valid_mask()
+    np.testing.assert_allclose(got.ranges[ok], unstated.ranges[ok], rtol=1e-6)
+
+
 def test_ros2_paths_inside_the_directory(log: Log, tmp_path: Path) -> None:
     path = write_bag(log, tmp_path / "run2", version=2)
     db3 = next(path.glob("*.db3"))

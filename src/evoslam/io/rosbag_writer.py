@@ -64,6 +64,17 @@ def _scan_geometry(log: Log, path: Path) -> list[tuple[float, float, int]]:
     return out
 
 
+def _range_max(log: Log, valid: np.ndarray) -> float:
+    """The LaserScan's range_max: the log's maximum range, or — when the log states none
+    (inf: a CARMEN FLASER log whose readings do not pile up at a no-return value) — the
+    next float32 above its farthest return, so that every return reads back as one (ROS
+    takes a reading at or beyond range_max as none, and range_max must be finite)."""
+    if math.isfinite(log.max_range):
+        return float(log.max_range)
+    top = np.float32(log.ranges[valid].max()) if valid.any() else np.float32(0.5)
+    return float(np.nextafter(top, np.float32(np.inf)))
+
+
 def write_bag(
     log: Log,
     path: str | Path,
@@ -118,6 +129,7 @@ def write_bag(
 
     msgs: list[tuple[int, str, str, Any]] = []
     valid = log.valid_mask()
+    range_max = _range_max(log, valid)
     for t, r, ok, (a0, inc, b) in zip(log.times, log.ranges, valid, geometry_of, strict=True):
         ns = _to_ns(float(t))
         msgs.append(
@@ -133,7 +145,7 @@ def write_bag(
                     time_increment=0.0,
                     scan_time=0.0,
                     range_min=0.0,
-                    range_max=float(log.max_range),
+                    range_max=range_max,
                     ranges=np.where(ok, r, np.inf)[:b].astype(np.float32),
                     intensities=np.zeros(0, np.float32),
                 ),
