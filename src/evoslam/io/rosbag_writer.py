@@ -69,7 +69,7 @@ def _range_max(log: Log, valid: np.ndarray) -> float:
     (inf: a CARMEN FLASER log whose readings do not pile up at a no-return value) — the
     next float32 above its farthest return, so that every return reads back as one (ROS
     takes a reading at or beyond range_max as none, and range_max must be finite)."""
-    if math.isfinite(log.max_range):
+    if log.max_range != math.inf:
         return float(log.max_range)
     top = np.float32(log.ranges[valid].max()) if valid.any() else np.float32(0.5)
     return float(np.nextafter(top, np.float32(np.inf)))
