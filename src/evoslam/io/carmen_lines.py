@@ -165,6 +165,15 @@ class _Line:
         return r
 
     def pose(self, i: int, what: str) -> Array:
+        f = self.fields[i : i + 3]
+        if len(f) == 3 and all_numbers(f):  # the common case at once; else field by field
+            try:
+                v = np.array([float(f[0]), float(f[1]), float(f[2])])
+            except ValueError:
+                pass
+            else:
+                if abs(v[0]) <= MAX_COORD and abs(v[1]) <= MAX_COORD and abs(v[2]) <= MAX_ANGLE:
+                    return v  # (NaN fails the comparisons)
         return np.array(
             [
                 self.bounded(i + k, f"{what} {c}", MAX_COORD if c != "θ" else MAX_ANGLE)
