@@ -25,7 +25,7 @@ from evoslam.online.submap import Field
 from evoslam.online.verify import Gate, LoopEdge
 from evoslam.run.steps import run
 from evoslam.run.truth import Truth
-from evoslam.sim import load_world, simulate
+from evoslam.sim import SimConfig, load_world, simulate
 from evoslam.streams import Streams
 
 
@@ -216,6 +216,32 @@ def test_consensus_needs_every_pair_to_agree():
     d = LoopEdge(0, 56, np.array([27.0, 0.2, 0.0]), tight)  # agrees with a and c
     got = gate.admit(d, g)
     assert len(got) == 3 and all(e is not b for e in got)
+
+
+def test_a_contradicted_closure_is_not_held_for_consensus():
+    # three closures that agree with each other 1 m short of the chain would enter
+    # together; when the same scans were placed, where the graph agrees, against a submap
+    # that shares scans with theirs, they are aliases and none is held back
+    g, gate = chain(), Gate(16.27)
+    cov = np.diag([0.02, 0.02, 0.01]) ** 2
+    short = [LoopEdge(0, k, np.array([0.5 * k - 1.0, 0.0, 0.0]), cov) for k in (50, 53, 56)]
+    assert all(gate.admit(e, g, contradicted=True) == [] for e in short)
+    assert gate.held == []
+    right = LoopEdge(0, 57, np.array([28.5, 0.0, 0.0]), cov)
+    assert gate.admit(right, g, contradicted=True) == [right]  # the graph agrees: in
+
+
+@BUILDING
+def test_a_wide_laser_in_a_corridor_of_doors_keeps_its_aliases_out():
+    # a 270° laser (1081 beams, 30 m) sees so much of the corridor that a match one door
+    # period (4 m) along it fits without ambiguity along its weakest direction; the same
+    # scans placed against the neighbouring submap (which shares scans) where the graph
+    # agrees contradict it. Consensus let three such closures in: 0.49 m instead of 0.04
+    sim = simulate(load_world("building"), SimConfig(fov=1.5 * np.pi, n_beams=1081), 1)
+    out = run(sim.log, RunConfig(seed=1), Truth(Trajectory(sim.log.times, sim.truth)))
+    m = out.metrics.to_dict()
+    assert m["loops_by_consensus"] == 0
+    assert m["truth"]["ate_rmse"] < 0.1  # measured 0.036 (0.49 before)
 
 
 def test_the_gates_calibration_is_bounded():

@@ -62,6 +62,7 @@ LOOP_STATS = (
     "loops_accepted",
     "loops_rejected",
     "loops_inconsistent",
+    "loops_contradicted",
     "loops_by_consensus",
     "loops_ambiguous",
     "scan_edges",
@@ -322,6 +323,7 @@ class Back:
         assert graph is not None
         before = stats["loops_accepted"]
         entered = 0
+        edges: list[tuple[Submap, LoopEdge]] = []
         for j, wide, (cl, cov) in zip(job.cands, job.wide, found, strict=True):
             sm = finished(self.submaps, j)
             stats["loop_searches"] += 1
@@ -334,14 +336,36 @@ class Back:
                 continue
             assert cov is not None
             m, z = tie(sm, cl.local, self.oc.loop.tie_beyond)
-            entered += self._enter(LoopEdge(m, job.k, z, cov))
+            edges.append((sm, LoopEdge(m, job.k, z, cov)))
+        for sm, e in edges:
+            entered += self._enter(e, self._contradicted(sm, e, edges))
         accepted = stats["loops_accepted"] - before
         for source in self.sources:
             for i, z in source.after(self, job.k, job.recent, accepted):
                 entered += self._enter(LoopEdge(i, job.k, z, loop_cov(self.oc), by=source))
         return entered > 0
 
-    def _enter(self, edge: LoopEdge) -> int:
+    def _contradicted(self, sm: Submap, e: LoopEdge, edges: list[tuple[Submap, LoopEdge]]) -> bool:
+        """Whether the same search placed the same scan elsewhere against a submap that
+        shares scans with ``sm`` (the two are one map there, so the scan cannot be in both
+        places), and that placement agrees with the graph: then ``e`` is the alias (a
+        corridor's doors one period further), and consensus must not let it in with the
+        other closures its alias repeats for (one place, seen from successive scans)."""
+        if self.gate is None:
+            return False
+        graph = self.graph
+        assert graph is not None
+        limit = self.gate.limit()
+        mine = set(sm.nodes)
+        return any(
+            o is not e
+            and not mine.isdisjoint(other.nodes)
+            and graph.consistency(o.i, o.k, o.z, o.cov) <= limit
+            and Gate.pairwise(o, e, graph) > limit
+            for other, o in edges
+        )
+
+    def _enter(self, edge: LoopEdge, contradicted: bool = False) -> int:
         """Verify a closure and add what that lets in to the graph: the closure itself when
         it agrees with the graph (the calibrated χ² gate), or — when it does not — itself
         and the held-back closures, once enough agree with each other (a correction the
@@ -350,9 +374,10 @@ class Back:
         a source's are told to it; returns how many entered."""
         stats, graph = self.stats, self.graph
         assert graph is not None
-        out = [edge] if self.gate is None else self.gate.admit(edge, graph)
+        out = [edge] if self.gate is None else self.gate.admit(edge, graph, contradicted)
         if not out and edge.by is None:
             stats["loops_inconsistent"] += 1
+            stats["loops_contradicted"] += int(contradicted)  # of those, kept from consensus
         grouped = len(out) > 1
         entered = 0
         for e in out:

@@ -69,16 +69,23 @@ class Gate:
             return 1.0
         return min(MAX_SCALE, max(1.0, float(np.median(self.recent)) / CHI2_MEDIAN))
 
-    def admit(self, e: LoopEdge, graph: PoseGraph) -> list[LoopEdge]:
+    def limit(self) -> float:
+        """The gate as it stands: χ² 0.999 times the calibration (:meth:`scale`)."""
+        return self.gate * self.scale()
+
+    def admit(self, e: LoopEdge, graph: PoseGraph, contradicted: bool = False) -> list[LoopEdge]:
         """The closures that enter the graph now: ``e`` if the graph agrees, else ``e``
-        with the held-back closures that agree with it once there are ``group`` of them."""
+        with the held-back closures that agree with it once there are ``group`` of them.
+        A ``contradicted`` closure (the same scan placed elsewhere, where the graph agrees)
+        enters only if the graph agrees with it; it is not held back for a group."""
         d2 = graph.consistency(e.i, e.k, e.z, e.cov)
-        scale = self.scale()
+        limit = self.limit()
         self.recent = [*self.recent[-(self.n_recent - 1) :], d2]
-        if d2 <= self.gate * scale:
+        if d2 <= limit:
             return [e]
+        if contradicted:
+            return []
         self.held = [h for h in self.held if e.k - h.k <= self.window]
-        limit = self.gate * scale
         group = [e]  # grown greedily: each member agrees with every one before it
         for h in reversed(self.held):
             if all(self.pairwise(h, g, graph) <= limit for g in group):
