@@ -13,13 +13,15 @@ closures and what the judgement did. Writes ``docs/results/robustness/README.md`
 Development history, for honesty about what was tuned where: the building and corridor
 worlds (simulation seeds 1 and 2) are where the failure mechanisms were found; every
 setting was then chosen on the shared MIT CSAIL and ACES logs. The other cases and seed 3
-were not looked at before this benchmark ran.
+were not looked at before this benchmark ran, except ``wide-laser`` (seed 1), where the
+rule that keeps a contradicted closure out of consensus was found.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,6 +66,12 @@ CASES = [
     ),
     Case("dropout", "loops", "20 % of the readings removed", faults={"dropout": 0.2}),
     Case("slip", "loops", "10 odometry slip bursts (0.5 m, 0.2 rad each)", faults={"slip": 10}),
+    Case(
+        "wide-laser",
+        "building",
+        "a 270° laser of 1081 beams: the corridor's doors repeat within one view",
+        sim={"fov": 1.5 * math.pi, "n_beams": 1081},
+    ),
     Case(
         "false-loops",
         "building",

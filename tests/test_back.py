@@ -219,6 +219,28 @@ def test_a_closure_the_graph_leaves_out_is_not_counted_linked_or_replayed():
     assert back.closures[-1] == (10, 28, back.now, True)
 
 
+def test_a_closure_is_contradicted_by_the_same_scan_where_the_graph_agrees():
+    from evoslam.config import RunConfig
+    from evoslam.online.back import Back, Step
+    from evoslam.online.verify import LoopEdge
+
+    back = Back(RunConfig())
+    for k in range(30):
+        back.step(Step(k, np.array([float(k), 0.0, 0.0]), None, np.zeros((0, 2)), k % 10 == 0))
+    tight = np.eye(3) * 1e-4
+    agrees = LoopEdge(0, 27, np.array([27.0, 0.0, 0.0]), tight)  # where the chain has it
+    alias = LoopEdge(0, 27, np.array([23.0, 0.0, 0.0]), tight)  # 4 m along: a door on
+    a, b = SimpleNamespace(nodes=[0, 1, 2, 3]), SimpleNamespace(nodes=[2, 3, 4, 5])
+    far = SimpleNamespace(nodes=[8, 9])
+    assert back._contradicted(a, alias, [(a, alias), (b, agrees)])  # one map: shares 2, 3
+    assert not back._contradicted(a, alias, [(a, alias), (far, agrees)])  # two maps
+    assert not back._contradicted(b, agrees, [(a, alias), (b, agrees)])  # it is the graph's
+    other = LoopEdge(0, 27, np.array([31.0, 0.0, 0.0]), tight)  # the graph disagrees with it
+    assert not back._contradicted(a, alias, [(a, alias), (b, other)])
+    near = LoopEdge(0, 27, np.array([23.001, 0.0, 0.0]), tight)  # agrees with the alias
+    assert not back._contradicted(a, alias, [(a, alias), (b, near)])
+
+
 def test_a_candidate_tied_to_a_nearer_searched_one_is_not_searched():
     from evoslam.online.loops import untied
 

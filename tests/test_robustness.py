@@ -225,10 +225,12 @@ def test_a_contradicted_closure_is_not_held_for_consensus():
     g, gate = chain(), Gate(16.27)
     cov = np.diag([0.02, 0.02, 0.01]) ** 2
     short = [LoopEdge(0, k, np.array([0.5 * k - 1.0, 0.0, 0.0]), cov) for k in (50, 53, 56)]
-    assert all(gate.admit(e, g, contradicted=True) == [] for e in short)
+    assert all(gate.admit(e, g, lambda: True) == [] and gate.refused for e in short)
     assert gate.held == []
+    asked: list[bool] = []
     right = LoopEdge(0, 57, np.array([28.5, 0.0, 0.0]), cov)
-    assert gate.admit(right, g, contradicted=True) == [right]  # the graph agrees: in
+    assert gate.admit(right, g, lambda: asked.append(True) or True) == [right]  # agrees: in
+    assert asked == [] and not gate.refused  # asked only of a closure the graph disagrees with
 
 
 @BUILDING
@@ -240,7 +242,7 @@ def test_a_wide_laser_in_a_corridor_of_doors_keeps_its_aliases_out():
     sim = simulate(load_world("building"), SimConfig(fov=1.5 * np.pi, n_beams=1081), 1)
     out = run(sim.log, RunConfig(seed=1), Truth(Trajectory(sim.log.times, sim.truth)))
     m = out.metrics.to_dict()
-    assert m["loops_by_consensus"] == 0
+    assert m["loops_by_consensus"] == 0 and m["loops_contradicted"] >= 1
     assert m["truth"]["ate_rmse"] < 0.1  # measured 0.036 (0.49 before)
 
 

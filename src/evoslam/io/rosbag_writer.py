@@ -15,6 +15,7 @@ import numpy as np
 from evoslam import geometry
 from evoslam.errors import InputError
 from evoslam.io.rosbag import LASERSCAN, NS, ODOMETRY, TFMESSAGE, rosbags_api
+from evoslam.limits import MAX_READING
 from evoslam.log import Log
 
 WRITE_TYPES = (
@@ -68,11 +69,13 @@ def _range_max(log: Log, valid: np.ndarray) -> float:
     """The LaserScan's range_max: the log's maximum range, or — when the log states none
     (inf: a CARMEN FLASER log whose readings do not pile up at a no-return value) — the
     next float32 above its farthest return, so that every return reads back as one (ROS
-    takes a reading at or beyond range_max as none, and range_max must be finite)."""
+    drops readings beyond range_max, evoslam's reader those at it too, and range_max must
+    be finite), at most :data:`~evoslam.limits.MAX_READING` (a return of exactly that
+    reads back as none)."""
     if log.max_range != math.inf:
         return float(log.max_range)
     top = np.float32(log.ranges[valid].max()) if valid.any() else np.float32(0.5)
-    return float(np.nextafter(top, np.float32(np.inf)))
+    return min(float(np.nextafter(top, np.float32(np.inf))), MAX_READING)
 
 
 def write_bag(

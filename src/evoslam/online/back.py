@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import copy
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -338,7 +338,7 @@ class Back:
             m, z = tie(sm, cl.local, self.oc.loop.tie_beyond)
             edges.append((sm, LoopEdge(m, job.k, z, cov)))
         for sm, e in edges:
-            entered += self._enter(e, self._contradicted(sm, e, edges))
+            entered += self._enter(e, lambda sm=sm, e=e: self._contradicted(sm, e, edges))
         accepted = stats["loops_accepted"] - before
         for source in self.sources:
             for i, z in source.after(self, job.k, job.recent, accepted):
@@ -348,9 +348,11 @@ class Back:
     def _contradicted(self, sm: Submap, e: LoopEdge, edges: list[tuple[Submap, LoopEdge]]) -> bool:
         """Whether the same search placed the same scan elsewhere against a submap that
         shares scans with ``sm`` (the two are one map there, so the scan cannot be in both
-        places), and that placement agrees with the graph: then ``e`` is the alias (a
+        places), and that placement agrees with the graph (judged at the gate as it stands,
+        whatever became of that closure) and not with ``e``: then ``e`` is the alias (a
         corridor's doors one period further), and consensus must not let it in with the
-        other closures its alias repeats for (one place, seen from successive scans)."""
+        other closures its alias repeats for (one place, seen from successive scans). Asked
+        only of a closure the graph disagrees with."""
         if self.gate is None:
             return False
         graph = self.graph
@@ -365,19 +367,20 @@ class Back:
             for other, o in edges
         )
 
-    def _enter(self, edge: LoopEdge, contradicted: bool = False) -> int:
+    def _enter(self, edge: LoopEdge, contradicted: Callable[[], bool] | None = None) -> int:
         """Verify a closure and add what that lets in to the graph: the closure itself when
         it agrees with the graph (the calibrated χ² gate), or — when it does not — itself
         and the held-back closures, once enough agree with each other (a correction the
         graph did not expect, made by several matches; see
-        :class:`~evoslam.online.verify.Gate`). Counts the searches' closures in the stats;
-        a source's are told to it; returns how many entered."""
+        :class:`~evoslam.online.verify.Gate`), unless ``contradicted`` says the same scan
+        lies elsewhere in the same map (:meth:`_contradicted`). Counts the searches'
+        closures in the stats; a source's are told to it; returns how many entered."""
         stats, graph = self.stats, self.graph
         assert graph is not None
         out = [edge] if self.gate is None else self.gate.admit(edge, graph, contradicted)
         if not out and edge.by is None:
             stats["loops_inconsistent"] += 1
-            stats["loops_contradicted"] += int(contradicted)  # of those, kept from consensus
+            stats["loops_contradicted"] += int(self.gate is not None and self.gate.refused)
         grouped = len(out) > 1
         entered = 0
         for e in out:

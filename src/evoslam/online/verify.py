@@ -18,11 +18,16 @@ can still be wrong: two similar places. Two tests keep such closures out:
    other — every pair: each predicts the other's relative pose through the graph's short
    chains between their ends, PCM's pairwise test, and the group is grown greedily from
    the newest — they enter together. A wrong closure, made by
-   one pair of similar places, finds no such group.
+   one pair of similar places, finds no such group. Nor is a closure held back when the
+   same scan, matched in the same search against a submap that shares scans with its own,
+   lies where the graph agrees and not where it says: one map cannot hold the scan in two
+   places, and successive scans repeat one alias (a corridor's doors one period on) so
+   that they would agree with each other.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -60,6 +65,7 @@ class Gate:
         self.gate, self.group, self.window, self.n_recent = gate, group, window, recent
         self.recent: list[float] = []
         self.held: list[LoopEdge] = []
+        self.refused = False  # the last closure admit saw was an alias, kept from groups
 
     def scale(self) -> float:
         """How far the recent closures' distances exceed χ²'s: at least 1, at most
@@ -73,17 +79,22 @@ class Gate:
         """The gate as it stands: χ² 0.999 times the calibration (:meth:`scale`)."""
         return self.gate * self.scale()
 
-    def admit(self, e: LoopEdge, graph: PoseGraph, contradicted: bool = False) -> list[LoopEdge]:
+    def admit(
+        self, e: LoopEdge, graph: PoseGraph, contradicted: Callable[[], bool] | None = None
+    ) -> list[LoopEdge]:
         """The closures that enter the graph now: ``e`` if the graph agrees, else ``e``
         with the held-back closures that agree with it once there are ``group`` of them.
-        A ``contradicted`` closure (the same scan placed elsewhere, where the graph agrees)
-        enters only if the graph agrees with it; it is not held back for a group."""
+        A closure the graph disagrees with and that ``contradicted()`` (asked only then)
+        says is an alias — the same scan placed elsewhere in the same map, where the graph
+        agrees — is not held back for a group (``refused``)."""
+        self.refused = False
         d2 = graph.consistency(e.i, e.k, e.z, e.cov)
         limit = self.limit()
         self.recent = [*self.recent[-(self.n_recent - 1) :], d2]
         if d2 <= limit:
             return [e]
-        if contradicted:
+        if contradicted is not None and contradicted():
+            self.refused = True
             return []
         self.held = [h for h in self.held if e.k - h.k <= self.window]
         group = [e]  # grown greedily: each member agrees with every one before it
