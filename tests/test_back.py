@@ -232,13 +232,17 @@ def test_a_closure_is_contradicted_by_the_same_scan_where_the_graph_agrees():
     alias = LoopEdge(0, 27, np.array([23.0, 0.0, 0.0]), tight)  # 4 m along: a door on
     a, b = SimpleNamespace(nodes=[0, 1, 2, 3]), SimpleNamespace(nodes=[2, 3, 4, 5])
     far = SimpleNamespace(nodes=[8, 9])
-    assert back._contradicted(a, alias, [(a, alias), (b, agrees)])  # one map: shares 2, 3
-    assert not back._contradicted(a, alias, [(a, alias), (far, agrees)])  # two maps
-    assert not back._contradicted(b, agrees, [(a, alias), (b, agrees)])  # it is the graph's
+    limit = back.gate.limit()
+    assert back._contradicted(a, alias, [(a, alias), (b, agrees)], limit)  # one map there
+    assert not back._contradicted(a, alias, [(a, alias), (far, agrees)], limit)  # two maps
+    assert not back._contradicted(b, agrees, [(a, alias), (b, agrees)], limit)  # the graph's
     other = LoopEdge(0, 27, np.array([31.0, 0.0, 0.0]), tight)  # the graph disagrees with it
-    assert not back._contradicted(a, alias, [(a, alias), (b, other)])
-    near = LoopEdge(0, 27, np.array([23.001, 0.0, 0.0]), tight)  # agrees with the alias
-    assert not back._contradicted(a, alias, [(a, alias), (b, near)])
+    assert not back._contradicted(a, alias, [(a, alias), (b, other)], limit)
+    # loose: the graph agrees with it, and so does the alias (no contradiction between them)
+    loose = LoopEdge(0, 27, np.array([25.0, 0.0, 0.0]), np.eye(3) * 4.0)
+    g = back.graph
+    assert g.consistency(0, 27, loose.z, loose.cov) <= limit
+    assert not back._contradicted(a, alias, [(a, alias), (b, loose)], limit)
 
 
 def test_a_candidate_tied_to_a_nearer_searched_one_is_not_searched():

@@ -225,11 +225,11 @@ def test_a_contradicted_closure_is_not_held_for_consensus():
     g, gate = chain(), Gate(16.27)
     cov = np.diag([0.02, 0.02, 0.01]) ** 2
     short = [LoopEdge(0, k, np.array([0.5 * k - 1.0, 0.0, 0.0]), cov) for k in (50, 53, 56)]
-    assert all(gate.admit(e, g, lambda: True) == [] and gate.refused for e in short)
+    assert all(gate.admit(e, g, lambda limit: True) == [] and gate.refused for e in short)
     assert gate.held == []
     asked: list[bool] = []
     right = LoopEdge(0, 57, np.array([28.5, 0.0, 0.0]), cov)
-    assert gate.admit(right, g, lambda: asked.append(True) or True) == [right]  # agrees: in
+    assert gate.admit(right, g, lambda limit: asked.append(True) or True) == [right]  # in
     assert asked == [] and not gate.refused  # asked only of a closure the graph disagrees with
 
 

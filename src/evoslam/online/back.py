@@ -338,26 +338,27 @@ class Back:
             m, z = tie(sm, cl.local, self.oc.loop.tie_beyond)
             edges.append((sm, LoopEdge(m, job.k, z, cov)))
         for sm, e in edges:
-            entered += self._enter(e, lambda sm=sm, e=e: self._contradicted(sm, e, edges))
+            entered += self._enter(
+                e, lambda limit, sm=sm, e=e: self._contradicted(sm, e, edges, limit)
+            )
         accepted = stats["loops_accepted"] - before
         for source in self.sources:
             for i, z in source.after(self, job.k, job.recent, accepted):
                 entered += self._enter(LoopEdge(i, job.k, z, loop_cov(self.oc), by=source))
         return entered > 0
 
-    def _contradicted(self, sm: Submap, e: LoopEdge, edges: list[tuple[Submap, LoopEdge]]) -> bool:
+    def _contradicted(
+        self, sm: Submap, e: LoopEdge, edges: list[tuple[Submap, LoopEdge]], limit: float
+    ) -> bool:
         """Whether the same search placed the same scan elsewhere against a submap that
         shares scans with ``sm`` (the two are one map there, so the scan cannot be in both
-        places), and that placement agrees with the graph (judged at the gate as it stands,
-        whatever became of that closure) and not with ``e``: then ``e`` is the alias (a
+        places), and that placement agrees with the graph (at the gate's ``limit`` for
+        ``e``, whatever became of that closure) and not with ``e``: then ``e`` is the alias (a
         corridor's doors one period further), and consensus must not let it in with the
         other closures its alias repeats for (one place, seen from successive scans). Asked
         only of a closure the graph disagrees with."""
-        if self.gate is None:
-            return False
         graph = self.graph
         assert graph is not None
-        limit = self.gate.limit()
         mine = set(sm.nodes)
         return any(
             o is not e
@@ -367,7 +368,7 @@ class Back:
             for other, o in edges
         )
 
-    def _enter(self, edge: LoopEdge, contradicted: Callable[[], bool] | None = None) -> int:
+    def _enter(self, edge: LoopEdge, contradicted: Callable[[float], bool] | None = None) -> int:
         """Verify a closure and add what that lets in to the graph: the closure itself when
         it agrees with the graph (the calibrated χ² gate), or — when it does not — itself
         and the held-back closures, once enough agree with each other (a correction the

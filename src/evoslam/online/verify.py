@@ -80,20 +80,20 @@ class Gate:
         return self.gate * self.scale()
 
     def admit(
-        self, e: LoopEdge, graph: PoseGraph, contradicted: Callable[[], bool] | None = None
+        self, e: LoopEdge, graph: PoseGraph, contradicted: Callable[[float], bool] | None = None
     ) -> list[LoopEdge]:
         """The closures that enter the graph now: ``e`` if the graph agrees, else ``e``
         with the held-back closures that agree with it once there are ``group`` of them.
-        A closure the graph disagrees with and that ``contradicted()`` (asked only then)
-        says is an alias — the same scan placed elsewhere in the same map, where the graph
-        agrees — is not held back for a group (``refused``)."""
+        A closure the graph disagrees with and that ``contradicted(limit)`` (asked only
+        then, with the gate ``e`` met) says is an alias — the same scan placed elsewhere in
+        the same map, where the graph agrees — is not held back for a group (``refused``)."""
         self.refused = False
         d2 = graph.consistency(e.i, e.k, e.z, e.cov)
         limit = self.limit()
         self.recent = [*self.recent[-(self.n_recent - 1) :], d2]
         if d2 <= limit:
             return [e]
-        if contradicted is not None and contradicted():
+        if contradicted is not None and contradicted(limit):
             self.refused = True
             return []
         self.held = [h for h in self.held if e.k - h.k <= self.window]
