@@ -242,6 +242,11 @@ class Log:
             list(self.notes),
         )
 
+    def farthest_reading(self) -> float:
+        """The farthest finite reading [m], at most the maximum range (0 without any)."""
+        finite = self.ranges[np.isfinite(self.ranges)]
+        return min(float(finite.max()) if finite.size else 0.0, self.max_range)
+
     def valid_mask(self) -> NDArray[np.bool_]:
         """Beams with a real return: finite, positive, below the maximum range."""
         r = self.ranges

@@ -65,7 +65,7 @@ def _scan_geometry(log: Log, path: Path) -> list[tuple[float, float, int]]:
     return out
 
 
-def _range_max(log: Log, valid: np.ndarray) -> float:
+def _range_max(log: Log) -> float:
     """The LaserScan's range_max: the log's maximum range, or — when the log states none
     (inf: a CARMEN FLASER log whose readings do not pile up at a no-return value) — the
     next float32 above its farthest return, so that every return reads back as one (ROS
@@ -74,7 +74,7 @@ def _range_max(log: Log, valid: np.ndarray) -> float:
     reads back as none)."""
     if log.max_range != math.inf:
         return float(log.max_range)
-    top = np.float32(log.ranges[valid].max()) if valid.any() else np.float32(0.5)
+    top = np.float32(log.farthest_reading() or 0.5)  # every finite reading is a return
     return min(float(np.nextafter(top, np.float32(np.inf))), MAX_READING)
 
 
@@ -132,7 +132,7 @@ def write_bag(
 
     msgs: list[tuple[int, str, str, Any]] = []
     valid = log.valid_mask()
-    range_max = _range_max(log, valid)
+    range_max = _range_max(log)
     for t, r, ok, (a0, inc, b) in zip(log.times, log.ranges, valid, geometry_of, strict=True):
         ns = _to_ns(float(t))
         msgs.append(

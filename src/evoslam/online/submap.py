@@ -37,6 +37,15 @@ class Field:
     res: float
     sigma: float
 
+    def emptied(self) -> Field:
+        """The same grid's place, cell size and σ, without its values."""
+        return Field(np.zeros((0, 0), np.float32), self.origin, self.res, self.sigma)
+
+
+def far_value(sigma: float, res: float) -> float:
+    """The value a new field's cells start with: 3 σ, up to whole cells (no return near)."""
+    return float(np.ceil(3 * sigma / res) * res)
+
 
 @numba.njit(cache=True, nogil=True)
 def densify(
@@ -194,7 +203,7 @@ def _arrived(state: dict[str, object]) -> Submap:
     hits = np.ascontiguousarray(state["hits"], dtype=np.int32)
     f = state["fine"]
     assert isinstance(f, Field)
-    cap = np.ceil(3 * float(state["sigma"]) / f.res) * f.res  # as Submap.start fills a grid
+    cap = far_value(float(state["sigma"]), f.res)  # as Submap.start fills a grid
     state = {
         **state,
         "hits": hits,
@@ -243,7 +252,7 @@ class Submap:
         if grow_to > 0:
             m = int(np.ceil(grow_to / res))
             check_grid((m, m), f"a submap grown to {grow_to:g} m at {res:g} m", 12)
-        cap = np.ceil(3 * sigma / res) * res
+        cap = far_value(sigma, res)
         f = Field(
             np.full((n, n), cap, dtype=np.float32), np.array([-size / 2, -size / 2]), res, sigma
         )
@@ -280,9 +289,7 @@ class Submap:
         packed): what stays is what the graph side reads of it to choose and place loop
         candidates (anchor, centre) and its list of scans."""
         assert self.done
-        self.fine = self.coarse = Field(
-            np.zeros((0, 0), np.float32), self.fine.origin, self.fine.res, self.fine.sigma
-        )
+        self.fine = self.coarse = self.fine.emptied()
         self.free = self.known = None
         self.hits = self.misses = np.zeros((0, 0), dtype=np.int32)  # a closed one's counts
 
@@ -405,8 +412,7 @@ class Submap:
         if not (self.done and self.coarse is None and self.hits.size):
             return self.__reduce_ex__(pickle.HIGHEST_PROTOCOL)
         state = self.__dict__.copy()
-        f = self.fine
-        state["fine"] = Field(np.zeros((0, 0), np.float32), f.origin, f.res, f.sigma)
+        state["fine"] = self.fine.emptied()
         if max(int(self.hits.max()), int(self.misses.max())) <= np.iinfo(np.uint16).max:
             state["hits"] = self.hits.astype(np.uint16)
             state["misses"] = self.misses.astype(np.uint16)

@@ -119,19 +119,13 @@ CHECKS: dict[str, Callable[[Log, RunConfig, float], None]] = {
 takes the log, the settings and how far the laser reaches [m]."""
 
 
-def farthest_reading(log: Log) -> float:
-    """The log's farthest finite reading [m], at most its maximum range (0 without any)."""
-    finite = log.ranges[np.isfinite(log.ranges)]
-    return min(float(finite.max()) if finite.size else 0.0, log.max_range)
-
-
 def check_ready(log: Log, cfg: RunConfig) -> None:
     """Fail before any work when the log cannot be optimised with these settings, or its
     grids would not fit in memory: the map (the odometry's extent plus the farthest
     reading), then the checks its method's entry names (:data:`CHECKS`: the path
     optimisers' chromosome and fitness grids, the online pipeline's submaps and its final
     field)."""
-    reach = farthest_reading(log) + 1.0
+    reach = log.farthest_reading() + 1.0
     g = cfg.grid
     check_extent(
         log.odom[:, :2],
@@ -150,7 +144,7 @@ def picture_grid(log: Log, g: GridConfig) -> GridConfig:
     :data:`PICTURE_CELLS` cells."""
     xy = log.odom[:, :2][np.all(np.isfinite(log.odom[:, :2]), axis=1)]
     # the farthest beam end (a log that states no maximum range has max_range inf)
-    reach = max(g.free_range, min(farthest_reading(log), g.hit_range or np.inf))
+    reach = max(g.free_range, min(log.farthest_reading(), g.hit_range or np.inf))
     span = (xy.max(0) - xy.min(0) if len(xy) else np.zeros(2)) + 2 * (reach + g.margin)
     res = max(g.resolution, float(np.sqrt(np.prod(span) / PICTURE_CELLS)))
     return g.model_copy(update={"beam_stride": max(2, g.beam_stride), "resolution": res})
